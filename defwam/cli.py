@@ -1,0 +1,62 @@
+"""The ``defwam`` command: one entry point, one subcommand per stage.
+
+Each subcommand lives in its own module, which exposes ``add_arguments(parser)`` and ``run(args) -> int``.
+Those modules import only ``argparse`` at top level (heavy imports go inside ``run``), so ``defwam --help``
+stays fast. Register a new subcommand by adding one line to ``COMMANDS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "robot": ("defwam.robot.cli", "inspect the robot model: points, FK, IK round trip"),
+    "sim": ("defwam.sim.cli", "step a simulator with a scripted motion; record a .viser file"),
+    "datagen": ("defwam.data.cli", "generate play data with hindsight relabelling; dataset stats"),
+    "train": ("defwam.train", "train DefWAM on a play dataset"),
+    "rollout": ("defwam.policy.cli", "closed-loop DefWAM rollout (optionally with steering)"),
+    "eval": ("defwam.eval.cli", "seeded closed-loop evaluation with metrics, CSV and plots"),
+    "serve": ("defwam.serve_cli", "start the inspector (viser UI + FastAPI)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="defwam", description="DefWAM: goal-conditioned 3D world action model for deformable objects.")
+    from defwam import __version__
+
+    parser.add_argument("--version", action="version", version=f"defwam {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:  # a stage not built yet in this checkout
+            if exc.name and module.startswith(exc.name):
+                continue
+            raise
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError) as exc:  # bad input: a clear message, no traceback
+        print(f"defwam {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
