@@ -1,0 +1,157 @@
+"""Batched damped-least-squares IK on the point-matching objective.
+
+Given target robot points (e.g. the model's predicted robot flow added to the current points), find joint
+angles whose FK points match them: minimise ``E(q) = 1/N sum_i |p_i(q) - t_i|^2`` over all N_r points with
+Levenberg-Marquardt steps ``(J^T J / N + lambda^2 I) dq = J^T r / N`` (J: analytic point Jacobian from
+``RobotModel.points_and_jacobian``, r = t - p), adaptive lambda (shrunk after a step that lowers E,
+grown and the step rejected otherwise), joint limits clamped every iteration, per-joint step clamp, early
+stop per batch element. The finger joint is recovered from the finger points like any other joint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+WARM_STARTS = ("sequential", "parallel")
+
+
+@dataclass
+class IKConfig:
+    """Settings of ``DLSIK``.
+
+    damping: initial lambda of the LM damping term lambda^2 I (same units as J^T J / N: m^2/rad^2).
+    damping_up, damping_down: lambda multipliers after a rejected resp. accepted step.
+    damping_min, damping_max: lambda range; an element whose lambda hits damping_max stops (stalled).
+    max_iterations: iterations per horizon step (each costs one FK + Jacobian).
+    tolerance: metres; stop when the mean point error is below this.
+    rel_tolerance: stop when an accepted step lowers E by less than this fraction (noise floor reached).
+    max_step: radians (metres for the finger); the step is scaled so no joint moves more than this per
+        iteration.
+    warm_start: "sequential" (default): horizon step h starts from step h-1's solution (step 0 from
+        q_init), matching consecutive targets with 1-3 iterations each; "parallel": all H steps start
+        from q_init and are solved as one batch (fewer, larger calls; use for large H on a GPU).
+    """
+
+    damping: float = 1e-2
+    damping_up: float = 5.0
+    damping_down: float = 0.3
+    damping_min: float = 1e-5
+    damping_max: float = 1e2
+    max_iterations: int = 20
+    tolerance: float = 1e-4
+    rel_tolerance: float = 1e-3
+    max_step: float = 0.3
+    warm_start: str = "sequential"
+
+    def __post_init__(self):
+        for name in ("damping", "damping_min", "damping_max", "tolerance", "max_step"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
+                raise ValueError(f"IKConfig.{name} must be a positive finite number, got {v!r}")
+        if not self.damping_min <= self.damping <= self.damping_max:
+            raise ValueError(f"IKConfig.damping must lie in [damping_min, damping_max], got {self.damping!r}")
+        if not (isinstance(self.damping_up, (int, float)) and self.damping_up > 1):
+            raise ValueError(f"IKConfig.damping_up must be > 1, got {self.damping_up!r}")
+        if not (isinstance(self.damping_down, (int, float)) and 0 < self.damping_down < 1):
+            raise ValueError(f"IKConfig.damping_down must be in (0, 1), got {self.damping_down!r}")
+        if not (isinstance(self.max_iterations, int) and 1 <= self.max_iterations <= 10_000):
+            raise ValueError(f"IKConfig.max_iterations must be an int in [1, 10000], got {self.max_iterations!r}")
+        if not (isinstance(self.rel_tolerance, (int, float)) and 0 <= self.rel_tolerance < 1):
+            raise ValueError(f"IKConfig.rel_tolerance must be in [0, 1), got {self.rel_tolerance!r}")
+        if self.warm_start not in WARM_STARTS:
+            raise ValueError(f"IKConfig.warm_start must be one of {WARM_STARTS}, got {self.warm_start!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "IKConfig":
+        return cls(**d)
+
+
+@dataclass
+class IKResult:
+    """IK output. q: (B, H, dof) joint angles; point_error: (B, H) mean L2 point error (metres);
+    iterations: (B, H) long, LM iterations used per step; converged: (B, H) bool, error below tolerance."""
+
+    q: torch.Tensor
+    point_error: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+
+
+class DLSIK:
+    """Damped least-squares point IK for a ``RobotModel`` (see module docstring)."""
+
+    def __init__(self, robot, cfg: IKConfig | None = None):
+        self.robot = robot
+        self.cfg = cfg or IKConfig()
+
+    def solve(self, target_points, q_init) -> IKResult:
+        """target_points: (B, H, N_r, 3) or (B, N_r, 3) (-> H = 1); q_init: (B, dof) or (dof,) -> IKResult."""
+        r = self.robot
+        t = torch.as_tensor(target_points) if not isinstance(target_points, torch.Tensor) else target_points
+        if t.dim() == 3:
+            t = t[:, None]
+        t = r.check_points(t, "target_points", lead=2)
+        q0 = r.check_q(q_init, "q_init")
+        B, H = t.shape[:2]
+        if q0.shape[0] == 1 and B > 1:
+            q0 = q0.expand(B, -1)
+        if q0.shape[0] != B:
+            raise ValueError(f"q_init batch {q0.shape[0]} does not match target_points batch {B}")
+        with torch.no_grad():
+            if self.cfg.warm_start == "parallel" and H > 1:
+                q, e, it = self._solve_step(t.reshape(B * H, r.num_points, 3), q0.repeat_interleave(H, 0))
+                q, e, it = q.reshape(B, H, -1), e.reshape(B, H), it.reshape(B, H)
+            else:
+                qs, es, its = [], [], []
+                q = q0
+                for h in range(H):
+                    q, e, it = self._solve_step(t[:, h], q)
+                    qs.append(q), es.append(e), its.append(it)
+                q, e, it = torch.stack(qs, 1), torch.stack(es, 1), torch.stack(its, 1)
+        return IKResult(q=q, point_error=e, iterations=it, converged=e <= self.cfg.tolerance)
+
+    def _solve_step(self, target: torch.Tensor, q0: torch.Tensor):
+        """One target set (B, N, 3) from q0 (B, dof) -> (q (B, dof), mean point error (B,), iterations (B,))."""
+        cfg, r = self.cfg, self.robot
+        B, N = target.shape[0], target.shape[1]
+        dof = r.dof
+        eye = torch.eye(dof, device=q0.device, dtype=q0.dtype)
+        q = r.clamp(q0)
+        P, J = r.points_and_jacobian(q)
+        res = target - P
+        E = (res * res).sum((1, 2)) / N
+        lam = torch.full((B,), cfg.damping, device=q.device, dtype=q.dtype)
+        active = torch.ones(B, dtype=torch.bool, device=q.device)
+        iters = torch.zeros(B, dtype=torch.long, device=q.device)
+        for _ in range(cfg.max_iterations):
+            err = res.norm(dim=-1).mean(1)
+            active = active & (err > cfg.tolerance)
+            if not bool(active.any()):
+                break
+            Jf = J.reshape(B, 3 * N, dof)
+            JtJ = torch.matmul(Jf.transpose(1, 2), Jf) / N
+            g = torch.matmul(Jf.transpose(1, 2), res.reshape(B, 3 * N, 1)) / N
+            A = JtJ + (lam * lam)[:, None, None] * eye
+            dq = torch.linalg.solve(A, g).squeeze(-1)
+            scale = torch.clamp(cfg.max_step / dq.abs().amax(1).clamp_min(1e-12), max=1.0)
+            q_try = r.clamp(q + dq * scale[:, None])
+            P_t, J_t = r.points_and_jacobian(q_try)
+            res_t = target - P_t
+            E_t = (res_t * res_t).sum((1, 2)) / N
+            accept = (E_t < E) & active
+            small = accept & ((E - E_t) <= cfg.rel_tolerance * E)
+            a3 = accept[:, None, None]
+            q = torch.where(accept[:, None], q_try, q)
+            res = torch.where(a3, res_t, res)
+            J = torch.where(accept[:, None, None, None], J_t, J)
+            E = torch.where(accept, E_t, E)
+            lam = torch.where(accept, lam * cfg.damping_down, lam * cfg.damping_up).clamp(cfg.damping_min, cfg.damping_max)
+            iters = iters + active.long()
+            stalled = (~accept) & (lam >= cfg.damping_max)
+            active = active & ~small & ~stalled
+        return q, res.norm(dim=-1).mean(1), iters
