@@ -1,0 +1,323 @@
+"""Goal editing, pure numpy: validation, whole-goal transforms, falloff sculpting, ray picking, undo/redo.
+
+All point arrays are ``(N, 3)`` float32/float64 in metres, world frame, z up. Every edit returns a new array
+(inputs are never modified) and keeps the point count; :func:`keep_sensible` keeps edited goals above the
+table and inside the workspace box.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Default cap on goal size accepted from users (uploads, REST).
+MAX_POINTS = 200_000
+
+
+class GoalError(ValueError):
+    """A goal point cloud that cannot be used; the message says what is wrong."""
+
+
+def validate_points(
+    points,
+    *,
+    expected_n: int | None = None,
+    box: np.ndarray | None = None,
+    tolerance: float = 0.05,
+    max_points: int = MAX_POINTS,
+    name: str = "goal",
+) -> np.ndarray:
+    """Check a point cloud and return it as ``(N, 3) float32``; raise :class:`GoalError` with a clear message.
+
+    Checks: numeric, shape ``(N, 3)``, non-empty, at most ``max_points``, finite, ``N == expected_n`` when
+    given, and inside ``box`` ``(2, 3)`` grown by ``tolerance`` metres on every side when given.
+    """
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise GoalError(f"{name}: points must be numbers, got {exc}") from None
+    if arr.ndim != 2 or arr.shape[-1] != 3:
+        raise GoalError(f"{name}: points must have shape (N, 3), got {tuple(arr.shape)}")
+    if arr.shape[0] == 0:
+        raise GoalError(f"{name}: point cloud is empty")
+    if arr.shape[0] > max_points:
+        raise GoalError(f"{name}: too many points ({arr.shape[0]} > {max_points})")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise GoalError(f"{name}: {int(bad.sum())} point(s) contain NaN or inf (first at index {int(np.argmax(bad))})")
+    if expected_n is not None and arr.shape[0] != expected_n:
+        raise GoalError(f"{name}: expected {expected_n} points (the scene's particle count), got {arr.shape[0]}")
+    if box is not None:
+        box = np.asarray(box, dtype=np.float64)
+        lo, hi = box[0] - tolerance, box[1] + tolerance
+        out = ((arr < lo) | (arr > hi)).any(axis=1)
+        if out.any():
+            i = int(np.argmax(out))
+            raise GoalError(
+                f"{name}: {int(out.sum())} point(s) outside the workspace "
+                f"x[{box[0,0]:.2f},{box[1,0]:.2f}] y[{box[0,1]:.2f},{box[1,1]:.2f}] z[{box[0,2]:.2f},{box[1,2]:.2f}] "
+                f"(+-{tolerance} m), e.g. index {i} at {np.round(arr[i], 3).tolist()}"
+            )
+    return arr.astype(np.float32)
+
+
+def keep_sensible(points: np.ndarray, box: np.ndarray, z_floor: float | None = None) -> np.ndarray:
+    """Clamp ``points (N, 3)`` into ``box (2, 3)`` with z at least ``z_floor`` (default the box's bottom)."""
+    box = np.asarray(box, dtype=np.float64)
+    lo = box[0].copy()
+    if z_floor is not None:
+        lo[2] = max(lo[2], z_floor)
+    return np.clip(np.asarray(points, dtype=np.float64), lo, box[1]).astype(np.float32)
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """Rotation matrix ``(3, 3)`` for ``yaw`` radians about +z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def transform(
+    points: np.ndarray,
+    *,
+    translation=(0.0, 0.0, 0.0),
+    yaw: float = 0.0,
+    scale: float = 1.0,
+    pivot=None,
+    scale_z: bool = False,
+) -> np.ndarray:
+    """Scale then rotate (about z) ``points (N, 3)`` around ``pivot`` (default: centroid), then translate.
+
+    ``scale`` is uniform in x and y (and z too when ``scale_z``; a rope stays on the table otherwise; with
+    ``scale_z=False`` z is scaled about the lowest point, i.e. not at all). Returns a new ``(N, 3)`` array.
+    """
+    if not (np.isfinite(scale) and scale > 0):
+        raise GoalError(f"scale must be a positive finite number, got {scale}")
+    p = np.asarray(points, dtype=np.float64)
+    piv = p.mean(axis=0) if pivot is None else np.asarray(pivot, dtype=np.float64)
+    q = p - piv
+    s = np.array([scale, scale, scale if scale_z else 1.0])
+    q = (q * s) @ rot_z(yaw).T
+    return (q + piv + np.asarray(translation, dtype=np.float64)).astype(np.float32)
+
+
+def apply_pose(points: np.ndarray, R: np.ndarray, t: np.ndarray, pivot: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """``(points - pivot) * scale`` rotated by ``R (3, 3)`` then moved to ``pivot + t``: the gizmo's rigid edit."""
+    p = np.asarray(points, dtype=np.float64) - pivot
+    p[:, :2] *= scale
+    return (p @ np.asarray(R).T + pivot + t).astype(np.float32)
+
+
+def falloff(dist: np.ndarray, radius: float) -> np.ndarray:
+    """Smooth brush weight in [0, 1]: ``(1 - (d/r)^2)^3`` inside ``radius``, 0 outside (C2 at the rim)."""
+    if not (radius > 0):
+        raise GoalError(f"brush radius must be > 0, got {radius}")
+    u = np.clip(np.asarray(dist, dtype=np.float64) / radius, 0.0, 1.0)
+    return (1.0 - u * u) ** 3
+
+
+def sculpt(points: np.ndarray, center, displacement, radius: float) -> np.ndarray:
+    """Move points near ``center (3,)`` by ``displacement (3,)`` weighted by :func:`falloff` of their distance.
+
+    The point at the centre moves by the full displacement, points at or beyond ``radius`` stay put.
+    Returns a new ``(N, 3)`` array.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    d = np.linalg.norm(p - np.asarray(center, dtype=np.float64), axis=1)
+    w = falloff(d, radius)
+    return (p + w[:, None] * np.asarray(displacement, dtype=np.float64)[None]).astype(np.float32)
+
+
+def pick_on_ray(points: np.ndarray, origin, direction, max_distance: float = 0.03) -> int | None:
+    """Index of the point closest to the ray ``origin + s*direction`` (s >= 0), or None if none within ``max_distance``.
+
+    Among points within ``max_distance`` of the ray, the one nearest to the ray wins (ties: nearer the
+    origin). Used for picking a goal region from ``scene.on_click`` rays (point clouds take no clicks).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    o = np.asarray(origin, dtype=np.float64)
+    d = np.asarray(direction, dtype=np.float64)
+    nrm = np.linalg.norm(d)
+    if not np.isfinite(nrm) or nrm == 0:
+        raise GoalError("ray direction must be a non-zero finite vector")
+    d = d / nrm
+    v = p - o
+    s = np.clip(v @ d, 0.0, None)
+    perp = np.linalg.norm(v - s[:, None] * d[None], axis=1)
+    ok = perp <= max_distance
+    if not ok.any():
+        return None
+    cand = np.flatnonzero(ok)
+    order = np.lexsort((s[cand], perp[cand]))
+    return int(cand[order[0]])
+
+
+def ray_plane_z(origin, direction, z: float) -> np.ndarray | None:
+    """Where the ray meets the horizontal plane at height ``z`` ``(3,)``, or None if parallel / behind."""
+    o = np.asarray(origin, dtype=np.float64)
+    d = np.asarray(direction, dtype=np.float64)
+    if abs(d[2]) < 1e-9:
+        return None
+    s = (z - o[2]) / d[2]
+    if s < 0:
+        return None
+    return o + s * d
+
+
+def load_points_file(name: str, data: bytes) -> np.ndarray:
+    """Parse an uploaded ``.npy`` (float array (N, 3), no pickles) or ASCII/binary ``.ply`` into ``(N, 3)``.
+
+    Raises :class:`GoalError` on an unknown extension or an unreadable file. Shape/finiteness are checked
+    by :func:`validate_points` afterwards.
+    """
+    low = name.lower()
+    if low.endswith(".npy"):
+        try:
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+        except Exception as exc:
+            raise GoalError(f"{name}: not a readable .npy file ({exc})") from None
+        if arr.dtype.kind not in "fiu":
+            raise GoalError(f"{name}: .npy must hold numbers, got dtype {arr.dtype}")
+        return np.asarray(arr, dtype=np.float64)
+    if low.endswith(".ply"):
+        return _read_ply(name, data)
+    raise GoalError(f"{name}: unsupported file type; upload .npy or .ply")
+
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+
+
+def _read_ply(name: str, data: bytes) -> np.ndarray:
+    """Vertices x, y, z of a PLY file (ascii or binary little/big endian; vertex element first)."""
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise GoalError(f"{name}: not a PLY file (missing 'ply' magic or 'end_header')")
+    header = data[:end].decode("ascii", "replace").splitlines()
+    body_start = data.index(b"\n", end) + 1
+    fmt, n_vert, props, in_vertex, first = None, None, [], False, None
+    for line in header:
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "format":
+            fmt = tok[1]
+        elif tok[0] == "element":
+            in_vertex = tok[1] == "vertex"
+            if first is None:
+                first = tok[1]
+            if in_vertex:
+                n_vert = int(tok[2])
+        elif tok[0] == "property" and in_vertex:
+            if tok[1] == "list":
+                raise GoalError(f"{name}: list properties on vertices are not supported")
+            if tok[1] not in _PLY_TYPES:
+                raise GoalError(f"{name}: unknown PLY type {tok[1]!r}")
+            props.append((tok[2], _PLY_TYPES[tok[1]]))
+    names = [p[0] for p in props]
+    if n_vert is None or not all(a in names for a in "xyz"):
+        raise GoalError(f"{name}: PLY needs a vertex element with x, y, z properties")
+    if first != "vertex":
+        raise GoalError(f"{name}: the vertex element must come first in the PLY")
+    try:
+        if fmt == "ascii":
+            rows = data[body_start:].decode("ascii").split("\n")
+            vals = np.array([r.split() for r in rows[:n_vert]], dtype=np.float64)
+            if vals.shape != (n_vert, len(props)):
+                raise ValueError(f"expected {n_vert} rows of {len(props)} values")
+            cols = vals
+            return np.stack([cols[:, names.index(a)] for a in "xyz"], axis=1)
+        if fmt in ("binary_little_endian", "binary_big_endian"):
+            e = "<" if fmt == "binary_little_endian" else ">"
+            dt = np.dtype([(p, e + t) for p, t in props])
+            rec = np.frombuffer(data, dtype=dt, count=n_vert, offset=body_start)
+            return np.stack([rec[a].astype(np.float64) for a in "xyz"], axis=1)
+    except Exception as exc:
+        raise GoalError(f"{name}: could not read PLY vertices ({exc})") from None
+    raise GoalError(f"{name}: unknown PLY format {fmt!r}")
+
+
+def to_ply(points: np.ndarray) -> bytes:
+    """ASCII PLY bytes for ``points (N, 3)`` (for download)."""
+    p = np.asarray(points, dtype=np.float64)
+    head = f"ply\nformat ascii 1.0\nelement vertex {len(p)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    body = "\n".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in p)
+    return (head + body + "\n").encode()
+
+
+def to_npy(points: np.ndarray) -> bytes:
+    """``.npy`` bytes of ``points (N, 3) float32``."""
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(points, dtype=np.float32), allow_pickle=False)
+    return buf.getvalue()
+
+
+@dataclass
+class GoalHistory:
+    """Undo/redo history of goal point clouds.
+
+    ``push`` records a new state (dropping any redo branch); ``undo``/``redo`` move through the states and
+    return the current one. At most ``limit`` states are kept (the oldest are dropped).
+    """
+
+    initial: np.ndarray
+    """The starting goal ``(N, 3)``."""
+    limit: int = 64
+    """Maximum number of states kept (>= 2)."""
+    _states: list = field(default_factory=list, init=False, repr=False)
+    _labels: list = field(default_factory=list, init=False, repr=False)
+    _pos: int = field(default=0, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.limit < 2:
+            raise ValueError(f"limit must be >= 2, got {self.limit}")
+        self._states = [np.array(self.initial, dtype=np.float32, copy=True)]
+        self._labels = ["initial"]
+        self._pos = 0
+
+    @property
+    def current(self) -> np.ndarray:
+        """The current goal (a copy) ``(N, 3) float32``."""
+        return self._states[self._pos].copy()
+
+    @property
+    def label(self) -> str:
+        """Name of the edit that produced the current state."""
+        return self._labels[self._pos]
+
+    @property
+    def can_undo(self) -> bool:
+        return self._pos > 0
+
+    @property
+    def can_redo(self) -> bool:
+        return self._pos < len(self._states) - 1
+
+    def push(self, points: np.ndarray, label: str = "edit") -> np.ndarray:
+        """Record ``points`` as the new current state; returns it."""
+        arr = np.array(points, dtype=np.float32, copy=True)
+        del self._states[self._pos + 1 :]
+        del self._labels[self._pos + 1 :]
+        self._states.append(arr)
+        self._labels.append(label)
+        if len(self._states) > self.limit:
+            self._states.pop(0)
+            self._labels.pop(0)
+        self._pos = len(self._states) - 1
+        return arr.copy()
+
+    def undo(self) -> np.ndarray:
+        """Step back one state (no-op at the oldest) and return the current goal."""
+        if self._pos > 0:
+            self._pos -= 1
+        return self.current
+
+    def redo(self) -> np.ndarray:
+        """Step forward one state (no-op at the newest) and return the current goal."""
+        if self._pos < len(self._states) - 1:
+            self._pos += 1
+        return self.current
