@@ -1,0 +1,293 @@
+"""DefWAM (paper Sec. III-A, Fig. 1b): PTv3 over robot + scene + goal points -> joint robot and scene flow.
+
+One sample's points form ONE cloud, tokens laid out as
+``[robot t-1 (N_r), robot t (N_r), scene t-1 (N_s), scene t (N_s), goal (N_g)]``; scene points marked invalid
+by ``scene_valid`` (both frames) and goal points marked invalid by ``goal_valid`` are dropped, so clouds have
+variable sizes inside one batch (flat batch with offsets in the backbone; padded tensors + masks here).
+
+Per-point input: normalised coordinates ``(p - center) / coord_scale`` (+ optional RGB in [0, 1]); a learned
+type embedding (robot / scene / goal) and a learned frame embedding (t-1 / t / goal) are added after the input
+projection. A shared head maps each frame-t robot and scene feature to H x 3 displacements in units of
+``flow_scale`` metres; ``forward`` returns metres.
+
+Loss (Eq. 2): per point, the elementwise Huber loss (delta ``huber_delta`` in flow units) between predicted and
+ground-truth displacements P_{t+h} - P_t, summed over x, y, z and h = 1..H, averaged over the union of robot
+and valid scene points; ``robot_only_loss`` (the DefWAM-grip ablation) averages over robot points only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .point import Point
+from .ptv3 import PRESETS, PTv3, PTv3Config, preset_config
+
+TYPE_ROBOT, TYPE_SCENE, TYPE_GOAL = 0, 1, 2
+FRAME_PREV, FRAME_CUR, FRAME_GOAL = 0, 1, 2
+
+
+@dataclass
+class DefWAMConfig:
+    """DefWAM model configuration (saved with every checkpoint).
+
+    Attributes:
+        preset: backbone size, one of ``tiny`` (tests / CPU), ``small`` (CPU inference), ``base`` (GPU training).
+        horizon: H, future steps predicted per point.
+        grid_size: voxel edge in metres for serialization, pooling and the xCPE convolution.
+        center: workspace centre (x, y, z) in metres subtracted from input coordinates.
+        coord_scale: metres per unit of the normalised input coordinates.
+        flow_scale: metres per unit of the network's flow output (keeps the loss O(1)).
+        huber_delta: Huber threshold in flow units (``huber_delta * flow_scale`` metres).
+        robot_only_loss: supervise robot flow only (the paper's DefWAM-grip ablation).
+        use_color: add per-point RGB (``robot_color`` / ``scene_color`` / ``goal_color`` batch keys, (B, N, 3) in
+            [0, 1], zeros where absent) to the input features.
+        serialization_depth: bits per axis of the serialization codes; one cloud may span at most
+            ``grid_size * 2**serialization_depth`` metres along any axis.
+        drop_path: override the preset's stochastic-depth rate (None = preset value).
+        patch_size: override the preset's attention patch size for every stage (None = preset value).
+        shuffle_orders: shuffle serialization orders per level during training.
+        head_hidden: hidden width of the flow head (None = 2 x backbone output width).
+        backbone_overrides: further ``PTv3Config`` fields overriding the preset (e.g. ``enc_depths``).
+    """
+
+    preset: str = "small"
+    horizon: int = 8
+    grid_size: float = 0.01
+    center: tuple = (0.5, 0.0, 0.2)
+    coord_scale: float = 0.3
+    flow_scale: float = 0.05
+    huber_delta: float = 1.0
+    robot_only_loss: bool = False
+    use_color: bool = False
+    serialization_depth: int = 10
+    drop_path: float | None = None
+    patch_size: int | None = None
+    shuffle_orders: bool = True
+    head_hidden: int | None = None
+    backbone_overrides: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        if not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ValueError(f"horizon must be an int >= 1, got {self.horizon!r}")
+        for name in ("grid_size", "coord_scale", "flow_scale", "huber_delta"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        self.center = tuple(float(c) for c in self.center)
+        if len(self.center) != 3:
+            raise ValueError(f"center must have 3 entries, got {self.center}")
+        if not isinstance(self.serialization_depth, int) or not 1 <= self.serialization_depth <= 16:
+            raise ValueError(f"serialization_depth must be an int in [1, 16], got {self.serialization_depth!r}")
+        if self.drop_path is not None and not 0.0 <= self.drop_path < 1.0:
+            raise ValueError(f"drop_path must be in [0, 1) or None, got {self.drop_path}")
+        if self.patch_size is not None and self.patch_size < 1:
+            raise ValueError(f"patch_size must be >= 1 or None, got {self.patch_size}")
+        if self.head_hidden is not None and self.head_hidden < 1:
+            raise ValueError(f"head_hidden must be >= 1 or None, got {self.head_hidden}")
+        self.backbone_overrides = dict(self.backbone_overrides or {})
+        self.backbone()  # validates the resulting backbone config
+
+    def backbone(self) -> PTv3Config:
+        """The PTv3 configuration this model uses."""
+        over = dict(in_channels=6 if self.use_color else 3, serialization_depth=self.serialization_depth,
+                    shuffle_orders=self.shuffle_orders)
+        if self.drop_path is not None:
+            over["drop_path"] = self.drop_path
+        if self.patch_size is not None:
+            over["patch_size"] = (self.patch_size,) * len(PRESETS[self.preset]["enc_channels"])
+        over.update(self.backbone_overrides)
+        return preset_config(self.preset, **over)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["center"] = list(self.center)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DefWAMConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown DefWAMConfig fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+def _check_points(name: str, x, ndim: int, last: int = 3) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.ndim != ndim or x.shape[-1] != last:
+        raise ValueError(f"{name} must have {ndim} dims ending in {last}, got shape {tuple(x.shape)}")
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must be floating point, got {x.dtype}")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+    return x
+
+
+class DefWAM(nn.Module):
+    """Goal-conditioned joint robot + scene point-flow predictor."""
+
+    def __init__(self, cfg: DefWAMConfig | None = None):
+        super().__init__()
+        self.cfg = cfg or DefWAMConfig()
+        bcfg = self.cfg.backbone()
+        self.backbone = PTv3(bcfg)
+        c0 = bcfg.enc_channels[0]
+        self.type_embedding = nn.Embedding(3, c0)
+        self.frame_embedding = nn.Embedding(3, c0)
+        nn.init.normal_(self.type_embedding.weight, std=0.5)
+        nn.init.normal_(self.frame_embedding.weight, std=0.5)
+        c = self.backbone.out_channels
+        hid = self.cfg.head_hidden or 2 * c
+        self.head = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, hid), nn.GELU(), nn.Linear(hid, 3 * self.cfg.horizon))
+        nn.init.zeros_(self.head[-1].bias)
+        nn.init.normal_(self.head[-1].weight, std=0.01)
+        self.register_buffer("center", torch.tensor(self.cfg.center, dtype=torch.float32), persistent=False)
+
+    # ------------------------------------------------------------------ inputs
+    def _inputs(self, batch: dict):
+        rh = _check_points("robot_hist", batch["robot_hist"], 4)
+        sh = _check_points("scene_hist", batch["scene_hist"], 4)
+        goal = _check_points("goal", batch["goal"], 3)
+        b, t_r, nr, _ = rh.shape
+        if t_r != 2 or sh.shape[1] != 2:
+            raise ValueError(f"robot_hist / scene_hist need 2 frames [t-1, t], got {tuple(rh.shape)} / {tuple(sh.shape)}")
+        ns, ng = sh.shape[2], goal.shape[1]
+        if sh.shape[0] != b or goal.shape[0] != b:
+            raise ValueError(f"batch sizes differ: robot_hist {b}, scene_hist {sh.shape[0]}, goal {goal.shape[0]}")
+        if nr < 1:
+            raise ValueError("robot_hist needs at least one robot point")
+        dev = rh.device
+        sv = batch.get("scene_valid")
+        gv = batch.get("goal_valid")
+        sv = torch.ones(b, ns, dtype=torch.bool, device=dev) if sv is None else sv.to(dev).bool()
+        gv = torch.ones(b, ng, dtype=torch.bool, device=dev) if gv is None else gv.to(dev).bool()
+        if sv.shape != (b, ns) or gv.shape != (b, ng):
+            raise ValueError(f"scene_valid must be ({b}, {ns}) and goal_valid ({b}, {ng}), got {tuple(sv.shape)} / {tuple(gv.shape)}")
+        return rh.float(), sh.float(), goal.to(dev).float(), sv, gv
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predict flows.
+
+        Args:
+            batch: ``robot_hist`` (B, 2, N_r, 3), ``scene_hist`` (B, 2, N_s, 3), ``goal`` (B, N_g, 3) metres, frames
+                [t-1, t]; optional ``scene_valid`` (B, N_s) bool, ``goal_valid`` (B, N_g) bool; with ``use_color``
+                optional ``robot_color`` (B, N_r, 3), ``scene_color`` (B, N_s, 3), ``goal_color`` (B, N_g, 3).
+        Returns:
+            robot_flow (B, H, N_r, 3), scene_flow (B, H, N_s, 3): displacements from frame t, metres (float32;
+            zero at invalid scene points).
+        """
+        rh, sh, goal, sv, gv = self._inputs(batch)
+        b, _, nr, _ = rh.shape
+        ns, ng = sh.shape[2], goal.shape[1]
+        dev = rh.device
+        pts = torch.cat([rh[:, 0], rh[:, 1], sh[:, 0], sh[:, 1], goal], dim=1)  # (B, T, 3)
+        tcount = pts.shape[1]
+        valid = torch.cat([torch.ones(b, 2 * nr, dtype=torch.bool, device=dev), sv, sv, gv], dim=1)  # (B, T)
+        types = torch.tensor([TYPE_ROBOT] * (2 * nr) + [TYPE_SCENE] * (2 * ns) + [TYPE_GOAL] * ng, device=dev)
+        frames = torch.tensor([FRAME_PREV] * nr + [FRAME_CUR] * nr + [FRAME_PREV] * ns + [FRAME_CUR] * ns
+                              + [FRAME_GOAL] * ng, device=dev)
+        coord = pts[valid]  # (N, 3), clouds contiguous and ascending
+        bidx = torch.arange(b, device=dev)[:, None].expand(b, tcount)[valid]
+        tok_type = types[None].expand(b, tcount)[valid]
+        tok_frame = frames[None].expand(b, tcount)[valid]
+        feat = (coord - self.center.to(coord.dtype)) / self.cfg.coord_scale
+        if self.cfg.use_color:
+            zeros = lambda n: torch.zeros(b, n, 3, device=dev)  # noqa: E731
+            rc = batch.get("robot_color", zeros(nr)).to(dev).float()
+            sc = batch.get("scene_color", zeros(ns)).to(dev).float()
+            gc = batch.get("goal_color", zeros(ng)).to(dev).float()
+            col = torch.cat([rc, rc, sc, sc, gc], dim=1)[valid]
+            feat = torch.cat([feat, col], dim=1)
+        extra = self.type_embedding(tok_type) + self.frame_embedding(tok_frame)
+        # Points sharing a voxel are ordered by (token kind, x, y, z): a permutation-invariant tie-break.
+        tie = torch.argsort(coord[:, 2], stable=True)
+        for key in (coord[:, 1], coord[:, 0], tok_type * 3 + tok_frame):
+            tie = tie[torch.argsort(key[tie], stable=True)]
+        bc = self.backbone.cfg
+        point = Point.build(coord, bidx, b, feat, self.cfg.grid_size, depth=bc.serialization_depth,
+                            orders=bc.orders, tiebreak=tie, shuffle_orders=self.training and bc.shuffle_orders)
+        point = self.backbone(point, extra)
+        out = point.feat
+        padded = out.new_zeros(b, tcount, out.shape[1])
+        padded[valid] = out
+        h = self.cfg.horizon
+        robot_feat = padded[:, nr: 2 * nr]
+        scene_feat = padded[:, 2 * nr + ns: 2 * nr + 2 * ns]
+        flows = self.head(torch.cat([robot_feat, scene_feat], dim=1)).float()  # (B, N_r + N_s, 3H)
+        flows = flows.view(b, nr + ns, h, 3).permute(0, 2, 1, 3) * self.cfg.flow_scale  # (B, H, N, 3)
+        robot_flow = flows[:, :, :nr]
+        scene_flow = flows[:, :, nr:] * sv[:, None, :, None]
+        return robot_flow.contiguous(), scene_flow.contiguous()
+
+    def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """Huber flow loss (Eq. 2).
+
+        Args:
+            batch: forward's keys plus ``robot_flow`` (B, H, N_r, 3) and ``scene_flow`` (B, H, N_s, 3) metres.
+        Returns:
+            (scalar loss, parts) with parts ``loss_robot`` / ``loss_scene`` (mean per-point loss of each kind),
+            ``robot_l2`` / ``scene_l2`` (mean displacement error, metres, over h and points) as floats.
+        """
+        pred_r, pred_s = self(batch)
+        gt_r = _check_points("robot_flow", batch["robot_flow"], 4).to(pred_r.device).float()
+        gt_s = _check_points("scene_flow", batch["scene_flow"], 4).to(pred_r.device).float()
+        if gt_r.shape != pred_r.shape or gt_s.shape != pred_s.shape:
+            raise ValueError(f"robot_flow must be {tuple(pred_r.shape)} and scene_flow {tuple(pred_s.shape)}, "
+                             f"got {tuple(gt_r.shape)} / {tuple(gt_s.shape)}")
+        b, _, ns, _ = gt_s.shape
+        sv = batch.get("scene_valid")
+        sv = torch.ones(b, ns, dtype=torch.bool, device=pred_r.device) if sv is None else sv.to(pred_r.device).bool()
+        fs, d = self.cfg.flow_scale, self.cfg.huber_delta
+        per_r = F.huber_loss(pred_r / fs, gt_r / fs, reduction="none", delta=d).sum(dim=(1, 3))  # (B, N_r)
+        per_s = F.huber_loss(pred_s / fs, gt_s / fs, reduction="none", delta=d).sum(dim=(1, 3)) * sv  # (B, N_s)
+        n_r = per_r.numel()
+        n_s = sv.sum()
+        loss_r = per_r.mean()
+        loss_s = per_s.sum() / n_s.clamp(min=1)
+        if self.cfg.robot_only_loss:
+            loss = loss_r
+        else:
+            loss = (per_r.sum() + per_s.sum()) / (n_r + n_s)
+        with torch.no_grad():
+            l2_r = (pred_r - gt_r).norm(dim=-1).mean()
+            l2_s = ((pred_s - gt_s).norm(dim=-1) * sv[:, None]).sum() / (n_s * gt_s.shape[1]).clamp(min=1)
+        parts = {"loss_robot": float(loss_r.detach()), "loss_scene": float(loss_s.detach()),
+                 "robot_l2": float(l2_r), "scene_l2": float(l2_s)}
+        return loss, parts
+
+    @torch.no_grad()
+    def predict(self, robot_hist: torch.Tensor, scene_hist: torch.Tensor, goal: torch.Tensor,
+                scene_valid: torch.Tensor | None = None, goal_valid: torch.Tensor | None = None,
+                **extra) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference in eval mode without gradients (the module's training flag is restored).
+
+        Args:
+            robot_hist: (B, 2, N_r, 3) robot points at [t-1, t], metres (numpy arrays are accepted too).
+            scene_hist: (B, 2, N_s, 3) scene points at [t-1, t].
+            goal: (B, N_g, 3) goal points.
+            scene_valid / goal_valid: optional (B, N_s) / (B, N_g) bool masks.
+            extra: optional colour keys (see ``forward``).
+        Returns:
+            robot_flow (B, H, N_r, 3), scene_flow (B, H, N_s, 3), metres, on the model's device.
+        """
+        dev = next(self.parameters()).device
+        to = lambda x: None if x is None else torch.as_tensor(x, device=dev)  # noqa: E731
+        batch = {"robot_hist": to(robot_hist), "scene_hist": to(scene_hist), "goal": to(goal)}
+        if scene_valid is not None:
+            batch["scene_valid"] = to(scene_valid)
+        if goal_valid is not None:
+            batch["goal_valid"] = to(goal_valid)
+        batch.update({k: to(v) for k, v in extra.items()})
+        was = self.training
+        self.eval()
+        try:
+            return self(batch)
+        finally:
+            self.train(was)

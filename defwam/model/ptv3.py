@@ -1,0 +1,322 @@
+"""Point Transformer V3 (Wu et al., 2024) in pure PyTorch: encoder-decoder over serialized point clouds.
+
+Follows the reference (Pointcept/PointTransformerV3, ``model.py``) block for block:
+- Block (pre-norm): x += xCPE(x) [SubMConv3d(k=3) -> Linear -> LayerNorm]; x += DropPath(Attn(LN(x)));
+  x += DropPath(MLP(LN(x))), MLP = Linear(C, rC) -> GELU -> Linear(rC, C). Block i of a level uses order row
+  i % k of that level's (possibly shuffled) orders.
+- SerializedPooling (stride 2): codes >> 3, clusters = unique codes (same for every order), features =
+  segment-max of Linear(C_in, C_out)(feat), coordinates = segment mean, grid >> 1, then norm -> GELU; orders
+  re-sorted from the shifted codes and re-shuffled in training.
+- SerializedUnpooling: parent.feat = [Linear -> norm -> GELU](skip) + [Linear -> norm -> GELU](coarse)[cluster].
+Differences, all deliberate: LayerNorm instead of BatchNorm in the embedding/pooling/unpooling (Sonata /
+PointWorld style: results never depend on batch companions, stable at small batch); the embedding is
+Linear -> (+ optional additive embedding) -> LayerNorm -> GELU instead of a k=5 sparse-conv stem (points of
+different types share voxels; a conv stem would average them); the sparse conv is defined for several points
+per voxel (mean per voxel, see ``sparse_conv``); attention pads short clouds with masked slots instead of
+shrinking the patch size (``attention``); orders are not shuffled in eval (deterministic).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import nn
+
+from .attention import SerializedAttention
+from .point import Point
+from .serialization import ORDERS, sort_codes
+from .sparse_conv import SubMConv3d, build_rulebook
+
+
+def _tuple(v) -> tuple:
+    return tuple(v) if isinstance(v, (list, tuple)) else (v,)
+
+
+@dataclass
+class PTv3Config:
+    """Backbone hyper-parameters.
+
+    Attributes:
+        in_channels: input feature width per point.
+        enc_channels: width per encoder stage (stage 0 = full resolution).
+        enc_depths: blocks per encoder stage.
+        enc_heads: attention heads per encoder stage (channels / heads = head dim).
+        patch_size: attention patch size K per stage (decoder stages use their level's K).
+        dec_channels: width per decoder stage 0..S-2 (stage s returns to level s); output width = dec_channels[0].
+        dec_depths: blocks per decoder stage.
+        dec_heads: heads per decoder stage.
+        mlp_ratio: MLP hidden width / C.
+        drop_path: maximum stochastic-depth rate (linearly increasing over encoder blocks, decreasing in the
+            decoder, as the reference).
+        qkv_bias: bias in the qkv projection.
+        orders: serialization orders cycled through by the blocks of a level.
+        shuffle_orders: shuffle the orders at each level during training.
+        serialization_depth: bits per axis of the level-0 codes (grid coordinates must be < 2**depth).
+        cpe_kernel: kernel size of the xCPE sparse convolution.
+    """
+
+    in_channels: int = 3
+    enc_channels: tuple = (32, 64, 128, 256)
+    enc_depths: tuple = (1, 1, 2, 1)
+    enc_heads: tuple = (2, 4, 8, 16)
+    patch_size: tuple = (128, 128, 128, 128)
+    dec_channels: tuple = (64, 64, 128)
+    dec_depths: tuple = (1, 1, 1)
+    dec_heads: tuple = (4, 4, 8)
+    mlp_ratio: float = 4.0
+    drop_path: float = 0.1
+    qkv_bias: bool = True
+    orders: tuple = ORDERS
+    shuffle_orders: bool = True
+    serialization_depth: int = 10
+    cpe_kernel: int = 3
+
+    def __post_init__(self):
+        for name in ("enc_channels", "enc_depths", "enc_heads", "patch_size", "dec_channels", "dec_depths", "dec_heads", "orders"):
+            setattr(self, name, _tuple(getattr(self, name)))
+        s = len(self.enc_channels)
+        if s < 1:
+            raise ValueError(f"enc_channels must be non-empty, got {self.enc_channels}")
+        if len(self.patch_size) == 1:
+            self.patch_size = self.patch_size * s
+        for name in ("enc_depths", "enc_heads", "patch_size"):
+            if len(getattr(self, name)) != s:
+                raise ValueError(f"{name} must have {s} entries (one per encoder stage), got {getattr(self, name)}")
+        for name in ("dec_channels", "dec_depths", "dec_heads"):
+            if len(getattr(self, name)) != s - 1:
+                raise ValueError(f"{name} must have {s - 1} entries (one per decoder stage), got {getattr(self, name)}")
+        for c, h, name in list(zip(self.enc_channels, self.enc_heads, ["enc"] * s)) + list(zip(self.dec_channels, self.dec_heads, ["dec"] * (s - 1))):
+            if c < 1 or h < 1 or c % h:
+                raise ValueError(f"{name}_channels {c} must be a positive multiple of {name}_heads {h}")
+        if any(d < 1 for d in self.enc_depths + self.dec_depths):
+            raise ValueError(f"depths must be >= 1, got enc {self.enc_depths} dec {self.dec_depths}")
+        if any(p < 1 for p in self.patch_size):
+            raise ValueError(f"patch_size entries must be >= 1, got {self.patch_size}")
+        if self.in_channels < 1:
+            raise ValueError(f"in_channels must be >= 1, got {self.in_channels}")
+        if not 0.0 <= self.drop_path < 1.0:
+            raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path}")
+        if self.mlp_ratio <= 0:
+            raise ValueError(f"mlp_ratio must be > 0, got {self.mlp_ratio}")
+        if not self.orders or any(o not in ORDERS for o in self.orders):
+            raise ValueError(f"orders must be a non-empty subset of {ORDERS}, got {self.orders}")
+        if not (s - 1) < self.serialization_depth <= 16:
+            raise ValueError(f"serialization_depth must be in [{s}, 16] for {s} stages, got {self.serialization_depth}")
+        if self.cpe_kernel % 2 != 1:
+            raise ValueError(f"cpe_kernel must be odd, got {self.cpe_kernel}")
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PTv3Config":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown PTv3Config fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+PRESETS: dict[str, dict] = {
+    # CPU tests: three levels, one block each.
+    "tiny": dict(enc_channels=(16, 32, 64), enc_depths=(1, 1, 1), enc_heads=(1, 2, 4), patch_size=(64, 64, 64),
+                 dec_channels=(16, 32), dec_depths=(1, 1), dec_heads=(1, 2), drop_path=0.0),
+    # CPU inference at rope scale (~1k points).
+    "small": dict(enc_channels=(32, 64, 128, 256), enc_depths=(1, 1, 2, 1), enc_heads=(2, 4, 8, 16),
+                  patch_size=(128, 128, 128, 128), dec_channels=(64, 64, 128), dec_depths=(1, 1, 1),
+                  dec_heads=(4, 4, 8), drop_path=0.1),
+    # GPU training: the reference PTv3 widths/depths (head dim 16), patch 256 (PointWorld's).
+    "base": dict(enc_channels=(32, 64, 128, 256, 512), enc_depths=(2, 2, 2, 6, 2), enc_heads=(2, 4, 8, 16, 32),
+                 patch_size=(256, 256, 256, 256, 256), dec_channels=(64, 64, 128, 256), dec_depths=(2, 2, 2, 2),
+                 dec_heads=(4, 4, 8, 16), drop_path=0.3),
+}
+
+
+def preset_config(name: str, **overrides) -> PTv3Config:
+    if name not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {name!r}")
+    return PTv3Config(**{**PRESETS[name], **overrides})
+
+
+class DropPath(nn.Module):
+    """Stochastic depth per point (row), scaled by 1/keep (timm semantics)."""
+
+    def __init__(self, p: float = 0.0):
+        super().__init__()
+        self.p = float(p)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.p == 0.0 or not self.training:
+            return x
+        keep = 1.0 - self.p
+        mask = x.new_empty(x.shape[0], *([1] * (x.ndim - 1))).bernoulli_(keep)
+        return x * mask / keep
+
+    def extra_repr(self) -> str:
+        return f"p={self.p:.3f}"
+
+
+class MLP(nn.Module):
+    def __init__(self, channels: int, hidden: int):
+        super().__init__()
+        self.fc1, self.act, self.fc2 = nn.Linear(channels, hidden), nn.GELU(), nn.Linear(hidden, channels)
+
+    def forward(self, x):
+        return self.fc2(self.act(self.fc1(x)))
+
+
+def _rulebook(point: Point, kernel: int):
+    key = f"rulebook_{kernel}"
+    if key not in point.cache:
+        point.cache[key] = build_rulebook(point.grid_coord, point.batch, kernel)
+    return point.cache[key]
+
+
+class Block(nn.Module):
+    """One PTv3 block (pre-norm) operating on ``point.feat`` in place of the attribute."""
+
+    def __init__(self, channels: int, heads: int, patch_size: int, mlp_ratio: float, drop_path: float,
+                 qkv_bias: bool, cpe_kernel: int = 3):
+        super().__init__()
+        self.cpe_kernel = cpe_kernel
+        self.cpe_conv = SubMConv3d(channels, channels, cpe_kernel, bias=True)
+        self.cpe_proj = nn.Linear(channels, channels)
+        self.cpe_norm = nn.LayerNorm(channels)
+        self.norm1 = nn.LayerNorm(channels)
+        self.attn = SerializedAttention(channels, heads, patch_size, qkv_bias=qkv_bias)
+        self.norm2 = nn.LayerNorm(channels)
+        self.mlp = MLP(channels, int(round(channels * mlp_ratio)))
+        self.drop_path = DropPath(drop_path)
+
+    def forward(self, point: Point, order_index: int) -> Point:
+        x = point.feat
+        x = x + self.cpe_norm(self.cpe_proj(self.cpe_conv(x, _rulebook(point, self.cpe_kernel))))
+        x = x + self.drop_path(self.attn(self.norm1(x), point, order_index))
+        x = x + self.drop_path(self.mlp(self.norm2(x)))
+        point.feat = x
+        return point
+
+
+class SerializedPooling(nn.Module):
+    """Stride-2 grid pooling along the serialization codes (see module docstring)."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 2):
+        super().__init__()
+        if stride < 2 or stride & (stride - 1):
+            raise ValueError(f"stride must be a power of 2 >= 2, got {stride}")
+        self.shift = (stride - 1).bit_length()
+        self.proj = nn.Linear(in_channels, out_channels)
+        self.norm = nn.LayerNorm(out_channels)
+        self.act = nn.GELU()
+
+    def forward(self, point: Point, shuffle: bool) -> Point:
+        if point.depth < self.shift:
+            raise ValueError(f"cannot pool a level of depth {point.depth} by {self.shift} bits")
+        code = point.code >> (3 * self.shift)  # (k, N); batch bits shift along
+        _, cluster, counts = torch.unique(code[0], sorted=True, return_inverse=True, return_counts=True)
+        m = counts.shape[0]
+        n = point.num_points
+        ar = torch.arange(n, device=code.device)
+        head = torch.full((m,), n, dtype=torch.long, device=code.device).scatter_reduce(0, cluster, ar, reduce="amin")
+        new_code = code[:, head]
+        order, inverse = sort_codes(new_code)
+        x = self.proj(point.feat)
+        feat = x.new_zeros(m, x.shape[1]).scatter_reduce(0, cluster[:, None].expand_as(x), x, reduce="amax", include_self=False)
+        coord = point.coord.new_zeros(m, 3).index_add(0, cluster, point.coord) / counts[:, None].to(point.coord.dtype)
+        batch = point.batch[head]
+        offset = torch.cumsum(torch.bincount(batch, minlength=point.num_clouds), 0)
+        child = Point(coord=coord, grid_coord=point.grid_coord[head] >> self.shift, batch=batch, offset=offset,
+                      feat=self.act(self.norm(feat)), grid_size=point.grid_size, depth=point.depth - self.shift,
+                      orders=point.orders, code=new_code, order=order, inverse=inverse,
+                      pooling_parent=point, pooling_inverse=cluster)
+        if shuffle:
+            child.shuffle_orders()
+        return child
+
+
+class SerializedUnpooling(nn.Module):
+    def __init__(self, in_channels: int, skip_channels: int, out_channels: int):
+        super().__init__()
+        self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), nn.LayerNorm(out_channels), nn.GELU())
+        self.proj_skip = nn.Sequential(nn.Linear(skip_channels, out_channels), nn.LayerNorm(out_channels), nn.GELU())
+
+    def forward(self, point: Point) -> Point:
+        parent = point.pooling_parent
+        if parent is None:
+            raise ValueError("unpooling needs a pooled Point")
+        parent.feat = self.proj_skip(parent.feat) + self.proj(point.feat)[point.pooling_inverse]
+        return parent
+
+
+class PTv3(nn.Module):
+    """The backbone: ``forward(point, extra_embedding=None) -> Point`` at full resolution, feat (N, dec_channels[0])."""
+
+    def __init__(self, cfg: PTv3Config):
+        super().__init__()
+        self.cfg = cfg
+        s = len(cfg.enc_channels)
+        c0 = cfg.enc_channels[0]
+        self.embed_proj = nn.Linear(cfg.in_channels, c0)
+        self.embed_norm = nn.LayerNorm(c0)
+        self.embed_act = nn.GELU()
+        n_enc = sum(cfg.enc_depths)
+        enc_dp = torch.linspace(0, cfg.drop_path, n_enc).tolist() if n_enc > 1 else [0.0]
+        self.down = nn.ModuleList()
+        self.enc = nn.ModuleList()
+        i = 0
+        for st in range(s):
+            if st > 0:
+                self.down.append(SerializedPooling(cfg.enc_channels[st - 1], cfg.enc_channels[st]))
+            blocks = nn.ModuleList()
+            for _ in range(cfg.enc_depths[st]):
+                blocks.append(Block(cfg.enc_channels[st], cfg.enc_heads[st], cfg.patch_size[st], cfg.mlp_ratio,
+                                    enc_dp[i], cfg.qkv_bias, cfg.cpe_kernel))
+                i += 1
+            self.enc.append(blocks)
+        n_dec = sum(cfg.dec_depths)
+        dec_dp = torch.linspace(0, cfg.drop_path, n_dec).tolist() if n_dec > 1 else [0.0] * n_dec
+        self.up = nn.ModuleList()
+        self.dec = nn.ModuleList()
+        for st in range(s - 1):
+            c_in = cfg.dec_channels[st + 1] if st + 1 < s - 1 else cfg.enc_channels[-1]
+            self.up.append(SerializedUnpooling(c_in, cfg.enc_channels[st], cfg.dec_channels[st]))
+            lo, hi = sum(cfg.dec_depths[:st]), sum(cfg.dec_depths[: st + 1])
+            rates = dec_dp[lo:hi][::-1]
+            self.dec.append(nn.ModuleList(
+                Block(cfg.dec_channels[st], cfg.dec_heads[st], cfg.patch_size[st], cfg.mlp_ratio, rates[j],
+                      cfg.qkv_bias, cfg.cpe_kernel) for j in range(cfg.dec_depths[st])))
+        self.out_channels = cfg.dec_channels[0] if s > 1 else cfg.enc_channels[0]
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m: nn.Module) -> None:
+        if isinstance(m, nn.Linear):
+            nn.init.trunc_normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+    def forward(self, point: Point, extra_embedding: torch.Tensor | None = None) -> Point:
+        """Run the backbone.
+
+        Args:
+            point: level-0 ``Point`` with ``feat`` (N, in_channels), serialized with ``cfg.orders``.
+            extra_embedding: optional (N, enc_channels[0]) added after the input projection (type embeddings).
+        Returns:
+            the level-0 Point with ``feat`` (N, out_channels), in input point order.
+        """
+        shuffle = self.training and self.cfg.shuffle_orders
+        x = self.embed_proj(point.feat)
+        if extra_embedding is not None:
+            x = x + extra_embedding
+        point.feat = self.embed_act(self.embed_norm(x))
+        for st, blocks in enumerate(self.enc):
+            if st > 0:
+                point = self.down[st - 1](point, shuffle)
+            for i, blk in enumerate(blocks):
+                point = blk(point, i)
+        for st in range(len(self.dec) - 1, -1, -1):
+            point = self.up[st](point)
+            for i, blk in enumerate(self.dec[st]):
+                point = blk(point, i)
+        return point
