@@ -62,8 +62,8 @@ def as_box(ws) -> np.ndarray:
         lo = ws.get("lo", ws.get("min"))
         hi = ws.get("hi", ws.get("max"))
         return np.array([lo, hi], dtype=np.float64)
-    for a, b in (("lo", "hi"), ("low", "high"), ("min", "max"), ("lower", "upper")):
-        if hasattr(ws, a) and hasattr(ws, b):
+    for a, b in (("lo", "hi"), ("low", "high"), ("lower", "upper")):
+        if not isinstance(ws, (np.ndarray, list, tuple)) and hasattr(ws, a) and hasattr(ws, b):
             return np.array([getattr(ws, a), getattr(ws, b)], dtype=np.float64)
     arr = np.asarray(ws, dtype=np.float64)
     if arr.shape == (2, 3):
