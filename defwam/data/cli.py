@@ -1,0 +1,66 @@
+"""``defwam datagen``: generate play data (hindsight-relabelled, resumable) or print dataset statistics.
+
+    defwam datagen --env rope --episodes 200 --out data/rope [--seed 0] [--workers 2] [--device cpu]
+                   [--steps 100] [--batch 4] [--partial]
+    defwam datagen --stats data/rope [--plot data/rope/init_l2.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--env", choices=("rope", "rope-hang", "granular"), help="task / environment to play in")
+    parser.add_argument("--episodes", type=int, help="total episodes in the dataset (ids 0..N-1; finished ones are skipped)")
+    parser.add_argument("--out", help="dataset directory (zarr root + meta.json)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    parser.add_argument("--workers", type=int, default=1, help="processes, each with a disjoint set of episode ids (default 1)")
+    parser.add_argument("--device", default="cpu", help="simulator / IK device: cpu or cuda[:i] (default cpu)")
+    parser.add_argument("--steps", type=int, default=100, help="recorded control steps per episode at 10 Hz (default 100)")
+    parser.add_argument("--batch", type=int, default=1, help="environments stepped together per process (default 1)")
+    parser.add_argument("--partial", action="store_true", help="record partial (camera-visible) observation masks")
+    parser.add_argument("--prelude-steps", type=int, default=8, help="unrecorded steps to a random robot start pose (default 8)")
+    parser.add_argument("--hang-share", type=float, default=0.7, help="rope-hang: share of episodes running the peg program (default 0.7)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--stats", metavar="DIR", help="print statistics of the dataset in DIR and save the Init-L2 histogram")
+    parser.add_argument("--plot", metavar="PNG", help="with --stats: where to save the histogram (default DIR/init_l2.png)")
+    parser.add_argument("--json", action="store_true", help="with --stats: also print the statistics as one JSON line")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import os
+
+    if args.stats:
+        from defwam.data.stats import dataset_stats, format_stats, plot_init_l2
+
+        if not os.path.isdir(args.stats):
+            raise FileNotFoundError(f"dataset directory not found: {args.stats}")
+        st = dataset_stats(args.stats)
+        if st["episodes"] == 0:
+            raise ValueError(f"no complete episodes in {args.stats}")
+        print(format_stats(st))
+        png = plot_init_l2(st, args.plot or os.path.join(args.stats, "init_l2.png"))
+        print(f"Init-L2 histogram: {png}")
+        if args.json:
+            st = dict(st)
+            st.pop("init_l2")
+            print(json.dumps(st))
+        return 0
+
+    missing = [n for n in ("env", "episodes", "out") if getattr(args, n) is None]
+    if missing:
+        raise ValueError(f"generation needs --{' --'.join(missing)} (or use --stats DIR)")
+    from defwam.data.generate import DatagenConfig, generate
+
+    cfg = DatagenConfig(task=args.env, episodes=args.episodes, out=args.out, seed=args.seed, workers=args.workers,
+                        device=args.device, steps=args.steps, batch=args.batch, partial=args.partial,
+                        prelude_steps=args.prelude_steps, hang_share=args.hang_share, threads=args.threads)
+    res = generate(cfg, progress=not args.no_progress)
+    c = res["counts"]
+    print(f"{cfg.task}: wrote {res['written']} episodes ({res['skipped']} already there, {res['failed']} failed) "
+          f"in {res['seconds']:.1f} s -> {cfg.out}: {c['episodes']} episodes, {c['frames']} frames, "
+          f"{c['grasp_events']} grasps, {c['release_events']} releases")
+    return 0 if res["failed"] == 0 else 1

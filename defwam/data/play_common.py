@@ -1,0 +1,277 @@
+"""Scripted play policies: per-environment state machines over Cartesian TCP waypoints.
+
+A play *program* is a Python generator (one per environment) that, given the latest privileged view of its
+environment (:class:`EnvView`), yields the next *primitive*: a list of :class:`Waypoint` (TCP position,
+yaw, grasp command, primitive id). :class:`ScriptedPlayPolicy` runs E programs side by side: each control
+step it moves every environment's commanded TCP toward its current waypoint at a bounded speed, holds at
+waypoints that ask for it (until the robot's joints have caught up, or a step limit), asks the program for
+the next primitive when the queue runs dry, and converts all E commanded TCP poses to joint targets with
+one batched ``RobotModel.solve_tcp`` call (warm-started from the previous targets).
+
+States of one environment: FOLLOW (interpolating toward the head waypoint) -> HOLD (at the waypoint, for
+``hold`` steps and, if ``settle``, until ``|q_obs - q_target|`` is small) -> next waypoint, or -> PLAN (ask
+the program, which reads the current privileged state: particle positions, held mask, grasp state).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Generator, Iterator
+
+import numpy as np
+
+#: Primitive ids stored per action in each episode (``phase`` array) and their names (``phase_names``).
+PHASES: dict[str, int] = {
+    "idle": 0, "approach": 1, "descend": 2, "close": 3, "lift": 4, "drag": 5, "carry": 6, "release": 7,
+    "retreat": 8, "displace": 9, "hang_carry": 10, "hang_lower": 11, "around_peg": 12,
+    "push": 13, "sweep": 14, "press": 15, "flatten": 16, "reposition": 17, "drop": 18,
+}
+PHASE_NAMES = {v: k for k, v in PHASES.items()}
+
+
+@dataclass
+class Waypoint:
+    """One TCP target of a primitive.
+
+    Attributes:
+        pos: (3,) TCP position, metres (world frame, z up).
+        yaw: rotation of the hand about world z, radians (top-down grasp / paddle orientation).
+        grasp: gripper command while moving to and holding at this waypoint (closed = True).
+        phase: primitive id (see ``PHASES``).
+        speed: maximum TCP speed toward this waypoint, m/s.
+        hold: extra control steps to stay at the waypoint once reached.
+        settle: after reaching it, also wait (at most ``max_settle`` steps) until the robot's joints are
+            within ``settle_tol`` rad of the targets.
+    """
+
+    pos: np.ndarray
+    yaw: float
+    grasp: bool
+    phase: int
+    speed: float = 0.15
+    hold: int = 0
+    settle: bool = False
+
+    def __post_init__(self) -> None:
+        self.pos = np.asarray(self.pos, dtype=np.float64).reshape(3)
+        if not np.isfinite(self.pos).all() or not math.isfinite(self.yaw):
+            raise ValueError(f"waypoint pos/yaw must be finite, got {self.pos}, {self.yaw}")
+        if self.speed <= 0:
+            raise ValueError(f"waypoint speed must be positive, got {self.speed}")
+
+
+@dataclass
+class EnvView:
+    """Privileged state of one environment handed to its play program (numpy, no leading E).
+
+    scene_points (N_s, 3), held (N_s,) bool, grasp bool, joints (dof,), robot_points (N_r, 3),
+    obstacle_points (N_o, 3), t (int step), tcp_pos (3,) the commanded TCP, tcp_yaw float, obstacles (list
+    of dicts from ``Env.obstacles`` for this env, may be empty).
+    """
+
+    scene_points: np.ndarray
+    held: np.ndarray
+    grasp: bool
+    joints: np.ndarray
+    robot_points: np.ndarray
+    obstacle_points: np.ndarray
+    t: int
+    tcp_pos: np.ndarray
+    tcp_yaw: float
+    obstacles: list = field(default_factory=list)
+
+
+Program = Generator[list[Waypoint], EnvView, None]
+ProgramFactory = Callable[[np.random.Generator, EnvView], Program]
+
+
+def wrap_angle(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    return float((a + math.pi) % (2 * math.pi) - math.pi)
+
+
+def clip_workspace(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.minimum(np.maximum(np.asarray(p, dtype=np.float64), lo), hi)
+
+
+def solve_tcp_q(robot, pos: np.ndarray, yaw: np.ndarray, q_init: np.ndarray, opening: np.ndarray | None) -> np.ndarray:
+    """Batched ``robot.solve_tcp`` -> joint targets (E, dof) float32 numpy.
+
+    Accepts a tensor or an object with ``.q`` as the return value (the IK result type)."""
+    import torch
+
+    dev = getattr(robot, "device", "cpu")
+    p = torch.as_tensor(np.asarray(pos, dtype=np.float32), device=dev)
+    y = torch.as_tensor(np.asarray(yaw, dtype=np.float32), device=dev)
+    qi = torch.as_tensor(np.asarray(q_init, dtype=np.float32), device=dev)
+    kwargs = {}
+    if opening is not None:
+        kwargs["opening"] = torch.as_tensor(np.asarray(opening, dtype=np.float32), device=dev)
+    res = robot.solve_tcp(p, y, qi, **kwargs)
+    q = getattr(res, "q", res)
+    if isinstance(q, (tuple, list)):
+        q = q[0]
+    q = q.detach().to("cpu").numpy().astype(np.float32)
+    if q.ndim == 3:
+        q = q[:, -1]
+    return q
+
+
+class _EnvRunner:
+    """The waypoint-follower state of one environment."""
+
+    def __init__(self, program: Program, tcp_pos: np.ndarray, tcp_yaw: float, view: EnvView):
+        self.program = program
+        self.pos = np.asarray(tcp_pos, dtype=np.float64).copy()
+        self.yaw = float(tcp_yaw)
+        self.grasp = False
+        self.phase = PHASES["idle"]
+        self.queue: deque[Waypoint] = deque()
+        self.hold_left = -1  # -1: still moving toward queue[0]
+        self.settle_left = 0
+        self.finished = False
+        self._started = False
+        self._first_view = view
+
+    def _next_primitive(self, view: EnvView) -> None:
+        if self.finished:
+            return
+        try:
+            wps = next(self.program) if not self._started else self.program.send(view)
+            self._started = True
+        except StopIteration:
+            self.finished = True
+            return
+        self.queue.extend(wps)
+        self.hold_left = -1
+
+    def step(self, view: EnvView, q_err: float, dt: float, yaw_rate: float, settle_tol: float, max_settle: int):
+        """Advance one control step; returns (pos (3,), yaw, grasp, phase)."""
+        for _ in range(4):  # a primitive may be empty or reached instantly
+            if self.queue:
+                break
+            self._next_primitive(view)
+            if self.finished:
+                break
+        if not self.queue:
+            self.phase = PHASES["idle"]
+            return self.pos.copy(), self.yaw, self.grasp, self.phase
+        wp = self.queue[0]
+        self.grasp = bool(wp.grasp)
+        self.phase = int(wp.phase)
+        if self.hold_left < 0:
+            d = wp.pos - self.pos
+            dist = float(np.linalg.norm(d))
+            step = wp.speed * dt
+            dyaw = wrap_angle(wp.yaw - self.yaw)
+            if dist <= step:
+                self.pos = wp.pos.copy()
+            else:
+                self.pos = self.pos + d * (step / dist)
+            ystep = yaw_rate * dt
+            self.yaw = self.yaw + (dyaw if abs(dyaw) <= ystep else math.copysign(ystep, dyaw))
+            if dist <= step and abs(dyaw) <= ystep:
+                self.hold_left = wp.hold
+                self.settle_left = max_settle if wp.settle else 0
+        else:
+            if self.hold_left > 0:
+                self.hold_left -= 1
+            elif self.settle_left > 0 and q_err > settle_tol:
+                self.settle_left -= 1
+            else:
+                self.queue.popleft()
+                self.hold_left = -1
+        return self.pos.copy(), self.yaw, self.grasp, self.phase
+
+
+@dataclass
+class PlayPolicyConfig:
+    """Follower settings shared by the scripted play policies.
+
+    Attributes:
+        yaw_rate: maximum yaw rate of the commanded TCP, rad/s.
+        settle_tol: joint error (max abs, rad / m) below which a ``settle`` waypoint counts as reached.
+        max_settle: most extra steps a ``settle`` waypoint waits for the robot.
+        open_width: finger opening (one finger, metres) commanded while the gripper is open.
+        closed_width: finger opening commanded while closed (the simulator stops the finger at the rope).
+    """
+
+    yaw_rate: float = 1.5
+    settle_tol: float = 0.03
+    max_settle: int = 6
+    open_width: float = 0.04
+    closed_width: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.yaw_rate <= 0:
+            raise ValueError(f"yaw_rate must be positive, got {self.yaw_rate}")
+        if self.settle_tol <= 0:
+            raise ValueError(f"settle_tol must be positive, got {self.settle_tol}")
+        if self.max_settle < 0:
+            raise ValueError(f"max_settle must be >= 0, got {self.max_settle}")
+
+
+class ScriptedPlayPolicy:
+    """E play programs stepped together; ``act(obs) -> (joint_targets (E, dof) float32, grasp (E,) bool,
+    phase (E,) int8)``.
+
+    Args:
+        robot: a ``defwam.robot.RobotModel`` (``solve_tcp``, ``dof``).
+        factories: one program factory per environment: ``factory(rng, first_view) -> generator``.
+        rngs: one numpy Generator per environment.
+        tcp_start: (E, 3) initial commanded TCP positions; yaw_start: (E,) initial yaws.
+        gripper: whether the robot has fingers (``opening`` passed to solve_tcp).
+        dt: control period, s.
+        obstacles_fn: callable(e) -> list of obstacle dicts for env e (for the programs).
+    """
+
+    def __init__(self, robot, factories: list[ProgramFactory], rngs: list[np.random.Generator], first_obs,
+                 tcp_start: np.ndarray, yaw_start: np.ndarray, gripper: bool, dt: float = 0.1,
+                 cfg: PlayPolicyConfig | None = None, obstacles_fn: Callable[[int], list] | None = None):
+        self.robot = robot
+        self.cfg = cfg or PlayPolicyConfig()
+        self.gripper = gripper
+        self.dt = dt
+        self.obstacles_fn = obstacles_fn or (lambda e: [])
+        E = len(factories)
+        self.E = E
+        self.q_prev = np.asarray(first_obs.joints, dtype=np.float32).copy()
+        self.runners = []
+        for e in range(E):
+            view = self._view(first_obs, e, tcp_start[e], float(yaw_start[e]))
+            prog = factories[e](rngs[e], view)
+            self.runners.append(_EnvRunner(prog, tcp_start[e], float(yaw_start[e]), view))
+
+    def _view(self, obs, e: int, tcp_pos, tcp_yaw) -> EnvView:
+        return EnvView(
+            scene_points=np.asarray(obs.scene_points[e]),
+            held=np.asarray(obs.held[e]),
+            grasp=bool(obs.grasp[e]),
+            joints=np.asarray(obs.joints[e]),
+            robot_points=np.asarray(obs.robot_points[e]),
+            obstacle_points=np.asarray(obs.obstacle_points[e]),
+            t=int(obs.t),
+            tcp_pos=np.asarray(tcp_pos, dtype=np.float64).copy(),
+            tcp_yaw=float(tcp_yaw),
+            obstacles=self.obstacles_fn(e),
+        )
+
+    def act(self, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        E = self.E
+        pos = np.zeros((E, 3))
+        yaw = np.zeros(E)
+        grasp = np.zeros(E, dtype=bool)
+        phase = np.zeros(E, dtype=np.int8)
+        joints = np.asarray(obs.joints)
+        arm = min(7, joints.shape[1])  # the finger stops at the rope: judge settling on the arm joints
+        q_err = np.abs(joints[:, :arm] - self.q_prev[:, :arm]).max(axis=1)
+        c = self.cfg
+        for e, r in enumerate(self.runners):
+            view = self._view(obs, e, r.pos, r.yaw)
+            pos[e], yaw[e], grasp[e], phase[e] = r.step(view, float(q_err[e]), self.dt, c.yaw_rate, c.settle_tol, c.max_settle)
+        opening = np.where(grasp, c.closed_width, c.open_width).astype(np.float32) if self.gripper else None
+        q = solve_tcp_q(self.robot, pos, yaw, self.q_prev, opening)
+        self.q_prev = q
+        return q, grasp if self.gripper else np.zeros(E, dtype=bool), phase
