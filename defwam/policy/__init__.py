@@ -1,0 +1,35 @@
+"""defwam.policy: the closed-loop DefWAM policy, inference-time steering, rollouts and tasks.
+
+Public API (imports are lazy, so ``defwam --help`` stays fast)::
+
+    Policy, PolicyConfig, DefWAMPolicy                    # policy.py: reset(obs, goal) / act(obs)
+    Predictor, SteeringConfig, SteeringResult, steer, imagine   # steering.py (paper Sec. III-B)
+    collision_flags, nearest_obstacle_distance            # collision.py (point space, margin in metres)
+    RolloutRecord, RolloutConfig, run_rollout             # rollout.py (record: npz + JSON, atomic)
+    TaskSpec, TASKS, get_task, load_goal, validate_goal, goal_distance, Peg, find_peg, rope_hang_success
+"""
+
+from __future__ import annotations
+
+_WHERE = {
+    "Policy": "policy", "PolicyConfig": "policy", "DefWAMPolicy": "policy", "select_indices": "policy",
+    "Predictor": "steering", "SteeringConfig": "steering", "SteeringResult": "steering", "steer": "steering",
+    "imagine": "steering",
+    "collision_flags": "collision", "nearest_obstacle_distance": "collision",
+    "RolloutRecord": "rollout", "RolloutConfig": "rollout", "run_rollout": "rollout", "final_metrics": "rollout",
+    "TaskSpec": "tasks", "TASKS": "tasks", "get_task": "tasks", "load_goal": "tasks", "validate_goal": "tasks",
+    "goal_distance": "tasks", "Peg": "tasks", "find_peg": "tasks", "rope_hang_success": "tasks",
+}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name):
+    if name in _WHERE:
+        import importlib
+
+        return getattr(importlib.import_module(f"defwam.policy.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'defwam.policy' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)

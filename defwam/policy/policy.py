@@ -1,0 +1,310 @@
+"""The closed-loop DefWAM policy (paper Sec. III-A: action extraction via IK; III-B: steering).
+
+One interface for every method (:class:`Policy`): ``reset(observation, goal)`` then
+``act(observation) -> (Action, info)`` once per 10 Hz env step, so rollout and evaluation code never branch
+on the method (baselines implement the same two calls).
+
+:class:`DefWAMPolicy`, every replanning step:
+
+1. history: robot points and model scene points of the previous and current observation, frames
+   [t-1, t] (at the first step after ``reset`` the reset frame is used twice: zero velocity);
+2. predict H steps of robot and scene flow (or, with steering, K perturbed samples rolled D steps deep,
+   see :mod:`defwam.policy.steering`, and the chosen sample's depth-0 flow);
+3. IK targets ``P_t + flow_h`` for h = 1..H, solved by ``DLSIK`` warm-started from the current joints and
+   then from each previous step's solution;
+4. grasp_h = predicted gripper width at step h < ``RobotConfig.grasp_threshold`` (gripper only);
+5. receding horizon: the plan's first ``execute_steps`` (k) actions are executed, one per ``act`` call,
+   then it replans from the newest observation.
+
+Scene points for the model: ``num_scene_points`` particles (None = all). With full observations one seeded
+index set is drawn at ``reset`` and kept; with partial views (``observation.visible`` not all True) the
+set is redrawn at every replan among the particles visible at t (padded with repeats when too few), and
+the same particles' positions at t-1 form the previous frame (as ``PlayDataset(visible_only=True)``).
+The goal is subsampled once at ``reset`` to ``num_goal_points`` (None = all).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+from .steering import Predictor, SteeringConfig, steer
+
+__all__ = ["Policy", "PolicyConfig", "DefWAMPolicy", "select_indices", "find_key"]
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """The policy interface: ``reset(observation, goal)``; ``act(observation) -> (Action, info)``."""
+
+    def reset(self, observation, goal: np.ndarray) -> None:
+        ...
+
+    def act(self, observation) -> tuple[Any, dict]:
+        ...
+
+
+@dataclass
+class PolicyConfig:
+    """Settings of :class:`DefWAMPolicy`.
+
+    execute_steps: k, plan steps executed before replanning (receding horizon), 1..H.
+    num_scene_points: scene points given to the model (None = every particle; typically the training
+        dataset's ``num_scene_points``).
+    num_goal_points: goal points given to the model (None = all goal points).
+    steer: use inference-time steering (``steering`` settings).
+    steering: :class:`SteeringConfig` (K samples, sigma, depth D, margins, seed).
+    seed: seed of the scene / goal point subsampling (the steering offsets use ``steering.seed``).
+    device: torch device for the model inputs and the IK ("cpu", "cuda", "cuda:0").
+    """
+
+    execute_steps: int = 2
+    num_scene_points: int | None = None
+    num_goal_points: int | None = None
+    steer: bool = False
+    steering: SteeringConfig = field(default_factory=SteeringConfig)
+    seed: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self):
+        if isinstance(self.steering, dict):
+            self.steering = SteeringConfig.from_dict(self.steering)
+        if int(self.execute_steps) != self.execute_steps or self.execute_steps < 1:
+            raise ValueError(f"PolicyConfig.execute_steps must be an integer >= 1, got {self.execute_steps}")
+        for name in ("num_scene_points", "num_goal_points"):
+            v = getattr(self, name)
+            if v is not None and (int(v) != v or v < 1):
+                raise ValueError(f"PolicyConfig.{name} must be None or an integer >= 1, got {v}")
+        if not isinstance(self.device, str) or not (self.device == "cpu" or self.device.startswith("cuda")):
+            raise ValueError(f"PolicyConfig.device must be 'cpu' or 'cuda[:i]', got {self.device!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["steering"] = self.steering.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        return cls(**d)
+
+
+def find_key(d, key: str):
+    """First value of ``key`` in a nested dict (breadth-first), or None."""
+    todo = [d]
+    while todo:
+        cur = todo.pop(0)
+        if isinstance(cur, dict):
+            v = cur.get(key)
+            if isinstance(v, int) and not isinstance(v, bool):
+                return int(v)
+            todo.extend(v for v in cur.values() if isinstance(v, dict))
+    return None
+
+
+def select_indices(rng: np.random.Generator, candidates: np.ndarray, k: int | None) -> np.ndarray:
+    """k particle indices among ``candidates``: sorted subset without replacement, or all plus repeats."""
+    n = len(candidates)
+    if k is None:
+        return np.asarray(candidates, dtype=np.int64)
+    if n == 0:
+        raise ValueError("no candidate points to select from")
+    if n >= k:
+        return np.sort(rng.choice(candidates, size=k, replace=False)).astype(np.int64)
+    return np.concatenate([candidates, rng.choice(candidates, size=k - n, replace=True)]).astype(np.int64)
+
+
+class DefWAMPolicy:
+    """Closed-loop DefWAM (or any :class:`~defwam.policy.steering.Predictor`) policy for E environments.
+
+    predictor: object with ``predict(robot_hist, scene_hist, goal)`` (e.g. ``DefWAM`` in eval mode).
+    robot: the ``defwam.robot.RobotModel`` whose points the environment observes.
+    cfg: :class:`PolicyConfig`.
+    ik: a ``defwam.robot.DLSIK`` (default: ``DLSIK(robot)`` with its default ``IKConfig``).
+    steering / device: shortcuts overriding ``cfg`` (``steering`` given -> ``cfg.steer = True``).
+    """
+
+    @classmethod
+    def from_checkpoint(cls, path, robot, cfg: PolicyConfig | None = None, device: str = "cpu", **kw) -> "DefWAMPolicy":
+        """Load a DefWAM checkpoint; scene / goal point counts not set in ``cfg`` come from the checkpoint's
+        training data config (``num_scene_points`` / ``num_goal_points`` anywhere in its info)."""
+        from defwam.model import load_checkpoint
+
+        model, info = load_checkpoint(path, device=device)
+        d = (cfg or PolicyConfig()).to_dict()
+        d["device"] = str(device)
+        for key in ("num_scene_points", "num_goal_points"):
+            if d.get(key) is None:
+                d[key] = find_key(info, key)
+        pol = cls(model, robot, PolicyConfig.from_dict(d), **kw)
+        pol.checkpoint_info = info
+        return pol
+
+    def __init__(self, predictor: Predictor, robot, cfg: PolicyConfig | None = None, ik=None, *,
+                 steering: SteeringConfig | None = None, device: str | None = None):
+        self.predictor = predictor
+        cfg = cfg or PolicyConfig()
+        if steering is not None or device is not None:  # keyword shortcuts (the app uses them)
+            d = cfg.to_dict()
+            if steering is not None:
+                d["steer"], d["steering"] = True, steering.to_dict()
+            if device is not None:
+                d["device"] = str(device)
+            cfg = PolicyConfig.from_dict(d)
+        self.cfg = cfg
+        self.device = torch.device(self.cfg.device)
+        if torch.device(getattr(robot, "device", "cpu")) != self.device:
+            # RobotModel.to() works in place; build our own copy so a robot shared with the env stays put
+            robot = type(robot)(robot.cfg, device=self.device)
+        self.robot = robot
+        if ik is None:
+            from defwam.robot.ik import DLSIK
+
+            ik = DLSIK(self.robot)
+        self.ik = ik
+        self.is_gripper = self.robot.kind == "gripper"
+        self._gen = torch.Generator().manual_seed(int(self.cfg.steering.seed))
+        self._goal_model: torch.Tensor | None = None
+        self._plan: dict | None = None
+
+    # ------------------------------------------------------------------ interface
+    def reset(self, observation, goal: np.ndarray) -> None:
+        """Start an episode. observation: the env's reset Observation (E envs); goal: (N_g, 3) or (E, N_g, 3)."""
+        obs = observation
+        E = obs.robot_points.shape[0]
+        g = np.asarray(goal, dtype=np.float32)
+        if g.ndim == 2:
+            g = np.broadcast_to(g, (E, *g.shape))
+        if g.ndim != 3 or g.shape[0] != E or g.shape[2] != 3:
+            raise ValueError(f"goal must be (N_g, 3) or (E={E}, N_g, 3), got {np.asarray(goal).shape}")
+        if not np.all(np.isfinite(g)):
+            raise ValueError("goal contains NaN or inf")
+        self._rng = np.random.default_rng(int(self.cfg.seed))
+        self._gen = torch.Generator().manual_seed(int(self.cfg.steering.seed))
+        gidx = select_indices(self._rng, np.arange(g.shape[1]), self.cfg.num_goal_points)
+        self._goal_np = np.ascontiguousarray(g[:, gidx])
+        self._goal_model = torch.from_numpy(self._goal_np).to(self.device)
+        N_s = obs.scene_points.shape[1]
+        self._full_index = np.stack([select_indices(self._rng, np.arange(N_s), self.cfg.num_scene_points) for _ in range(E)])
+        self._prev_robot = np.array(obs.robot_points, dtype=np.float32, copy=True)
+        self._prev_scene = np.array(obs.scene_points, dtype=np.float32, copy=True)
+        self._plan = None
+        self.num_envs = E
+
+    @property
+    def goal_model(self) -> np.ndarray:
+        """(E, G, 3) the subsampled goal the model sees."""
+        return self._goal_np
+
+    def _scene_index(self, obs) -> np.ndarray:
+        vis = np.asarray(obs.visible, dtype=bool)
+        if vis.all():
+            return self._full_index
+        out = []
+        for e in range(vis.shape[0]):
+            cand = np.flatnonzero(vis[e])
+            if cand.size == 0:
+                cand = np.arange(vis.shape[1])
+            k = self.cfg.num_scene_points if self.cfg.num_scene_points is not None else vis.shape[1]
+            out.append(select_indices(self._rng, cand, k))
+        return np.stack(out)
+
+    def plan(self, observation) -> dict:
+        """Predict and solve IK from ``observation`` (no state change except the steering generator).
+
+        Returns a dict of numpy arrays (leading E): ``pred_robot`` (E, H, N_r, 3) IK targets,
+        ``pred_scene`` (E, H, S, 3), ``scene_index`` (E, S), ``q`` (E, H, dof), ``grasp`` (E, H) bool,
+        ``width`` (E, H) (NaN for the paddle), ``ik_error`` (E, H), ``predict_s``, ``ik_s`` floats, and with
+        steering ``steering``: list of E :meth:`SteeringResult.info` dicts.
+        """
+        if self._goal_model is None:
+            raise RuntimeError("call reset(observation, goal) before act / plan")
+        obs = observation
+        dev = self.device
+        E = obs.robot_points.shape[0]
+        if E != self.num_envs:
+            raise ValueError(f"observation has {E} environments, reset had {self.num_envs}")
+        sidx = self._scene_index(obs)
+        ar = np.arange(E)[:, None]
+        cur_r = torch.from_numpy(np.asarray(obs.robot_points, dtype=np.float32)).to(dev)
+        prev_r = torch.from_numpy(self._prev_robot).to(dev)
+        cur_s = torch.from_numpy(np.asarray(obs.scene_points, dtype=np.float32)[ar, sidx]).to(dev)
+        prev_s = torch.from_numpy(self._prev_scene[ar, sidx]).to(dev)
+        robot_hist = torch.stack([prev_r, cur_r], 1)
+        scene_hist = torch.stack([prev_s, cur_s], 1)
+        t0 = time.perf_counter()
+        steer_info = None
+        with torch.no_grad():
+            if self.cfg.steer:
+                obst = [np.asarray(obs.obstacle_points[e], dtype=np.float32) for e in range(E)]
+                res = steer(self.predictor, robot_hist, scene_hist, self._goal_model, obst, self.cfg.steering, self._gen)
+                r_flow, s_flow = res.robot_flow, res.scene_flow
+                steer_info = [res.info(e) for e in range(E)]
+            else:
+                r_flow, s_flow = self.predictor.predict(robot_hist, scene_hist, self._goal_model)
+            if dev.type == "cuda":
+                torch.cuda.synchronize(dev)
+            t1 = time.perf_counter()
+            targets = cur_r[:, None] + r_flow.to(cur_r.dtype)
+            pred_scene = cur_s[:, None] + s_flow.to(cur_s.dtype)
+            q0 = torch.from_numpy(np.asarray(obs.joints, dtype=np.float32)).to(dev)
+            ik = self.ik.solve(targets, q0)
+            H = targets.shape[1]
+            if self.is_gripper:
+                width = self.robot.gripper_width(targets.reshape(E * H, *targets.shape[2:])).reshape(E, H)
+                grasp = width < float(self.robot.cfg.grasp_threshold)
+            else:
+                width = torch.full((E, H), float("nan"), device=dev)
+                grasp = torch.zeros(E, H, dtype=torch.bool, device=dev)
+            if dev.type == "cuda":
+                torch.cuda.synchronize(dev)
+            t2 = time.perf_counter()
+        out = {
+            "pred_robot": targets.cpu().numpy().astype(np.float32),
+            "pred_scene": pred_scene.cpu().numpy().astype(np.float32),
+            "scene_index": sidx.astype(np.int64),
+            "q": ik.q.cpu().numpy().astype(np.float32),
+            "ik_error": ik.point_error.cpu().numpy().astype(np.float32),
+            "grasp": grasp.cpu().numpy().astype(bool),
+            "width": width.cpu().numpy().astype(np.float32),
+            "predict_s": t1 - t0,
+            "ik_s": t2 - t1,
+        }
+        if steer_info is not None:
+            out["steering"] = steer_info
+        return out
+
+    def act(self, observation):
+        """One env step: returns ``(Action, info)``; replans every ``execute_steps`` calls.
+
+        info: ``replanned`` (bool), ``plan_step`` (int, index into the current plan), ``t`` (obs.t) and, on
+        replanning steps, ``plan`` (the dict of :meth:`plan`, all environments), ``robot_flow`` (E, H, N_r, 3)
+        and ``scene_flow`` (E, H, S, 3) predicted flows, ``scene_index`` (E, S) (which particles the S
+        model points are) and, with steering, ``steering``: environment 0's :meth:`SteeringResult.info`.
+        """
+        from defwam.sim.types import Action
+
+        obs = observation
+        info: dict = {"t": int(getattr(obs, "t", 0)), "replanned": False}
+        if self._plan is None or self._plan_step >= min(self.cfg.execute_steps, self._plan["q"].shape[1]):
+            self._plan = self.plan(obs)
+            self._plan_step = 0
+            info["replanned"] = True
+            info["plan"] = self._plan
+            # convenience views of environment 0 (the app's inspector reads these)
+            info["robot_flow"] = self._plan["pred_robot"] - np.asarray(obs.robot_points, np.float32)[:, None]
+            ar = np.arange(self._plan["scene_index"].shape[0])[:, None]
+            info["scene_flow"] = self._plan["pred_scene"] - np.asarray(obs.scene_points, np.float32)[ar, self._plan["scene_index"]][:, None]
+            info["scene_index"] = self._plan["scene_index"]
+            if "steering" in self._plan:
+                info["steering"] = self._plan["steering"][0]
+        i = self._plan_step
+        action = Action(joint_targets=self._plan["q"][:, i], grasp=self._plan["grasp"][:, i])
+        info["plan_step"] = i
+        self._plan_step += 1
+        self._prev_robot = np.array(obs.robot_points, dtype=np.float32, copy=True)
+        self._prev_scene = np.array(obs.scene_points, dtype=np.float32, copy=True)
+        return action, info

@@ -1,0 +1,436 @@
+"""``RolloutRecord``: everything one closed-loop rollout saw, did and imagined (npz + JSON, atomic).
+
+On disk a record is a directory with two files:
+
+- ``record.json``: ``{"format": "defwam-rollout", "version": 1, "config": {...}, "summary": {...},
+  "arrays": {name: {"shape": [...], "dtype": "..."}}}`` (the array index is informational).
+- ``record.npz``: the arrays below (``numpy.savez_compressed``, loaded with ``allow_pickle=False``).
+
+Each file is written to a temporary name in the same directory and moved into place with ``os.replace``
+(npz first, JSON last), so a reader never sees a half-written file.
+
+Array layout (T = executed env steps incl. settling, P = predictions (replans), H = horizon,
+N_r robot points, N_s all scene particles, S = scene points given to the model, N_g goal points,
+N_o obstacle points, K steering samples, D steering depth; metres, world frame)::
+
+    robot_points      (T+1, N_r, 3) float32   observed robot points, frame 0 = after reset
+    scene_points      (T+1, N_s, 3) float32   all particles (full state), fixed order
+    visible           (T+1, N_s) bool         camera visibility (all True without partial views)
+    joints            (T+1, dof) float32      joint positions
+    grasp_state       (T+1,) bool             observed grasp command state
+    held              (T+1, N_s) bool         particles attached to the gripper
+    obstacle_points   (N_o, 3) float32        obstacle surface points (frame 0; static obstacles)
+    goal              (N_g, 3) float32        the full goal cloud (metrics use it)
+    goal_model        (G, 3) float32          the (subsampled) goal the model saw
+    goal_distance     (T+1,) float32          per-frame goal distance (task metric: per-particle L2 for
+                                              rope tasks, Chamfer (mean convention) for granular)
+    action_joints     (T, dof) float32        joint targets sent at step i (obs i -> obs i+1)
+    action_grasp      (T,) bool               grasp command sent at step i
+    settling          (T,) bool               True for the post-rollout release/settle steps
+    pred_index        (T,) int64              index into the P predictions of the plan step i came from
+                                              (-1 for settle steps)
+    plan_step         (T,) int64              which step of that plan was executed (0..k-1; -1 settle)
+    pred_t            (P,) int64              env step at which prediction p was made
+    pred_robot        (P, H, N_r, 3) float32  predicted robot points P_t + flow (the IK targets)
+    pred_scene        (P, H, S, 3) float32    predicted scene points (for the S model points)
+    scene_index       (P, S) int64            particle indices (into N_s) of the model's scene points
+    pred_grasp        (P, H) bool             grasp from the predicted finger width
+    pred_width        (P, H) float32          predicted gripper width (NaN for the paddle)
+    ik_q              (P, H, dof) float32     IK solutions for every horizon step
+    ik_error          (P, H) float32          mean IK point error per step, metres
+    predict_s, ik_s   (P,) float32            wall time of prediction (incl. steering) / IK, seconds
+
+  with steering (``config["policy"]["steer"]`` true) also:
+
+    steer_deltas          (P, K, 3) float32          offsets of the previous robot frame (row 0 zero)
+    steer_chosen          (P,) int64                 executed sample
+    steer_fallback        (P,) bool                  all samples collided; least-colliding executed
+    steer_collision_count (P, K) int64               colliding (point, depth, step) triples per sample
+    imagined_robot        (P, K, D, H, N_r, 3)       imagined absolute robot points (float32, or float16
+                                                     when saved with ``imagined_float16``)
+    imagined_scene        (P, K, D, H, S, 3)         imagined absolute scene points (same dtype)
+    robot_collision       (P, K, D, H, N_r) bool     per-point collision flags
+    scene_collision       (P, K, D, H, S) bool
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["RolloutRecord", "RolloutConfig", "run_rollout", "final_metrics", "FORMAT", "VERSION", "atomic_write_bytes", "atomic_write_json"]
+
+FORMAT = "defwam-rollout"
+VERSION = 1
+_IMAGINED = ("imagined_robot", "imagined_scene")
+
+
+def atomic_write_bytes(path: str | os.PathLike, write_fn) -> None:
+    """Call ``write_fn(file_object)`` on a temp file beside ``path``, fsync, then ``os.replace`` it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write_fn(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> None:
+    data = json.dumps(obj, indent=2, sort_keys=True, allow_nan=True).encode()
+    atomic_write_bytes(path, lambda f: f.write(data))
+
+
+def _jsonable(x):
+    """Convert numpy scalars / arrays inside nested dicts to plain Python for JSON."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+@dataclass
+class RolloutRecord:
+    """A rollout: ``config`` (how it was made), ``summary`` (final metrics), ``arrays`` (layout above)."""
+
+    config: dict = field(default_factory=dict)
+    summary: dict = field(default_factory=dict)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.arrays[key]
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.arrays["action_joints"].shape[0]) if "action_joints" in self.arrays else 0
+
+    @property
+    def steered(self) -> bool:
+        return "steer_chosen" in self.arrays
+
+    def save(self, out_dir: str | os.PathLike, imagined_float16: bool = False) -> Path:
+        """Write ``record.npz`` and ``record.json`` into ``out_dir`` (created) atomically; returns the dir.
+
+        imagined_float16: store ``imagined_robot`` / ``imagined_scene`` as float16 (~0.25 mm resolution at
+        0.5 m; halves the file) - loading returns exactly the stored float16 values.
+        """
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        arrays = {}
+        for k, v in self.arrays.items():
+            a = np.asarray(v)
+            if a.dtype == object:
+                raise ValueError(f"record array {k!r} has dtype object; only numeric/bool arrays are stored")
+            if imagined_float16 and k in _IMAGINED:
+                a = a.astype(np.float16)
+            arrays[k] = a
+        atomic_write_bytes(out / "record.npz", lambda f: np.savez_compressed(f, **arrays))
+        meta = {
+            "format": FORMAT,
+            "version": VERSION,
+            "config": _jsonable(self.config),
+            "summary": _jsonable(self.summary),
+            "arrays": {k: {"shape": list(a.shape), "dtype": str(a.dtype)} for k, a in arrays.items()},
+        }
+        atomic_write_json(out / "record.json", meta)
+        return out
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "RolloutRecord":
+        """Read a record directory (or its ``record.json`` / ``record.npz``)."""
+        p = Path(path)
+        if p.is_file():
+            p = p.parent
+        jpath, npath = p / "record.json", p / "record.npz"
+        if not jpath.exists() or not npath.exists():
+            raise FileNotFoundError(f"no rollout record in {p} (need record.json and record.npz)")
+        meta = json.loads(jpath.read_text())
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"{jpath}: not a {FORMAT} record (format={meta.get('format')!r})")
+        if int(meta.get("version", 0)) > VERSION:
+            raise ValueError(f"{jpath}: record version {meta.get('version')} is newer than supported {VERSION}")
+        with np.load(npath, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        return cls(config=meta.get("config", {}), summary=meta.get("summary", {}), arrays=arrays)
+
+
+# ====================================================================== the closed loop
+
+
+@dataclass
+class RolloutConfig:
+    """How a closed-loop rollout runs and ends.
+
+    max_steps: env step budget for the policy (None = the task's default, ``TaskSpec.max_steps``).
+    patience: stop when the goal distance has not improved by ``min_improvement`` for this many env steps
+        (0 disables early stopping).
+    min_improvement: metres; an improvement smaller than this does not reset the patience counter.
+    settle_steps: env steps after the policy stops, with the gripper opened and the arm held (None = the
+        task's default: 10 for rope-hang, else 0); final metrics are measured after them.
+    record_imagined: keep the steering's imagined futures and collision flags in the record.
+    """
+
+    max_steps: int | None = None
+    patience: int = 20
+    min_improvement: float = 1e-3
+    settle_steps: int | None = None
+    record_imagined: bool = True
+
+    def __post_init__(self):
+        if self.max_steps is not None and (int(self.max_steps) != self.max_steps or self.max_steps < 1):
+            raise ValueError(f"RolloutConfig.max_steps must be None or an integer >= 1, got {self.max_steps}")
+        if int(self.patience) != self.patience or self.patience < 0:
+            raise ValueError(f"RolloutConfig.patience must be an integer >= 0, got {self.patience}")
+        if not (np.isfinite(self.min_improvement) and self.min_improvement >= 0):
+            raise ValueError(f"RolloutConfig.min_improvement must be finite and >= 0, got {self.min_improvement}")
+        if self.settle_steps is not None and (int(self.settle_steps) != self.settle_steps or self.settle_steps < 0):
+            raise ValueError(f"RolloutConfig.settle_steps must be None or an integer >= 0, got {self.settle_steps}")
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+def final_metrics(task, scene_points: np.ndarray, goal: np.ndarray, seed: int = 0) -> dict[str, float]:
+    """Every shape metric of the final full state against the goal (see ``defwam.eval.metrics``)."""
+    from defwam.eval.metrics import shape_metrics
+
+    from .tasks import get_task
+
+    t = get_task(task) if isinstance(task, str) else task
+    return shape_metrics(scene_points, goal, correspondence=t.correspondence, seed=seed)
+
+
+def _env_task(env) -> str:
+    cfg = getattr(env, "cfg", None) or getattr(env, "config", None)
+    return str(getattr(cfg, "task", ""))
+
+
+def _open_finger(robot_dof_q: np.ndarray, is_gripper: bool, finger_open: float = 0.04) -> np.ndarray:
+    q = np.array(robot_dof_q, dtype=np.float32, copy=True)
+    if is_gripper:
+        q[:, -1] = finger_open
+    return q
+
+
+def run_rollout(env, policy, goal, *, task=None, cfg: RolloutConfig | None = None, seed: int = 0,
+                scene_config: dict | None = None, config: dict | None = None, callback=None) -> RolloutRecord:
+    """Run one closed-loop episode on environment ``env`` (``num_envs == 1``) and record it.
+
+    env: a ``defwam.sim`` Env; policy: any :class:`~defwam.policy.policy.Policy`; goal: (N_g, 3) metres
+    (validated against the env); task: TaskSpec or name (default: the env's task); seed / scene_config:
+    passed to ``env.reset``; config: extra provenance merged into ``record.config``; callback: called as
+    ``callback(step, observation, info)`` after every env step (progress bars, live views).
+
+    Ends when the goal distance stopped improving (``cfg.patience``) or the budget ran out; then, for
+    tasks with ``release_at_end``, opens the gripper and holds the arm for ``settle_steps`` env steps.
+    """
+    from defwam.sim.types import Action
+
+    from .tasks import find_peg, get_task, goal_distance, rope_hang_success, validate_goal
+
+    cfg = cfg or RolloutConfig()
+    task = get_task(task or _env_task(env)) if not hasattr(task, "distance") else task
+    t_start = time.perf_counter()
+    obs = env.reset(seed, scene_config) if scene_config is not None else env.reset(seed)
+    if obs.robot_points.shape[0] != 1:
+        raise ValueError(f"run_rollout drives one environment, got {obs.robot_points.shape[0]}")
+    goal = validate_goal(goal, task, obs.scene_points.shape[1])
+    policy.reset(obs, goal)
+    max_steps = int(cfg.max_steps or task.max_steps)
+    settle = task.settle_steps if cfg.settle_steps is None else int(cfg.settle_steps)
+    if not task.release_at_end and cfg.settle_steps is None:
+        settle = 0
+
+    frames = {k: [] for k in ("robot_points", "scene_points", "visible", "joints", "grasp_state", "held")}
+
+    def push(o):
+        frames["robot_points"].append(np.asarray(o.robot_points[0], np.float32))
+        frames["scene_points"].append(np.asarray(o.scene_points[0], np.float32))
+        frames["visible"].append(np.asarray(o.visible[0], bool))
+        frames["joints"].append(np.asarray(o.joints[0], np.float32))
+        frames["grasp_state"].append(bool(np.asarray(o.grasp)[0]))
+        frames["held"].append(np.asarray(o.held[0], bool))
+
+    push(obs)
+    dists = [goal_distance(task, obs.scene_points[0], goal)]
+    act_q, act_g, settling, pred_index, plan_step = [], [], [], [], []
+    preds: list[dict] = []
+    pred_t: list[int] = []
+    best, since_best, stop_reason = dists[0], 0, "max_steps"
+    policy_s = 0.0
+    env_s = 0.0
+    for step in range(max_steps):
+        t0 = time.perf_counter()
+        action, info = policy.act(obs)
+        t1 = time.perf_counter()
+        obs = env.step(action)
+        t2 = time.perf_counter()
+        policy_s += t1 - t0
+        env_s += t2 - t1
+        if info.get("replanned") and "plan" in info:
+            preds.append(info["plan"])
+            pred_t.append(step)
+        push(obs)
+        act_q.append(np.asarray(action.joint_targets[0], np.float32))
+        act_g.append(bool(action.grasp[0]))
+        settling.append(False)
+        pred_index.append(len(preds) - 1 if preds else -1)
+        plan_step.append(int(info.get("plan_step", -1)))
+        d = goal_distance(task, obs.scene_points[0], goal)
+        dists.append(d)
+        if callback is not None:
+            callback(step, obs, info)
+        if d < best - cfg.min_improvement:
+            best, since_best = d, 0
+        else:
+            since_best += 1
+        if cfg.patience and since_best >= cfg.patience:
+            stop_reason = "patience"
+            break
+    policy_steps = len(act_q)
+    is_gripper = obs.joints.shape[1] == 8
+    for _ in range(settle):
+        a = Action(joint_targets=_open_finger(obs.joints, is_gripper), grasp=np.zeros(1, bool))
+        obs = env.step(a)
+        push(obs)
+        act_q.append(np.asarray(a.joint_targets[0], np.float32))
+        act_g.append(False)
+        settling.append(True)
+        pred_index.append(-1)
+        plan_step.append(-1)
+        dists.append(goal_distance(task, obs.scene_points[0], goal))
+
+    arrays: dict[str, np.ndarray] = {k: np.stack(v) if k != "grasp_state" else np.asarray(v, bool) for k, v in frames.items()}
+    arrays["obstacle_points"] = np.asarray(env_obstacle_points(obs), np.float32)
+    arrays["goal"] = goal
+    gm = getattr(policy, "goal_model", None)
+    arrays["goal_model"] = np.asarray(gm[0] if gm is not None else goal, np.float32)
+    arrays["goal_distance"] = np.asarray(dists, np.float32)
+    dof = arrays["joints"].shape[1]
+    arrays["action_joints"] = np.asarray(act_q, np.float32).reshape(-1, dof)
+    arrays["action_grasp"] = np.asarray(act_g, bool)
+    arrays["settling"] = np.asarray(settling, bool)
+    arrays["pred_index"] = np.asarray(pred_index, np.int64)
+    arrays["plan_step"] = np.asarray(plan_step, np.int64)
+    arrays.update(_stack_predictions(preds, pred_t, cfg.record_imagined))
+
+    success = None
+    success_details = None
+    if task.name == "rope-hang":
+        try:
+            peg = find_peg(getattr(env, "obstacles", None))
+            radius = float(env.cfg.rope.radius)
+            success, success_details = rope_hang_success(obs.scene_points[0], peg, radius, held=obs.held[0])
+        except (ValueError, AttributeError) as exc:
+            success_details = {"error": str(exc)}
+    fm = final_metrics(task, obs.scene_points[0], goal, seed=seed)
+    timings = {
+        "total_s": time.perf_counter() - t_start,
+        "policy_s": policy_s,
+        "env_s": env_s,
+        "policy_step_ms": 1e3 * policy_s / max(policy_steps, 1),
+        "predict_ms": 1e3 * float(np.median(arrays["predict_s"])) if len(preds) else float("nan"),
+        "ik_ms": 1e3 * float(np.median(arrays["ik_s"])) if len(preds) else float("nan"),
+    }
+    summary = {
+        "task": task.name,
+        "seed": int(seed),
+        "steps": policy_steps,
+        "settle_steps": settle,
+        "stop_reason": stop_reason,
+        "initial_distance": float(dists[0]),
+        "final_distance": float(dists[-1]),
+        "best_distance": float(min(dists)),
+        "final_metrics": fm,
+        "success": success,
+        "success_details": success_details,
+        "num_predictions": len(preds),
+        "fallbacks": int(arrays["steer_fallback"].sum()) if "steer_fallback" in arrays else 0,
+        "timings": timings,
+    }
+    rec_cfg = {
+        "task": task.name,
+        "seed": int(seed),
+        "scene_config": scene_config,
+        "rollout": cfg.to_dict(),
+        "policy": policy.cfg.to_dict() if hasattr(getattr(policy, "cfg", None), "to_dict") else {},
+        "env": env.cfg.to_dict() if hasattr(getattr(env, "cfg", None), "to_dict") else {},
+        "obstacles": _obstacle_dicts(env),
+    }
+    try:
+        from defwam import code_version
+
+        rec_cfg["code_version"] = code_version()
+    except Exception:  # pragma: no cover - provenance only
+        pass
+    rec_cfg.update(config or {})
+    return RolloutRecord(config=rec_cfg, summary=summary, arrays=arrays)
+
+
+def env_obstacle_points(obs) -> np.ndarray:
+    """(N_o, 3) obstacle points of environment 0 (zeros((0, 3)) when none)."""
+    o = getattr(obs, "obstacle_points", None)
+    if o is None:
+        return np.zeros((0, 3), np.float32)
+    o = np.asarray(o)
+    return o[0] if o.ndim == 3 else o.reshape(-1, 3)
+
+
+def _obstacle_dicts(env) -> list:
+    obs = getattr(env, "obstacles", None)
+    if not obs:
+        return []
+    items = list(obs)
+    if items and isinstance(items[0], (list, tuple)):
+        items = list(items[0])
+    return [o if isinstance(o, dict) else o.to_dict() for o in items]
+
+
+def _stack_predictions(preds: list[dict], pred_t: list[int], record_imagined: bool) -> dict[str, np.ndarray]:
+    """Stack per-replan plan dicts (env 0) into the record's ``pred_*`` / ``steer_*`` arrays."""
+    out: dict[str, np.ndarray] = {"pred_t": np.asarray(pred_t, np.int64)}
+    if not preds:
+        return out
+    take = lambda k: np.stack([p[k][0] for p in preds])  # noqa: E731
+    out["pred_robot"] = take("pred_robot").astype(np.float32)
+    out["pred_scene"] = take("pred_scene").astype(np.float32)
+    out["scene_index"] = take("scene_index").astype(np.int64)
+    out["pred_grasp"] = take("grasp").astype(bool)
+    out["pred_width"] = take("width").astype(np.float32)
+    out["ik_q"] = take("q").astype(np.float32)
+    out["ik_error"] = take("ik_error").astype(np.float32)
+    out["predict_s"] = np.asarray([p["predict_s"] for p in preds], np.float32)
+    out["ik_s"] = np.asarray([p["ik_s"] for p in preds], np.float32)
+    if "steering" in preds[0]:
+        st = [p["steering"][0] for p in preds]
+        out["steer_deltas"] = np.stack([s["deltas"] for s in st]).astype(np.float32)
+        out["steer_chosen"] = np.asarray([s["chosen"] for s in st], np.int64)
+        out["steer_fallback"] = np.asarray([s["fallback"] for s in st], bool)
+        out["steer_collision_count"] = np.stack([s["collision_count"] for s in st]).astype(np.int64)
+        if record_imagined:
+            out["imagined_robot"] = np.stack([s["imagined_robot"] for s in st]).astype(np.float32)
+            out["imagined_scene"] = np.stack([s["imagined_scene"] for s in st]).astype(np.float32)
+            out["robot_collision"] = np.stack([s["robot_collision"] for s in st]).astype(bool)
+            out["scene_collision"] = np.stack([s["scene_collision"] for s in st]).astype(bool)
+    return out
