@@ -90,10 +90,13 @@ class DLSIK:
         self.cfg = cfg or IKConfig()
 
     def solve(self, target_points, q_init) -> IKResult:
-        """target_points: (B, H, N_r, 3) or (B, N_r, 3) (-> H = 1); q_init: (B, dof) or (dof,) -> IKResult."""
+        """target_points: (B, H, N_r, 3), (B, N_r, 3) (-> H = 1) or (N_r, 3) (-> B = H = 1); q_init: (B, dof)
+        or (dof,) (a single q_init is shared by all B) -> IKResult with q (B, H, dof)."""
         r = self.robot
         t = torch.as_tensor(target_points) if not isinstance(target_points, torch.Tensor) else target_points
-        if t.dim() == 3:
+        if t.dim() == 2:  # one unbatched target set (N_r, 3)
+            t = t[None, None]
+        elif t.dim() == 3:
             t = t[:, None]
         t = r.check_points(t, "target_points", lead=2)
         q0 = r.check_q(q_init, "q_init")
@@ -122,33 +125,27 @@ class DLSIK:
         dof = r.dof
         eye = torch.eye(dof, device=q0.device, dtype=q0.dtype)
         q = r.clamp(q0)
-        P, J = r.points_and_jacobian(q)
-        res = target - P
-        E = (res * res).sum((1, 2)) / N
+        res, E, JtJ, Jtr = r.gauss_newton_terms(q, target)
         lam = torch.full((B,), cfg.damping, device=q.device, dtype=q.dtype)
         active = torch.ones(B, dtype=torch.bool, device=q.device)
         iters = torch.zeros(B, dtype=torch.long, device=q.device)
+        tol2 = cfg.tolerance * cfg.tolerance
         for _ in range(cfg.max_iterations):
-            err = res.norm(dim=-1).mean(1)
-            active = active & (err > cfg.tolerance)
+            # mean point error <= RMS error; the RMS test is cheaper and stricter
+            active = active & (E > tol2)
             if not bool(active.any()):
                 break
-            Jf = J.reshape(B, 3 * N, dof)
-            JtJ = torch.matmul(Jf.transpose(1, 2), Jf) / N
-            g = torch.matmul(Jf.transpose(1, 2), res.reshape(B, 3 * N, 1)) / N
             A = JtJ + (lam * lam)[:, None, None] * eye
-            dq = torch.linalg.solve(A, g).squeeze(-1)
+            dq = torch.linalg.solve(A, Jtr.unsqueeze(-1)).squeeze(-1)
             scale = torch.clamp(cfg.max_step / dq.abs().amax(1).clamp_min(1e-12), max=1.0)
             q_try = r.clamp(q + dq * scale[:, None])
-            P_t, J_t = r.points_and_jacobian(q_try)
-            res_t = target - P_t
-            E_t = (res_t * res_t).sum((1, 2)) / N
+            res_t, E_t, JtJ_t, Jtr_t = r.gauss_newton_terms(q_try, target)
             accept = (E_t < E) & active
             small = accept & ((E - E_t) <= cfg.rel_tolerance * E)
-            a3 = accept[:, None, None]
             q = torch.where(accept[:, None], q_try, q)
-            res = torch.where(a3, res_t, res)
-            J = torch.where(accept[:, None, None, None], J_t, J)
+            res = torch.where(accept[:, None, None], res_t, res)
+            JtJ = torch.where(accept[:, None, None], JtJ_t, JtJ)
+            Jtr = torch.where(accept[:, None], Jtr_t, Jtr)
             E = torch.where(accept, E_t, E)
             lam = torch.where(accept, lam * cfg.damping_down, lam * cfg.damping_up).clamp(cfg.damping_min, cfg.damping_max)
             iters = iters + active.long()

@@ -125,3 +125,189 @@ class KinematicTree:
                     local = O + xk * c1
             out[f] = local if p < 0 else torch.matmul(out[p], local)
         return out
+
+
+class PointKinematics:
+    """Fast path for the IK's inner loop: robot points and their Jacobian with a minimal op count.
+
+    Compiled once from a ``KinematicTree`` and the point links: only the revolute frames are chained at
+    run time (fixed frames in between are pre-multiplied into the next joint's offset, all joints' local
+    transforms are built in one vectorised op); each point is stored in the frame of its nearest revolute
+    ancestor ("anchor") as ``base + sum_k x_k dir_k`` over the prismatic joints in between (those
+    transforms are pure translations along constant axes, so exactly affine in x). Requires that no
+    revolute joint sits below a prismatic one (true for the Panda); ``supported`` says whether it applies.
+
+    local_points: (N, 3) in their links' frames; point_frames: (N,) tree frame index of each point's link.
+    """
+
+    def __init__(self, tree: KinematicTree, local_points: torch.Tensor, point_frames: list[int]):
+        self.tree = tree
+        T64 = tree._offsets64
+        parents = tree.parents
+        jof = tree._joint_of_frame
+        joints = tree.joints
+        self.supported = True
+        # revolute frames in topological order, with nearest revolute ancestor and composed static offset
+        rev = [f for f in range(len(parents)) if f in jof and joints[jof[f]].kind == "revolute"]
+        rev_pos = {f: i for i, f in enumerate(rev)}
+
+        def chain_up(f):
+            """(anchor rev index or -1, static 4x4 from anchor frame to frame f incl. f's own offset,
+            list of (tree joint k, prefix 4x4 before its motion)) for a frame below any prismatic joints."""
+            path = []
+            g = f
+            while g >= 0 and not (g != f and g in rev_pos):
+                path.append(g)
+                g = parents[g]
+            anchor = rev_pos[g] if g >= 0 else -1
+            M = torch.eye(4, dtype=torch.float64)
+            pris = []
+            for h in reversed(path):
+                if h == f and h in rev_pos:
+                    M = M @ T64[h]
+                    continue
+                M = M @ T64[h]
+                if h in jof:
+                    k = jof[h]
+                    if joints[k].kind == "revolute":
+                        self.supported = False
+                    else:
+                        pris.append((k, M.clone()))
+            return anchor, M, pris  # anchor -1: the path includes the root frame's own offset
+
+        self.rev_frames = rev
+        self.rev_parent, offs, c1, c2, axes, rev_dof, rev_mult, rev_off = [], [], [], [], [], [], [], []
+        for f in rev:
+            anchor, M, pris = chain_up(f)
+            if pris:
+                self.supported = False
+            j = joints[jof[f]]
+            a = torch.tensor(j.axis, dtype=torch.float64)
+            a = a / a.norm()
+            K = torch.zeros(4, 4, dtype=torch.float64)
+            K[0, 1], K[0, 2], K[1, 0], K[1, 2], K[2, 0], K[2, 1] = -a[2], a[1], a[2], -a[0], -a[1], a[0]
+            self.rev_parent.append(anchor)
+            offs.append(M), c1.append(M @ K), c2.append(M @ K @ K), axes.append(a)
+            rev_dof.append(j.dof), rev_mult.append(j.multiplier), rev_off.append(j.offset)
+        # points: anchor, base in anchor frame, prismatic directions in anchor frame
+        P = local_points.double()
+        N = P.shape[0]
+        anchors = []
+        pris_dofs = sorted({joints[k].dof for k in range(len(joints)) if joints[k].kind == "prismatic"})
+        self.pris_dofs = pris_dofs
+        base = torch.zeros(N, 3, dtype=torch.float64)
+        dirs = torch.zeros(N, len(pris_dofs), 3, dtype=torch.float64)
+        cache = {}
+        for n in range(N):
+            f = point_frames[n]
+            if f not in cache:
+                cache[f] = chain_up(f)
+            anchor, M, pris = cache[f]
+            anchors.append(anchor)
+            pn = M[:3, :3] @ P[n] + M[:3, 3]
+            for k, pre in pris:
+                j = joints[k]
+                d = pre[:3, :3] @ (torch.tensor(j.axis, dtype=torch.float64) / torch.tensor(j.axis, dtype=torch.float64).norm())
+                pn = pn + j.offset * d
+                dirs[n, pris_dofs.index(j.dof)] += j.multiplier * d
+            base[n] = pn
+        # contiguous slices of equal anchor
+        self.slices = []
+        start = 0
+        for n in range(1, N + 1):
+            if n == N or anchors[n] != anchors[start]:
+                self.slices.append((slice(start, n), anchors[start]))
+                start = n
+        # which revolute joints move each point: anchor's revolute ancestors (incl. itself)
+        Jr = len(rev)
+        rev_anc = torch.zeros(Jr + 1, Jr, dtype=torch.bool)  # row Jr = root anchor
+        for i in range(Jr):
+            g = i
+            while g >= 0:
+                rev_anc[i, g] = True
+                g = self.rev_parent[g]
+        self._rev_mask64 = rev_anc[torch.tensor(anchors)]  # (N, Jr); anchor -1 -> last row (all False)
+        self._base64, self._dirs64 = base, dirs
+        self._offs64, self._c164, self._c264 = torch.stack(offs), torch.stack(c1), torch.stack(c2)
+        self._axes64 = torch.stack(axes)
+        self._root64 = T64[0]
+        self.rev_dof, self.rev_mult, self.rev_off = rev_dof, rev_mult, rev_off
+        # dof order of the Jacobian columns: revolute joints then prismatic dofs; identity map if possible
+        col_dofs = rev_dof + pris_dofs
+        self._identity_map = col_dofs == list(range(tree.dof)) and all(m == 1.0 for m in rev_mult)
+        cmap = torch.zeros(len(col_dofs), tree.dof, dtype=torch.float64)
+        for c, d in enumerate(col_dofs):
+            cmap[c, d] = rev_mult[c] if c < Jr else 1.0
+        self._cmap64 = cmap
+        self.to(tree.device, tree.dtype)
+
+    def to(self, device, dtype):
+        kw = dict(device=device, dtype=dtype)
+        self.offs, self.c1, self.c2 = self._offs64.to(**kw), self._c164.to(**kw), self._c264.to(**kw)
+        self.axes = self._axes64.to(**kw)
+        self.root = self._root64.to(**kw)
+        self.base, self.dirs = self._base64.to(**kw), self._dirs64.to(**kw)
+        self.rev_mask = self._rev_mask64.to(**kw)
+        self.all_moved = bool(self._rev_mask64.all())
+        self.cmap = self._cmap64.to(**kw)
+        self._rev_dof_t = torch.tensor(self.rev_dof, dtype=torch.long, device=device)
+        self._rev_mult_t = torch.tensor(self.rev_mult, **kw)
+        self._rev_off_t = torch.tensor(self.rev_off, **kw)
+        self._pris_dof_t = torch.tensor(self.pris_dofs, dtype=torch.long, device=device)
+        return self
+
+    def rev_poses(self, q: torch.Tensor) -> list[torch.Tensor]:
+        """World poses (B, 4, 4) of the revolute joint frames (after their motion)."""
+        x = q[:, self._rev_dof_t] * self._rev_mult_t + self._rev_off_t  # (B, Jr)
+        s = torch.sin(x)[:, :, None, None]
+        omc = (1.0 - torch.cos(x))[:, :, None, None]
+        local = self.offs + s * self.c1 + omc * self.c2  # (B, Jr, 4, 4)
+        out = []
+        for i, p in enumerate(self.rev_parent):
+            L = local[:, i]  # a root-anchored joint's offset already includes the root frame's offset
+            out.append(torch.matmul(out[p], L) if p >= 0 else L)
+        return out
+
+    def points(self, q: torch.Tensor, T: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """(B, N, 3) world points."""
+        T = self.rev_poses(q) if T is None else T
+        B = q.shape[0]
+        if self.pris_dofs:
+            xp = q[:, self._pris_dof_t]  # (B, P)
+            pa = self.base + torch.einsum("bp,npc->bnc", xp, self.dirs)
+        else:
+            pa = self.base.expand(B, -1, -1)
+        parts = []
+        for sl, a in self.slices:
+            if a < 0:  # root-anchored points are stored in the world frame already
+                parts.append(pa[:, sl])
+                continue
+            A = T[a]
+            parts.append(torch.matmul(pa[:, sl], A[:, :3, :3].transpose(1, 2)) + A[:, None, :3, 3])
+        return parts[0] if len(parts) == 1 else torch.cat(parts, 1)
+
+    def points_and_jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Points (B, N, 3) and Jacobian (B, N, dof, 3) (column d of point n is J[:, n, d])."""
+        T = self.rev_poses(q)
+        P = self.points(q, T)
+        B, N = P.shape[:2]
+        Tr = torch.stack(T, 1)  # (B, Jr, 4, 4)
+        w = torch.matmul(Tr[:, :, :3, :3], self.axes[None, :, :, None]).squeeze(-1)  # (B, Jr, 3) world axes
+        o = Tr[:, :, :3, 3]
+        v = torch.linalg.cross(o, w)  # so that J = w x p + v = w x (p - o)
+        Jr = torch.linalg.cross(w[:, None].expand(B, N, -1, -1), P[:, :, None].expand(-1, -1, w.shape[1], -1)) + v[:, None]
+        if not self.all_moved:
+            Jr = Jr * self.rev_mask[None, :, :, None]
+        cols = [Jr]
+        if self.pris_dofs:
+            parts = []
+            for sl, a in self.slices:
+                if a < 0:
+                    parts.append(self.dirs[sl].expand(B, -1, -1, -1))
+                    continue
+                parts.append(torch.einsum("bij,npj->bnpi", T[a][:, :3, :3], self.dirs[sl]))
+            cols.append(parts[0] if len(parts) == 1 else torch.cat(parts, 1))
+        J = torch.cat(cols, 2) if len(cols) > 1 else cols[0]
+        if not self._identity_map:
+            J = torch.einsum("bncx,cd->bndx", J, self.cmap)
+        return P, J

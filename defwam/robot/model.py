@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from defwam.robot.assets import PADDLE_URDF, Geometry, panda_mesh_dir, panda_urdf_path, parse_collisions, parse_mimic
-from defwam.robot.kinematics import KinematicTree, TreeJoint
+from defwam.robot.kinematics import KinematicTree, PointKinematics, TreeJoint
 
 KINDS = ("gripper", "paddle")
 DEFAULT_LINKS = {
@@ -117,18 +117,18 @@ def calibrate_grasp_threshold(open_widths, closed_widths) -> float:
     return float(0.5 * (lo + hi))
 
 
-def _allocate(areas: list[float], total: int, floor: int) -> list[int]:
-    """Split ``total`` by area with a per-item floor (largest remainder)."""
-    n = len(areas)
-    if floor * n > total:
-        floor = total // n
-    rest = total - floor * n
+def _allocate(areas: list[float], total: int, floors: list[int]) -> list[int]:
+    """Split ``total`` by area on top of per-item floors (largest remainder); floors shrink if too large."""
+    fl = np.asarray(floors, dtype=np.int64)
+    while fl.sum() > total:
+        fl = fl // 2
+    rest = total - int(fl.sum())
     a = np.asarray(areas, dtype=np.float64)
     share = a / a.sum() * rest
     counts = np.floor(share).astype(int)
     for i in np.argsort(-(share - counts))[: rest - counts.sum()]:
         counts[i] += 1
-    return [int(floor + c) for c in counts]
+    return [int(f + c) for f, c in zip(fl, counts)]
 
 
 def _mesh_of(geoms: list[Geometry]):
@@ -250,7 +250,7 @@ class RobotModel:
                 continue
             units.append([LEFT_FINGER, RIGHT_FINGER] if both and n == LEFT_FINGER else [n])
         areas = [sum(meshes[n].area for n in u) for u in units]
-        counts = _allocate(areas, cfg.num_points, cfg.min_points_per_link)
+        counts = _allocate(areas, cfg.num_points, [cfg.min_points_per_link * len(u) for u in units])
         per_link: dict[str, int] = {}
         for u, c in zip(units, counts):
             if len(u) == 2:
@@ -284,6 +284,7 @@ class RobotModel:
         self.num_points = int(self._local64.shape[0])
         self.meshes = meshes  # link name -> trimesh.Trimesh in the link frame (what the points lie on)
         self._link_frame_idx = [self.tree.index[n] for n in links]
+        self.fast = PointKinematics(self.tree, self._local64, [self._link_frame_idx[k] for k in self._point_link_np])
         self._link_slices = []
         start = 0
         for n in links:
@@ -333,6 +334,7 @@ class RobotModel:
         dtype = dtype or self.dtype
         self.device, self.dtype = device, dtype
         self.tree.to(device, dtype)
+        self.fast.to(device, dtype)
         kw = dict(device=device, dtype=dtype)
         self.lower = self._lower64.to(**kw)
         self.upper = self._upper64.to(**kw)
@@ -411,24 +413,44 @@ class RobotModel:
     def fk_points(self, q) -> torch.Tensor:
         """Robot points in the world frame. q: (dof,) or (B, dof) -> (B, N_r, 3), metres; differentiable."""
         q = self.check_q(q)
+        if self.fast.supported:
+            return self.fast.points(q)
         return self._points_from_frames(self.tree.forward(q, self._link_frame_idx))
 
-    def points_and_jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Points (B, N_r, 3) and their Jacobian d points / d q (B, N_r, 3, dof), analytic (geometric).
+    def points_and_jacobian(self, q) -> tuple[torch.Tensor, torch.Tensor]:
+        """Points (B, N_r, 3) and their analytic Jacobian d points / d q, (B, N_r, 3, dof).
 
-        Revolute tree joint k with world axis a_k through o_k moves point p by a_k x (p - o_k) per radian;
-        a prismatic one by a_k per metre; mimic joints add their column times the multiplier to the
-        mimicked dof. q must already be a validated (B, dof) tensor (no checks here: this is the IK's inner loop).
+        Revolute joint with world axis w through o moves point p by w x (p - o) per radian; a prismatic
+        one by its world axis per metre; mimic joints add their column (times the multiplier) to the
+        mimicked dof.
         """
+        q = self.check_q(q)
+        P, J = self._points_jac(q)
+        return P, J.transpose(2, 3)
+
+    def _points_jac(self, q: torch.Tensor):
+        """(P (B, N, 3), J (B, N, dof, 3)); q already validated (the IK's inner loop)."""
+        if self.fast.supported:
+            return self.fast.points_and_jacobian(q)
         T = self.tree.forward(q, self._needed_frames)
         P = self._points_from_frames(T)
         Tj = torch.stack([T[f] for f in self._joint_frames], dim=1)  # (B, J, 4, 4)
         axes = torch.matmul(Tj[:, :, :3, :3], self.tree.axes[None, :, :, None]).squeeze(-1)  # (B, J, 3)
         org = Tj[:, :, :3, 3]
-        lin = torch.linalg.cross(axes[:, None].expand(-1, P.shape[1], -1, -1), P[:, :, None] - org[:, None])  # (B,N,J,3)
+        lin = torch.linalg.cross(axes[:, None].expand(-1, P.shape[1], -1, -1), P[:, :, None] - org[:, None])
         cols = torch.where(self._rev[None, None, :, None], lin, axes[:, None].expand_as(lin))
-        Jac = torch.einsum("bnjc,njd->bncd", cols, self._mask_map)
-        return P, Jac
+        return P, torch.einsum("bnjc,njd->bndc", cols, self._mask_map)
+
+    def gauss_newton_terms(self, q: torch.Tensor, target: torch.Tensor):
+        """For the IK: residual r = target - p (B, N, 3), E = mean |r|^2 (B,), J^T J / N (B, dof, dof),
+        J^T r / N (B, dof). q (B, dof) and target (B, N, 3) must be validated already."""
+        P, J = self._points_jac(q)
+        N = P.shape[1]
+        r = target - P
+        E = (r * r).sum((1, 2)) / N
+        JtJ = torch.einsum("bndx,bnex->bde", J, J) / N
+        Jtr = torch.einsum("bndx,bnx->bd", J, r) / N
+        return r, E, JtJ, Jtr
 
     def link_poses(self, q) -> dict[str, torch.Tensor]:
         """World pose (B, 4, 4) of every frame of the URDF (links and fixed frames such as the TCP)."""
