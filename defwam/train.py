@@ -1,0 +1,572 @@
+"""``defwam train``: train DefWAM on a play dataset.
+
+    defwam train --data DIR --out DIR [--preset tiny|small|base] [--steps N] [--batch-size B]
+                 [--device cpu|cuda] [--resume] ...
+
+Also usable from Python: ``train(TrainConfig(...), dataset_train, dataset_val, out_dir)`` with any torch-style
+map dataset yielding the sample dicts of ``defwam.data`` (``robot_hist`` (2, N_r, 3), ``scene_hist`` (2, N_s, 3),
+``goal`` (N_g, 3), ``robot_flow`` (H, N_r, 3), ``scene_flow`` (H, N_s, 3), optional ``scene_valid`` (N_s,) /
+``goal_valid`` (N_g,) bool; other keys are ignored).
+
+Training: AdamW, linear warm-up then cosine decay to ``min_lr_ratio * lr``, gradient-norm clipping, bf16
+autocast on CUDA, augmentation by a random rotation about z around the workspace centre plus a small xy
+translation of the WHOLE sample (history, goal, obstacle points and flows transformed consistently; z and the
+table plane are kept). Batches and augmentations are pure functions of (seed, step) and the global torch RNG
+state (dropout, drop path, order shuffles) is checkpointed, so a resumed run equals an uninterrupted one on CPU.
+
+Outputs under ``out_dir``: ``log.csv`` (one row per logged step; validation columns on validation steps),
+``tb/`` (TensorBoard), ``curves.png`` (train / val loss), ``checkpoint_last/`` and ``checkpoint_best/``
+(safetensors weights + optimizer state + RNG state + config.json with model, data and train configs, step and
+code version; see ``defwam.model.checkpoint``).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+LOG_FIELDS = ["step", "lr", "loss", "loss_robot", "loss_scene", "robot_l2", "scene_l2", "grad_norm",
+              "val_loss", "val_loss_robot", "val_loss_scene", "val_robot_l2", "val_scene_l2", "elapsed_s", "samples_per_s"]
+
+
+def _train_config_cls():
+    from dataclasses import dataclass, field, fields
+
+    from defwam.model.defwam import DefWAMConfig
+
+    @dataclass
+    class TrainConfig:
+        """Training options (saved in every checkpoint).
+
+        Attributes:
+            model: the DefWAM model configuration.
+            steps: total optimisation steps.
+            batch_size: samples per step.
+            lr: peak learning rate (AdamW).
+            weight_decay: AdamW decoupled weight decay.
+            betas: AdamW betas.
+            warmup_steps: linear warm-up steps (capped at ``steps``).
+            min_lr_ratio: final learning rate of the cosine decay, as a fraction of ``lr``.
+            grad_clip: maximum global gradient norm (0 = no clipping).
+            val_every: validate every this many steps (and at the end); 0 = only at the end.
+            val_batches: maximum validation batches per validation (taken in dataset order).
+            ckpt_every: write ``checkpoint_last`` every this many steps (and at the end).
+            log_every: write a CSV / TensorBoard row every this many steps.
+            seed: seed of initialisation, batch sampling, augmentation and the global RNG.
+            device: "cpu", "cuda" or "cuda:N".
+            amp: bf16 autocast on CUDA (ignored on CPU).
+            num_workers: DataLoader worker processes.
+            augment: enable the rotation / translation augmentation.
+            rot_max_deg: rotation about z drawn uniformly in [-rot_max_deg, rot_max_deg] degrees.
+            translate_max: xy translation drawn uniformly in [-translate_max, translate_max] metres per axis.
+            aug_center: (x, y) rotation centre in metres (None = the model's workspace centre).
+            tensorboard: write TensorBoard event files.
+            progress: show a tqdm progress bar.
+        """
+
+        model: DefWAMConfig = field(default_factory=DefWAMConfig)
+        steps: int = 20000
+        batch_size: int = 16
+        lr: float = 1e-3
+        weight_decay: float = 0.05
+        betas: tuple = (0.9, 0.999)
+        warmup_steps: int = 500
+        min_lr_ratio: float = 0.01
+        grad_clip: float = 1.0
+        val_every: int = 500
+        val_batches: int = 20
+        ckpt_every: int = 1000
+        log_every: int = 10
+        seed: int = 0
+        device: str = "cpu"
+        amp: bool = True
+        num_workers: int = 0
+        augment: bool = True
+        rot_max_deg: float = 45.0
+        translate_max: float = 0.05
+        aug_center: tuple | None = None
+        tensorboard: bool = True
+        progress: bool = True
+
+        def __post_init__(self):
+            if isinstance(self.model, dict):
+                self.model = DefWAMConfig.from_dict(self.model)
+            if not isinstance(self.model, DefWAMConfig):
+                raise ValueError(f"model must be a DefWAMConfig, got {type(self.model).__name__}")
+            for name in ("steps", "batch_size"):
+                v = getattr(self, name)
+                if not isinstance(v, int) or v < 1:
+                    raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+            for name in ("warmup_steps", "val_every", "ckpt_every", "num_workers"):
+                v = getattr(self, name)
+                if not isinstance(v, int) or v < 0:
+                    raise ValueError(f"{name} must be an int >= 0, got {v!r}")
+            for name in ("log_every", "val_batches"):
+                v = getattr(self, name)
+                if not isinstance(v, int) or v < 1:
+                    raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+            if not self.lr > 0:
+                raise ValueError(f"lr must be > 0, got {self.lr!r}")
+            if self.weight_decay < 0:
+                raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
+            self.betas = tuple(float(b) for b in self.betas)
+            if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+                raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
+            if not 0 <= self.min_lr_ratio <= 1:
+                raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+            if self.grad_clip < 0:
+                raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip!r}")
+            if not 0 <= self.rot_max_deg <= 180:
+                raise ValueError(f"rot_max_deg must be in [0, 180], got {self.rot_max_deg!r}")
+            if self.translate_max < 0:
+                raise ValueError(f"translate_max must be >= 0, got {self.translate_max!r}")
+            if self.aug_center is not None:
+                self.aug_center = tuple(float(c) for c in self.aug_center)
+                if len(self.aug_center) != 2:
+                    raise ValueError(f"aug_center must be (x, y) or None, got {self.aug_center!r}")
+            if not (self.device == "cpu" or self.device == "cuda" or self.device.startswith("cuda:")):
+                raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+
+        def to_dict(self) -> dict:
+            d = {f.name: getattr(self, f.name) for f in fields(self)}
+            d["model"] = self.model.to_dict()
+            d["betas"] = list(self.betas)
+            if self.aug_center is not None:
+                d["aug_center"] = list(self.aug_center)
+            return d
+
+        @classmethod
+        def from_dict(cls, d: dict) -> "TrainConfig":
+            known = {f.name for f in fields(cls)}
+            unknown = set(d) - known
+            if unknown:
+                raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
+            return cls(**d)
+
+    return TrainConfig
+
+
+_TC = None
+
+
+def __getattr__(name):  # TrainConfig is built lazily so that importing this module stays argparse-only
+    global _TC
+    if name == "TrainConfig":
+        if _TC is None:
+            _TC = _train_config_cls()
+        return _TC
+    raise AttributeError(f"module 'defwam.train' has no attribute {name!r}")
+
+
+# ---------------------------------------------------------------------- helpers
+def lr_at(step: int, cfg) -> float:
+    """Learning rate for optimisation step ``step`` (0-based): linear warm-up, then cosine to min_lr_ratio."""
+    import math
+
+    warm = min(cfg.warmup_steps, cfg.steps)
+    if warm > 0 and step < warm:
+        return cfg.lr * (step + 1) / warm
+    span = max(1, cfg.steps - warm)
+    prog = min(1.0, (step - warm) / span)
+    lo = cfg.lr * cfg.min_lr_ratio
+    return lo + 0.5 * (cfg.lr - lo) * (1.0 + math.cos(math.pi * prog))
+
+
+class StepBatchSampler:
+    """Batch indices as a pure function of (seed, step): consecutive slices of per-epoch permutations."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, start_step: int, end_step: int):
+        if n < 1:
+            raise ValueError("the training dataset is empty")
+        self.n, self.b, self.seed, self.start, self.end = n, batch_size, seed, start_step, end_step
+        self._perm_epoch, self._perm = -1, None
+
+    def _perm_for(self, epoch: int):
+        import torch
+
+        if epoch != self._perm_epoch:
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+            self._perm, self._perm_epoch = torch.randperm(self.n, generator=g), epoch
+        return self._perm
+
+    def indices(self, step: int) -> list[int]:
+        out = []
+        for pos in range(step * self.b, (step + 1) * self.b):
+            epoch, i = divmod(pos, self.n)
+            out.append(int(self._perm_for(epoch)[i]))
+        return out
+
+    def __iter__(self):
+        for s in range(self.start, self.end):
+            yield self.indices(s)
+
+    def __len__(self) -> int:
+        return max(0, self.end - self.start)
+
+
+POSITION_KEYS = ("robot_hist", "scene_hist", "goal", "obstacle")
+FLOW_KEYS = ("robot_flow", "scene_flow")
+
+
+def augment_batch(batch: dict, seed: int, step: int, rot_max_deg: float, translate_max: float, center_xy) -> dict:
+    """Rotate every sample about the vertical axis through ``center_xy`` and shift it in xy (seeded by step).
+
+    Positions p (any of ``POSITION_KEYS``, (B, ..., 3)) map to R (p - c) + c + t; flows (``FLOW_KEYS``) to R f.
+    """
+    import math
+
+    import torch
+
+    b = batch["robot_hist"].shape[0]
+    g = torch.Generator().manual_seed(seed * 7_919 + 104_729 * step + 1)
+    ang = (torch.rand(b, generator=g) * 2 - 1) * math.radians(rot_max_deg)
+    tr = (torch.rand(b, 2, generator=g) * 2 - 1) * translate_max
+    dev = batch["robot_hist"].device
+    cos, sin = torch.cos(ang), torch.sin(ang)
+    rot = torch.zeros(b, 3, 3)
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = cos, -sin, sin, cos, 1.0
+    rot = rot.to(dev)
+    c = torch.tensor([center_xy[0], center_xy[1], 0.0], device=dev)
+    t = torch.cat([tr, torch.zeros(b, 1)], dim=1).to(dev)
+    out = dict(batch)
+    for k in POSITION_KEYS:
+        if k in batch:
+            x = batch[k].float()
+            shape = x.shape
+            x = x.reshape(b, -1, 3)
+            out[k] = (torch.bmm(x - c, rot.transpose(1, 2)) + c + t[:, None]).reshape(shape)
+    for k in FLOW_KEYS:
+        if k in batch:
+            x = batch[k].float()
+            shape = x.shape
+            out[k] = torch.bmm(x.reshape(b, -1, 3), rot.transpose(1, 2)).reshape(shape)
+    return out
+
+
+def _to_device(batch: dict, device) -> dict:
+    import torch
+
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def _check_sample(sample: dict, horizon: int) -> None:
+    for k in ("robot_hist", "scene_hist", "goal", "robot_flow", "scene_flow"):
+        if k not in sample:
+            raise ValueError(f"training samples need key {k!r} (got {sorted(sample)})")
+    if sample["robot_flow"].shape[0] != horizon or sample["scene_flow"].shape[0] != horizon:
+        raise ValueError(f"sample flows have horizon {sample['robot_flow'].shape[0]}, model horizon is {horizon}")
+
+
+def _rng_state(device) -> dict:
+    import torch
+
+    s = {"torch_cpu": torch.get_rng_state()}
+    if str(device).startswith("cuda") and torch.cuda.is_available():
+        s["torch_cuda"] = torch.cuda.get_rng_state(torch.device(device))
+    return s
+
+
+def _set_rng_state(state: dict, device) -> None:
+    import torch
+
+    if "torch_cpu" in state:
+        torch.set_rng_state(state["torch_cpu"])
+    if "torch_cuda" in state and str(device).startswith("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state(state["torch_cuda"], torch.device(device))
+
+
+def plot_curves(csv_path, png_path) -> None:
+    """PNG of train loss (every logged step) and validation loss from ``log.csv``."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps, loss, vsteps, vloss = [], [], [], []
+    with open(csv_path, newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("loss"):
+                steps.append(int(row["step"]))
+                loss.append(float(row["loss"]))
+            if row.get("val_loss"):
+                vsteps.append(int(row["step"]))
+                vloss.append(float(row["val_loss"]))
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    if steps:
+        ax.plot(steps, loss, label="train", lw=1)
+    if vsteps:
+        ax.plot(vsteps, vloss, "o-", label="val", lw=1.5, ms=3)
+    ax.set_xlabel("step")
+    ax.set_ylabel("Huber flow loss")
+    if any(v > 0 for v in loss + vloss):
+        ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png_path)
+    plt.close(fig)
+
+
+def evaluate(model, dataset, cfg, device) -> dict:
+    """Mean validation loss and parts over up to ``cfg.val_batches`` batches (dataset order, no augmentation)."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.num_workers)
+    was = model.training
+    model.eval()
+    tot, n = {}, 0
+    use_amp = cfg.amp and str(device).startswith("cuda")
+    with torch.no_grad():
+        for i, batch in enumerate(loader):
+            if i >= cfg.val_batches:
+                break
+            batch = _to_device(batch, device)
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+                loss, parts = model.loss(batch)
+            bs = batch["robot_hist"].shape[0]
+            for k, v in {"loss": float(loss), **parts}.items():
+                tot[k] = tot.get(k, 0.0) + v * bs
+            n += bs
+    model.train(was)
+    return {k: v / max(n, 1) for k, v in tot.items()}
+
+
+# ---------------------------------------------------------------------- train
+def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume: bool = False,
+          data_config: dict | None = None):
+    """Train DefWAM.
+
+    Args:
+        config: a ``TrainConfig``.
+        dataset_train: map-style dataset of sample dicts (see the module docstring).
+        dataset_val: optional validation dataset (same format).
+        out_dir: output directory (logs, plots, checkpoints).
+        resume: continue from ``out_dir/checkpoint_last`` (model config, weights, optimizer, RNG and step come
+            from it; ``config`` supplies the rest, e.g. a larger ``steps``).
+        data_config: JSON-able description of the data, saved in checkpoints.
+    Returns:
+        (model, summary dict with ``step``, ``final_train_loss``, ``val`` (last validation), ``best_val``,
+        ``out_dir``).
+    """
+    import csv
+    import json
+    import time
+    from pathlib import Path
+
+    import torch
+    from torch.utils.data import DataLoader
+
+    from defwam.model import DefWAM
+    from defwam.model.checkpoint import (load_optimizer_state, load_rng_state, read_info, save_checkpoint)
+    from safetensors.torch import load_file
+
+    TrainConfig = __getattr__("TrainConfig")
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    device = torch.device(config.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but CUDA is not available")
+    last_dir, best_dir = out / "checkpoint_last", out / "checkpoint_best"
+
+    start_step, best_val = 0, float("inf")
+    if resume:
+        if not (last_dir / "config.json").is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {last_dir}")
+        info = read_info(last_dir)
+        from defwam.model import DefWAMConfig
+
+        mcfg = DefWAMConfig.from_dict(info["model_config"])
+        if mcfg.to_dict() != config.model.to_dict():
+            config = TrainConfig.from_dict({**config.to_dict(), "model": mcfg.to_dict()})
+        start_step = int(info["step"])
+        best_val = float(info.get("best_val", float("inf")))
+        data_config = data_config if data_config is not None else info.get("data_config")
+    _check_sample(dataset_train[0], config.model.horizon)
+    if dataset_val is not None and len(dataset_val) == 0:
+        dataset_val = None
+
+    torch.manual_seed(config.seed)
+    model = DefWAM(config.model)
+    if resume:
+        model.load_state_dict(load_file(str(last_dir / "model.safetensors"), device="cpu"), strict=True)
+    model.to(device).train()
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (no_decay if p.ndim < 2 or "embedding" in name else decay).append(p)
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": config.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=config.lr, betas=config.betas)
+    if resume:
+        load_optimizer_state(last_dir, opt)
+        _set_rng_state(load_rng_state(last_dir), device)
+
+    csv_path = out / "log.csv"
+    rows = []
+    if resume and csv_path.is_file():  # keep rows up to the resumed step (a crash may have logged beyond it)
+        with open(csv_path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start_step]
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+        w.writeheader()
+        w.writerows({k: r.get(k, "") for k in LOG_FIELDS} for r in rows)
+    writer = None
+    if config.tensorboard:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(out / "tb"), purge_step=start_step + 1 if resume else None)
+        except ImportError:  # pragma: no cover - tensorboard is a dependency
+            writer = None
+
+    sampler = StepBatchSampler(len(dataset_train), config.batch_size, config.seed, start_step, config.steps)
+    loader = DataLoader(dataset_train, batch_sampler=sampler, num_workers=config.num_workers,
+                        pin_memory=device.type == "cuda", persistent_workers=False)
+    center_xy = config.aug_center or config.model.center[:2]
+    use_amp = config.amp and device.type == "cuda"
+    extra_base = {"train_config": config.to_dict(), "data_config": data_config}
+
+    def checkpoint(step: int, target: Path, val: dict | None) -> None:
+        save_checkpoint(target, model, extra={**extra_base, "step": step, "best_val": best_val,
+                                              "val": val, "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+                        optimizer=opt, rng=_rng_state(device))
+
+    def log(row: dict) -> None:
+        with open(csv_path, "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=LOG_FIELDS).writerow({k: row.get(k, "") for k in LOG_FIELDS})
+        if writer is not None:
+            for k, v in row.items():
+                if k != "step" and v != "" and v is not None:
+                    writer.add_scalar(("val/" + k[4:]) if k.startswith("val_") else f"train/{k}", float(v), row["step"])
+
+    bar = None
+    if config.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.steps, initial=start_step, desc="train", dynamic_ncols=True, mininterval=1.0)
+    t0 = time.perf_counter()
+    step = start_step
+    last_loss, last_val = float("nan"), None
+    set_epoch = getattr(dataset_train, "set_epoch", None) if config.num_workers == 0 else None
+    for indices_step, batch in zip(range(start_step, config.steps), loader):
+        step = indices_step
+        if set_epoch is not None:
+            set_epoch((step * config.batch_size) // len(dataset_train))
+        lr = lr_at(step, config)
+        for gr in opt.param_groups:
+            gr["lr"] = lr
+        batch = _to_device(batch, device)
+        if config.augment:
+            batch = augment_batch(batch, config.seed, step, config.rot_max_deg, config.translate_max, center_xy)
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+            loss, parts = model.loss(batch)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite loss {float(loss)} at step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip if config.grad_clip > 0 else float("inf"))
+        opt.step()
+        step += 1  # steps completed
+        last_loss = float(loss.detach())
+        row = None
+        if step % config.log_every == 0 or step == config.steps:
+            el = time.perf_counter() - t0
+            row = {"step": step, "lr": lr, "loss": last_loss, **parts, "grad_norm": float(gn), "elapsed_s": round(el, 3),
+                   "samples_per_s": round((step - start_step) * config.batch_size / max(el, 1e-9), 3)}
+        do_val = dataset_val is not None and ((config.val_every and step % config.val_every == 0) or step == config.steps)
+        if do_val:
+            last_val = evaluate(model, dataset_val, config, device)
+            row = row or {"step": step, "lr": lr, "loss": last_loss, **parts, "grad_norm": float(gn)}
+            row.update({f"val_{k}": v for k, v in last_val.items()})
+            if last_val["loss"] < best_val:
+                best_val = last_val["loss"]
+                checkpoint(step, best_dir, last_val)
+        if row is not None:
+            log(row)
+        if do_val:
+            plot_curves(csv_path, out / "curves.png")
+        if (config.ckpt_every and step % config.ckpt_every == 0) or step == config.steps:
+            checkpoint(step, last_dir, last_val)
+        if bar is not None:
+            bar.update(1)
+            post = {"loss": f"{last_loss:.4f}"}
+            if last_val:
+                post["val"] = f"{last_val['loss']:.4f}"
+            bar.set_postfix(post, refresh=False)
+    if bar is not None:
+        bar.close()
+    if writer is not None:
+        writer.close()
+    plot_curves(csv_path, out / "curves.png")
+    summary = {"step": step, "final_train_loss": last_loss, "val": last_val,
+               "best_val": best_val if best_val < float("inf") else None, "out_dir": str(out)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return model, summary
+
+
+# ---------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="play dataset root (written by `defwam datagen`)")
+    parser.add_argument("--out", required=True, help="output directory (logs, plots, checkpoints)")
+    parser.add_argument("--preset", default="small", choices=["tiny", "small", "base"], help="backbone size (default small)")
+    parser.add_argument("--steps", type=int, default=20000, help="total optimisation steps (default 20000)")
+    parser.add_argument("--batch-size", type=int, default=16, help="samples per step (default 16)")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last")
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    parser.add_argument("--warmup-steps", type=int, default=500)
+    parser.add_argument("--horizon", type=int, default=8, help="flow horizon H (default 8)")
+    parser.add_argument("--num-scene-points", type=int, default=None, help="scene points per sample (default: all)")
+    parser.add_argument("--num-goal-points", type=int, default=None, help="goal points per sample (default: all)")
+    parser.add_argument("--visible-only", action="store_true", help="train on camera-visible points (partial view)")
+    parser.add_argument("--robot-only-loss", action="store_true", help="supervise robot flow only (DefWAM-grip ablation)")
+    parser.add_argument("--grid-size", type=float, default=0.01, help="voxel size in metres (default 0.01)")
+    parser.add_argument("--flow-scale", type=float, default=0.05, help="metres per flow unit (default 0.05)")
+    parser.add_argument("--val-every", type=int, default=500)
+    parser.add_argument("--val-batches", type=int, default=20)
+    parser.add_argument("--ckpt-every", type=int, default=1000)
+    parser.add_argument("--log-every", type=int, default=10)
+    parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0)")
+    parser.add_argument("--no-augment", action="store_true", help="disable rotation/translation augmentation")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    import torch
+
+    from defwam.data import PlayDataset
+    from defwam.model import DefWAMConfig
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    root = Path(args.data)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--data: no such directory: {root}")
+    for name in ("steps", "batch_size", "horizon"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    TrainConfig = __getattr__("TrainConfig")
+    mcfg = DefWAMConfig(preset=args.preset, horizon=args.horizon, grid_size=args.grid_size, flow_scale=args.flow_scale,
+                        robot_only_loss=args.robot_only_loss)
+    cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+                      val_every=args.val_every, val_batches=args.val_batches, ckpt_every=args.ckpt_every,
+                      log_every=args.log_every, seed=args.seed, device=args.device, num_workers=args.workers,
+                      augment=not args.no_augment, progress=not args.no_progress)
+    kw = dict(horizon=args.horizon, num_scene_points=args.num_scene_points, num_goal_points=args.num_goal_points,
+              seed=args.seed, visible_only=args.visible_only)
+    ds_train = PlayDataset(root, "train", **kw)
+    ds_val = PlayDataset(root, "val", **kw)
+    data_config = {"root": str(root.resolve()), **ds_train.cfg.to_dict(), "meta": getattr(ds_train, "meta", None)}
+    data_config.pop("split", None)
+    print(f"train: {len(ds_train)} samples, val: {len(ds_val)} samples, preset {args.preset}, device {args.device}")
+    _, summary = train(cfg, ds_train, ds_val if len(ds_val) else None, args.out, resume=args.resume,
+                       data_config=json.loads(json.dumps(data_config, default=str)))
+    print(json.dumps(summary))
+    return 0
