@@ -1,0 +1,260 @@
+"""Analytic rigid obstacles: descriptions (numpy), surface point sampling and Warp signed distances.
+
+Shapes are given in their own frame: ``box`` with half extents (hx, hy, hz); ``capsule`` and ``cylinder``
+along the local z axis with ``radius`` and ``half_length`` (capsule: half length of the core segment;
+cylinder: half height). Pose = world position + unit quaternion (w, x, y, z).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+wp.config.quiet = True
+wp.set_module_options({"enable_backward": False})
+
+KINDS = {"box": 0, "capsule": 1, "cylinder": 2}
+
+
+@dataclass
+class Obstacle:
+    """One analytic obstacle.
+
+    kind: "box" | "capsule" | "cylinder".
+    position: (3,) world position of the shape centre, metres.
+    quat_wxyz: (4,) unit quaternion (w, x, y, z), local -> world rotation.
+    size: (3,) box half extents (hx, hy, hz); capsule / cylinder (radius, half_length, 0), axis = local z.
+    name: label for the UI ("stand_base", "peg", ...).
+    """
+
+    kind: str
+    position: np.ndarray
+    quat_wxyz: np.ndarray
+    size: np.ndarray
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"Obstacle.kind={self.kind!r}: one of {sorted(KINDS)}")
+        self.position = np.asarray(self.position, dtype=np.float64).reshape(3)
+        q = np.asarray(self.quat_wxyz, dtype=np.float64).reshape(4)
+        n = np.linalg.norm(q)
+        if not np.isfinite(n) or n < 1e-8:
+            raise ValueError(f"Obstacle.quat_wxyz={q}: not a rotation")
+        self.quat_wxyz = q / n
+        self.size = np.asarray(self.size, dtype=np.float64).reshape(3)
+        if self.kind == "box" and not np.all(self.size > 0):
+            raise ValueError(f"Obstacle.size={self.size}: box half extents must be positive")
+        if self.kind != "box" and not (self.size[0] > 0 and self.size[1] >= 0):
+            raise ValueError(f"Obstacle.size={self.size}: need radius > 0 and half_length >= 0")
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(3, 3) local -> world rotation matrix."""
+        return quat_to_matrix(self.quat_wxyz)
+
+    def to_dict(self) -> dict:
+        """JSON-friendly description for the UI: type, pose and size."""
+        d = {"name": self.name, "type": self.kind, "position": self.position.tolist(), "quat_wxyz": self.quat_wxyz.tolist()}
+        if self.kind == "box":
+            d["half_extents"] = self.size.tolist()
+        else:
+            d["radius"] = float(self.size[0])
+            d["half_length"] = float(self.size[1])
+            d["axis"] = (self.rotation[:, 2]).tolist()
+        return d
+
+    def area(self) -> float:
+        s = self.size
+        if self.kind == "box":
+            return 8.0 * (s[0] * s[1] + s[1] * s[2] + s[0] * s[2])
+        r, h = s[0], s[1]
+        if self.kind == "cylinder":
+            return 2 * np.pi * r * (2 * h) + 2 * np.pi * r * r
+        return 2 * np.pi * r * (2 * h) + 4 * np.pi * r * r
+
+    def sample_surface(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n, 3) points uniformly on the surface, world frame."""
+        s = self.size
+        if n <= 0:
+            return np.zeros((0, 3))
+        if self.kind == "box":
+            areas = np.array([s[1] * s[2], s[1] * s[2], s[0] * s[2], s[0] * s[2], s[0] * s[1], s[0] * s[1]])
+            face = rng.choice(6, size=n, p=areas / areas.sum())
+            p = rng.uniform(-1, 1, size=(n, 3)) * s
+            axis = face // 2
+            sign = np.where(face % 2 == 0, 1.0, -1.0)
+            p[np.arange(n), axis] = sign * s[axis]
+        else:
+            r, h = s[0], s[1]
+            side = 2 * np.pi * r * 2 * h
+            ends = 2 * np.pi * r * r if self.kind == "cylinder" else 4 * np.pi * r * r
+            on_side = rng.uniform(size=n) < side / (side + ends)
+            th = rng.uniform(0, 2 * np.pi, size=n)
+            p = np.zeros((n, 3))
+            p[:, 0], p[:, 1] = r * np.cos(th), r * np.sin(th)
+            p[:, 2] = rng.uniform(-h, h, size=n)
+            m = ~on_side
+            k = int(m.sum())
+            if self.kind == "cylinder":
+                rr = r * np.sqrt(rng.uniform(size=k))
+                p[m, 0], p[m, 1] = rr * np.cos(th[m]), rr * np.sin(th[m])
+                p[m, 2] = np.where(rng.uniform(size=k) < 0.5, h, -h)
+            else:
+                d = rng.normal(size=(k, 3))
+                d /= np.linalg.norm(d, axis=1, keepdims=True)
+                p[m] = r * d
+                p[m, 2] += np.where(d[:, 2] >= 0, h, -h)
+        return p @ self.rotation.T + self.position
+
+    def sdf(self, x: np.ndarray) -> np.ndarray:
+        """Signed distance (numpy) of world points x (..., 3); negative inside. For tests and the UI."""
+        p = (np.asarray(x, dtype=np.float64) - self.position) @ self.rotation
+        s = self.size
+        if self.kind == "box":
+            q = np.abs(p) - s
+            return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(axis=-1), 0)
+        r, h = s[0], s[1]
+        if self.kind == "capsule":
+            z = np.clip(p[..., 2], -h, h)
+            c = np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)
+            return np.linalg.norm(p - c, axis=-1) - r
+        q0 = np.linalg.norm(p[..., :2], axis=-1) - r
+        q1 = np.abs(p[..., 2]) - h
+        return np.minimum(np.maximum(q0, q1), 0) + np.hypot(np.maximum(q0, 0), np.maximum(q1, 0))
+
+
+def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
+    w, x, y, z = np.asarray(q_wxyz, dtype=np.float64)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4) quaternions (x, y, z, w), w >= 0."""
+    R = np.asarray(R, dtype=np.float64)
+    shp = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    out = np.zeros((R.shape[0], 4))
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    for n in range(R.shape[0]):
+        m = R[n]
+        if tr[n] > 0:
+            s = np.sqrt(tr[n] + 1.0) * 2
+            w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
+        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+            s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+            w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
+        elif m[1, 1] > m[2, 2]:
+            s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+            w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
+        else:
+            s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+            w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
+        q = np.array([x, y, z, w])
+        q /= np.linalg.norm(q)
+        out[n] = q if q[3] >= 0 else -q
+    return out.reshape(*shp, 4)
+
+
+def sample_obstacle_points(obstacles: list[Obstacle], n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) float32 points spread over all obstacles by area (zeros((0, 3)) without obstacles)."""
+    if not obstacles or n == 0:
+        return np.zeros((0, 3), np.float32)
+    areas = np.array([o.area() for o in obstacles])
+    counts = np.floor(areas / areas.sum() * n).astype(int)
+    counts[np.argmax(areas)] += n - counts.sum()
+    return np.concatenate([o.sample_surface(int(c), rng) for o, c in zip(obstacles, counts)]).astype(np.float32)
+
+
+def pack_obstacles(per_env: list[list[Obstacle]], max_obstacles: int) -> dict[str, np.ndarray]:
+    """Flat arrays (E * K) for the kernels: kind int32 (-1 = empty slot), pos (3), quat xyzw (4), size (3)."""
+    E = len(per_env)
+    K = max(1, max_obstacles)
+    kind = np.full((E * K,), -1, np.int32)
+    pos = np.zeros((E * K, 3), np.float32)
+    quat = np.tile(np.array([0, 0, 0, 1], np.float32), (E * K, 1))
+    size = np.ones((E * K, 3), np.float32)
+    for e, obs in enumerate(per_env):
+        if len(obs) > K:
+            raise ValueError(f"{len(obs)} obstacles exceed max_obstacles={K}")
+        for k, o in enumerate(obs):
+            i = e * K + k
+            kind[i] = KINDS[o.kind]
+            pos[i] = o.position
+            w, x, y, z = o.quat_wxyz
+            quat[i] = (x, y, z, w)
+            size[i] = o.size
+    return {"kind": kind, "pos": pos, "quat": quat, "size": size, "K": K}
+
+
+# ---------------------------------------------------------------- Warp signed distances (local frame)
+# Each returns vec4(nx, ny, nz, d): outward unit normal (gradient of d) and signed distance.
+
+
+@wp.func
+def sdf_box(p: wp.vec3, h: wp.vec3) -> wp.vec4:
+    q = wp.vec3(wp.abs(p[0]) - h[0], wp.abs(p[1]) - h[1], wp.abs(p[2]) - h[2])
+    qm = wp.vec3(wp.max(q[0], 0.0), wp.max(q[1], 0.0), wp.max(q[2], 0.0))
+    lo = wp.length(qm)
+    if lo > 0.0:
+        n = wp.vec3(qm[0] * wp.sign(p[0]), qm[1] * wp.sign(p[1]), qm[2] * wp.sign(p[2])) / lo
+        return wp.vec4(n[0], n[1], n[2], lo)
+    # inside: nearest face
+    if q[0] >= q[1] and q[0] >= q[2]:
+        return wp.vec4(wp.sign(p[0]), 0.0, 0.0, q[0])
+    if q[1] >= q[2]:
+        return wp.vec4(0.0, wp.sign(p[1]), 0.0, q[1])
+    return wp.vec4(0.0, 0.0, wp.sign(p[2]), q[2])
+
+
+@wp.func
+def sdf_capsule(p: wp.vec3, r: float, hl: float) -> wp.vec4:
+    z = wp.clamp(p[2], -hl, hl)
+    d = p - wp.vec3(0.0, 0.0, z)
+    l = wp.length(d)
+    n = wp.vec3(1.0, 0.0, 0.0)
+    if l > 1.0e-9:
+        n = d / l
+    return wp.vec4(n[0], n[1], n[2], l - r)
+
+
+@wp.func
+def sdf_cylinder(p: wp.vec3, r: float, hh: float) -> wp.vec4:
+    rxy = wp.sqrt(p[0] * p[0] + p[1] * p[1])
+    radial = wp.vec3(1.0, 0.0, 0.0)
+    if rxy > 1.0e-9:
+        radial = wp.vec3(p[0] / rxy, p[1] / rxy, 0.0)
+    q0 = rxy - r
+    q1 = wp.abs(p[2]) - hh
+    ax = wp.vec3(0.0, 0.0, wp.sign(p[2]))
+    if q0 > 0.0 and q1 > 0.0:
+        l = wp.sqrt(q0 * q0 + q1 * q1)
+        n = (radial * q0 + ax * q1) / l
+        return wp.vec4(n[0], n[1], n[2], l)
+    if q0 > q1:
+        return wp.vec4(radial[0], radial[1], radial[2], q0)
+    return wp.vec4(ax[0], ax[1], ax[2], q1)
+
+
+@wp.func
+def sdf_shape(kind: int, p: wp.vec3, size: wp.vec3) -> wp.vec4:
+    if kind == 0:
+        return sdf_box(p, size)
+    if kind == 1:
+        return sdf_capsule(p, size[0], size[1])
+    return sdf_cylinder(p, size[0], size[1])
+
+
+@wp.func
+def sdf_world(kind: int, x: wp.vec3, pos: wp.vec3, rot: wp.quat, size: wp.vec3) -> wp.vec4:
+    """Signed distance and world-frame normal of world point x to a posed shape."""
+    pl = wp.quat_rotate_inv(rot, x - pos)
+    r = sdf_shape(kind, pl, size)
+    n = wp.quat_rotate(rot, wp.vec3(r[0], r[1], r[2]))
+    return wp.vec4(n[0], n[1], n[2], r[3])
