@@ -335,7 +335,7 @@ def evaluate(model, dataset, cfg, device) -> dict:
 
 # ---------------------------------------------------------------------- train
 def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume: bool = False,
-          data_config: dict | None = None):
+          data_config: dict | None = None, stop_after: int | None = None):
     """Train DefWAM.
 
     Args:
@@ -346,6 +346,8 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
         resume: continue from ``out_dir/checkpoint_last`` (model config, weights, optimizer, RNG and step come
             from it; ``config`` supplies the rest, e.g. a larger ``steps``).
         data_config: JSON-able description of the data, saved in checkpoints.
+        stop_after: stop after this many steps of this call (writing ``checkpoint_last``), as if interrupted;
+            the schedule still spans ``config.steps`` and ``resume=True`` continues (time-limited jobs).
     Returns:
         (model, summary dict with ``step``, ``final_train_loss``, ``val`` (last validation), ``best_val``,
         ``out_dir``).
@@ -401,7 +403,6 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
                              {"params": no_decay, "weight_decay": 0.0}], lr=config.lr, betas=config.betas)
     if resume:
         load_optimizer_state(last_dir, opt)
-        _set_rng_state(load_rng_state(last_dir), device)
 
     csv_path = out / "log.csv"
     rows = []
@@ -424,6 +425,9 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
     sampler = StepBatchSampler(len(dataset_train), config.batch_size, config.seed, start_step, config.steps)
     loader = DataLoader(dataset_train, batch_sampler=sampler, num_workers=config.num_workers,
                         pin_memory=device.type == "cuda", persistent_workers=False)
+    batches = iter(loader)  # creating the iterator draws from the global RNG: do it before restoring the state
+    if resume:
+        _set_rng_state(load_rng_state(last_dir), device)
     center_xy = config.aug_center or config.model.center[:2]
     use_amp = config.amp and device.type == "cuda"
     extra_base = {"train_config": config.to_dict(), "data_config": data_config}
@@ -450,7 +454,8 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
     step = start_step
     last_loss, last_val = float("nan"), None
     set_epoch = getattr(dataset_train, "set_epoch", None) if config.num_workers == 0 else None
-    for indices_step, batch in zip(range(start_step, config.steps), loader):
+    end_step = config.steps if stop_after is None else min(config.steps, start_step + max(0, int(stop_after)))
+    for indices_step, batch in zip(range(start_step, end_step), batches):
         step = indices_step
         if set_epoch is not None:
             set_epoch((step * config.batch_size) // len(dataset_train))
@@ -487,7 +492,7 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
             log(row)
         if do_val:
             plot_curves(csv_path, out / "curves.png")
-        if (config.ckpt_every and step % config.ckpt_every == 0) or step == config.steps:
+        if (config.ckpt_every and step % config.ckpt_every == 0) or step == end_step:
             checkpoint(step, last_dir, last_val)
         if bar is not None:
             bar.update(1)
@@ -533,6 +538,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--stop-after", type=int, default=None,
+                        help="stop after N steps of this call (checkpointed; continue with --resume)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -567,6 +574,6 @@ def run(args: argparse.Namespace) -> int:
     data_config.pop("split", None)
     print(f"train: {len(ds_train)} samples, val: {len(ds_val)} samples, preset {args.preset}, device {args.device}")
     _, summary = train(cfg, ds_train, ds_val if len(ds_val) else None, args.out, resume=args.resume,
-                       data_config=json.loads(json.dumps(data_config, default=str)))
+                       data_config=json.loads(json.dumps(data_config, default=str)), stop_after=args.stop_after)
     print(json.dumps(summary))
     return 0
