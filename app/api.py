@@ -251,19 +251,22 @@ def create_app(service: Service) -> FastAPI:
 
     @app.get("/api/sessions/{sid}/rollouts/{rid}")
     def get_rollout(sid: str, rid: str, arrays: bool = False):
-        meta, arr = service.rollout(sid, rid)
-        out = dict(meta, arrays_shapes={k: list(v.shape) for k, v in arr.items()},
-                   download=f"/api/sessions/{sid}/rollouts/{rid}/npz")
+        summary, rec = service.rollout(sid, rid)
+        out = dict(summary, summary=rec.summary, config=rec.config,
+                   arrays_shapes={k: list(v.shape) for k, v in rec.arrays.items()},
+                   download={"npz": f"/api/sessions/{sid}/rollouts/{rid}/record.npz",
+                             "json": f"/api/sessions/{sid}/rollouts/{rid}/record.json"})
         if arrays:
-            out["arrays"] = {k: v.tolist() for k, v in arr.items() if k in ("scene", "goal_distance", "l2", "chosen")}
+            out["arrays"] = {k: rec.arrays[k].tolist() for k in ("scene_points", "goal_distance", "steer_chosen")
+                             if k in rec.arrays}
         return out
 
-    @app.get("/api/sessions/{sid}/rollouts/{rid}/npz")
-    def get_rollout_npz(sid: str, rid: str):
-        npz, _ = service.store.rollout_paths(sid, rid)
-        service.store.rollout_meta(sid, rid)
-        return Response(npz.read_bytes(), media_type="application/octet-stream",
-                        headers={"Content-Disposition": f'attachment; filename="{sid}-{rid}.npz"'})
+    @app.get("/api/sessions/{sid}/rollouts/{rid}/{fname}")
+    def get_rollout_file(sid: str, rid: str, fname: Literal["record.npz", "record.json"]):
+        npz, js = service.store.rollout_files(sid, rid)
+        p = npz if fname == "record.npz" else js
+        return Response(p.read_bytes(), media_type="application/octet-stream" if fname.endswith("npz") else "application/json",
+                        headers={"Content-Disposition": f'attachment; filename="{sid}-{rid}-{fname}"'})
 
     @app.get("/api/sessions/{sid}/screenshots/{name}")
     def get_screenshot(sid: str, name: str):

@@ -5,19 +5,8 @@ settings), initial states, the checkpoint list, closed-loop rollouts (with progr
 cancellation between steps), and one-shot "imagine" previews (the K steering futures from a state, used by
 the UI right after a goal edit). Environments, robot models and loaded checkpoints are cached.
 
-Rollout arrays (what a session's ``rollouts/<rid>.npz`` holds; T = executed steps, K samples, F = D*H
-imagined frames per sample):
-
-- ``scene (T+1, N_s, 3) float32``, ``robot (T+1, N_r, 3) float32``, ``joints (T+1, dof) float32``,
-  ``grasp (T+1,) bool`` - executed frames 0..T (frame 0 = the reset state), metres.
-- ``actions (T, dof) float32`` joint targets sent at step t; ``action_grasp (T,) bool``.
-- ``goal (N_s, 3) float32``; ``obstacle_points (N_o, 3) float32``.
-- ``goal_distance (T+1,) float32`` Chamfer (mean convention, m) of the scene to the goal per frame;
-  ``l2 (T+1,)`` per-particle L2 (rope tasks; NaN for sand).
-- ``imagined_scene (T, K, F, N_s, 3) float16``, ``imagined_robot (T, K, F, N_r, 3) float16`` - the
-  imagined futures computed at step t (absolute points; frame f = depth f // H, horizon step f % H + 1).
-- ``scene_collision (T, K, F, N_s) bool``, ``robot_collision (T, K, F, N_r) bool``; ``chosen (T,) int16``
-  executed sample; ``fallback (T,) bool`` every sample collided.
+Rollouts are ``defwam.policy.RolloutRecord`` objects (run by ``defwam.policy.run_rollout``); their array
+layout is documented in ``defwam/policy/rollout.py`` and read for display by :mod:`app.timeline`.
 """
 
 from __future__ import annotations
@@ -185,70 +174,44 @@ class Backend:
             torch.set_num_threads(self.torch_threads)
 
     def make_policy(self, task: str, checkpoint: Path, steering: dict, seed: int):
-        """A ``defwam.policy.DefWAMPolicy`` for ``task`` with the checkpoint and steering settings."""
-        from defwam.policy import DefWAMPolicy, SteeringConfig
+        """A ``defwam.policy.DefWAMPolicy`` for ``task`` with the (cached) checkpoint and steering settings."""
+        from defwam.policy import DefWAMPolicy, PolicyConfig, SteeringConfig
+        from defwam.policy.policy import find_key
 
-        model, _ = self.model(checkpoint)
+        model, info = self.model(checkpoint)
         robot = self.robot(self.task_info(task)["robot"])
-        steer = None
-        if steering.get("enabled"):
-            steer = SteeringConfig(samples=int(steering["num_samples"]), sigma=float(steering["sigma"]),
-                                   depth=int(steering["depth"]), seed=int(seed))
-        return DefWAMPolicy(model, robot, steering=steer, device=self.device)
+        steer = bool(steering.get("enabled"))
+        scfg = SteeringConfig(samples=int(steering.get("num_samples", 8)), sigma=float(steering.get("sigma", 0.01)),
+                              depth=int(steering.get("depth", 2)), seed=int(seed))
+        cfg = PolicyConfig(num_scene_points=find_key(info, "num_scene_points"), num_goal_points=find_key(info, "num_goal_points"),
+                           steer=steer, steering=scfg, seed=int(seed), device=self.device)
+        return DefWAMPolicy(model, robot, cfg)
 
     def rollout(self, *, task: str, seed: int, scene_config: dict | None, goal: np.ndarray, max_steps: int,
-                steering: dict, checkpoint: Path, on_step: Callable[[int], None]) -> tuple[dict, dict]:
-        """Run one closed-loop rollout; ``on_step(t)`` after each step (it may raise to cancel).
+                steering: dict, checkpoint: Path, on_step: Callable[[int], None]):
+        """Run one closed-loop rollout with ``defwam.policy.run_rollout``; returns its ``RolloutRecord``.
 
-        Returns ``(arrays, info)`` with the arrays listed in the module docstring and ``info["metrics"]``
-        (final shape metrics from ``defwam.eval.metrics``).
+        ``on_step(t)`` is called after every env step (it may raise to cancel the rollout). The run uses the
+        full step budget (no early stop) so timelines of one batch line up.
         """
-        import torch
+        from defwam.policy import RolloutConfig, run_rollout
 
         self._threads()
         env = self._env(task)
-        t0 = time.time()
         policy = self.make_policy(task, checkpoint, steering, seed)
-        obs = env.reset(int(seed), scene_config=scene_config)
-        policy.reset(obs, goal[None].astype(np.float32) if goal.ndim == 2 else goal)
-        frames = {"scene": [obs.scene_points[0]], "robot": [obs.robot_points[0]], "joints": [obs.joints[0]], "grasp": [bool(obs.grasp[0])]}
-        acts, agr, imag = [], [], []
-        with torch.no_grad():
-            for t in range(max_steps):
-                action, info = policy.act(obs)
-                acts.append(np.asarray(action.joint_targets[0], dtype=np.float32))
-                agr.append(bool(np.asarray(action.grasp).reshape(-1)[0]))
-                imag.append(_imagined_from_info(info, obs))
-                obs = env.step(action)
-                frames["scene"].append(obs.scene_points[0])
-                frames["robot"].append(obs.robot_points[0])
-                frames["joints"].append(obs.joints[0])
-                frames["grasp"].append(bool(obs.grasp[0]))
-                on_step(t + 1)
-        arrays = {k: np.asarray(v, dtype=np.float32 if k != "grasp" else bool) for k, v in frames.items()}
-        arrays["actions"] = np.asarray(acts, dtype=np.float32)
-        arrays["action_grasp"] = np.asarray(agr, dtype=bool)
-        arrays["goal"] = np.asarray(goal, dtype=np.float32).reshape(-1, 3)
-        arrays["obstacle_points"] = np.asarray(obs.obstacle_points[0], dtype=np.float32).reshape(-1, 3)
-        arrays.update(_stack_imagined(imag, arrays["scene"].shape[1], arrays["robot"].shape[1]))
-        rope = task != "granular"
-        arrays["goal_distance"], arrays["l2"] = goal_distances(arrays["scene"], arrays["goal"], rope)
-        from defwam.eval.metrics import shape_metrics
-
-        metrics = shape_metrics(arrays["scene"][-1], arrays["goal"], correspondence=rope, emd_points=512)
-        metrics["init_chamfer"] = float(arrays["goal_distance"][0])
-        if rope:
-            metrics["init_l2"] = float(arrays["l2"][0])
-        if "chosen" in arrays and len(arrays["fallback"]):
-            metrics["steer_fallback_rate"] = float(arrays["fallback"].mean())
-        return arrays, {"metrics": metrics, "rollout_s": time.time() - t0}
+        rec = run_rollout(env, policy, np.asarray(goal, dtype=np.float32), task=task,
+                          cfg=RolloutConfig(max_steps=int(max_steps), patience=0), seed=int(seed),
+                          scene_config=scene_config or None,
+                          config={"checkpoint": str(checkpoint)},
+                          callback=lambda step, obs, info: on_step(step + 1))
+        return rec
 
     def imagine(self, *, task: str, checkpoint: Path, state: dict[str, np.ndarray], goal: np.ndarray,
                 steering: dict, seed: int = 0) -> dict[str, np.ndarray]:
         """The K imagined futures from a static state (history = the same frame twice), for UI previews.
 
-        Returns ``imagined_scene (K, F, N_s, 3)``, ``imagined_robot (K, F, N_r, 3)``, ``scene_collision
-        (K, F, N_s)``, ``robot_collision (K, F, N_r)``, ``chosen`` int (F = D*H).
+        Returns ``SteeringResult.info(0)``: ``imagined_scene (K, D, H, N_s, 3)``, ``imagined_robot``,
+        ``scene_collision (K, D, H, N_s)``, ``robot_collision``, ``chosen``, ``fallback``, ``collision_count``.
         """
         import torch
         from defwam.policy import SteeringConfig, steer
@@ -264,80 +227,31 @@ class Backend:
                              depth=int(steering.get("depth", 2)), seed=int(seed))
         with torch.no_grad():
             res = steer(model, torch.stack([r, r])[None], torch.stack([s, s])[None], g, [obst], cfg)
-        info = res.info(0)
-        return _flatten_info(info)
+        return res.info(0)
 
 
-def _read_ckpt_info(d: Path) -> dict | None:
-    """The JSON sidecar of a checkpoint directory (any *.json with a config), or None if it is not one."""
-    if not any(d.glob("*.safetensors")):
-        return None
-    for name in ("info.json", "checkpoint.json", "config.json", "meta.json"):
-        p = d / name
-        if p.is_file():
-            try:
-                info = json.loads(p.read_text())
-            except (OSError, json.JSONDecodeError):
-                return {}
-            task = info.get("task") or (info.get("extra") or {}).get("task") or (info.get("data") or {}).get("task")
-            preset = info.get("preset") or (info.get("config") or {}).get("preset")
-            return {"task": task, "preset": preset}
-    return {}
-
-
-def _flatten_info(info: dict) -> dict[str, np.ndarray]:
-    """SteeringResult.info(b) -> arrays with (K, D, H, ...) flattened to (K, D*H, ...)."""
-    out = {}
-    for k in ("imagined_scene", "imagined_robot", "scene_collision", "robot_collision"):
-        v = np.asarray(info[k])
-        out[k] = v.reshape(v.shape[0], v.shape[1] * v.shape[2], *v.shape[3:])
-    out["chosen"] = np.int16(info.get("chosen", 0))
-    out["fallback"] = np.bool_(info.get("fallback", False))
-    return out
-
-
-def _imagined_from_info(info: dict, obs) -> dict | None:
-    """Per-step imagined futures from a policy's act() info, in the flattened layout, or None."""
-    if info is None:
-        return None
-    st = info.get("steering") if isinstance(info.get("steering"), dict) else info
-    if st is not None and "imagined_scene" in st:
-        return _flatten_info(st)
-    # no steering: the plain prediction is a single imagined future (K=1, D=1)
-    sf = info.get("scene_flow")
-    rf = info.get("robot_flow")
-    if sf is not None and rf is not None:
-        sf, rf = np.asarray(sf), np.asarray(rf)
-        if sf.ndim == 4:
-            sf, rf = sf[0], rf[0]
-        im_s = obs.scene_points[0][None] + sf  # (H, N_s, 3)
-        im_r = obs.robot_points[0][None] + rf
-        return {"imagined_scene": im_s[None], "imagined_robot": im_r[None],
-                "scene_collision": np.zeros(im_s.shape[:2], bool)[None], "robot_collision": np.zeros(im_r.shape[:2], bool)[None],
-                "chosen": np.int16(0), "fallback": np.bool_(False)}
+def _find(d, key: str):
+    """First non-dict value of ``key`` in a nested dict (breadth-first), or None."""
+    todo = [d]
+    while todo:
+        cur = todo.pop(0)
+        if isinstance(cur, dict):
+            if key in cur and not isinstance(cur[key], dict):
+                return cur[key]
+            todo.extend(v for v in cur.values() if isinstance(v, dict))
     return None
 
 
-def _stack_imagined(per_step: list[dict | None], n_s: int, n_r: int) -> dict[str, np.ndarray]:
-    """Stack per-step imagined dicts to (T, K, F, ...) (steps without a plan repeat the last one)."""
-    if not per_step or all(p is None for p in per_step):
-        return {}
-    first = next(p for p in per_step if p is not None)
-    K, F = first["imagined_scene"].shape[:2]
-    last = first
-    rows = []
-    for p in per_step:
-        if p is not None and p["imagined_scene"].shape[:2] == (K, F):
-            last = p
-        rows.append(last)
-    return {
-        "imagined_scene": np.stack([r["imagined_scene"] for r in rows]).astype(np.float16),
-        "imagined_robot": np.stack([r["imagined_robot"] for r in rows]).astype(np.float16),
-        "scene_collision": np.stack([r["scene_collision"] for r in rows]).astype(bool),
-        "robot_collision": np.stack([r["robot_collision"] for r in rows]).astype(bool),
-        "chosen": np.array([int(r["chosen"]) for r in rows], dtype=np.int16),
-        "fallback": np.array([bool(r["fallback"]) for r in rows], dtype=bool),
-    }
+def _read_ckpt_info(d: Path) -> dict | None:
+    """Task / preset of a checkpoint directory (config.json + model.safetensors), or None if it is not one."""
+    cfg = d / "config.json"
+    if not cfg.is_file() or not (d / "model.safetensors").is_file():
+        return None
+    try:
+        info = json.loads(cfg.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {"task": None, "preset": None, "broken": True}
+    return {"task": _find(info, "task"), "preset": _find(info.get("model_config", {}), "preset")}
 
 
 __all__ = ["Backend", "goal_distances"]

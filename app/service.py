@@ -403,8 +403,12 @@ class Service:
     def delete_session(self, sid: str) -> None:
         self.store.delete(sid)
 
-    def rollout(self, sid: str, rid: str) -> tuple[dict, dict[str, np.ndarray]]:
-        return self.store.rollout_meta(sid, rid), self.store.rollout_arrays(sid, rid)
+    def rollout(self, sid: str, rid: str):
+        """(summary from session.json, ``defwam.policy.RolloutRecord``) of a session's rollout."""
+        from defwam.policy import RolloutRecord
+
+        summary = self.store.rollout_summary(sid, rid)
+        return summary, RolloutRecord.load(self.store.rollout_dir(sid, rid))
 
     # --- rollouts -------------------------------------------------------------------------------------
     def submit_rollouts(
@@ -464,38 +468,39 @@ class Service:
 
         def on_step(t: int) -> None:
             job.step = t
-            job.progress = t / spec.max_steps
+            job.progress = min(t / spec.max_steps, 1.0)
             self.jobs.notify(job)
             if job.cancel_event.is_set():
                 raise Cancelled()
 
         t0 = time.time()
-        arrays, info = self.backend.rollout(
-            task=task,
-            seed=spec.seed,
-            scene_config=meta.get("scene_config") or None,
-            goal=spec.goal,
-            max_steps=spec.max_steps,
-            steering=dataclasses.asdict(spec.steering),
-            checkpoint=ck,
-            on_step=on_step,
-        )
+        rec = self.backend.rollout(
+            task=task, seed=spec.seed, scene_config=meta.get("scene_config") or None, goal=spec.goal,
+            max_steps=spec.max_steps, steering=dataclasses.asdict(spec.steering), checkpoint=ck, on_step=on_step)
+        rec.config["app"] = {"session_id": spec.session_id, "goal_name": spec.goal_name, "label": spec.label,
+                             "job_id": job.id}
+        fm = dict(rec.summary.get("final_metrics", {}))
+        metrics = {"final_distance": rec.summary.get("final_distance"), "initial_distance": rec.summary.get("initial_distance"),
+                   "best_distance": rec.summary.get("best_distance"), "success": rec.summary.get("success"),
+                   "fallbacks": rec.summary.get("fallbacks"), **fm}
+        summary = {"created": time.time(), "seed": spec.seed, "goal_name": spec.goal_name, "steps": rec.num_steps,
+                   "frames": int(rec.arrays["scene_points"].shape[0]), "steering": dataclasses.asdict(spec.steering),
+                   "checkpoint": ck.name, "label": spec.label, "wall_s": round(time.time() - t0, 3), "metrics": metrics}
         rid = new_id("r")
-        rmeta = {
-            "created": time.time(),
-            "seed": spec.seed,
-            "goal_name": spec.goal_name,
-            "steps": int(arrays["scene"].shape[0] - 1),
-            "steering": dataclasses.asdict(spec.steering),
-            "checkpoint": ck.name,
-            "label": spec.label,
-            "wall_s": time.time() - t0,
-            "metrics": info.get("metrics", {}),
-            "info": {k: v for k, v in info.items() if k != "metrics"},
-        }
-        self.store.save_rollout(spec.session_id, rid, arrays, rmeta)
+        self.store.save_rollout(spec.session_id, rid, lambda d: rec.save(d, imagined_float16=True), summary)
         job.rollout_id = rid
-        job.metrics = rmeta["metrics"]
+        job.metrics = metrics
+
+    def imagine(self, task: str, state: dict, goal, steering: dict | None = None, checkpoint: str | None = None) -> dict:
+        """K imagined futures from ``state`` (initial-state arrays) toward ``goal`` (validated), no execution.
+
+        Used by the UI's live preview after every goal edit; returns ``SteeringResult.info`` arrays.
+        """
+        pts = self.validate_goal(task, goal)
+        steer = SteeringSpec(**{"enabled": True, **(steering or {})})
+        ck = self.resolve_checkpoint(task, checkpoint)
+        return self.backend.imagine(task=task, checkpoint=ck, state=state, goal=pts,
+                                    steering=dataclasses.asdict(steer))
 
     def job(self, job_id: str) -> dict:
         return self.jobs.get(job_id).public()
@@ -530,9 +535,10 @@ class Service:
         if not (64 <= width <= 1920 and 64 <= height <= 1080):
             raise ServiceError(f"width/height must be within 64..1920 x 64..1080, got {width}x{height}")
         if rollout_id is not None:
-            rm = self.store.rollout_meta(sid, rollout_id)
-            if not (0 <= step <= rm["steps"]):
-                raise ServiceError(f"step must be in [0, {rm['steps']}] for rollout {rollout_id}, got {step}")
+            rm = self.store.rollout_summary(sid, rollout_id)
+            last = int(rm.get("frames", rm.get("steps", 0) + 1)) - 1
+            if not (0 <= step <= last):
+                raise ServiceError(f"step must be in [0, {last}] for rollout {rollout_id}, got {step}")
         elif step != 0:
             raise ServiceError("step needs a rollout_id")
         if self._renderer is None:

@@ -6,8 +6,7 @@ Layout of one session (a user can open every file with numpy / a text editor)::
     sessions/<id>/state.npz              initial observation: scene_points (N_s,3), robot_points (N_r,3),
                                          obstacle_points (N_o,3), joints (dof,)
     sessions/<id>/goal.npz               points (N_s, 3) float32, metres
-    sessions/<id>/rollouts/<rid>.npz     rollout arrays (see app.service.RolloutData)
-    sessions/<id>/rollouts/<rid>.json    rollout meta (spec, metrics, timings)
+    sessions/<id>/rollouts/<rid>/        a defwam.policy.RolloutRecord: record.npz (arrays) + record.json
     sessions/<id>/screenshots/<name>.png
 
 Every file is written to a temporary name in the same directory, fsynced and renamed over the target, so
@@ -221,35 +220,47 @@ class SessionStore:
             shutil.rmtree(trash, ignore_errors=True)
 
     # --- rollouts ------------------------------------------------------------------------------------
-    def rollout_paths(self, sid: str, rid: str) -> tuple[Path, Path]:
+    def rollout_dir(self, sid: str, rid: str) -> Path:
+        """``sessions/<sid>/rollouts/<rid>/`` (a ``defwam.policy.RolloutRecord`` directory)."""
         check_id(rid, "rollout id")
-        d = self._existing(sid) / "rollouts"
-        return d / f"{rid}.npz", d / f"{rid}.json"
+        return self._existing(sid) / "rollouts" / rid
 
-    def save_rollout(self, sid: str, rid: str, arrays: dict[str, np.ndarray], meta: dict) -> None:
-        """Write the rollout's npz then json, then list it in session.json (so a listed rollout is complete)."""
-        npz, js = self.rollout_paths(sid, rid)
-        atomic_write_npz(npz, arrays)
-        atomic_write_json(js, dict(meta, id=rid))
-        summary = {k: meta[k] for k in ("id", "created", "metrics", "steps", "steering", "seed", "goal_name", "checkpoint") if k in meta}
-        summary["id"] = rid
+    def save_rollout(self, sid: str, rid: str, write_fn, summary: dict) -> Path:
+        """Write a rollout: ``write_fn(tmp_dir)`` fills a temp directory that is renamed to the rollout dir,
+        then the rollout is listed in session.json (so a listed rollout is always complete)."""
+        final = self.rollout_dir(sid, rid)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():
+            raise StoreError(f"rollout {rid!r} already exists in session {sid!r}")
+        tmp = Path(tempfile.mkdtemp(prefix=f".{rid}.", suffix=".tmp", dir=final.parent))
+        try:
+            write_fn(tmp)
+            os.rename(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        _fsync_dir(final.parent)
+        summary = dict(summary, id=rid)
 
         def add(m):
             m["rollouts"] = [r for r in m.get("rollouts", []) if r.get("id") != rid] + [summary]
 
         self.update_meta(sid, add)
+        return final
 
-    def rollout_meta(self, sid: str, rid: str) -> dict:
-        _, js = self.rollout_paths(sid, rid)
-        if not js.is_file():
-            raise NotFound(f"rollout {rid!r} not found in session {sid!r}")
-        return json.loads(js.read_text())
+    def rollout_summary(self, sid: str, rid: str) -> dict:
+        """The rollout's entry in session.json (raises :class:`NotFound`)."""
+        check_id(rid, "rollout id")
+        for r in self.meta(sid).get("rollouts", []):
+            if r.get("id") == rid:
+                return r
+        raise NotFound(f"rollout {rid!r} not found in session {sid!r}")
 
-    def rollout_arrays(self, sid: str, rid: str) -> dict[str, np.ndarray]:
-        npz, _ = self.rollout_paths(sid, rid)
-        if not npz.is_file():
-            raise NotFound(f"rollout {rid!r} not found in session {sid!r}")
-        return read_npz(npz)
+    def rollout_files(self, sid: str, rid: str) -> tuple[Path, Path]:
+        """(record.npz, record.json) of a listed rollout."""
+        self.rollout_summary(sid, rid)
+        d = self.rollout_dir(sid, rid)
+        return d / "record.npz", d / "record.json"
 
     # --- screenshots ---------------------------------------------------------------------------------
     def screenshot_path(self, sid: str, name: str) -> Path:
