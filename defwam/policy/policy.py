@@ -92,15 +92,16 @@ class PolicyConfig:
         return cls(**d)
 
 
-def find_key(d, key: str):
-    """First value of ``key`` in a nested dict (breadth-first), or None."""
+def find_key(d, key: str, kind: type = int):
+    """First value of ``key`` in a nested dict (breadth-first) that is a ``kind`` (int or float), or None."""
     todo = [d]
     while todo:
         cur = todo.pop(0)
         if isinstance(cur, dict):
             v = cur.get(key)
-            if isinstance(v, int) and not isinstance(v, bool):
-                return int(v)
+            ok = isinstance(v, (int, float)) if kind is float else isinstance(v, int)
+            if ok and not isinstance(v, bool):
+                return kind(v)
             todo.extend(v for v in cur.values() if isinstance(v, dict))
     return None
 

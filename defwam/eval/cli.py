@@ -1,0 +1,66 @@
+"""``defwam eval``: N seeded closed-loop trials on held-out start/goal pairs; table, CSV, plots.
+
+Prints the results table; the LAST line is one JSON object with the aggregate figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, choices=["rope", "rope-hang", "granular"])
+    p.add_argument("--checkpoint", required=True, help="DefWAM checkpoint directory")
+    p.add_argument("--trials", type=int, default=30, help="number of closed-loop trials N")
+    p.add_argument("--data", required=True, help="play dataset whose validation split gives held-out start/goal pairs")
+    p.add_argument("--val-fraction", type=float, default=None, help="dataset split (default: checkpoint's, else 0.1)")
+    p.add_argument("--split-seed", type=int, default=None, help="dataset split seed (default: checkpoint's, else 0)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--filmstrip-trials", type=int, default=4)
+    p.add_argument("--no-records", action="store_true", help="do not save per-trial rollout records")
+    s = p.add_argument_group("steering")
+    s.add_argument("--steer", action="store_true")
+    s.add_argument("--samples", type=int, default=8)
+    s.add_argument("--sigma", type=float, default=0.02)
+    s.add_argument("--depth", type=int, default=2)
+    s.add_argument("--advance", type=int, default=None)
+    s.add_argument("--robot-margin", type=float, default=0.01)
+    s.add_argument("--scene-margin", type=float, default=0.006)
+    p.add_argument("--seed", type=int, default=0, help="base policy seed (trial i: seed + i)")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--patience", type=int, default=20)
+    p.add_argument("--execute-steps", type=int, default=2)
+    p.add_argument("--num-scene-points", type=int, default=None)
+    p.add_argument("--num-goal-points", type=int, default=None)
+    p.add_argument("--partial", action="store_true")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args) -> int:
+    import json
+
+    from defwam.eval.harness import EvalConfig, results_markdown, run_eval, trial_specs
+    from defwam.policy.cli import build
+    from defwam.policy.policy import find_key
+    from defwam.policy.rollout import RolloutConfig
+
+    if args.trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    env, make_policy, info = build(args, args.task)
+    vf = args.val_fraction if args.val_fraction is not None else find_key(info, "val_fraction", float)
+    ss = args.split_seed if args.split_seed is not None else find_key(info, "split_seed")
+    cfg = EvalConfig(task=args.task, trials=args.trials, seed=args.seed, data=str(args.data),
+                     val_fraction=0.1 if vf is None else vf, split_seed=0 if ss is None else ss,
+                     filmstrip_trials=args.filmstrip_trials, save_records=not args.no_records)
+    specs = trial_specs(args.data, cfg.val_fraction, cfg.split_seed, task=args.task)
+    rcfg = RolloutConfig(max_steps=args.max_steps, patience=args.patience)
+    extra = {"checkpoint": str(args.checkpoint), "steer": bool(args.steer), "command": "defwam eval"}
+    summary = run_eval(cfg, specs, lambda: env, make_policy, args.out, rollout_cfg=rcfg,
+                       progress=not args.no_progress, config=extra)
+    print(results_markdown(summary, title=f"DefWAM{' + steering' if args.steer else ''} on {args.task}"))
+    print(f"outputs in {args.out}: results.md, trials.csv, summary.json, plots")
+    last = {k: v for k, v in summary.items() if k != "config"}
+    print(json.dumps(last))
+    return 0

@@ -1,0 +1,145 @@
+"""``defwam rollout``: one closed-loop DefWAM rollout (optionally with steering), saved as a RolloutRecord.
+
+Prints a readable summary; the LAST line is one JSON object (final goal distance, success, steps, timings,
+record path).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, choices=["rope", "rope-hang", "granular"])
+    p.add_argument("--checkpoint", required=True, help="DefWAM checkpoint directory (config.json + model.safetensors)")
+    g = p.add_argument_group("goal (one of)")
+    g.add_argument("--goal", default=None, help=".npy file with an (N, 3) goal point cloud, metres")
+    g.add_argument("--data", default=None, help="play dataset: use a held-out (validation) episode's start and goal")
+    g.add_argument("--episode", type=int, default=0, help="index into the dataset's validation episodes (with --data)")
+    s = p.add_argument_group("steering")
+    s.add_argument("--steer", action="store_true", help="inference-time steering through imagined futures")
+    s.add_argument("--samples", type=int, default=8, help="K perturbed samples (sample 0 unperturbed)")
+    s.add_argument("--sigma", type=float, default=0.02, help="std of the previous-frame offset, metres")
+    s.add_argument("--depth", type=int, default=2, help="D autoregressive prediction steps")
+    s.add_argument("--advance", type=int, default=None, help="predicted step fed back as the next frame (default H)")
+    s.add_argument("--robot-margin", type=float, default=0.01, help="collision margin of robot points, metres")
+    s.add_argument("--scene-margin", type=float, default=0.006, help="collision margin of scene points, metres")
+    p.add_argument("--seed", type=int, default=0, help="env seed (with --goal) and policy seed")
+    p.add_argument("--max-steps", type=int, default=None, help="env step budget (default: the task's)")
+    p.add_argument("--patience", type=int, default=20, help="stop after this many steps without improvement (0: never)")
+    p.add_argument("--execute-steps", type=int, default=2, help="k plan steps executed per prediction")
+    p.add_argument("--num-scene-points", type=int, default=None, help="model scene points (default: checkpoint's data config)")
+    p.add_argument("--num-goal-points", type=int, default=None, help="model goal points (default: checkpoint's data config)")
+    p.add_argument("--partial", action="store_true", help="partial (camera-visible) observations")
+    p.add_argument("--out", default=None, help="record directory (default runs/rollout-<task>-<seed>)")
+    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (model, IK and simulator)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def make_robot_for(env):
+    """The RobotModel whose points the env observes (the env's own, else one built from its config)."""
+    robot = getattr(env, "robot", None)
+    if robot is not None and hasattr(robot, "fk_points"):
+        return robot
+    from defwam.robot import RobotConfig, RobotModel
+
+    cfg = env.cfg
+    kw = {"kind": cfg.robot_kind}
+    if getattr(cfg, "robot_num_points", None):
+        kw["num_points"] = cfg.robot_num_points
+    return RobotModel(RobotConfig(**kw))
+
+
+def build(args, task: str):
+    """(env, policy factory(seed), checkpoint info) from parsed CLI args (shared with ``defwam eval``)."""
+    import torch
+
+    from defwam.model import load_checkpoint
+    from defwam.policy.policy import DefWAMPolicy, PolicyConfig, find_key
+    from defwam.policy.steering import SteeringConfig
+    from defwam.sim import make_env
+
+    if args.threads:
+        torch.set_num_threads(int(args.threads))
+    model, info = load_checkpoint(args.checkpoint, device=args.device)
+    env_kw = {"num_envs": 1, "device": args.device}
+    if getattr(args, "partial", False):
+        env_kw["partial"] = True
+    env = make_env(task, **env_kw)
+    robot = make_robot_for(env)
+    steering = SteeringConfig(samples=args.samples, sigma=args.sigma, depth=args.depth, advance=args.advance,
+                              robot_margin=args.robot_margin, scene_margin=args.scene_margin, seed=args.seed)
+    n_s = args.num_scene_points if args.num_scene_points is not None else find_key(info, "num_scene_points")
+    n_g = args.num_goal_points if args.num_goal_points is not None else find_key(info, "num_goal_points")
+
+    def make_policy(seed: int):
+        st = SteeringConfig.from_dict({**steering.to_dict(), "seed": int(seed)})
+        cfg = PolicyConfig(execute_steps=args.execute_steps, num_scene_points=n_s, num_goal_points=n_g,
+                           steer=bool(args.steer), steering=st, seed=int(seed), device=args.device)
+        return DefWAMPolicy(model, robot, cfg)
+
+    return env, make_policy, info
+
+
+def run(args) -> int:
+    import json
+    import time
+    from pathlib import Path
+
+    import numpy as np
+
+    from defwam.eval.harness import _StartedEnv, prepare_start, trial_specs
+    from defwam.policy.policy import find_key
+    from defwam.policy.rollout import RolloutConfig, run_rollout
+    from defwam.policy.tasks import load_goal
+
+    if args.goal and args.data:
+        raise ValueError("give either --goal or --data, not both")
+    if not args.goal and not args.data:
+        default = Path("static/goals") / f"{args.task}.npy"
+        if not default.exists():
+            raise ValueError("no goal: pass --goal FILE.npy or --data DATASET (held-out episode)")
+        args.goal = str(default)
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
+    t0 = time.perf_counter()
+    env, make_policy, info = build(args, args.task)
+    policy = make_policy(args.seed)
+    rcfg = RolloutConfig(max_steps=args.max_steps, patience=args.patience)
+    extra = {"checkpoint": str(args.checkpoint), "command": "defwam rollout"}
+    if args.goal:
+        goal = load_goal(args.goal)
+        extra["goal_file"] = str(args.goal)
+        rec = run_rollout(env, policy, goal, task=args.task, cfg=rcfg, seed=args.seed, config=extra)
+    else:
+        vf = find_key(info, "val_fraction", float)
+        specs = trial_specs(args.data, val_fraction=0.1 if vf is None else vf,
+                            split_seed=find_key(info, "split_seed") or 0, task=args.task)
+        if not 0 <= args.episode < len(specs):
+            raise ValueError(f"--episode must be in [0, {len(specs)}), got {args.episode}")
+        spec = specs[args.episode]
+        obs, mismatch = prepare_start(env, spec)
+        extra.update({"data": str(args.data), "episode_id": spec.episode_id, "start_mismatch": mismatch})
+        rec = run_rollout(_StartedEnv(env, obs), policy, spec.goal, task=args.task, cfg=rcfg, seed=spec.env_seed,
+                          scene_config=spec.scene_config, config=extra)
+    out = Path(args.out) if args.out else Path("runs") / f"rollout-{args.task}-{args.seed}"
+    rec.save(out)
+    s = rec.summary
+    print(f"task {s['task']}  steps {s['steps']} (+{s['settle_steps']} settle)  stop: {s['stop_reason']}")
+    print(f"goal distance: {s['initial_distance']:.4f} m -> {s['final_distance']:.4f} m (best {s['best_distance']:.4f})")
+    fm = s["final_metrics"]
+    print("final: " + "  ".join(f"{k} {v:.4f}" for k, v in fm.items()))
+    if s.get("success") is not None:
+        print(f"success: {s['success']}  {s.get('success_details')}")
+    if args.steer:
+        print(f"steering: {s['num_predictions']} steering steps, {s['fallbacks']} fallbacks")
+    t = s["timings"]
+    print(f"timings: policy {t['policy_step_ms']:.1f} ms/step (predict {t['predict_ms']:.1f} ms, IK {t['ik_ms']:.1f} ms), "
+          f"env {1e3 * t['env_s'] / max(s['steps'], 1):.1f} ms/step, total {time.perf_counter() - t0:.1f} s")
+    print(f"record: {out}")
+    last = {"task": s["task"], "final_distance": s["final_distance"], "initial_distance": s["initial_distance"],
+            "success": s.get("success"), "steps": s["steps"], "stop_reason": s["stop_reason"],
+            "fallbacks": s["fallbacks"], "timings": {k: (None if v != v else v) for k, v in t.items()}, "record": str(out)}
+    print(json.dumps(last, allow_nan=False, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
+    return 0
+

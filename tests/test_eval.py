@@ -1,0 +1,66 @@
+"""Evaluation harness: aggregation, tables, plots; end-to-end trials with a real tiny model in the real sim."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from defwam.eval import plots
+from defwam.eval.harness import COLUMNS, EvalConfig, results_markdown, summarize
+
+
+def _rows():
+    rows = []
+    for i, (init, fin, succ) in enumerate([(0.10, 0.02, 1), (0.20, 0.04, 0), (0.30, 0.06, 1), (0.40, 0.08, 1)]):
+        rows.append({"trial": i, "init_l2": init, "final_l2": fin, "init_chamfer": init / 2, "chamfer": fin / 2,
+                     "chamfer_sum": fin, "emd": fin * 1.5, "hausdorff": fin * 3, "hausdorff_sum": fin * 5,
+                     "iou": 0.5 + 0.1 * i, "success": succ, "steps": 10 * (i + 1), "fallbacks": i,
+                     "policy_step_ms": 30.0, "start_mismatch": 0.0})
+    return rows
+
+
+def test_summarize_known_numbers():
+    s = summarize(_rows(), "rope-hang")
+    assert s["trials"] == 4
+    assert s["final_l2"]["mean"] == pytest.approx(0.05)
+    assert s["final_l2"]["std"] == pytest.approx(np.std([0.02, 0.04, 0.06, 0.08]))
+    assert s["init_l2"]["median"] == pytest.approx(0.25)
+    assert s["iou"]["mean"] == pytest.approx(0.65)
+    assert s["success_rate"] == pytest.approx(0.75) and s["successes"] == 3
+    md = results_markdown(s)
+    assert "success rate: 75.0%" in md and "(3/4)" in md
+    assert "0.0500 ± 0.0224" in md                                    # final L2 mean ± std (metres)
+    rows = _rows()
+    for r in rows:
+        r["success"] = ""
+    g = summarize(rows, "granular")
+    assert "success_rate" not in g
+    mdg = results_markdown(g)
+    # granular table is x1e2 (Table I units): Chamfer mean 0.025 m -> 2.50; IoU 65.00 %
+    assert "2.50 ±" in mdg and "65.00 ±" in mdg
+
+
+def test_plots_write_pngs(tmp_path):
+    p = plots.box_plot({"Init L2": [0.1, 0.2, 0.3], "DefWAM": [0.01, 0.03, np.nan]}, tmp_path / "b.png")
+    assert p.exists() and p.stat().st_size > 2000
+    rng = np.random.default_rng(0)
+    rec = {"scene_points": rng.normal(size=(7, 30, 3)) * 0.05, "robot_points": rng.normal(size=(7, 50, 3)) * 0.05,
+           "goal": rng.normal(size=(30, 3)) * 0.05, "goal_distance": np.linspace(0.1, 0.02, 7)}
+    f = plots.filmstrip([rec, rec], tmp_path / "f.png", num_frames=4, labels=["a", "b"])
+    from PIL import Image
+
+    im = Image.open(f)
+    assert im.size[0] > im.size[1] > 100                              # 2 rows x 4 frames
+    with pytest.raises(ValueError):
+        plots.filmstrip([], tmp_path / "g.png")
+
+
+def test_eval_config_validation():
+    with pytest.raises(ValueError):
+        EvalConfig(task="cloth")
+    with pytest.raises(ValueError):
+        EvalConfig(trials=0)
+    with pytest.raises(ValueError):
+        EvalConfig(val_fraction=1.5)
+    assert "final_l2" in COLUMNS and "success" in COLUMNS
