@@ -26,7 +26,8 @@ class IKConfig:
     damping_min, damping_max: lambda range; an element whose lambda hits damping_max stops (stalled).
     max_iterations: iterations per horizon step (each costs one FK + Jacobian).
     tolerance: metres; stop when the mean point error is below this.
-    rel_tolerance: stop when an accepted step lowers E by less than this fraction (noise floor reached).
+    rel_tolerance: stop when a step lowers E (mean squared point error) by less than this fraction, or
+        when the linearised model predicts that it would (noise floor reached; saves one FK per step).
     max_step: radians (metres for the finger); the step is scaled so no joint moves more than this per
         iteration.
     warm_start: "sequential" (default): horizon step h starts from step h-1's solution (step 0 from
@@ -41,7 +42,7 @@ class IKConfig:
     damping_max: float = 1e2
     max_iterations: int = 20
     tolerance: float = 1e-4
-    rel_tolerance: float = 1e-3
+    rel_tolerance: float = 1e-2
     max_step: float = 0.3
     warm_start: str = "sequential"
 
@@ -107,25 +108,34 @@ class DLSIK:
             raise ValueError(f"q_init batch {q0.shape[0]} does not match target_points batch {B}")
         with torch.no_grad():
             if self.cfg.warm_start == "parallel" and H > 1:
-                q, e, it = self._solve_step(t.reshape(B * H, r.num_points, 3), q0.repeat_interleave(H, 0))
+                q, e, it, _ = self._solve_step(t.reshape(B * H, r.num_points, 3), q0.repeat_interleave(H, 0))
                 q, e, it = q.reshape(B, H, -1), e.reshape(B, H), it.reshape(B, H)
             else:
                 qs, es, its = [], [], []
-                q = q0
+                q, lin = q0, None
                 for h in range(H):
-                    q, e, it = self._solve_step(t[:, h], q)
+                    q, e, it, lin = self._solve_step(t[:, h], q, lin)
                     qs.append(q), es.append(e), its.append(it)
                 q, e, it = torch.stack(qs, 1), torch.stack(es, 1), torch.stack(its, 1)
         return IKResult(q=q, point_error=e, iterations=it, converged=e <= self.cfg.tolerance)
 
-    def _solve_step(self, target: torch.Tensor, q0: torch.Tensor):
-        """One target set (B, N, 3) from q0 (B, dof) -> (q (B, dof), mean point error (B,), iterations (B,))."""
+    def _solve_step(self, target: torch.Tensor, q0: torch.Tensor, lin=None):
+        """One target set (B, N, 3) from q0 (B, dof) -> (q (B, dof), mean point error (B,), iterations (B,)).
+
+        iterations counts the LM steps evaluated (each one FK + Gauss-Newton terms), not counting the
+        evaluation at q0. lin: (JtJ, aux) of q0 from the previous horizon step (warm start): the
+        linearisation at q0 is reused and only the target-dependent terms are recomputed. Returns also
+        the final (JtJ, aux) for the next step."""
         cfg, r = self.cfg, self.robot
         B, N = target.shape[0], target.shape[1]
         dof = r.dof
         eye = torch.eye(dof, device=q0.device, dtype=q0.dtype)
         q = r.clamp(q0)
-        res, E, JtJ, Jtr = r.gauss_newton_terms(q, target)
+        if lin is not None:
+            JtJ, aux = lin
+            res, E, Jtr = r.retarget(aux, target)
+        else:
+            res, E, JtJ, Jtr, aux = r.gauss_newton_terms(q, target)
         lam = torch.full((B,), cfg.damping, device=q.device, dtype=q.dtype)
         active = torch.ones(B, dtype=torch.bool, device=q.device)
         iters = torch.zeros(B, dtype=torch.long, device=q.device)
@@ -137,9 +147,15 @@ class DLSIK:
                 break
             A = JtJ + (lam * lam)[:, None, None] * eye
             dq = torch.linalg.solve(A, Jtr.unsqueeze(-1)).squeeze(-1)
+            # the linear model predicts E(q + dq) = E - 2 dq.g + dq^T JtJ dq: stop, without evaluating the
+            # step, where even the full step would gain less than rel_tolerance (noise floor reached)
+            pred = 2 * (dq * Jtr).sum(1) - (dq[:, :, None] * JtJ * dq[:, None, :]).sum((1, 2))
+            active = active & (pred > cfg.rel_tolerance * E)
+            if not bool(active.any()):
+                break
             scale = torch.clamp(cfg.max_step / dq.abs().amax(1).clamp_min(1e-12), max=1.0)
             q_try = r.clamp(q + dq * scale[:, None])
-            res_t, E_t, JtJ_t, Jtr_t = r.gauss_newton_terms(q_try, target)
+            res_t, E_t, JtJ_t, Jtr_t, aux_t = r.gauss_newton_terms(q_try, target)
             accept = (E_t < E) & active
             small = accept & ((E - E_t) <= cfg.rel_tolerance * E)
             q = torch.where(accept[:, None], q_try, q)
@@ -147,8 +163,9 @@ class DLSIK:
             JtJ = torch.where(accept[:, None, None], JtJ_t, JtJ)
             Jtr = torch.where(accept[:, None], Jtr_t, Jtr)
             E = torch.where(accept, E_t, E)
+            aux = tuple(torch.where(accept.view(-1, *([1] * (a.dim() - 1))), at, a) for a, at in zip(aux, aux_t))
             lam = torch.where(accept, lam * cfg.damping_down, lam * cfg.damping_up).clamp(cfg.damping_min, cfg.damping_max)
             iters = iters + active.long()
             stalled = (~accept) & (lam >= cfg.damping_max)
             active = active & ~small & ~stalled
-        return q, res.norm(dim=-1).mean(1), iters
+        return q, res.norm(dim=-1).mean(1), iters, (JtJ, aux)

@@ -227,6 +227,7 @@ class PointKinematics:
                 rev_anc[i, g] = True
                 g = self.rev_parent[g]
         self._rev_mask64 = rev_anc[torch.tensor(anchors)]  # (N, Jr); anchor -1 -> last row (all False)
+        self._anchor_of_point = anchors
         self._base64, self._dirs64 = base, dirs
         self._offs64, self._c164, self._c264 = torch.stack(offs), torch.stack(c1), torch.stack(c2)
         self._axes64 = torch.stack(axes)
@@ -239,6 +240,7 @@ class PointKinematics:
         for c, d in enumerate(col_dofs):
             cmap[c, d] = rev_mult[c] if c < Jr else 1.0
         self._cmap64 = cmap
+        self._compile_moments(point_frames)
         self.to(tree.device, tree.dtype)
 
     def to(self, device, dtype):
@@ -254,6 +256,10 @@ class PointKinematics:
         self._rev_mult_t = torch.tensor(self.rev_mult, **kw)
         self._rev_off_t = torch.tensor(self.rev_off, **kw)
         self._pris_dof_t = torch.tensor(self.pris_dofs, dtype=torch.long, device=device)
+        self.W, self.lcount = self._W64.to(**kw), self._lcount64.to(**kw)
+        self.lop = self._lop.to(device)
+        self.ldirs, self.lmask = self._ldirs64.to(**kw), self._lmask64.to(**kw)
+        self.eye3 = torch.eye(3, **kw)
         return self
 
     def rev_poses(self, q: torch.Tensor) -> list[torch.Tensor]:
@@ -311,3 +317,82 @@ class PointKinematics:
         if not self._identity_map:
             J = torch.einsum("bncx,cd->bndx", J, self.cmap)
         return P, J
+
+    # ------------------------------------------------------------------ Gauss-Newton terms from moments
+    def _compile_moments(self, point_frames: list[int]):
+        """Per point link: one-hot W (N, L), counts, revolute mask (L, Jr), prismatic dirs (L, P, 3)."""
+        N = len(point_frames)
+        segs, start = [], 0
+        for n in range(1, N + 1):
+            if n == N or point_frames[n] != point_frames[start]:
+                segs.append((start, n))
+                start = n
+        L = len(segs)
+        W = torch.zeros(N, L, dtype=torch.float64)
+        link_of_point = torch.zeros(N, dtype=torch.long)
+        dirs = torch.zeros(L, len(self.pris_dofs), 3, dtype=torch.float64)
+        mask = torch.zeros(L, len(self.rev_frames), dtype=torch.float64)
+        anchors = []
+        self.moments_ok = True
+        for i, (a, b) in enumerate(segs):
+            W[a:b, i] = 1.0
+            link_of_point[a:b] = i
+            d = self._dirs64[a:b]
+            if not torch.allclose(d, d[:1].expand_as(d)):
+                self.moments_ok = False
+            dirs[i] = d[0]
+            mask[i] = self._rev_mask64[a].double()
+            anchors.append(self._anchor_of_point[a])
+        self._W64, self._lop, self._ldirs64, self._lmask64, self._lanchors = W, link_of_point, dirs, mask, anchors
+        self._lcount64 = W.sum(0)
+
+    def gauss_newton_terms(self, q: torch.Tensor, target: torch.Tensor):
+        """Residual r = target - p (B, N, 3), E = mean |r|^2 (B,), J^T J / N (B, dof, dof), J^T r / N (B, dof)
+        without forming J: per link, with p' = p - c (c the link's point centroid), each column is a twist,
+        J_k(p) = w_k x p' + v'_k (revolute: w = world axis, v' = (o - c) x w ... ; prismatic: w = 0, v' = axis),
+        so sum_n J_k . J_l = w_k^T (tr(S) I - S) w_l + n v'_k . v'_l with S = sum p' p'^T, and
+        sum_n J_k . r = w_k . sum p' x r + v'_k . sum r."""
+        T = self.rev_poses(q)
+        P = self.points(q, T)
+        B, N = P.shape[:2]
+        r = target - P
+        E = (r * r).sum((1, 2)) / N
+        W, n = self.W, self.lcount
+        c = torch.matmul(P.transpose(1, 2), W).transpose(1, 2) / n[:, None]  # (B, L, 3) link centroids
+        pc = P - c[:, self.lop]
+        feats = torch.cat([(pc[:, :, :, None] * pc[:, :, None, :]).reshape(B, N, 9), torch.linalg.cross(pc, r), r], 2)
+        sums = torch.matmul(feats.transpose(1, 2), W).transpose(1, 2)  # (B, L, 15): S (9), sum p' x r, sum r
+        S = sums[..., :9].reshape(B, -1, 3, 3)
+        A = S.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] * self.eye3 - S  # (B, L, 3, 3)
+        Tr = torch.stack(T, 1)
+        w = torch.matmul(Tr[:, :, :3, :3], self.axes[:, :, None]).squeeze(-1)  # (B, Jr, 3)
+        o = Tr[:, :, :3, 3]
+        Lk = c.shape[1]
+        wl = w[:, None].expand(B, Lk, -1, -1)
+        m = self.lmask[None, :, :, None]
+        # J = w x (p - o) = w x p' + (o - c) x w
+        Om = wl * m
+        Vm = torch.linalg.cross(o[:, None] - c[:, :, None], wl) * m  # (B, L, Jr, 3)
+        if self.pris_dofs:
+            R = torch.stack([T[a][:, :3, :3] if a >= 0 else self.eye3.expand(B, 3, 3) for a in self._lanchors], 1)
+            u = torch.matmul(self.ldirs, R.transpose(-1, -2))  # (B, L, P, 3)
+            Om = torch.cat([Om, torch.zeros_like(u)], 2)
+            Vm = torch.cat([Vm, u], 2)
+        if not self._identity_map:
+            Om = torch.einsum("blcx,cd->bldx", Om, self.cmap)
+            Vm = torch.einsum("blcx,cd->bldx", Vm, self.cmap)
+        Y = torch.cat([Om, Vm], 3)  # (B, L, C, 6) twists (w, v') per link
+        Z = torch.cat([torch.matmul(Om, A), Vm * n[:, None, None]], 3)  # M Y with M = diag(tr(S) I - S, n I)
+        JtJ = torch.einsum("blcx,bldx->bcd", Z, Y)
+        Jtr = torch.einsum("blcx,blx->bc", Y, sums[..., 9:])
+        return r, E, JtJ / N, Jtr / N, (P, pc, Y)
+
+    def retarget(self, aux, target: torch.Tensor):
+        """(r, E, J^T r / N) for a new target at the same q, reusing ``aux`` from ``gauss_newton_terms``
+        (J^T J does not depend on the target)."""
+        P, pc, Y = aux
+        B, N = P.shape[:2]
+        r = target - P
+        E = (r * r).sum((1, 2)) / N
+        sums = torch.matmul(torch.cat([torch.linalg.cross(pc, r), r], 2).transpose(1, 2), self.W).transpose(1, 2)
+        return r, E, torch.einsum("blcx,blx->bc", Y, sums) / N

@@ -443,14 +443,31 @@ class RobotModel:
 
     def gauss_newton_terms(self, q: torch.Tensor, target: torch.Tensor):
         """For the IK: residual r = target - p (B, N, 3), E = mean |r|^2 (B,), J^T J / N (B, dof, dof),
-        J^T r / N (B, dof). q (B, dof) and target (B, N, 3) must be validated already."""
+        J^T r / N (B, dof), and aux (a tuple of (B, ...) tensors for ``retarget``). q (B, dof) and target
+        (B, N, 3) must be validated already. Computed from per-link point moments (no explicit Jacobian)
+        where the kinematics allow, else from the explicit Jacobian; both agree (tests)."""
+        if self.fast.supported and self.fast.moments_ok:
+            return self.fast.gauss_newton_terms(q, target)
+        return self._gauss_newton_terms_explicit(q, target)
+
+    def retarget(self, aux, target: torch.Tensor):
+        """(r, E, J^T r / N) for a new target at the q that produced ``aux`` (J^T J is unchanged)."""
+        if self.fast.supported and self.fast.moments_ok:
+            return self.fast.retarget(aux, target)
+        P, J = aux
+        r = target - P
+        N = P.shape[1]
+        return r, (r * r).sum((1, 2)) / N, torch.einsum("bndx,bnx->bd", J, r) / N
+
+    def _gauss_newton_terms_explicit(self, q: torch.Tensor, target: torch.Tensor):
+        """Reference for ``gauss_newton_terms``: the same terms from the explicit Jacobian."""
         P, J = self._points_jac(q)
         N = P.shape[1]
         r = target - P
         E = (r * r).sum((1, 2)) / N
         JtJ = torch.einsum("bndx,bnex->bde", J, J) / N
         Jtr = torch.einsum("bndx,bnx->bd", J, r) / N
-        return r, E, JtJ, Jtr
+        return r, E, JtJ, Jtr, (P, J)
 
     def link_poses(self, q) -> dict[str, torch.Tensor]:
         """World pose (B, 4, 4) of every frame of the URDF (links and fixed frames such as the TCP)."""
