@@ -99,6 +99,27 @@ def test_analytic_jacobian_matches_autograd(grip):
     assert float(J[:, on5][..., 5:].abs().max()) == 0.0
 
 
+@pytest.mark.parametrize("kind,links", [("gripper", None), ("paddle", None), ("gripper", ("panda_link3", "panda_link6", "panda_hand", "panda_leftfinger", "panda_rightfinger"))])
+def test_gauss_newton_terms_from_moments_equal_explicit_jacobian(kind, links):
+    robot = RobotModel(RobotConfig(kind=kind, links=links, num_points=128), dtype=torch.float64)
+    assert robot.fast.supported and robot.fast.moments_ok  # the fast path is what the IK runs on
+    q = random_q(robot, 3, seed=4).double()
+    g = torch.Generator().manual_seed(1)
+    target = robot.fk_points(q) + 0.02 * torch.randn(3, robot.num_points, 3, generator=g, dtype=torch.float64)
+    r, E, JtJ, Jtr, aux = robot.gauss_newton_terms(q, target)
+    _, J = robot.points_and_jacobian(q)  # (B, N, 3, dof)
+    Jf = J.reshape(3, -1, robot.dof)
+    N = robot.num_points
+    torch.testing.assert_close(JtJ, Jf.transpose(1, 2) @ Jf / N, atol=1e-12, rtol=1e-9)
+    torch.testing.assert_close(Jtr, (Jf.transpose(1, 2) @ r.reshape(3, -1, 1)).squeeze(-1) / N, atol=1e-12, rtol=1e-9)
+    torch.testing.assert_close(E, (r * r).sum((1, 2)) / N)
+    t2 = target + 0.01
+    r2, E2, Jtr2 = robot.retarget(aux, t2)
+    _, E2ref, _, Jtr2ref, _ = robot.gauss_newton_terms(q, t2)
+    torch.testing.assert_close(E2, E2ref)
+    torch.testing.assert_close(Jtr2, Jtr2ref, atol=1e-12, rtol=1e-9)
+
+
 def test_points_deterministic_and_configurable():
     a = RobotModel(RobotConfig(seed=3, num_points=200))
     b = RobotModel(RobotConfig(seed=3, num_points=200))

@@ -174,6 +174,7 @@ class RobotModel:
         self._sample_points()
         self._build_boxes()
         self.tcp_frame = TCP_FRAME[cfg.kind]
+        self._rigid_tcp = None
         self.device = torch.device("cpu")
         self.dtype = dtype
         self.home_q = torch.tensor(list(_HOME_ARM[cfg.kind]) + ([FINGER_MAX] if cfg.kind == "gripper" else []), dtype=torch.float64)
@@ -550,7 +551,9 @@ class RobotModel:
             raise ValueError(f"T must have shape (4, 4) or (B, 4, 4), got {tuple(T.shape)}")
         if not bool(torch.isfinite(T).all()):
             raise ValueError("T contains NaN or inf")
-        if not self._rigid_to_tcp():
+        if self._rigid_tcp is None:
+            self._rigid_tcp = self._rigid_to_tcp()
+        if not self._rigid_tcp:
             raise ValueError(f"points_at_tcp: point links {self.link_names} are not all rigidly attached to {self.tcp_frame}")
         B = T.shape[0]
         q = self.home_q.expand(B, -1).clone()
