@@ -143,7 +143,8 @@ def test_order_inverse_and_tiebreak():
 
 
 # ------------------------------------------------------------------ sparse conv
-def test_sparse_conv_equals_dense_conv3d_with_shared_voxels():
+@pytest.mark.parametrize("extra_points", [0, 20])
+def test_sparse_conv_equals_dense_conv3d_with_shared_voxels(extra_points):
     torch.manual_seed(0)
     side, cin, cout = 6, 5, 7
     conv = SubMConv3d(cin, cout, 3, bias=True).double()
@@ -151,13 +152,14 @@ def test_sparse_conv_equals_dense_conv3d_with_shared_voxels():
     for cloud, n_vox in ((0, 40), (1, 25)):
         vox = torch.randperm(side**3)[:n_vox]
         g = torch.stack([vox // (side * side), (vox // side) % side, vox % side], 1)
-        extra = g[torch.randint(0, n_vox, (20,))]  # 20 more points inside occupied voxels
+        extra = g[torch.randint(0, n_vox, (extra_points,))]  # more points inside occupied voxels
         g = torch.cat([g, extra])
         grids.append(g)
         batch.append(torch.full((g.shape[0],), cloud))
     g, b = torch.cat(grids), torch.cat(batch)
     feat = torch.randn(g.shape[0], cin, dtype=torch.float64)
     rb = build_rulebook(g, b, 3)
+    assert rb.unique == (extra_points == 0)
     out = conv(feat, rb)
     for cloud in (0, 1):
         m = b == cloud

@@ -47,7 +47,10 @@ def build_patches(offset: torch.Tensor, patch_size: int) -> PatchPartition:
     start_of_cloud = offset - counts
     num_clouds = counts.shape[0]
     npatch = torch.where(counts > 0, (counts + k - 1) // k, torch.zeros_like(counts))
-    num_patches = int(npatch.sum())
+    if num_clouds == 0:
+        raise ValueError("build_patches needs at least one cloud")
+    # one host sync: patch count, point count, whether any cloud is shorter than a patch (needs a key mask)
+    num_patches, total, short = torch.stack([npatch.sum(), offset[-1], ((counts > 0) & (counts < k)).any().long()]).tolist()
     cloud = torch.repeat_interleave(torch.arange(num_clouds, device=device), npatch, output_size=num_patches)
     first = torch.cumsum(npatch, 0) - npatch
     j = torch.arange(num_patches, device=device) - first[cloud]
@@ -56,9 +59,8 @@ def build_patches(offset: torch.Tensor, patch_size: int) -> PatchPartition:
     local = start[:, None] + torch.arange(k, device=device)[None, :]  # (P, K)
     valid = local < n[:, None]
     position = start_of_cloud[cloud][:, None] + torch.where(valid, local, torch.zeros_like(local))
-    key_mask = None if bool(valid.all()) else valid
+    key_mask = valid if short else None
     # Serialized position i -> its patch and column. Clouds stay contiguous in every order.
-    total = int(offset[-1]) if num_clouds else 0
     pos_cloud = torch.repeat_interleave(torch.arange(num_clouds, device=device), counts, output_size=total)
     li = torch.arange(total, device=device) - start_of_cloud[pos_cloud]
     pidx = torch.minimum(li // k, npatch[pos_cloud] - 1) + first[pos_cloud]

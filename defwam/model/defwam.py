@@ -119,15 +119,21 @@ class DefWAMConfig:
 
 
 def _check_points(name: str, x, ndim: int, last: int = 3) -> torch.Tensor:
+    """Shape / dtype check (finiteness: ``_check_finite``, one host sync for several tensors)."""
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     if x.ndim != ndim or x.shape[-1] != last:
         raise ValueError(f"{name} must have {ndim} dims ending in {last}, got shape {tuple(x.shape)}")
     if not x.is_floating_point():
         raise ValueError(f"{name} must be floating point, got {x.dtype}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} contains NaN or inf")
     return x
+
+
+def _check_finite(named: dict) -> None:
+    flags = torch.stack([torch.isfinite(x).all().to(named[next(iter(named))].device) for x in named.values()])
+    if not bool(flags.all()):
+        bad = [k for k, ok in zip(named, flags.tolist()) if not ok]
+        raise ValueError(f"{', '.join(bad)} contains NaN or inf")
 
 
 class DefWAM(nn.Module):
@@ -170,6 +176,7 @@ class DefWAM(nn.Module):
         gv = torch.ones(b, ng, dtype=torch.bool, device=dev) if gv is None else gv.to(dev).bool()
         if sv.shape != (b, ns) or gv.shape != (b, ng):
             raise ValueError(f"scene_valid must be ({b}, {ns}) and goal_valid ({b}, {ng}), got {tuple(sv.shape)} / {tuple(gv.shape)}")
+        _check_finite({"robot_hist": rh, "scene_hist": sh, "goal": goal})
         return rh.float(), sh.float(), goal.to(dev).float(), sv, gv
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -190,33 +197,33 @@ class DefWAM(nn.Module):
         pts = torch.cat([rh[:, 0], rh[:, 1], sh[:, 0], sh[:, 1], goal], dim=1)  # (B, T, 3)
         tcount = pts.shape[1]
         valid = torch.cat([torch.ones(b, 2 * nr, dtype=torch.bool, device=dev), sv, sv, gv], dim=1)  # (B, T)
-        types = torch.tensor([TYPE_ROBOT] * (2 * nr) + [TYPE_SCENE] * (2 * ns) + [TYPE_GOAL] * ng, device=dev)
-        frames = torch.tensor([FRAME_PREV] * nr + [FRAME_CUR] * nr + [FRAME_PREV] * ns + [FRAME_CUR] * ns
-                              + [FRAME_GOAL] * ng, device=dev)
-        coord = pts[valid]  # (N, 3), clouds contiguous and ascending
-        bidx = torch.arange(b, device=dev)[:, None].expand(b, tcount)[valid]
-        tok_type = types[None].expand(b, tcount)[valid]
-        tok_frame = frames[None].expand(b, tcount)[valid]
+        kinds = torch.tensor([TYPE_ROBOT * 3 + FRAME_PREV, TYPE_ROBOT * 3 + FRAME_CUR, TYPE_SCENE * 3 + FRAME_PREV,
+                              TYPE_SCENE * 3 + FRAME_CUR, TYPE_GOAL * 3 + FRAME_GOAL], device=dev)
+        token = torch.repeat_interleave(kinds, torch.tensor([nr, nr, ns, ns, ng], device=dev), output_size=tcount)
+        flat = valid.reshape(-1).nonzero().squeeze(1)  # (N,) valid tokens; clouds contiguous and ascending
+        coord = pts.reshape(-1, 3)[flat]
+        bidx = flat // tcount
+        tok = token[flat % tcount]
+        tok_type, tok_frame = tok // 3, tok % 3
         feat = (coord - self.center.to(coord.dtype)) / self.cfg.coord_scale
         if self.cfg.use_color:
             zeros = lambda n: torch.zeros(b, n, 3, device=dev)  # noqa: E731
             rc = batch.get("robot_color", zeros(nr)).to(dev).float()
             sc = batch.get("scene_color", zeros(ns)).to(dev).float()
             gc = batch.get("goal_color", zeros(ng)).to(dev).float()
-            col = torch.cat([rc, rc, sc, sc, gc], dim=1)[valid]
+            col = torch.cat([rc, rc, sc, sc, gc], dim=1).reshape(-1, 3)[flat]
             feat = torch.cat([feat, col], dim=1)
         extra = self.type_embedding(tok_type) + self.frame_embedding(tok_frame)
         # Points sharing a voxel are ordered by (token kind, x, y, z): a permutation-invariant tie-break.
         tie = torch.argsort(coord[:, 2], stable=True)
-        for key in (coord[:, 1], coord[:, 0], tok_type * 3 + tok_frame):
+        for key in (coord[:, 1], coord[:, 0], tok):
             tie = tie[torch.argsort(key[tie], stable=True)]
         bc = self.backbone.cfg
         point = Point.build(coord, bidx, b, feat, self.cfg.grid_size, depth=bc.serialization_depth,
                             orders=bc.orders, tiebreak=tie, shuffle_orders=self.training and bc.shuffle_orders)
         point = self.backbone(point, extra)
         out = point.feat
-        padded = out.new_zeros(b, tcount, out.shape[1])
-        padded[valid] = out
+        padded = out.new_zeros(b * tcount, out.shape[1]).index_copy(0, flat, out).view(b, tcount, -1)
         h = self.cfg.horizon
         robot_feat = padded[:, nr: 2 * nr]
         scene_feat = padded[:, 2 * nr + ns: 2 * nr + 2 * ns]
@@ -241,6 +248,7 @@ class DefWAM(nn.Module):
         if gt_r.shape != pred_r.shape or gt_s.shape != pred_s.shape:
             raise ValueError(f"robot_flow must be {tuple(pred_r.shape)} and scene_flow {tuple(pred_s.shape)}, "
                              f"got {tuple(gt_r.shape)} / {tuple(gt_s.shape)}")
+        _check_finite({"robot_flow": gt_r, "scene_flow": gt_s})
         b, _, ns, _ = gt_s.shape
         sv = batch.get("scene_valid")
         sv = torch.ones(b, ns, dtype=torch.bool, device=pred_r.device) if sv is None else sv.to(pred_r.device).bool()

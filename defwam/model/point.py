@@ -102,10 +102,8 @@ class Point:
             raise ValueError(f"grid_size must be > 0, got {grid_size}")
         batch = batch.long()
         counts = torch.bincount(batch, minlength=num_clouds)
-        if counts.shape[0] != num_clouds or bool((counts == 0).any()):
-            raise ValueError(f"every cloud index in [0, {num_clouds}) needs at least one point, got counts {counts.tolist()}")
-        if n > 1 and bool((batch[1:] < batch[:-1]).any()):
-            raise ValueError("batch must be non-decreasing (clouds contiguous and in ascending order)")
+        if counts.shape[0] != num_clouds:
+            raise ValueError(f"batch indices must lie in [0, {num_clouds}), got max {int(batch.max())}")
         offset = torch.cumsum(counts, 0)
         if grid_coord is None:
             cmin = torch.full((num_clouds, 3), float("inf"), dtype=coord.dtype, device=coord.device)
@@ -113,13 +111,22 @@ class Point:
             grid_coord = torch.floor((coord.detach() - cmin[batch]) / grid_size).long()
         else:
             grid_coord = grid_coord.long()
-            if bool((grid_coord < 0).any()):
-                raise ValueError("grid_coord must be non-negative")
+        if n == 0:
+            raise ValueError("a Point needs at least one point")
+        # one host sync for all checks: empty clouds, batch order, grid range
+        unsorted = (batch[1:] < batch[:-1]).any() if n > 1 else torch.zeros((), dtype=torch.bool, device=batch.device)
+        empty, unsorted, gmin, gmax = torch.stack([(counts == 0).any().long(), unsorted.long(), grid_coord.min(),
+                                                   grid_coord.max()]).tolist()
+        if empty:
+            raise ValueError(f"every cloud index in [0, {num_clouds}) needs at least one point, got counts {counts.tolist()}")
+        if unsorted:
+            raise ValueError("batch must be non-decreasing (clouds contiguous and in ascending order)")
+        if gmin < 0:
+            raise ValueError("grid_coord must be non-negative")
         if depth is None:
-            depth = max(1, int(grid_coord.max()).bit_length()) if n else 1
+            depth = max(1, int(gmax).bit_length())
         if depth > MAX_DEPTH:
             raise ValueError(f"serialization depth {depth} > {MAX_DEPTH}: use a larger grid_size or crop the clouds")
-        gmax = int(grid_coord.max()) if n else 0
         if gmax >= (1 << depth):
             raise ValueError(
                 f"a cloud spans {gmax + 1} voxels of {grid_size} m along one axis, more than 2**depth = {1 << depth}: "

@@ -34,14 +34,18 @@ class Rulebook:
     Attributes:
         voxel_of_point: (N,) int64 voxel index of each point.
         voxel_count: (V,) float points per voxel (>= 1).
-        neighbors: (V, k^3) int64 neighbour voxel index per offset, ``V`` (a zero row) where unoccupied.
+        neighbors: (V, k^3) int64 neighbour voxel index per offset, ``V`` (a zero row) where unoccupied. When every
+            point has its own voxel (``unique``), rows and entries are POINT indices instead (V == N), which
+            skips the per-voxel averaging and the scatter back.
         kernel_size: k.
+        unique: one point per voxel.
     """
 
     voxel_of_point: torch.Tensor
     voxel_count: torch.Tensor
     neighbors: torch.Tensor
     kernel_size: int
+    unique: bool = False
 
     @property
     def num_voxels(self) -> int:
@@ -72,11 +76,12 @@ def build_rulebook(grid_coord: torch.Tensor, batch: torch.Tensor, kernel_size: i
     if n == 0:
         empty = torch.zeros(0, dtype=torch.long, device=g.device)
         return Rulebook(empty, empty.float(), empty.view(0, kernel_size**3), kernel_size)
-    if bool((g < 0).any()):
+    gmin, gmax, bmax = torch.stack([g.min(), g.max(), b.max()]).tolist()  # one host sync
+    if gmin < 0:
         raise ValueError("grid_coord must be non-negative")
-    r = int(g.max()) + 2 * c + 1  # per-axis key range: shifted neighbours never alias another axis or cloud
-    if (int(b.max()) + 1) * r**3 >= 2**62:
-        raise ValueError(f"voxel keys overflow int64 (range {r} per axis, {int(b.max()) + 1} clouds)")
+    r = gmax + 2 * c + 1  # per-axis key range: shifted neighbours never alias another axis or cloud
+    if (bmax + 1) * r**3 >= 2**62:
+        raise ValueError(f"voxel keys overflow int64 (range {r} per axis, {bmax + 1} clouds)")
     key = ((b * r + (g[:, 0] + c)) * r + (g[:, 1] + c)) * r + (g[:, 2] + c)
     uniq, inv, counts = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
     v = uniq.shape[0]
@@ -85,6 +90,10 @@ def build_rulebook(grid_coord: torch.Tensor, batch: torch.Tensor, kernel_size: i
     nkey = uniq[:, None] + off_key[None, :]  # (V, k^3)
     pos = torch.searchsorted(uniq, nkey).clamp_(max=v - 1)
     found = uniq[pos] == nkey
+    if v == n:  # one point per voxel: index points directly
+        point_of_voxel = torch.empty_like(inv).scatter_(0, inv, torch.arange(n, device=g.device))
+        neighbors = torch.where(found, point_of_voxel[pos], torch.full_like(pos, n))[inv]
+        return Rulebook(inv, counts.to(torch.float32), neighbors, kernel_size, unique=True)
     neighbors = torch.where(found, pos, torch.full_like(pos, v))
     return Rulebook(inv, counts.to(torch.float32), neighbors, kernel_size)
 
@@ -103,12 +112,20 @@ def submanifold_conv(feat: torch.Tensor, rulebook: Rulebook, weight: torch.Tenso
     kk, cin, cout = weight.shape
     if kk != rulebook.kernel_size**3 or feat.shape[1] != cin:
         raise ValueError(f"weight {tuple(weight.shape)} does not match kernel {rulebook.kernel_size} / features {tuple(feat.shape)}")
+    w = weight.reshape(kk * cin, cout)
+    if rulebook.unique:  # neighbours are point indices; row N is the zero row
+        padded = torch.cat([feat, feat.new_zeros(1, cin)], dim=0)
+        gathered = padded[rulebook.neighbors].reshape(feat.shape[0], kk * cin)
+        w = w.to(gathered.dtype)
+        if bias is not None:
+            return torch.addmm(bias.to(gathered.dtype), gathered, w)
+        return gathered @ w
     v = rulebook.num_voxels
     vox = feat.new_zeros(v, cin).index_add(0, rulebook.voxel_of_point, feat)
     vox = vox / rulebook.voxel_count.to(feat.dtype)[:, None]
     vox = torch.cat([vox, vox.new_zeros(1, cin)], dim=0)  # row V: unoccupied neighbour
     gathered = vox[rulebook.neighbors].reshape(v, kk * cin)  # (V, k^3*C_in)
-    out = torch.matmul(gathered, weight.reshape(kk * cin, cout).to(gathered.dtype))
+    out = torch.matmul(gathered, w.to(gathered.dtype))
     if bias is not None:
         out = out + bias.to(out.dtype)
     return out[rulebook.voxel_of_point]
