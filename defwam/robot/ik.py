@@ -136,6 +136,8 @@ class DLSIK:
             res, E, Jtr = r.retarget(aux, target)
         else:
             res, E, JtJ, Jtr, aux = r.gauss_newton_terms(q, target)
+        if B == 1:
+            return self._lm_single(target, q, res, E, JtJ, Jtr, aux, eye)
         lam = torch.full((B,), cfg.damping, device=q.device, dtype=q.dtype)
         active = torch.ones(B, dtype=torch.bool, device=q.device)
         iters = torch.zeros(B, dtype=torch.long, device=q.device)
@@ -149,7 +151,8 @@ class DLSIK:
             dq = torch.linalg.solve(A, Jtr.unsqueeze(-1)).squeeze(-1)
             # the linear model predicts E(q + dq) = E - 2 dq.g + dq^T JtJ dq: stop, without evaluating the
             # step, where even the full step would gain less than rel_tolerance (noise floor reached)
-            pred = 2 * (dq * Jtr).sum(1) - (dq[:, :, None] * JtJ * dq[:, None, :]).sum((1, 2))
+            # (with A dq = g this is dq.g + lambda^2 |dq|^2)
+            pred = ((dq * Jtr).sum(1) + (lam * lam) * (dq * dq).sum(1))
             active = active & (pred > cfg.rel_tolerance * E)
             if not bool(active.any()):
                 break
@@ -168,4 +171,38 @@ class DLSIK:
             iters = iters + active.long()
             stalled = (~accept) & (lam >= cfg.damping_max)
             active = active & ~small & ~stalled
+        return q, res.norm(dim=-1).mean(1), iters, (JtJ, aux)
+
+    def _lm_single(self, target, q, res, E, JtJ, Jtr, aux, eye):
+        """The same LM loop for B = 1 with Python scalars for the bookkeeping (the control-step case:
+        a batch of one is overhead-bound, and this avoids ~20 tiny tensor ops per iteration)."""
+        cfg, r = self.cfg, self.robot
+        lam = cfg.damping
+        E_f = float(E)
+        tol2 = cfg.tolerance * cfg.tolerance
+        it = 0
+        for _ in range(cfg.max_iterations):
+            if E_f <= tol2:
+                break
+            dq = torch.linalg.solve(JtJ + (lam * lam) * eye, Jtr.unsqueeze(-1)).squeeze(-1)
+            pred = float((dq * Jtr).sum() + (lam * lam) * (dq * dq).sum())
+            if pred <= cfg.rel_tolerance * E_f:
+                break
+            big = float(dq.abs().max())
+            scale = min(1.0, cfg.max_step / max(big, 1e-12))
+            q_try = r.clamp(q + dq * scale)
+            res_t, E_t, JtJ_t, Jtr_t, aux_t = r.gauss_newton_terms(q_try, target)
+            E_t = float(E_t)
+            it += 1
+            if E_t < E_f:
+                small = (E_f - E_t) <= cfg.rel_tolerance * E_f
+                q, res, JtJ, Jtr, aux, E_f = q_try, res_t, JtJ_t, Jtr_t, aux_t, E_t
+                lam = max(lam * cfg.damping_down, cfg.damping_min)
+                if small:
+                    break
+            else:
+                lam = min(lam * cfg.damping_up, cfg.damping_max)
+                if lam >= cfg.damping_max:
+                    break
+        iters = torch.full((1,), it, dtype=torch.long, device=q.device)
         return q, res.norm(dim=-1).mean(1), iters, (JtJ, aux)
