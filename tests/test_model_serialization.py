@@ -201,6 +201,9 @@ def test_patch_partition_layout():
     assert slot[:128].tolist() == list(range(128))
     assert slot[128:150].tolist() == [2 * 64 + (j - 86) for j in range(128, 150)]
     assert slot[150:190].tolist() == [3 * 64 + j for j in range(40)]
+    # every cloud shorter than K: one patch each, padded only to the longest (rounded up to 8)
+    small = build_patches(torch.tensor([30, 50]), 64)
+    assert small.patch_size == 32 and small.position.shape == (2, 32) and small.key_mask.sum(1).tolist() == [30, 20]
 
 
 def _naive_attention(attn: SerializedAttention, feat, point, oi):
@@ -219,7 +222,7 @@ def _naive_attention(attn: SerializedAttention, feat, point, oi):
         o = torch.einsum("hij,jhd->ihd", w, v).reshape(-1, c)
         for row, pt in enumerate(members.tolist()):
             s_pos = int(point.inverse[oi][pt])
-            if int(part.slot_of_position[s_pos]) // attn.patch_size == p:
+            if int(part.slot_of_position[s_pos]) // part.patch_size == p:
                 out[pt] = o[row]
     return attn.proj(out)
 

@@ -38,7 +38,12 @@ class PatchPartition:
 
 
 def build_patches(offset: torch.Tensor, patch_size: int) -> PatchPartition:
-    """Cut each cloud (``offset``: (B,) cumulative counts, clouds non-empty) into patches of ``patch_size``."""
+    """Cut each cloud (``offset``: (B,) cumulative counts, clouds non-empty) into patches of ``patch_size``.
+
+    When every cloud is shorter than ``patch_size`` the patch length shrinks to the longest cloud (rounded up
+    to a multiple of 8): each cloud is one patch either way and filler slots are masked, so outputs are
+    unchanged while short levels cost less. ``PatchPartition.patch_size`` is the length actually used.
+    """
     k = int(patch_size)
     if k < 1:
         raise ValueError(f"patch_size must be >= 1, got {patch_size}")
@@ -49,8 +54,11 @@ def build_patches(offset: torch.Tensor, patch_size: int) -> PatchPartition:
     npatch = torch.where(counts > 0, (counts + k - 1) // k, torch.zeros_like(counts))
     if num_clouds == 0:
         raise ValueError("build_patches needs at least one cloud")
-    # one host sync: patch count, point count, whether any cloud is shorter than a patch (needs a key mask)
-    num_patches, total, short = torch.stack([npatch.sum(), offset[-1], ((counts > 0) & (counts < k)).any().long()]).tolist()
+    # one host sync: patch count, point count, longest and shortest cloud
+    num_patches, total, longest, shortest = torch.stack([npatch.sum(), offset[-1], counts.max(), counts.min()]).tolist()
+    if longest < k:  # every cloud fits one patch: pad only to the longest cloud (rounded up to 8); exact, masks
+        k = -(-longest // 8) * 8
+    short = shortest < k  # some patch has filler slots -> key mask
     cloud = torch.repeat_interleave(torch.arange(num_clouds, device=device), npatch, output_size=num_patches)
     first = torch.cumsum(npatch, 0) - npatch
     j = torch.arange(num_patches, device=device) - first[cloud]
