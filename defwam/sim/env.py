@@ -1,0 +1,326 @@
+"""The batched environment: robot (kinematic, defwam.robot) + rope or sand simulator + observations.
+
+Control at 10 Hz. Per ``step``: joint targets are approached at most ``joint_speed`` (arm, rad/s) and
+``finger_speed`` (finger, m/s); ONE batched FK call at the new joints gives the collider boxes (fingers /
+paddle blade) and the robot points; the simulator interpolates every box pose between the frame's start
+and end over its substeps (so colliders move smoothly and carry a velocity for friction); then grasping is
+updated and the observation is assembled.
+
+Grasp (gripper): ``Action.grasp`` True drives the finger toward 0 (closed), False toward
+``joint_targets[:, -1]``. When the pads would squeeze beads (any bead between the pads at the start of
+the frame, or beads already held) the finger stops at one bead radius (pad gap = rope diameter). At the
+end of a frame with grasp True and pad gap <= 2 r + ``rope.grasp_margin``, the beads between the pads
+(inside the pads' footprint, padded by r / 2) are attached kinematically to the frame midway between the
+pads and follow it rigidly; grasp False releases them at once. Open or closing fingers push beads they
+touch (box contact with friction).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from defwam.sim.config import EnvConfig
+from defwam.sim.obstacles import Obstacle, matrix_to_quat_xyzw, pack_obstacles, sample_obstacle_points
+from defwam.sim.scenes import SCENE_KEYS, make_stand, random_rope, random_sand, rope_clear_of
+from defwam.sim.types import Action, Observation
+
+FRAME_DT = 0.1
+
+
+def make_env(task: str = "rope", **overrides) -> "Env":
+    """Env for ``task`` ("rope" | "rope-hang" | "granular"); overrides are EnvConfig fields (nested configs
+    as dicts or config objects), e.g. ``make_env("granular", num_envs=16, granular={"num_particles": 5000})``."""
+    return Env(EnvConfig(task=task, **overrides))
+
+
+class Env:
+    """E batched environments of one task (see module docstring). Use ``make_env`` or ``Env(EnvConfig(...))``.
+
+    Attributes: cfg, robot (defwam.robot.RobotModel, CPU, float64), num_envs, dof, num_scene_points (N_s),
+    num_robot_points (N_r), num_obstacle_points (N_o), obstacles (per env list of Obstacle), t.
+    """
+
+    def __init__(self, cfg: EnvConfig):
+        from defwam.robot import RobotConfig, RobotModel
+
+        self.cfg = cfg
+        self.task = cfg.task
+        self.num_envs = E = cfg.num_envs
+        rkw = {"kind": cfg.robot_kind}
+        if cfg.robot_num_points is not None:
+            rkw["num_points"] = cfg.robot_num_points
+        self.robot = RobotModel(RobotConfig(**rkw), device="cpu", dtype=torch.float64)
+        self.dof = int(self.robot.dof)
+        self.num_robot_points = int(self.robot.num_points)
+        self.lower = self.robot.lower.numpy().astype(np.float64)
+        self.upper = self.robot.upper.numpy().astype(np.float64)
+        self.home_q = self.robot.home_q.numpy().astype(np.float64)
+        self.is_gripper = cfg.robot_kind == "gripper"
+        if cfg.task in ("rope", "rope-hang"):
+            from defwam.sim.rope import RopeSim
+
+            self.num_scene_points = cfg.rope.num_particles
+            self.sim = RopeSim(cfg.rope, E, cfg.device, max_boxes=2, max_obstacles=3 if cfg.task == "rope-hang" else 0)
+        else:
+            from defwam.sim.granular import GranularSim
+
+            self.num_scene_points = cfg.granular.num_particles
+            self.sim = GranularSim(cfg.granular, E, cfg.device)
+        self.num_obstacle_points = cfg.num_obstacle_points if cfg.task == "rope-hang" else 0
+        self.camera = None
+        if cfg.partial:
+            from defwam.sim.camera import DepthCamera
+
+            self.camera = DepthCamera(cfg.camera, E, cfg.device)
+        self.obstacles: list[list[Obstacle]] = [[] for _ in range(E)]
+        self.scene_info: list[dict] = [{} for _ in range(E)]
+        self.t = 0
+        self._ready = False
+
+    # ------------------------------------------------------------------ helpers
+    def _fk(self, q: np.ndarray):
+        """One batched FK at q (E, dof): robot points (E, N_r, 3) and box poses (pos (E, B, 3), quat xyzw
+        (E, B, 4), half (E, B, 3))."""
+        qt = torch.from_numpy(q)
+        with torch.no_grad():
+            pts = self.robot.fk_points(qt).numpy().astype(np.float32)
+            boxes = self.robot.collision_boxes(qt)
+        T = np.stack([b[1].numpy() for b in boxes], axis=1)  # (E, B, 4, 4)
+        half = np.stack([b[2].numpy() for b in boxes], axis=0)  # (B, 3)
+        pos = T[..., :3, 3]
+        quat = matrix_to_quat_xyzw(T[..., :3, :3])
+        return pts, (pos, quat, np.broadcast_to(half, pos.shape).copy(), T)
+
+    def _pad_frame(self, boxes):
+        """Midway frame between the finger pads: pos (E, 3), quat xyzw (E, 4), closing axis (E, 3), gap (E,)."""
+        pos, quat, half, T = boxes
+        c_l, c_r = pos[:, 0], pos[:, 1]
+        mid = 0.5 * (c_l + c_r)
+        ax = c_r - c_l
+        dist = np.linalg.norm(ax, axis=1, keepdims=True)
+        ax = ax / np.maximum(dist, 1e-12)
+        R = T[:, 0, :3, :3]
+        # half thickness of each pad along the closing axis
+        th_l = np.sum(np.abs(np.einsum("eji,ej->ei", T[:, 0, :3, :3], ax)) * half[:, 0], axis=1)
+        th_r = np.sum(np.abs(np.einsum("eji,ej->ei", T[:, 1, :3, :3], ax)) * half[:, 1], axis=1)
+        gap = dist[:, 0] - th_l - th_r
+        return mid, matrix_to_quat_xyzw(R), ax, gap, R
+
+    def _between_pads(self, x: np.ndarray, boxes, slack: float) -> np.ndarray:
+        """(E, N) bool: beads x (E, N, 3) inside the slab between the pads' inner faces (+ slack) and within
+        the pads' footprint (+ slack) in the two other directions."""
+        mid, _, ax, gap, R = self._pad_frame(boxes)
+        half = boxes[2][:, 0]  # (E, 3) left pad half extents (pads are mirror images)
+        d = x - mid[:, None]
+        s = np.einsum("enk,ek->en", d, ax)
+        ok = np.abs(s) <= (0.5 * gap)[:, None] + slack
+        # the two pad axes most orthogonal to the closing axis
+        align = np.abs(np.einsum("eji,ej->ei", R, ax))  # (E, 3) |R[:, i] . ax|
+        for e_ax in range(3):
+            lateral = np.einsum("enk,ek->en", d, R[:, :, e_ax])
+            lim = half[:, e_ax][:, None] + slack
+            is_closing = (align[:, e_ax] > 0.7)[:, None]
+            ok &= is_closing | (np.abs(lateral) <= lim)
+        return ok
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, seed: int | list[int] = 0, scene_config: dict | None = None) -> Observation:
+        """Seeded reset of every environment. seed: int (env i gets seed + i) or a list of E ints.
+        scene_config: optional dict, keys in ``defwam.sim.scenes.SCENE_KEYS``. -> Observation."""
+        E = self.num_envs
+        seeds = [int(seed) + i for i in range(E)] if np.isscalar(seed) else [int(s) for s in seed]
+        if len(seeds) != E:
+            raise ValueError(f"reset: got {len(seeds)} seeds for num_envs={E}")
+        sc = dict(scene_config or {})
+        unknown = set(sc) - set(SCENE_KEYS)
+        if unknown:
+            raise ValueError(f"scene_config: unknown keys {sorted(unknown)}; known: {sorted(SCENE_KEYS)}")
+        rngs = [np.random.default_rng(s) for s in seeds]
+        Ns = self.num_scene_points
+        parts = np.zeros((E, Ns, 3))
+        explicit = None
+        if "particles" in sc:
+            explicit = np.asarray(sc["particles"], np.float64)
+            if explicit.shape == (Ns, 3):
+                explicit = np.broadcast_to(explicit, (E, Ns, 3))
+            if explicit.shape != (E, Ns, 3) or not np.all(np.isfinite(explicit)):
+                raise ValueError(f"scene_config['particles']: expected finite ({Ns}, 3) or ({E}, {Ns}, 3), got {np.shape(sc['particles'])}")
+        self.obstacles = [[] for _ in range(E)]
+        self.scene_info = [{"seed": seeds[e]} for e in range(E)]
+        obst_pts = np.zeros((E, self.num_obstacle_points, 3), np.float32)
+        for e in range(E):
+            rng = rngs[e]
+            if self.task == "rope-hang":
+                self.obstacles[e] = make_stand(rng, sc.get("stand"))
+            if self.task in ("rope", "rope-hang"):
+                if explicit is not None:
+                    parts[e] = explicit[e]
+                else:
+                    for _attempt in range(200):
+                        p, shape = random_rope(self.cfg.rope, rng, sc.get("shape"), sc.get("center"), sc.get("yaw"))
+                        if rope_clear_of(p, self.obstacles[e], 0.015):
+                            break
+                    else:
+                        raise ValueError("scene_config: could not place the rope clear of the stand")
+                    parts[e] = p
+                    self.scene_info[e]["shape"] = shape
+            else:
+                g = self.cfg.granular
+                if explicit is not None:
+                    parts[e] = explicit[e]
+                else:
+                    parts[e], pile = random_sand(g, rng, sc.get("pile"))
+                    self.scene_info[e]["pile"] = pile
+                self.obstacles[e] = _tray_boxes(g)
+            if self.num_obstacle_points:
+                obst_pts[e] = sample_obstacle_points(self.obstacles[e], self.num_obstacle_points, rng)
+        self.obstacle_points = obst_pts
+        # robot
+        q = self.home_q[None].repeat(E, 0)
+        if "q" in sc:
+            qq = np.asarray(sc["q"], np.float64)
+            if qq.shape == (self.dof,):
+                qq = np.broadcast_to(qq, (E, self.dof))
+            if qq.shape != (E, self.dof) or not np.all(np.isfinite(qq)):
+                raise ValueError(f"scene_config['q']: expected finite ({self.dof},) or ({E}, {self.dof})")
+            q = np.clip(qq, self.lower, self.upper)
+        self.q = q.copy()
+        self.grasp_cmd = np.zeros(E, bool)
+        self.robot_points, self.boxes = self._fk(self.q)
+        self.sim.set_state(parts)
+        if self.task == "rope-hang":
+            self.sim.set_obstacles(pack_obstacles(self.obstacles, 3))
+        self.t = 0
+        self._ready = True
+        if self.task == "granular":
+            for _ in range(self.cfg.granular.settle_frames):
+                self._advance_physics(self.boxes, self.boxes)
+        return self.observe()
+
+    # ------------------------------------------------------------------ step
+    def _advance_physics(self, b0, b1) -> None:
+        if self.task == "granular":
+            p0, q0, h0, _ = b0
+            p1, q1, _, _ = b1
+            self.sim.set_paddle(p0[:, 0], q0[:, 0], p1[:, 0], q1[:, 0], h0[:, 0], FRAME_DT)
+        else:
+            self.sim.set_boxes(b0[0], b0[1], b1[0], b1[1], b0[2])
+            m0, qq0, *_ = self._pad_frame(b0)
+            m1, qq1, *_ = self._pad_frame(b1)
+            self.sim.set_attach_frames(m0, qq0, m1, qq1)
+        self.sim.step_frame(FRAME_DT)
+
+    def step(self, action: Action) -> Observation:
+        """Advance one 0.1 s control frame. action.joint_targets (E, dof), action.grasp (E,)."""
+        if not self._ready:
+            raise RuntimeError("call reset() before step()")
+        if not isinstance(action, Action):
+            raise TypeError(f"step expects an Action, got {type(action).__name__}")
+        E = self.num_envs
+        if action.joint_targets.shape != (E, self.dof):
+            raise ValueError(f"Action.joint_targets: expected ({E}, {self.dof}), got {action.joint_targets.shape}")
+        tgt = np.clip(action.joint_targets.astype(np.float64), self.lower, self.upper)
+        q0 = self.q
+        q1 = q0.copy()
+        na = self.dof - 1 if self.is_gripper else self.dof
+        lim = self.cfg.joint_speed * FRAME_DT
+        q1[:, :na] = q0[:, :na] + np.clip(tgt[:, :na] - q0[:, :na], -lim, lim)
+        if self.is_gripper:
+            grasp = action.grasp.astype(bool)
+            ftgt = np.where(grasp, 0.0, tgt[:, -1])
+            flim = self.cfg.finger_speed * FRAME_DT
+            qf = q0[:, -1] + np.clip(ftgt - q0[:, -1], -flim, flim)
+            r = self.cfg.rope.radius
+            x = self.sim.positions()
+            touching = self._between_pads(x, self.boxes, slack=r).any(axis=1) | self.sim.held_mask.any(axis=1)
+            stop = grasp & touching & (qf < r)
+            qf = np.where(stop, np.maximum(qf, np.minimum(q0[:, -1], r)), qf)
+            q1[:, -1] = qf
+            self.grasp_cmd = grasp
+        q1 = np.clip(q1, self.lower, self.upper)
+        pts1, boxes1 = self._fk(q1)
+        self._advance_physics(self.boxes, boxes1)
+        self.q, self.robot_points, self.boxes = q1, pts1, boxes1
+        if self.is_gripper:
+            self.sim.release(~self.grasp_cmd)
+            _, _, _, gap, _ = self._pad_frame(boxes1)
+            r = self.cfg.rope.radius
+            closed = self.grasp_cmd & (gap <= 2 * r + self.cfg.rope.grasp_margin)
+            if closed.any():
+                x = self.sim.positions()
+                between = self._between_pads(x, boxes1, slack=0.5 * r) & closed[:, None]
+                if between.any():
+                    mid, quat, *_ = self._pad_frame(boxes1)
+                    self.sim.attach(between, mid, quat)
+        self.t += 1
+        return self.observe()
+
+    # ------------------------------------------------------------------ observe
+    def observe(self) -> Observation:
+        """The current Observation (no physics)."""
+        if not self._ready:
+            raise RuntimeError("call reset() first")
+        x = self.sim.positions()
+        vel = self.sim.velocities()
+        E, Ns = self.num_envs, self.num_scene_points
+        if self.camera is not None:
+            cc = self.cfg.camera
+            occ = [(self.robot_points, cc.robot_point_radius)]
+            if self.num_obstacle_points:
+                occ.append((self.obstacle_points, cc.obstacle_point_radius))
+            visible = self.camera.visible(x, self.scene_point_radius, occ)
+        else:
+            visible = np.ones((E, Ns), bool)
+        held = self.sim.held_mask if self.task != "granular" else np.zeros((E, Ns), bool)
+        return Observation(
+            robot_points=self.robot_points.copy(),
+            scene_points=x.astype(np.float32),
+            visible=visible,
+            obstacle_points=self.obstacle_points.copy(),
+            joints=self.q.astype(np.float32),
+            grasp=self.grasp_cmd.copy(),
+            held=held,
+            particle_vel=vel.astype(np.float32),
+            t=self.t,
+        )
+
+    @property
+    def scene_point_radius(self) -> float:
+        """Radius a scene particle is drawn / rasterized with, metres."""
+        if self.cfg.camera.scene_point_radius is not None:
+            return self.cfg.camera.scene_point_radius
+        if self.task == "granular":
+            g = self.cfg.granular
+            return 0.6 * g.dx / g.particles_per_cell ** (1 / 3)
+        return self.cfg.rope.radius
+
+    def obstacles_dict(self) -> list[list[dict]]:
+        """Per environment, JSON-friendly obstacle descriptions (type, pose, size) for the UI."""
+        return [[o.to_dict() for o in obs] for obs in self.obstacles]
+
+    def random_action(self, rng: np.random.Generator, scale: float = 0.3) -> Action:
+        """Joint targets = current joints + uniform noise of ``scale`` rad (finger: random opening), random grasp."""
+        E = self.num_envs
+        tgt = self.q + rng.uniform(-scale, scale, size=(E, self.dof))
+        if self.is_gripper:
+            tgt[:, -1] = rng.uniform(0.0, 0.04, size=E)
+        return Action(np.clip(tgt, self.lower, self.upper).astype(np.float32), rng.uniform(size=E) < 0.5)
+
+
+def _tray_boxes(g) -> list[Obstacle]:
+    """The tray as boxes for the UI (floor + 4 walls, 5 mm thick); the MPM treats them as boundaries."""
+    (x0, x1), (y0, y1), _ = g.tray_bounds
+    t, H, z = 0.005, g.tray_wall_height, g.tray_floor
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    hx, hy = 0.5 * (x1 - x0), 0.5 * (y1 - y0)
+    q = [1, 0, 0, 0]
+    return [
+        Obstacle("box", [cx, cy, z - t], q, [hx + 2 * t, hy + 2 * t, t], name="tray_floor"),
+        Obstacle("box", [x0 - t, cy, z + H / 2], q, [t, hy + 2 * t, H / 2], name="tray_wall_x0"),
+        Obstacle("box", [x1 + t, cy, z + H / 2], q, [t, hy + 2 * t, H / 2], name="tray_wall_x1"),
+        Obstacle("box", [cx, y0 - t, z + H / 2], q, [hx, t, H / 2], name="tray_wall_y0"),
+        Obstacle("box", [cx, y1 + t, z + H / 2], q, [hx, t, H / 2], name="tray_wall_y1"),
+    ]
