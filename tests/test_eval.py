@@ -64,3 +64,52 @@ def test_eval_config_validation():
     with pytest.raises(ValueError):
         EvalConfig(val_fraction=1.5)
     assert "final_l2" in COLUMNS and "success" in COLUMNS
+
+
+@pytest.fixture(scope="module")
+def tiny_setup(tmp_path_factory):
+    """A 3-episode rope play dataset (real simulator + scripted play) and a tiny random-init checkpoint."""
+    import torch
+
+    from defwam.data.generate import DatagenConfig, generate
+    from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
+
+    root = tmp_path_factory.mktemp("evalsetup")
+    generate(DatagenConfig(task="rope", episodes=3, steps=10, out=str(root / "data"), batch=3), progress=False)
+    torch.manual_seed(0)
+    save_checkpoint(root / "ckpt", DefWAM(DefWAMConfig(preset="tiny", horizon=4)),
+                    extra={"data_config": {"val_fraction": 0.34, "split_seed": 0}})
+    return root
+
+
+def test_defwam_eval_end_to_end(tiny_setup, tmp_path, capsys):
+    from defwam.cli import main
+    from defwam.data import goals_from_dataset
+    from defwam.policy.rollout import RolloutRecord
+
+    out = tmp_path / "eval"
+    rc = main(["eval", "--task", "rope", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
+               "--trials", "2", "--max-steps", "3", "--out", str(out), "--no-progress", "--filmstrip-trials", "2"])
+    assert rc == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["trials"] == 2 and last["held_out_pairs"] == 1
+    for name in ("trials.csv", "results.md", "summary.json", "box_l2.png", "filmstrip.png"):
+        assert (out / name).exists(), name
+    with open(out / "trials.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 and list(rows[0]) == COLUMNS
+    val = goals_from_dataset(tiny_setup / "data", split="val", val_fraction=0.34)
+    assert len(val) == 1
+    for i, r in enumerate(rows):
+        assert int(r["episode_id"]) == val[0].episode_id and int(r["policy_seed"]) == i
+        assert float(r["start_mismatch"]) < 1e-6                      # start restored exactly from the data
+        assert float(r["init_l2"]) == pytest.approx(val[0].init_l2, rel=1e-4, abs=1e-6)
+        rec = RolloutRecord.load(out / "records" / f"trial_{i:03d}")
+        assert np.array_equal(rec["goal"], val[0].goal_points)       # the held-out goal
+        assert np.allclose(rec["scene_points"][0], val[0].start_scene_points, atol=1e-6)
+        assert float(r["final_l2"]) == pytest.approx(rec.summary["final_metrics"]["l2"], rel=1e-5)
+    md = (out / "results.md").read_text()
+    assert "Init L2" in md and "2 trials" in md
+    # the dataset must match the task
+    assert main(["eval", "--task", "granular", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
+                 "--trials", "1", "--out", str(tmp_path / "g"), "--no-progress"]) == 2

@@ -109,22 +109,30 @@ def trial_specs(data: str | Path, val_fraction: float = 0.1, split_seed: int = 0
                       start_scene=np.asarray(s.start_scene_points, np.float32)) for s in specs]
 
 
-def prepare_start(env, spec: TrialSpec, max_steps: int = 40, tol: float = 0.02):
+def prepare_start(env, spec: TrialSpec, max_steps: int = 40):
     """Reset ``env`` to the episode's start; returns ``(observation, scene mismatch in metres)``.
 
     The play data's recorded frame 0 comes after an unrecorded prelude that moved the robot from home to a
-    random start pose. When the env offers ``set_state`` the recorded start (joints and particles) is
-    restored exactly; otherwise the env is reset with the episode's seed / scene config and the arm is
-    driven to the recorded start joints (gripper open) for up to ``max_steps`` steps. The mismatch is the
-    mean per-particle distance between the resulting and the recorded start scene (0 when not known).
+    random start pose, so ``reset(seed)`` alone does not reproduce it. The env is reset with the episode's
+    seed (which also rebuilds the same rope-hang stand) and ``scene_config`` extended by the recorded start
+    particles (``"particles"``) and joints (``"q"``), which ``Env.reset`` places exactly (velocities zero;
+    granular sand then settles for ``granular.settle_frames``). Envs without those keys (a ValueError on
+    them) are reset plainly and the arm is driven to the start joints for up to ``max_steps`` steps. The
+    mismatch is the mean per-particle distance between the resulting and the recorded start scene.
     """
     from defwam.sim.types import Action
 
-    obs = env.reset(int(spec.env_seed), spec.scene_config) if spec.scene_config is not None else env.reset(int(spec.env_seed))
+    sc = dict(spec.scene_config or {})
+    exact = dict(sc)
+    if spec.start_scene is not None:
+        exact["particles"] = np.asarray(spec.start_scene, np.float64)
     if spec.start_joints is not None:
-        if hasattr(env, "set_state") and spec.start_scene is not None:
-            obs = env.set_state(joints=spec.start_joints[None], scene_points=spec.start_scene[None])
-        else:
+        exact["q"] = np.asarray(spec.start_joints, np.float64)
+    try:
+        obs = env.reset(int(spec.env_seed), exact)
+    except ValueError:
+        obs = env.reset(int(spec.env_seed), sc or None)
+        if spec.start_joints is not None:
             target = np.asarray(spec.start_joints, np.float32)[None]
             for _ in range(max_steps):
                 if np.abs(obs.joints - target).max() < 1e-3:

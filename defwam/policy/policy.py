@@ -157,9 +157,10 @@ class DefWAMPolicy:
             cfg = PolicyConfig.from_dict(d)
         self.cfg = cfg
         self.device = torch.device(self.cfg.device)
-        if torch.device(getattr(robot, "device", "cpu")) != self.device:
-            # RobotModel.to() works in place; build our own copy so a robot shared with the env stays put
-            robot = type(robot)(robot.cfg, device=self.device)
+        if torch.device(getattr(robot, "device", "cpu")) != self.device or getattr(robot, "dtype", torch.float32) != torch.float32:
+            # RobotModel.to() works in place; build our own float32 copy on our device so a robot shared with
+            # the env (the Env keeps a float64 CPU one) stays as it is
+            robot = type(robot)(robot.cfg, device=self.device, dtype=torch.float32)
         self.robot = robot
         if ik is None:
             from defwam.robot.ik import DLSIK

@@ -1,4 +1,9 @@
-"""``RolloutRecord``: everything one closed-loop rollout saw, did and imagined (npz + JSON, atomic).
+"""Closed-loop rollouts (``run_rollout``) and their record (``RolloutRecord``: npz + JSON, atomic).
+
+``run_rollout(env, policy, goal)`` resets the env, steps ``policy.act`` until the goal distance stops
+improving (``RolloutConfig.patience``) or the step budget runs out, then (rope-hang) opens the gripper and
+lets the rope settle, measures the final full state (``defwam.eval.metrics.shape_metrics``, rope-hang
+success) and returns a ``RolloutRecord``: everything the rollout saw, did and imagined.
 
 On disk a record is a directory with two files:
 

@@ -1,0 +1,151 @@
+"""The closed loop in the real simulator: a real (tiny, random-init) DefWAM checkpoint end to end, IK
+tracking of a scripted reachable motion through the env, steering against the real stand, the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from defwam.policy.policy import DefWAMPolicy, PolicyConfig
+from defwam.policy.rollout import RolloutConfig, RolloutRecord, run_rollout
+from defwam.policy.steering import SteeringConfig
+
+from test_policy import DQ, ReachableMotion
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny"
+    save_checkpoint(path, DefWAM(DefWAMConfig(preset="tiny", horizon=4)),
+                    extra={"data_config": {"num_scene_points": 64, "num_goal_points": 48, "val_fraction": 0.34}})
+    return path
+
+
+@pytest.fixture(scope="module")
+def hang_env():
+    from defwam.sim import make_env
+
+    return make_env("rope-hang")
+
+
+def test_tiny_checkpoint_closed_loop_with_steering_writes_a_record_that_reloads(ckpt, hang_env, tmp_path):
+    env = hang_env
+    goal = env.reset(11).scene_points[0].copy()
+    pol = DefWAMPolicy.from_checkpoint(ckpt, env.robot, PolicyConfig(
+        execute_steps=2, steer=True, steering=SteeringConfig(samples=3, depth=2, sigma=0.02, seed=1)))
+    assert pol.cfg.num_scene_points == 64 and pol.cfg.num_goal_points == 48   # from the checkpoint's data config
+    rec = run_rollout(env, pol, goal, task="rope-hang", cfg=RolloutConfig(max_steps=4, settle_steps=2), seed=3)
+    a = rec.arrays
+    T, P = 6, 2                                                   # 4 policy steps + 2 settle; replans every 2
+    N_r, N_s = env.num_robot_points, env.num_scene_points
+    assert a["robot_points"].shape == (T + 1, N_r, 3) and a["scene_points"].shape == (T + 1, N_s, 3)
+    assert a["action_joints"].shape == (T, env.dof) and a["settling"].tolist() == [False] * 4 + [True] * 2
+    assert a["pred_index"].tolist() == [0, 0, 1, 1, -1, -1] and a["plan_step"].tolist() == [0, 1, 0, 1, -1, -1]
+    assert a["pred_robot"].shape == (P, 4, N_r, 3) and a["pred_scene"].shape == (P, 4, 64, 3)
+    assert a["imagined_scene"].shape == (P, 3, 2, 4, 64, 3) and a["scene_collision"].shape == (P, 3, 2, 4, 64)
+    assert a["goal_model"].shape == (48, 3) and a["obstacle_points"].shape == (env.num_obstacle_points, 3)
+    # the executed actions are the plans' IK solutions
+    assert np.allclose(a["action_joints"][1], a["ik_q"][0, 1]) and np.allclose(a["action_joints"][2], a["ik_q"][1, 0])
+    # the first frame equals the reset state and the goal distance is the per-particle L2
+    assert np.allclose(a["goal_distance"][0], np.linalg.norm(a["scene_points"][0] - goal, axis=1).mean(), atol=1e-6)
+    s = rec.summary
+    assert s["steps"] == 4 and s["settle_steps"] == 2 and s["num_predictions"] == 2
+    assert s["success"] in (True, False) and "on_peg" in s["success_details"]
+    assert set(s["final_metrics"]) >= {"l2", "chamfer", "emd", "hausdorff", "iou"}
+    out = rec.save(tmp_path / "rec")
+    back = RolloutRecord.load(out)
+    assert back.config["policy"]["steering"]["samples"] == 3 and back.config["task"] == "rope-hang"
+    assert back.summary == json.loads(json.dumps(rec.summary))
+    for k, v in a.items():
+        assert back[k].dtype == v.dtype and np.array_equal(back[k], v), k
+
+
+def test_executed_robot_points_track_the_predicted_robot_flow():
+    """A scripted predictor emits a reachable joint-space motion as robot point flow; after IK and the env
+    step, the observed robot points must match the predicted points of that step within 2 mm."""
+    from defwam.sim import make_env
+
+    env = make_env("rope")
+    obs = env.reset(0)
+    pred = ReachableMotion(env.robot, DQ, horizon=4)
+    pol = DefWAMPolicy(pred, env.robot, PolicyConfig(execute_steps=3))
+    pol.reset(obs, obs.scene_points[0])
+    errs = []
+    for _ in range(6):
+        action, info = pol.act(obs)
+        plan, k = pol._plan, info["plan_step"]
+        obs = env.step(action)
+        errs.append(np.linalg.norm(obs.robot_points[0] - plan["pred_robot"][0, k], axis=1).mean())
+    assert pred.calls == 2
+    assert max(errs) < 2e-3, errs
+    # and the motion was real: the robot moved several centimetres
+    assert np.linalg.norm(obs.robot_points[0] - env.robot.fk_points(torch.as_tensor(env.home_q)[None]).numpy()[0], axis=1).mean() > 0.02
+
+
+def test_steering_flags_the_real_stand(hang_env):
+    """Against the env's own obstacle points: a robot motion straight into the peg collides for the
+    unperturbed sample; the flags equal a brute-force distance check."""
+    from defwam.policy.steering import steer
+
+    env = hang_env
+    obs = env.reset(5)
+    peg = [o for o in env.obstacles[0] if o.name == "peg"][0]
+    r = torch.from_numpy(obs.robot_points[0])
+    s = torch.from_numpy(obs.scene_points[0])
+    shift = torch.from_numpy(peg.position.astype(np.float32)) - r.mean(0)          # robot centre -> peg centre
+
+    class IntoPeg:
+        def predict(self, rh, sh, g):
+            v = (rh[:, 1] - rh[:, 0]).mean(1)                                       # (B, 3) per-sample velocity
+            h = torch.arange(1, 5, dtype=torch.float32).view(1, 4, 1, 1) / 4
+            return (h * (shift + 4 * v)[:, None, None]).expand(-1, 4, rh.shape[2], 3).clone(), torch.zeros(sh.shape[0], 4, sh.shape[2], 3)
+
+    cfg = SteeringConfig(samples=6, sigma=0.05, depth=1, robot_margin=0.01, scene_margin=0.005, seed=2)
+    res = steer(IntoPeg(), torch.stack([r, r])[None], torch.stack([s, s])[None], s[None], [obs.obstacle_points[0]], cfg)
+    assert int(res.collision_count[0, 0]) > 0
+    pts = res.imagined_robot[0].reshape(-1, 3).numpy()
+    d = np.linalg.norm(pts[:, None] - obs.obstacle_points[0][None], axis=-1).min(1)
+    assert np.array_equal(res.robot_collision[0].reshape(-1).numpy(), d < 0.01)
+    free = (res.collision_count[0] == 0).nonzero().flatten()
+    if len(free):
+        assert int(res.chosen[0]) == int(free[0]) and not bool(res.fallback[0])
+    else:
+        assert bool(res.fallback[0]) and int(res.chosen[0]) == int(torch.argmin(res.collision_count[0]))
+
+
+def test_partial_views_run(ckpt):
+    from defwam.sim import make_env
+
+    env = make_env("rope", partial=True)
+    goal = env.reset(2).scene_points[0].copy()
+    pol = DefWAMPolicy.from_checkpoint(ckpt, env.robot, PolicyConfig(execute_steps=1, num_scene_points=32))
+    rec = run_rollout(env, pol, goal, task="rope", cfg=RolloutConfig(max_steps=2), seed=0)  # seed 0: 2 beads hidden
+    vis = rec["visible"]
+    assert not vis.all()                                          # the camera hides some beads
+    for p, t in enumerate(rec["pred_t"]):
+        assert np.all(vis[t][rec["scene_index"][p]])              # model points are visible ones
+
+
+def test_rollout_cli_prints_json_last_and_writes_the_record(ckpt, tmp_path, capsys):
+    from defwam.cli import main
+    from defwam.sim import make_env
+
+    goal = make_env("rope").reset(9).scene_points[0]
+    np.save(tmp_path / "goal.npy", goal)
+    out = tmp_path / "rec"
+    rc = main(["rollout", "--task", "rope", "--checkpoint", str(ckpt), "--goal", str(tmp_path / "goal.npy"),
+               "--max-steps", "3", "--seed", "1", "--out", str(out), "--steer", "--samples", "2", "--depth", "1"])
+    assert rc == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["steps"] == 3 and last["record"] == str(out) and last["final_distance"] > 0
+    rec = RolloutRecord.load(out)
+    assert rec.steered and rec["imagined_robot"].shape[1:3] == (2, 1)
+    # bad goals are refused with a clear error (exit code 2, no traceback)
+    np.save(tmp_path / "bad.npy", np.zeros((5, 3)))
+    assert main(["rollout", "--task", "rope", "--checkpoint", str(ckpt), "--goal", str(tmp_path / "bad.npy"),
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "one point per particle" in capsys.readouterr().err
