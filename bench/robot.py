@@ -70,6 +70,8 @@ def main() -> int:
         t_fk = timeit(lambda: robot.fk_points(q))
         t_fkj = timeit(lambda: robot.points_and_jacobian(q))
         t_pk = timeit(lambda: robot.pk_chain.to(device=dev).forward_kinematics(pkq))
+        tgt0 = robot.fk_points(q)
+        t_gn = timeit(lambda: robot.gauss_newton_terms(q, tgt0))
         # one IK step: target = FK of a config ~one control step away (0.05 rad per joint), from q
         q_next = robot.clamp(q + (torch.rand(B, robot.dof, generator=g).to(dev) * 2 - 1) * 0.05)
         tgt1 = robot.fk_points(q_next)
@@ -101,7 +103,7 @@ def main() -> int:
         ikc = DLSIK(robot, IKConfig(max_iterations=100))
         rc = ikc.solve(tc, robot.home_q.expand(B, -1))
         fig[f"B{B}"] = dict(
-            fk_ms=t_fk, fk_jac_ms=t_fkj, pk_fk_all_frames_ms=t_pk, ik_step_ms=t_ik1,
+            fk_ms=t_fk, fk_jac_ms=t_fkj, gn_terms_ms=t_gn, pk_fk_all_frames_ms=t_pk, ik_step_ms=t_ik1,
             ik_step_iters=float(r1.iterations.float().mean()), ik_step_err_m=float(r1.point_error.mean()),
             ikH_seq_ms=res["sequential"]["t"], ikH_seq_iters_per_step=res["sequential"]["iters"],
             ikH_seq_iters_max=res["sequential"]["iters_max"], ikH_seq_err_m=res["sequential"]["err"],
@@ -117,13 +119,15 @@ def main() -> int:
 
     print(f"robot benchmark: kind={args.kind} N_r={robot.num_points} dof={robot.dof} device={dev} threads={args.threads} "
           f"H={H} noise={args.noise} m torch={torch.__version__}")
-    hdr = f"{'B':>3} | {'FK':>7} {'FK+J':>7} {'pk FK':>7} | {'IK 1 step':>9} {'it':>4} {'err um':>7} | " \
+    hdr = f"{'B':>3} | {'FK':>7} {'FK+J':>7} {'GN':>7} {'pk FK':>7} | {'IK 1 step':>9} {'it':>4} {'err um':>7} | " \
           f"{'IK H seq':>8} {'it/st':>5} {'err um':>7} {'noisy':>7} {'err um':>7} | {'IK H par':>8} {'it/st':>5} {'err um':>7} | {'cold it':>7} {'err um':>7}"
-    print("times in ms (median), errors = mean point error in micrometres")
+    print("times in ms (median), errors = mean point error in micrometres; FK = fk_points, FK+J = points + explicit "
+          "Jacobian, GN = points + J^T J, J^T r from moments (one IK iteration's evaluation), pk FK = pytorch-kinematics "
+          "forward_kinematics (all frames); it/st = LM iterations per horizon step")
     print(hdr)
     print("-" * len(hdr))
     for B, f in rows:
-        print(f"{B:>3} | {f['fk_ms']:7.3f} {f['fk_jac_ms']:7.3f} {f['pk_fk_all_frames_ms']:7.3f} | {f['ik_step_ms']:9.2f} "
+        print(f"{B:>3} | {f['fk_ms']:7.3f} {f['fk_jac_ms']:7.3f} {f['gn_terms_ms']:7.3f} {f['pk_fk_all_frames_ms']:7.3f} | {f['ik_step_ms']:9.2f} "
               f"{f['ik_step_iters']:4.1f} {1e6 * f['ik_step_err_m']:7.2f} | {f['ikH_seq_ms']:8.2f} {f['ikH_seq_iters_per_step']:5.2f} "
               f"{1e6 * f['ikH_seq_err_m']:7.2f} {f['ikH_seq_noisy_ms']:7.2f} {1e6 * f['ikH_seq_noisy_err_m']:7.0f} | {f['ikH_par_ms']:8.2f} "
               f"{f['ikH_par_iters_per_step']:5.2f} {1e6 * f['ikH_par_err_m']:7.2f} | {f['cold_iters']:7.1f} {1e6 * f['cold_err_m']:7.2f}")
