@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=100, help="recorded control steps per episode at 10 Hz (default 100)")
     parser.add_argument("--batch", type=int, default=1, help="environments stepped together per process (default 1)")
     parser.add_argument("--partial", action="store_true", help="record partial (camera-visible) observation masks")
-    parser.add_argument("--prelude-steps", type=int, default=8, help="unrecorded steps to a random robot start pose (default 8)")
+    parser.add_argument("--home-start", action="store_true", help="start every episode from the home pose (default: random start configuration)")
     parser.add_argument("--hang-share", type=float, default=0.7, help="rope-hang: share of episodes running the peg program (default 0.7)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = DatagenConfig(task=args.env, episodes=args.episodes, out=args.out, seed=args.seed, workers=args.workers,
                         device=args.device, steps=args.steps, batch=args.batch, partial=args.partial,
-                        prelude_steps=args.prelude_steps, hang_share=args.hang_share, threads=args.threads)
+                        random_start=not args.home_start, hang_share=args.hang_share, threads=args.threads)
     res = generate(cfg, progress=not args.no_progress)
     c = res["counts"]
     print(f"{cfg.task}: wrote {res['written']} episodes ({res['skipped']} already there, {res['failed']} failed) "

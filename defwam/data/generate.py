@@ -1,9 +1,11 @@
 """Episode generation: E batched environments driven by scripted play programs, hindsight relabelling,
 atomic zarr writes, resumable multi-process runs.
 
-One episode = ``reset(seed)`` -> ``prelude_steps`` unrecorded steps that move the robot from its home pose
-to a random start pose (randomized robot start configuration) -> ``steps`` recorded control steps of play
-(T = steps + 1 frames). The episode's final scene points are its goal (stored as ``goal``).
+One episode = a random robot start configuration (IK from the home pose to a random TCP pose above the
+workspace, passed to the Env as ``scene_config={"q": ...}``) -> ``reset(seed, scene_config)`` (the seed
+randomizes the rope shape / sand pile / stand placement) -> ``steps`` recorded control steps of play
+(T = steps + 1 frames). The episode's final scene points are its goal (stored as ``goal``). The stored
+``seed`` and ``scene_config`` reproduce the start exactly (``goals_from_dataset`` hands them to evaluation).
 
 Seeds: episode ``i`` of a run with base seed ``S`` resets its environment with
 ``env_seed(S, i) = SeedSequence([S, i]).generate_state(1)[0]`` and drives its play program with
@@ -25,7 +27,7 @@ from typing import Any, Callable
 import numpy as np
 
 from defwam.data import storage
-from defwam.data.play_common import PHASE_NAMES, PHASES, EnvView, PlayPolicyConfig, ScriptedPlayPolicy, Waypoint
+from defwam.data.play_common import PHASE_NAMES, PHASES, PlayPolicyConfig, ScriptedPlayPolicy, solve_tcp_q
 
 TASKS = ("rope", "rope-hang", "granular")
 
@@ -44,7 +46,7 @@ class DatagenConfig:
         steps: recorded control steps per episode (T = steps + 1 frames), 10 Hz.
         batch: E, environments stepped together per process.
         partial: record partial (camera-visible) observations: per-frame ``visible`` masks.
-        prelude_steps: unrecorded steps moving the robot to a random start pose after reset.
+        random_start: start each episode from a random robot configuration (else the home pose).
         hang_share: share of rope-hang episodes running the peg program (the rest play freely near the peg).
         threads: torch threads per process.
         env_overrides: extra keyword arguments for ``defwam.sim.make_env`` (EnvConfig fields).
@@ -60,7 +62,7 @@ class DatagenConfig:
     steps: int = 100
     batch: int = 1
     partial: bool = False
-    prelude_steps: int = 8
+    random_start: bool = True
     hang_share: float = 0.7
     threads: int = 1
     env_overrides: dict = field(default_factory=dict)
@@ -79,8 +81,6 @@ class DatagenConfig:
             raise ValueError(f"steps must be an int in [10, 10000], got {self.steps!r}")
         if not isinstance(self.batch, int) or not 1 <= self.batch <= 4096:
             raise ValueError(f"batch must be an int in [1, 4096], got {self.batch!r}")
-        if not isinstance(self.prelude_steps, int) or self.prelude_steps < 0:
-            raise ValueError(f"prelude_steps must be an int >= 0, got {self.prelude_steps!r}")
         if not 0.0 <= float(self.hang_share) <= 1.0:
             raise ValueError(f"hang_share must be in [0, 1], got {self.hang_share!r}")
         if not isinstance(self.threads, int) or self.threads < 1:
@@ -97,7 +97,7 @@ class DatagenConfig:
 
 
 #: Fields that must match between a dataset's meta.json and a run that resumes it.
-RESUME_KEYS = ("task", "seed", "steps", "partial", "prelude_steps", "hang_share", "env_overrides", "policy")
+RESUME_KEYS = ("task", "seed", "steps", "partial", "random_start", "hang_share", "env_overrides", "policy")
 
 
 def env_seed(base_seed: int, episode_id: int) -> int:
@@ -132,18 +132,23 @@ def _env_obstacles(env, E: int) -> Callable[[int], list]:
     return get
 
 
-def _start_pose_program(rng: np.random.Generator, view: EnvView, task: str):
-    """Prelude: move to a random start TCP pose (randomized robot start configuration)."""
-    if task == "granular":
-        xy = (rng.uniform(0.42, 0.58), rng.uniform(-0.08, 0.08))
-        z = rng.uniform(0.12, 0.22)
-    else:
-        xy = (rng.uniform(0.38, 0.62), rng.uniform(-0.18, 0.18))
-        z = rng.uniform(0.10, 0.25)
-    yaw = rng.uniform(-1.2, 1.2)
-    yield [Waypoint((xy[0], xy[1], z), yaw, False, PHASES["idle"], speed=0.3)]
-    while True:
-        yield [Waypoint(view.tcp_pos, yaw, False, PHASES["idle"], speed=0.3, hold=100)]
+def random_start_q(robot, task: str, rngs: list[np.random.Generator]) -> np.ndarray:
+    """Random start joint configurations (E, dof): IK from the home pose to a random TCP pose (top-down,
+    random yaw) above the workspace (clear of the rope / sand / stand)."""
+    E = len(rngs)
+    pos = np.zeros((E, 3))
+    yaw = np.zeros(E)
+    for e, rng in enumerate(rngs):
+        if task == "granular":
+            pos[e] = (rng.uniform(0.42, 0.58), rng.uniform(-0.08, 0.08), rng.uniform(0.12, 0.22))
+        elif task == "rope-hang":
+            pos[e] = (rng.uniform(0.36, 0.62), rng.uniform(-0.2, 0.2), rng.uniform(0.2, 0.3))
+        else:
+            pos[e] = (rng.uniform(0.36, 0.64), rng.uniform(-0.2, 0.2), rng.uniform(0.1, 0.28))
+        yaw[e] = rng.uniform(-1.2, 1.2)
+    home = np.repeat(robot.home_q.detach().cpu().numpy()[None].astype(np.float32), E, 0)
+    opening = np.full(E, 0.04, np.float32) if task != "granular" else None
+    return solve_tcp_q(robot, pos, yaw, home, opening)
 
 
 def _program_factory(task: str, cfg: DatagenConfig, env, hang: bool):
@@ -189,17 +194,13 @@ def run_batch(env, robot, cfg: DatagenConfig, episode_ids: list[int]) -> list[st
     E = len(episode_ids)
     seeds = [env_seed(cfg.seed, i) for i in episode_ids]
     rngs = [policy_rng(cfg.seed, i) for i in episode_ids]
-    obs = env.reset(seeds)
+    scene_config = None
+    if cfg.random_start:
+        q0 = random_start_q(robot, cfg.task, rngs)
+        scene_config = {"q": q0.astype(np.float64)}
+    obs = env.reset(seeds, scene_config)
     gripper = cfg.task != "granular"
     obstacles_fn = _env_obstacles(env, E)
-    # prelude: random start configuration (not recorded)
-    if cfg.prelude_steps > 0:
-        pos, yaw = tcp_pos_yaw(robot, obs.joints)
-        fac = [lambda rng, view: _start_pose_program(rng, view, cfg.task)] * E
-        pre = ScriptedPlayPolicy(robot, fac, rngs, obs, pos, yaw, gripper, cfg=PlayPolicyConfig(), obstacles_fn=obstacles_fn)
-        for _ in range(cfg.prelude_steps):
-            q, g, _ph = pre.act(obs)
-            obs = env.step(Action(q, g))
     # play
     hang_flags, programs = [], []
     factories = []
@@ -210,7 +211,8 @@ def run_batch(env, robot, cfg: DatagenConfig, episode_ids: list[int]) -> list[st
         hang_flags.append(hang)
         programs.append(name)
     pos, yaw = tcp_pos_yaw(robot, obs.joints)
-    policy = ScriptedPlayPolicy(robot, factories, rngs, obs, pos, yaw, gripper, cfg=PlayPolicyConfig(), obstacles_fn=obstacles_fn)
+    policy = ScriptedPlayPolicy(robot, factories, rngs, obs, pos, yaw, gripper, cfg=PlayPolicyConfig(wind_down=min(10, cfg.steps // 5)),
+                                obstacles_fn=obstacles_fn, total_steps=cfg.steps)
     rec = _Recorder()
     rec.frame(obs)
     ok = np.ones(E, dtype=bool)
@@ -240,10 +242,10 @@ def run_batch(env, robot, cfg: DatagenConfig, episode_ids: list[int]) -> list[st
             "task": cfg.task,
             "seed": seeds[e],
             "base_seed": cfg.seed,
-            "scene_config": None,
+            "scene_config": {"q": [float(v) for v in scene_config["q"][e]]} if scene_config else None,
             "program": programs[e],
+            "scene_info": _jsonable(getattr(env, "scene_info", [{}] * E)[e]),
             "hang_program": bool(hang_flags[e]),
-            "prelude_steps": cfg.prelude_steps,
             "steps": cfg.steps,
             "partial": cfg.partial,
             "phase_counts": counts,
@@ -257,6 +259,15 @@ def run_batch(env, robot, cfg: DatagenConfig, episode_ids: list[int]) -> list[st
             held=arr["held"][e], phase=ph, attrs=attrs,
         ))
     return out
+
+
+def _jsonable(d) -> dict:
+    import json
+
+    try:
+        return json.loads(json.dumps(d, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    except Exception:
+        return {}
 
 
 def make_env_and_robot(cfg: DatagenConfig, num_envs: int):

@@ -147,6 +147,16 @@ class _EnvRunner:
         self.queue.extend(wps)
         self.hold_left = -1
 
+    def wind_down(self, steps: int) -> None:
+        """End of episode: drop the program's plan, open the gripper and retreat upward, so the episode (and
+        its hindsight goal) ends with the object released and settling, the tool clear of it."""
+        self.finished = True
+        self.queue.clear()
+        self.hold_left = -1
+        up = self.pos + np.array([0.0, 0.0, 0.06])
+        self.queue.append(Waypoint(self.pos.copy(), self.yaw, False, PHASES["release"], hold=1))
+        self.queue.append(Waypoint(up, self.yaw, False, PHASES["retreat"], speed=0.1, hold=steps))
+
     def step(self, view: EnvView, q_err: float, dt: float, yaw_rate: float, settle_tol: float, max_settle: int):
         """Advance one control step; returns (pos (3,), yaw, grasp, phase)."""
         for _ in range(4):  # a primitive may be empty or reached instantly
@@ -173,8 +183,11 @@ class _EnvRunner:
             ystep = yaw_rate * dt
             self.yaw = self.yaw + (dyaw if abs(dyaw) <= ystep else math.copysign(ystep, dyaw))
             if dist <= step and abs(dyaw) <= ystep:
-                self.hold_left = wp.hold
-                self.settle_left = max_settle if wp.settle else 0
+                if wp.hold == 0 and not wp.settle:
+                    self.queue.popleft()  # reached: the next step heads for the next waypoint
+                else:
+                    self.hold_left = wp.hold
+                    self.settle_left = max_settle if wp.settle else 0
         else:
             if self.hold_left > 0:
                 self.hold_left -= 1
@@ -194,13 +207,15 @@ class PlayPolicyConfig:
         yaw_rate: maximum yaw rate of the commanded TCP, rad/s.
         settle_tol: joint error (max abs, rad / m) below which a ``settle`` waypoint counts as reached.
         max_settle: most extra steps a ``settle`` waypoint waits for the robot.
+        wind_down: final control steps of an episode spent releasing and retreating (0 = none).
         open_width: finger opening (one finger, metres) commanded while the gripper is open.
         closed_width: finger opening commanded while closed (the simulator stops the finger at the rope).
     """
 
-    yaw_rate: float = 1.5
+    yaw_rate: float = 1.2
     settle_tol: float = 0.03
     max_settle: int = 6
+    wind_down: int = 10
     open_width: float = 0.04
     closed_width: float = 0.0
 
@@ -209,6 +224,8 @@ class PlayPolicyConfig:
             raise ValueError(f"yaw_rate must be positive, got {self.yaw_rate}")
         if self.settle_tol <= 0:
             raise ValueError(f"settle_tol must be positive, got {self.settle_tol}")
+        if self.wind_down < 0:
+            raise ValueError(f"wind_down must be >= 0, got {self.wind_down}")
         if self.max_settle < 0:
             raise ValueError(f"max_settle must be >= 0, got {self.max_settle}")
 
@@ -222,6 +239,7 @@ class ScriptedPlayPolicy:
         factories: one program factory per environment: ``factory(rng, first_view) -> generator``.
         rngs: one numpy Generator per environment.
         tcp_start: (E, 3) initial commanded TCP positions; yaw_start: (E,) initial yaws.
+        total_steps: episode length in steps; the last ``cfg.wind_down`` steps release and retreat.
         gripper: whether the robot has fingers (``opening`` passed to solve_tcp).
         dt: control period, s.
         obstacles_fn: callable(e) -> list of obstacle dicts for env e (for the programs).
@@ -229,12 +247,15 @@ class ScriptedPlayPolicy:
 
     def __init__(self, robot, factories: list[ProgramFactory], rngs: list[np.random.Generator], first_obs,
                  tcp_start: np.ndarray, yaw_start: np.ndarray, gripper: bool, dt: float = 0.1,
-                 cfg: PlayPolicyConfig | None = None, obstacles_fn: Callable[[int], list] | None = None):
+                 cfg: PlayPolicyConfig | None = None, obstacles_fn: Callable[[int], list] | None = None,
+                 total_steps: int | None = None):
         self.robot = robot
         self.cfg = cfg or PlayPolicyConfig()
         self.gripper = gripper
         self.dt = dt
         self.obstacles_fn = obstacles_fn or (lambda e: [])
+        self.total_steps = total_steps
+        self.steps_done = 0
         E = len(factories)
         self.E = E
         self.q_prev = np.asarray(first_obs.joints, dtype=np.float32).copy()
@@ -268,6 +289,10 @@ class ScriptedPlayPolicy:
         arm = min(7, joints.shape[1])  # the finger stops at the rope: judge settling on the arm joints
         q_err = np.abs(joints[:, :arm] - self.q_prev[:, :arm]).max(axis=1)
         c = self.cfg
+        if self.total_steps is not None and c.wind_down > 0 and self.steps_done == self.total_steps - c.wind_down:
+            for r in self.runners:
+                r.wind_down(c.wind_down)
+        self.steps_done += 1
         for e, r in enumerate(self.runners):
             view = self._view(obs, e, r.pos, r.yaw)
             pos[e], yaw[e], grasp[e], phase[e] = r.step(view, float(q_err[e]), self.dt, c.yaw_rate, c.settle_tol, c.max_settle)

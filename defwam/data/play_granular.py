@@ -38,11 +38,11 @@ class GranularPlayConfig:
     tray_high: tuple[float, float] = (0.63, 0.13)
     floor_z: float = 0.0
     margin: float = 0.07
-    hover: float = 0.06
+    hover: float = 0.035
     push_depth_range: tuple[float, float] = (0.004, 0.03)
     stroke_range: tuple[float, float] = (0.06, 0.18)
     speed_range: tuple[float, float] = (0.05, 0.12)
-    approach_speed: float = 0.2
+    approach_speed: float = 0.25
     weights: tuple[float, float, float, float] = (0.35, 0.25, 0.2, 0.2)
 
     def __post_init__(self) -> None:
@@ -67,14 +67,12 @@ class GranularPlayConfig:
         return asdict(self)
 
 
-def _yaw_for(direction_angle: float, offset: float = 0.0) -> float:
-    """Blade perpendicular to the motion (+ offset), folded into [-pi/2, pi/2] (the blade is symmetric)."""
+def _yaw_for(direction_angle: float, offset: float = 0.0, current: float = 0.0) -> float:
+    """Blade perpendicular to the motion (+ offset). The blade is symmetric, so of the equivalent yaws
+    (y + k pi) the one nearest ``current`` within the wrist's comfortable range [-2.6, 2.6] is chosen."""
     y = wrap_angle(direction_angle + math.pi / 2 + offset)
-    if y > math.pi / 2:
-        y -= math.pi
-    elif y < -math.pi / 2:
-        y += math.pi
-    return y
+    cands = [c for c in (y - math.pi, y, y + math.pi) if abs(c) <= 2.6] or [y]
+    return min(cands, key=lambda c: abs(c - current))
 
 
 class _G:
@@ -99,26 +97,28 @@ def _surface_height(scene: np.ndarray, xy: np.ndarray, r: float = 0.02) -> float
 
 
 def _stroke(g: _G, rng, view: EnvView, target: np.ndarray, ang: float, yaw_off: float, phase: str,
-            depth: float, length: float, curve: float = 0.0) -> list[Waypoint]:
+            depth: float, length: float, curve: float = 0.0, rise: bool = True, yaw_now: float | None = None) -> list[Waypoint]:
     cfg = g.cfg
     d = np.array([math.cos(ang), math.sin(ang)])
     start = g.clip_xy(target - d * rng.uniform(0.03, 0.07))
     end = g.clip_xy(start + d * length)
     top = float(view.scene_points[:, 2].max())
-    hover_z = max(top, view.tcp_pos[2] - 0.05) + cfg.hover
-    yaw = _yaw_for(ang, yaw_off)
-    wps = [
-        g.wp(view.tcp_pos[:2], hover_z, view.tcp_yaw, "reposition"),
+    hover_z = top + cfg.hover
+    yaw = _yaw_for(ang, yaw_off, view.tcp_yaw if yaw_now is None else yaw_now)
+    wps = []
+    if rise and view.tcp_pos[2] < hover_z - 0.01:  # rise out of the sand first
+        wps.append(g.wp(view.tcp_pos[:2], hover_z, view.tcp_yaw, "reposition"))
+    wps += [
         g.wp(start, hover_z, yaw, "reposition"),
-        g.wp(start, cfg.floor_z + depth, yaw, "reposition", speed=0.12, settle=True),
+        g.wp(start, cfg.floor_z + depth, yaw, "reposition", speed=0.15, settle=True),
     ]
     speed = rng.uniform(*cfg.speed_range)
     if curve != 0.0:
         perp = np.array([-d[1], d[0]])
         mid = 0.5 * (start + end) + perp * curve
-        wps.append(g.wp(mid, cfg.floor_z + depth, _yaw_for(ang + 0.5 * curve / max(length, 1e-3), yaw_off), phase, speed=speed))
+        wps.append(g.wp(mid, cfg.floor_z + depth, _yaw_for(ang + 0.5 * curve / max(length, 1e-3), yaw_off, yaw), phase, speed=speed))
     wps.append(g.wp(end, cfg.floor_z + depth + rng.uniform(-0.003, 0.006), yaw, phase, speed=speed))
-    wps.append(g.wp(end, hover_z, yaw, "reposition", speed=0.12))
+    wps.append(g.wp(end, hover_z, yaw, "reposition", speed=0.2))
     return wps
 
 
@@ -148,13 +148,13 @@ def granular_program(rng: np.random.Generator, view: EnvView, cfg: GranularPlayC
             xy = g.clip_xy(scene[j, :2])
             surf = _surface_height(scene, xy)
             depth = max(cfg.floor_z + 0.004, surf - rng.uniform(0.01, 0.03))
-            yaw = rng.uniform(-math.pi / 2, math.pi / 2)
+            yaw = float(np.clip(view.tcp_yaw + rng.uniform(-math.pi / 2, math.pi / 2), -2.6, 2.6))
             hover_z = float(scene[:, 2].max()) + cfg.hover
             view = yield [
                 g.wp(view.tcp_pos[:2], max(hover_z, view.tcp_pos[2]), view.tcp_yaw, "reposition"),
                 g.wp(xy, hover_z, yaw, "reposition"),
                 g.wp(xy, depth, yaw, "press", speed=rng.uniform(0.04, 0.1), hold=int(rng.integers(1, 4))),
-                g.wp(xy, hover_z, yaw, "reposition", speed=0.1),
+                g.wp(xy, hover_z, yaw, "reposition", speed=0.2),
             ]
         else:  # flatten: 2-3 parallel skimming strokes over the highest region
             k = np.argsort(scene[:, 2])[-max(1, len(scene) // 10):]
@@ -168,6 +168,7 @@ def granular_program(rng: np.random.Generator, view: EnvView, cfg: GranularPlayC
             for s in range(strokes):
                 off = (s - (strokes - 1) / 2) * rng.uniform(0.03, 0.06)
                 tgt = c + perp * off
-                seg = _stroke(g, rng, view, tgt, ang, 0.0, "flatten", h - cfg.floor_z, rng.uniform(*cfg.stroke_range))
-                wps.extend(seg if s == 0 else seg[1:])
+                seg = _stroke(g, rng, view, tgt, ang, 0.0, "flatten", h - cfg.floor_z, rng.uniform(*cfg.stroke_range),
+                              rise=(s == 0), yaw_now=wps[-1].yaw if wps else None)
+                wps.extend(seg)
             view = yield wps

@@ -45,31 +45,34 @@ class RopePlayConfig:
         p_carry: probability that a successful grasp is carried (lifted) rather than dragged.
         p_drop: probability that a carried rope is released from height (dropped) rather than lowered.
         p_end_grasp: probability of grasping within the first/last 15% of the rope.
+        p_near: probability of choosing the bead with weights exp(-distance to the tool / 8 cm) (short
+            re-grasps) instead of uniformly / at an end.
     """
 
     xy_low: tuple[float, float] = (0.32, -0.26)
     xy_high: tuple[float, float] = (0.68, 0.26)
     grasp_z: float = 0.012
     min_z: float = 0.010
-    hover_range: tuple[float, float] = (0.06, 0.12)
+    hover_range: tuple[float, float] = (0.04, 0.10)
     lift_range: tuple[float, float] = (0.06, 0.16)
     drag_z_range: tuple[float, float] = (0.015, 0.035)
     move_range: tuple[float, float] = (0.05, 0.20)
-    speed_range: tuple[float, float] = (0.06, 0.14)
-    approach_speed: float = 0.2
+    speed_range: tuple[float, float] = (0.08, 0.16)
+    approach_speed: float = 0.35
     close_steps: int = 4
-    release_steps: int = 3
+    release_steps: int = 2
     p_displace: float = 0.15
     p_carry: float = 0.45
     p_drop: float = 0.35
     p_end_grasp: float = 0.3
+    p_near: float = 0.4
 
     def __post_init__(self) -> None:
         for name in ("hover_range", "lift_range", "drag_z_range", "move_range", "speed_range"):
             lo, hi = getattr(self, name)
             if not (0 < lo <= hi):
                 raise ValueError(f"{name} must satisfy 0 < lo <= hi, got {(lo, hi)}")
-        for name in ("p_displace", "p_carry", "p_drop", "p_end_grasp"):
+        for name in ("p_displace", "p_carry", "p_drop", "p_end_grasp", "p_near"):
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
@@ -143,19 +146,28 @@ class _Builder:
         return Waypoint(p, float(yaw), bool(grasp), PHASES[phase], speed or self.cfg.approach_speed, hold, settle)
 
 
-def grasp_yaw(scene: np.ndarray, i: int, current_yaw: float, rng: np.random.Generator) -> float:
+def grasp_yaw(scene: np.ndarray, i: int, current_yaw: float, rng: np.random.Generator, tolerance: float = 0.5) -> float:
     """Yaw that closes the fingers across the rope at bead i (yaw 0: fingers close along world y, so the
-    hand's x axis is put along the tangent), choosing the one of the two symmetric solutions nearest
-    ``current_yaw`` and staying within [-pi/2, pi/2] of zero (the Panda's wrist range), +- a small jitter."""
+    hand's x axis is put along the tangent, +- a small jitter). Of the two symmetric solutions the one
+    nearest ``current_yaw`` is used, kept within [-2.6, 2.6] rad (the wrist's range), and the hand turns
+    only as far as needed to come within ``tolerance`` rad of it (a grasp up to ~30 degrees off the
+    perpendicular still closes on the rope; the wrist turns at most 1.2 rad/s)."""
     n = len(scene)
     tang = scene[min(i + 1, n - 1)] - scene[max(i - 1, 0)]
     ang = math.atan2(tang[1], tang[0]) + rng.normal(0.0, 0.1)
-    cands = [wrap_angle(ang), wrap_angle(ang + math.pi)]
-    cands = [c for c in cands if abs(c) <= math.pi / 2 + 1e-6] or cands
-    return min(cands, key=lambda c: abs(wrap_angle(c - current_yaw)))
+    cands = [c for c in (wrap_angle(ang) - math.pi, wrap_angle(ang), wrap_angle(ang) + math.pi) if abs(c) <= 2.6]
+    best = min(cands, key=lambda c: abs(c - current_yaw))
+    dev = current_yaw - best
+    if abs(dev) <= tolerance:
+        return float(current_yaw)
+    return float(best + math.copysign(tolerance, dev))
 
 
-def _pick_bead(rng: np.random.Generator, n: int, cfg: RopePlayConfig) -> int:
+def _pick_bead(rng: np.random.Generator, n: int, cfg: RopePlayConfig, view: EnvView | None = None) -> int:
+    if view is not None and rng.random() < cfg.p_near:
+        d = np.linalg.norm(view.scene_points[:, :2] - view.tcp_pos[None, :2], axis=1)
+        w = np.exp(-(d - d.min()) / 0.08)
+        return int(rng.choice(n, p=w / w.sum()))
     if rng.random() < cfg.p_end_grasp:
         k = max(1, int(0.15 * n))
         return int(rng.integers(0, k)) if rng.random() < 0.5 else int(rng.integers(n - k, n))
@@ -169,9 +181,8 @@ def _grasp(b: _Builder, cfg: RopePlayConfig, rng, view: EnvView, i: int):
     hover = rng.uniform(*cfg.hover_range)
     gz = max(cfg.grasp_z, float(p[2]) + 0.002)
     return [
-        b.wp((p[0], p[1], max(view.tcp_pos[2], gz + hover * 0.5)), yaw, False, "approach", hold=0),
         b.wp((p[0], p[1], gz + hover), yaw, False, "approach"),
-        b.wp((p[0], p[1], gz), yaw, False, "descend", speed=0.12, settle=True),
+        b.wp((p[0], p[1], gz), yaw, False, "descend", speed=0.15, settle=True),
         b.wp((p[0], p[1], gz), yaw, True, "close", hold=cfg.close_steps),
     ], yaw
 
@@ -194,7 +205,7 @@ def _move_and_release(b: _Builder, cfg: RopePlayConfig, rng, view: EnvView, yaw:
     speed = rng.uniform(*cfg.speed_range)
     if rng.random() < cfg.p_carry:
         z = rng.uniform(*cfg.lift_range)
-        wps.append(b.wp((pos[0], pos[1], z), yaw, True, "lift", speed=0.1))
+        wps.append(b.wp((pos[0], pos[1], z), yaw, True, "lift", speed=0.15))
         xy = pos[:2]
         for _ in range(int(rng.integers(1, 3))):
             xy = _random_xy_from(rng, xy, lo, hi, cfg.move_range)
@@ -210,7 +221,7 @@ def _move_and_release(b: _Builder, cfg: RopePlayConfig, rng, view: EnvView, yaw:
         z = rng.uniform(*cfg.drag_z_range)
         wps.append(b.wp((pos[0], pos[1], z), yaw, True, "lift", speed=0.08))
         xy = pos[:2]
-        for _ in range(int(rng.integers(1, 4))):
+        for _ in range(int(rng.integers(1, 3))):
             xy = _random_xy_from(rng, xy, lo, hi, cfg.move_range)
             wps.append(b.wp((xy[0], xy[1], z), float(np.clip(yaw + rng.normal(0, 0.3), -1.5, 1.5)), True, "drag", speed=speed))
         wps.append(b.wp(wps[-1].pos, wps[-1].yaw, False, "release", hold=cfg.release_steps))
@@ -230,7 +241,7 @@ def _displace(b: _Builder, cfg: RopePlayConfig, rng, view: EnvView) -> list[Wayp
     end = p + d * rng.uniform(0.04, 0.15)
     yaw = wrap_angle(ang)  # hand x along the motion: the fingers' broad side leads
     yaw = yaw if abs(yaw) <= math.pi / 2 else wrap_angle(yaw + math.pi)
-    z = rng.uniform(cfg.min_z + 0.004, cfg.min_z + 0.02)
+    z = rng.uniform(cfg.min_z, cfg.min_z + 0.01)
     hover = rng.uniform(*cfg.hover_range)
     return [
         b.wp((start[0], start[1], z + hover), yaw, False, "approach"),
@@ -248,7 +259,7 @@ def rope_program(rng: np.random.Generator, view: EnvView, cfg: RopePlayConfig | 
         if rng.random() < cfg.p_displace:
             view = yield _displace(b, cfg, rng, view)
             continue
-        i = _pick_bead(rng, len(view.scene_points), cfg)
+        i = _pick_bead(rng, len(view.scene_points), cfg, view)
         wps, yaw = _grasp(b, cfg, rng, view, i)
         view = yield wps
         if not bool(np.asarray(view.held).any()):
@@ -295,9 +306,9 @@ def rope_hang_program(rng: np.random.Generator, view: EnvView, cfg: RopePlayConf
     side = np.array([-peg_dir[1], peg_dir[0]])  # horizontal, perpendicular to the peg
     mid = 0.5 * (tip[:2] + base[:2]) + peg_dir * rng.uniform(-0.01, 0.02)
     s0 = 1.0 if np.dot(pos[:2] - mid, side) >= 0 else -1.0  # start on the rope's side of the peg
-    wps = [b.wp((pos[0], pos[1], over_z), yaw, True, "lift", speed=0.1)]
+    wps = [b.wp((pos[0], pos[1], over_z), yaw, True, "lift", speed=0.2)]
     near = mid + side * s0 * rng.uniform(0.05, 0.10)
-    wps.append(b.wp((near[0], near[1], over_z), yaw, True, "hang_carry", speed=rng.uniform(0.06, 0.12)))
+    wps.append(b.wp((near[0], near[1], over_z), yaw, True, "hang_carry", speed=rng.uniform(0.12, 0.2)))
     if mode == "drape":
         off = rng.normal(0, 0.01)
         over = mid + side * off

@@ -1,0 +1,126 @@
+"""Play-data generation on the real simulators (defwam.sim) and robot model (defwam.robot)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from defwam.data import storage
+from defwam.data.dataset import PlayDataset
+from defwam.data.generate import DatagenConfig, generate, run_batch, make_env_and_robot
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+ROPE_STEPS = 90
+
+
+@pytest.fixture(scope="module")
+def rope_ds(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rope") / "ds"
+    cfg = DatagenConfig(task="rope", episodes=4, out=str(out), seed=11, steps=ROPE_STEPS, batch=4)
+    res = generate(cfg, progress=False)
+    return cfg, res
+
+
+def test_rope_episodes_have_grasp_and_release(rope_ds):
+    cfg, res = rope_ds
+    assert res["written"] == 4 and res["failed"] == 0
+    root = cfg.out
+    total_grasps = 0
+    for e in storage.list_episodes(root):
+        ep = storage.read_episode(root, e)
+        g, r = storage.count_grasp_events(ep.grasp)
+        assert ep.attrs["grasp_events"] == g and ep.attrs["release_events"] == r
+        total_grasps += g
+        # real contact-mode changes: the simulator reports held beads while the gripper is closed
+        assert ep.held.any(axis=1).sum() > 0, f"episode {e} never held a bead"
+        assert not ep.held[~ep.grasp].any(), "beads held while the gripper is open"
+        assert g >= 1 and r >= 1, f"episode {e}: {g} grasps, {r} releases"
+        assert ep.num_frames == ROPE_STEPS + 1
+        np.testing.assert_array_equal(storage.open_episode(root, e)["goal"][:], ep.scene_points[-1])
+        # the rope actually moved between start and goal
+        assert ep.attrs["init_l2"] > 0.01
+    assert total_grasps >= 6  # re-grasps happen (on average more than one grasp per episode)
+    meta = storage.read_meta(root)
+    assert meta["task"] == "rope" and meta["counts"]["episodes"] == 4
+    assert meta["counts"]["grasp_events"] == total_grasps
+    assert meta["code_version"]
+
+
+def test_start_goal_distances_diverse(rope_ds):
+    cfg, _ = rope_ds
+    l2 = np.array([storage.episode_attrs(cfg.out, e)["init_l2"] for e in storage.list_episodes(cfg.out)])
+    assert l2.std() > 0.1 * l2.mean() and l2.max() - l2.min() > 0.01, l2
+
+
+def test_generated_samples_exact(rope_ds):
+    cfg, _ = rope_ds
+    H = 8
+    ds = PlayDataset(cfg.out, split="all", horizon=H, num_scene_points=32, num_goal_points=48)
+    assert len(ds) == 4 * (ROPE_STEPS + 1 - 1 - H)
+    ep0 = storage.read_episode(cfg.out, 0)
+    for i in (0, 37, len(ds) // 4 - 1):
+        s = ds[i]
+        t = int(s["t"])
+        idx = s["scene_index"].numpy()
+        np.testing.assert_array_equal(s["scene_flow"].numpy(), ep0.scene_points[t + 1:t + H + 1][:, idx] - ep0.scene_points[t][idx][None])
+        np.testing.assert_array_equal(s["robot_flow"].numpy(), ep0.robot_points[t + 1:t + H + 1] - ep0.robot_points[t][None])
+
+
+def test_resume_regenerates_identical_episode(rope_ds, tmp_path):
+    cfg, _ = rope_ds
+    root = tmp_path / "copy"
+    shutil.copytree(cfg.out, root)
+    orig = storage.read_episode(root, 2)
+    # simulate a worker killed while writing episode 2: the final group gone, a stale tmp dir left behind
+    shutil.rmtree(root / "ep_000002")
+    os.rename(root / "ep_000001", root / "ep_000002.tmp-999999")
+    shutil.copytree(root / "ep_000002.tmp-999999", root / "ep_000001")
+    assert storage.list_episodes(root) == [0, 1, 3]
+    c2 = DatagenConfig(**{**cfg.to_dict(), "out": str(root), "batch": 1})
+    res = generate(c2, progress=False)
+    assert res["written"] == 1 and res["skipped"] == 3
+    assert storage.list_episodes(root) == [0, 1, 2, 3]
+    assert not any(storage.TMP_RE.match(n) for n in os.listdir(root))
+    again = storage.read_episode(root, 2)  # same seed, batch of 1 instead of 4: the same episode
+    np.testing.assert_allclose(again.scene_points, orig.scene_points, atol=1e-4)
+    np.testing.assert_array_equal(again.grasp, orig.grasp)
+    with pytest.raises(ValueError, match="different settings"):
+        generate(DatagenConfig(**{**c2.to_dict(), "steps": 50}), progress=False)
+
+
+def test_rope_hang_program_lifts_rope_near_peg(tmp_path):
+    cfg = DatagenConfig(task="rope-hang", episodes=1, out=str(tmp_path / "h"), seed=3, steps=70, batch=1, hang_share=1.0)
+    env, robot = make_env_and_robot(cfg, 1)
+    [ep] = run_batch(env, robot, cfg, [0])
+    assert ep is not None and ep.attrs["hang_program"]
+    assert ep.obstacle_points.ndim == 2 and len(ep.obstacle_points) > 0
+    assert ep.held.any()
+    top = float(ep.obstacle_points[:, 2].max())
+    # the carried rope reaches the peg's height and passes within a few cm of the obstacle
+    assert ep.scene_points[:, :, 2].max() > 0.6 * top
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(ep.obstacle_points).query(ep.scene_points.reshape(-1, 3))
+    assert d.min() < 0.03
+
+
+def test_granular_paddle_moves_sand(tmp_path):
+    cfg = DatagenConfig(task="granular", episodes=1, out=str(tmp_path / "g"), seed=5, steps=50, batch=1,
+                        env_overrides={"granular": {"num_particles": 1500}})
+    env, robot = make_env_and_robot(cfg, 1)
+    [ep] = run_batch(env, robot, cfg, [0])
+    assert ep is not None
+    assert not ep.grasp.any()
+    disp = np.linalg.norm(ep.scene_points[-1] - ep.scene_points[0], axis=-1)
+    assert (disp > 0.005).mean() > 0.02, f"only {(disp > 0.005).mean():.3f} of the sand moved"
+    names = set(ep.attrs["phase_counts"])
+    assert names & {"push", "sweep", "press", "flatten"}
