@@ -77,14 +77,18 @@ class ClientUI:
                          "<span style='color:#eb1e1e'>■ colliding</span> / <span style='color:#14be3c'>■ chosen</span>.")
         self.md_status = gui.add_markdown("_no session_")
 
+        self.demo_buttons = []
         with gui.add_folder("Demos"):
-            self.demo_buttons = []
             for s in [s for s in self.service.list_sessions() if s.get("demo")]:
                 b = gui.add_button(f"Open demo: {s['name']}", hint=s.get("notes") or s["id"])
                 b.on_click(lambda _e, sid=s["id"]: self._safe(self.load_session, sid))
                 self.demo_buttons.append(b)
 
-        with gui.add_folder("Session"):
+        tabs = gui.add_tab_group()
+        self.tabs = tabs
+        tab_goal, tab_roll, tab_insp, tab_sess = (tabs.add_tab("Goal"), tabs.add_tab("Rollout"), tabs.add_tab("Inspect"),
+                                                  tabs.add_tab("Session"))
+        with tab_sess:
             self.dd_session = gui.add_dropdown("Session", self._session_options())
             self.btn_load = gui.add_button("Load session")
             self.btn_load.on_click(lambda _e: self._safe(self._on_load))
@@ -97,7 +101,7 @@ class ClientUI:
             self.btn_save = gui.add_button("Save session")
             self.btn_save.on_click(lambda _e: self._safe(self._on_save))
 
-        with gui.add_folder("Goal"):
+        with tab_goal:
             self.dd_preset = gui.add_dropdown("Preset", presets.preset_names("rope"))
             self.btn_preset = gui.add_button("Apply preset")
             self.btn_preset.on_click(lambda _e: self._safe(self._on_preset))
@@ -111,11 +115,8 @@ class ClientUI:
             self.btn_yaw.on_click(lambda _e: self._safe(self._on_yaw))
             self.cb_sculpt = gui.add_checkbox("Sculpt: click the goal", False)
             self.sl_brush = gui.add_slider("Brush radius (m)", min=0.01, max=0.2, step=0.005, initial_value=0.05)
-            with gui.add_folder("History", expand_by_default=True):
-                self.btn_undo = gui.add_button("Undo")
-                self.btn_undo.on_click(lambda _e: self._safe(self._on_undo))
-                self.btn_redo = gui.add_button("Redo")
-                self.btn_redo.on_click(lambda _e: self._safe(self._on_redo))
+            self.btn_history = gui.add_button_group("History", ("Undo", "Redo"))
+            self.btn_history.on_click(lambda e: self._safe(self._on_undo if e.target.value == "Undo" else self._on_redo))
             self.btn_from_state = gui.add_button("Use current state as goal")
             self.btn_from_state.on_click(lambda _e: self._safe(self._on_from_state))
             self.up_goal = gui.add_upload_button("Upload goal (.npy/.ply)")
@@ -126,7 +127,7 @@ class ClientUI:
             self.btn_dl_ply.on_click(lambda _e: self._safe(self._on_download, "ply"))
             self.md_goal = gui.add_markdown("")
 
-        with gui.add_folder("Rollout"):
+        with tab_roll:
             self.dd_ckpt = gui.add_dropdown("Checkpoint", ("newest",))
             self.sl_steps = gui.add_slider("Max steps", min=2, max=200, step=1, initial_value=30)
             self.cb_steer = gui.add_checkbox("Steering", True)
@@ -141,7 +142,7 @@ class ClientUI:
             self.md_job = gui.add_markdown("")
             self.cb_preview = gui.add_checkbox("Live preview of imagined futures", True)
 
-        with gui.add_folder("Timeline"):
+        with tab_insp, gui.add_folder("Timeline"):
             self.dd_rollout = gui.add_dropdown("Rollout", (INITIAL,))
             self.dd_rollout.on_update(lambda _e: self._safe(self._on_pick_rollout))
             self.sl_step = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0, disabled=True)
@@ -154,7 +155,7 @@ class ClientUI:
                 title="Goal distance", aspect=2.0)
             self.md_metrics = gui.add_markdown("")
 
-        with gui.add_folder("Steering inspector"):
+        with tab_insp, gui.add_folder("Steering inspector"):
             self.cb_futures = gui.add_checkbox("Show imagined futures", True)
             self.cb_futures.on_update(lambda _e: self._safe(self.redraw))
             self.cb_only_chosen = gui.add_checkbox("Chosen future only", False)
@@ -163,7 +164,7 @@ class ClientUI:
             self.sl_imag.on_update(lambda _e: self._safe(self.redraw))
             self.md_inspect = gui.add_markdown("")
 
-        with gui.add_folder("View"):
+        with tab_insp, gui.add_folder("View"):
             self.cb_goal = gui.add_checkbox("Show goal", True)
             self.cb_goal.on_update(lambda _e: self._safe(self.redraw))
             self.cb_obst_pts = gui.add_checkbox("Show obstacle points", False)
@@ -246,19 +247,27 @@ class ClientUI:
             self.status(f"session **{meta.get('name')}** ({task}, seed {meta.get('seed')}, {len(rollouts)} rollouts)")
 
     def _set_camera(self, cam: dict | None) -> None:
+        """Point this client's camera as in ``cam`` (after the browser reported its first camera state,
+        otherwise the client's own default would override it)."""
         if not cam:
             return
-        c = self.client.camera
-        try:
-            with self.client.atomic():
-                c.position = tuple(cam["position"])
-                c.look_at = tuple(cam["look_at"])
-                c.up_direction = (0.0, 0.0, 1.0)
-                if cam.get("fov"):
-                    c.fov = float(np.radians(cam["fov"]))
-        except Exception:
-            c.wxyz = look_at_wxyz(cam["position"], cam["look_at"])
-            c.position = tuple(cam["position"])
+
+        def apply():
+            c = self.client.camera
+            t0 = time.time()
+            while c.update_timestamp == 0.0 and time.time() - t0 < 10 and not self.closed:
+                time.sleep(0.05)
+            try:
+                with self.client.atomic():
+                    c.up_direction = (0.0, 0.0, 1.0)
+                    c.position = tuple(cam["position"])
+                    c.look_at = tuple(cam["look_at"])
+                    if cam.get("fov"):
+                        c.fov = float(np.radians(cam["fov"]))
+            except Exception as exc:  # noqa: BLE001
+                self.status(f"camera not set: {exc}")
+
+        threading.Thread(target=apply, daemon=True).start()
 
     # ------------------------------------------------------------------ rollouts / timeline
     def _refresh_rollouts(self, select: str | None) -> None:
