@@ -124,3 +124,94 @@ def test_granular_paddle_moves_sand(tmp_path):
     assert (disp > 0.005).mean() > 0.02, f"only {(disp > 0.005).mean():.3f} of the sand moved"
     names = set(ep.attrs["phase_counts"])
     assert names & {"push", "sweep", "press", "flatten"}
+
+
+def test_partial_view_stores_visibility(tmp_path):
+    cfg = DatagenConfig(task="rope", episodes=1, out=str(tmp_path / "p"), seed=2, steps=30, partial=True)
+    res = generate(cfg, progress=False)
+    assert res["written"] == 1
+    ep = storage.read_episode(cfg.out, 0)
+    assert ep.visible.shape == ep.scene_points.shape[:2]
+    assert not ep.visible.all() and ep.visible.any(axis=1).all()  # occlusion happens, never fully hidden
+    ds = PlayDataset(cfg.out, split="all", horizon=4, num_scene_points=16, visible_only=True)
+    s = ds[5]
+    t = int(s["t"])
+    assert ep.visible[t, s["scene_index"].numpy()].all()
+
+
+def _cli(*args, timeout=300):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "defwam.cli", "datagen", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_cli_workers_stats_and_bad_input(tmp_path):
+    out = tmp_path / "cli"
+    r = _cli("--env", "rope", "--episodes", "3", "--out", str(out), "--workers", "2", "--steps", "40", "--seed", "4", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert storage.list_episodes(out) == [0, 1, 2]
+    # workers produce the same episodes as a single in-process run (seeds depend on the id only)
+    single = DatagenConfig(task="rope", episodes=3, out=str(tmp_path / "one"), seed=4, steps=40)
+    generate(single, progress=False)
+    for e in range(3):
+        np.testing.assert_allclose(storage.read_episode(out, e).scene_points, storage.read_episode(single.out, e).scene_points, atol=1e-4)
+    r = _cli("--env", "rope", "--episodes", "3", "--out", str(out), "--workers", "2", "--steps", "40", "--seed", "4", "--no-progress")
+    assert r.returncode == 0 and "wrote 0 episodes (3 already there" in r.stdout
+    r = _cli("--stats", str(out), "--json")
+    assert r.returncode == 0, r.stderr
+    assert "episodes       3" in r.stdout and "Init L2" in r.stdout
+    assert (out / "init_l2.png").read_bytes()[:4] == b"\x89PNG"
+    import json
+
+    st = json.loads(r.stdout.strip().splitlines()[-1])
+    assert st["episodes"] == 3 and st["grasp_events"] >= 3
+    bad = _cli("--env", "rope", "--episodes", "0", "--out", str(tmp_path / "b"))
+    assert bad.returncode == 2 and "episodes" in bad.stderr
+    bad = _cli("--stats", str(tmp_path / "missing"))
+    assert bad.returncode == 2 and "not found" in bad.stderr
+
+
+def test_killed_run_leaves_only_complete_episodes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "kill"
+    args = [sys.executable, "-m", "defwam.cli", "datagen", "--env", "rope", "--episodes", "6", "--out", str(out),
+            "--steps", "60", "--seed", "8", "--no-progress"]
+    p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and (not out.exists() or len(storage.list_episodes(out)) < 2):
+            time.sleep(0.02)
+        os.killpg(p.pid, signal.SIGKILL)
+    finally:
+        p.wait(timeout=30)
+    have = storage.list_episodes(out)
+    assert 2 <= len(have) < 6, have
+    for e in have:  # every listed episode reads completely
+        ep = storage.read_episode(out, e)
+        assert ep.num_frames == 61 and ep.attrs["complete"] is True
+    PlayDataset(out, split="all", horizon=8)[0]
+    r = _cli("--env", "rope", "--episodes", "6", "--out", str(out), "--steps", "60", "--seed", "8", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert storage.list_episodes(out) == list(range(6))
+    assert not any(storage.TMP_RE.match(n) for n in os.listdir(out))
+
+
+def test_goals_from_dataset_reproduce_start(rope_ds):
+    from defwam.data import goals_from_dataset
+    from defwam.sim import make_env
+
+    cfg, _ = rope_ds
+    goals = goals_from_dataset(cfg.out, split="val", val_fraction=0.5)
+    assert len(goals) == 2
+    env = make_env("rope")
+    for g in goals:
+        ep = storage.read_episode(cfg.out, g.episode_id)
+        np.testing.assert_array_equal(g.goal_points, ep.scene_points[-1])
+        obs = env.reset([g.seed], g.scene_config)  # the stored seed + scene_config rebuild the start state
+        np.testing.assert_allclose(obs.scene_points[0], g.start_scene_points, atol=1e-6)
+        np.testing.assert_allclose(obs.joints[0], g.start_joints, atol=1e-5)

@@ -359,6 +359,7 @@ def write_run_meta(cfg: DatagenConfig, extra: dict | None = None) -> dict:
         "env_config": _env_config_dict(cfg),
         "episodes_requested": max(int(meta.get("episodes_requested", 0)), cfg.episodes),
         "steps": cfg.steps,
+        "horizon": cfg.steps,
         "frames_per_episode": cfg.steps + 1,
         "control_hz": 10.0,
         "seed_rule": "env seed of episode i = SeedSequence([seed, i]).generate_state(1)[0] & 0x7FFFFFFF; "
@@ -366,6 +367,7 @@ def write_run_meta(cfg: DatagenConfig, extra: dict | None = None) -> dict:
         "goal": "hindsight: final frame scene_points (array 'goal')",
         "code_version": code_version(),
         "counts": storage.summarize(root),
+        "episode_seeds": {str(i): env_seed(cfg.seed, i) for i in storage.list_episodes(root)},
     })
     if extra:
         meta.setdefault("runs", []).append({"at": now, **extra})
