@@ -62,9 +62,9 @@ class RopeConfig(_DictMixin):
     so beads overlap and thin obstacles cannot slip between them."""
     mass: float = 0.04
     """Total rope mass, kg."""
-    substeps: int = 20
+    substeps: int = 30
     """Physics substeps per 0.1 s control frame."""
-    iterations: int = 4
+    iterations: int = 5
     """Gauss-Seidel constraint iterations per substep."""
     stretch_compliance: float = 0.0
     """XPBD compliance of the stretch constraints, m/N (0 = inextensible)."""
@@ -82,7 +82,8 @@ class RopeConfig(_DictMixin):
     """Extra gap, metres: a closing gripper attaches the beads between its pads once the pad gap is below
     2 * radius + grasp_margin; the finger then stops at a gap of 2 * radius (it never squeezes a bead)."""
     self_collision: bool = True
-    """Bead-bead repulsion between non-neighbouring beads (once per substep, O(N^2) per env)."""
+    """Bead-bead repulsion between beads at least ceil(2 r / L0) + 1 apart along the chain (every second
+    substep, O(N^2) per env)."""
 
     def __post_init__(self) -> None:
         _check(isinstance(self.num_particles, int) and 4 <= self.num_particles <= 100000, "rope.num_particles", self.num_particles, "int in [4, 100000]")

@@ -67,11 +67,17 @@ def rope_frame_kernel(
     box_p1: wp.array(dtype=wp.vec3),
     box_q1: wp.array(dtype=wp.quat),
     box_h: wp.array(dtype=wp.vec3),
+    box_bound: wp.array(dtype=float),
+    bc_p: wp.array(dtype=wp.vec3),
+    bc_q: wp.array(dtype=wp.quat),
+    bpv_p: wp.array(dtype=wp.vec3),
+    bpv_q: wp.array(dtype=wp.quat),
     num_boxes: int,
     obs_kind: wp.array(dtype=wp.int32),
     obs_pos: wp.array(dtype=wp.vec3),
     obs_rot: wp.array(dtype=wp.quat),
     obs_size: wp.array(dtype=wp.vec3),
+    obs_bound: wp.array(dtype=float),
     num_obs: int,
     n: int,
     rest: float,
@@ -101,6 +107,13 @@ def rope_frame_kernel(
         a_prev = float(s) / float(substeps)
         ap = att_p0[e] * (1.0 - a) + att_p1[e] * a
         aq = wp.quat_slerp(att_q0[e], att_q1[e], a)
+        # box poses at the end / start of this substep (scratch, computed once per substep)
+        for b in range(num_boxes):
+            bi = e * num_boxes + b
+            bc_p[bi] = box_p0[bi] * (1.0 - a) + box_p1[bi] * a
+            bc_q[bi] = wp.quat_slerp(box_q0[bi], box_q1[bi], a)
+            bpv_p[bi] = box_p0[bi] * (1.0 - a_prev) + box_p1[bi] * a_prev
+            bpv_q[bi] = wp.quat_slerp(box_q0[bi], box_q1[bi], a_prev)
         # ---- predict
         for i in range(n):
             j = base + i
@@ -115,37 +128,91 @@ def rope_frame_kernel(
         for i in range(n - 2):
             lam_b[e * (n - 2) + i] = 0.0
         # ---- Gauss-Seidel iterations
-        for it in range(iterations):
+        # the last pass (it == iterations) only projects contacts, so no substep ends inside a shape
+        for it in range(iterations + 1):
             fwd = it % 2 == 0
-            # ---- contacts: table, obstacles, moving boxes
+            # ---- contacts: table, obstacles, moving boxes. Friction only in the first pass (on the
+            # predicted motion, i.e. Coulomb friction on the velocity); later passes only project, so the
+            # friction does not undo the constraint solve (that made wrapped / dragged ropes stretch).
+            mu_g = mu_ground
+            mu_o = mu_obs
+            if it > 0:
+                mu_g = 0.0
+                mu_o = 0.0
             for i in range(n):
                 j = base + i
                 if held[j] == 0:
                     xj = x[j]
                     xp = x_prev[j]
                     if xj[2] < radius:
-                        xj = _contact(xj, xp, wp.vec3(0.0, 0.0, 1.0), xj[2], radius, mu_ground, wp.vec3(0.0, 0.0, 0.0))
+                        xj = _contact(xj, xp, wp.vec3(0.0, 0.0, 1.0), xj[2], radius, mu_g, wp.vec3(0.0, 0.0, 0.0))
                     for o in range(num_obs):
                         oi = e * num_obs + o
                         kind = obs_kind[oi]
-                        if kind >= 0:
+                        if kind >= 0 and wp.length(xj - obs_pos[oi]) < obs_bound[oi] + radius:
                             r = sdf_world(kind, xj, obs_pos[oi], obs_rot[oi], obs_size[oi])
                             if r[3] < radius:
-                                xj = _contact(xj, xp, wp.vec3(r[0], r[1], r[2]), r[3], radius, mu_obs, wp.vec3(0.0, 0.0, 0.0))
+                                xj = _contact(xj, xp, wp.vec3(r[0], r[1], r[2]), r[3], radius, mu_o, wp.vec3(0.0, 0.0, 0.0))
                     for b in range(num_boxes):
                         bi = e * num_boxes + b
-                        bp = box_p0[bi] * (1.0 - a) + box_p1[bi] * a
-                        bq = wp.quat_slerp(box_q0[bi], box_q1[bi], a)
-                        pl = wp.quat_rotate_inv(bq, xj - bp)
-                        r = sdf_box(pl, box_h[bi])
-                        if r[3] < radius:
-                            nw = wp.quat_rotate(bq, wp.vec3(r[0], r[1], r[2]))
-                            # displacement of the box material point under the bead during this substep
-                            bpp = box_p0[bi] * (1.0 - a_prev) + box_p1[bi] * a_prev
-                            bqp = wp.quat_slerp(box_q0[bi], box_q1[bi], a_prev)
-                            disp = xj - (bpp + wp.quat_rotate(bqp, pl))
-                            xj = _contact(xj, xp, nw, r[3], radius, mu_obs, disp)
+                        bp = bc_p[bi]
+                        if wp.length(xj - bp) < box_bound[bi] + radius:
+                            bq = bc_q[bi]
+                            pl = wp.quat_rotate_inv(bq, xj - bp)
+                            r = sdf_box(pl, box_h[bi])
+                            if r[3] < radius:
+                                nw = wp.quat_rotate(bq, wp.vec3(r[0], r[1], r[2]))
+                                # displacement of the box material point under the bead during this substep
+                                disp = xj - (bpv_p[bi] + wp.quat_rotate(bpv_q[bi], pl))
+                                xj = _contact(xj, xp, nw, r[3], radius, mu_o, disp)
                     x[j] = xj
+            if it == iterations:
+                continue
+            # ---- bead-bead repulsion (first iteration of every second substep)
+            if self_collision != 0 and it == 0 and s % 2 == 0:
+                for i in range(n):
+                    ja = base + i
+                    for k in range(i + self_gap, n):
+                        jb = base + k
+                        dv = x[ja] - x[jb]
+                        l2 = wp.dot(dv, dv)
+                        if l2 < 4.0 * radius * radius and l2 > 1.0e-18:
+                            wa = inv_mass
+                            wb = inv_mass
+                            if held[ja] != 0:
+                                wa = 0.0
+                            if held[jb] != 0:
+                                wb = 0.0
+                            wsum = wa + wb
+                            if wsum > 0.0:
+                                l = wp.sqrt(l2)
+                                corr = (2.0 * radius - l) / wsum
+                                nrm = dv / l
+                                x[ja] = x[ja] + nrm * (wa * corr)
+                                x[jb] = x[jb] - nrm * (wb * corr)
+            for k in range(n - 2):
+                i = k
+                if not fwd:
+                    i = n - 3 - k
+                ja = base + i
+                jb = ja + 2
+                wa = inv_mass
+                wb = inv_mass
+                if held[ja] != 0:
+                    wa = 0.0
+                if held[jb] != 0:
+                    wb = 0.0
+                wsum = wa + wb
+                if wsum > 0.0:
+                    dv = x[ja] - x[jb]
+                    l = wp.length(dv)
+                    if l > 1.0e-9 and l < rest_b:
+                        nrm = dv / l
+                        li = e * (n - 2) + i
+                        dl = (-(l - rest_b) - at_b * lam_b[li]) / (wsum + at_b)
+                        lam_b[li] = lam_b[li] + dl
+                        x[ja] = x[ja] + nrm * (wa * dl)
+                        x[jb] = x[jb] - nrm * (wb * dl)
             # stretch: one exact Newton step on the whole chain (tridiagonal J W J^T + alpha, Thomas)
             m = n - 1
             cb = e * m
@@ -203,51 +270,6 @@ def rope_frame_kernel(
                     if i > 0:
                         dxj = dxj - nrm_s[cb + i - 1] * dp_s[cb + i - 1]
                     x[j] = x[j] + dxj * inv_mass
-            for k in range(n - 2):
-                i = k
-                if not fwd:
-                    i = n - 3 - k
-                ja = base + i
-                jb = ja + 2
-                wa = inv_mass
-                wb = inv_mass
-                if held[ja] != 0:
-                    wa = 0.0
-                if held[jb] != 0:
-                    wb = 0.0
-                wsum = wa + wb
-                if wsum > 0.0:
-                    dv = x[ja] - x[jb]
-                    l = wp.length(dv)
-                    if l > 1.0e-9 and l < rest_b:
-                        nrm = dv / l
-                        li = e * (n - 2) + i
-                        dl = (-(l - rest_b) - at_b * lam_b[li]) / (wsum + at_b)
-                        lam_b[li] = lam_b[li] + dl
-                        x[ja] = x[ja] + nrm * (wa * dl)
-                        x[jb] = x[jb] - nrm * (wb * dl)
-            # ---- bead-bead repulsion (first iteration only)
-            if self_collision != 0 and it == 0:
-                for i in range(n):
-                    ja = base + i
-                    for k in range(i + self_gap, n):
-                        jb = base + k
-                        dv = x[ja] - x[jb]
-                        l2 = wp.dot(dv, dv)
-                        if l2 < 4.0 * radius * radius and l2 > 1.0e-18:
-                            wa = inv_mass
-                            wb = inv_mass
-                            if held[ja] != 0:
-                                wa = 0.0
-                            if held[jb] != 0:
-                                wb = 0.0
-                            wsum = wa + wb
-                            if wsum > 0.0:
-                                l = wp.sqrt(l2)
-                                corr = (2.0 * radius - l) / wsum
-                                nrm = dv / l
-                                x[ja] = x[ja] + nrm * (wa * corr)
-                                x[jb] = x[jb] - nrm * (wb * corr)
         # ---- velocities
         for i in range(n):
             j = base + i
@@ -301,11 +323,15 @@ class RopeSim:
         self.box_p0, self.box_p1 = z3(B), z3(B)
         self.box_q0, self.box_q1 = _quat_arr(identb, d), _quat_arr(identb, d)
         self.box_h = z3(B)
+        self.box_bound = wp.zeros(B, dtype=float, device=d)
+        self.bc_p, self.bpv_p = z3(B), z3(B)
+        self.bc_q, self.bpv_q = _quat_arr(identb, d), _quat_arr(identb, d)
         K = max(1, E * self.num_obs)
         self.obs_kind = wp.array(np.full(K, -1, np.int32), dtype=wp.int32, device=d)
         self.obs_pos = z3(K)
         self.obs_rot = _quat_arr(np.tile(np.array([0, 0, 0, 1], np.float32), (K, 1)), d)
         self.obs_size = wp.array(np.ones((K, 3), np.float32), dtype=wp.vec3, device=d)
+        self.obs_bound = wp.zeros(K, dtype=float, device=d)
         self._held_np = np.zeros((E, N), bool)
         self.self_gap = int(math.ceil(2 * cfg.radius / cfg.segment_length)) + 1
 
@@ -344,6 +370,7 @@ class RopeSim:
         self.obs_pos.assign(packed["pos"])
         self.obs_rot.assign(packed["quat"])
         self.obs_size.assign(packed["size"])
+        self.obs_bound.assign(_bounding_radius(packed["kind"], packed["size"]))
 
     # ------------------------------------------------------------------ grasp
     def attach(self, mask: np.ndarray, frame_pos: np.ndarray, frame_quat_xyzw: np.ndarray) -> None:
@@ -387,7 +414,9 @@ class RopeSim:
         self.box_p1.assign(np.asarray(p1, np.float32).reshape(self.E * B, 3))
         self.box_q0.assign(np.asarray(q0, np.float32).reshape(self.E * B, 4))
         self.box_q1.assign(np.asarray(q1, np.float32).reshape(self.E * B, 4))
-        self.box_h.assign(np.asarray(half, np.float32).reshape(self.E * B, 3))
+        h = np.asarray(half, np.float32).reshape(self.E * B, 3)
+        self.box_h.assign(h)
+        self.box_bound.assign(np.linalg.norm(h, axis=1).astype(np.float32) + 1e-4)
 
     def step_frame(self, frame_dt: float = 0.1) -> None:
         """Advance every environment by one control frame (``cfg.substeps`` substeps, one kernel launch)."""
@@ -399,8 +428,9 @@ class RopeSim:
             inputs=[
                 self.x, self.v, self.x_prev, self.held, self.held_local, self.lam_s, self.lam_b, self.nrm_s, self.cp_s, self.dp_s,
                 self.att_p0, self.att_q0, self.att_p1, self.att_q1,
-                self.box_p0, self.box_q0, self.box_p1, self.box_q1, self.box_h, self.num_boxes,
-                self.obs_kind, self.obs_pos, self.obs_rot, self.obs_size, self.num_obs,
+                self.box_p0, self.box_q0, self.box_p1, self.box_q1, self.box_h, self.box_bound,
+                self.bc_p, self.bc_q, self.bpv_p, self.bpv_q, self.num_boxes,
+                self.obs_kind, self.obs_pos, self.obs_rot, self.obs_size, self.obs_bound, self.num_obs,
                 self.N, c.segment_length, c.radius, self.N / c.mass, c.stretch_compliance, c.bend_compliance,
                 dt, c.substeps, c.iterations, wp.vec3(0.0, 0.0, -9.81), c.drag, c.ground_friction,
                 c.obstacle_friction, c.max_speed, int(c.self_collision), self.self_gap,
@@ -416,3 +446,13 @@ def _quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def _bounding_radius(kind: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Radius of a sphere around each shape's centre that contains it (for a cheap contact pre-check)."""
+    size = np.asarray(size, np.float64)
+    box = np.linalg.norm(size, axis=1)
+    cap = size[:, 0] + size[:, 1]
+    cyl = np.hypot(size[:, 0], size[:, 1])
+    r = np.where(kind == 0, box, np.where(kind == 1, cap, cyl))
+    return (r + 1e-4).astype(np.float32)
