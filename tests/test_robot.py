@@ -348,3 +348,31 @@ def test_cli_round_trip(capsys):
     assert "N_r = 256" in out and "mean point error" in out and "joint limits kept: True" in out
     assert main(["robot", "--kind", "paddle", "--trials", "2", "--num-points", "128"]) == 0
     assert main(["robot", "--trials", "0"]) == 2  # bad input: clear error, exit 2
+
+
+def test_no_null_space_drift_over_a_long_rollout(grip):
+    """Receding-horizon IK on a periodic TCP path: after each period the joints come back (the posture
+    term holds the elbow, which the points cannot see); the point error stays at the tolerance level."""
+    ik = DLSIK(grip)
+    period, H = 25, 8
+
+    def targets(k):
+        Ts, ops = [], []
+        for h in range(1, H + 1):
+            a = 2 * math.pi * (k + h) / period
+            pos = torch.tensor([[0.5 + 0.15 * math.cos(a), 0.2 * math.sin(2 * a), 0.15 + 0.08 * math.sin(a)]])
+            Ts.append(grip.tcp_target(pos, torch.tensor([0.8 * math.sin(a)])))
+            ops.append(0.02 + 0.015 * math.sin(a))
+        return torch.stack([grip.points_at_tcp(T, torch.tensor([o])) for T, o in zip(Ts, ops)], 1)
+
+    q = grip.home_q[None].clone()
+    seen, worst = [], 0.0
+    for k in range(3 * period):
+        res = ik.solve(targets(k), q)
+        q = res.q[:, 0]
+        worst = max(worst, float(res.point_error[0, 0]))
+        if k % period == period - 1:
+            seen.append(q[0].clone())
+    assert worst < 2e-4
+    torch.testing.assert_close(seen[2], seen[1], atol=2e-3, rtol=0)
+    assert float((seen[2][:7] - grip.home_q[:7]).abs().max()) < 1.0

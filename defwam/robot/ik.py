@@ -33,6 +33,12 @@ class IKConfig:
     warm_start: "sequential" (default): horizon step h starts from step h-1's solution (step 0 from
         q_init), matching consecutive targets with 1-3 iterations each; "parallel": all H steps start
         from q_init and are solved as one batch (fewer, larger calls; use for large H on a GPU).
+    posture_weight: rho in metres per radian; adds rho^2 |q_arm - rest_q|^2 to the objective. The 7-joint
+        arm is redundant for a hand pose (1-D null space, the elbow); points cannot fix it, and without a
+        preference it drifts over a long rollout (measured: q1, q3 reached +-2.6 rad within 300 control
+        steps of a periodic path, then the IK hit the limits). rho = 1e-3 is ~100x weaker than the points
+        in every constrained direction (bias far below the tolerance) but pulls the elbow home. 0 disables.
+    rest_q: preferred posture (dof values; the finger entry is ignored); None -> the robot's home_q.
     """
 
     damping: float = 1e-2
@@ -45,6 +51,8 @@ class IKConfig:
     rel_tolerance: float = 1e-2
     max_step: float = 0.3
     warm_start: str = "sequential"
+    posture_weight: float = 1e-3
+    rest_q: tuple[float, ...] | None = None
 
     def __post_init__(self):
         for name in ("damping", "damping_min", "damping_max", "tolerance", "max_step"):
@@ -59,6 +67,12 @@ class IKConfig:
             raise ValueError(f"IKConfig.damping_down must be in (0, 1), got {self.damping_down!r}")
         if not (isinstance(self.max_iterations, int) and 1 <= self.max_iterations <= 10_000):
             raise ValueError(f"IKConfig.max_iterations must be an int in [1, 10000], got {self.max_iterations!r}")
+        if not (isinstance(self.posture_weight, (int, float)) and 0 <= self.posture_weight < 1):
+            raise ValueError(f"IKConfig.posture_weight must be in [0, 1), got {self.posture_weight!r}")
+        if self.rest_q is not None:
+            self.rest_q = tuple(float(v) for v in self.rest_q)
+            if not all(v == v and abs(v) < 10 for v in self.rest_q):
+                raise ValueError(f"IKConfig.rest_q must be finite joint values, got {self.rest_q!r}")
         if not (isinstance(self.rel_tolerance, (int, float)) and 0 <= self.rel_tolerance < 1):
             raise ValueError(f"IKConfig.rel_tolerance must be in [0, 1), got {self.rel_tolerance!r}")
         if self.warm_start not in WARM_STARTS:
@@ -136,36 +150,46 @@ class DLSIK:
             res, E, Jtr = r.retarget(aux, target)
         else:
             res, E, JtJ, Jtr, aux = r.gauss_newton_terms(q, target)
+        rho2 = cfg.posture_weight**2
+        w, rest = self._posture(q)
         if B == 1:
-            return self._lm_single(target, q, res, E, JtJ, Jtr, aux, eye)
+            return self._lm_single(target, q, res, E, JtJ, Jtr, aux, eye, rho2, w, rest)
         lam = torch.full((B,), cfg.damping, device=q.device, dtype=q.dtype)
         active = torch.ones(B, dtype=torch.bool, device=q.device)
         iters = torch.zeros(B, dtype=torch.long, device=q.device)
         tol2 = cfg.tolerance * cfg.tolerance
+        Wd = rho2 * torch.diag(w)
+        d = (rest - q) * w
+        F = E + rho2 * (d * d).sum(1)
         for _ in range(cfg.max_iterations):
             # mean point error <= RMS error; the RMS test is cheaper and stricter
             active = active & (E > tol2)
             if not bool(active.any()):
                 break
-            A = JtJ + (lam * lam)[:, None, None] * eye
-            dq = torch.linalg.solve(A, Jtr.unsqueeze(-1)).squeeze(-1)
-            # the linear model predicts E(q + dq) = E - 2 dq.g + dq^T JtJ dq: stop, without evaluating the
-            # step, where even the full step would gain less than rel_tolerance (noise floor reached)
-            # (with A dq = g this is dq.g + lambda^2 |dq|^2)
-            pred = ((dq * Jtr).sum(1) + (lam * lam) * (dq * dq).sum(1))
+            g = Jtr + rho2 * d
+            A = JtJ + Wd + (lam * lam)[:, None, None] * eye
+            dq = torch.linalg.solve(A, g.unsqueeze(-1)).squeeze(-1)
+            # the linear model predicts F(q + dq) = F - 2 dq.g + dq^T (JtJ + W) dq = F - (dq.g + lambda^2 |dq|^2)
+            # (A dq = g): stop, without evaluating the step, where even the full step would gain less than
+            # rel_tolerance of the POINT error E (noise floor reached; the posture term would mask it)
+            pred = (dq * g).sum(1) + (lam * lam) * (dq * dq).sum(1)
             active = active & (pred > cfg.rel_tolerance * E)
             if not bool(active.any()):
                 break
             scale = torch.clamp(cfg.max_step / dq.abs().amax(1).clamp_min(1e-12), max=1.0)
             q_try = r.clamp(q + dq * scale[:, None])
             res_t, E_t, JtJ_t, Jtr_t, aux_t = r.gauss_newton_terms(q_try, target)
-            accept = (E_t < E) & active
-            small = accept & ((E - E_t) <= cfg.rel_tolerance * E)
+            d_t = (rest - q_try) * w
+            F_t = E_t + rho2 * (d_t * d_t).sum(1)
+            accept = (F_t < F) & active
+            small = accept & ((F - F_t) <= cfg.rel_tolerance * E)
             q = torch.where(accept[:, None], q_try, q)
+            d = torch.where(accept[:, None], d_t, d)
             res = torch.where(accept[:, None, None], res_t, res)
             JtJ = torch.where(accept[:, None, None], JtJ_t, JtJ)
             Jtr = torch.where(accept[:, None], Jtr_t, Jtr)
             E = torch.where(accept, E_t, E)
+            F = torch.where(accept, F_t, F)
             aux = tuple(torch.where(accept.view(-1, *([1] * (a.dim() - 1))), at, a) for a, at in zip(aux, aux_t))
             lam = torch.where(accept, lam * cfg.damping_down, lam * cfg.damping_up).clamp(cfg.damping_min, cfg.damping_max)
             iters = iters + active.long()
@@ -173,30 +197,51 @@ class DLSIK:
             active = active & ~small & ~stalled
         return q, res.norm(dim=-1).mean(1), iters, (JtJ, aux)
 
-    def _lm_single(self, target, q, res, E, JtJ, Jtr, aux, eye):
+    def _posture(self, q: torch.Tensor):
+        """(w (dof,) 1 for revolute arm joints / 0 for the finger, rest posture (dof,)) on q's device."""
+        r = self.robot
+        key = (q.device, q.dtype)
+        if getattr(self, "_posture_key", None) != key:
+            w = torch.ones(r.dof, device=q.device, dtype=q.dtype)
+            if r.kind == "gripper":
+                w[-1] = 0.0
+            rest = r.home_q if self.cfg.rest_q is None else torch.tensor(self.cfg.rest_q)
+            if rest.shape != (r.dof,):
+                raise ValueError(f"IKConfig.rest_q must have {r.dof} values for this robot, got {tuple(rest.shape)}")
+            self._posture_cache = (w, rest.to(device=q.device, dtype=q.dtype))
+            self._posture_key = key
+        return self._posture_cache
+
+    def _lm_single(self, target, q, res, E, JtJ, Jtr, aux, eye, rho2, w, rest):
         """The same LM loop for B = 1 with Python scalars for the bookkeeping (the control-step case:
         a batch of one is overhead-bound, and this avoids ~20 tiny tensor ops per iteration)."""
         cfg, r = self.cfg, self.robot
         lam = cfg.damping
         E_f = float(E)
         tol2 = cfg.tolerance * cfg.tolerance
+        Wd = rho2 * torch.diag(w)
+        d = (rest - q) * w
+        F_f = E_f + rho2 * float((d * d).sum())
         it = 0
         for _ in range(cfg.max_iterations):
             if E_f <= tol2:
                 break
-            dq = torch.linalg.solve(JtJ + (lam * lam) * eye, Jtr.unsqueeze(-1)).squeeze(-1)
-            pred = float((dq * Jtr).sum() + (lam * lam) * (dq * dq).sum())
+            g = Jtr + rho2 * d
+            dq = torch.linalg.solve(JtJ + Wd + (lam * lam) * eye, g.unsqueeze(-1)).squeeze(-1)
+            pred = float((dq * g).sum() + (lam * lam) * (dq * dq).sum())
             if pred <= cfg.rel_tolerance * E_f:
                 break
             big = float(dq.abs().max())
             scale = min(1.0, cfg.max_step / max(big, 1e-12))
             q_try = r.clamp(q + dq * scale)
             res_t, E_t, JtJ_t, Jtr_t, aux_t = r.gauss_newton_terms(q_try, target)
+            d_t = (rest - q_try) * w
             E_t = float(E_t)
+            F_t = E_t + rho2 * float((d_t * d_t).sum())
             it += 1
-            if E_t < E_f:
-                small = (E_f - E_t) <= cfg.rel_tolerance * E_f
-                q, res, JtJ, Jtr, aux, E_f = q_try, res_t, JtJ_t, Jtr_t, aux_t, E_t
+            if F_t < F_f:
+                small = (F_f - F_t) <= cfg.rel_tolerance * E_f
+                q, d, res, JtJ, Jtr, aux, E_f, F_f = q_try, d_t, res_t, JtJ_t, Jtr_t, aux_t, E_t, F_t
                 lam = max(lam * cfg.damping_down, cfg.damping_min)
                 if small:
                     break
