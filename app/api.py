@@ -10,13 +10,13 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from fastapi import FastAPI, File, HTTPException, Request, UploadFile
+from fastapi import FastAPI, File, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from app import goal_edit
-from app.service import Service, ServiceError
+from app.service import RendererUnavailable, Service, ServiceError
 from app.store import NotFound, StoreError
 
 Vec3 = tuple[float, float, float]
@@ -149,7 +149,7 @@ def create_app(service: Service) -> FastAPI:
 
     @app.exception_handler(ServiceError)
     async def _svc(_: Request, exc: ServiceError):
-        return JSONResponse({"detail": str(exc)}, status_code=422)
+        return JSONResponse({"detail": str(exc)}, status_code=503 if isinstance(exc, RendererUnavailable) else 422)
 
     @app.exception_handler(NotFound)
     async def _nf(_: Request, exc: NotFound):
@@ -188,8 +188,9 @@ def create_app(service: Service) -> FastAPI:
             raise ServiceError(str(exc)) from None
 
     @app.get("/api/presets/{task}/{name}")
-    def get_preset(task: str, name: str):
-        pts = service.preset(task, name)
+    def get_preset(task: str, name: str, session_id: str | None = None):
+        obst = service.get_session(session_id).get("obstacles") if session_id else None
+        pts = service.preset(task, name, obstacles=obst)
         return {"task": task, "name": name, "points": pts.tolist()}
 
     @app.get("/api/checkpoints")
@@ -301,8 +302,6 @@ def create_app(service: Service) -> FastAPI:
 
     @app.post("/api/screenshots", responses={200: {"content": {"image/png": {}}}})
     def post_screenshot(body: ScreenshotRequest):
-        if not service.can_render:
-            raise HTTPException(503, "no screenshot renderer: start with `defwam serve` (viser + headless chromium)")
         png, info = service.screenshot(
             body.session_id, rollout_id=body.rollout_id, step=body.step, depth=body.depth, camera=_cam(body.camera),
             width=body.width, height=body.height, save=body.save)

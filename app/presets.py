@@ -76,7 +76,9 @@ def as_box(ws) -> np.ndarray:
 
 
 def preset_names(task: str) -> list[str]:
-    """Names of the presets available for ``task``."""
+    """Names of the presets available for ``task`` (rope-hang adds ``hang``: the rope draped over the peg)."""
+    if task == "rope-hang":
+        return ["hang"] + list(ROPE_SHAPES) + [f"letter-{c}" for c in LETTERS]
     if task in ROPE_TASKS:
         return list(ROPE_SHAPES) + [f"letter-{c}" for c in LETTERS]
     if task in SAND_TASKS:
@@ -256,7 +258,52 @@ def sand_preset(
     return np.concatenate([xy, z[:, None]], axis=1).astype(np.float32)
 
 
-def make_preset(task: str, name: str, n: int, **kwargs) -> np.ndarray:
+def _peg(obstacles) -> dict:
+    cands = [o for o in obstacles or [] if (o.get("type") or o.get("kind")) in ("cylinder", "capsule")]
+    named = [o for o in cands if "peg" in str(o.get("name", "")).lower()]
+    pick = named or cands
+    if len(pick) != 1:
+        raise ValueError("the 'hang' preset needs exactly one peg (cylinder) among the scene's obstacles")
+    return pick[0]
+
+
+def hang_preset(
+    n: int,
+    obstacles: list[dict],
+    *,
+    rope_length: float = 0.5,
+    bead_radius: float = 0.005,
+    box: np.ndarray | None = None,
+    along: float = 0.25,
+) -> np.ndarray:
+    """Rope draped over the peg ``(n, 3) float32``: an arc over the peg's top, straight drops on both sides
+    and the rest lying on the table, in the vertical plane across the peg at ``along`` (fraction of the peg
+    length from its centre toward the tip)."""
+    box = workspace() if box is None else as_box(box)
+    peg = _peg(obstacles)
+    c = np.asarray(peg["position"], dtype=np.float64)
+    a = np.asarray(peg.get("axis", (1.0, 0.0, 0.0)), dtype=np.float64)
+    a /= np.linalg.norm(a)
+    c = c + a * float(peg["half_length"]) * along
+    side = np.cross(a, [0.0, 0.0, 1.0])
+    side[2] = 0.0
+    side /= np.linalg.norm(side)
+    R = float(peg["radius"]) + bead_radius
+    th = np.linspace(np.pi, 0.0, 64)
+    arc = np.stack([R * np.cos(th), c[2] + R * np.sin(th)], axis=1)  # (u along side, z)
+    drop = max(c[2] - bead_radius, 0.0)
+    rest = 0.5 * (rope_length - np.pi * R - 2 * drop)
+    left = [(-R - max(rest, 0.0), bead_radius), (-R, bead_radius)] if rest > 0 else [(-R, c[2] - (0.5 * (rope_length - np.pi * R)))]
+    right = [(R, bead_radius), (R + max(rest, 0.0), bead_radius)] if rest > 0 else [(R, c[2] - (0.5 * (rope_length - np.pi * R)))]
+    poly = np.concatenate([np.array(left), arc, np.array(right)])
+    uz = _resample_polyline(poly, n)
+    pts = c[None] * np.array([1.0, 1.0, 0.0]) + uz[:, :1] * side[None] + np.stack([np.zeros(n), np.zeros(n), uz[:, 1]], 1)
+    pts[:, :2] = np.clip(pts[:, :2], box[0, :2] + bead_radius, box[1, :2] - bead_radius)
+    pts[:, 2] = np.clip(pts[:, 2], bead_radius, box[1, 2])
+    return pts.astype(np.float32)
+
+
+def make_preset(task: str, name: str, n: int, *, obstacles: list[dict] | None = None, **kwargs) -> np.ndarray:
     """The preset ``name`` for ``task`` with exactly ``n`` points ``(n, 3) float32``.
 
     ``kwargs`` go to :func:`rope_preset` (rope tasks) or :func:`sand_preset` (granular); unknown names raise
@@ -265,6 +312,8 @@ def make_preset(task: str, name: str, n: int, **kwargs) -> np.ndarray:
     names = preset_names(task)
     if name not in names:
         raise ValueError(f"unknown preset {name!r} for task {task!r}; choose one of {names}")
+    if name == "hang":
+        return hang_preset(n, obstacles or [], **kwargs)
     if task in ROPE_TASKS:
         return rope_preset(name, n, **kwargs)
     return sand_preset(name, n, **kwargs)

@@ -30,6 +30,10 @@ class ServiceError(ValueError):
     """A request the service refuses (bad input); the message says why (maps to HTTP 4xx)."""
 
 
+class RendererUnavailable(ServiceError):
+    """No headless screenshot renderer is running (maps to HTTP 503)."""
+
+
 class Cancelled(Exception):
     """Raised inside a rollout when its job was cancelled."""
 
@@ -286,13 +290,17 @@ class Service:
             raise ServiceError(f"no checkpoint for task {task!r} in {self.checkpoint_dir}")
         return Path(cks[0]["path"])
 
-    def preset(self, task: str, name: str, **kw) -> np.ndarray:
-        """Preset goal ``name`` for ``task`` with the task's particle count ``(N_s, 3)``."""
+    def preset(self, task: str, name: str, obstacles: list[dict] | None = None, **kw) -> np.ndarray:
+        """Preset goal ``name`` for ``task`` with the task's particle count ``(N_s, 3)`` (``obstacles``: the
+        session's, needed by rope-hang's ``hang``)."""
         if task not in TASKS:
             raise ServiceError(f"task must be one of {TASKS}, got {task!r}")
         info = self.backend.task_info(task)
+        kwargs = dict(info.get("preset_kwargs", {}), **kw)
+        if name == "hang":
+            kwargs = {k: v for k, v in kwargs.items() if k in ("rope_length", "bead_radius", "box")}
         try:
-            return presets.make_preset(task, name, info["num_particles"], **dict(info.get("preset_kwargs", {}), **kw))
+            return presets.make_preset(task, name, info["num_particles"], obstacles=obstacles, **kwargs)
         except ValueError as exc:
             raise ServiceError(str(exc)) from None
 
@@ -339,10 +347,12 @@ class Service:
         cam = validate_camera(camera, task)
         if goal is not None:
             goal_pts, gname = self.validate_goal(task, goal), "custom"
-        else:
-            gname = goal_preset or presets.preset_names(task)[0]
-            goal_pts = self.preset(task, gname)
+        elif goal_preset is not None and goal_preset not in presets.preset_names(task):
+            raise ServiceError(f"unknown preset {goal_preset!r} for task {task!r}; choose one of {presets.preset_names(task)}")
         init = self.backend.initial_state(task, int(seed), scene_config)
+        if goal is None:
+            gname = goal_preset or presets.preset_names(task)[0]
+            goal_pts = self.preset(task, gname, obstacles=init["obstacles"])
         meta = {
             "name": name or f"{task} seed {seed}",
             "task": task,
@@ -450,7 +460,7 @@ class Service:
                     raise ServiceError(str(exc)) from None
                 resolved.append((g.get("name") or "custom", pts))
             elif g.get("preset"):
-                resolved.append((g["preset"], self.preset(task, g["preset"])))
+                resolved.append((g["preset"], self.preset(task, g["preset"], obstacles=meta.get("obstacles"))))
             else:
                 resolved.append((meta.get("goal_name", "session"), self.store.goal(sid)))
         specs = [
@@ -542,7 +552,7 @@ class Service:
         elif step != 0:
             raise ServiceError("step needs a rollout_id")
         if self._renderer is None:
-            raise RuntimeError("no screenshot renderer: start the service with `defwam serve`")
+            raise RendererUnavailable("no screenshot renderer: start with `defwam serve` (viser + headless chromium)")
         with self._render_lock:
             t0 = time.time()
             png = self._renderer.render(sid, rollout_id, int(step), int(depth), cam, int(width), int(height))
@@ -575,5 +585,5 @@ def _safe_name(name: str) -> bool:
     return bool(re.match(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$", name)) and ".." not in name
 
 
-__all__ = ["Service", "ServiceError", "StoreError", "NotFound", "RolloutSpec", "SteeringSpec", "Job", "JobPool",
+__all__ = ["Service", "ServiceError", "RendererUnavailable", "StoreError", "NotFound", "RolloutSpec", "SteeringSpec", "Job", "JobPool",
            "validate_camera", "camera_default", "Cancelled"]

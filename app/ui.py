@@ -475,7 +475,7 @@ class ClientUI:
     def _on_preset(self) -> None:
         if not self.sid:
             return
-        pts = self.service.preset(self.meta["task"], self.dd_preset.value)
+        pts = self.service.preset(self.meta["task"], self.dd_preset.value, obstacles=self.meta.get("obstacles"))
         self._leave_rollout()
         self._apply_goal(pts, self.dd_preset.value)
 

@@ -183,11 +183,14 @@ def test_store_ids_atomic_create_and_roundtrip(tmp_path):
     with pytest.raises(TypeError):
         st.create({"task": object()}, {"scene_points": np.zeros((5, 3))}, goal, sid="broken")
     assert not st.exists("broken") and [p.name for p in (tmp_path / "sessions").iterdir()] == [sid]
-    st.save_rollout(sid, "r1", {"scene": np.zeros((3, 5, 3))}, {"steps": 2, "metrics": {"chamfer": 0.1}})
+    with pytest.raises(RuntimeError):  # a rollout whose writing fails leaves nothing listed or on disk
+        st.save_rollout(sid, "r0", lambda d: (_ for _ in ()).throw(RuntimeError("disk full")), {"steps": 1})
+    assert st.meta(sid)["rollouts"] == [] and not (tmp_path / "sessions" / sid / "rollouts" / "r0").exists()
+    st.save_rollout(sid, "r1", lambda d: (d / "record.json").write_text('{"steps": 2}'), {"steps": 2, "metrics": {"chamfer": 0.1}})
     m = st.meta(sid)
     assert m["rollouts"][0]["id"] == "r1" and m["rollouts"][0]["metrics"]["chamfer"] == 0.1
-    assert st.rollout_arrays(sid, "r1")["scene"].shape == (3, 5, 3)
-    assert json.loads((tmp_path / "sessions" / sid / "rollouts" / "r1.json").read_text())["steps"] == 2
+    assert json.loads(st.rollout_files(sid, "r1")[1].read_text())["steps"] == 2
+    assert [p.name for p in (tmp_path / "sessions" / sid / "rollouts").iterdir()] == ["r1"]
     assert not [f for f in os.listdir(tmp_path / "sessions" / sid) if f.endswith(".tmp")]
     st.delete(sid)
     assert not st.exists(sid) and st.list() == []

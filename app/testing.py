@@ -1,0 +1,104 @@
+"""Helpers for the app tests and benchmarks: a tiny random-init checkpoint and a real `defwam serve` subprocess."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parent.parent  # repository root
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def tiny_checkpoint(ckpt_dir: Path, name: str = "tiny-rope", task: str = "rope") -> Path:
+    """A random-init DefWAM (preset tiny, H=4) saved with defwam.model.save_checkpoint (real model forward)."""
+    import torch
+
+    from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
+
+    torch.manual_seed(0)
+    return save_checkpoint(ckpt_dir / name, DefWAM(DefWAMConfig(preset="tiny", horizon=4)), extra={"task": task})
+
+
+def broken_checkpoint(ckpt_dir: Path, name: str = "broken") -> Path:
+    """A directory that looks like a checkpoint but whose weights cannot be loaded (fails inside the worker)."""
+    d = ckpt_dir / name
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "config.json").write_text('{"format": "defwam-checkpoint", "format_version": 1, "model_config": {"preset": "tiny", "horizon": 4}}')
+    (d / "model.safetensors").write_bytes(b"\x00" * 64)
+    os.utime(d, (1, 1))  # oldest: never picked as "newest"
+    return d
+
+
+class Server:
+    """``defwam serve`` in a subprocess on free ports; ``.api`` is an httpx client of its REST API."""
+
+    def __init__(self, sessions: Path, ckpts: Path, screenshots: bool = False, workers: int = 1) -> None:
+        self.api_port, self.ui_port = free_port(), free_port()
+        cmd = [sys.executable, "-m", "defwam.cli", "serve", "--port", str(self.ui_port), "--api-port", str(self.api_port),
+               "--sessions", str(sessions), "--checkpoint-dir", str(ckpts), "--workers", str(workers), "--torch-threads", "1"]
+        if not screenshots:
+            cmd.append("--no-screenshots")
+        else:
+            cmd += ["--render-port", str(free_port())]
+        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        self.log_path = sessions.parent / f"serve-{self.api_port}.log"
+        self._log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT)
+        self.base = f"http://127.0.0.1:{self.api_port}"
+        self.api = httpx.Client(base_url=self.base, timeout=60.0)
+        self._wait()
+
+    def _wait(self, timeout: float = 90.0) -> None:
+        t0 = time.time()
+        while time.time() - t0 < timeout:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"defwam serve exited early:\n{self.log()}")
+            try:
+                if self.api.get("/api/health").status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        raise TimeoutError(f"defwam serve did not come up:\n{self.log()}")
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text()[-4000:]
+
+    @property
+    def ui_url(self) -> str:
+        for line in self.log().splitlines():
+            if "inspector UI:" in line:
+                return line.split("UI:", 1)[1].strip()
+        return f"http://127.0.0.1:{self.ui_port}/"
+
+    def wait_job(self, job_id: str, timeout: float = 120.0) -> dict:
+        t0 = time.time()
+        while time.time() - t0 < timeout:
+            j = self.api.get(f"/api/jobs/{job_id}").json()
+            if j["status"] in ("done", "failed", "cancelled"):
+                return j
+            time.sleep(0.2)
+        raise TimeoutError(f"job {job_id} still {j['status']}")
+
+    def stop(self) -> None:
+        self.api.close()
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
