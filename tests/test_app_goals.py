@@ -14,6 +14,24 @@ from app.store import SessionStore, StoreError, check_id
 
 BOX = presets.DEFAULT_WORKSPACE
 SAND_BOX = np.array([[0.38, -0.12, 0.0], [0.62, 0.12, 0.4]])
+PEG = {"name": "peg", "type": "cylinder", "position": [0.5, 0.05, 0.15], "quat_wxyz": [0.7071, 0, 0.7071, 0],
+       "radius": 0.008, "half_length": 0.05, "axis": [1.0, 0.0, 0.0]}
+
+
+def test_hang_preset_drapes_rope_over_the_peg():
+    n, r = 80, 0.005
+    p = presets.make_preset("rope-hang", "hang", n, obstacles=[PEG], rope_length=0.5, bead_radius=r)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert seg.sum() == pytest.approx(0.5, rel=0.02)
+    top = p[np.argmax(p[:, 2])]
+    assert top[2] == pytest.approx(0.15 + 0.008 + r, abs=2e-3)  # resting on the peg's top
+    # no bead inside the peg (distance to its axis line >= peg radius)
+    d_axis = np.linalg.norm((p - PEG["position"])[:, 1:], axis=1)
+    assert d_axis.min() >= 0.008 - 1e-4
+    assert p[0, 2] == pytest.approx(r) and p[-1, 2] == pytest.approx(r)  # both ends on the table
+    assert np.sign(p[0, 1] - 0.05) != np.sign(p[-1, 1] - 0.05)  # one end on each side of the peg
+    with pytest.raises(ValueError, match="peg"):
+        presets.make_preset("rope-hang", "hang", n, obstacles=[])
 
 
 @pytest.mark.parametrize("task,n", [("rope", 80), ("rope-hang", 37), ("granular", 3000)])
@@ -24,7 +42,7 @@ def test_every_preset_has_exact_count_above_table_inside_workspace(task, n):
     assert {"line", "letter-S"} <= set(names)
     assert ({"U", "S", "circle"} if task != "granular" else {"mound", "ring"}) <= set(names)
     for name in names:
-        p = presets.make_preset(task, name, n, **kw)
+        p = presets.make_preset(task, name, n, obstacles=[PEG] if name == "hang" else None, **kw)
         assert p.shape == (n, 3) and p.dtype == np.float32, name
         assert np.isfinite(p).all(), name
         assert (p[:, 2] > 0).all(), name
