@@ -107,8 +107,13 @@ class SerializedAttention(nn.Module):
             part = build_patches(point.offset, self.patch_size)
             point.cache[key] = part
         oi = order_index % point.order.shape[0]
-        slot_pts = point.order[oi][part.position]  # (P, K) point index per slot
-        pt_slot = part.slot_of_position[point.inverse[oi]]  # (N,) flat slot per point
+        ikey = f"{key}_order{oi}"
+        idx = point.cache.get(ikey)
+        if idx is None:  # shared by every block of this level using this order (encoder and decoder)
+            idx = (point.order[oi][part.position],  # (P, K) point index per slot
+                   part.slot_of_position[point.inverse[oi]])  # (N,) flat slot per point
+            point.cache[ikey] = idx
+        slot_pts, pt_slot = idx
         p, k = slot_pts.shape
         h, c = self.num_heads, self.channels
         qkv = self.qkv(feat)[slot_pts.reshape(-1)].view(p, k, 3, h, c // h).permute(2, 0, 3, 1, 4)
