@@ -167,9 +167,17 @@ def sample_obstacle_points(obstacles: list[Obstacle], n: int, rng: np.random.Gen
     if not obstacles or n == 0:
         return np.zeros((0, 3), np.float32)
     areas = np.array([o.area() for o in obstacles])
-    counts = np.floor(areas / areas.sum() * n).astype(int)
-    counts[np.argmax(areas)] += n - counts.sum()
-    return np.concatenate([o.sample_surface(int(c), rng) for o, c in zip(obstacles, counts)]).astype(np.float32)
+    out = []
+    for k, o in enumerate(obstacles):  # oversample, drop points buried inside another obstacle
+        p = o.sample_surface(int(np.ceil(2.0 * n * areas[k] / areas.sum())) + 4, rng)
+        others = [q for j, q in enumerate(obstacles) if j != k]
+        if others:
+            p = p[np.min(np.stack([q.sdf(p) for q in others]), axis=0) > 1e-4]
+        out.append(p)
+    allp = np.concatenate(out)
+    w = np.concatenate([np.full(len(p), areas[k] / max(len(p), 1)) for k, p in enumerate(out)])
+    idx = rng.choice(len(allp), size=n, replace=len(allp) < n, p=w / w.sum())
+    return allp[np.sort(idx)].astype(np.float32)
 
 
 def pack_obstacles(per_env: list[list[Obstacle]], max_obstacles: int) -> dict[str, np.ndarray]:

@@ -119,7 +119,8 @@ def rope_frame_kernel(
             j = base + i
             x_prev[j] = x[j]
             if held[j] != 0:
-                x[j] = ap + wp.quat_rotate(aq, held_local[j])
+                xh = ap + wp.quat_rotate(aq, held_local[j])
+                x[j] = wp.vec3(xh[0], xh[1], wp.max(xh[2], radius))  # held beads stay above the table
             else:
                 vj = v[j] * damp + gravity * dt
                 x[j] = x[j] + vj * dt
@@ -144,8 +145,6 @@ def rope_frame_kernel(
                 if held[j] == 0:
                     xj = x[j]
                     xp = x_prev[j]
-                    if xj[2] < radius:
-                        xj = _contact(xj, xp, wp.vec3(0.0, 0.0, 1.0), xj[2], radius, mu_g, wp.vec3(0.0, 0.0, 0.0))
                     for o in range(num_obs):
                         oi = e * num_obs + o
                         kind = obs_kind[oi]
@@ -165,6 +164,9 @@ def rope_frame_kernel(
                                 # displacement of the box material point under the bead during this substep
                                 disp = xj - (bpv_p[bi] + wp.quat_rotate(bpv_q[bi], pl))
                                 xj = _contact(xj, xp, nw, r[3], radius, mu_o, disp)
+                    # the table last: a finger pressing a bead down cannot push it through the table
+                    if xj[2] < radius:
+                        xj = _contact(xj, xp, wp.vec3(0.0, 0.0, 1.0), xj[2], radius, mu_g, wp.vec3(0.0, 0.0, 0.0))
                     x[j] = xj
             if it == iterations:
                 continue
