@@ -94,17 +94,34 @@ def _write_play_episodes(root, n_eps=3, T=14, n_r=24, n_s=48, seed=0):
     return root
 
 
-def test_tiny_model_overfits_real_play_dataset_samples(tmp_path):
+@pytest.fixture(scope="module")
+def sim_rope_dataset(tmp_path_factory):
+    """Real play data: 2 rope episodes of 40 steps from the simulator through defwam.data (~5 s)."""
+    from defwam.data.generate import DatagenConfig, generate
+
+    out = tmp_path_factory.mktemp("simrope") / "ds"
+    res = generate(DatagenConfig(task="rope", episodes=2, out=str(out), seed=3, steps=40, batch=2,
+                                 env_overrides={"robot_num_points": 64}), progress=False)
+    assert res["written"] == 2
+    return out
+
+
+def test_tiny_model_overfits_real_play_dataset_samples(sim_rope_dataset, tmp_path):
     from defwam.data import PlayDataset
 
-    root = _write_play_episodes(tmp_path / "ds", n_eps=2, T=12)
-    ds = PlayDataset(root, "all", horizon=4, num_scene_points=40, num_goal_points=32, seed=0)
-    items = ListDataset([ds[i] for i in range(6)])  # a handful of real samples, fixed subsets
-    assert items[0]["robot_hist"].shape == (2, 24, 3) and items[0]["scene_flow"].shape == (4, 40, 3)
-    _, summary = train(tiny_cfg(steps=120), items, items, tmp_path / "run")
+    ds = PlayDataset(sim_rope_dataset, "all", horizon=4, num_scene_points=40, num_goal_points=40, seed=0)
+    # a handful of real samples, preferring ones where the rope moves (grasp / drag phases)
+    motion = [float(ds[i]["scene_flow"].abs().max()) for i in range(len(ds))]
+    moving = [i for i in np.argsort(motion)[::-1][:12].tolist()]
+    idx = sorted(moving[::3] + [0, len(ds) // 2])[:6]
+    items = ListDataset([ds[i] for i in idx])
+    assert items[0]["robot_hist"].shape == (2, 64, 3) and items[0]["scene_flow"].shape == (4, 40, 3)
+    assert max(float(it["scene_flow"].abs().max()) for it in items.items) > 0.02  # the rope really moves
+    _, summary = train(tiny_cfg(steps=100), items, items, tmp_path / "run")
     rows = _rows(tmp_path / "run")
     first, last = float(rows[0]["loss"]), float(rows[-1]["loss"])
     assert last < first / 10, (first, last)
+    assert summary["val"]["loss_scene"] < float(rows[0]["loss_scene"]) / 5
 
 
 def test_resume_continues_and_equals_uninterrupted(tmp_path):
