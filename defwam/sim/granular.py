@@ -104,12 +104,13 @@ def p2g_kernel(
     mu: float,
     lam: float,
     alpha_dp: float,
+    svd_sweeps: int,
 ):
     tid = wp.tid()
     e = tid / n_per_env
     I = wp.identity(n=3, dtype=float)
     Ft = (I + dt * C[tid]) * F[tid]
-    U, sig, V = svd_warm(Ft, Vsv[tid], 2)
+    U, sig, V = svd_warm(Ft, Vsv[tid], svd_sweeps)
     Vsv[tid] = V
     s0 = wp.max(wp.abs(sig[0]), 1.0e-4)
     s1 = wp.max(wp.abs(sig[1]), 1.0e-4)
@@ -321,6 +322,7 @@ class GranularSim:
         self.pad_vel = wp.zeros(E, dtype=wp.vec3, device=d)
         self.pad_omega = wp.zeros(E, dtype=wp.vec3, device=d)
         self.use_paddle = False
+        self.svd_sweeps = 1  # Jacobi sweeps of the warm-started SVD per substep
         E_mod, nu = cfg.youngs_modulus, cfg.poisson_ratio
         self.mu = E_mod / (2 * (1 + nu))
         self.lam = E_mod * nu / ((1 + nu) * (1 - 2 * nu))
@@ -384,7 +386,7 @@ class GranularSim:
             self.grid_m.zero_()
             wp.launch(p2g_kernel, dim=self.E * self.N, device=d, inputs=[
                 self.x, self.v, self.C, self.F, self.Vsv, self.vc, self.grid_mv, self.grid_m, self.N, self.origin, c.dx, dt,
-                self.p_vol, self.p_mass, self.mu, self.lam, self.alpha_dp])
+                self.p_vol, self.p_mass, self.mu, self.lam, self.alpha_dp, self.svd_sweeps])
             wp.launch(grid_kernel, dim=(self.E, self.nx, self.ny, self.nz), device=d, inputs=[
                 self.grid_mv, self.grid_m, self.origin, c.dx, dt, g, self.lo, self.hi, c.wall_friction,
                 self.pad_p0, self.pad_q0, self.pad_p1, self.pad_q1, self.pad_h, self.pad_vel, self.pad_omega, use, a,
