@@ -43,7 +43,9 @@ def main() -> int:
     batches = [int(b) for b in args.batches.split(",")]
     H = args.horizon
 
-    def timeit(fn, n=args.repeats):
+    mins = {}
+
+    def timeit(fn, n=args.repeats, key=None):
         fn()
         sync()
         ts = []
@@ -52,6 +54,8 @@ def main() -> int:
             fn()
             sync()
             ts.append(time.perf_counter() - t0)
+        if key:
+            mins[key] = min(ts) * 1e3  # on a shared machine the minimum shows the unpreempted cost
         return statistics.median(ts) * 1e3
 
     g = torch.Generator().manual_seed(0)
@@ -91,7 +95,7 @@ def main() -> int:
             rH = ikm.solve(tgtH, q)
             rN = ikm.solve(noisy, q)
             res[mode] = dict(
-                t=timeit(lambda: ikm.solve(tgtH, q), max(5, args.repeats // 3)),
+                t=timeit(lambda: ikm.solve(tgtH, q), max(5, args.repeats // 3), key=f"{mode}{B}"),
                 t_noisy=timeit(lambda: ikm.solve(noisy, q), max(5, args.repeats // 3)),
                 iters=float(rH.iterations.float().mean()), iters_max=int(rH.iterations.max()),
                 err=float(rH.point_error.mean()), err_max=float(rH.point_error.max()),
@@ -105,7 +109,7 @@ def main() -> int:
         fig[f"B{B}"] = dict(
             fk_ms=t_fk, fk_jac_ms=t_fkj, gn_terms_ms=t_gn, pk_fk_all_frames_ms=t_pk, ik_step_ms=t_ik1,
             ik_step_iters=float(r1.iterations.float().mean()), ik_step_err_m=float(r1.point_error.mean()),
-            ikH_seq_ms=res["sequential"]["t"], ikH_seq_iters_per_step=res["sequential"]["iters"],
+            ikH_seq_ms=res["sequential"]["t"], ikH_seq_min_ms=mins[f"sequential{B}"], ikH_par_min_ms=mins[f"parallel{B}"], ikH_seq_iters_per_step=res["sequential"]["iters"],
             ikH_seq_iters_max=res["sequential"]["iters_max"], ikH_seq_err_m=res["sequential"]["err"],
             ikH_seq_err_max_m=res["sequential"]["err_max"], ikH_seq_noisy_ms=res["sequential"]["t_noisy"],
             ikH_seq_noisy_iters=res["sequential"]["iters_noisy"], ikH_seq_noisy_err_m=res["sequential"]["err_noisy"],
@@ -132,7 +136,8 @@ def main() -> int:
               f"{1e6 * f['ikH_seq_err_m']:7.2f} {f['ikH_seq_noisy_ms']:7.2f} {1e6 * f['ikH_seq_noisy_err_m']:7.0f} | {f['ikH_par_ms']:8.2f} "
               f"{f['ikH_par_iters_per_step']:5.2f} {1e6 * f['ikH_par_err_m']:7.2f} | {f['cold_iters']:7.1f} {1e6 * f['cold_err_m']:7.2f}")
     exp = args.noise * math.sqrt(8 / math.pi)
-    print(f"(noisy: expected mean point error of the noise alone {1e6 * exp:.0f} um; target: IK H={H}, B=1 <= 20 ms)")
+    print(f"(noisy: expected mean point error of the noise alone {1e6 * exp:.0f} um; target: IK H={H}, B=1 <= 20 ms; "
+          f"min over repeats, IK H seq / par: " + ", ".join(f"B={B} {f['ikH_seq_min_ms']:.2f} / {f['ikH_par_min_ms']:.2f}" for B, f in rows) + " ms)")
     print(json.dumps(fig))
     return 0
 

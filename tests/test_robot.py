@@ -161,14 +161,37 @@ def test_ik_recovers_random_configurations(grip):
     torch.testing.assert_close(err, res.point_error[:, 0], atol=1e-6, rtol=0)
 
 
-def test_ik_keeps_joint_limits_on_unreachable_targets(grip):
-    q_bad = grip.home_q.clone()[None]
-    q_bad[0, 3] = grip.upper[3] + 0.4  # elbow beyond its limit: points exist, joints must not follow
-    q_bad[0, 5] = grip.upper[5] + 0.3
-    target = grip.fk_points(q_bad)
-    res = DLSIK(grip, IKConfig(max_iterations=50)).solve(target, grip.home_q[None])
-    assert bool(((res.q >= grip.lower - 1e-7) & (res.q <= grip.upper + 1e-7)).all())
-    assert torch.isfinite(res.point_error).all()
+def test_ik_keeps_joint_limits_on_unreachable_targets():
+    """Targets made by configurations 0.3 rad beyond a joint limit, IK warm-started at the limit (the
+    operating regime: predicted motion runs into a limit): the IK stays inside the limits and gets as
+    close as a bounded least-squares reference (scipy, trust-region reflective) from the same start."""
+    from scipy.optimize import least_squares
+
+    robot = RobotModel(RobotConfig(kind="gripper"), dtype=torch.float64)
+    lo, hi = robot.lower.numpy(), robot.upper.numpy()
+    g = torch.Generator().manual_seed(0)
+    ik = DLSIK(robot, IKConfig(max_iterations=100))
+    errs = []
+    for j, side in ((3, +1), (1, +1), (0, -1), (5, +1)):
+        q_bad = robot.home_q.clone()[None]
+        q_bad[0, j] = (robot.upper[j] + 0.3) if side > 0 else (robot.lower[j] - 0.3)
+        q_bad[0, :7] += 0.1 * torch.randn(7, generator=g, dtype=torch.float64)
+        target = robot.fk_points(q_bad)
+        q_start = robot.clamp(q_bad)
+        res = ik.solve(target, q_start)
+        assert bool(((res.q >= robot.lower - 1e-9) & (res.q <= robot.upper + 1e-9)).all())
+
+        def f(x):
+            return (robot.fk_points(torch.from_numpy(x)[None])[0] - target[0]).reshape(-1).numpy()
+
+        def jac(x):
+            return robot.points_and_jacobian(torch.from_numpy(x)[None])[1][0].reshape(-1, robot.dof).numpy()
+
+        ref = least_squares(f, q_start[0].numpy(), jac=jac, bounds=(lo, hi))
+        ref_err = float(np.linalg.norm(ref.fun.reshape(-1, 3), axis=1).mean())
+        errs.append((float(res.point_error), ref_err))
+        assert float(res.point_error) < 1.2 * ref_err + 2e-3, (j, float(res.point_error), ref_err)
+    assert max(e[1] for e in errs) > 5e-3  # at least one target really is out of reach
 
 
 @pytest.mark.parametrize("sigma", [0.002, 0.005])

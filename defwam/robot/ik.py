@@ -168,7 +168,7 @@ class DLSIK:
                 break
             g = Jtr + rho2 * d
             A = JtJ + Wd + (lam * lam)[:, None, None] * eye
-            dq = torch.linalg.solve(A, g.unsqueeze(-1)).squeeze(-1)
+            dq = self._bounded_step(A, g, q, eye)
             # the linear model predicts F(q + dq) = F - 2 dq.g + dq^T (JtJ + W) dq = F - (dq.g + lambda^2 |dq|^2)
             # (A dq = g): stop, without evaluating the step, where even the full step would gain less than
             # rel_tolerance of the POINT error E (noise floor reached; the posture term would mask it)
@@ -182,7 +182,7 @@ class DLSIK:
             d_t = (rest - q_try) * w
             F_t = E_t + rho2 * (d_t * d_t).sum(1)
             accept = (F_t < F) & active
-            small = accept & ((F - F_t) <= cfg.rel_tolerance * E)
+            small = accept & (scale >= 1.0) & ((F - F_t) <= cfg.rel_tolerance * E)  # a clamped step is no evidence
             q = torch.where(accept[:, None], q_try, q)
             d = torch.where(accept[:, None], d_t, d)
             res = torch.where(accept[:, None, None], res_t, res)
@@ -196,6 +196,27 @@ class DLSIK:
             stalled = (~accept) & (lam >= cfg.damping_max)
             active = active & ~small & ~stalled
         return q, res.norm(dim=-1).mean(1), iters, (JtJ, aux)
+
+    def _bounded_step(self, A: torch.Tensor, g: torch.Tensor, q: torch.Tensor, eye: torch.Tensor) -> torch.Tensor:
+        """Solve A dq = g (B, dof), with joints that sit on a limit and would be pushed past it removed
+        from the system (dq = 0 for them; up to two rounds of this active-set projection). Clamping such a
+        step instead would leave a useless direction and make LM stall at the limit."""
+        r = self.robot
+        dq = torch.linalg.solve(A, g.unsqueeze(-1)).squeeze(-1)
+        lo = q <= r.lower_eps
+        hi = q >= r.upper_eps
+        if not bool(torch.logical_or(lo, hi).any()):
+            return dq
+        free = torch.ones_like(q, dtype=torch.bool)
+        for _ in range(2):
+            blocked = free & ((lo & (dq < 0)) | (hi & (dq > 0)))
+            if not bool(blocked.any()):
+                break
+            free = free & ~blocked
+            f = free.to(q.dtype)
+            Af = A * (f[:, :, None] * f[:, None, :]) + eye * (1.0 - f)[:, :, None]
+            dq = torch.linalg.solve(Af, (g * f).unsqueeze(-1)).squeeze(-1)
+        return dq
 
     def _posture(self, q: torch.Tensor):
         """(w (dof,) 1 for revolute arm joints / 0 for the finger, rest posture (dof,)) on q's device."""
@@ -227,7 +248,7 @@ class DLSIK:
             if E_f <= tol2:
                 break
             g = Jtr + rho2 * d
-            dq = torch.linalg.solve(JtJ + Wd + (lam * lam) * eye, g.unsqueeze(-1)).squeeze(-1)
+            dq = self._bounded_step(JtJ + Wd + (lam * lam) * eye, g, q, eye)
             pred = float((dq * g).sum() + (lam * lam) * (dq * dq).sum())
             if pred <= cfg.rel_tolerance * E_f:
                 break
@@ -240,7 +261,7 @@ class DLSIK:
             F_t = E_t + rho2 * float((d_t * d_t).sum())
             it += 1
             if F_t < F_f:
-                small = (F_f - F_t) <= cfg.rel_tolerance * E_f
+                small = scale >= 1.0 and (F_f - F_t) <= cfg.rel_tolerance * E_f
                 q, d, res, JtJ, Jtr, aux, E_f, F_f = q_try, d_t, res_t, JtJ_t, Jtr_t, aux_t, E_t, F_t
                 lam = max(lam * cfg.damping_down, cfg.damping_min)
                 if small:

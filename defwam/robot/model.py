@@ -339,6 +339,7 @@ class RobotModel:
         kw = dict(device=device, dtype=dtype)
         self.lower = self._lower64.to(**kw)
         self.upper = self._upper64.to(**kw)
+        self.lower_eps, self.upper_eps = self.lower + 1e-6, self.upper - 1e-6  # "on the limit" (IK active set)
         self.home_q = self.home_q.to(**kw)
         self.local_points = self._local64.to(**kw)
         self.point_link = torch.from_numpy(self._point_link_np).to(device=device, dtype=torch.long)
