@@ -124,13 +124,16 @@ def test_flows_exact_and_correspondence(dataset_dir):
 
 def test_subsampling_seeded_and_consistent(dataset_dir):
     root, _ = dataset_dir
-    a = PlayDataset(root, split="all", horizon=4, num_scene_points=10, num_goal_points=7, seed=3, cache_episodes=0)
+    a = PlayDataset(root, split="all", horizon=4, num_scene_points=10, num_goal_points=7, seed=3, preload=False)
     b = PlayDataset(root, split="all", horizon=4, num_scene_points=10, num_goal_points=7, seed=3, preload=True)
+    lru = PlayDataset(root, split="all", horizon=4, num_scene_points=10, num_goal_points=7, seed=3, preload=False, cache_episodes=2)
     c = PlayDataset(root, split="all", horizon=4, num_scene_points=10, num_goal_points=7, seed=4)
-    for i in (0, 7, 20):
-        sa, sb, sc = a[i], b[i], c[i]
+    assert not a.preloaded and b.preloaded and c.preloaded  # auto preload for a small dataset
+    assert not PlayDataset(root, split="all", horizon=4, preload_max_mb=0.001).preloaded
+    for i in (0, 7, 20, 7, 45):
+        sa, sb, sl, sc = a[i], b[i], lru[i], c[i]
         for k in sa:
-            assert torch.equal(sa[k], sb[k]), k
+            assert torch.equal(sa[k], sb[k]) and torch.equal(sa[k], sl[k]), k
         assert torch.equal(a[i]["scene_index"], sa["scene_index"])  # repeat reads identical
         assert not torch.equal(sa["scene_index"], sc["scene_index"])
     s0 = a[3]["scene_index"]

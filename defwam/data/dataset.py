@@ -45,8 +45,12 @@ class PlayDatasetConfig:
         pad_end: also index the last H frames, repeating the final frame (flows then not exact physics).
         visible_only: sample scene points only among those visible at frame t and goal points among those
             visible in the final frame (partial-view training); a sample with none visible takes all.
-        cache_episodes: number of whole decompressed episodes kept in an LRU cache (0 = read slices).
-        preload: load every episode of the split into memory at construction.
+        cache_episodes: number of whole decompressed episodes kept in an LRU cache (0 = read slices of the
+            point arrays per sample). The small per-episode arrays (joints, grasp, actions, goal, obstacle
+            points) are always cached after an episode's first read.
+        preload: load every episode of the split into memory at construction; None (default) = do so when
+            the split's point arrays take at most ``preload_max_mb`` MB uncompressed.
+        preload_max_mb: size limit of the automatic preload.
     """
 
     split: str = "train"
@@ -59,8 +63,9 @@ class PlayDatasetConfig:
     seed: int = 0
     pad_end: bool = False
     visible_only: bool = False
-    cache_episodes: int = 8
-    preload: bool = False
+    cache_episodes: int = 0
+    preload: bool | None = None
+    preload_max_mb: float = 1024.0
 
     def __post_init__(self) -> None:
         if self.split not in ("train", "val", "all"):
@@ -164,7 +169,16 @@ class PlayDataset:
         self._groups: dict[int, Any] = {}
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._preloaded: dict[int, dict[str, np.ndarray]] = {}
-        if self.cfg.preload:
+        self._small: dict[int, dict[str, np.ndarray]] = {}
+        preload = self.cfg.preload
+        if preload is None:
+            nbytes = 0
+            for e in self.episodes:
+                a = storage.episode_attrs(self.root, e)
+                nbytes += a["num_frames"] * (a["num_robot_points"] * 12 + a["num_scene_points"] * 13)
+            preload = nbytes <= self.cfg.preload_max_mb * 2**20
+        self.preloaded = bool(preload)
+        if self.preloaded:
             for e in self.episodes:
                 self._preloaded[e] = self._load_full(e)
 
@@ -186,15 +200,16 @@ class PlayDataset:
             self._groups[e] = g
         return g
 
-    _FULL_KEYS = ("robot_points", "scene_points", "visible", "joints", "grasp", "action_joints",
-                  "action_grasp", "obstacle_points", "goal")
+    _BIG_KEYS = ("robot_points", "scene_points", "visible")
+    _SMALL_KEYS = ("joints", "grasp", "action_joints", "action_grasp", "obstacle_points", "goal")
 
     def _load_full(self, e: int) -> dict[str, np.ndarray]:
         g = self._group(e)
-        return {k: g[k][:] for k in self._FULL_KEYS}
+        return {k: g[k][:] for k in self._BIG_KEYS + self._SMALL_KEYS}
 
     def _episode_arrays(self, e: int):
-        """A dict-like of arrays for episode e (in-memory when preloaded / cached, else zarr arrays)."""
+        """A dict of arrays for episode e (numpy when preloaded / cached; else zarr arrays for the point
+        arrays, which are then read per sample as slices, and cached numpy for the small ones)."""
         if e in self._preloaded:
             return self._preloaded[e]
         if self.cfg.cache_episodes > 0:
@@ -207,13 +222,19 @@ class PlayDataset:
             else:
                 self._cache.move_to_end(e)
             return d
-        g = self._group(e)
-        return {k: g[k] for k in self._FULL_KEYS}
+        d = self._small.get(e)
+        if d is None:  # small arrays as numpy, point arrays as (cached) zarr handles read per sample
+            g = self._group(e)
+            d = {k: g[k][:] for k in self._SMALL_KEYS}
+            d.update({k: g[k] for k in self._BIG_KEYS})
+            self._small[e] = d
+        return d
 
     def __getstate__(self):  # zarr handles are re-opened in each DataLoader worker
         s = self.__dict__.copy()
         s["_groups"] = {}
         s["_cache"] = OrderedDict()
+        s["_small"] = {}
         return s
 
     def rng_for(self, e: int, t: int) -> np.random.Generator:
@@ -247,12 +268,12 @@ class PlayDataset:
 
         robot = np.asarray(a["robot_points"][lo:hi + 1], dtype=np.float32)[sel]  # (H+2, N_r, 3)
         scene_all = np.asarray(a["scene_points"][lo:hi + 1], dtype=np.float32)  # (W, N_s, 3)
-        vis_all = np.asarray(a["visible"][lo:hi + 1], dtype=bool)
+        vis2 = np.asarray(a["visible"][t - 1:t + 1], dtype=bool)  # (2, N_s) frames t-1, t
         N_s = scene_all.shape[1]
         rng = self.rng_for(e, t)
         cand = np.arange(N_s)
         if self.cfg.visible_only:
-            v = np.flatnonzero(vis_all[t - lo])
+            v = np.flatnonzero(vis2[1])
             if v.size:
                 cand = v
         sidx = _choose(rng, cand, self.cfg.num_scene_points)
@@ -279,7 +300,7 @@ class PlayDataset:
             "goal": goal_all[gidx],
             "robot_flow": robot[2:] - robot[1:2],
             "scene_flow": scene[2:] - scene[1:2],
-            "scene_visible": vis_all[:, sidx][sel[:2]],
+            "scene_visible": vis2[:, sidx],
             "joints_hist": joints,
             "action_joints": aj,
             "action_grasp": ag.astype(np.float32),
