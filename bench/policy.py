@@ -8,7 +8,8 @@ against ``--obstacle-points`` obstacle points) and then the same IK.
 
     .venv/bin/python bench/policy.py [--device cuda] [--threads 2] [--preset small] [--repeats 7]
 
-Prints a table and, as the last line, one JSON object of the medians (milliseconds).
+Prints a table (median and min over repeats; the machine is shared, the min is the least disturbed) and,
+as the last line, one JSON object of the figures (milliseconds).
 """
 
 from __future__ import annotations
@@ -81,9 +82,11 @@ def main() -> int:
             fn()
             sync()
             ts.append(time.perf_counter() - t0)
+        mins.append(1e3 * min(ts))
         return 1e3 * statistics.median(ts)
 
     rows = []
+    mins: list[float] = []
     pol = DefWAMPolicy(model, robot, PolicyConfig(device=args.device))
     pol.reset(obs, goal)
     parts = {}
@@ -96,8 +99,8 @@ def main() -> int:
     t_ctrl = timeit(control, args.repeats)
     pred_ms = 1e3 * statistics.median(parts["predict"])
     ik_ms = 1e3 * statistics.median(parts["ik"])
-    rows.append(("control step (predict + IK)", 1, 1, t_ctrl, pred_ms, ik_ms))
-    results = {"control_step_ms": t_ctrl, "predict_ms": pred_ms, "ik_ms": ik_ms, "steer": {}}
+    rows.append(("control step (predict + IK)", 1, 1, t_ctrl, mins[-1], pred_ms, ik_ms))
+    results = {"control_step_ms": t_ctrl, "control_step_min_ms": mins[-1], "predict_ms": pred_ms, "ik_ms": ik_ms, "steer": {}}
 
     r = torch.from_numpy(rp).to(dev)
     s = torch.from_numpy(scene).to(dev)
@@ -110,24 +113,25 @@ def main() -> int:
             cfg = SteeringConfig(samples=K, depth=D, sigma=0.02)
             t = timeit(lambda: steer(model, robot_hist, scene_hist, g, [obst[0]], cfg), args.repeats)
             base = base or t
-            rows.append(("steering (predict + collision)", K, D, t, float("nan"), float("nan")))
+            rows.append(("steering (predict + collision)", K, D, t, mins[-1], float("nan"), float("nan")))
             results["steer"][f"K{K}_D{D}_ms"] = t
+            results["steer"][f"K{K}_D{D}_min_ms"] = mins[-1]
             results["steer"][f"K{K}_D{D}_ratio_vs_K1"] = t / base
         # the whole steering control step: steer + IK through the policy
         pol_s = DefWAMPolicy(model, robot, PolicyConfig(device=args.device, steer=True,
                                                            steering=SteeringConfig(samples=16, depth=D)))
         pol_s.reset(obs, goal)
         t = timeit(lambda: pol_s.plan(obs), args.repeats)
-        rows.append(("steered control step (K=16) + IK", 16, D, t, float("nan"), float("nan")))
+        rows.append(("steered control step (K=16) + IK", 16, D, t, mins[-1], float("nan"), float("nan")))
         results["steer"][f"control_K16_D{D}_ms"] = t
 
     dev_name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or platform.machine()
     print(f"policy benchmark: device {args.device} ({dev_name}), torch threads {args.threads}, "
           f"preset {'checkpoint' if args.checkpoint else args.preset}, N_r {robot.num_points}, N_s {N_s}, "
           f"N_g {args.goal_points}, N_o {args.obstacle_points}, H {args.horizon}, median of {args.repeats}")
-    print(f"{'what':36s} {'K':>3s} {'D':>3s} {'ms':>9s} {'predict':>9s} {'IK':>8s}")
-    for name, K, D, t, p, i in rows:
-        print(f"{name:36s} {K:3d} {D:3d} {t:9.1f} {p:9.1f} {i:8.1f}")
+    print(f"{'what':36s} {'K':>3s} {'D':>3s} {'median ms':>10s} {'min ms':>8s} {'predict':>8s} {'IK':>6s}")
+    for name, K, D, t, mn, p, i in rows:
+        print(f"{name:36s} {K:3d} {D:3d} {t:10.1f} {mn:8.1f} {p:8.1f} {i:6.1f}")
     results.update({"device": args.device, "threads": args.threads, "preset": None if args.checkpoint else args.preset,
                     "num_robot_points": robot.num_points, "num_scene_points": N_s, "horizon": args.horizon})
     print(json.dumps(results))

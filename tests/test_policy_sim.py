@@ -149,3 +149,26 @@ def test_rollout_cli_prints_json_last_and_writes_the_record(ckpt, tmp_path, caps
     assert main(["rollout", "--task", "rope", "--checkpoint", str(ckpt), "--goal", str(tmp_path / "bad.npy"),
                  "--out", str(tmp_path / "x")]) == 2
     assert "one point per particle" in capsys.readouterr().err
+
+
+def test_granular_paddle_subsampled_points(tmp_path):
+    """Granular: paddle robot (no grasp), the model sees a fixed seeded subset of the sand; the goal
+    distance is the Chamfer distance of the full state."""
+    from defwam.eval.metrics import chamfer
+    from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
+    from defwam.sim import make_env
+
+    torch.manual_seed(1)
+    save_checkpoint(tmp_path / "g", DefWAM(DefWAMConfig(preset="tiny", horizon=3)))
+    env = make_env("granular")
+    goal = env.reset(1).scene_points[0][::3].copy()                # any point count is a valid sand goal
+    pol = DefWAMPolicy.from_checkpoint(tmp_path / "g", env.robot, PolicyConfig(execute_steps=2, num_scene_points=200,
+                                                                               num_goal_points=150))
+    rec = run_rollout(env, pol, goal, task="granular", cfg=RolloutConfig(max_steps=3), seed=2)
+    a = rec.arrays
+    assert a["pred_scene"].shape == (2, 3, 200, 3) and a["goal_model"].shape == (150, 3)
+    assert np.array_equal(a["scene_index"][0], a["scene_index"][1])  # one fixed subset with full views
+    assert len(np.unique(a["scene_index"][0])) == 200
+    assert not a["action_grasp"].any() and np.isnan(a["pred_width"]).all()
+    assert a["goal_distance"][-1] == pytest.approx(chamfer(a["scene_points"][-1], goal), rel=1e-5)
+    assert rec.summary["success"] is None and "iou" in rec.summary["final_metrics"]

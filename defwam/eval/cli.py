@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--scene-margin", type=float, default=0.006)
     p.add_argument("--seed", type=int, default=0, help="base policy seed (trial i: seed + i)")
     p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--patience", type=int, default=20)
+    p.add_argument("--patience", type=int, default=40, help="stop after this many steps without improvement (0: never)")
     p.add_argument("--execute-steps", type=int, default=2)
     p.add_argument("--num-scene-points", type=int, default=None)
     p.add_argument("--num-goal-points", type=int, default=None)

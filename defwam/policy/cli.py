@@ -26,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--scene-margin", type=float, default=0.006, help="collision margin of scene points, metres")
     p.add_argument("--seed", type=int, default=0, help="env seed (with --goal) and policy seed")
     p.add_argument("--max-steps", type=int, default=None, help="env step budget (default: the task's)")
-    p.add_argument("--patience", type=int, default=20, help="stop after this many steps without improvement (0: never)")
+    p.add_argument("--patience", type=int, default=40, help="stop after this many steps without improvement (0: never)")
     p.add_argument("--execute-steps", type=int, default=2, help="k plan steps executed per prediction")
     p.add_argument("--num-scene-points", type=int, default=None, help="model scene points (default: checkpoint's data config)")
     p.add_argument("--num-goal-points", type=int, default=None, help="model goal points (default: checkpoint's data config)")

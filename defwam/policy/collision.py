@@ -63,7 +63,37 @@ def collision_flags(points: torch.Tensor, obstacles: torch.Tensor, margin: float
     """Per-point collision flags: ``nearest_obstacle_distance(points, obstacles) < margin``.
 
     points: (..., 3); obstacles: (M, 3); margin: metres (>= 0). Returns (...) bool; all False when M == 0.
+    Only points inside the obstacles' bounding box grown by ``margin`` are tested (the others cannot
+    collide); the KD-tree query is bounded by ``margin``, so far points terminate early.
     """
     if not (np.isfinite(margin) and margin >= 0):
         raise ValueError(f"margin must be a finite number >= 0, got {margin}")
-    return nearest_obstacle_distance(points, obstacles, backend=backend) < margin
+    points = torch.as_tensor(points)
+    obstacles = torch.as_tensor(obstacles)
+    _check(points, obstacles)
+    lead = points.shape[:-1]
+    out = torch.zeros(lead, dtype=torch.bool, device=points.device)
+    if obstacles.shape[0] == 0 or points.numel() == 0 or margin == 0:
+        return out
+    obs = obstacles.to(device=points.device, dtype=torch.float32)
+    flat = points.reshape(-1, 3).to(torch.float32)
+    lo = obs.min(0).values - margin
+    hi = obs.max(0).values + margin
+    cand = ((flat >= lo) & (flat <= hi)).all(-1)
+    idx = torch.nonzero(cand).flatten()
+    if idx.numel() == 0:
+        return out
+    q = flat[idx]
+    if backend == "auto":
+        backend = "cdist" if points.device.type != "cpu" else "kdtree"
+    if backend == "kdtree":
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(obs.detach().cpu().double().numpy()).query(q.detach().cpu().double().numpy(), k=1,
+                                                                    distance_upper_bound=float(margin))
+        hit = torch.from_numpy(np.asarray(d) < margin).to(points.device)
+    else:
+        hit = nearest_obstacle_distance(q, obs, backend=backend) < margin
+    flat_out = out.reshape(-1)
+    flat_out[idx] = hit
+    return flat_out.reshape(lead)

@@ -187,7 +187,8 @@ class RolloutConfig:
 
     max_steps: env step budget for the policy (None = the task's default, ``TaskSpec.max_steps``).
     patience: stop when the goal distance has not improved by ``min_improvement`` for this many env steps
-        (0 disables early stopping).
+        (0 disables early stopping). Keep it above the time the arm needs to reach the object from its
+        start pose (the goal distance does not change while it approaches): default 40 steps = 4 s.
     min_improvement: metres; an improvement smaller than this does not reset the patience counter.
     settle_steps: env steps after the policy stops, with the gripper opened and the arm held (None = the
         task's default: 10 for rope-hang, else 0); final metrics are measured after them.
@@ -195,7 +196,7 @@ class RolloutConfig:
     """
 
     max_steps: int | None = None
-    patience: int = 20
+    patience: int = 40
     min_improvement: float = 1e-3
     settle_steps: int | None = None
     record_imagined: bool = True
@@ -314,7 +315,7 @@ def run_rollout(env, policy, goal, *, task=None, cfg: RolloutConfig | None = Non
             stop_reason = "patience"
             break
     policy_steps = len(act_q)
-    is_gripper = obs.joints.shape[1] == 8
+    is_gripper = bool(getattr(env, "is_gripper", obs.joints.shape[1] == 8))
     for _ in range(settle):
         a = Action(joint_targets=_open_finger(obs.joints, is_gripper), grasp=np.zeros(1, bool))
         obs = env.step(a)

@@ -47,9 +47,10 @@ class TaskSpec:
 
 
 TASKS: dict[str, TaskSpec] = {
-    "rope": TaskSpec("rope", "l2", True, False, 0, 120),
-    "rope-hang": TaskSpec("rope-hang", "l2", True, True, 10, 120),
-    "granular": TaskSpec("granular", "chamfer", False, False, 0, 80),
+    # budgets: 1.5x the play episodes' default length (100 steps = 10 s), goals are their final states
+    "rope": TaskSpec("rope", "l2", True, False, 0, 150),
+    "rope-hang": TaskSpec("rope-hang", "l2", True, True, 10, 150),
+    "granular": TaskSpec("granular", "chamfer", False, False, 0, 150),
 }
 
 
