@@ -40,11 +40,17 @@ def pk_q(robot, q):
 # ---------------------------------------------------------------- FK
 
 
-@pytest.mark.parametrize("kind", ["gripper", "paddle"])
+ARM_LINKS = ("panda_link0", "panda_link3", "panda_link5", "panda_link7", "panda_hand", "panda_leftfinger", "panda_rightfinger")
+
+
+@pytest.mark.parametrize("kind", ["gripper", "paddle", "gripper+arm"])
 def test_fk_points_equal_meshes_moved_by_pytorch_kinematics(kind, grip, paddle):
     import trimesh
 
-    robot = grip if kind == "gripper" else paddle
+    if kind == "gripper+arm":
+        robot = RobotModel(RobotConfig(kind="gripper", links=ARM_LINKS, num_points=160))
+    else:
+        robot = grip if kind == "gripper" else paddle
     # 1) the local points lie on the link's collision geometry (trimesh)
     for i, name in enumerate(robot.link_names):
         pts = robot.local_points[robot.point_link == i].double().numpy()
@@ -97,6 +103,18 @@ def test_analytic_jacobian_matches_autograd(grip):
     # the arm-link points do not move with the wrist joints 6, 7 nor the fingers
     on5 = robot.point_link == 0
     assert float(J[:, on5][..., 5:].abs().max()) == 0.0
+    # the generic tree path (used for URDFs the compiled fast path does not cover) gives the same
+    P_fast = robot.fk_points(q)
+    robot.fast.supported = False
+    try:
+        P_gen, J_gen = robot.points_and_jacobian(q)
+        torch.testing.assert_close(robot.fk_points(q), P_fast, atol=1e-12, rtol=0)
+        torch.testing.assert_close(P_gen, P, atol=1e-12, rtol=0)
+        torch.testing.assert_close(J_gen, J, atol=1e-12, rtol=0)
+        res = DLSIK(robot).solve(P_fast, robot.home_q)
+        assert float(res.point_error.max()) < 1e-4
+    finally:
+        robot.fast.supported = True
 
 
 @pytest.mark.parametrize("kind,links", [("gripper", None), ("paddle", None), ("gripper", ("panda_link3", "panda_link6", "panda_hand", "panda_leftfinger", "panda_rightfinger"))])

@@ -201,7 +201,8 @@ class PointKinematics:
         for n in range(N):
             f = point_frames[n]
             if f not in cache:
-                cache[f] = chain_up(f)
+                # a point on a revolute joint's own link rides in that joint's frame (after its motion)
+                cache[f] = (rev_pos[f], torch.eye(4, dtype=torch.float64), []) if f in rev_pos else chain_up(f)
             anchor, M, pris = cache[f]
             anchors.append(anchor)
             pn = M[:3, :3] @ P[n] + M[:3, 3]

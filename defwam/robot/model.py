@@ -7,7 +7,7 @@ model, IK, UI) gets robot points from ``fk_points`` and so sees the same N_r poi
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -402,9 +402,6 @@ class RobotModel:
         return torch.maximum(torch.minimum(q, self.upper), self.lower)
 
     # ------------------------------------------------------------------ kinematics
-    def _frames(self, q: torch.Tensor, frames=None):
-        return self.tree.forward(q, self._needed_frames if frames is None else frames)
-
     def _points_from_frames(self, T: list[torch.Tensor]) -> torch.Tensor:
         parts = []
         for sl, f in zip(self._link_slices, self._link_frame_idx):
