@@ -172,3 +172,56 @@ def test_granular_paddle_subsampled_points(tmp_path):
     assert not a["action_grasp"].any() and np.isnan(a["pred_width"]).all()
     assert a["goal_distance"][-1] == pytest.approx(chamfer(a["scene_points"][-1], goal), rel=1e-5)
     assert rec.summary["success"] is None and "iou" in rec.summary["final_metrics"]
+
+
+def test_replaying_a_play_episode_through_ik_and_grasp_extraction_reproduces_it(tmp_path):
+    """Oracle check of action extraction: a predictor that returns the RECORDED future robot points of a
+    play episode (as flow from the current, closed-loop robot points) must, through IK + thresholded
+    predicted finger width + the simulator, reproduce the episode: robot within 1 mm, the grasp command
+    equal to the data's up to a one-step lag (the width crosses the threshold one step after the command),
+    the rope carried along within 2 mm until the release, and the final state far closer to the goal than
+    the start is."""
+    from defwam.data import storage
+    from defwam.data.generate import DatagenConfig, generate
+    from defwam.eval.harness import TrialSpec, _StartedEnv, prepare_start
+    from defwam.sim import make_env
+
+    root = tmp_path / "data"
+    generate(DatagenConfig(task="rope", episodes=1, steps=60, out=str(root), seed=5), progress=False)
+    g = storage.open_episode(root, 0)
+    rp = np.asarray(g["robot_points"][:], np.float32)
+    sp = np.asarray(g["scene_points"][:], np.float32)
+    grasp_data = np.asarray(g["action_grasp"][:], bool)
+    assert grasp_data.any(), "this play episode should contain a grasp (seed 5, 60 steps)"
+    H = 4
+
+    class Replay:
+        t = 0
+
+        def predict(self, rh, sh, goal):
+            idx = np.minimum(np.arange(self.t + 1, self.t + H + 1), len(rp) - 1)
+            return torch.from_numpy(rp[idx][None]) - rh[:, 1:2], torch.zeros(sh.shape[0], H, sh.shape[2], 3)
+
+    env = make_env("rope")
+    spec = TrialSpec(0, int(g.attrs["seed"]), g.attrs.get("scene_config"), np.asarray(g["goal"][:], np.float32),
+                     np.asarray(g["joints"][0], np.float32), sp[0])
+    obs, mismatch = prepare_start(env, spec)
+    assert mismatch < 1e-6
+    pred = Replay()
+    pol = DefWAMPolicy(pred, env.robot, PolicyConfig(execute_steps=1))
+
+    def tick(step, o, info):
+        pred.t = step + 1
+
+    rec = run_rollout(_StartedEnv(env, obs), pol, spec.goal, task="rope",
+                      cfg=RolloutConfig(max_steps=len(rp) - 1, patience=0), callback=tick)
+    g_rep = rec["action_grasp"]
+    close, release = int(np.argmax(grasp_data)), int(len(grasp_data) - np.argmax(grasp_data[::-1]))
+    assert np.array_equal(g_rep[close + 1:release + 1], grasp_data[close:release])   # one step late
+    assert not g_rep[:close].any()
+    rob_err = np.linalg.norm(rec["robot_points"] - rp, axis=-1).mean(-1)
+    assert rob_err[:release + 1].max() < 1e-3, rob_err
+    scene_err = np.linalg.norm(rec["scene_points"] - sp, axis=-1).mean(-1)
+    assert scene_err[:release + 1].max() < 2e-3, scene_err
+    s = rec.summary
+    assert s["final_distance"] < 0.3 * s["initial_distance"], (s["initial_distance"], s["final_distance"])
