@@ -113,3 +113,30 @@ def test_defwam_eval_end_to_end(tiny_setup, tmp_path, capsys):
     # the dataset must match the task
     assert main(["eval", "--task", "granular", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
                  "--trials", "1", "--out", str(tmp_path / "g"), "--no-progress"]) == 2
+
+
+def test_rope_hang_pairs_keep_only_hung_goals():
+    from defwam.eval.harness import TrialSpec, select_specs
+    from defwam.policy.tasks import find_peg
+    from defwam.sim import make_env
+
+    from test_policy import _draped
+
+    env = make_env("rope-hang")
+    env.reset(21)
+    peg = find_peg(env.obstacles)
+    a, _, n = peg.frame()
+    hung = _draped(peg)
+    # _draped builds the drape in the x-z plane; rotate it into the peg's frame (side n, up z)
+    rel = hung - peg.center
+    hung = peg.center + rel[:, :1] * n + rel[:, 2:3] * np.array([0, 0, 1.0])
+    flat = hung.copy()
+    flat[:, 2] = 0.005
+    specs = [TrialSpec(0, 21, None, flat.astype(np.float32)), TrialSpec(1, 21, None, hung.astype(np.float32)),
+             TrialSpec(2, 21, None, hung.astype(np.float32))]
+    kept = select_specs(env, specs, EvalConfig(task="rope-hang"))
+    assert [s.episode_id for s in kept] == [1, 2]
+    assert [s.episode_id for s in select_specs(env, specs, EvalConfig(task="rope-hang", pairs=1))] == [1]
+    assert len(select_specs(env, specs, EvalConfig(task="rope-hang", hung_goals_only=False))) == 3
+    with pytest.raises(ValueError, match="hung rope"):
+        select_specs(env, specs[:1], EvalConfig(task="rope-hang"))

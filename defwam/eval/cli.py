@@ -15,6 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="play dataset whose validation split gives held-out start/goal pairs")
     p.add_argument("--val-fraction", type=float, default=None, help="dataset split (default: checkpoint's, else 0.1)")
     p.add_argument("--split-seed", type=int, default=None, help="dataset split seed (default: checkpoint's, else 0)")
+    p.add_argument("--pairs", type=int, default=None, help="use the first P held-out pairs (trial i -> pair i mod P)")
+    p.add_argument("--all-goals", action="store_true", help="rope-hang: also goals that are not a hung rope")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--filmstrip-trials", type=int, default=4)
     p.add_argument("--no-records", action="store_true", help="do not save per-trial rollout records")
@@ -53,6 +55,7 @@ def run(args) -> int:
     ss = args.split_seed if args.split_seed is not None else find_key(info, "split_seed")
     cfg = EvalConfig(task=args.task, trials=args.trials, seed=args.seed, data=str(args.data),
                      val_fraction=0.1 if vf is None else vf, split_seed=0 if ss is None else ss,
+                     pairs=args.pairs, hung_goals_only=False if args.all_goals else None,
                      filmstrip_trials=args.filmstrip_trials, save_records=not args.no_records)
     specs = trial_specs(args.data, cfg.val_fraction, cfg.split_seed, task=args.task)
     rcfg = RolloutConfig(max_steps=args.max_steps, patience=args.patience)

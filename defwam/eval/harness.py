@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["EvalConfig", "TrialSpec", "trial_specs", "prepare_start", "run_eval", "summarize", "results_markdown",
+__all__ = ["EvalConfig", "TrialSpec", "trial_specs", "hung_goal_specs", "select_specs", "prepare_start", "run_eval", "summarize", "results_markdown",
            "COLUMNS"]
 
 COLUMNS = ["trial", "episode_id", "env_seed", "policy_seed", "init_l2", "final_l2", "init_chamfer", "chamfer",
@@ -44,6 +44,9 @@ class EvalConfig:
     data: play dataset root whose validation split supplies the held-out start/goal pairs.
     val_fraction, split_seed: the dataset split (must equal the training run's; None = read from the
         checkpoint info, else 0.1 / 0).
+    pairs: use only the first ``pairs`` held-out pairs (None = all); e.g. 10 pairs x 3 trials as Table II.
+    hung_goals_only: rope-hang: keep only pairs whose goal is itself a hung rope (passes
+        ``rope_hang_success`` on the episode's stand); None = True for rope-hang, ignored otherwise.
     filmstrip_trials: trials drawn in ``filmstrip.png``.
     save_records: write every trial's rollout record under ``records/``.
     emd_points: EMD subsample size; voxel_size: IoU voxel edge (metres).
@@ -55,6 +58,8 @@ class EvalConfig:
     data: str | None = None
     val_fraction: float | None = None
     split_seed: int | None = None
+    pairs: int | None = None
+    hung_goals_only: bool | None = None
     filmstrip_trials: int = 4
     save_records: bool = True
     emd_points: int = 1024
@@ -69,6 +74,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.trials must be an integer >= 1, got {self.trials}")
         if self.val_fraction is not None and not 0 < self.val_fraction < 1:
             raise ValueError(f"EvalConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
+        if self.pairs is not None and (int(self.pairs) != self.pairs or self.pairs < 1):
+            raise ValueError(f"EvalConfig.pairs must be None or an integer >= 1, got {self.pairs}")
         if self.filmstrip_trials < 0:
             raise ValueError(f"EvalConfig.filmstrip_trials must be >= 0, got {self.filmstrip_trials}")
         if self.emd_points < 1:
@@ -107,6 +114,33 @@ def trial_specs(data: str | Path, val_fraction: float = 0.1, split_seed: int = 0
     return [TrialSpec(episode_id=s.episode_id, env_seed=int(s.seed), scene_config=s.scene_config,
                       goal=np.asarray(s.goal_points, np.float32), start_joints=np.asarray(s.start_joints, np.float32),
                       start_scene=np.asarray(s.start_scene_points, np.float32)) for s in specs]
+
+
+def hung_goal_specs(env, specs: list[TrialSpec]) -> list[TrialSpec]:
+    """The rope-hang pairs whose goal rope hangs on the episode's own peg (the stand is rebuilt from the
+    episode seed by ``env.reset``); goals that merely lie near the stand are dropped."""
+    from defwam.policy.tasks import find_peg, rope_hang_success
+
+    keep = []
+    for s in specs:
+        env.reset(int(s.env_seed), s.scene_config)
+        ok, _ = rope_hang_success(s.goal, find_peg(env.obstacles), float(env.cfg.rope.radius))
+        if ok:
+            keep.append(s)
+    return keep
+
+
+def select_specs(env, specs: list[TrialSpec], cfg: "EvalConfig") -> list[TrialSpec]:
+    """Apply ``cfg.hung_goals_only`` (rope-hang) and ``cfg.pairs`` to the held-out pairs."""
+    hung = cfg.hung_goals_only if cfg.hung_goals_only is not None else cfg.task == "rope-hang"
+    if hung and cfg.task == "rope-hang":
+        n = len(specs)
+        specs = hung_goal_specs(env, specs)
+        if not specs:
+            raise ValueError(f"none of the {n} held-out rope-hang goals is a hung rope; pass hung_goals_only=False")
+    if cfg.pairs is not None:
+        specs = specs[: cfg.pairs]
+    return specs
 
 
 def prepare_start(env, spec: TrialSpec, max_steps: int = 40):
@@ -256,6 +290,8 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[], obj
     out.mkdir(parents=True, exist_ok=True)
     rollout_cfg = rollout_cfg or RolloutConfig()
     env = make_env()
+    n_all = len(specs)
+    specs = select_specs(env, specs, cfg)
     rows, film = [], []
     bar = tqdm(range(cfg.trials), desc=f"eval {cfg.task}", disable=not progress, unit="trial")
     for i in bar:
@@ -295,6 +331,7 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[], obj
     summary = summarize(rows, cfg.task)
     summary["config"] = {"eval": cfg.to_dict(), "rollout": rollout_cfg.to_dict(), **(config or {})}
     summary["held_out_pairs"] = len(specs)
+    summary["held_out_pairs_available"] = n_all
     if cfg.task in ("rope", "rope-hang"):
         plots.box_plot({"Init L2": [r["init_l2"] for r in rows], "DefWAM": [r["final_l2"] for r in rows]},
                        out / "box_l2.png", title=f"{cfg.task}: per-particle L2, {len(rows)} trials")
