@@ -163,15 +163,35 @@ def grasp_yaw(scene: np.ndarray, i: int, current_yaw: float, rng: np.random.Gene
     return float(best + math.copysign(tolerance, dev))
 
 
-def _pick_bead(rng: np.random.Generator, n: int, cfg: RopePlayConfig, view: EnvView | None = None) -> int:
+def graspable(view: EnvView, clearance: float = 0.03) -> np.ndarray:
+    """(N_s,) bool: beads whose horizontal distance to every obstacle point is at least ``clearance`` (the
+    fingers descend beside them without entering the stand; the robot is not collided with obstacles)."""
+    n = len(view.scene_points)
+    ob = view.obstacle_points
+    if ob is None or len(ob) == 0:
+        return np.ones(n, dtype=bool)
+    d = np.linalg.norm(view.scene_points[:, None, :2] - ob[None, :, :2], axis=-1).min(axis=1)
+    ok = d >= clearance
+    return ok if ok.any() else np.ones(n, dtype=bool)
+
+
+def _pick_bead(rng: np.random.Generator, n: int, cfg: RopePlayConfig, view: EnvView | None = None,
+               allowed: np.ndarray | None = None) -> int:
+    """A bead index: near the tool (p_near), near an end (p_end_grasp) or uniform, among ``allowed``."""
+    allowed = np.ones(n, dtype=bool) if allowed is None else allowed
+    w = allowed.astype(np.float64)
     if view is not None and rng.random() < cfg.p_near:
         d = np.linalg.norm(view.scene_points[:, :2] - view.tcp_pos[None, :2], axis=1)
-        w = np.exp(-(d - d.min()) / 0.08)
-        return int(rng.choice(n, p=w / w.sum()))
-    if rng.random() < cfg.p_end_grasp:
+        w = w * np.exp(-(d - d[allowed].min()) / 0.08)
+    elif rng.random() < cfg.p_end_grasp:
         k = max(1, int(0.15 * n))
-        return int(rng.integers(0, k)) if rng.random() < 0.5 else int(rng.integers(n - k, n))
-    return int(rng.integers(0, n))
+        end = np.zeros(n, dtype=bool)
+        if rng.random() < 0.5:
+            end[:k] = True
+        else:
+            end[n - k:] = True
+        w = w * end if (w * end).sum() > 0 else w
+    return int(rng.choice(n, p=w / w.sum()))
 
 
 def _grasp(b: _Builder, cfg: RopePlayConfig, rng, view: EnvView, i: int):
@@ -259,7 +279,7 @@ def rope_program(rng: np.random.Generator, view: EnvView, cfg: RopePlayConfig | 
         if rng.random() < cfg.p_displace:
             view = yield _displace(b, cfg, rng, view)
             continue
-        i = _pick_bead(rng, len(view.scene_points), cfg, view)
+        i = _pick_bead(rng, len(view.scene_points), cfg, view, graspable(view))
         wps, yaw = _grasp(b, cfg, rng, view, i)
         view = yield wps
         if not bool(np.asarray(view.held).any()):
@@ -283,10 +303,13 @@ def rope_hang_program(rng: np.random.Generator, view: EnvView, cfg: RopePlayConf
     for _attempt in range(3):
         n = len(view.scene_points)
         # middle-ish grasps hang both halves; end grasps trail the whole rope
+        ok = graspable(view)
         if rng.random() < 0.5:
-            i = int(rng.integers(int(0.35 * n), int(0.65 * n) + 1))
+            mid = np.zeros(n, dtype=bool)
+            mid[int(0.35 * n):int(0.65 * n) + 1] = True
+            i = _pick_bead(rng, n, RopePlayConfig(p_end_grasp=0.0, p_near=0.0), None, ok & mid if (ok & mid).any() else ok)
         else:
-            i = _pick_bead(rng, n, RopePlayConfig(p_end_grasp=1.0))
+            i = _pick_bead(rng, n, RopePlayConfig(p_end_grasp=1.0, p_near=0.0), None, ok)
         wps, yaw = _grasp(b, cfg, rng, view, i)
         view = yield wps
         if bool(np.asarray(view.held).any()):
@@ -319,18 +342,21 @@ def rope_hang_program(rng: np.random.Generator, view: EnvView, cfg: RopePlayConf
         wps.append(b.wp((far[0], far[1], low_z), yaw, True, "hang_lower", speed=0.06))
         wps.append(b.wp((far[0], far[1], low_z), yaw, False, "release", hold=cfg.release_steps))
     elif mode == "around":
-        r = rng.uniform(0.05, 0.1)
+        r = rng.uniform(0.03, 0.06)
         z = peg.top_z + rng.uniform(-0.04, 0.04)
+        # half circle around the tip from the rope's side, through the outward direction (away from the
+        # post), to the other side
         a0 = math.atan2(s0 * side[1], s0 * side[0])
+        sweep = 2.0 * wrap_angle(math.atan2(peg_dir[1], peg_dir[0]) - a0)
         for k in range(1, 5):
-            a = a0 + s0 * k * (math.pi / 4) * rng.uniform(0.8, 1.2)
+            a = a0 + sweep * k / 4 * rng.uniform(0.9, 1.1)
             c = tip[:2] + r * np.array([math.cos(a), math.sin(a)])
             wps.append(b.wp((c[0], c[1], z), yaw, True, "around_peg", speed=0.08))
         wps.append(b.wp(wps[-1].pos, yaw, False, "release", hold=cfg.release_steps))
     else:  # near: pass close beside / just above the peg, then place on the table
         off = s0 * rng.uniform(0.015, 0.05) * rng.choice([-1.0, 1.0])
         p1 = mid + side * off - peg_dir * rng.uniform(-0.05, 0.05)
-        z = peg.top_z + rng.uniform(-0.02, 0.05)
+        z = peg.top_z + rng.uniform(0.0, 0.05)  # the tool stays above the peg; the hanging rope brushes it
         wps.append(b.wp((p1[0], p1[1], z), yaw, True, "hang_carry", speed=0.08))
         far = mid - side * s0 * rng.uniform(0.08, 0.15)
         wps.append(b.wp((far[0], far[1], z), yaw, True, "hang_carry", speed=0.08))
