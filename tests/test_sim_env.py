@@ -219,3 +219,22 @@ def test_cli_records_a_viser_file(tmp_path):
     assert out.stat().st_size > 10_000 and png.stat().st_size > 5_000
     with pytest.raises(ValueError, match="viser"):
         cli.run(p.parse_args(["--record", str(tmp_path / "x.mp4")]))
+
+
+def test_scripted_hang_drapes_the_rope_over_the_peg_and_it_stays():
+    from defwam.sim.scripted import hang_on_peg
+
+    env = make_env("rope-hang", num_envs=2)
+    obs = env.reset(seed=[0, 1])
+    traj = run_plan(env, hang_on_peg(env, obs))
+    final = traj[-1]
+    for e in range(2):
+        peg = env.obstacles[e][2]
+        x = final.scene_points[e]
+        touching = peg.sdf(x) < env.cfg.rope.radius + 0.0025
+        assert touching.sum() >= 8  # lying on the peg after release and 10 more frames
+        top = peg.position[2] + peg.size[0]
+        assert x[:, 2].max() > top  # draped over it, not fallen off
+        assert min(o.sdf(x).min() for o in env.obstacles[e]) >= 0.0
+    ratios = np.stack([_seg_ratio(o.scene_points, env.cfg.rope) for o in traj])
+    assert ratios.max() < 1.05

@@ -132,13 +132,18 @@ def rope_frame_kernel(
         # the last pass (it == iterations) only projects contacts, so no substep ends inside a shape
         for it in range(iterations + 1):
             fwd = it % 2 == 0
-            # ---- contacts: table, obstacles, moving boxes. Friction only in the first pass (on the
-            # predicted motion, i.e. Coulomb friction on the velocity); later passes only project, so the
-            # friction does not undo the constraint solve (that made wrapped / dragged ropes stretch).
+            # ---- contacts: table, obstacles, moving boxes. Table and finger friction act in the first
+            # pass only (on the predicted motion: Coulomb friction on the velocity), obstacle friction in
+            # every pass but the last (so a rope draped over a peg holds by friction, capstan-like); the
+            # last pass only projects. Friction in the last pass would undo the constraint solve and
+            # stretch dragged / wrapped ropes.
             mu_g = mu_ground
             mu_o = mu_obs
+            mu_b = mu_obs
             if it > 0:
                 mu_g = 0.0
+                mu_b = 0.0
+            if it == iterations:
                 mu_o = 0.0
             for i in range(n):
                 j = base + i
@@ -163,7 +168,7 @@ def rope_frame_kernel(
                                 nw = wp.quat_rotate(bq, wp.vec3(r[0], r[1], r[2]))
                                 # displacement of the box material point under the bead during this substep
                                 disp = xj - (bpv_p[bi] + wp.quat_rotate(bpv_q[bi], pl))
-                                xj = _contact(xj, xp, nw, r[3], radius, mu_o, disp)
+                                xj = _contact(xj, xp, nw, r[3], radius, mu_b, disp)
                     # the table last: a finger pressing a bead down cannot push it through the table
                     if xj[2] < radius:
                         xj = _contact(xj, xp, wp.vec3(0.0, 0.0, 1.0), xj[2], radius, mu_g, wp.vec3(0.0, 0.0, 0.0))
