@@ -215,3 +215,37 @@ def test_goals_from_dataset_reproduce_start(rope_ds):
         obs = env.reset([g.seed], g.scene_config)  # the stored seed + scene_config rebuild the start state
         np.testing.assert_allclose(obs.scene_points[0], g.start_scene_points, atol=1e-6)
         np.testing.assert_allclose(obs.joints[0], g.start_joints, atol=1e-5)
+
+
+def test_waypoint_follower_reaches_targets_at_bounded_speed():
+    from defwam.data.generate import tcp_pos_yaw
+    from defwam.data.play_common import PHASES, PlayPolicyConfig, ScriptedPlayPolicy, Waypoint
+    from defwam.sim import Action, make_env
+
+    env = make_env("rope", num_envs=2)
+    obs = env.reset([1, 2])
+    targets = [np.array([0.45, 0.1, 0.15]), np.array([0.55, -0.1, 0.05])]
+
+    def program(rng, view):
+        view = yield [Waypoint(targets[0], 0.5, False, PHASES["approach"], speed=0.2, settle=True)]
+        view = yield [Waypoint(targets[1], -0.3, False, PHASES["descend"], speed=0.1, hold=3)]
+
+    pos, yaw = tcp_pos_yaw(env.robot, obs.joints)
+    pol = ScriptedPlayPolicy(env.robot, [program, program], [np.random.default_rng(0)] * 2, obs, pos, yaw, True,
+                             cfg=PlayPolicyConfig(wind_down=0))
+    tcp = [pos]
+    reached = [None, None]
+    for step in range(40):
+        q, g, ph = pol.act(obs)
+        obs = env.step(Action(q, g))
+        p, y = tcp_pos_yaw(env.robot, obs.joints)
+        tcp.append(p)
+        for k in range(2):
+            if reached[k] is None and np.linalg.norm(p[0] - targets[k]) < 2e-3:
+                reached[k] = (step, float(y[0]))
+    tcp = np.stack(tcp)
+    assert reached[0] is not None and reached[1] is not None and reached[0][0] < reached[1][0], reached
+    assert abs(reached[0][1] - 0.5) < 0.02 and abs(reached[1][1] + 0.3) < 0.02
+    speed = np.linalg.norm(np.diff(tcp, axis=0), axis=-1) / 0.1
+    assert speed.max() < 0.2 * 1.1, speed.max()  # never faster than the fastest waypoint speed
+    np.testing.assert_allclose(tcp[-1, 0], targets[1], atol=2e-3)  # the program ended: holds the last target

@@ -15,7 +15,6 @@ or the order of episodes (resuming regenerates exactly the missing ones).
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 import time

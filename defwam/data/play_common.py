@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, Generator, Iterator
+from typing import Callable, Generator
 
 import numpy as np
 
@@ -116,6 +116,9 @@ def solve_tcp_q(robot, pos: np.ndarray, yaw: np.ndarray, q_init: np.ndarray, ope
     q = q.detach().to("cpu").numpy().astype(np.float32)
     if q.ndim == 3:
         q = q[:, -1]
+    bad = ~np.isfinite(q).all(axis=1)
+    if bad.any():  # a failed IK row keeps its previous targets
+        q[bad] = np.asarray(q_init, dtype=np.float32)[bad]
     return q
 
 
@@ -293,7 +296,11 @@ class ScriptedPlayPolicy:
             for r in self.runners:
                 r.wind_down(c.wind_down)
         self.steps_done += 1
+        finite = np.isfinite(np.asarray(obs.scene_points)).reshape(E, -1).all(axis=1)
         for e, r in enumerate(self.runners):
+            if not finite[e]:  # a diverged environment (its episode is discarded): hold still
+                pos[e], yaw[e], grasp[e], phase[e] = r.pos, r.yaw, False, PHASES["idle"]
+                continue
             view = self._view(obs, e, r.pos, r.yaw)
             pos[e], yaw[e], grasp[e], phase[e] = r.step(view, float(q_err[e]), self.dt, c.yaw_rate, c.settle_tol, c.max_settle)
         opening = np.where(grasp, c.closed_width, c.open_width).astype(np.float32) if self.gripper else None
