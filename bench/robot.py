@@ -90,7 +90,7 @@ def main() -> int:
         tgtH = robot.fk_points(qs.reshape(-1, robot.dof)).reshape(B, H, robot.num_points, 3)
         noisy = tgtH + args.noise * torch.randn(tgtH.shape, generator=g).to(dev)
         res = {}
-        for mode in ("sequential", "parallel"):
+        for mode in ("sequential", "parallel", "auto"):
             ikm = DLSIK(robot, IKConfig(warm_start=mode))
             rH = ikm.solve(tgtH, q)
             rN = ikm.solve(noisy, q)
@@ -116,6 +116,8 @@ def main() -> int:
             ikH_par_ms=res["parallel"]["t"], ikH_par_iters_per_step=res["parallel"]["iters"],
             ikH_par_err_m=res["parallel"]["err"], ikH_par_noisy_ms=res["parallel"]["t_noisy"],
             ikH_par_noisy_err_m=res["parallel"]["err_noisy"],
+            ikH_auto_ms=res["auto"]["t"], ikH_auto_min_ms=mins[f"auto{B}"], ikH_auto_err_m=res["auto"]["err"],
+            ikH_auto_noisy_ms=res["auto"]["t_noisy"],
             cold_iters=float(rc.iterations.float().mean()), cold_iters_max=int(rc.iterations.max()),
             cold_err_m=float(rc.point_error.mean()), cold_err_max_m=float(rc.point_error.max()),
         )
@@ -124,7 +126,7 @@ def main() -> int:
     print(f"robot benchmark: kind={args.kind} N_r={robot.num_points} dof={robot.dof} device={dev} threads={args.threads} "
           f"H={H} noise={args.noise} m torch={torch.__version__}")
     hdr = f"{'B':>3} | {'FK':>7} {'FK+J':>7} {'GN':>7} {'pk FK':>7} | {'IK 1 step':>9} {'it':>4} {'err um':>7} | " \
-          f"{'IK H seq':>8} {'it/st':>5} {'err um':>7} {'noisy':>7} {'err um':>7} | {'IK H par':>8} {'it/st':>5} {'err um':>7} | {'cold it':>7} {'err um':>7}"
+          f"{'IK H seq':>8} {'it/st':>5} {'err um':>7} {'noisy':>7} {'err um':>7} | {'IK H par':>8} {'it/st':>5} {'err um':>7} | {'IK H auto':>9} {'noisy':>7} | {'cold it':>7} {'err um':>7}"
     print("times in ms (median), errors = mean point error in micrometres; FK = fk_points, FK+J = points + explicit "
           "Jacobian, GN = points + J^T J, J^T r from moments (one IK iteration's evaluation), pk FK = pytorch-kinematics "
           "forward_kinematics (all frames); it/st = LM iterations per horizon step")
@@ -134,10 +136,10 @@ def main() -> int:
         print(f"{B:>3} | {f['fk_ms']:7.3f} {f['fk_jac_ms']:7.3f} {f['gn_terms_ms']:7.3f} {f['pk_fk_all_frames_ms']:7.3f} | {f['ik_step_ms']:9.2f} "
               f"{f['ik_step_iters']:4.1f} {1e6 * f['ik_step_err_m']:7.2f} | {f['ikH_seq_ms']:8.2f} {f['ikH_seq_iters_per_step']:5.2f} "
               f"{1e6 * f['ikH_seq_err_m']:7.2f} {f['ikH_seq_noisy_ms']:7.2f} {1e6 * f['ikH_seq_noisy_err_m']:7.0f} | {f['ikH_par_ms']:8.2f} "
-              f"{f['ikH_par_iters_per_step']:5.2f} {1e6 * f['ikH_par_err_m']:7.2f} | {f['cold_iters']:7.1f} {1e6 * f['cold_err_m']:7.2f}")
+              f"{f['ikH_par_iters_per_step']:5.2f} {1e6 * f['ikH_par_err_m']:7.2f} | {f['ikH_auto_ms']:9.2f} {f['ikH_auto_noisy_ms']:7.2f} | {f['cold_iters']:7.1f} {1e6 * f['cold_err_m']:7.2f}")
     exp = args.noise * math.sqrt(8 / math.pi)
     print(f"(noisy: expected mean point error of the noise alone {1e6 * exp:.0f} um; target: IK H={H}, B=1 <= 20 ms; "
-          f"min over repeats, IK H seq / par: " + ", ".join(f"B={B} {f['ikH_seq_min_ms']:.2f} / {f['ikH_par_min_ms']:.2f}" for B, f in rows) + " ms)")
+          f"min over repeats, IK H seq / par / auto: " + ", ".join(f"B={B} {f['ikH_seq_min_ms']:.2f} / {f['ikH_par_min_ms']:.2f} / {f['ikH_auto_min_ms']:.2f}" for B, f in rows) + " ms)")
     print(json.dumps(fig))
     return 0
 

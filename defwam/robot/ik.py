@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-WARM_STARTS = ("sequential", "parallel")
+WARM_STARTS = ("auto", "sequential", "parallel")
 
 
 @dataclass
@@ -24,21 +24,29 @@ class IKConfig:
     damping: initial lambda of the LM damping term lambda^2 I (same units as J^T J / N: m^2/rad^2).
     damping_up, damping_down: lambda multipliers after a rejected resp. accepted step.
     damping_min, damping_max: lambda range; an element whose lambda hits damping_max stops (stalled).
-    max_iterations: iterations per horizon step (each costs one FK + Jacobian).
-    tolerance: metres; stop when the mean point error is below this.
-    rel_tolerance: stop when a step lowers E (mean squared point error) by less than this fraction, or
-        when the linearised model predicts that it would (noise floor reached; saves one FK per step).
+    max_iterations: iterations per horizon step (each costs one FK + Gauss-Newton terms).
+    tolerance: metres; stop when the RMS (>= mean) point error is below this.
+    rel_tolerance: stop when an unclamped step lowers the objective by less than this fraction of the
+        mean squared point error, or when the linearised model predicts that it would (noise floor
+        reached; the prediction saves one FK per step).
     max_step: radians (metres for the finger); the step is scaled so no joint moves more than this per
         iteration.
-    warm_start: "sequential" (default): horizon step h starts from step h-1's solution (step 0 from
-        q_init), matching consecutive targets with 1-3 iterations each; "parallel": all H steps start
-        from q_init and are solved as one batch (fewer, larger calls; use for large H on a GPU).
+    warm_start: how the H horizon steps are started.
+        "sequential": step h starts from step h-1's solution (step 0 from q_init), reusing its
+        linearisation; 1-3 iterations per step since consecutive targets are close.
+        "parallel": all H steps start from q_init and are solved as one batch of B*H.
+        "auto" (default): "parallel" while B*H <= parallel_max_batch (there a batch of one is
+        overhead-bound, so batching the H steps is nearly free: 3-4 ms instead of 8-12 ms for B = 1,
+        H = 8 on one CPU core, same accuracy), else "sequential" (cheaper per element for large B).
+    parallel_max_batch: the B*H threshold of "auto".
     posture_weight: rho in metres per radian; adds rho^2 |q_arm - rest_q|^2 to the objective. The 7-joint
         arm is redundant for a hand pose (1-D null space, the elbow); points cannot fix it, and without a
         preference it drifts over a long rollout (measured: q1, q3 reached +-2.6 rad within 300 control
         steps of a periodic path, then the IK hit the limits). rho = 1e-3 is ~100x weaker than the points
         in every constrained direction (bias far below the tolerance) but pulls the elbow home. 0 disables.
     rest_q: preferred posture (dof values; the finger entry is ignored); None -> the robot's home_q.
+    Joint limits: every iterate is clamped, and joints on a limit that the step would push past it are
+    taken out of that step (active set), so LM does not stall on a limit.
     """
 
     damping: float = 1e-2
@@ -50,7 +58,8 @@ class IKConfig:
     tolerance: float = 1e-4
     rel_tolerance: float = 1e-2
     max_step: float = 0.3
-    warm_start: str = "sequential"
+    warm_start: str = "auto"
+    parallel_max_batch: int = 64
     posture_weight: float = 1e-3
     rest_q: tuple[float, ...] | None = None
 
@@ -75,6 +84,8 @@ class IKConfig:
                 raise ValueError(f"IKConfig.rest_q must be finite joint values, got {self.rest_q!r}")
         if not (isinstance(self.rel_tolerance, (int, float)) and 0 <= self.rel_tolerance < 1):
             raise ValueError(f"IKConfig.rel_tolerance must be in [0, 1), got {self.rel_tolerance!r}")
+        if not (isinstance(self.parallel_max_batch, int) and self.parallel_max_batch >= 1):
+            raise ValueError(f"IKConfig.parallel_max_batch must be an int >= 1, got {self.parallel_max_batch!r}")
         if self.warm_start not in WARM_STARTS:
             raise ValueError(f"IKConfig.warm_start must be one of {WARM_STARTS}, got {self.warm_start!r}")
 
@@ -121,7 +132,10 @@ class DLSIK:
         if q0.shape[0] != B:
             raise ValueError(f"q_init batch {q0.shape[0]} does not match target_points batch {B}")
         with torch.no_grad():
-            if self.cfg.warm_start == "parallel" and H > 1:
+            mode = self.cfg.warm_start
+            if mode == "auto":
+                mode = "parallel" if B * H <= self.cfg.parallel_max_batch else "sequential"
+            if mode == "parallel" and H > 1:
                 q, e, it, _ = self._solve_step(t.reshape(B * H, r.num_points, 3), q0.repeat_interleave(H, 0))
                 q, e, it = q.reshape(B, H, -1), e.reshape(B, H), it.reshape(B, H)
             else:
