@@ -12,6 +12,7 @@ the collision elements are read here from the URDF XML.
 from __future__ import annotations
 
 import functools
+import os
 import importlib.metadata
 import math
 import xml.etree.ElementTree as ET
@@ -26,7 +27,17 @@ PADDLE_URDF = ASSET_DIR / "panda_paddle.urdf"
 
 @functools.lru_cache(maxsize=1)
 def example_robot_data_share() -> Path:
-    """``.../cmeel.prefix/share`` of the installed ``example-robot-data`` distribution (located via importlib)."""
+    """``.../cmeel.prefix/share`` of the installed ``example-robot-data`` distribution (located via importlib).
+
+    ``DEFWAM_ROBOT_DATA_SHARE`` overrides it (a folder holding ``example-robot-data/robots/panda_description``),
+    for machines where only the Panda's folder is copied rather than the whole 400 MB package is installed.
+    """
+    override = os.environ.get("DEFWAM_ROBOT_DATA_SHARE")
+    if override:
+        share = Path(override)
+        if not (share / "example-robot-data" / "robots" / "panda_description").is_dir():
+            raise FileNotFoundError(f"DEFWAM_ROBOT_DATA_SHARE={override} has no example-robot-data/robots/panda_description")
+        return share
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError as exc:  # pragma: no cover - dependency missing
