@@ -417,3 +417,17 @@ def test_no_null_space_drift_over_a_long_rollout(grip):
     assert worst < 2e-4
     torch.testing.assert_close(seen[2], seen[1], atol=2e-3, rtol=0)
     assert float((seen[2][:7] - grip.home_q[:7]).abs().max()) < 1.0
+
+
+def test_device_dtype_round_trip_and_rigid_tcp_check():
+    robot = RobotModel(RobotConfig(kind="gripper", links=("panda_link6", "panda_hand", "panda_leftfinger", "panda_rightfinger"), num_points=96))
+    q = random_q(robot, 2, seed=30)
+    P32 = robot.fk_points(q)
+    robot.to("cpu", torch.float64)
+    assert robot.local_points.dtype == torch.float64 and robot.home_q.dtype == torch.float64
+    P64 = robot.fk_points(q.double())
+    assert P64.dtype == torch.float64
+    torch.testing.assert_close(P64.float(), P32, atol=1e-6, rtol=0)
+    # panda_link6 is not rigidly attached to the TCP: points_at_tcp must refuse
+    with pytest.raises(ValueError, match="rigidly"):
+        robot.points_at_tcp(robot.tcp_pose(q))

@@ -177,7 +177,7 @@ class RobotModel:
         self._rigid_tcp = None
         self.device = torch.device("cpu")
         self.dtype = dtype
-        self.home_q = torch.tensor(list(_HOME_ARM[cfg.kind]) + ([FINGER_MAX] if cfg.kind == "gripper" else []), dtype=torch.float64)
+        self._home64 = torch.tensor(list(_HOME_ARM[cfg.kind]) + ([FINGER_MAX] if cfg.kind == "gripper" else []), dtype=torch.float64)
         self.to(device, dtype)
 
     # ------------------------------------------------------------------ construction
@@ -340,7 +340,7 @@ class RobotModel:
         self.lower = self._lower64.to(**kw)
         self.upper = self._upper64.to(**kw)
         self.lower_eps, self.upper_eps = self.lower + 1e-6, self.upper - 1e-6  # "on the limit" (IK active set)
-        self.home_q = self.home_q.to(**kw)
+        self.home_q = self._home64.to(**kw)
         self.local_points = self._local64.to(**kw)
         self.point_link = torch.from_numpy(self._point_link_np).to(device=device, dtype=torch.long)
         self.left_finger_mask = torch.from_numpy(self._left_np).to(device)
