@@ -5,7 +5,8 @@
 session with :class:`app.scene.SceneView` (the same drawing code as the interactive UI), and a headless
 Chromium page connected to it. ``render(...)`` draws the requested session / rollout step / imagination frame,
 waits briefly for the client to apply the scene update, and asks the browser for a frame from the given
-camera. It is installed into the service with ``service.set_renderer(renderer)`` by ``defwam serve``, so
+camera. Between renders the page is frozen (CDP ``Page.setWebLifecycleState``), so an idle server does not
+spend a CPU core on software WebGL. It is installed into the service with ``service.set_renderer(renderer)`` by ``defwam serve``, so
 ``POST /api/screenshots`` never disturbs what an interactive user is looking at.
 
 Chromium: Debian's ``/usr/bin/chromium`` through Playwright (``executable_path``; never ``playwright
@@ -34,7 +35,7 @@ CHROMIUM_ARGS = [
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
     "--enable-unsafe-swiftshader",
 ]
-VIEWPORT = (1920, 1080)
+VIEWPORT = (1280, 720)
 
 
 def launch_chromium(playwright, user_data_dir: str | None = None, viewport=VIEWPORT):
@@ -91,6 +92,7 @@ class HeadlessRenderer:
         self._cache: dict = {}
         self._lock = threading.Lock()
         self._jobs: queue.Queue = queue.Queue()
+        self._viewport = VIEWPORT
 
     # ------------------------------------------------------------------ browser lifecycle
     def start(self, wait: bool = True) -> "HeadlessRenderer":
@@ -122,9 +124,25 @@ class HeadlessRenderer:
                         if time.time() - t0 > self.start_timeout:
                             raise TimeoutError("viser client did not connect")
                         page.wait_for_timeout(100)
+                    cdp = ctx.new_cdp_session(page)
+                    self._viewport = VIEWPORT
+                    self._freeze(cdp, True)
                     self._ready.set()
                     while not self._stop.is_set():
-                        page.wait_for_timeout(200)  # keep Playwright's connection serviced
+                        try:
+                            cmd, arg, done = self._jobs.get(timeout=0.2)
+                        except queue.Empty:
+                            page.wait_for_timeout(1)  # keep Playwright's connection serviced
+                            continue
+                        try:
+                            if cmd == "active":
+                                self._freeze(cdp, not arg)
+                            elif cmd == "viewport":
+                                page.set_viewport_size({"width": arg[0], "height": arg[1]})
+                                self._viewport = arg
+                            done.put(None)
+                        except BaseException as exc:  # noqa: BLE001
+                            done.put(exc)
                 finally:
                     ctx.close()
         except BaseException as exc:  # noqa: BLE001
@@ -133,6 +151,19 @@ class HeadlessRenderer:
         finally:
             if self._udd:
                 shutil.rmtree(self._udd, ignore_errors=True)
+
+    @staticmethod
+    def _freeze(cdp, frozen: bool) -> None:
+        """Freeze the idle page (no rendering / timers: software WebGL at 60 fps would eat a core) or wake it."""
+        cdp.send("Page.setWebLifecycleState", {"state": "frozen" if frozen else "active"})
+
+    def _browser(self, cmd: str, arg=None, timeout: float = 30.0) -> None:
+        """Run a command in the browser thread (Playwright's sync API is bound to it) and wait for it."""
+        done: queue.Queue = queue.Queue()
+        self._jobs.put((cmd, arg, done))
+        err = done.get(timeout=timeout)
+        if err is not None:
+            raise err
 
     def stop(self) -> None:
         self._stop.set()
@@ -194,11 +225,17 @@ class HeadlessRenderer:
         """PNG bytes of the drawn scene seen from ``camera`` ({position, look_at, fov (deg)})."""
         with self._lock:
             client = self._client()
+            if width > self._viewport[0] or height > self._viewport[1]:
+                self._browser("viewport", (max(width, self._viewport[0]), max(height, self._viewport[1])))
             self.draw(sid, rid, step, depth)
             self.server.flush()
-            time.sleep(0.1)  # let the browser apply the scene update before the frame is taken
-            img = client.get_render(
-                int(height), int(width), wxyz=look_at_wxyz(camera["position"], camera["look_at"]),
-                position=tuple(camera["position"]), fov=float(np.radians(camera["fov"])),
-                transport_format="png", timeout=30.0)
+            self._browser("active", True)
+            try:
+                time.sleep(0.1)  # let the browser apply the scene update before the frame is taken
+                img = client.get_render(
+                    int(height), int(width), wxyz=look_at_wxyz(camera["position"], camera["look_at"]),
+                    position=tuple(camera["position"]), fov=float(np.radians(camera["fov"])),
+                    transport_format="png", timeout=30.0)
+            finally:
+                self._browser("active", False)
             return png_bytes(img)
