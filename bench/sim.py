@@ -6,7 +6,9 @@ observation), plus the physics alone (sim.step_frame).
         [--sizes 1,10] [--envs 1,16,64]
 
 "env frames/s" = E x (Env.step calls per second): simulated 0.1 s frames of one environment per wall
-second. 10x rope: 800 beads on the same 0.5 m rope. 10x sand: 30000 particles with the grid refined by
+second; "cpu" columns divide by this process's CPU time instead of wall time (on a shared, loaded machine
+they approximate one uncontended core: Warp's CPU kernels and torch with --threads 1 are single-threaded).
+10x rope: 800 beads on the same 0.5 m rope. 10x sand: 30000 particles with the grid refined by
 10^(1/3) (same particles per cell) and the substeps raised to keep the CFL number. Prints a table, then one
 JSON object as the last line.
 """
@@ -65,31 +67,34 @@ def bench_one(task: str, size: int, E: int, device: str, budget: float) -> dict:
         return Action(np.clip(tg, env.lower, env.upper).astype(np.float32), rng.uniform(size=E) < 0.5)
 
     env.step(action())  # warm-up (kernel load)
-    times = []
+    times, cpu = [], []
     t_end = time.perf_counter() + budget
     while True:
         a = action()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         env.step(a)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         if time.perf_counter() > t_end or len(times) >= 200:
             break
-    phys = []
+    phys, pcpu = [], []
     t_end = time.perf_counter() + budget / 2
     while True:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         env.sim.step_frame()
         env.sim.positions()  # sync
         phys.append(time.perf_counter() - t0)
+        pcpu.append(time.process_time() - c0)
         if time.perf_counter() > t_end or len(phys) >= 200:
             break
     substeps = env.cfg.rope.substeps if task != "granular" else env.cfg.granular.substeps
-    med = statistics.median(times)
-    pmed = statistics.median(phys)
+    med, cmed = statistics.median(times), statistics.median(cpu)
+    pmed, pcmed = statistics.median(phys), statistics.median(pcpu)
     return {
         "task": task, "size": f"{size}x", "particles": env.num_scene_points, "E": E, "substeps": substeps,
-        "step_ms": 1e3 * med, "steps_per_s": 1.0 / med, "env_frames_per_s": E / med, "substeps_per_s": E * substeps / med,
-        "physics_env_frames_per_s": E / pmed, "samples": len(times),
+        "step_ms": 1e3 * med, "step_cpu_ms": 1e3 * cmed, "steps_per_s": 1.0 / med, "env_frames_per_s": E / med,
+        "env_frames_per_cpu_s": E / cmed, "substeps_per_s": E * substeps / med, "substeps_per_cpu_s": E * substeps / cmed,
+        "physics_env_frames_per_s": E / pmed, "physics_env_frames_per_cpu_s": E / pcmed, "samples": len(times),
     }
 
 
@@ -111,9 +116,10 @@ def main(argv=None) -> int:
             for E in [int(e) for e in args.envs.split(",")]:
                 r = bench_one(task, size, E, args.device, args.budget)
                 rows.append(r)
-                print(f"{r['task']:9s} {r['size']:>4s} N={r['particles']:6d} E={E:3d}  step {r['step_ms']:9.2f} ms  "
-                      f"env frames/s {r['env_frames_per_s']:9.1f}  substeps/s {r['substeps_per_s']:10.0f}  "
-                      f"physics-only env frames/s {r['physics_env_frames_per_s']:9.1f}  (n={r['samples']})", flush=True)
+                print(f"{r['task']:9s} {r['size']:>4s} N={r['particles']:6d} E={E:3d} | step {r['step_ms']:9.2f} ms wall {r['step_cpu_ms']:9.2f} ms cpu | "
+                      f"env frames/s {r['env_frames_per_s']:8.1f} wall {r['env_frames_per_cpu_s']:8.1f} cpu | substeps/s {r['substeps_per_s']:9.0f} wall "
+                      f"{r['substeps_per_cpu_s']:9.0f} cpu | physics-only env frames/s {r['physics_env_frames_per_s']:8.1f} wall "
+                      f"{r['physics_env_frames_per_cpu_s']:8.1f} cpu (n={r['samples']})", flush=True)
     print(json.dumps({"bench": "sim", "device": args.device, "threads": args.threads, "machine": platform.processor() or platform.machine(),
                       "rows": [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()} for r in rows]}))
     return 0

@@ -197,38 +197,40 @@ def grid_kernel(
     use_pad: int,
     a: float,
     mu_pad: float,
+    nz: int,
 ):
-    e, i, j, k = wp.tid()
-    m = grid_m[e, i, j, k]
-    if m <= 1.0e-15:
-        return
-    vel = grid_mv[e, i, j, k] / m + gravity * dt
-    xi = origin + wp.vec3(float(i), float(j), float(k)) * dx
-    # paddle (moving kinematic box), inflated by half a cell
-    if use_pad != 0:
-        bp = pad_p0[e] * (1.0 - a) + pad_p1[e] * a
-        bq = wp.quat_slerp(pad_q0[e], pad_q1[e], a)
-        pl = wp.quat_rotate_inv(bq, xi - bp)
-        r = sdf_box(pl, pad_h[e])
-        if r[3] < 0.5 * dx:
-            nw = wp.quat_rotate(bq, wp.vec3(r[0], r[1], r[2]))
-            vp = pad_vel[e] + wp.cross(pad_omega[e], xi - bp)
-            vel = vp + _friction(vel - vp, nw, mu_pad)
-    # tray floor and walls (separate + friction), at every height
-    tol = 0.01 * dx
-    if xi[2] <= lo[2] + tol:
-        vel = _friction(vel, wp.vec3(0.0, 0.0, 1.0), mu_wall)
-    if xi[2] >= hi[2] - tol:
-        vel = _friction(vel, wp.vec3(0.0, 0.0, -1.0), mu_wall)
-    if xi[0] <= lo[0] + tol:
-        vel = _friction(vel, wp.vec3(1.0, 0.0, 0.0), mu_wall)
-    if xi[0] >= hi[0] - tol:
-        vel = _friction(vel, wp.vec3(-1.0, 0.0, 0.0), mu_wall)
-    if xi[1] <= lo[1] + tol:
-        vel = _friction(vel, wp.vec3(0.0, 1.0, 0.0), mu_wall)
-    if xi[1] >= hi[1] - tol:
-        vel = _friction(vel, wp.vec3(0.0, -1.0, 0.0), mu_wall)
-    grid_mv[e, i, j, k] = vel
+    e, i, j = wp.tid()  # one thread per grid column (less per-thread overhead on CPU)
+    bp = pad_p0[e] * (1.0 - a) + pad_p1[e] * a
+    bq = wp.quat_slerp(pad_q0[e], pad_q1[e], a)
+    for k in range(nz):
+        m = grid_m[e, i, j, k]
+        if m <= 1.0e-15:
+            continue
+        vel = grid_mv[e, i, j, k] / m + gravity * dt
+        xi = origin + wp.vec3(float(i), float(j), float(k)) * dx
+        # paddle (moving kinematic box), inflated by half a cell
+        if use_pad != 0:
+            pl = wp.quat_rotate_inv(bq, xi - bp)
+            r = sdf_box(pl, pad_h[e])
+            if r[3] < 0.5 * dx:
+                nw = wp.quat_rotate(bq, wp.vec3(r[0], r[1], r[2]))
+                vp = pad_vel[e] + wp.cross(pad_omega[e], xi - bp)
+                vel = vp + _friction(vel - vp, nw, mu_pad)
+        # tray floor and walls (separate + friction), at every height
+        tol = 0.01 * dx
+        if xi[2] <= lo[2] + tol:
+            vel = _friction(vel, wp.vec3(0.0, 0.0, 1.0), mu_wall)
+        if xi[2] >= hi[2] - tol:
+            vel = _friction(vel, wp.vec3(0.0, 0.0, -1.0), mu_wall)
+        if xi[0] <= lo[0] + tol:
+            vel = _friction(vel, wp.vec3(1.0, 0.0, 0.0), mu_wall)
+        if xi[0] >= hi[0] - tol:
+            vel = _friction(vel, wp.vec3(-1.0, 0.0, 0.0), mu_wall)
+        if xi[1] <= lo[1] + tol:
+            vel = _friction(vel, wp.vec3(0.0, 1.0, 0.0), mu_wall)
+        if xi[1] >= hi[1] - tol:
+            vel = _friction(vel, wp.vec3(0.0, -1.0, 0.0), mu_wall)
+        grid_mv[e, i, j, k] = vel
 
 
 @wp.kernel
@@ -279,11 +281,12 @@ def g2p_kernel(
     xn = xp + dt * nv
     if use_pad != 0:
         bp = pad_p0[e] * (1.0 - a) + pad_p1[e] * a
-        bq = wp.quat_slerp(pad_q0[e], pad_q1[e], a)
-        pl = wp.quat_rotate_inv(bq, xn - bp)
-        r = sdf_box(pl, pad_h[e])
-        if r[3] < 0.0:
-            xn = xn - wp.quat_rotate(bq, wp.vec3(r[0], r[1], r[2])) * r[3]
+        if wp.length(xn - bp) < wp.length(pad_h[e]):  # cheap bounding-sphere test first
+            bq = wp.quat_slerp(pad_q0[e], pad_q1[e], a)
+            pl = wp.quat_rotate_inv(bq, xn - bp)
+            r = sdf_box(pl, pad_h[e])
+            if r[3] < 0.0:
+                xn = xn - wp.quat_rotate(bq, wp.vec3(r[0], r[1], r[2])) * r[3]
     xn = wp.vec3(wp.clamp(xn[0], lo[0], hi[0]), wp.clamp(xn[1], lo[1], hi[1]), wp.clamp(xn[2], lo[2], hi[2]))
     x[tid] = xn
     v[tid] = nv
@@ -387,10 +390,10 @@ class GranularSim:
             wp.launch(p2g_kernel, dim=self.E * self.N, device=d, inputs=[
                 self.x, self.v, self.C, self.F, self.Vsv, self.vc, self.grid_mv, self.grid_m, self.N, self.origin, c.dx, dt,
                 self.p_vol, self.p_mass, self.mu, self.lam, self.alpha_dp, self.svd_sweeps])
-            wp.launch(grid_kernel, dim=(self.E, self.nx, self.ny, self.nz), device=d, inputs=[
+            wp.launch(grid_kernel, dim=(self.E, self.nx, self.ny), device=d, inputs=[
                 self.grid_mv, self.grid_m, self.origin, c.dx, dt, g, self.lo, self.hi, c.wall_friction,
                 self.pad_p0, self.pad_q0, self.pad_p1, self.pad_q1, self.pad_h, self.pad_vel, self.pad_omega, use, a,
-                c.paddle_friction])
+                c.paddle_friction, self.nz])
             wp.launch(g2p_kernel, dim=self.E * self.N, device=d, inputs=[
                 self.x, self.v, self.C, self.grid_mv, self.N, self.origin, c.dx, dt, self.lo, self.hi, c.max_speed,
                 self.pad_p0, self.pad_q0, self.pad_p1, self.pad_q1, self.pad_h, use, a])
