@@ -383,6 +383,10 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
 
         mcfg = DefWAMConfig.from_dict(info["model_config"])
         if mcfg.to_dict() != config.model.to_dict():
+            import sys
+
+            print(f"resume: using the checkpoint's model config (preset {mcfg.preset}), not the one passed",
+                  file=sys.stderr)
             config = TrainConfig.from_dict({**config.to_dict(), "model": mcfg.to_dict()})
         start_step = int(info["step"])
         best_val = float(info.get("best_val", float("inf")))
