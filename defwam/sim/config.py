@@ -137,7 +137,8 @@ class GranularConfig(_DictMixin):
     density: float = 1500.0
     """Sand density, kg/m^3."""
     youngs_modulus: float = 5.0e3
-    """Young's modulus E, Pa (soft for a large explicit time step; see docs/SIMULATION_NOTES A5)."""
+    """Young's modulus E, Pa: soft, so 30 explicit substeps per frame keep the elastic CFL number c dt / dx
+    at 0.71 (/work/shared/notes/SIMULATION_NOTES.md A5; gravitational squash of a 4 cm bed ~ g H / c^2 = 9 %)."""
     poisson_ratio: float = 0.3
     """Poisson ratio nu."""
     friction_angle: float = 35.0

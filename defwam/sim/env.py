@@ -109,10 +109,10 @@ class Env:
         gap = dist[:, 0] - th_l - th_r
         return mid, matrix_to_quat_xyzw(R), ax, gap, R
 
-    def _between_pads(self, x: np.ndarray, boxes, slack: float) -> np.ndarray:
+    def _between_pads(self, x: np.ndarray, boxes, pad, slack: float) -> np.ndarray:
         """(E, N) bool: beads x (E, N, 3) inside the slab between the pads' inner faces (+ slack) and within
-        the pads' footprint (+ slack) in the two other directions."""
-        mid, _, ax, gap, R = self._pad_frame(boxes)
+        the pads' footprint (+ slack) in the two other directions. pad = self._pad_frame(boxes)."""
+        mid, _, ax, gap, R = pad
         half = boxes[2][:, 0]  # (E, 3) left pad half extents (pads are mirror images)
         d = x - mid[:, None]
         s = np.einsum("enk,ek->en", d, ax)
@@ -190,6 +190,7 @@ class Env:
         self.q = q.copy()
         self.grasp_cmd = np.zeros(E, bool)
         self.robot_points, self.boxes = self._fk(self.q)
+        self.pad = self._pad_frame(self.boxes) if self.is_gripper else None
         self.sim.set_state(parts)
         if self.task == "rope-hang":
             self.sim.set_obstacles(pack_obstacles(self.obstacles, 3))
@@ -197,19 +198,19 @@ class Env:
         self._ready = True
         if self.task == "granular":
             for _ in range(self.cfg.granular.settle_frames):
-                self._advance_physics(self.boxes, self.boxes)
+                self._advance_physics(self.boxes, self.boxes, self.pad, self.pad)
         return self.observe()
 
     # ------------------------------------------------------------------ step
-    def _advance_physics(self, b0, b1) -> None:
+    def _advance_physics(self, b0, b1, pad0=None, pad1=None) -> None:
         if self.task == "granular":
             p0, q0, h0, _ = b0
             p1, q1, _, _ = b1
             self.sim.set_paddle(p0[:, 0], q0[:, 0], p1[:, 0], q1[:, 0], h0[:, 0], FRAME_DT)
         else:
             self.sim.set_boxes(b0[0], b0[1], b1[0], b1[1], b0[2])
-            m0, qq0, *_ = self._pad_frame(b0)
-            m1, qq1, *_ = self._pad_frame(b1)
+            m0, qq0, *_ = pad0
+            m1, qq1, *_ = pad1
             self.sim.set_attach_frames(m0, qq0, m1, qq1)
         self.sim.step_frame(FRAME_DT)
 
@@ -235,25 +236,26 @@ class Env:
             qf = q0[:, -1] + np.clip(ftgt - q0[:, -1], -flim, flim)
             r = self.cfg.rope.radius
             x = self.sim.positions()
-            touching = self._between_pads(x, self.boxes, slack=r).any(axis=1) | self.sim.held_mask.any(axis=1)
+            touching = self._between_pads(x, self.boxes, self.pad, slack=r).any(axis=1) | self.sim.held_mask.any(axis=1)
             stop = grasp & touching & (qf < r)
             qf = np.where(stop, np.maximum(qf, np.minimum(q0[:, -1], r)), qf)
             q1[:, -1] = qf
             self.grasp_cmd = grasp
         q1 = np.clip(q1, self.lower, self.upper)
         pts1, boxes1 = self._fk(q1)
-        self._advance_physics(self.boxes, boxes1)
-        self.q, self.robot_points, self.boxes = q1, pts1, boxes1
+        pad1 = self._pad_frame(boxes1) if self.is_gripper else None
+        self._advance_physics(self.boxes, boxes1, self.pad, pad1)
+        self.q, self.robot_points, self.boxes, self.pad = q1, pts1, boxes1, pad1
         if self.is_gripper:
             self.sim.release(~self.grasp_cmd)
-            _, _, _, gap, _ = self._pad_frame(boxes1)
+            _, _, _, gap, _ = pad1
             r = self.cfg.rope.radius
             closed = self.grasp_cmd & (gap <= 2 * r + self.cfg.rope.grasp_margin)
             if closed.any():
                 x = self.sim.positions()
-                between = self._between_pads(x, boxes1, slack=0.5 * r) & closed[:, None]
+                between = self._between_pads(x, boxes1, pad1, slack=0.5 * r) & closed[:, None]
                 if between.any():
-                    mid, quat, *_ = self._pad_frame(boxes1)
+                    mid, quat, *_ = pad1
                     self.sim.attach(between, mid, quat)
         self.t += 1
         return self.observe()

@@ -136,30 +136,33 @@ def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation matrices -> (..., 4) quaternions (x, y, z, w), w >= 0."""
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (x, y, z, w) with w >= 0 (vectorised
+    Shepperd: each matrix uses the numerically largest of w, x, y, z as pivot)."""
     R = np.asarray(R, dtype=np.float64)
     shp = R.shape[:-2]
-    R = R.reshape(-1, 3, 3)
-    out = np.zeros((R.shape[0], 4))
-    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
-    for n in range(R.shape[0]):
-        m = R[n]
-        if tr[n] > 0:
-            s = np.sqrt(tr[n] + 1.0) * 2
-            w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
-        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-            s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-            w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
-        elif m[1, 1] > m[2, 2]:
-            s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-            w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
-        else:
-            s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-            w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
-        q = np.array([x, y, z, w])
-        q /= np.linalg.norm(q)
-        out[n] = q if q[3] >= 0 else -q
-    return out.reshape(*shp, 4)
+    m = R.reshape(-1, 3, 3)
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([tr, m00, m11, m22], axis=1)  # pivot: 4w^2-1, 4x^2-1, ... up to a common offset
+    k = np.argmax(cand, axis=1)
+    q = np.zeros((m.shape[0], 4))
+    s0 = np.sqrt(np.maximum(1.0 + tr, 1e-12)) * 2  # k == 0 (w)
+    s1 = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-12)) * 2
+    s2 = np.sqrt(np.maximum(1.0 + m11 - m00 - m22, 1e-12)) * 2
+    s3 = np.sqrt(np.maximum(1.0 + m22 - m00 - m11, 1e-12)) * 2
+    d21, d02, d10 = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    a01, a02, a12 = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    opts = [
+        np.stack([d21 / s0, d02 / s0, d10 / s0, 0.25 * s0], 1),
+        np.stack([0.25 * s1, a01 / s1, a02 / s1, d21 / s1], 1),
+        np.stack([a01 / s2, 0.25 * s2, a12 / s2, d02 / s2], 1),
+        np.stack([a02 / s3, a12 / s3, 0.25 * s3, d10 / s3], 1),
+    ]
+    for i in range(4):
+        q = np.where((k == i)[:, None], opts[i], q)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q = np.where(q[:, 3:4] < 0, -q, q)
+    return q.reshape(*shp, 4)
 
 
 def sample_obstacle_points(obstacles: list[Obstacle], n: int, rng: np.random.Generator) -> np.ndarray:
