@@ -125,7 +125,7 @@ def solve_tcp_q(robot, pos: np.ndarray, yaw: np.ndarray, q_init: np.ndarray, ope
 class _EnvRunner:
     """The waypoint-follower state of one environment."""
 
-    def __init__(self, program: Program, tcp_pos: np.ndarray, tcp_yaw: float, view: EnvView):
+    def __init__(self, program: Program, tcp_pos: np.ndarray, tcp_yaw: float):
         self.program = program
         self.pos = np.asarray(tcp_pos, dtype=np.float64).copy()
         self.yaw = float(tcp_yaw)
@@ -136,7 +136,6 @@ class _EnvRunner:
         self.settle_left = 0
         self.finished = False
         self._started = False
-        self._first_view = view
 
     def _next_primitive(self, view: EnvView) -> None:
         if self.finished:
@@ -241,6 +240,7 @@ class ScriptedPlayPolicy:
         robot: a ``defwam.robot.RobotModel`` (``solve_tcp``, ``dof``).
         factories: one program factory per environment: ``factory(rng, first_view) -> generator``.
         rngs: one numpy Generator per environment.
+        first_obs: the Observation after reset (E envs); programs get their first EnvView from it.
         tcp_start: (E, 3) initial commanded TCP positions; yaw_start: (E,) initial yaws.
         total_steps: episode length in steps; the last ``cfg.wind_down`` steps release and retreat.
         gripper: whether the robot has fingers (``opening`` passed to solve_tcp).
@@ -266,7 +266,7 @@ class ScriptedPlayPolicy:
         for e in range(E):
             view = self._view(first_obs, e, tcp_start[e], float(yaw_start[e]))
             prog = factories[e](rngs[e], view)
-            self.runners.append(_EnvRunner(prog, tcp_start[e], float(yaw_start[e]), view))
+            self.runners.append(_EnvRunner(prog, tcp_start[e], float(yaw_start[e])))
 
     def _view(self, obs, e: int, tcp_pos, tcp_yaw) -> EnvView:
         return EnvView(
