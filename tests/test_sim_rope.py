@@ -154,3 +154,27 @@ def test_batched_ropes_are_independent_and_deterministic():
     singles = np.concatenate([run([k]) for k in range(3)])
     assert np.array_equal(batched, singles)
     assert np.array_equal(run([0, 1, 2]), batched)
+
+
+def test_rope_does_not_pass_through_itself():
+    """A loop whose end lies on top of its start (z ramp) settles with the upper strand resting on the lower
+    one: non-neighbouring beads stay about one bead diameter apart (without self-collision they would
+    fall through each other onto the table)."""
+    cfg = RopeConfig()
+    N = cfg.num_particles
+    R = 0.5 / (2 * math.pi * 1.15)  # 1.15 turns
+    th = np.arange(N) * cfg.segment_length / R
+    p = np.stack([0.5 + R * np.cos(th), R * np.sin(th), cfg.radius + np.linspace(0.0, 0.025, N)], -1)
+    mins = {}
+    for flag in (True, False):
+        sim = RopeSim(RopeConfig(self_collision=flag), 1, max_boxes=0, max_obstacles=0)
+        sim.set_state(p[None])
+        for _ in range(15):
+            sim.step_frame()
+        x = sim.positions()[0]
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        idx = np.arange(N)
+        far = np.abs(idx[:, None] - idx[None]) >= sim.self_gap
+        mins[flag] = d[far].min() / (2 * cfg.radius)
+    assert mins[True] > 0.9, mins
+    assert mins[False] < 0.5, mins  # the check is meaningful: without it the strands interpenetrate

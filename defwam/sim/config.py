@@ -82,8 +82,8 @@ class RopeConfig(_DictMixin):
     """Extra gap, metres: a closing gripper attaches the beads between its pads once the pad gap is below
     2 * radius + grasp_margin; the finger then stops at a gap of 2 * radius (it never squeezes a bead)."""
     self_collision: bool = True
-    """Bead-bead repulsion between beads at least ceil(2 r / L0) + 1 apart along the chain (every second
-    substep, O(N^2) per env)."""
+    """Bead-bead repulsion between beads at least ceil(2 r / L0) + 1 apart along the chain (first iteration of
+    every substep; chain skipping keeps it ~O(N) per env unless the rope is tightly coiled)."""
 
     def __post_init__(self) -> None:
         _check(isinstance(self.num_particles, int) and 4 <= self.num_particles <= 100000, "rope.num_particles", self.num_particles, "int in [4, 100000]")

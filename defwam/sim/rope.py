@@ -7,7 +7,7 @@ Model: a chain of N overlapping beads (radius r, segment rest length L0 = length
 - analytic static obstacles (box / capsule / cylinder SDFs) and moving kinematic boxes (gripper fingers)
   with friction relative to the moving surface; all contacts are projected in every Gauss-Seidel
   iteration of every substep, so per-substep motion well below the bead radius cannot tunnel,
-- bead-bead repulsion between non-neighbouring beads (once per substep),
+- bead-bead repulsion between non-neighbouring beads (once per substep, chain skipping),
 - kinematic attachment: held beads follow a per-environment attach frame (w = 0 in the constraints).
 
 One Warp thread owns one environment and runs every substep of a control frame (Gauss-Seidel sweeps in
@@ -175,28 +175,36 @@ def rope_frame_kernel(
                     x[j] = xj
             if it == iterations:
                 continue
-            # ---- bead-bead repulsion (first iteration of every second substep)
-            if self_collision != 0 and it == 0 and s % 2 == 0:
+            # ---- bead-bead repulsion (first iteration of every substep). Chain skipping: beads along the
+            # chain are at most ~L0 apart, so if bead k is d away from bead i, none of the next
+            # (d - 2 r) / (1.2 L0) beads can touch bead i either: O(N) checks for an uncoiled rope.
+            if self_collision != 0 and it == 0:
+                skip_len = 1.2 * rest
                 for i in range(n):
                     ja = base + i
-                    for k in range(i + self_gap, n):
+                    k = i + self_gap
+                    while k < n:
                         jb = base + k
                         dv = x[ja] - x[jb]
                         l2 = wp.dot(dv, dv)
-                        if l2 < 4.0 * radius * radius and l2 > 1.0e-18:
-                            wa = inv_mass
-                            wb = inv_mass
-                            if held[ja] != 0:
-                                wa = 0.0
-                            if held[jb] != 0:
-                                wb = 0.0
-                            wsum = wa + wb
-                            if wsum > 0.0:
-                                l = wp.sqrt(l2)
-                                corr = (2.0 * radius - l) / wsum
-                                nrm = dv / l
-                                x[ja] = x[ja] + nrm * (wa * corr)
-                                x[jb] = x[jb] - nrm * (wb * corr)
+                        if l2 < 4.0 * radius * radius:
+                            if l2 > 1.0e-18:
+                                wa = inv_mass
+                                wb = inv_mass
+                                if held[ja] != 0:
+                                    wa = 0.0
+                                if held[jb] != 0:
+                                    wb = 0.0
+                                wsum = wa + wb
+                                if wsum > 0.0:
+                                    l = wp.sqrt(l2)
+                                    corr = (2.0 * radius - l) / wsum
+                                    nrm = dv / l
+                                    x[ja] = x[ja] + nrm * (wa * corr)
+                                    x[jb] = x[jb] - nrm * (wb * corr)
+                            k += 1
+                        else:
+                            k += wp.max(1, int((wp.sqrt(l2) - 2.0 * radius) / skip_len))
             for k in range(n - 2):
                 i = k
                 if not fwd:
