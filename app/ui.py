@@ -54,6 +54,7 @@ class ClientUI:
         self.preview_done = threading.Event()
         self.job_id: str | None = None
         self.closed = False
+        self._frame_dirty = True
         self._sculpt_anchor: np.ndarray | None = None
         self._gizmo_base: np.ndarray | None = None
         self._building = True
@@ -232,6 +233,7 @@ class ClientUI:
             self.sid, self.meta, self.state = sid, meta, arrays
             self.history = goal_edit.GoalHistory(arrays["goal"])
             self.view.clear()
+            self._frame_dirty = True
             self.view.setup(task, meta.get("obstacles", []), self.service.workspace(), info.get("particle_radius", 0.005))
             self.dd_preset.options = tuple(presets.preset_names(task))
             self.dd_session.value = _label(meta) if _label(meta) in self.dd_session.options else self.dd_session.value
@@ -370,9 +372,13 @@ class ClientUI:
                 self.sl_step.value = 0 if nxt > self.sl_step.max else nxt  # on_update redraws
 
     # ------------------------------------------------------------------ drawing
-    def redraw(self) -> None:
-        """Draw the executed frame at the step slider, the goal, and the imagined futures."""
+    def redraw(self, frame: bool = True) -> None:
+        """Draw the executed frame at the step slider (unless ``frame=False``), the goal, and the imagined futures."""
         if self.sid is None or self._building:
+            return
+        if not frame:
+            self.view.show_goal(self.history.current, visible=bool(self.cb_goal.value))
+            self._draw_futures()
             return
         task = self.meta["task"]
         kind = self.meta.get("robot", {}).get("kind", "paddle" if task == "granular" else "gripper")
@@ -388,6 +394,12 @@ class ClientUI:
         self.view.show_robot(kind, joints, robot)
         self.view.show_goal(self.history.current, visible=bool(self.cb_goal.value))
         self.view.show_obstacle_points(obst, bool(self.cb_obst_pts.value))
+        self._frame_dirty = False
+        self._draw_futures()
+        if fr is not None:
+            self.md_metrics.content = self.md_metrics.content.split(" ‖ ")[0] + f" ‖ step {fr['t']}: distance {fr['distance']:.4f} m"
+
+    def _draw_futures(self) -> None:
         fut = None
         if self.cb_futures.value:
             if self.record is not None:
@@ -404,8 +416,6 @@ class ClientUI:
         else:
             self.view.show_futures(None)
             self.md_inspect.content = "_no imagined futures (launch a steered rollout or enable the live preview)_"
-        if fr is not None:
-            self.md_metrics.content = self.md_metrics.content.split(" ‖ ")[0] + f" ‖ step {fr['t']}: distance {fr['distance']:.4f} m"
 
     # ------------------------------------------------------------------ goal editing
     def _apply_goal(self, pts: np.ndarray, label: str) -> None:
@@ -417,16 +427,17 @@ class ClientUI:
         self._goal_changed(label)
 
     def _goal_changed(self, label: str | None) -> None:
-        self.last_edit_t = time.perf_counter()
+        self.last_edit_t = getattr(self, "edit_started", None) or time.perf_counter()
+        self.edit_started = None
         g = self.history.current
         c = g.mean(axis=0)
         self.md_goal.content = (f"{len(g)} points · centre ({c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}) · "
                                 f"last edit: {self.history.label} · undo {'✓' if self.history.can_undo else '–'} "
                                 f"redo {'✓' if self.history.can_redo else '–'}")
         self._update_gizmo()
-        self.redraw()
         if self.cb_preview.value and self.record is None:
             self._request_preview()
+        self.redraw(frame=self._frame_dirty)
 
     def _request_preview(self) -> None:
         self.preview_seq += 1
@@ -451,9 +462,13 @@ class ClientUI:
                     return
                 self.preview_info = info
                 F = info["imagined_scene"].shape[1] * info["imagined_scene"].shape[2]
-                self.sl_imag.max = max(F - 1, 1)
-                self.sl_imag.disabled = False
-                self.redraw()
+                self._building = True  # slider limits change without a redraw each
+                try:
+                    self.sl_imag.max = max(F - 1, 1)
+                    self.sl_imag.disabled = False
+                finally:
+                    self._building = False
+                self._draw_futures()
                 self.client.flush()
                 self.last_preview_latency = time.perf_counter() - t_edit
                 self.md_goal.content += f" · preview {self.last_preview_latency * 1e3:.0f} ms"
@@ -463,6 +478,8 @@ class ClientUI:
 
     def _leave_rollout(self) -> None:
         """Goal edits show the live preview at the session's initial state (no rollout selected)."""
+        if self.record is not None:
+            self._frame_dirty = True
         self.record, self.rollout_id = None, None
         self._building = True  # the dropdown change must not redraw before the edit is applied
         try:
@@ -475,6 +492,7 @@ class ClientUI:
     def _on_preset(self) -> None:
         if not self.sid:
             return
+        self.edit_started = time.perf_counter()
         pts = self.service.preset(self.meta["task"], self.dd_preset.value, obstacles=self.meta.get("obstacles"))
         self._leave_rollout()
         self._apply_goal(pts, self.dd_preset.value)
