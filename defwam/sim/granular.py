@@ -35,20 +35,34 @@ def _bspline_w(f: float) -> wp.vec3:
 
 @wp.func
 def _jacobi_rot(B: wp.mat33, V: wp.mat33, p: int, q: int):
-    """One Jacobi rotation zeroing B[p, q] of the symmetric B; V accumulates the rotations."""
+    """One Jacobi (Givens) rotation zeroing B[p, q] of the symmetric B: B <- J^T B J, V <- V J, written
+    out for the two affected rows / columns only."""
     bpq = B[p, q]
     if wp.abs(bpq) > 1.0e-20:
+        r = 3 - p - q
         th = (B[q, q] - B[p, p]) / (2.0 * bpq)
         t = wp.sign(th) / (wp.abs(th) + wp.sqrt(th * th + 1.0))
         c = 1.0 / wp.sqrt(t * t + 1.0)
         s = t * c
-        J = wp.identity(n=3, dtype=float)
-        J[p, p] = c
-        J[q, q] = c
-        J[p, q] = s
-        J[q, p] = -s
-        B = wp.transpose(J) * B * J
-        V = V * J
+        bpp = B[p, p]
+        bqq = B[q, q]
+        brp = B[r, p]
+        brq = B[r, q]
+        B[p, p] = bpp - t * bpq
+        B[q, q] = bqq + t * bpq
+        B[p, q] = 0.0
+        B[q, p] = 0.0
+        nrp = c * brp - s * brq
+        nrq = s * brp + c * brq
+        B[r, p] = nrp
+        B[p, r] = nrp
+        B[r, q] = nrq
+        B[q, r] = nrq
+        for i in range(3):
+            vp = V[i, p]
+            vq = V[i, q]
+            V[i, p] = c * vp - s * vq
+            V[i, q] = s * vp + c * vq
     return B, V
 
 
