@@ -32,6 +32,7 @@ class GranularPlayConfig:
         speed_range: (lo, hi) stroke speed.
         approach_speed: speed of free-space moves.
         weights: relative frequencies of (push, sweep, press, flatten).
+        p_small_turn: probability that a stroke direction is drawn near the blade's current orientation.
     """
 
     tray_low: tuple[float, float] = (0.37, -0.13)
@@ -44,6 +45,7 @@ class GranularPlayConfig:
     speed_range: tuple[float, float] = (0.05, 0.12)
     approach_speed: float = 0.25
     weights: tuple[float, float, float, float] = (0.35, 0.25, 0.2, 0.2)
+    p_small_turn: float = 0.7
 
     def __post_init__(self) -> None:
         if any(lo >= hi for lo, hi in zip(self.tray_low, self.tray_high)):
@@ -54,6 +56,8 @@ class GranularPlayConfig:
                 raise ValueError(f"{name} must satisfy 0 <= lo <= hi, hi > 0, got {(lo, hi)}")
         if len(self.weights) != 4 or min(self.weights) < 0 or sum(self.weights) <= 0:
             raise ValueError(f"weights must be 4 non-negative numbers with a positive sum, got {self.weights}")
+        if not 0 <= self.p_small_turn <= 1:
+            raise ValueError(f"p_small_turn must be in [0, 1], got {self.p_small_turn}")
         if self.margin < 0 or 2 * self.margin >= min(h - l for l, h in zip(self.tray_low, self.tray_high)):
             raise ValueError(f"margin {self.margin} leaves no room inside the tray {self.tray_low}..{self.tray_high}")
 
@@ -133,7 +137,12 @@ def granular_program(rng: np.random.Generator, view: EnvView, cfg: GranularPlayC
         kind = rng.choice(4, p=w)
         i = int(rng.integers(0, len(scene)))
         target = g.clip_xy(scene[i, :2])
-        ang = rng.uniform(-math.pi, math.pi)
+        if rng.random() < cfg.p_small_turn:
+            # a stroke direction whose blade yaw is within +-0.8 rad of the current one (the wrist turns at
+            # most 1.2 rad/s); either way along it. Over an episode the directions still cover the circle.
+            ang = view.tcp_yaw - math.pi / 2 + rng.uniform(-0.8, 0.8) + (math.pi if rng.random() < 0.5 else 0.0)
+        else:
+            ang = rng.uniform(-math.pi, math.pi)
         if kind == 0:  # push: blade face on, through a random sand spot
             depth = rng.uniform(*cfg.push_depth_range)
             view = yield _stroke(g, rng, view, target, ang, 0.0, "push", depth, rng.uniform(*cfg.stroke_range))
