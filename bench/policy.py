@@ -8,7 +8,8 @@ against ``--obstacle-points`` obstacle points) and then the same IK.
 
     .venv/bin/python bench/policy.py [--device cuda] [--threads 2] [--preset small] [--repeats 7]
 
-Prints a table (median and min over repeats; the machine is shared, the min is the least disturbed) and,
+Prints a table (wall-time median and min over repeats, and the median process CPU time, which other load
+on a shared machine disturbs least; on CUDA the CPU time is not the GPU time) and,
 as the last line, one JSON object of the figures (milliseconds).
 """
 
@@ -75,18 +76,21 @@ def main() -> int:
     def timeit(fn, repeats):
         fn()  # warm-up
         fn()
-        ts = []
+        ts, cs = [], []
         for _ in range(repeats):
             sync()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
             sync()
             ts.append(time.perf_counter() - t0)
+            cs.append(time.process_time() - c0)
         mins.append(1e3 * min(ts))
+        cpus.append(1e3 * statistics.median(cs))
         return 1e3 * statistics.median(ts)
 
     rows = []
     mins: list[float] = []
+    cpus: list[float] = []  # process CPU time (all threads): robust to other load on a shared machine
     pol = DefWAMPolicy(model, robot, PolicyConfig(device=args.device))
     pol.reset(obs, goal)
     parts = {}
@@ -99,8 +103,8 @@ def main() -> int:
     t_ctrl = timeit(control, args.repeats)
     pred_ms = 1e3 * statistics.median(parts["predict"])
     ik_ms = 1e3 * statistics.median(parts["ik"])
-    rows.append(("control step (predict + IK)", 1, 1, t_ctrl, mins[-1], pred_ms, ik_ms))
-    results = {"control_step_ms": t_ctrl, "control_step_min_ms": mins[-1], "predict_ms": pred_ms, "ik_ms": ik_ms, "steer": {}}
+    rows.append(("control step (predict + IK)", 1, 1, t_ctrl, mins[-1], cpus[-1], pred_ms, ik_ms))
+    results = {"control_step_ms": t_ctrl, "control_step_min_ms": mins[-1], "control_step_cpu_ms": cpus[-1], "predict_ms": pred_ms, "ik_ms": ik_ms, "steer": {}}
 
     r = torch.from_numpy(rp).to(dev)
     s = torch.from_numpy(scene).to(dev)
@@ -108,30 +112,35 @@ def main() -> int:
     scene_hist = torch.stack([s, s], 1)
     g = torch.from_numpy(goal).to(dev)[None]
     for D in [int(x) for x in args.depths.split(",")]:
-        base = None
-        for K in [int(x) for x in args.samples.split(",")]:
+        base, base_cpu = None, None
+        ks = [int(x) for x in args.samples.split(",")]
+        first_k = ks[0]
+        for K in ks:
             cfg = SteeringConfig(samples=K, depth=D, sigma=0.02)
             t = timeit(lambda: steer(model, robot_hist, scene_hist, g, [obst[0]], cfg), args.repeats)
             base = base or t
-            rows.append(("steering (predict + collision)", K, D, t, mins[-1], float("nan"), float("nan")))
+            rows.append(("steering (predict + collision)", K, D, t, mins[-1], cpus[-1], float("nan"), float("nan")))
             results["steer"][f"K{K}_D{D}_ms"] = t
             results["steer"][f"K{K}_D{D}_min_ms"] = mins[-1]
+            results["steer"][f"K{K}_D{D}_cpu_ms"] = cpus[-1]
+            base_cpu = cpus[-1] if K == first_k else base_cpu
             results["steer"][f"K{K}_D{D}_ratio_vs_K1"] = t / base
+            results["steer"][f"K{K}_D{D}_cpu_ratio_vs_K1"] = cpus[-1] / base_cpu
         # the whole steering control step: steer + IK through the policy
         pol_s = DefWAMPolicy(model, robot, PolicyConfig(device=args.device, steer=True,
                                                            steering=SteeringConfig(samples=16, depth=D)))
         pol_s.reset(obs, goal)
         t = timeit(lambda: pol_s.plan(obs), args.repeats)
-        rows.append(("steered control step (K=16) + IK", 16, D, t, mins[-1], float("nan"), float("nan")))
+        rows.append(("steered control step (K=16) + IK", 16, D, t, mins[-1], cpus[-1], float("nan"), float("nan")))
         results["steer"][f"control_K16_D{D}_ms"] = t
 
     dev_name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or platform.machine()
     print(f"policy benchmark: device {args.device} ({dev_name}), torch threads {args.threads}, "
           f"preset {'checkpoint' if args.checkpoint else args.preset}, N_r {robot.num_points}, N_s {N_s}, "
           f"N_g {args.goal_points}, N_o {args.obstacle_points}, H {args.horizon}, median of {args.repeats}")
-    print(f"{'what':36s} {'K':>3s} {'D':>3s} {'median ms':>10s} {'min ms':>8s} {'predict':>8s} {'IK':>6s}")
-    for name, K, D, t, mn, p, i in rows:
-        print(f"{name:36s} {K:3d} {D:3d} {t:10.1f} {mn:8.1f} {p:8.1f} {i:6.1f}")
+    print(f"{'what':36s} {'K':>3s} {'D':>3s} {'median ms':>10s} {'min ms':>8s} {'cpu ms':>8s} {'predict':>8s} {'IK':>6s}")
+    for name, K, D, t, mn, cpu, p, i in rows:
+        print(f"{name:36s} {K:3d} {D:3d} {t:10.1f} {mn:8.1f} {cpu:8.1f} {p:8.1f} {i:6.1f}")
     results.update({"device": args.device, "threads": args.threads, "preset": None if args.checkpoint else args.preset,
                     "num_robot_points": robot.num_points, "num_scene_points": N_s, "horizon": args.horizon})
     print(json.dumps(results))
