@@ -234,3 +234,18 @@ def test_cuda_matches_cpu():
     rfc, sfc = mc({k: v.cuda() for k, v in b.items()})
     torch.testing.assert_close(rfc.cpu(), rf, rtol=1e-3, atol=1e-4)
     torch.testing.assert_close(sfc.cpu(), sf, rtol=1e-3, atol=1e-4)
+
+
+def test_every_parameter_gets_a_finite_gradient_and_eval_is_deterministic():
+    m = tiny_model()
+    m.train()
+    b = collate(rope_samples(2, seed=7))
+    loss, _ = m.loss(b)
+    loss.backward()
+    for name, p in m.named_parameters():
+        assert p.grad is not None and bool(torch.isfinite(p.grad).all()), name
+    assert any(float(p.grad.abs().sum()) > 0 for n, p in m.named_parameters() if n.startswith("type_embedding"))
+    m.eval()
+    r1, _ = m(b)
+    r2, _ = m(b)
+    assert torch.equal(r1, r2)

@@ -251,3 +251,35 @@ def test_attention_padding_never_changes_real_outputs():
     p3 = _point([50, 7, 300], seed=0)
     out_batch = attn(p3.feat, p3, 1)[:50]
     torch.testing.assert_close(out_batch, out_exact, rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------ pooling / unpooling
+def test_serialized_pooling_clusters_max_and_unpooling_order():
+    from torch import nn
+
+    from defwam.model.ptv3 import SerializedPooling, SerializedUnpooling
+
+    torch.manual_seed(3)
+    point = _point([120, 60], seed=4)
+    pool = SerializedPooling(8, 8)
+    pool.norm, pool.act = nn.Identity(), nn.Identity()
+    child = pool(point, shuffle=False)
+    # clusters = occupied coarse voxels per cloud
+    key = lambda g, b: ((b * 64 + g[:, 0]) * 64 + g[:, 1]) * 64 + g[:, 2]  # noqa: E731
+    parent_keys = key(point.grid_coord >> 1, point.batch)
+    assert child.num_points == torch.unique(parent_keys).numel()
+    assert torch.equal(key(child.grid_coord, child.batch)[child.pooling_inverse], parent_keys)
+    assert child.depth == point.depth - 1 and bool((child.batch[1:] >= child.batch[:-1]).all())
+    assert child.offset.tolist() == [int((child.batch == 0).sum()), child.num_points]
+    # features: segment max of the projection; coordinates: segment mean
+    proj = pool.proj(point.feat)
+    for c in range(child.num_points):
+        m = child.pooling_inverse == c
+        torch.testing.assert_close(child.feat[c], proj[m].max(0).values)
+        torch.testing.assert_close(child.coord[c], point.coord[m].mean(0))
+    # codes of the coarse level are the shifted fine codes, sorted per order
+    for r in range(child.code.shape[0]):
+        assert bool((child.code[r][child.order[r]][1:] > child.code[r][child.order[r]][:-1]).all())
+    unpool = SerializedUnpooling(8, 8, 4)
+    parent = unpool(child)
+    assert parent is point and parent.feat.shape == (180, 4)
