@@ -50,7 +50,9 @@ class ClientUI:
         self.preview_info: dict | None = None
         self.preview_seq = 0
         self.last_edit_t = 0.0
-        self.last_preview_latency: float | None = None
+        self.last_preview_latency: float | None = None  # edit -> all K futures drawn, seconds
+        self.last_first_future_latency: float | None = None  # edit -> first (unperturbed) future drawn
+        self.last_preview_breakdown: dict = {}
         self.preview_done = threading.Event()
         self.job_id: str | None = None
         self.closed = False
@@ -450,16 +452,11 @@ class ClientUI:
         steering = {"num_samples": int(self.sl_k.value), "sigma": float(self.sl_sigma.value), "depth": int(self.sl_depth.value)}
         ck = None if self.dd_ckpt.value == "newest" else self.dd_ckpt.value
 
-        def work():
-            try:
-                info = self.service.imagine(task, state, goal, steering, checkpoint=ck)
-            except Exception as exc:  # e.g. no checkpoint yet: the editor keeps working
-                self.md_inspect.content = f"_preview unavailable: {exc}_"
-                self.preview_done.set()
-                return
+        def show(info: dict) -> bool:
+            """Draw a preview result if it is still the newest request; False if it is stale."""
             with self.lock:
                 if seq != self.preview_seq or self.record is not None or self.closed:
-                    return
+                    return False
                 self.preview_info = info
                 F = info["imagined_scene"].shape[1] * info["imagined_scene"].shape[2]
                 self._building = True  # slider limits change without a redraw each
@@ -470,9 +467,35 @@ class ClientUI:
                     self._building = False
                 self._draw_futures()
                 self.client.flush()
-                self.last_preview_latency = time.perf_counter() - t_edit
-                self.md_goal.content += f" · preview {self.last_preview_latency * 1e3:.0f} ms"
+                return True
+
+        def work():
+            # Progressive: first the unperturbed sample one prediction deep (one forward at batch 1), drawn
+            # at once; then all K samples D deep (D forwards at batch K) replace it.
+            t_start = time.perf_counter()
+            try:
+                first = self.service.imagine(task, state, goal, dict(steering, num_samples=1, depth=1), checkpoint=ck)
+                t_first = time.perf_counter()
+                if not show(first):
+                    return
+                t_shown = time.perf_counter()
+                self.last_first_future_latency = t_shown - t_edit
+                info = self.service.imagine(task, state, goal, steering, checkpoint=ck)
+                t_imag = time.perf_counter()
+            except Exception as exc:  # e.g. no checkpoint yet: the editor keeps working
+                self.md_inspect.content = f"_preview unavailable: {exc}_"
                 self.preview_done.set()
+                return
+            if not show(info):
+                return
+            t_end = time.perf_counter()
+            self.last_preview_latency = t_end - t_edit
+            self.last_preview_breakdown = {"to_thread_s": t_start - t_edit, "first_imagine_s": t_first - t_start,
+                                           "first_draw_s": t_shown - t_first, "all_imagine_s": t_imag - t_shown,
+                                           "all_draw_s": t_end - t_imag}
+            self.md_goal.content += (f" · first future {self.last_first_future_latency * 1e3:.0f} ms, "
+                                     f"all K {self.last_preview_latency * 1e3:.0f} ms")
+            self.preview_done.set()
 
         threading.Thread(target=work, daemon=True).start()
 

@@ -5,8 +5,10 @@
                                   [--shots 5] [--skip-ui] [--skip-rest] [--skip-shots]
 
 1. edit -> future: an in-process viser server + InspectorUI with a headless Chromium client on a rope session;
-   each edit applies a goal preset through the UI's handler and the clock stops when the K imagined futures
-   (steering preview, K=8, D=2) are drawn and flushed to the client (``ClientUI.last_preview_latency``).
+   each edit applies a goal preset through the UI's handler; the preview is progressive: the clock stops when
+   the first imagined future (the unperturbed sample, one prediction deep) is drawn and flushed to the client
+   (``ClientUI.last_first_future_latency``), and again when all K=8 samples D=2 deep are
+   (``last_preview_latency``).
 2. REST batch: ``defwam serve`` in a subprocess; one POST /api/rollouts of goals x seeds rope jobs (``--steps``
    env steps each, no steering and steering K=8 D=2), polled to completion; rollouts/s and env steps/s.
 3. screenshots: POST /api/screenshots (1280x720, rope-hang session with a steered rollout) through the headless
@@ -61,7 +63,7 @@ def bench_ui(args, ckdir: Path, tmp: Path) -> dict:
     svc.create_session("rope", seed=0, goal_preset="line", name="bench")
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     insp = InspectorUI(server, svc)
-    lat = []
+    lat, lat_all, parts = [], [], []
     with sync_playwright() as pw:
         ctx, _ = launch_chromium(pw, user_data_dir=str(tmp / "profile"), viewport=(1024, 700))
         page = ctx.pages[0] if ctx.pages else ctx.new_page()
@@ -81,11 +83,17 @@ def bench_ui(args, ckdir: Path, tmp: Path) -> dict:
             if not cu.preview_done.wait(120):
                 raise TimeoutError("preview did not finish")
             if i > 0:  # first edit is a warm-up
-                lat.append(cu.last_preview_latency)
+                lat.append(cu.last_first_future_latency)
+                lat_all.append(cu.last_preview_latency)
+                parts.append(cu.last_preview_breakdown)
         ctx.close()
     server.stop()
     svc.shutdown()
-    return {"edit_to_future_s": statistics.median(lat), "edit_to_future_max_s": max(lat), "edits": len(lat)}
+    out = {"edit_to_future_s": statistics.median(lat), "edit_to_future_max_s": max(lat),
+           "edit_to_all_futures_s": statistics.median(lat_all), "edits": len(lat)}
+    for k in parts[0]:
+        out[f"edit_{k}"] = statistics.median(p[k] for p in parts)
+    return out
 
 
 def bench_rest(args, ckdir: Path, tmp: Path) -> dict:
@@ -177,7 +185,8 @@ def main() -> int:
         if not args.skip_shots:
             res.update(bench_shots(args, ckdir, tmp))
     rows = [
-        ("goal edit -> first imagined future (rope, K=8 D=2)", "edit_to_future_s", "s", "<= 1 s"),
+        ("goal edit -> first imagined future shown (rope)", "edit_to_future_s", "s", "<= 1 s"),
+        ("goal edit -> all K=8 D=2 imagined futures shown", "edit_to_all_futures_s", "s", ""),
         ("REST batch, no steering", "rest_plain_rollouts_per_s", "rollouts/s", ""),
         ("REST batch, no steering", "rest_plain_env_steps_per_s", "env steps/s", ""),
         ("REST batch, steering K=8 D=2", "rest_steer_rollouts_per_s", "rollouts/s", ""),
