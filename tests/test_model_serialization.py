@@ -283,3 +283,15 @@ def test_serialized_pooling_clusters_max_and_unpooling_order():
     unpool = SerializedUnpooling(8, 8, 4)
     parent = unpool(child)
     assert parent is point and parent.feat.shape == (180, 4)
+
+
+def test_encode_orders_equals_encode_per_order():
+    from defwam.model.serialization import ORDERS, encode_orders
+
+    g = torch.randint(0, 1 << 7, (300, 3))
+    b = torch.sort(torch.randint(0, 4, (300,))).values
+    for depth in (7, 8):
+        for orders in (ORDERS, ("hilbert",), ("z-trans", "hilbert-trans", "z")):
+            got = encode_orders(g, b, depth, orders, num_clouds=4)
+            exp = torch.stack([encode(g, b, depth, o) for o in orders])
+            assert torch.equal(got, exp)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .serialization import MAX_DEPTH, ORDERS, encode, sort_codes
+from .serialization import MAX_DEPTH, ORDERS, encode_orders, sort_codes
 
 
 @dataclass(eq=False)
@@ -141,7 +141,7 @@ class Point:
         """Compute ``code``, ``order`` and ``inverse`` for the given orders at this level's depth."""
         if not orders:
             raise ValueError("need at least one serialization order")
-        code = torch.stack([encode(self.grid_coord, self.batch, self.depth, o) for o in orders])
+        code = encode_orders(self.grid_coord, self.batch, self.depth, orders, num_clouds=self.num_clouds)
         order, inverse = sort_codes(code, tiebreak)
         self.orders, self.code, self.order, self.inverse = tuple(orders), code, order, inverse
         if shuffle:

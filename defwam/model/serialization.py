@@ -99,15 +99,25 @@ def _build_hilbert_tables() -> tuple[list[int], list[int]]:
 
 
 _HILBERT_OUT, _HILBERT_NEXT = _build_hilbert_tables()
-_TABLE_CACHE: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
+_NUM_STATES = len(_HILBERT_OUT) // 8
+# Two levels per lookup: index s*64 + o1*8 + o2 -> 6 output bits and the state after both levels.
+_HILBERT_OUT2 = [0] * (_NUM_STATES * 64)
+_HILBERT_NEXT2 = [0] * (_NUM_STATES * 64)
+for _s in range(_NUM_STATES):
+    for _o1 in range(8):
+        _i1 = _s * 8 + _o1
+        _s1 = _HILBERT_NEXT[_i1]
+        for _o2 in range(8):
+            _i2 = _s1 * 8 + _o2
+            _HILBERT_OUT2[_s * 64 + _o1 * 8 + _o2] = (_HILBERT_OUT[_i1] << 3) | _HILBERT_OUT[_i2]
+            _HILBERT_NEXT2[_s * 64 + _o1 * 8 + _o2] = _HILBERT_NEXT[_i2]
+_TABLE_CACHE: dict[torch.device, tuple[torch.Tensor, ...]] = {}
 
 
-def _tables(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def _tables(device: torch.device) -> tuple[torch.Tensor, ...]:
     if device not in _TABLE_CACHE:
-        _TABLE_CACHE[device] = (
-            torch.tensor(_HILBERT_OUT, dtype=torch.long, device=device),
-            torch.tensor(_HILBERT_NEXT, dtype=torch.long, device=device),
-        )
+        _TABLE_CACHE[device] = tuple(torch.tensor(t, dtype=torch.long, device=device)
+                                     for t in (_HILBERT_OUT, _HILBERT_NEXT, _HILBERT_OUT2, _HILBERT_NEXT2))
     return _TABLE_CACHE[device]
 
 
@@ -125,19 +135,24 @@ def hilbert_encode(grid_coord: torch.Tensor, depth: int = 16) -> torch.Tensor:
     n = g.shape[0]
     if n == 0:
         return torch.zeros(0, dtype=torch.long, device=g.device)
-    out_t, next_t = _tables(g.device)
+    out1, next1, out2, next2 = _tables(g.device)
     shifts = torch.arange(depth - 1, -1, -1, device=g.device)  # level l (MSB first) reads bit depth-1-l
     bits = (g[:, :, None] >> shifts) & 1  # (N, 3, depth)
     octant = (bits[:, 0] << 2) | (bits[:, 1] << 1) | bits[:, 2]  # (N, depth)
     state = torch.zeros(n, dtype=torch.long, device=g.device)
-    levels = []
-    for lv in range(depth):
-        idx = state * 8 + octant[:, lv]
-        levels.append(out_t[idx])
-        if lv + 1 < depth:
-            state = next_t[idx]
-    level_bits = torch.stack(levels, dim=1)  # (N, depth) 3-bit groups, MSB level first
-    code = (level_bits << (3 * shifts)).sum(dim=1)
+    code = torch.zeros(n, dtype=torch.long, device=g.device)
+    lv = 0
+    if depth % 2:  # odd depth: the most significant level alone
+        idx = octant[:, 0]
+        code = out1[idx]
+        state = next1[idx]
+        lv = 1
+    pairs = octant[:, lv::2] * 8 + octant[:, lv + 1::2]  # (N, (depth - lv) / 2)
+    for j in range(pairs.shape[1]):
+        idx = state * 64 + pairs[:, j]
+        code = (code << 6) | out2[idx]
+        if j + 1 < pairs.shape[1]:
+            state = next2[idx]
     # Gray -> binary over the 3*depth-bit string: prefix XOR from the most significant bit.
     for s in (1, 2, 4, 8, 16, 32):
         code = code ^ (code >> s)
@@ -170,6 +185,37 @@ def encode(grid_coord: torch.Tensor, batch: torch.Tensor | None = None, depth: i
         if batch.numel() and int(batch.max()).bit_length() + 3 * depth > 63:
             raise ValueError(f"too many clouds ({int(batch.max()) + 1}) for depth {depth} in int64 codes")
         code = (batch << (3 * depth)) | code
+    return code
+
+
+def encode_orders(grid_coord: torch.Tensor, batch: torch.Tensor | None, depth: int, orders,
+                  num_clouds: int | None = None) -> torch.Tensor:
+    """Codes for several orders at once, (k, N) int64, row r = ``encode(grid_coord, batch, depth, orders[r])``.
+
+    Orders of the same curve family are encoded in one pass over stacked (transposed) coordinates, which cuts
+    the number of kernel launches on the GPU.
+    """
+    orders = tuple(orders)
+    for o in orders:
+        if o not in ORDERS:
+            raise ValueError(f"order must be one of {ORDERS}, got {o!r}")
+    g = _check(grid_coord, depth)
+    n = g.shape[0]
+    cols = {"z": [0, 1, 2], "z-trans": [1, 0, 2], "hilbert": [0, 1, 2], "hilbert-trans": [1, 0, 2]}
+    rows: dict[str, torch.Tensor] = {}
+    for family, fn in (("z", z_order_encode), ("hilbert", hilbert_encode)):
+        members = [o for o in orders if o.split("-")[0] == family]
+        if members:
+            stacked = torch.cat([g[:, cols[o]] for o in members]) if len(members) > 1 else g[:, cols[members[0]]]
+            codes = fn(stacked, depth).view(len(members), n)
+            rows.update(zip(members, codes))
+    code = torch.stack([rows[o] for o in orders])
+    if batch is not None:
+        batch = batch.long()
+        top = (num_clouds - 1) if num_clouds is not None else (int(batch.max()) if n else 0)
+        if int(top).bit_length() + 3 * depth > 63:
+            raise ValueError(f"too many clouds ({top + 1}) for depth {depth} in int64 codes")
+        code = (batch[None] << (3 * depth)) | code
     return code
 
 
