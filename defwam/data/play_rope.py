@@ -275,10 +275,15 @@ def rope_program(rng: np.random.Generator, view: EnvView, cfg: RopePlayConfig | 
     """Endless rope play (the episode's step budget ends it). Yields primitives; receives EnvViews."""
     cfg = cfg or RopePlayConfig()
     b = _Builder(cfg)
+    grasped_once, last_displace = False, False
     while True:
-        if rng.random() < cfg.p_displace:
+        # displacements only after the first successful grasp and never twice in a row, so every
+        # episode of reasonable length contains grasp -> release (-> re-grasp) contact changes
+        if grasped_once and not last_displace and rng.random() < cfg.p_displace:
+            last_displace = True
             view = yield _displace(b, cfg, rng, view)
             continue
+        last_displace = False
         i = _pick_bead(rng, len(view.scene_points), cfg, view, graspable(view))
         wps, yaw = _grasp(b, cfg, rng, view, i)
         view = yield wps
@@ -287,6 +292,7 @@ def rope_program(rng: np.random.Generator, view: EnvView, cfg: RopePlayConfig | 
             view = yield [b.wp(view.tcp_pos, view.tcp_yaw, False, "release", hold=1),
                           b.wp(view.tcp_pos + np.array([0, 0, rng.uniform(*cfg.hover_range)]), view.tcp_yaw, False, "retreat")]
             continue
+        grasped_once = True
         view = yield _move_and_release(b, cfg, rng, view, yaw)
 
 
