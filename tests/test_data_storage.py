@@ -232,3 +232,25 @@ def test_stats_and_plot(dataset_dir, tmp_path):
     png = plot_init_l2(st, tmp_path / "h.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     json.dumps(st)
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(task="cloth"), "task"), (dict(episodes=0), "episodes"), (dict(steps=5), "steps"), (dict(batch=0), "batch"),
+    (dict(device="tpu"), "device"), (dict(hang_share=1.5), "hang_share"), (dict(env_overrides={"num_envs": 3}), "env_overrides"),
+    (dict(policy={"p_drop": 2.0}), "p_drop"), (dict(policy={"nope": 1}), "policy"),
+])
+def test_datagen_config_rejects_bad_values(kw, field):
+    from defwam.data.generate import DatagenConfig
+
+    with pytest.raises(ValueError, match=field):
+        DatagenConfig(**kw)
+
+
+def test_dataset_config_rejects_bad_values(dataset_dir):
+    root, _ = dataset_dir
+    for kw, field in [(dict(split="test"), "split"), (dict(horizon=0), "horizon"), (dict(num_scene_points=0), "num_scene_points"),
+                      (dict(val_fraction=1.0), "val_fraction")]:
+        with pytest.raises(ValueError, match=field):
+            PlayDataset(root, **kw)
+    with pytest.raises(FileNotFoundError):
+        PlayDataset(root / "nope")

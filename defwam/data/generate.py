@@ -86,6 +86,17 @@ class DatagenConfig:
             raise ValueError(f"threads must be an int >= 1, got {self.threads!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        clash = {"task", "num_envs", "device", "partial"} & set(self.env_overrides)
+        if clash:
+            raise ValueError(f"env_overrides must not set {sorted(clash)} (use the DatagenConfig fields), got {self.env_overrides!r}")
+        try:
+            if self.task == "granular":
+                from defwam.data.play_granular import GranularPlayConfig as _P
+            else:
+                from defwam.data.play_rope import RopePlayConfig as _P
+            _P(**self.policy)
+        except TypeError as exc:
+            raise ValueError(f"policy={self.policy!r}: {exc}") from None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
