@@ -83,8 +83,9 @@ def test_invalid_inputs_are_rejected():
         m(far)
 
 
-def test_permuting_points_permutes_outputs():
-    m = tiny_model()
+@pytest.mark.parametrize("velocity_feature", [False, True])
+def test_permuting_points_permutes_outputs(velocity_feature):
+    m = tiny_model(velocity_feature=velocity_feature)
     b = collate(rope_samples(2, seed=3))
     pr, ps, pg = torch.randperm(24), torch.randperm(40), torch.randperm(40)
     bp = {"robot_hist": b["robot_hist"][:, :, pr], "scene_hist": b["scene_hist"][:, :, ps], "goal": b["goal"][:, pg]}

@@ -45,6 +45,10 @@ class DefWAMConfig:
         robot_only_loss: supervise robot flow only (the paper's DefWAM-grip ablation).
         use_color: add per-point RGB (``robot_color`` / ``scene_color`` / ``goal_color`` batch keys, (B, N, 3) in
             [0, 1], zeros where absent) to the input features.
+        velocity_feature: add each robot / scene point's displacement from frame t-1 to t (in flow units) as 3
+            more input channels of both its tokens (goal: zeros). Needs point correspondence between the two
+            history frames: exact for robot FK points and simulator particles, not for real partial views.
+            Not in the paper (which relies on attention across frames); off by default.
         serialization_depth: bits per axis of the serialization codes; one cloud may span at most
             ``grid_size * 2**serialization_depth`` metres along any axis.
         drop_path: override the preset's stochastic-depth rate (None = preset value).
@@ -63,6 +67,7 @@ class DefWAMConfig:
     huber_delta: float = 1.0
     robot_only_loss: bool = False
     use_color: bool = False
+    velocity_feature: bool = False
     serialization_depth: int = 10
     drop_path: float | None = None
     patch_size: int | None = None
@@ -95,7 +100,8 @@ class DefWAMConfig:
 
     def backbone(self) -> PTv3Config:
         """The PTv3 configuration this model uses."""
-        over = dict(in_channels=6 if self.use_color else 3, serialization_depth=self.serialization_depth,
+        over = dict(in_channels=3 + 3 * int(self.use_color) + 3 * int(self.velocity_feature),
+                    serialization_depth=self.serialization_depth,
                     shuffle_orders=self.shuffle_orders)
         if self.drop_path is not None:
             over["drop_path"] = self.drop_path
@@ -213,6 +219,11 @@ class DefWAM(nn.Module):
             gc = batch.get("goal_color", zeros(ng)).to(dev).float()
             col = torch.cat([rc, rc, sc, sc, gc], dim=1).reshape(-1, 3)[flat]
             feat = torch.cat([feat, col], dim=1)
+        if self.cfg.velocity_feature:
+            vr = (rh[:, 1] - rh[:, 0]) / self.cfg.flow_scale
+            vs = (sh[:, 1] - sh[:, 0]) / self.cfg.flow_scale
+            vel = torch.cat([vr, vr, vs, vs, torch.zeros_like(goal)], dim=1).reshape(-1, 3)[flat]
+            feat = torch.cat([feat, vel], dim=1)
         extra = self.type_embedding(tok_type) + self.frame_embedding(tok_frame)
         # Points sharing a voxel are ordered by (token kind, x, y, z): a permutation-invariant tie-break.
         tie = torch.argsort(coord[:, 2], stable=True)
