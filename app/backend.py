@@ -134,24 +134,31 @@ class Backend:
 
     # --- checkpoints -----------------------------------------------------------------------------------
     def list_checkpoints(self, root: Path, task: str | None = None) -> list[dict]:
-        """Checkpoint directories under ``root`` (newest first): name, path, task (from their JSON), mtime."""
+        """Checkpoint directories under ``root`` and one level below (e.g. ``rope/checkpoint_best`` as written
+        by ``defwam train``): name (relative path), path, task (from config.json), mtime. Order: exact task
+        match first, then ``checkpoint_best`` before others, then newest."""
         root = Path(root)
         if not root.is_dir():
             return []
-        out = []
-        for d in root.iterdir():
+        cands = []
+        for d in sorted(root.iterdir()):
             if not d.is_dir() or d.name.startswith("."):
                 continue
+            if (d / "config.json").is_file():
+                cands.append(d)
+            else:
+                cands.extend(c for c in sorted(d.iterdir()) if c.is_dir() and not c.name.startswith(".") and (c / "config.json").is_file())
+        out = []
+        for d in cands:
             info = _read_ckpt_info(d)
             if info is None:
                 continue
             t = info.get("task")
             if task is not None and t is not None and t != task and not (task == "rope-hang" and t == "rope"):
                 continue
-            out.append({"name": d.name, "path": str(d), "task": t, "mtime": d.stat().st_mtime,
+            out.append({"name": d.relative_to(root).as_posix(), "path": str(d), "task": t, "mtime": d.stat().st_mtime,
                         "preset": info.get("preset")})
-        # exact task match first, then newest
-        out.sort(key=lambda c: (c["task"] != task, -c["mtime"]))
+        out.sort(key=lambda c: (c["task"] != task, Path(c["path"]).name != "checkpoint_best", -c["mtime"]))
         return out
 
     def model(self, path: Path):

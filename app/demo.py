@@ -2,6 +2,7 @@
 
     python -m app.demo [--sessions sessions] [--checkpoint-dir static/checkpoints] [--checkpoint NAME]
                        [--max-steps N] [--tasks rope rope-hang granular] [--no-rollouts] [--device cpu]
+                       [--readme-image docs/img/inspector.png] [--only-image]
 
 One session per demo (fixed ids ``demo-rope``, ``demo-rope-hang``, ``demo-granular``), marked
 ``"demo": true`` so the UI lists them first with a one-click "Open demo" button. Each demo's rollouts run
@@ -83,6 +84,64 @@ def generate(service, *, tasks=None, max_steps: int = 60, rollouts: bool = True,
     return made
 
 
+def capture_inspector(service, session_id: str, out_png, *, viewport=(1600, 900), log=print) -> dict:
+    """Save a page screenshot of the inspector showing ``session_id``: its first steered rollout, at the step
+    whose imagined futures have the most collisions (else mid-rollout), on the Inspect tab (for the README)."""
+    from pathlib import Path
+
+    import numpy as np
+    import viser
+    from playwright.sync_api import sync_playwright
+
+    from app.screenshot import launch_chromium
+    from app.testing import free_port
+    from app.ui import InspectorUI
+
+    meta = service.get_session(session_id)
+    rolls = meta.get("rollouts", [])
+    steered = [r for r in rolls if (r.get("steering") or {}).get("enabled")]
+    pick = (steered or rolls or [None])[0]
+    step = depth = 0
+    if pick is not None:
+        _, rec = service.rollout(session_id, pick["id"])
+        a = rec.arrays
+        n = a["scene_points"].shape[0]
+        step = n // 2
+        if "steer_collision_count" in a and a["steer_collision_count"].sum() > 0:
+            p = int(np.argmax(a["steer_collision_count"].sum(axis=1)))
+            step = int(np.flatnonzero(a["pred_index"] == p)[0])
+            sc = a["scene_collision"][p].reshape(a["scene_collision"].shape[1], -1, a["scene_collision"].shape[-1])
+            depth = int(np.argmax(sc.sum(axis=(0, 2))))
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    insp = InspectorUI(server, service, default_session=session_id)
+    try:
+        with sync_playwright() as pw:
+            ctx, _ = launch_chromium(pw, viewport=viewport)
+            page = ctx.pages[0] if ctx.pages else ctx.new_page()
+            page.goto(f"http://127.0.0.1:{server.get_port()}/")
+            page.get_by_role("button", name="Apply preset").wait_for(timeout=120000)
+            t0 = time.time()
+            while not insp.clients and time.time() - t0 < 60:
+                time.sleep(0.1)
+            cu = next(iter(insp.clients.values()))
+            while cu.sid != session_id and time.time() - t0 < 60:
+                time.sleep(0.1)
+            if pick is not None:
+                cu._safe(cu._refresh_rollouts, pick["id"])
+                cu.sl_step.value = step
+                cu.sl_imag.value = depth
+            page.get_by_role("tab", name="Inspect").click()
+            page.add_style_tag(content=".mantine-Notifications-root, .mantine-Notification-root {display: none !important}")
+            page.wait_for_timeout(2500)
+            Path(out_png).parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(out_png))
+            ctx.close()
+    finally:
+        server.stop()
+    log(f"saved {out_png} (session {session_id}, rollout {pick and pick['id']}, step {step}, imagination frame {depth})")
+    return {"rollout": pick and pick["id"], "step": step, "depth": depth}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m app.demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--sessions", default="sessions")
@@ -93,12 +152,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-rollouts", action="store_true", help="sessions with goals only (no checkpoint needed)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--torch-threads", type=int, default=None)
+    p.add_argument("--readme-image", default=None, metavar="PNG",
+                   help="afterwards save an inspector page screenshot of the rope-hang demo here (docs/img/inspector.png)")
+    p.add_argument("--only-image", action="store_true", help="do not regenerate sessions, just take --readme-image")
     args = p.parse_args(argv)
     from app.service import Service
 
     svc = Service(args.sessions, args.checkpoint_dir, device=args.device, torch_threads=args.torch_threads)
     try:
-        generate(svc, tasks=args.tasks, max_steps=args.max_steps, rollouts=not args.no_rollouts, checkpoint=args.checkpoint)
+        if not args.only_image:
+            generate(svc, tasks=args.tasks, max_steps=args.max_steps, rollouts=not args.no_rollouts, checkpoint=args.checkpoint)
+        if args.readme_image:
+            capture_inspector(svc, "demo-rope-hang", args.readme_image)
     finally:
         svc.shutdown()
     return 0

@@ -282,7 +282,7 @@ class Service:
             if not _safe_name(name):
                 raise ServiceError(f"invalid checkpoint name {name!r}")
             p = (self.checkpoint_dir / name).resolve()
-            if p.parent != self.checkpoint_dir.resolve() or not p.exists():
+            if not p.is_relative_to(self.checkpoint_dir.resolve()) or not p.is_dir():
                 raise ServiceError(f"checkpoint {name!r} not found in {self.checkpoint_dir}")
             return p
         cks = self.checkpoints(task)
@@ -582,7 +582,7 @@ class Service:
 def _safe_name(name: str) -> bool:
     import re
 
-    return bool(re.match(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$", name)) and ".." not in name
+    return bool(re.match(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}(/[A-Za-z0-9][A-Za-z0-9._-]{0,127})?$", name)) and ".." not in name
 
 
 __all__ = ["Service", "ServiceError", "RendererUnavailable", "StoreError", "NotFound", "RolloutSpec", "SteeringSpec", "Job", "JobPool",

@@ -32,6 +32,14 @@ import numpy as np
 #: Valid session / rollout / screenshot ids: lowercase letters, digits, ``-`` and ``_``, 1-64 chars,
 #: starting with a letter or digit.
 ID_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+FILE_MODE, DIR_MODE = 0o644, 0o755  # plain files a user can open (mkstemp / mkdtemp default to 0600 / 0700)
+
+
+def _open_up(d: Path) -> None:
+    """Give a temp-built directory tree normal permissions."""
+    os.chmod(d, DIR_MODE)
+    for p in d.rglob("*"):
+        os.chmod(p, DIR_MODE if p.is_dir() else FILE_MODE)
 
 
 class StoreError(ValueError):
@@ -76,6 +84,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -169,6 +178,7 @@ class SessionStore:
                 atomic_write_npz(tmp / "state.npz", state)
                 atomic_write_npz(tmp / "goal.npz", {"points": np.asarray(goal, dtype=np.float32)})
                 atomic_write_json(tmp / "session.json", meta)
+                _open_up(tmp)
                 os.rename(tmp, final)
             except BaseException:
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -235,6 +245,7 @@ class SessionStore:
         tmp = Path(tempfile.mkdtemp(prefix=f".{rid}.", suffix=".tmp", dir=final.parent))
         try:
             write_fn(tmp)
+            _open_up(tmp)
             os.rename(tmp, final)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)

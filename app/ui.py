@@ -155,7 +155,8 @@ class ClientUI:
             self.plot = gui.add_uplot(
                 (np.arange(2, dtype=np.float64), np.zeros(2)),
                 ({"label": "step"}, {"label": "goal distance (m)", "stroke": _HEX_GOAL, "width": 2}),
-                title="Goal distance", aspect=2.0)
+                title="Goal distance (m) per step", aspect=2.0, scales={"x": {"time": False}, "y": {"auto": True}},
+                legend={"show": False})
             self.md_metrics = gui.add_markdown("")
 
         with tab_insp, gui.add_folder("Steering inspector"):
@@ -312,8 +313,11 @@ class ClientUI:
             gd = rec.arrays.get("goal_distance", np.zeros(n))
             self.plot.data = (np.arange(len(gd), dtype=np.float64), np.asarray(gd, dtype=np.float64))
             m = summary.get("metrics", {})
-            parts = [f"{k}: {v:.4f}" for k, v in m.items() if isinstance(v, float) and np.isfinite(v)]
-            self.md_metrics.content = f"**{rid}** · {summary.get('steps')} steps · " + " · ".join(parts[:8])
+            keys = ("initial_distance", "final_distance", "chamfer", "emd", "iou")
+            parts = [f"{k.replace('_distance', '')}: {m[k]:.4f}" for k in keys if isinstance(m.get(k), float) and np.isfinite(m[k])]
+            if m.get("success") is not None:
+                parts.append(f"success: {m['success']}")
+            self.md_metrics.content = f"**{rid}** · {summary.get('steps')} steps · " + " · ".join(parts)
         else:
             self.sl_step.disabled = True
             self.plot.data = (np.arange(2, dtype=np.float64), np.zeros(2))
