@@ -199,6 +199,21 @@ def test_scene_points_are_checked_with_their_own_margin():
     assert not res_off.scene_collision.any()
 
 
+def test_points_already_in_contact_can_be_ignored():
+    robot_hist, scene_hist, goal = _scene()
+    # an obstacle patch touching the current scene points: every imagined scene step starts in contact
+    obstacle = np.concatenate([_patch([0.5, 0.0, 0.15], half=0.02), _patch([0.53, 0.0, 0.2])])
+    base = dict(samples=1, sigma=0.0, depth=1, robot_margin=0.006, scene_margin=0.006)
+    res = steer(ConstantVelocity(4), robot_hist, scene_hist, goal, [obstacle], SteeringConfig(**base))
+    cur = _brute_flags(scene_hist[0, 1], obstacle, 0.006)
+    assert cur.any() and res.scene_collision[0, 0, 0, 0][cur].any()
+    res2 = steer(ConstantVelocity(4), robot_hist, scene_hist, goal, [obstacle],
+                 SteeringConfig(**base, ignore_current_contacts=True))
+    assert not res2.scene_collision[0][..., cur].any()                       # current contacts cleared
+    assert torch.equal(res2.scene_collision[0][..., ~cur], res.scene_collision[0][..., ~cur])
+    assert res2.robot_collision.any()                                        # new robot contacts still count
+
+
 def test_config_validation():
     for bad in (dict(samples=0), dict(sigma=-1.0), dict(depth=0), dict(advance=0), dict(robot_margin=float("nan")),
                 dict(check_robot=False, check_scene=False)):

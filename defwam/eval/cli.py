@@ -28,6 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--advance", type=int, default=None)
     s.add_argument("--robot-margin", type=float, default=0.01)
     s.add_argument("--scene-margin", type=float, default=0.006)
+    s.add_argument("--ignore-current-contacts", action="store_true")
     p.add_argument("--seed", type=int, default=0, help="base policy seed (trial i: seed + i)")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--patience", type=int, default=40, help="stop after this many steps without improvement (0: never)")

@@ -24,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--advance", type=int, default=None, help="predicted step fed back as the next frame (default H)")
     s.add_argument("--robot-margin", type=float, default=0.01, help="collision margin of robot points, metres")
     s.add_argument("--scene-margin", type=float, default=0.006, help="collision margin of scene points, metres")
+    s.add_argument("--ignore-current-contacts", action="store_true",
+                   help="do not count points already in contact in the current frame (rope resting on the peg)")
     p.add_argument("--seed", type=int, default=0, help="env seed (with --goal) and policy seed")
     p.add_argument("--max-steps", type=int, default=None, help="env step budget (default: the task's)")
     p.add_argument("--patience", type=int, default=40, help="stop after this many steps without improvement (0: never)")
@@ -68,7 +70,8 @@ def build(args, task: str):
     env = make_env(task, **env_kw)
     robot = make_robot_for(env)
     steering = SteeringConfig(samples=args.samples, sigma=args.sigma, depth=args.depth, advance=args.advance,
-                              robot_margin=args.robot_margin, scene_margin=args.scene_margin, seed=args.seed)
+                              robot_margin=args.robot_margin, scene_margin=args.scene_margin,
+                              ignore_current_contacts=bool(getattr(args, "ignore_current_contacts", False)), seed=args.seed)
     n_s = args.num_scene_points if args.num_scene_points is not None else find_key(info, "num_scene_points")
     n_g = args.num_goal_points if args.num_goal_points is not None else find_key(info, "num_goal_points")
 

@@ -67,6 +67,9 @@ class SteeringConfig:
         particle rests on the obstacle's surface sample points, or resting contact counts as collision).
     check_robot: check imagined robot points.
     check_scene: check imagined scene points.
+    ignore_current_contacts: do not count points (by index) that are already within their margin of an
+        obstacle in the CURRENT observed frame (e.g. rope beads resting on the peg, the state rope-hang
+        aims for); their flags are cleared in every imagined step. Off by default (the paper counts all).
     seed: seed of the generator that draws the offsets (the policy advances it every steering step).
     """
 
@@ -78,6 +81,7 @@ class SteeringConfig:
     scene_margin: float = 0.006
     check_robot: bool = True
     check_scene: bool = True
+    ignore_current_contacts: bool = False
     seed: int = 0
 
     def __post_init__(self):
@@ -219,8 +223,12 @@ def steer(predictor: Predictor, robot_hist: torch.Tensor, scene_hist: torch.Tens
             continue
         if cfg.check_robot:
             rc[b] = collision_flags(im_r[b], obs_b, cfg.robot_margin)
+            if cfg.ignore_current_contacts:
+                rc[b] &= ~collision_flags(robot_hist[b, 1], obs_b, cfg.robot_margin)
         if cfg.check_scene:
             sc[b] = collision_flags(im_s[b], obs_b, cfg.scene_margin)
+            if cfg.ignore_current_contacts:
+                sc[b] &= ~collision_flags(scene_hist[b, 1], obs_b, cfg.scene_margin)
     count = rc.flatten(2).sum(-1) + sc.flatten(2).sum(-1)  # (B, K)
     free = count == 0
     any_free = free.any(dim=1)
