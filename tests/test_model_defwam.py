@@ -6,7 +6,6 @@ import json
 import math
 import pickle
 
-import numpy as np
 import pytest
 import torch
 
