@@ -110,6 +110,8 @@ def test_defwam_eval_end_to_end(tiny_setup, tmp_path, capsys):
         assert float(r["final_l2"]) == pytest.approx(rec.summary["final_metrics"]["l2"], rel=1e-5)
     md = (out / "results.md").read_text()
     assert "Init L2" in md and "2 trials" in md
+    png = plots.box_plot_from_csvs({"DefWAM": out / "trials.csv", "again": out / "trials.csv"}, tmp_path / "cmp.png")
+    assert png.stat().st_size > 2000
     # the dataset must match the task
     assert main(["eval", "--task", "granular", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
                  "--trials", "1", "--out", str(tmp_path / "g"), "--no-progress"]) == 2

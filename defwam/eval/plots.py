@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["box_plot", "filmstrip"]
+__all__ = ["box_plot", "box_plot_from_csvs", "filmstrip"]
 
 
 def _plt():
@@ -93,3 +93,22 @@ def filmstrip(records: list, path: str | Path, num_frames: int = 5, labels: list
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def box_plot_from_csvs(runs: dict[str, str | Path], path: str | Path, column: str = "final_l2",
+                       init_column: str | None = "init_l2", ylabel: str = "per-particle L2 to goal (m)",
+                       title: str = "") -> Path:
+    """Fig. 3-style comparison of several ``defwam eval`` runs: one box per run (``{label: trials.csv}``),
+    plus an "Init" box of ``init_column`` from the first run (None to omit)."""
+    import csv
+
+    groups: dict[str, list[float]] = {}
+    for i, (label, p) in enumerate(runs.items()):
+        with open(p, newline="") as f:
+            rows = list(csv.DictReader(f))
+        if not rows or column not in rows[0]:
+            raise ValueError(f"{p}: no column {column!r}")
+        if i == 0 and init_column:
+            groups["Init"] = [float(r[init_column]) for r in rows if r.get(init_column, "") != ""]
+        groups[label] = [float(r[column]) for r in rows if r.get(column, "") != ""]
+    return box_plot(groups, path, ylabel=ylabel, title=title)
