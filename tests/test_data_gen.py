@@ -249,3 +249,28 @@ def test_waypoint_follower_reaches_targets_at_bounded_speed():
     speed = np.linalg.norm(np.diff(tcp, axis=0), axis=-1) / 0.1
     assert speed.max() < 0.2 * 1.1, speed.max()  # never faster than the fastest waypoint speed
     np.testing.assert_allclose(tcp[-1, 0], targets[1], atol=2e-3)  # the program ended: holds the last target
+
+
+def test_sigterm_stops_workers(tmp_path):
+    """`timeout` sends SIGTERM to `defwam datagen`: its spawn workers must stop with it."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "term"
+    p = subprocess.Popen([sys.executable, "-m", "defwam.cli", "datagen", "--env", "rope", "--episodes", "200", "--out", str(out),
+                          "--steps", "40", "--workers", "2", "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and (not out.exists() or len(storage.list_episodes(out)) < 2):
+            time.sleep(0.05)
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    n = len(storage.list_episodes(out))
+    assert 2 <= n < 200
+    time.sleep(3.0)  # a surviving worker would keep writing episodes (~0.2 s each)
+    assert len(storage.list_episodes(out)) == n

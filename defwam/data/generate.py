@@ -16,6 +16,7 @@ or the order of episodes (resuming regenerates exactly the missing ones).
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import time
 import traceback
@@ -325,7 +326,20 @@ def generate_ids(cfg: DatagenConfig, ids: list[int], on_episode: Callable[[int, 
     return counts
 
 
+def _die_with_parent() -> None:
+    """Linux: ask the kernel to SIGTERM this worker when its parent dies (a killed or timed-out
+    ``defwam datagen`` must not leave workers running)."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG = 1
+    except Exception:
+        pass
+
+
 def _worker(cfg_dict: dict, ids: list[int], queue) -> None:
+    _die_with_parent()
     try:
         cfg = DatagenConfig.from_dict(cfg_dict)
         generate_ids(cfg, ids, lambda i, ok, a: queue.put(("episode", i, ok)))
@@ -395,6 +409,8 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict[str, Any]:
     t0 = time.perf_counter()
     totals = {"written": 0, "failed": 0, "skipped": cfg.episodes - len(todo)}
     failed_ids: list[int] = []
+    procs: list = []
+    old_term = None
     bar = None
     if progress:
         from tqdm import tqdm
@@ -417,7 +433,14 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict[str, Any]:
             ctx = mp.get_context("spawn")
             q = ctx.Queue()
             W = min(cfg.workers, len(todo))
-            procs = []
+
+            def _term(signum, frame):  # SIGTERM (e.g. `timeout`): stop the workers too, then exit
+                raise KeyboardInterrupt
+
+            import threading
+
+            if threading.current_thread() is threading.main_thread():
+                old_term = signal.signal(signal.SIGTERM, _term)
             for w in range(W):
                 p = ctx.Process(target=_worker, args=(cfg.to_dict(), todo[w::W], q), daemon=True)
                 p.start()
@@ -452,6 +475,12 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict[str, Any]:
     finally:
         if bar:
             bar.close()
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=10)
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
     secs = time.perf_counter() - t0
     meta = write_run_meta(cfg, {"written": totals["written"], "failed": totals["failed"], "failed_ids": failed_ids[:100], "seconds": round(secs, 2)})
     return {**totals, "seconds": secs, "counts": meta["counts"]}
