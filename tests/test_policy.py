@@ -160,6 +160,8 @@ def test_record_round_trips_exactly(tmp_path):
     }
     rec = RolloutRecord(config={"task": "rope", "nested": {"k": [1, 2]}, "seed": 3},
                         summary={"final_distance": 0.0123, "success": None, "timings": {"a": 1.5}}, arrays=arrays)
+    rec_nan = RolloutRecord(summary={"x": float("nan"), "y": np.float32(2.5), "z": [np.inf]}, arrays={"a": np.zeros(2)})
+    assert RolloutRecord.load(rec_nan.save(tmp_path / "nan")).summary == {"x": None, "y": 2.5, "z": [None]}
     out = rec.save(tmp_path / "rec")
     assert sorted(p.name for p in out.iterdir()) == ["record.json", "record.npz"]
     back = RolloutRecord.load(out)

@@ -96,20 +96,22 @@ def atomic_write_bytes(path: str | os.PathLike, write_fn) -> None:
 
 
 def atomic_write_json(path: str | os.PathLike, obj) -> None:
-    data = json.dumps(obj, indent=2, sort_keys=True, allow_nan=True).encode()
+    data = json.dumps(_jsonable(obj), indent=2, sort_keys=True, allow_nan=False).encode()
     atomic_write_bytes(path, lambda f: f.write(data))
 
 
 def _jsonable(x):
-    """Convert numpy scalars / arrays inside nested dicts to plain Python for JSON."""
+    """Convert numpy scalars / arrays inside nested dicts to plain Python for strict JSON (NaN/inf -> None)."""
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
-        return x.tolist()
+        return _jsonable(x.tolist())
     if isinstance(x, np.generic):
-        return x.item()
+        x = x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None  # strict JSON (browsers reject NaN / Infinity)
     return x
 
 
