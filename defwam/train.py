@@ -531,6 +531,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-goal-points", type=int, default=None, help="goal points per sample (default: all)")
     parser.add_argument("--visible-only", action="store_true", help="train on camera-visible points (partial view)")
     parser.add_argument("--robot-only-loss", action="store_true", help="supervise robot flow only (DefWAM-grip ablation)")
+    parser.add_argument("--velocity-feature", action="store_true",
+                        help="add each point's t-1 -> t displacement as an input feature (needs point correspondence)")
     parser.add_argument("--grid-size", type=float, default=0.01, help="voxel size in metres (default 0.01)")
     parser.add_argument("--flow-scale", type=float, default=0.05, help="metres per flow unit (default 0.05)")
     parser.add_argument("--val-every", type=int, default=500)
@@ -565,7 +567,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     TrainConfig = __getattr__("TrainConfig")
     mcfg = DefWAMConfig(preset=args.preset, horizon=args.horizon, grid_size=args.grid_size, flow_scale=args.flow_scale,
-                        robot_only_loss=args.robot_only_loss)
+                        robot_only_loss=args.robot_only_loss, velocity_feature=args.velocity_feature)
     cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                       val_every=args.val_every, val_batches=args.val_batches, ckpt_every=args.ckpt_every,
                       log_every=args.log_every, seed=args.seed, device=args.device, num_workers=args.workers,

@@ -48,7 +48,7 @@ train_task() {  # task seconds [extra...]: calibrate the step rate, then train f
   local t0 t1 steps
   t0=$(date +%s)
   defwam train --data "$W/data/$task" --out "$W/calib-$task" --preset "$PRESET" --steps 30 --batch-size "$BS" \
-    --device "$DEVICE" --val-every 100000 --ckpt-every 100000 --warmup-steps 5 --workers 3 --no-progress "$@" \
+    --device "$DEVICE" --val-every 100000 --ckpt-every 100000 --warmup-steps 5 --workers 3 --velocity-feature --no-progress "$@" \
     > "$W/calib-$task.log" 2>&1 || { log "calibration $task FAILED"; tail -20 "$W/calib-$task.log" >> "$W/status"; return 1; }
   t1=$(date +%s)
   steps=$(( (s - (t1 - t0)) * 30 / (t1 - t0 + 1) ))
@@ -56,7 +56,7 @@ train_task() {  # task seconds [extra...]: calibrate the step rate, then train f
   log "train $task: calibration 30 steps in $((t1 - t0))s -> $steps steps for the remaining budget"
   timeout $(( s + 120 )) "$PY" -m defwam.cli train --data "$W/data/$task" --out "$W/train-$task" --preset "$PRESET" \
     --steps "$steps" --batch-size "$BS" --device "$DEVICE" --warmup-steps $(( steps / 20 + 1 )) \
-    --val-every $(( steps / 10 + 1 )) --ckpt-every $(( steps / 5 + 1 )) --log-every 10 --workers 3 --no-progress "$@" \
+    --val-every $(( steps / 10 + 1 )) --ckpt-every $(( steps / 5 + 1 )) --log-every 10 --workers 3 --velocity-feature --no-progress "$@" \
     > "$W/train-$task.log" 2>&1
   log "train $task ended rc=$?: $(tail -1 "$W/train-$task.log" | cut -c1-300)"
 }
