@@ -40,7 +40,7 @@ datagen() {  # task episodes workers seconds [extra...]
   log "datagen $task: $n episodes, $w workers, <= ${s}s $*"
   timeout "$s" "$PY" -m defwam.cli datagen --env "$task" --episodes "$n" --out "$W/data/$task" --workers "$w" \
     --steps "$EP_STEPS" --seed 0 --no-progress "$@" > "$W/datagen-$task.log" 2>&1
-  log "datagen $task ended rc=$? ($(ls -d "$W/data/$task"/ep_* 2>/dev/null | wc -l) episodes on disk)"
+  log "datagen $task ended rc=$? ($(ls -d "$W/data/$task"/ep_[0-9][0-9][0-9][0-9][0-9][0-9] 2>/dev/null | wc -l) episodes on disk)"
 }
 
 train_task() {  # task seconds [extra...]: calibrate the step rate, then train for the time budget
@@ -90,7 +90,7 @@ run)
   datagen rope "$ROPE_EPS" "$ROPE_W" "$DG_ROPE_S" --batch 4 & p_rope=$!
   datagen rope-hang "$HANG_EPS" "$HANG_W" "$DG_ROPE_S" --batch 4 & p_hang=$!
   ( datagen granular "$GRAN_EPS" 1 "$DG_GRAN_S" --device "$DEVICE" --batch "$GRAN_BATCH"
-    n=$(ls -d "$W/data/granular"/ep_* 2>/dev/null | wc -l)
+    n=$(ls -d "$W/data/granular"/ep_[0-9][0-9][0-9][0-9][0-9][0-9] 2>/dev/null | wc -l)
     if [ "$n" -lt 8 ]; then datagen granular "$GRAN_EPS" "$GRAN_W" 240 --batch 2; fi ) & p_gran=$!
   wait $p_rope $p_hang
   # 2) train the rope models while granular data is still being made
@@ -105,6 +105,18 @@ run)
   eval_task rope-hang rope-hang-steer --pairs 10 --steer --samples 8 --depth 2 &
   wait $p_tg
   eval_task granular granular $GRAN_PTS &
+  # 4) GPU benchmarks (beside the evals, which use the GPU lightly: see BENCHMARKS.md)
+  mkdir -p "$W/bench"
+  for b in model robot sim policy; do
+    [ -f "bench/$b.py" ] || continue
+    log "bench $b on $DEVICE"
+    case $b in
+      model) args="--presets tiny,small,base --runs 50 --train-batch 16" ;;
+      *) args="" ;;
+    esac
+    timeout 150 "$PY" "bench/$b.py" --device "$DEVICE" $args > "$W/bench/$b.txt" 2>&1
+    log "bench $b ended rc=$?"
+  done
   wait
   for t in rope rope-hang granular; do defwam datagen --stats "$W/data/$t" --json > "$W/stats-$t.txt" 2>&1; done
   log "pipeline done"
@@ -124,6 +136,7 @@ collect)
       $(cd "$W" && ls stats-$t.txt datagen-$t.log 2>/dev/null)
   done
   cp "$W/status" "$out/status.txt"
+  [ -d "$W/bench" ] && tar -C "$W" -czf "$out/bench.tar.gz" bench
   ls -la "$out"
   ;;
 *) sed -n 2,14p "$0"; exit 2 ;;
