@@ -2,7 +2,7 @@
 
     python -m app.demo [--sessions sessions] [--checkpoint-dir static/checkpoints] [--checkpoint NAME]
                        [--max-steps N] [--tasks rope rope-hang granular] [--no-rollouts] [--device cpu]
-                       [--readme-image docs/img/inspector.png] [--only-image]
+                       [--seed TASK=N ...] [--readme-image docs/img/inspector.png] [--only-image]
 
 One session per demo (fixed ids ``demo-rope``, ``demo-rope-hang``, ``demo-granular``), marked
 ``"demo": true`` so the UI lists them first with a one-click "Open demo" button. Each demo's rollouts run
@@ -20,18 +20,18 @@ import time
 
 DEMOS = [
     {
-        "id": "demo-rope", "task": "rope", "seed": 3, "goal_preset": "U",
-        "name": "Rope: drag the rope into a U",
-        "notes": "Goal-conditioned rope manipulation: grasp, drag, release toward a U-shaped goal.",
-        "rollouts": [{"steering": {"enabled": False}}],
-    },
-    {
         "id": "demo-rope-hang", "task": "rope-hang", "seed": 1, "goal_preset": "hang",
         "name": "Rope-hang: steering around the peg",
         "notes": "Hang the rope over the peg. Rollout 1 steers (K=8 imagined futures, colliding points red, chosen "
                  "future green); rollout 2 is the same start without steering.",
         "rollouts": [{"steering": {"enabled": True, "num_samples": 8, "sigma": 0.015, "depth": 2}},
                      {"steering": {"enabled": False}}],
+    },
+    {
+        "id": "demo-rope", "task": "rope", "seed": 3, "goal_preset": "U",
+        "name": "Rope: drag the rope into a U",
+        "notes": "Goal-conditioned rope manipulation: grasp, drag, release toward a U-shaped goal.",
+        "rollouts": [{"steering": {"enabled": False}}],
     },
     {
         "id": "demo-granular", "task": "granular", "seed": 0, "goal_preset": "ring",
@@ -43,12 +43,13 @@ DEMOS = [
 
 
 def generate(service, *, tasks=None, max_steps: int = 60, rollouts: bool = True, checkpoint: str | None = None,
-             log=print) -> list[str]:
-    """Build the demo sessions in ``service``'s store; returns their ids."""
+             seeds: dict | None = None, log=print) -> list[str]:
+    """Build the demo sessions in ``service``'s store (``seeds``: task -> reset seed override); returns their ids."""
     made = []
     for spec in DEMOS:
         if tasks and spec["task"] not in tasks:
             continue
+        spec = dict(spec, seed=int((seeds or {}).get(spec["task"], spec["seed"])))
         t0 = time.time()
         tmp_id = f"tmp-{spec['id']}"
         if service.store.exists(tmp_id):
@@ -74,7 +75,8 @@ def generate(service, *, tasks=None, max_steps: int = 60, rollouts: bool = True,
         if old.exists():
             os.rename(old, trash)
         os.rename(root / tmp_id, old)
-        service.store.update_meta(spec["id"], lambda m: m.update(demo=True))
+        order = [d["id"] for d in DEMOS].index(spec["id"])
+        service.store.update_meta(spec["id"], lambda m: m.update(demo=True, demo_order=order))
         if trash.exists():
             import shutil
 
@@ -152,16 +154,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-rollouts", action="store_true", help="sessions with goals only (no checkpoint needed)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--torch-threads", type=int, default=None)
+    p.add_argument("--seed", action="append", default=[], metavar="TASK=N",
+                   help="reset seed of a task's demo, e.g. --seed rope-hang=4 (repeatable)")
     p.add_argument("--readme-image", default=None, metavar="PNG",
                    help="afterwards save an inspector page screenshot of the rope-hang demo here (docs/img/inspector.png)")
     p.add_argument("--only-image", action="store_true", help="do not regenerate sessions, just take --readme-image")
     args = p.parse_args(argv)
     from app.service import Service
 
+    seeds = {}
+    for item in args.seed:
+        task, _, val = item.partition("=")
+        if task not in ("rope", "rope-hang", "granular") or not val.isdigit():
+            p.error(f"--seed expects TASK=N with TASK in rope, rope-hang, granular; got {item!r}")
+        seeds[task] = int(val)
     svc = Service(args.sessions, args.checkpoint_dir, device=args.device, torch_threads=args.torch_threads)
     try:
         if not args.only_image:
-            generate(svc, tasks=args.tasks, max_steps=args.max_steps, rollouts=not args.no_rollouts, checkpoint=args.checkpoint)
+            generate(svc, tasks=args.tasks, max_steps=args.max_steps, rollouts=not args.no_rollouts, checkpoint=args.checkpoint,
+                     seeds=seeds)
         if args.readme_image:
             capture_inspector(svc, "demo-rope-hang", args.readme_image)
     finally:

@@ -374,7 +374,7 @@ class Service:
 
     @staticmethod
     def _summary(m: dict) -> dict:
-        return {k: m.get(k) for k in ("id", "name", "task", "seed", "notes", "goal_name", "created", "updated", "demo")} | {
+        return {k: m.get(k) for k in ("id", "name", "task", "seed", "notes", "goal_name", "created", "updated", "demo", "demo_order")} | {
             "num_rollouts": len(m.get("rollouts", []))
         }
 

@@ -64,7 +64,8 @@ class ClientUI:
         self._building = False
         threading.Thread(target=self._play_loop, daemon=True, name=f"defwam-play-{client.client_id}").start()
         sessions = service.list_sessions()
-        first = default_session or next((s["id"] for s in sessions if s.get("demo")), None) or (sessions[0]["id"] if sessions else None)
+        demos = sorted((s for s in sessions if s.get("demo")), key=lambda s: (s.get("demo_order", 99), s["id"]))
+        first = default_session or (demos[0]["id"] if demos else None) or (sessions[0]["id"] if sessions else None)
         if first is not None:
             try:
                 self.load_session(first)
@@ -82,7 +83,7 @@ class ClientUI:
 
         self.demo_buttons = []
         with gui.add_folder("Demos"):
-            for s in [s for s in self.service.list_sessions() if s.get("demo")]:
+            for s in sorted((s for s in self.service.list_sessions() if s.get("demo")), key=lambda s: (s.get("demo_order", 99), s["id"])):
                 b = gui.add_button(f"Open demo: {s['name']}", hint=s.get("notes") or s["id"])
                 b.on_click(lambda _e, sid=s["id"]: self._safe(self.load_session, sid))
                 self.demo_buttons.append(b)
@@ -239,6 +240,8 @@ class ClientUI:
             self._frame_dirty = True
             self.view.setup(task, meta.get("obstacles", []), self.service.workspace(), info.get("particle_radius", 0.005))
             self.dd_preset.options = tuple(presets.preset_names(task))
+            if meta.get("goal_name") in self.dd_preset.options:
+                self.dd_preset.value = meta["goal_name"]
             self.dd_session.value = _label(meta) if _label(meta) in self.dd_session.options else self.dd_session.value
             self.txt_name.value = meta.get("name", "")
             self.txt_notes.value = meta.get("notes", "")
