@@ -112,6 +112,18 @@ def test_defwam_eval_end_to_end(tiny_setup, tmp_path, capsys):
     assert "Init L2" in md and "2 trials" in md
     png = plots.box_plot_from_csvs({"DefWAM": out / "trials.csv", "again": out / "trials.csv"}, tmp_path / "cmp.png")
     assert png.stat().st_size > 2000
+    # batched trials (E = 2 per batch, 3 trials -> one padded batch) give the same trial 0 as the sequential run
+    outb = tmp_path / "evalb"
+    assert main(["eval", "--task", "rope", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
+                 "--trials", "3", "--batch", "2", "--max-steps", "3", "--out", str(outb), "--no-progress"]) == 0
+    capsys.readouterr()
+    with open(outb / "trials.csv") as f:
+        rows_b = list(csv.DictReader(f))
+    assert [int(r["trial"]) for r in rows_b] == [0, 1, 2] and [int(r["policy_seed"]) for r in rows_b] == [0, 0, 2]
+    assert all(float(r["start_mismatch"]) < 1e-6 for r in rows_b)
+    assert float(rows_b[0]["final_l2"]) == pytest.approx(float(rows[0]["final_l2"]), rel=1e-3, abs=1e-5)
+    rb = RolloutRecord.load(outb / "records" / "trial_001")
+    assert rb.summary["timings"]["num_envs"] == 2 and rb.num_steps == 3
     # the dataset must match the task
     assert main(["eval", "--task", "granular", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),
                  "--trials", "1", "--out", str(tmp_path / "g"), "--no-progress"]) == 2

@@ -225,3 +225,41 @@ def test_replaying_a_play_episode_through_ik_and_grasp_extraction_reproduces_it(
     assert scene_err[:release + 1].max() < 2e-3, scene_err
     s = rec.summary
     assert s["final_distance"] < 0.3 * s["initial_distance"], (s["initial_distance"], s["final_distance"])
+
+
+class HoldPolicy:
+    """Scripted baseline-style policy (the Policy interface without a model): hold the current joints."""
+
+    def reset(self, observation, goal):
+        self.goal_shape = np.asarray(goal).shape
+
+    def act(self, observation):
+        from defwam.sim.types import Action
+
+        return Action(joint_targets=observation.joints.copy(), grasp=np.zeros(len(observation.joints), bool)), {}
+
+
+def test_batched_rollouts_stop_per_env_and_match_single_runs():
+    """run_rollouts on E = 2: env 0's rope lies at its goal (no improvement -> patience stop after 3 steps),
+    env 1's rope starts 8 cm in the air above its goal and improves while it falls, so it stops later. Each
+    record must equal the single-environment rollout of the same start (the rope simulator is per-env)."""
+    from defwam.policy.rollout import run_rollouts
+    from defwam.sim import make_env
+
+    one = make_env("rope")
+    rope0 = one.reset(0).scene_points[0].copy()
+    rope1 = one.reset(1).scene_points[0].copy()
+    air1 = rope1 + np.array([0, 0, 0.08], np.float32)
+    cfg = RolloutConfig(max_steps=25, patience=3, min_improvement=1e-4)
+    env2 = make_env("rope", num_envs=2)
+    recs = run_rollouts(env2, HoldPolicy(), [rope0, rope1], task="rope", cfg=cfg, seeds=[0, 1],
+                        scene_config={"particles": np.stack([rope0, air1])})
+    assert recs[0].summary["steps"] == 3 and recs[0].summary["stop_reason"] == "patience"
+    assert recs[1].summary["steps"] > 3
+    assert recs[1].summary["final_distance"] < 0.5 * recs[1].summary["initial_distance"]
+    for e, (start, goal) in enumerate([(rope0, rope0), (air1, rope1)]):
+        single = run_rollout(one, HoldPolicy(), goal, task="rope", cfg=cfg, seed=e, scene_config={"particles": start})
+        a, b = recs[e].arrays, single.arrays
+        assert recs[e].summary["steps"] == single.summary["steps"]
+        for k in ("scene_points", "robot_points", "goal_distance", "action_joints", "settling"):
+            assert a[k].shape == b[k].shape and np.allclose(a[k], b[k], atol=1e-6), k

@@ -17,6 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split-seed", type=int, default=None, help="dataset split seed (default: checkpoint's, else 0)")
     p.add_argument("--pairs", type=int, default=None, help="use the first P held-out pairs (trial i -> pair i mod P)")
     p.add_argument("--all-goals", action="store_true", help="rope-hang: also goals that are not a hung rope")
+    p.add_argument("--batch", type=int, default=1, help="trials run together on one batched env (E)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--filmstrip-trials", type=int, default=4)
     p.add_argument("--no-records", action="store_true", help="do not save per-trial rollout records")
@@ -51,17 +52,17 @@ def run(args) -> int:
 
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
-    env, make_policy, info = build(args, args.task)
+    env_for, make_policy, info = build(args, args.task)
     vf = args.val_fraction if args.val_fraction is not None else find_key(info, "val_fraction", float)
     ss = args.split_seed if args.split_seed is not None else find_key(info, "split_seed")
     cfg = EvalConfig(task=args.task, trials=args.trials, seed=args.seed, data=str(args.data),
                      val_fraction=0.1 if vf is None else vf, split_seed=0 if ss is None else ss,
-                     pairs=args.pairs, hung_goals_only=False if args.all_goals else None,
+                     pairs=args.pairs, batch=args.batch, hung_goals_only=False if args.all_goals else None,
                      filmstrip_trials=args.filmstrip_trials, save_records=not args.no_records)
     specs = trial_specs(args.data, cfg.val_fraction, cfg.split_seed, task=args.task)
     rcfg = RolloutConfig(max_steps=args.max_steps, patience=args.patience)
     extra = {"checkpoint": str(args.checkpoint), "steer": bool(args.steer), "command": "defwam eval"}
-    summary = run_eval(cfg, specs, lambda: env, make_policy, args.out, rollout_cfg=rcfg,
+    summary = run_eval(cfg, specs, env_for, make_policy, args.out, rollout_cfg=rcfg,
                        progress=not args.no_progress, config=extra)
     print(results_markdown(summary, title=f"DefWAM{' + steering' if args.steer else ''} on {args.task}"))
     print(f"outputs in {args.out}: results.md, trials.csv, summary.json, plots")

@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["EvalConfig", "TrialSpec", "trial_specs", "hung_goal_specs", "select_specs", "prepare_start", "run_eval", "summarize", "results_markdown",
+__all__ = ["EvalConfig", "TrialSpec", "trial_specs", "hung_goal_specs", "select_specs", "prepare_start", "prepare_starts", "run_eval", "summarize", "results_markdown",
            "COLUMNS"]
 
 COLUMNS = ["trial", "episode_id", "env_seed", "policy_seed", "init_l2", "final_l2", "init_chamfer", "chamfer",
@@ -47,6 +47,8 @@ class EvalConfig:
     pairs: use only the first ``pairs`` held-out pairs (None = all); e.g. 10 pairs x 3 trials as Table II.
     hung_goals_only: rope-hang: keep only pairs whose goal is itself a hung rope (passes
         ``rope_hang_success`` on the episode's stand); None = True for rope-hang, ignored otherwise.
+    batch: E, trials run together on one batched env (one batched prediction per replan for all E;
+        each trial stops on its own). Trials of one batch share the policy seed ``seed + first trial``.
     filmstrip_trials: trials drawn in ``filmstrip.png``.
     save_records: write every trial's rollout record under ``records/``.
     emd_points: EMD subsample size; voxel_size: IoU voxel edge (metres).
@@ -60,6 +62,7 @@ class EvalConfig:
     split_seed: int | None = None
     pairs: int | None = None
     hung_goals_only: bool | None = None
+    batch: int = 1
     filmstrip_trials: int = 4
     save_records: bool = True
     emd_points: int = 1024
@@ -76,6 +79,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
         if self.pairs is not None and (int(self.pairs) != self.pairs or self.pairs < 1):
             raise ValueError(f"EvalConfig.pairs must be None or an integer >= 1, got {self.pairs}")
+        if int(self.batch) != self.batch or not 1 <= self.batch <= 1024:
+            raise ValueError(f"EvalConfig.batch must be an integer in [1, 1024], got {self.batch}")
         if self.filmstrip_trials < 0:
             raise ValueError(f"EvalConfig.filmstrip_trials must be >= 0, got {self.filmstrip_trials}")
         if self.emd_points < 1:
@@ -178,6 +183,26 @@ def prepare_start(env, spec: TrialSpec, max_steps: int = 40):
     return obs, mismatch
 
 
+def prepare_starts(env, specs: list[TrialSpec]):
+    """Batched :func:`prepare_start` for an env with ``num_envs == len(specs)``: one reset with per-env
+    seeds, start particles (E, N_s, 3) and joints (E, dof). Returns ``(observation, mismatches (E,))``.
+    The specs' other scene_config keys must agree (they are shared by the batched reset)."""
+    shared = [{k: v for k, v in (s.scene_config or {}).items() if k not in ("particles", "q")} for s in specs]
+    if any(json.dumps(d, sort_keys=True, default=str) != json.dumps(shared[0], sort_keys=True, default=str) for d in shared):
+        raise ValueError("batched starts need identical scene_config keys other than particles / q; use batch=1")
+    sc = dict(shared[0])
+    if all(s.start_scene is not None for s in specs):
+        sc["particles"] = np.stack([np.asarray(s.start_scene, np.float64) for s in specs])
+    if all(s.start_joints is not None for s in specs):
+        sc["q"] = np.stack([np.asarray(s.start_joints, np.float64) for s in specs])
+    obs = env.reset([int(s.env_seed) for s in specs], sc)
+    mism = np.zeros(len(specs))
+    for e, s in enumerate(specs):
+        if s.start_scene is not None and s.start_scene.shape == obs.scene_points[e].shape:
+            mism[e] = float(np.linalg.norm(obs.scene_points[e] - s.start_scene, axis=1).mean())
+    return obs, mism
+
+
 class _StartedEnv:
     """Wraps an env whose first ``reset`` returns a prepared observation (so run_rollout can reset it)."""
 
@@ -270,17 +295,17 @@ def results_markdown(summary: dict, title: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[], object],
+def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], object],
              make_policy: Callable[[int], object], out: str | Path, rollout_cfg=None, progress: bool = True,
              config: dict | None = None) -> dict:
     """Run ``cfg.trials`` trials and write the outputs (module docstring) into ``out``; returns the summary.
 
-    make_env(): a single-environment ``defwam.sim`` Env (created once, reset per trial);
-    make_policy(seed): a policy for one trial (seeded); specs: held-out start/goal pairs.
+    make_env(num_envs): a ``defwam.sim`` Env with ``num_envs`` = ``cfg.batch`` environments (created once,
+    reset per trial / batch); make_policy(seed): a seeded policy; specs: held-out start/goal pairs.
     """
     from tqdm import tqdm
 
-    from defwam.policy.rollout import RolloutConfig, run_rollout
+    from defwam.policy.rollout import RolloutConfig, run_rollout, run_rollouts
 
     from . import plots
 
@@ -289,22 +314,19 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[], obj
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rollout_cfg = rollout_cfg or RolloutConfig()
-    env = make_env()
+    E = int(cfg.batch)
+    env = make_env(E)
     n_all = len(specs)
     specs = select_specs(env, specs, cfg)
     rows, film = [], []
-    bar = tqdm(range(cfg.trials), desc=f"eval {cfg.task}", disable=not progress, unit="trial")
-    for i in bar:
-        spec = specs[i % len(specs)]
-        pseed = cfg.seed + i
-        t0 = time.perf_counter()
-        obs, mismatch = prepare_start(env, spec)
-        policy = make_policy(pseed)
-        rec = run_rollout(_StartedEnv(env, obs), policy, spec.goal, task=cfg.task, cfg=rollout_cfg, seed=spec.env_seed,
-                          scene_config=spec.scene_config,
-                          config={"eval": cfg.to_dict(), "trial": i, "episode_id": spec.episode_id, "policy_seed": pseed,
-                                  **(config or {})})
-        row = _row(i, spec, pseed, rec, mismatch, time.perf_counter() - t0)
+    bar = tqdm(total=cfg.trials, desc=f"eval {cfg.task}", disable=not progress, unit="trial")
+
+    def trial_config(i, spec, pseed):
+        return {"eval": cfg.to_dict(), "trial": i, "episode_id": spec.episode_id, "policy_seed": pseed,
+                "scene_config": spec.scene_config, **(config or {})}
+
+    def finish(i, spec, pseed, rec, mismatch, wall):
+        row = _row(i, spec, pseed, rec, mismatch, wall)
         rows.append(row)
         if cfg.save_records:
             rec.save(out / "records" / f"trial_{i:03d}", imagined_float16=True)
@@ -314,6 +336,29 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[], obj
             bar.set_postfix(l2=f"{row['final_l2']:.3f}", init=f"{row['init_l2']:.3f}")
         else:
             bar.set_postfix(cd=f"{row['chamfer']:.4f}")
+        bar.update(1)
+
+    for c0 in range(0, cfg.trials, E):
+        idx = list(range(c0, min(c0 + E, cfg.trials)))
+        chunk = [specs[i % len(specs)] for i in idx]
+        pseed = cfg.seed + c0
+        t0 = time.perf_counter()
+        if E == 1:
+            spec = chunk[0]
+            obs, mismatch = prepare_start(env, spec)
+            rec = run_rollout(_StartedEnv(env, obs), make_policy(pseed), spec.goal, task=cfg.task, cfg=rollout_cfg,
+                              seed=spec.env_seed, scene_config=spec.scene_config, config=trial_config(c0, spec, pseed))
+            finish(c0, spec, pseed, rec, mismatch, time.perf_counter() - t0)
+            continue
+        padded = chunk + [chunk[-1]] * (E - len(chunk))          # the padding's results are discarded
+        obs, mism = prepare_starts(env, padded)
+        recs = run_rollouts(_StartedEnv(env, obs), make_policy(pseed), [s.goal for s in padded], task=cfg.task,
+                            cfg=rollout_cfg, seeds=[s.env_seed for s in padded], scene_config={},
+                            configs=[trial_config(c0 + j, s, pseed) for j, s in enumerate(padded)])
+        wall = time.perf_counter() - t0
+        for j, i in enumerate(idx):
+            finish(i, chunk[j], pseed, recs[j], float(mism[j]), wall)
+    bar.close()
 
     from defwam.policy.rollout import atomic_write_bytes, atomic_write_json
 

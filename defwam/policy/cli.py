@@ -53,7 +53,8 @@ def make_robot_for(env):
 
 
 def build(args, task: str):
-    """(env, policy factory(seed), checkpoint info) from parsed CLI args (shared with ``defwam eval``)."""
+    """(env factory(num_envs=1), policy factory(seed), checkpoint info) from parsed CLI args (shared with
+    ``defwam eval``); envs are built once per size and reused."""
     import torch
 
     from defwam.model import load_checkpoint
@@ -64,10 +65,17 @@ def build(args, task: str):
     if args.threads:
         torch.set_num_threads(int(args.threads))
     model, info = load_checkpoint(args.checkpoint, device=args.device)
-    env_kw = {"num_envs": 1, "device": args.device}
+    env_kw = {"device": args.device}
     if getattr(args, "partial", False):
         env_kw["partial"] = True
-    env = make_env(task, **env_kw)
+    envs: dict[int, object] = {}
+
+    def env_for(num_envs: int = 1):
+        if num_envs not in envs:
+            envs[num_envs] = make_env(task, num_envs=int(num_envs), **env_kw)
+        return envs[num_envs]
+
+    env = env_for(1)
     robot = make_robot_for(env)
     steering = SteeringConfig(samples=args.samples, sigma=args.sigma, depth=args.depth, advance=args.advance,
                               robot_margin=args.robot_margin, scene_margin=args.scene_margin,
@@ -81,7 +89,7 @@ def build(args, task: str):
                            steer=bool(args.steer), steering=st, seed=int(seed), device=args.device)
         return DefWAMPolicy(model, robot, cfg)
 
-    return env, make_policy, info
+    return env_for, make_policy, info
 
 
 def run(args) -> int:
@@ -106,7 +114,8 @@ def run(args) -> int:
     if args.max_steps is not None and args.max_steps < 1:
         raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     t0 = time.perf_counter()
-    env, make_policy, info = build(args, args.task)
+    env_for, make_policy, info = build(args, args.task)
+    env = env_for(1)
     policy = make_policy(args.seed)
     rcfg = RolloutConfig(max_steps=args.max_steps, patience=args.patience)
     extra = {"checkpoint": str(args.checkpoint), "command": "defwam rollout"}

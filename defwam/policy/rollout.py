@@ -69,7 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RolloutRecord", "RolloutConfig", "run_rollout", "final_metrics", "FORMAT", "VERSION", "atomic_write_bytes", "atomic_write_json"]
+__all__ = ["RolloutRecord", "RolloutConfig", "run_rollout", "run_rollouts", "final_metrics", "FORMAT", "VERSION", "atomic_write_bytes", "atomic_write_json"]
 
 FORMAT = "defwam-rollout"
 VERSION = 1
@@ -253,6 +253,43 @@ def run_rollout(env, policy, goal, *, task=None, cfg: RolloutConfig | None = Non
     Ends when the goal distance stopped improving (``cfg.patience``) or the budget ran out; then, for
     tasks with ``release_at_end``, opens the gripper and holds the arm for ``settle_steps`` env steps.
     """
+    obs = env.reset(seed, scene_config) if scene_config is not None else env.reset(seed)
+    if obs.robot_points.shape[0] != 1:
+        raise ValueError(f"run_rollout drives one environment, got {obs.robot_points.shape[0]}; use run_rollouts")
+    return _rollout_loop(env, policy, obs, [goal], task=task, cfg=cfg, seeds=[int(seed)],
+                         scene_configs=[scene_config], configs=[config or {}], callback=callback)[0]
+
+
+def run_rollouts(env, policy, goals, *, task=None, cfg: RolloutConfig | None = None, seeds=None,
+                 scene_config: dict | None = None, configs: list[dict] | None = None, callback=None) -> list[RolloutRecord]:
+    """E closed-loop episodes at once on a batched env (``num_envs == E == len(goals)``): one record each.
+
+    The policy acts for all E environments together (one batched prediction per replan). Each
+    environment stops on its own (patience / budget), then settles (rope-hang) and is measured; finished
+    environments hold still with the gripper open (their frames are no longer recorded) until all are done.
+    seeds: list of E ints for ``env.reset`` (default 0..E-1); scene_config: one dict for ``env.reset`` (per-env
+    arrays such as ``particles`` (E, N_s, 3) / ``q`` (E, dof) allowed); configs: per-env provenance dicts.
+    """
+    E = len(goals)
+    seeds = list(range(E)) if seeds is None else [int(x) for x in seeds]
+    if len(seeds) != E:
+        raise ValueError(f"run_rollouts: {len(seeds)} seeds for {E} goals")
+    obs = env.reset(seeds, scene_config) if scene_config is not None else env.reset(seeds)
+    if obs.robot_points.shape[0] != E:
+        raise ValueError(f"run_rollouts: env has {obs.robot_points.shape[0]} environments, got {E} goals")
+    return _rollout_loop(env, policy, obs, goals, task=task, cfg=cfg, seeds=seeds, scene_configs=[None] * E,
+                         configs=configs or [{} for _ in range(E)], callback=callback)
+
+
+def _per_env(items, e: int):
+    """Environment e's entry of a per-env list of lists (or the list itself when flat)."""
+    items = list(items or [])
+    if items and isinstance(items[0], (list, tuple)):
+        return list(items[e])
+    return items
+
+
+def _rollout_loop(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, configs, callback) -> list[RolloutRecord]:
     from defwam.sim.types import Action
 
     from .tasks import find_peg, get_task, goal_distance, rope_hang_success, validate_goal
@@ -260,140 +297,193 @@ def run_rollout(env, policy, goal, *, task=None, cfg: RolloutConfig | None = Non
     cfg = cfg or RolloutConfig()
     task = get_task(task or _env_task(env)) if not hasattr(task, "distance") else task
     t_start = time.perf_counter()
-    obs = env.reset(seed, scene_config) if scene_config is not None else env.reset(seed)
-    if obs.robot_points.shape[0] != 1:
-        raise ValueError(f"run_rollout drives one environment, got {obs.robot_points.shape[0]}")
-    goal = validate_goal(goal, task, obs.scene_points.shape[1])
-    policy.reset(obs, goal)
+    E = obs.robot_points.shape[0]
+    goals = [validate_goal(g, task, obs.scene_points.shape[1]) for g in goals]
+    if len({g.shape for g in goals}) != 1:
+        raise ValueError(f"batched goals must have one shape, got {sorted({g.shape for g in goals})}")
+    policy.reset(obs, np.stack(goals) if E > 1 else goals[0])
     max_steps = int(cfg.max_steps or task.max_steps)
     settle = task.settle_steps if cfg.settle_steps is None else int(cfg.settle_steps)
     if not task.release_at_end and cfg.settle_steps is None:
         settle = 0
+    is_gripper = bool(getattr(env, "is_gripper", obs.joints.shape[1] == 8))
+    keys = ("robot_points", "scene_points", "visible", "joints", "grasp_state", "held")
+    frames = [{k: [] for k in keys} for _ in range(E)]
 
-    frames = {k: [] for k in ("robot_points", "scene_points", "visible", "joints", "grasp_state", "held")}
+    def push(o, e):
+        f = frames[e]
+        f["robot_points"].append(np.asarray(o.robot_points[e], np.float32))
+        f["scene_points"].append(np.asarray(o.scene_points[e], np.float32))
+        f["visible"].append(np.asarray(o.visible[e], bool))
+        f["joints"].append(np.asarray(o.joints[e], np.float32))
+        f["grasp_state"].append(bool(np.asarray(o.grasp)[e]))
+        f["held"].append(np.asarray(o.held[e], bool))
 
-    def push(o):
-        frames["robot_points"].append(np.asarray(o.robot_points[0], np.float32))
-        frames["scene_points"].append(np.asarray(o.scene_points[0], np.float32))
-        frames["visible"].append(np.asarray(o.visible[0], bool))
-        frames["joints"].append(np.asarray(o.joints[0], np.float32))
-        frames["grasp_state"].append(bool(np.asarray(o.grasp)[0]))
-        frames["held"].append(np.asarray(o.held[0], bool))
-
-    push(obs)
-    dists = [goal_distance(task, obs.scene_points[0], goal)]
-    act_q, act_g, settling, pred_index, plan_step = [], [], [], [], []
-    preds: list[dict] = []
-    pred_t: list[int] = []
-    best, since_best, stop_reason = dists[0], 0, "max_steps"
-    policy_s = 0.0
-    env_s = 0.0
-    for step in range(max_steps):
-        t0 = time.perf_counter()
-        action, info = policy.act(obs)
+    dists, best = [], []
+    for e in range(E):
+        push(obs, e)
+        d0 = goal_distance(task, obs.scene_points[e], goals[e])
+        dists.append([d0])
+        best.append(d0)
+    act_q = [[] for _ in range(E)]
+    act_g = [[] for _ in range(E)]
+    settling = [[] for _ in range(E)]
+    pred_index = [[] for _ in range(E)]
+    plan_step = [[] for _ in range(E)]
+    preds: list[list[dict]] = [[] for _ in range(E)]
+    pred_t: list[list[int]] = [[] for _ in range(E)]
+    since_best = [0] * E
+    stop_reason = ["max_steps"] * E
+    phase = ["policy"] * E
+    settle_left = [settle] * E
+    policy_steps = [0] * E
+    final_obs = [None] * E
+    policy_s = env_s = 0.0
+    n_policy_calls = 0
+    step = 0
+    while any(p != "done" for p in phase):
+        active = [e for e in range(E) if phase[e] != "done"]
+        info: dict = {}
+        if any(p == "policy" for p in phase):
+            t0 = time.perf_counter()
+            action, info = policy.act(obs)
+            policy_s += time.perf_counter() - t0
+            n_policy_calls += 1
+            q = np.array(action.joint_targets, np.float32, copy=True)
+            g = np.array(action.grasp, bool, copy=True)
+        else:
+            q = np.array(obs.joints, np.float32, copy=True)
+            g = np.zeros(E, bool)
+        hold = [e for e in range(E) if phase[e] != "policy"]
+        if hold:
+            q[hold] = _open_finger(obs.joints[hold], is_gripper)
+            g[hold] = False
+        a = Action(joint_targets=q, grasp=g)
         t1 = time.perf_counter()
-        obs = env.step(action)
-        t2 = time.perf_counter()
-        policy_s += t1 - t0
-        env_s += t2 - t1
-        if info.get("replanned") and "plan" in info:
-            preds.append(info["plan"])
-            pred_t.append(step)
-        push(obs)
-        act_q.append(np.asarray(action.joint_targets[0], np.float32))
-        act_g.append(bool(action.grasp[0]))
-        settling.append(False)
-        pred_index.append(len(preds) - 1 if preds else -1)
-        plan_step.append(int(info.get("plan_step", -1)))
-        d = goal_distance(task, obs.scene_points[0], goal)
-        dists.append(d)
+        obs = env.step(a)
+        env_s += time.perf_counter() - t1
+        for e in active:
+            push(obs, e)
+            act_q[e].append(q[e].copy())
+            act_g[e].append(bool(g[e]))
+            d = goal_distance(task, obs.scene_points[e], goals[e])
+            dists[e].append(d)
+            if phase[e] == "policy":
+                if info.get("replanned") and "plan" in info:
+                    preds[e].append(_plan_slice(info["plan"], e))
+                    pred_t[e].append(policy_steps[e])
+                settling[e].append(False)
+                pred_index[e].append(len(preds[e]) - 1 if preds[e] else -1)
+                plan_step[e].append(int(info.get("plan_step", -1)))
+                policy_steps[e] += 1
+                if d < best[e] - cfg.min_improvement:
+                    best[e], since_best[e] = d, 0
+                else:
+                    since_best[e] += 1
+                stop = False
+                if cfg.patience and since_best[e] >= cfg.patience:
+                    stop_reason[e], stop = "patience", True
+                elif policy_steps[e] >= max_steps:
+                    stop = True
+                if stop:
+                    phase[e] = "settle" if settle > 0 else "done"
+            else:  # settling
+                settling[e].append(True)
+                pred_index[e].append(-1)
+                plan_step[e].append(-1)
+                settle_left[e] -= 1
+                if settle_left[e] <= 0:
+                    phase[e] = "done"
+            if phase[e] == "done":
+                final_obs[e] = obs[e].copy()
         if callback is not None:
             callback(step, obs, info)
-        if d < best - cfg.min_improvement:
-            best, since_best = d, 0
-        else:
-            since_best += 1
-        if cfg.patience and since_best >= cfg.patience:
-            stop_reason = "patience"
-            break
-    policy_steps = len(act_q)
-    is_gripper = bool(getattr(env, "is_gripper", obs.joints.shape[1] == 8))
-    for _ in range(settle):
-        a = Action(joint_targets=_open_finger(obs.joints, is_gripper), grasp=np.zeros(1, bool))
-        obs = env.step(a)
-        push(obs)
-        act_q.append(np.asarray(a.joint_targets[0], np.float32))
-        act_g.append(False)
-        settling.append(True)
-        pred_index.append(-1)
-        plan_step.append(-1)
-        dists.append(goal_distance(task, obs.scene_points[0], goal))
+        step += 1
 
-    arrays: dict[str, np.ndarray] = {k: np.stack(v) if k != "grasp_state" else np.asarray(v, bool) for k, v in frames.items()}
-    arrays["obstacle_points"] = np.asarray(env_obstacle_points(obs), np.float32)
-    arrays["goal"] = goal
+    total_s = time.perf_counter() - t_start
+    records = []
     gm = getattr(policy, "goal_model", None)
-    arrays["goal_model"] = np.asarray(gm[0] if gm is not None else goal, np.float32)
-    arrays["goal_distance"] = np.asarray(dists, np.float32)
-    dof = arrays["joints"].shape[1]
-    arrays["action_joints"] = np.asarray(act_q, np.float32).reshape(-1, dof)
-    arrays["action_grasp"] = np.asarray(act_g, bool)
-    arrays["settling"] = np.asarray(settling, bool)
-    arrays["pred_index"] = np.asarray(pred_index, np.int64)
-    arrays["plan_step"] = np.asarray(plan_step, np.int64)
-    arrays.update(_stack_predictions(preds, pred_t, cfg.record_imagined))
-
-    success = None
-    success_details = None
-    if task.name == "rope-hang":
+    all_obstacles = getattr(env, "obstacles", None)
+    for e in range(E):
+        fo = final_obs[e]
+        fr = frames[e]
+        arrays: dict[str, np.ndarray] = {k: (np.stack(v) if k != "grasp_state" else np.asarray(v, bool)) for k, v in fr.items()}
+        arrays["obstacle_points"] = np.asarray(env_obstacle_points(fo), np.float32)
+        arrays["goal"] = goals[e]
+        arrays["goal_model"] = np.asarray(gm[e] if gm is not None else goals[e], np.float32)
+        arrays["goal_distance"] = np.asarray(dists[e], np.float32)
+        dof = arrays["joints"].shape[1]
+        arrays["action_joints"] = np.asarray(act_q[e], np.float32).reshape(-1, dof)
+        arrays["action_grasp"] = np.asarray(act_g[e], bool)
+        arrays["settling"] = np.asarray(settling[e], bool)
+        arrays["pred_index"] = np.asarray(pred_index[e], np.int64)
+        arrays["plan_step"] = np.asarray(plan_step[e], np.int64)
+        arrays.update(_stack_predictions(preds[e], pred_t[e], cfg.record_imagined))
+        success = success_details = None
+        if task.name == "rope-hang":
+            try:
+                peg = find_peg(_per_env(all_obstacles, e))
+                success, success_details = rope_hang_success(fo.scene_points[0], peg, float(env.cfg.rope.radius), held=fo.held[0])
+            except (ValueError, AttributeError) as exc:
+                success_details = {"error": str(exc)}
+        fm = final_metrics(task, fo.scene_points[0], goals[e], seed=seeds[e])
+        timings = {
+            "total_s": total_s,
+            "policy_s": policy_s,
+            "env_s": env_s,
+            "num_envs": E,
+            "policy_step_ms": 1e3 * policy_s / max(n_policy_calls, 1),
+            "predict_ms": 1e3 * float(np.median(arrays["predict_s"])) if preds[e] else float("nan"),
+            "ik_ms": 1e3 * float(np.median(arrays["ik_s"])) if preds[e] else float("nan"),
+        }
+        d = dists[e]
+        summary = {
+            "task": task.name,
+            "seed": int(seeds[e]),
+            "steps": policy_steps[e],
+            "settle_steps": settle,
+            "stop_reason": stop_reason[e],
+            "initial_distance": float(d[0]),
+            "final_distance": float(d[-1]),
+            "best_distance": float(min(d)),
+            "final_metrics": fm,
+            "success": success,
+            "success_details": success_details,
+            "num_predictions": len(preds[e]),
+            "fallbacks": int(arrays["steer_fallback"].sum()) if "steer_fallback" in arrays else 0,
+            "timings": timings,
+        }
+        rec_cfg = {
+            "task": task.name,
+            "seed": int(seeds[e]),
+            "scene_config": scene_configs[e],
+            "rollout": cfg.to_dict(),
+            "policy": policy.cfg.to_dict() if hasattr(getattr(policy, "cfg", None), "to_dict") else {},
+            "env": env.cfg.to_dict() if hasattr(getattr(env, "cfg", None), "to_dict") else {},
+            "obstacles": [o if isinstance(o, dict) else o.to_dict() for o in _per_env(all_obstacles, e)],
+        }
         try:
-            peg = find_peg(getattr(env, "obstacles", None))
-            radius = float(env.cfg.rope.radius)
-            success, success_details = rope_hang_success(obs.scene_points[0], peg, radius, held=obs.held[0])
-        except (ValueError, AttributeError) as exc:
-            success_details = {"error": str(exc)}
-    fm = final_metrics(task, obs.scene_points[0], goal, seed=seed)
-    timings = {
-        "total_s": time.perf_counter() - t_start,
-        "policy_s": policy_s,
-        "env_s": env_s,
-        "policy_step_ms": 1e3 * policy_s / max(policy_steps, 1),
-        "predict_ms": 1e3 * float(np.median(arrays["predict_s"])) if len(preds) else float("nan"),
-        "ik_ms": 1e3 * float(np.median(arrays["ik_s"])) if len(preds) else float("nan"),
-    }
-    summary = {
-        "task": task.name,
-        "seed": int(seed),
-        "steps": policy_steps,
-        "settle_steps": settle,
-        "stop_reason": stop_reason,
-        "initial_distance": float(dists[0]),
-        "final_distance": float(dists[-1]),
-        "best_distance": float(min(dists)),
-        "final_metrics": fm,
-        "success": success,
-        "success_details": success_details,
-        "num_predictions": len(preds),
-        "fallbacks": int(arrays["steer_fallback"].sum()) if "steer_fallback" in arrays else 0,
-        "timings": timings,
-    }
-    rec_cfg = {
-        "task": task.name,
-        "seed": int(seed),
-        "scene_config": scene_config,
-        "rollout": cfg.to_dict(),
-        "policy": policy.cfg.to_dict() if hasattr(getattr(policy, "cfg", None), "to_dict") else {},
-        "env": env.cfg.to_dict() if hasattr(getattr(env, "cfg", None), "to_dict") else {},
-        "obstacles": _obstacle_dicts(env),
-    }
-    try:
-        from defwam import code_version
+            from defwam import code_version
 
-        rec_cfg["code_version"] = code_version()
-    except Exception:  # pragma: no cover - provenance only
-        pass
-    rec_cfg.update(config or {})
-    return RolloutRecord(config=rec_cfg, summary=summary, arrays=arrays)
+            rec_cfg["code_version"] = code_version()
+        except Exception:  # pragma: no cover - provenance only
+            pass
+        rec_cfg.update(configs[e] or {})
+        records.append(RolloutRecord(config=rec_cfg, summary=summary, arrays=arrays))
+    return records
+
+
+def _plan_slice(plan: dict, e: int) -> dict:
+    """Environment e's part of a policy plan dict (arrays keep a leading axis of 1)."""
+    out = {}
+    for k, v in plan.items():
+        if k == "steering":
+            out[k] = [v[e]]
+        elif isinstance(v, np.ndarray):
+            out[k] = v[e:e + 1]
+        else:
+            out[k] = v
+    return out
 
 
 def env_obstacle_points(obs) -> np.ndarray:
@@ -403,16 +493,6 @@ def env_obstacle_points(obs) -> np.ndarray:
         return np.zeros((0, 3), np.float32)
     o = np.asarray(o)
     return o[0] if o.ndim == 3 else o.reshape(-1, 3)
-
-
-def _obstacle_dicts(env) -> list:
-    obs = getattr(env, "obstacles", None)
-    if not obs:
-        return []
-    items = list(obs)
-    if items and isinstance(items[0], (list, tuple)):
-        items = list(items[0])
-    return [o if isinstance(o, dict) else o.to_dict() for o in items]
 
 
 def _stack_predictions(preds: list[dict], pred_t: list[int], record_imagined: bool) -> dict[str, np.ndarray]:
