@@ -14,7 +14,6 @@ from __future__ import annotations
 import functools
 import json
 import threading
-import time
 from pathlib import Path
 from typing import Callable
 
@@ -23,24 +22,6 @@ import numpy as np
 
 
 SAND_BOX_MARGIN = 0.01
-
-
-def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    from scipy.spatial import cKDTree
-
-    da, _ = cKDTree(b).query(a)
-    db, _ = cKDTree(a).query(b)
-    return float((da.mean() + db.mean()) / 2)
-
-
-def goal_distances(scene: np.ndarray, goal: np.ndarray, rope: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame Chamfer (mean) and per-particle L2 ``(T,)`` of ``scene (T, N, 3)`` to ``goal (N, 3)``."""
-    ch = np.array([_chamfer(s, goal) for s in scene], dtype=np.float32)
-    if rope:
-        l2 = np.linalg.norm(scene - goal[None], axis=-1).mean(axis=-1).astype(np.float32)
-    else:
-        l2 = np.full(len(scene), np.nan, dtype=np.float32)
-    return ch, l2
 
 
 class Backend:
@@ -261,5 +242,5 @@ def _read_ckpt_info(d: Path) -> dict | None:
     return {"task": _find(info, "task"), "preset": _find(info.get("model_config", {}), "preset")}
 
 
-__all__ = ["Backend", "goal_distances"]
+__all__ = ["Backend"]
 

@@ -379,9 +379,8 @@ class Service:
         }
 
     def get_session(self, sid: str) -> dict:
-        """Session meta plus the goal and initial state as lists (small enough for JSON at these scales)."""
-        meta = self.store.meta(sid)
-        return meta
+        """The session's meta (session.json); arrays via :meth:`session_arrays`."""
+        return self.store.meta(sid)
 
     def session_arrays(self, sid: str) -> dict[str, np.ndarray]:
         """Initial state arrays plus ``goal``."""

@@ -15,7 +15,7 @@ import traceback
 import numpy as np
 
 from app import goal_edit, presets, timeline
-from app.scene import GOAL_RGB, SceneView, look_at_wxyz
+from app.scene import GOAL_RGB, SceneView
 from app.service import Service, ServiceError
 
 _HEX_GOAL = "#%02x%02x%02x" % GOAL_RGB

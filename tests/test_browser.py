@@ -103,6 +103,13 @@ def test_ui_end_to_end(served):
             _wait_text(page, r"last edit: initial")
             page.get_by_role("button", name="Redo").click()
             _wait_text(page, r"last edit: circle")
+            # upload a goal file through the upload button's file input
+            g = np.array(server.api.get("/api/sessions/demo-rope-hang/goal").json()["points"], np.float32) + [0.0, 0.02, 0.0]
+            buf = io.BytesIO()
+            np.save(buf, g)
+            page.locator("input[type=file]").first.set_input_files(
+                files=[{"name": "mygoal.npy", "mimeType": "application/octet-stream", "buffer": buf.getvalue()}])
+            _wait_text(page, r"last edit: upload mygoal\.npy")
 
             # launch a short steered rollout
             page.get_by_role("tab", name="Rollout").click()
