@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s = p.add_argument_group("steering")
     s.add_argument("--steer", action="store_true")
     s.add_argument("--samples", type=int, default=8)
-    s.add_argument("--sigma", type=float, default=0.02)
+    s.add_argument("--sigma", type=float, default=0.01)
     s.add_argument("--depth", type=int, default=2)
     s.add_argument("--advance", type=int, default=None)
     s.add_argument("--robot-margin", type=float, default=0.01)

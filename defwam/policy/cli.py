@@ -19,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s = p.add_argument_group("steering")
     s.add_argument("--steer", action="store_true", help="inference-time steering through imagined futures")
     s.add_argument("--samples", type=int, default=8, help="K perturbed samples (sample 0 unperturbed)")
-    s.add_argument("--sigma", type=float, default=0.02, help="std of the previous-frame offset, metres")
+    s.add_argument("--sigma", type=float, default=0.01, help="std of the previous-frame offset, metres (play data moves ~1 cm per step)")
     s.add_argument("--depth", type=int, default=2, help="D autoregressive prediction steps")
     s.add_argument("--advance", type=int, default=None, help="predicted step fed back as the next frame (default H)")
     s.add_argument("--robot-margin", type=float, default=0.01, help="collision margin of robot points, metres")

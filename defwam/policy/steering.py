@@ -58,7 +58,9 @@ class SteeringConfig:
     """Steering parameters.
 
     samples: K, number of perturbed histories (sample 0 unperturbed), >= 1.
-    sigma: standard deviation (metres) of the global offset added to the previous robot frame, >= 0.
+    sigma: standard deviation (metres) of the global offset added to the previous robot frame, >= 0. The
+        offset changes the velocity the model infers by -delta per step; the play data's robot moves a median
+        ~1 cm per step (up to ~3.5 cm), so the default 1 cm keeps perturbed histories in distribution.
     depth: D, autoregressive prediction steps per steering step, >= 1.
     advance: which predicted step s becomes the next "current" frame (next history = (X_{s-1}, X_s));
         None means the model horizon H. Must be in 1..H.
@@ -74,7 +76,7 @@ class SteeringConfig:
     """
 
     samples: int = 8
-    sigma: float = 0.02
+    sigma: float = 0.01
     depth: int = 2
     advance: int | None = None
     robot_margin: float = 0.01
