@@ -198,24 +198,34 @@ class Backend:
                 steering: dict, seed: int = 0) -> dict[str, np.ndarray]:
         """The K imagined futures from a static state (history = the same frame twice), for UI previews.
 
-        Returns ``SteeringResult.info(0)``: ``imagined_scene (K, D, H, N_s, 3)``, ``imagined_robot``,
-        ``scene_collision (K, D, H, N_s)``, ``robot_collision``, ``chosen``, ``fallback``, ``collision_count``.
+        The scene and goal are subsampled (seeded, as the policy does) to the checkpoint's training
+        ``num_scene_points`` / ``num_goal_points`` when it has them. Returns ``SteeringResult.info(0)``:
+        ``imagined_scene (K, D, H, S, 3)``, ``imagined_robot``, ``scene_collision (K, D, H, S)``,
+        ``robot_collision``, ``chosen``, ``fallback``, ``collision_count``, plus ``scene_index (S,)``.
         """
         import torch
         from defwam.policy import SteeringConfig, steer
+        from defwam.policy.policy import find_key, select_indices
 
         self._threads()
-        model, _ = self.model(checkpoint)
+        model, info = self.model(checkpoint)
         dev = torch.device(self.device)
+        rng = np.random.default_rng(int(seed))
+        scene = np.asarray(state["scene_points"], dtype=np.float32)
+        goal = np.asarray(goal, dtype=np.float32)
+        gidx = select_indices(rng, np.arange(len(goal)), find_key(info, "num_goal_points"))
+        sidx = select_indices(rng, np.arange(len(scene)), find_key(info, "num_scene_points"))
         r = torch.as_tensor(state["robot_points"], dtype=torch.float32, device=dev)
-        s = torch.as_tensor(state["scene_points"], dtype=torch.float32, device=dev)
-        g = torch.as_tensor(np.asarray(goal, dtype=np.float32), device=dev)[None]
+        s = torch.as_tensor(scene[sidx], device=dev)
+        g = torch.as_tensor(goal[gidx], device=dev)[None]
         obst = np.asarray(state.get("obstacle_points", np.zeros((0, 3))), dtype=np.float32).reshape(-1, 3)
         cfg = SteeringConfig(samples=int(steering.get("num_samples", 8)), sigma=float(steering.get("sigma", 0.01)),
                              depth=int(steering.get("depth", 2)), seed=int(seed))
         with torch.no_grad():
             res = steer(model, torch.stack([r, r])[None], torch.stack([s, s])[None], g, [obst], cfg)
-        return res.info(0)
+        out = res.info(0)
+        out["scene_index"] = sidx
+        return out
 
 
 def _find(d, key: str):
