@@ -440,7 +440,16 @@ class ClientUI:
         self.edit_started = None
         g = self.history.current
         c = g.mean(axis=0)
-        self.md_goal.content = (f"{len(g)} points · centre ({c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}) · "
+        dist = ""
+        try:
+            from defwam.policy.tasks import get_task, goal_distance
+
+            t = get_task(self.meta["task"])
+            ref = timeline.frame(self.record, int(self.sl_step.value))["scene"] if self.record is not None else self.state["scene_points"]
+            dist = f"distance to goal ({t.distance}): **{goal_distance(t, ref, g):.4f} m** · "
+        except Exception:  # noqa: BLE001 - the metric is informative only
+            pass
+        self.md_goal.content = (f"{dist}{len(g)} points · centre ({c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}) · "
                                 f"last edit: {self.history.label} · undo {'✓' if self.history.can_undo else '–'} "
                                 f"redo {'✓' if self.history.can_redo else '–'}")
         self._update_gizmo()

@@ -64,6 +64,11 @@ def test_live_preview_shows_imagined_futures(ui):
     assert info["imagined_scene"].shape[:2] == (K, D) and info["imagined_scene"].shape[-2:] == (len(cu.history.current), 3)
     assert {f"future/scene_{k}" for k in range(K)} <= set(cu.view._nodes)
     assert cu.last_preview_latency is not None and cu.last_preview_latency < 30
+    assert cu.last_first_future_latency is not None and cu.last_first_future_latency <= cu.last_preview_latency
+    from defwam.policy.tasks import goal_distance
+
+    d = goal_distance("rope", cu.state["scene_points"], cu.history.current)
+    assert f"distance to goal (l2): **{d:.4f} m**" in cu.md_goal.content
     # scrubbing the imagination depth redraws the futures at that frame
     cu.sl_imag.value = 3
     pts = np.asarray(cu.view._nodes["future/scene_0"].points, dtype=np.float32)
