@@ -16,7 +16,9 @@ import warp as wp
 
 from defwam.sim.config import CameraConfig
 
-wp.config.quiet = True
+wp.config.quiet = True  # (Warp < 1.19)
+if getattr(wp.config, "log_level", 0) < 30:  # Warp 1.19: no INFO messages (module loads)
+    wp.config.log_level = 30
 wp.set_module_options({"enable_backward": False})
 
 _MAX_PIX_RADIUS = 24

@@ -12,7 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-wp.config.quiet = True
+wp.config.quiet = True  # (Warp < 1.19)
+if getattr(wp.config, "log_level", 0) < 30:  # Warp 1.19: no INFO messages (module loads)
+    wp.config.log_level = 30
 wp.set_module_options({"enable_backward": False})
 
 KINDS = {"box": 0, "capsule": 1, "cylinder": 2}
