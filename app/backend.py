@@ -39,6 +39,8 @@ class Backend:
         self._local = threading.local()
         self._models: dict[str, tuple[object, dict]] = {}
         self._robots: dict[str, object] = {}
+        self._reset_envs: dict[str, object] = {}
+        self._reset_lock = threading.Lock()
 
     # --- facts about tasks -----------------------------------------------------------------------------
     @functools.lru_cache(maxsize=8)
@@ -82,16 +84,25 @@ class Backend:
             return self._robots[kind]
 
     def initial_state(self, task: str, seed: int, scene_config: dict | None) -> dict:
-        """Reset the simulator: ``{"arrays": {...}, "obstacles": [dict], "robot": {kind, joint_names}}``."""
-        env = self._env(task)
-        obs = env.reset(int(seed), scene_config=scene_config)
+        """Reset the simulator: ``{"arrays": {...}, "obstacles": [dict], "robot": {kind, joint_names}}``.
+
+        Uses one shared environment per task under a lock (UI callbacks run on many pool threads; rollouts
+        keep their own per-worker environments)."""
+        with self._reset_lock:
+            if task not in self._reset_envs:
+                from defwam.sim import make_env
+
+                self._reset_envs[task] = make_env(task, num_envs=1, device=self.device)
+            env = self._reset_envs[task]
+            obs = env.reset(int(seed), scene_config=scene_config)
+            obstacles = self.obstacles(env)
         arrays = {
             "scene_points": obs.scene_points[0].astype(np.float32),
             "robot_points": obs.robot_points[0].astype(np.float32),
             "obstacle_points": obs.obstacle_points[0].astype(np.float32).reshape(-1, 3),
             "joints": obs.joints[0].astype(np.float32),
         }
-        return {"arrays": arrays, "obstacles": self.obstacles(env), "robot": self.robot_meta(task)}
+        return {"arrays": arrays, "obstacles": obstacles, "robot": self.robot_meta(task)}
 
     def robot_meta(self, task: str) -> dict:
         kind = self.task_info(task)["robot"]
