@@ -92,14 +92,15 @@ def test_paddle_pushes_sand_in_push_direction_without_penetration():
     assert _inside_tray(x_end, cfg) and np.isfinite(x_end).all()
 
 
-def test_batched_trays_match_single_ones_bit_for_bit():
+def test_batched_trays_match_single_ones_bit_for_bit_and_capture_matches_launches():
     cfg = GranularConfig(num_particles=600)
     starts = [random_sand(cfg, np.random.default_rng(s), None)[0] for s in range(3)]
     half = np.array([0.06, 0.01, 0.03])
 
-    def run(idx):
+    def run(idx, capture=True):
         E = len(idx)
         sim = GranularSim(cfg, E)
+        sim.use_capture = capture
         sim.set_state(np.stack([starts[k] for k in idx]))
         c = np.array([[0.5, -0.1 + 0.05 * k, 0.04] for k in idx])
         for _ in range(4):
@@ -112,3 +113,4 @@ def test_batched_trays_match_single_ones_bit_for_bit():
     batched = run([0, 1, 2])
     singles = np.concatenate([run([k]) for k in range(3)])
     assert np.array_equal(batched, singles)
+    assert np.array_equal(run([0, 1, 2], capture=False), batched)  # the replayed capture == plain launches

@@ -342,6 +342,9 @@ class GranularSim:
         self.pad_omega = wp.zeros(E, dtype=wp.vec3, device=d)
         self.use_paddle = False
         self.svd_sweeps = 1  # Jacobi sweeps of the warm-started SVD per substep
+        self.use_capture = True  # record the frame's launches once, replay them (see step_frame)
+        self._graph = None
+        self._graph_key = None
         E_mod, nu = cfg.youngs_modulus, cfg.poisson_ratio
         self.mu = E_mod / (2 * (1 + nu))
         self.lam = E_mod * nu / ((1 + nu) * (1 - 2 * nu))
@@ -392,7 +395,28 @@ class GranularSim:
         self.use_paddle = True
 
     def step_frame(self, frame_dt: float = 0.1) -> None:
-        """Advance all environments by one control frame (cfg.substeps substeps)."""
+        """Advance all environments by one control frame (cfg.substeps substeps).
+
+        The frame's launch sequence is the same every frame (per-frame inputs live in device arrays), so it
+        is recorded once with ``wp.ScopedCapture`` and replayed (CUDA graph on GPU, recorded command list on
+        CPU), which removes the Python launch overhead (~25 us x 5 ops x substeps on CPU). Falls back to
+        plain launches where capture is unavailable."""
+        key = (int(self.use_paddle), float(frame_dt))
+        if self.use_capture:
+            if self._graph is None or self._graph_key != key:
+                try:
+                    with wp.ScopedCapture(device=self.device) as cap:
+                        self._launch_frame(frame_dt)
+                    self._graph, self._graph_key = cap.graph, key
+                except Exception:  # capture unsupported here: launch directly from now on
+                    self.use_capture = False
+                    self._graph = None
+            if self._graph is not None:
+                wp.capture_launch(self._graph)
+                return
+        self._launch_frame(frame_dt)
+
+    def _launch_frame(self, frame_dt: float) -> None:
         c = self.cfg
         S = c.substeps
         dt = frame_dt / S
