@@ -207,7 +207,7 @@ class JobPool:
 
 def camera_default(task: str) -> dict:
     """Default camera for a task: position, look_at (metres), fov (degrees)."""
-    return {"position": [0.98, -0.62, 0.52], "look_at": [0.5, 0.0, 0.06], "fov": 50.0}
+    return {"position": [0.9, -0.45, 0.38], "look_at": [0.5, 0.02, 0.1], "fov": 50.0}
 
 
 def validate_camera(cam: dict | None, task: str) -> dict:
