@@ -65,7 +65,7 @@ eval_task() {  # task out-name [extra...]
   local task=$1 name=$2; shift 2
   log "eval $name: $TRIALS trials"
   timeout "$EVAL_S" "$PY" -m defwam.cli eval --task "$task" --checkpoint "$W/train-$task/checkpoint_last" \
-    --data "$W/data/$task" --trials "$TRIALS" --out "$W/eval-$name" --device "$DEVICE" --threads 1 --no-progress \
+    --data "$W/data/$task" --trials "$TRIALS" --out "$W/eval-$name" --device "${EVAL_DEVICE:-$DEVICE}" --batch "${EVAL_BATCH:-10}" --threads 1 --no-progress \
     $MAXSTEPS "$@" > "$W/eval-$name.log" 2>&1
   log "eval $name ended rc=$?: $(tail -1 "$W/eval-$name.log" | cut -c1-400)"
 }
@@ -76,6 +76,22 @@ setup)
   "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl
   cp -r .whl/panda/panda_description /tmp/site/share/example-robot-data/robots/
   echo "setup done"; ls /tmp/site | head -50
+  ;;
+check)  # can Warp run both simulators on this device? (decides EVAL_DEVICE for `start`)
+  export DEFWAM_ROBOT_DATA_SHARE=${DEFWAM_ROBOT_DATA_SHARE:-/tmp/site/share}
+  timeout 120 "$PY" - "$DEVICE" <<'PYEOF'
+import sys, time, numpy as np
+from defwam.sim import make_env, Action
+dev = sys.argv[1]
+for task in ("rope", "granular"):
+    t0 = time.time()
+    env = make_env(task, num_envs=2, device=dev)
+    obs = env.reset([0, 1])
+    for _ in range(3):
+        obs = env.step(Action(joint_targets=obs.joints.astype(np.float32), grasp=np.zeros(2, bool)))
+    assert np.isfinite(obs.scene_points).all()
+    print(f"sim check {task} on {dev}: ok in {time.time() - t0:.1f}s")
+PYEOF
   ;;
 start)
   rm -rf "$W"; mkdir -p "$W"
@@ -131,7 +147,11 @@ collect)
   out=${OUT:-/tmp/pipe-out}; mkdir -p "$out"
   for t in rope rope-hang granular; do
     [ -d "$W/train-$t" ] || continue
-    tar -C "$W" -czf "$out/$t.tar.gz" --exclude='optimizer.safetensors' --exclude='rng.safetensors' \
+    # the shipped weights: checkpoint_last in float16 (half the size; loading casts back to float32)
+    "$PY" -c "import sys, torch; from safetensors.torch import load_file, save_file; \
+sd = load_file(sys.argv[1]); save_file({k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in sd.items()}, sys.argv[2])" \
+      "$W/train-$t/checkpoint_last/model.safetensors" "$out/$t-model.safetensors"
+    tar -C "$W" -czf "$out/$t.tar.gz" --exclude='*.safetensors' \
       --exclude='events.out.*' --exclude='*.npz' --exclude='records' "train-$t" $(cd "$W" && ls -d eval-$t eval-$t-steer 2>/dev/null) \
       $(cd "$W" && ls stats-$t.txt datagen-$t.log 2>/dev/null)
   done
