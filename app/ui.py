@@ -594,15 +594,20 @@ class ClientUI:
             self.gizmo.visible = False
 
     def _on_gizmo(self, ev) -> None:
-        if getattr(ev, "phase", "end") != "end" or self._gizmo_base is None:
+        """While dragging the goal follows the gizmo (drawn only); on release the move becomes one edit."""
+        if self._gizmo_base is None:
             return
         import viser.transforms as vtf
 
         R = vtf.SO3(np.asarray(self.gizmo.wxyz)).as_matrix()
         yaw = float(np.arctan2(R[1, 0], R[0, 0]))  # keep only the rotation about z
         t = np.asarray(self.gizmo.position) - self._gizmo_base
+        moved = goal_edit.transform(self.history.current, translation=t, yaw=yaw)
+        if getattr(ev, "phase", "end") != "end":
+            self.view.show_goal(moved, visible=True)
+            return
         self._leave_rollout()
-        self._apply_goal(goal_edit.transform(self.history.current, translation=t, yaw=yaw), "move")
+        self._apply_goal(moved, "move")
 
     def _on_scene_click(self, ev) -> None:
         if not self.cb_sculpt.value or self.history is None:
@@ -628,9 +633,13 @@ class ClientUI:
         self.status(f"sculpt: picked goal point {idx}; drag the small gizmo (brush {radius:.3f} m)")
 
     def _on_sculpt_drag(self, ev) -> None:
-        if getattr(ev, "phase", "end") != "end" or self._sculpt_anchor is None:
+        """While dragging the sculpted goal is drawn; on release it becomes one undoable edit."""
+        if self._sculpt_anchor is None:
             return
         disp = np.asarray(self.sculpt_gizmo.position) - self._sculpt_anchor
+        if getattr(ev, "phase", "end") != "end":
+            self.view.show_goal(goal_edit.sculpt(self.history.current, self._sculpt_anchor, disp, float(self.sl_brush.value)))
+            return
         self.sculpt(self._sculpt_anchor, disp)
         self._sculpt_anchor = np.asarray(self.sculpt_gizmo.position, dtype=np.float64)
 

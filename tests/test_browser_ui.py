@@ -86,6 +86,9 @@ def test_gizmo_sculpt_undo_redo_and_state_as_goal(ui):
     assert cu.gizmo is not None and np.allclose(cu.gizmo.position, g0.mean(0), atol=1e-5)
     cu.gizmo.position = tuple(g0.mean(0) + [0.05, -0.02, 0.0])
     cu.gizmo.wxyz = tuple(vtf.SO3.from_z_radians(np.radians(30)).wxyz)
+    cu._safe(cu._on_gizmo, SimpleNamespace(phase="update"))  # mid-drag: drawn, not yet an edit
+    assert np.allclose(cu.history.current, g0)
+    assert not np.allclose(np.asarray(cu.view._nodes["goal"].points, np.float32), g0, atol=1e-3)
     cu._safe(cu._on_gizmo, SimpleNamespace(phase="end"))
     g1 = cu.history.current
     assert np.allclose(g1, goal_edit.keep_sensible(goal_edit.transform(g0, translation=(0.05, -0.02, 0), yaw=np.radians(30)),
