@@ -176,6 +176,12 @@ def test_rope_hang_scene_obstacles_and_points():
 
 
 def test_invalid_inputs_are_rejected_with_clear_errors():
+    import json
+
+    cfg = EnvConfig(task="granular", num_envs=3, partial=True, granular={"num_particles": 500}, camera={"width": 64})
+    assert EnvConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # saved with every artifact
+    with pytest.raises(ValueError, match="unknown fields"):
+        EnvConfig.from_dict({"task": "rope", "bogus": 1})
     with pytest.raises(ValueError, match="task"):
         EnvConfig(task="cloth")
     with pytest.raises(ValueError, match="rope.radius"):
