@@ -49,6 +49,11 @@ class Env:
         self.cfg = cfg
         self.task = cfg.task
         self.num_envs = E = cfg.num_envs
+        if cfg.device.startswith("cuda"):
+            import warp as wp
+
+            if not wp.is_cuda_available():
+                raise ValueError(f"device={cfg.device!r}: Warp sees no CUDA device on this machine")
         rkw = {"kind": cfg.robot_kind}
         if cfg.robot_num_points is not None:
             rkw["num_points"] = cfg.robot_num_points
