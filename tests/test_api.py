@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -171,6 +172,19 @@ def test_failing_rollout_leaves_server_healthy(server):
     final = [server.wait_job(i)["status"] for i in ids]
     assert final[0] == final[1] == "done" and final[2] in ("cancelled", "done")
     assert len(server.api.get(f"/api/sessions/{sid}").json()["rollouts"]) == final.count("done")
+
+
+def test_cancel_running_rollout(server):
+    sid = _create(server, name="cancel")["id"]
+    jid = server.api.post("/api/rollouts", json={"session_id": sid, "max_steps": 500}).json()["job_ids"][0]
+    t0 = time.time()
+    while server.api.get(f"/api/jobs/{jid}").json()["step"] < 2:
+        assert time.time() - t0 < 60
+    c = server.api.post(f"/api/jobs/{jid}/cancel")
+    assert c.status_code == 200
+    j = server.wait_job(jid)
+    assert j["status"] == "cancelled" and 2 <= j["step"] < 500 and j["rollout_id"] is None
+    assert server.api.get(f"/api/sessions/{sid}").json()["rollouts"] == []  # nothing half-written
 
 
 def test_sessions_survive_restart(dirs, server):

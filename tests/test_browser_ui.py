@@ -147,6 +147,17 @@ def test_rollout_timeline_and_screenshot_from_ui(ui):
     assert "step 2: distance" in cu.md_metrics.content
     cu.sl_imag.value = 1
     assert "K=3" in cu.md_inspect.content and "frame 2/4" in cu.md_inspect.content
+    # play / pause: the step advances (and wraps) while playing, stays when paused
+    cu.sl_fps.value = 30
+    cu.cb_play.value = True
+    seen = set()
+    _until(lambda: seen.add(int(cu.sl_step.value)) or len(seen) >= 3, timeout=30, what="playback")
+    cu.cb_play.value = False
+    time.sleep(0.3)
+    s0 = int(cu.sl_step.value)
+    time.sleep(0.5)
+    assert int(cu.sl_step.value) == s0
+    cu.sl_step.value = 2
     cu._safe(cu._on_screenshot)
     assert "saved" in cu.md_shot.content, cu.md_status.content
     shots = svc.get_session(cu.sid)["screenshots"]
