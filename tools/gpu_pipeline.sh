@@ -65,7 +65,7 @@ eval_task() {  # task out-name [extra...]
   local task=$1 name=$2; shift 2
   log "eval $name: $TRIALS trials"
   timeout "$EVAL_S" "$PY" -m defwam.cli eval --task "$task" --checkpoint "$W/train-$task/checkpoint_last" \
-    --data "$W/data/$task" --trials "$TRIALS" --out "$W/eval-$name" --device "${EVAL_DEVICE:-$DEVICE}" --batch "${EVAL_BATCH:-10}" --threads 1 --no-progress \
+    --data "$W/data/$task" --trials "$TRIALS" --out "$W/eval-$name" --device "$DEVICE" --sim-device "${EVAL_SIM_DEVICE:-cpu}" --batch "${EVAL_BATCH:-10}" --threads 1 --no-progress \
     $MAXSTEPS "$@" > "$W/eval-$name.log" 2>&1
   log "eval $name ended rc=$?: $(tail -1 "$W/eval-$name.log" | cut -c1-400)"
 }

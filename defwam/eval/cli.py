@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-goal-points", type=int, default=None)
     p.add_argument("--partial", action="store_true")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--sim-device", default=None,
+                   help="simulator device when it differs from --device (e.g. model on cuda, rope sim on cpu)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--no-progress", action="store_true")
 

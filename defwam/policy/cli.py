@@ -35,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--partial", action="store_true", help="partial (camera-visible) observations")
     p.add_argument("--out", default=None, help="record directory (default runs/rollout-<task>-<seed>)")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (model, IK and simulator)")
+    p.add_argument("--sim-device", default=None,
+                   help="simulator device when it differs from --device (e.g. model on cuda, rope sim on cpu)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
 
@@ -65,7 +67,7 @@ def build(args, task: str):
     if args.threads:
         torch.set_num_threads(int(args.threads))
     model, info = load_checkpoint(args.checkpoint, device=args.device)
-    env_kw = {"device": args.device}
+    env_kw = {"device": getattr(args, "sim_device", None) or args.device}
     if getattr(args, "partial", False):
         env_kw["partial"] = True
     envs: dict[int, object] = {}
