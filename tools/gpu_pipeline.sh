@@ -25,9 +25,9 @@ if [ "$SCALE" = tiny ]; then
 else
   ROPE_EPS=${ROPE_EPS:-1200}; HANG_EPS=${HANG_EPS:-1000}; GRAN_EPS=${GRAN_EPS:-400}; EP_STEPS=${EP_STEPS:-100}
   ROPE_W=${ROPE_W:-5}; HANG_W=${HANG_W:-5}; GRAN_W=${GRAN_W:-4}; GRAN_BATCH=${GRAN_BATCH:-32}
-  DG_ROPE_S=${DG_ROPE_S:-180}; DG_GRAN_S=${DG_GRAN_S:-300}
-  TRAIN_ROPE_S=${TRAIN_ROPE_S:-540}; TRAIN_GRAN_S=${TRAIN_GRAN_S:-450}; PRESET=${PRESET:-small}; BS=${BS:-32}
-  TRIALS=${TRIALS:-30}; EVAL_S=${EVAL_S:-300}; MAXSTEPS=""
+  DG_ROPE_S=${DG_ROPE_S:-170}; DG_GRAN_S=${DG_GRAN_S:-270}
+  TRAIN_ROPE_S=${TRAIN_ROPE_S:-480}; TRAIN_GRAN_S=${TRAIN_GRAN_S:-420}; PRESET=${PRESET:-small}; BS=${BS:-32}
+  TRIALS=${TRIALS:-30}; EVAL_S=${EVAL_S:-270}; MAXSTEPS=""
 fi
 GRAN_PTS="--num-scene-points 1024 --num-goal-points 1024"
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
@@ -146,7 +146,7 @@ wait)
 collect)
   out=${OUT:-/tmp/pipe-out}; mkdir -p "$out"
   for t in rope rope-hang granular; do
-    [ -d "$W/train-$t" ] || continue
+    [ -f "$W/train-$t/checkpoint_last/model.safetensors" ] || continue
     # the shipped weights: checkpoint_last in float16 (half the size; loading casts back to float32)
     "$PY" -c "import sys, torch; from safetensors.torch import load_file, save_file; \
 sd = load_file(sys.argv[1]); save_file({k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in sd.items()}, sys.argv[2])" \
