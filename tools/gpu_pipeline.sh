@@ -105,7 +105,9 @@ run)
   # 1) play data, all tasks at once: rope tasks on CPU workers; granular (MPM) on the GPU, CPU fallback
   datagen rope "$ROPE_EPS" "$ROPE_W" "$DG_ROPE_S" --batch 4 & p_rope=$!
   datagen rope-hang "$HANG_EPS" "$HANG_W" "$DG_ROPE_S" --batch 4 & p_hang=$!
-  ( datagen granular "$GRAN_EPS" 1 "$DG_GRAN_S" --device "$DEVICE" --batch "$GRAN_BATCH"
+  GRAN=${RUN_GRANULAR:-1}
+  ( [ "$GRAN" = 1 ] || exit 0
+    datagen granular "$GRAN_EPS" 1 "$DG_GRAN_S" --device "$DEVICE" --batch "$GRAN_BATCH"
     n=$(ls -d "$W/data/granular"/ep_[0-9][0-9][0-9][0-9][0-9][0-9] 2>/dev/null | wc -l)
     if [ "$n" -lt 8 ]; then datagen granular "$GRAN_EPS" "$GRAN_W" 240 --batch 2; fi ) & p_gran=$!
   wait $p_rope $p_hang
@@ -113,28 +115,28 @@ run)
   train_task rope "$TRAIN_ROPE_S" & p_tr=$!
   train_task rope-hang "$TRAIN_ROPE_S" & p_th=$!
   wait $p_gran
-  train_task granular "$TRAIN_GRAN_S" $GRAN_PTS & p_tg=$!
+  if [ "$GRAN" = 1 ]; then train_task granular "$TRAIN_GRAN_S" $GRAN_PTS & p_tg=$!; else true & p_tg=$!; fi
   wait $p_tr $p_th
   # 3) closed-loop evaluation on held-out start/goal pairs (rope tasks start while granular trains)
   eval_task rope rope &
   eval_task rope-hang rope-hang --pairs 10 &
   eval_task rope-hang rope-hang-steer --pairs 10 --steer --samples 8 --depth 2 &
   wait $p_tg
-  eval_task granular granular $GRAN_PTS &
+  [ "$GRAN" = 1 ] && eval_task granular granular $GRAN_PTS &
   # 4) GPU benchmarks (beside the evals, which use the GPU lightly: see BENCHMARKS.md)
   mkdir -p "$W/bench"
-  for b in model robot sim policy; do
+  for b in ${BENCHES:-model robot sim policy}; do
     [ -f "bench/$b.py" ] || continue
     log "bench $b on $DEVICE"
     case $b in
       model) args="--presets tiny,small,base --runs 50 --train-batch 16" ;;
       *) args="" ;;
     esac
-    timeout 150 "$PY" "bench/$b.py" --device "$DEVICE" $args > "$W/bench/$b.txt" 2>&1
+    timeout ${BENCH_S:-150} "$PY" "bench/$b.py" --device "$DEVICE" $args > "$W/bench/$b.txt" 2>&1
     log "bench $b ended rc=$?"
   done
   wait
-  for t in rope rope-hang granular; do defwam datagen --stats "$W/data/$t" --json > "$W/stats-$t.txt" 2>&1; done
+  for t in rope rope-hang $([ "$GRAN" = 1 ] && echo granular); do defwam datagen --stats "$W/data/$t" --json > "$W/stats-$t.txt" 2>&1; done
   log "pipeline done"
   touch "$W/done"
   ;;
