@@ -8,6 +8,10 @@
 #   tools/gpu_pipeline.sh wait SECONDS      # print progress until done or SECONDS passed
 #   tools/gpu_pipeline.sh collect           # pack checkpoints, logs, eval tables/plots into $OUT
 #
+# Getting there: the working tree (~20 MB with sessions/) plus one 56 MB part of ../shared/tools/gpu-wheels
+# exceeds the 64 MiB a device call carries, so re-split its chunks smaller first, e.g.
+#   cat .gpuwheels/part*/chunk* > /tmp/w.tar && split -b 38M -d -a 1 /tmp/w.tar /tmp/c   (then one part per chunk,
+#   each with a receive.sh whose part count matches), and carry .whl (zarr, pycollada + the Panda folder) too.
 # Sizes and time budgets come from the environment (defaults below); SCALE=tiny runs the whole thing in a
 # couple of minutes on a CPU for a dry run:  SCALE=tiny DEVICE=cpu tools/gpu_pipeline.sh run
 set -uo pipefail
