@@ -179,6 +179,7 @@ class StepBatchSampler:
             raise ValueError("the training dataset is empty")
         self.n, self.b, self.seed, self.start, self.end = n, batch_size, seed, start_step, end_step
         self._perm_epoch, self._perm = -1, None
+        self.with_epoch = False  # yield (index, epoch) pairs, for datasets wrapped in _EpochItems
 
     def _perm_for(self, epoch: int):
         import torch
@@ -189,18 +190,42 @@ class StepBatchSampler:
         return self._perm
 
     def indices(self, step: int) -> list[int]:
+        return [i for i, _ in self.indices_with_epoch(step)]
+
+    def indices_with_epoch(self, step: int) -> list[tuple[int, int]]:
+        """(sample index, epoch) for every item of batch ``step``."""
         out = []
         for pos in range(step * self.b, (step + 1) * self.b):
             epoch, i = divmod(pos, self.n)
-            out.append(int(self._perm_for(epoch)[i]))
+            out.append((int(self._perm_for(epoch)[i]), epoch))
         return out
 
     def __iter__(self):
         for s in range(self.start, self.end):
-            yield self.indices(s)
+            yield self.indices_with_epoch(s) if self.with_epoch else self.indices(s)
 
     def __len__(self) -> int:
         return max(0, self.end - self.start)
+
+
+class _EpochItems:
+    """Map-style view indexed by (index, epoch) that sets the dataset's subsampling epoch per item.
+
+    DataLoader workers hold their own copies of the dataset, so calling ``set_epoch`` on the main process's
+    copy never reached them (point subsets stayed at epoch 0 with ``num_workers > 0``); carrying the epoch
+    with each index makes every worker, and the main process, draw the subsets of the right epoch.
+    """
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key):
+        i, epoch = key
+        self.dataset.set_epoch(int(epoch))
+        return self.dataset[int(i)]
 
 
 POSITION_KEYS = ("robot_hist", "scene_hist", "goal", "obstacle")
@@ -427,7 +452,10 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
             writer = None
 
     sampler = StepBatchSampler(len(dataset_train), config.batch_size, config.seed, start_step, config.steps)
-    loader = DataLoader(dataset_train, batch_sampler=sampler, num_workers=config.num_workers,
+    source = dataset_train
+    if callable(getattr(dataset_train, "set_epoch", None)):
+        sampler.with_epoch, source = True, _EpochItems(dataset_train)
+    loader = DataLoader(source, batch_sampler=sampler, num_workers=config.num_workers,
                         pin_memory=device.type == "cuda", persistent_workers=False)
     batches = iter(loader)  # creating the iterator draws from the global RNG: do it before restoring the state
     if resume:
@@ -457,12 +485,9 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
     t0 = time.perf_counter()
     step = start_step
     last_loss, last_val = float("nan"), None
-    set_epoch = getattr(dataset_train, "set_epoch", None) if config.num_workers == 0 else None
     end_step = config.steps if stop_after is None else min(config.steps, start_step + max(0, int(stop_after)))
     for indices_step, batch in zip(range(start_step, end_step), batches):
         step = indices_step
-        if set_epoch is not None:
-            set_epoch((step * config.batch_size) // len(dataset_train))
         lr = lr_at(step, config)
         for gr in opt.param_groups:
             gr["lr"] = lr

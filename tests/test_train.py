@@ -209,3 +209,37 @@ def test_lr_schedule_and_config_validation():
         tiny_cfg(device="tpu")
     back = TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
     assert back.to_dict() == cfg.to_dict()
+
+
+class _EpochEcho:
+    """A dataset whose items report the subsampling epoch they were drawn under."""
+
+    def __init__(self, n):
+        self.n, self.epoch = n, 0
+
+    def __len__(self):
+        return self.n
+
+    def set_epoch(self, epoch):
+        self.epoch = epoch
+
+    def __getitem__(self, i):
+        import torch
+
+        return {"epoch": torch.tensor(self.epoch), "i": torch.tensor(i)}
+
+
+def test_dataloader_workers_follow_the_subsampling_epoch():
+    """With num_workers > 0 each worker holds a copy of the dataset: the epoch must travel with the index."""
+    from torch.utils.data import DataLoader
+
+    from defwam.train import StepBatchSampler, _EpochItems
+
+    n, b, steps = 6, 4, 6  # 24 items = 4 epochs
+    sampler = StepBatchSampler(n, b, seed=0, start_step=0, end_step=steps)
+    sampler.with_epoch = True
+    loader = DataLoader(_EpochItems(_EpochEcho(n)), batch_sampler=sampler, num_workers=2)
+    got = [(int(e), int(i)) for batch in loader for e, i in zip(batch["epoch"], batch["i"])]
+    assert [e for e, _ in got] == [pos // n for pos in range(steps * b)]
+    for epoch in range(4):  # each epoch is a permutation of all samples
+        assert sorted(i for e, i in got if e == epoch) == list(range(n))
