@@ -9,6 +9,17 @@ import numpy as np
 __all__ = ["box_plot", "box_plot_from_csvs", "filmstrip"]
 
 
+
+def _save(fig, path) -> Path:
+    """Write ``fig`` to ``path`` (parent folders created), close it, return the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
 def _plt():
     import matplotlib
 
@@ -37,11 +48,7 @@ def box_plot(groups: dict[str, np.ndarray], path: str | Path, ylabel: str = "per
         ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def filmstrip(records: list, path: str | Path, num_frames: int = 5, labels: list[str] | None = None) -> Path:
@@ -88,11 +95,7 @@ def filmstrip(records: list, path: str | Path, num_frames: int = 5, labels: list
         if labels:
             axes[r, 0].set_ylabel(labels[r], fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def box_plot_from_csvs(runs: dict[str, str | Path], path: str | Path, column: str = "final_l2",
