@@ -9,7 +9,6 @@ import numpy as np
 __all__ = ["box_plot", "box_plot_from_csvs", "filmstrip"]
 
 
-
 def _save(fig, path) -> Path:
     """Write ``fig`` to ``path`` (parent folders created), close it, return the path."""
     import matplotlib.pyplot as plt
@@ -19,6 +18,7 @@ def _save(fig, path) -> Path:
     fig.savefig(path)
     plt.close(fig)
     return path
+
 
 def _plt():
     import matplotlib
