@@ -1,0 +1,173 @@
+"""Frozen reference cases for the backbone speed-up (issue 12): inputs and the outputs/gradients of the
+implementation as it was before the rewrite (commit c01984b), stored in ``tests/data/ptv3_reference.npz``.
+
+    .venv/bin/python tests/test_throughput.py --record   # only ever run on the old implementation
+
+``cases()`` rebuilds every case from the stored inputs; ``tests/test_throughput.py`` compares the current code
+against the stored outputs.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+REF = Path(__file__).resolve().parent / "data" / "ptv3_reference.npz"
+
+
+def _scene_inputs(seed: int, b: int, n_r: int, n_s: int, n_g: int, granular: bool) -> dict:
+    """Task-like layout (robot arm + gripper above the table, rope or sand bed), as bench/model.py."""
+    g = torch.Generator().manual_seed(seed)
+    out = {k: [] for k in ("robot_hist", "scene_hist", "goal")}
+    for _ in range(b):
+        n_arm = int(0.6 * n_r)
+        tcp = torch.tensor([0.5, 0.0, 0.12]) + (torch.rand(3, generator=g) - 0.5) * 0.1
+        knots = torch.stack([torch.tensor([0.0, 0.0, 0.05]), torch.tensor([0.0, 0.0, 0.6]),
+                             torch.tensor([0.3, 0.0, 0.65]), tcp + torch.tensor([0, 0, 0.1])])
+        u = torch.rand(n_arm, generator=g) * 3
+        i = u.floor().long().clamp(max=2)
+        arm = knots[i] + (u - i)[:, None] * (knots[i + 1] - knots[i]) + (torch.rand(n_arm, 3, generator=g) - 0.5) * 0.08
+        grip = tcp + (torch.rand(n_r - n_arm, 3, generator=g) - 0.5) * torch.tensor([0.02, 0.09, 0.1])
+        robot = torch.cat([arm, grip])
+        if granular:
+            lo, hi = torch.tensor([0.35, -0.15, 0.0]), torch.tensor([0.65, 0.15, 0.04])
+            scene = lo + torch.rand(n_s, 3, generator=g) * (hi - lo)
+            goal = lo + torch.rand(n_g, 3, generator=g) * (hi - lo)
+        else:
+            s = torch.linspace(-0.3, 0.3, n_s) + torch.rand(1, generator=g) * 0.02
+            scene = torch.stack([0.5 + 0.1 * torch.sin(3 * s), s, torch.full_like(s, 0.01)], 1)
+            gs = torch.linspace(-0.3, 0.3, n_g)
+            goal = torch.stack([0.45 + 0.1 * torch.cos(4 * gs), gs, torch.full_like(gs, 0.01)], 1)
+        v = (torch.rand(3, generator=g) - 0.5) * 0.02
+        dv = (torch.rand(n_s, 3, generator=g) - 0.5) * 0.01
+        out["robot_hist"].append(torch.stack([robot - v, robot]))
+        out["scene_hist"].append(torch.stack([scene - dv, scene]))
+        out["goal"].append(goal)
+    return {k: torch.stack(v) for k, v in out.items()}
+
+
+def make_inputs() -> dict[str, np.ndarray]:
+    """All stored inputs (float32 / bool numpy arrays)."""
+    d = {}
+    rope = _scene_inputs(11, 3, 256, 80, 80, granular=False)
+    sv = torch.ones(3, 80, dtype=torch.bool)
+    sv[1, 50:] = False  # variable cloud sizes inside the batch
+    gv = torch.ones(3, 80, dtype=torch.bool)
+    gv[2, ::3] = False
+    for k, v in rope.items():
+        d[f"rope_{k}"] = v.numpy()
+    d["rope_scene_valid"], d["rope_goal_valid"] = sv.numpy(), gv.numpy()
+    gran = _scene_inputs(12, 2, 256, 600, 500, granular=True)
+    for k, v in gran.items():
+        d[f"gran_{k}"] = v.numpy()
+    return d
+
+
+def backbone_case(preset: str, inputs: dict, prefix: str, seed: int):
+    """A PTv3 backbone of ``preset`` (seeded init) in TRAIN mode (order shuffles, drop path) on the level-0
+    Point DefWAM builds from these inputs; returns (output features, loss, {param name: grad})."""
+    from defwam.model import PTv3, preset_config
+    from defwam.model.point import Point
+
+    rh = torch.as_tensor(inputs[f"{prefix}_robot_hist"])
+    sh = torch.as_tensor(inputs[f"{prefix}_scene_hist"])
+    goal = torch.as_tensor(inputs[f"{prefix}_goal"])
+    b = rh.shape[0]
+    pts = torch.cat([rh[:, 0], rh[:, 1], sh[:, 0], sh[:, 1], goal], dim=1)
+    t = pts.shape[1]
+    coord = pts.reshape(-1, 3)
+    bidx = torch.arange(b).repeat_interleave(t)
+    feat = (coord - torch.tensor([0.5, 0.0, 0.2])) / 0.3
+    tie = torch.argsort(coord[:, 2], stable=True)
+    for key in (coord[:, 1], coord[:, 0]):
+        tie = tie[torch.argsort(key[tie], stable=True)]
+    torch.manual_seed(seed)
+    net = PTv3(preset_config(preset, drop_path=0.2)).train()
+    point = Point.build(coord, bidx, b, feat, 0.01, depth=10, orders=net.cfg.orders, tiebreak=tie, shuffle_orders=True)
+    out = net(point).feat
+    w = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed + 1))
+    loss = (out * w).sum() / out.shape[0]
+    loss.backward()
+    grads = {n: p.grad.detach().clone() for n, p in net.named_parameters() if p.grad is not None}
+    return out.detach(), loss.detach(), grads
+
+
+def checkpoint_case(name: str, inputs: dict, prefix: str, masks: bool):
+    from defwam.model import load_checkpoint
+
+    model, _ = load_checkpoint(ROOT / "static" / "checkpoints" / name)
+    kw = {}
+    if masks:
+        kw = dict(scene_valid=inputs[f"{prefix}_scene_valid"], goal_valid=inputs[f"{prefix}_goal_valid"])
+    rf, sf = model.predict(inputs[f"{prefix}_robot_hist"], inputs[f"{prefix}_scene_hist"], inputs[f"{prefix}_goal"], **kw)
+    return rf, sf
+
+
+def record() -> None:
+    torch.set_num_threads(1)
+    d = make_inputs()
+    rf, sf = checkpoint_case("rope", d, "rope", masks=True)
+    d["ckpt_rope_robot_flow"], d["ckpt_rope_scene_flow"] = rf.numpy(), sf.numpy()
+    # granular checkpoint on granular-scale inputs (scaled down to keep the file small)
+    rf, sf = checkpoint_case("granular", d, "gran", masks=False)
+    d["ckpt_gran_robot_flow"], d["ckpt_gran_scene_flow"] = rf.numpy(), sf.numpy()
+    for preset, prefix, seed in (("tiny", "rope", 3), ("small", "rope", 4), ("tiny", "gran", 5)):
+        out, loss, grads = backbone_case(preset, d, prefix, seed)
+        tag = f"bb_{preset}_{prefix}"
+        d[f"{tag}_out"] = out[::3].numpy()  # every 3rd point (file size)
+        d[f"{tag}_loss"] = loss.numpy()
+        d[f"{tag}_gradnames"] = np.array(sorted(grads))
+        d[f"{tag}_gradnorms"] = np.array([float(grads[k].norm()) for k in sorted(grads)], dtype=np.float64)
+        # one full gradient per case: the first xCPE conv weight (sparse-conv backward)
+        key = next(k for k in sorted(grads) if k.endswith("cpe_conv.weight"))
+        d[f"{tag}_grad_cpe"] = grads[key].numpy()
+        d[f"{tag}_grad_cpe_name"] = np.array(key)
+    REF.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(REF, **d)
+    print(f"wrote {REF} ({REF.stat().st_size / 1024:.0f} KiB)")
+
+
+if __name__ == "__main__":
+    if "--record" in sys.argv:
+        record()
+    else:
+        print(__doc__)
+
+
+# ---------------------------------------------------------------------- tests (current code vs the frozen outputs)
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def ref():
+    torch.set_num_threads(1)
+    return dict(np.load(REF))
+
+
+@pytest.mark.parametrize("name,prefix,masks", [("rope", "rope", True), ("granular", "gran", False)])
+def test_shipped_checkpoint_predictions_unchanged(ref, name, prefix, masks):
+    rf, sf = checkpoint_case(name, ref, prefix, masks)
+    tag = "ckpt_rope" if prefix == "rope" else "ckpt_gran"
+    np.testing.assert_allclose(rf.numpy(), ref[f"{tag}_robot_flow"], rtol=1e-4, atol=2e-6)
+    np.testing.assert_allclose(sf.numpy(), ref[f"{tag}_scene_flow"], rtol=1e-4, atol=2e-6)
+
+
+@pytest.mark.parametrize("preset,prefix,seed", [("tiny", "rope", 3), ("small", "rope", 4), ("tiny", "gran", 5)])
+def test_backbone_train_forward_backward_unchanged(ref, preset, prefix, seed):
+    """Train mode (order shuffles, drop path drawn from the global RNG in the same sequence): same features,
+    same loss and the same gradient of every parameter as the implementation before the rewrite."""
+    out, loss, grads = backbone_case(preset, ref, prefix, seed)
+    tag = f"bb_{preset}_{prefix}"
+    np.testing.assert_allclose(out[::3].numpy(), ref[f"{tag}_out"], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(float(loss), float(ref[f"{tag}_loss"]), rtol=1e-4, atol=1e-7)
+    names = [str(n) for n in ref[f"{tag}_gradnames"]]
+    assert sorted(grads) == names
+    np.testing.assert_allclose([float(grads[k].norm()) for k in names], ref[f"{tag}_gradnorms"], rtol=2e-3, atol=1e-7)
+    key = str(ref[f"{tag}_grad_cpe_name"])
+    g = grads[key].numpy()
+    np.testing.assert_allclose(g, ref[f"{tag}_grad_cpe"], rtol=2e-3, atol=2e-5 * float(np.abs(g).max()))
