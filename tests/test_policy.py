@@ -78,8 +78,10 @@ def test_ik_targets_track_a_reachable_predicted_motion_and_grasp_follows_the_wid
     # predicted width 0.08 - 0.016 h: below the 0.04 m threshold from h = 3 on
     expect_w = np.clip(0.08 - 0.016 * np.arange(1, 7), 0.0, None)   # finger joint limit
     assert np.allclose(plan["width"][0], expect_w, atol=1e-3)
-    assert plan["grasp"][0].tolist() == (expect_w < robot.cfg.grasp_threshold).tolist()
-    assert np.array_equal(action.joint_targets[0], plan["q"][0, 0]) and not action.grasp[0]
+    # the width falls 1.6 cm per step (> grasp_change_eps): every step's command is "close", from step 0 on
+    # (the old threshold rule read it from h = 3 on, two steps late)
+    assert plan["grasp"][0].tolist() == [True] * 6
+    assert np.array_equal(action.joint_targets[0], plan["q"][0, 0]) and action.grasp[0]
     # receding horizon: steps 1, 2 of the plan, then a new prediction
     a1, i1 = pol.act(obs)
     a2, i2 = pol.act(obs)

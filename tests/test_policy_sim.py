@@ -176,11 +176,11 @@ def test_granular_paddle_subsampled_points(tmp_path):
 
 def test_replaying_a_play_episode_through_ik_and_grasp_extraction_reproduces_it(tmp_path):
     """Oracle check of action extraction: a predictor that returns the RECORDED future robot points of a
-    play episode (as flow from the current, closed-loop robot points) must, through IK + thresholded
-    predicted finger width + the simulator, reproduce the episode: robot within 1 mm, the grasp command
-    equal to the data's up to a one-step lag (the width crosses the threshold one step after the command),
-    the rope carried along within 2 mm until the release, and the final state far closer to the goal than
-    the start is."""
+    play episode (as flow from the current, closed-loop robot points) must, through IK + the grasp read from
+    the predicted finger width + the simulator, reproduce the episode with ``execute_steps=1``: robot within
+    1 mm, the grasp command EQUAL to the data's at every step (close and release at the data's steps; the
+    old width-threshold rule was two steps late and never released with execute_steps=1), the rope carried
+    along within 2 mm, and the final state far closer to the goal than the start is."""
     from defwam.data import storage
     from defwam.data.generate import DatagenConfig, generate
     from defwam.eval.harness import TrialSpec, _StartedEnv, prepare_start
@@ -216,13 +216,20 @@ def test_replaying_a_play_episode_through_ik_and_grasp_extraction_reproduces_it(
     rec = run_rollout(_StartedEnv(env, obs), pol, spec.goal, task="rope",
                       cfg=RolloutConfig(max_steps=len(rp) - 1, patience=0), callback=tick)
     g_rep = rec["action_grasp"]
-    close, release = int(np.argmax(grasp_data)), int(len(grasp_data) - np.argmax(grasp_data[::-1]))
-    assert np.array_equal(g_rep[close + 1:release + 1], grasp_data[close:release])   # one step late
-    assert not g_rep[:close].any()
+    release = int(len(grasp_data) - np.argmax(grasp_data[::-1]))  # first open step after the last close
+    assert not grasp_data[release:].any() and grasp_data[release - 1]
+    assert g_rep.tolist() == grasp_data.tolist()              # same step, every step: close and release
     rob_err = np.linalg.norm(rec["robot_points"] - rp, axis=-1).mean(-1)
-    assert rob_err[:release + 1].max() < 1e-3, rob_err
+    assert rob_err.max() < 1e-3, rob_err
     scene_err = np.linalg.norm(rec["scene_points"] - sp, axis=-1).mean(-1)
-    assert scene_err[:release + 1].max() < 2e-3, scene_err
+    assert scene_err[:release + 1].max() < 2e-3 and scene_err.max() < 5e-3, scene_err  # the drop is chaotic
+    # the old rule on the same widths: the release is read late (a width-threshold predictor with
+    # execute_steps=1 never sees its release at plan step 0)
+    from defwam.policy.policy import grasp_commands
+    w = torch.from_numpy(np.asarray([float(env.robot.gripper_width(torch.from_numpy(rp[i:i + 1]).double())) for i in range(len(rp))]))
+    old = grasp_commands(w[None, 1:], w[:1], float(env.robot.cfg.grasp_threshold), "threshold")[0].numpy()
+    new = grasp_commands(w[None, 1:], w[:1], float(env.robot.cfg.grasp_threshold), "width-change")[0].numpy()
+    assert new.tolist() == grasp_data.tolist() and old.tolist() != grasp_data.tolist()
     s = rec.summary
     assert s["final_distance"] < 0.3 * s["initial_distance"], (s["initial_distance"], s["final_distance"])
 

@@ -51,6 +51,18 @@ class PlayDatasetConfig:
         preload: load every episode of the split into memory at construction; None (default) = do so when
             the split's point arrays take at most ``preload_max_mb`` MB uncompressed.
         preload_max_mb: size limit of the automatic preload.
+        goal_final_prob: goal relabelling (hindsight). With this probability a sample's goal is the
+            episode's final frame (the paper's rule); otherwise it is the scene at frame t + delta, with delta
+            drawn as ``goal_release_prob`` / uniform below. 1.0 = the paper's relabelling only.
+        goal_release_prob: share of the non-final goals taken as "the state after the next release": the
+            first frame at least ``release_settle`` steps after the first open command following a closed one
+            at or after t (the end of the current / next grasp cycle); the rest (and samples without a later
+            release) draw delta uniformly in [H, T-1-t].
+        release_settle: frames after a release before its sub-goal frame (the rope drops and settles).
+        rest_start: also index t = 0 with the history [P_0, P_0] (the policy's first input after reset: a
+            robot at rest).
+        history_dropout: probability of replacing the previous frame P_{t-1} (robot and scene) by P_t (a
+            zero-velocity history), so the model does not rely on the velocity it sees.
     """
 
     split: str = "train"
@@ -66,6 +78,11 @@ class PlayDatasetConfig:
     cache_episodes: int = 0
     preload: bool | None = None
     preload_max_mb: float = 1024.0
+    goal_final_prob: float = 1.0
+    goal_release_prob: float = 0.5
+    release_settle: int = 3
+    rest_start: bool = False
+    history_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         if self.split not in ("train", "val", "all"):
@@ -83,6 +100,12 @@ class PlayDatasetConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
         if self.cache_episodes < 0:
             raise ValueError(f"cache_episodes must be >= 0, got {self.cache_episodes!r}")
+        for name in ("goal_final_prob", "goal_release_prob", "history_dropout"):
+            v = float(getattr(self, name))
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not isinstance(self.release_settle, (int, np.integer)) or self.release_settle < 0:
+            raise ValueError(f"release_settle must be an int >= 0, got {self.release_settle!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -162,7 +185,7 @@ class PlayDataset:
             T = int(storage.episode_attrs(self.root, e)["num_frames"])
             self._frames[e] = T
             t_max = T - 2 if self.cfg.pad_end else T - 1 - H
-            for t in range(1, t_max + 1):
+            for t in range(0 if self.cfg.rest_start else 1, t_max + 1):
                 index.append((e, t))
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
         self.epoch = 0
@@ -241,6 +264,30 @@ class PlayDataset:
         """The subsampling generator of sample (episode e, frame t) in the current epoch."""
         return np.random.default_rng([self.cfg.seed, self.epoch, int(e), int(t)])
 
+    def goal_frame(self, e: int, t: int, rng: np.random.Generator) -> int:
+        """The frame whose scene is sample (e, t)'s goal (see ``goal_final_prob`` / ``goal_release_prob``)."""
+        T = self._frames[e]
+        c = self.cfg
+        if c.goal_final_prob >= 1.0 or rng.random() < c.goal_final_prob:
+            return T - 1
+        lo = min(t + c.horizon, T - 1)
+        if rng.random() < c.goal_release_prob:
+            r = self._release_frames(e)
+            later = r[r >= t]
+            if later.size:
+                return int(min(T - 1, max(lo, later[0] + c.release_settle)))
+        return int(rng.integers(lo, T)) if lo < T - 1 else T - 1
+
+    def _release_frames(self, e: int) -> np.ndarray:
+        """Frames f of episode e whose grasp command opens after a closed one (action f-1 closed, f open)."""
+        cache = self.__dict__.setdefault("_releases", {})
+        r = cache.get(e)
+        if r is None:
+            ag = np.asarray(self._episode_arrays(e)["action_grasp"][:], dtype=bool)
+            r = np.flatnonzero(ag[:-1] & ~ag[1:]) + 1
+            cache[e] = r
+        return r
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         import torch
 
@@ -259,18 +306,21 @@ class PlayDataset:
         """The sample of (episode e, frame t) as numpy arrays (see the class docstring)."""
         H = self.cfg.horizon
         T = self._frames[e]
-        if not 1 <= t <= T - 2:
+        if not 0 <= t <= T - 2:
             raise IndexError(f"t={t} out of range for episode {e} with {T} frames")
         a = self._episode_arrays(e)
-        lo, hi = t - 1, min(t + H, T - 1)  # frames lo..hi inclusive are read
-        frames = np.arange(t - 1, t + H + 1)
+        rng = self.rng_for(e, t)
+        # history frame t-1 (t = 0: the rest start [P_0, P_0]); history dropout also repeats P_t
+        drop = self.cfg.history_dropout > 0 and rng.random() < self.cfg.history_dropout
+        prev = t if (t == 0 or drop) else t - 1
+        lo, hi = prev, min(t + H, T - 1)  # frames lo..hi inclusive are read
+        frames = np.concatenate([[prev], np.arange(t, t + H + 1)])
         sel = np.minimum(frames, T - 1) - lo  # indices into the read window (end padded with the final frame)
 
         robot = np.asarray(a["robot_points"][lo:hi + 1], dtype=np.float32)[sel]  # (H+2, N_r, 3)
         scene_all = np.asarray(a["scene_points"][lo:hi + 1], dtype=np.float32)  # (W, N_s, 3)
-        vis2 = np.asarray(a["visible"][t - 1:t + 1], dtype=bool)  # (2, N_s) frames t-1, t
+        vis2 = np.stack([np.asarray(a["visible"][prev], dtype=bool), np.asarray(a["visible"][t], dtype=bool)])  # (2, N_s)
         N_s = scene_all.shape[1]
-        rng = self.rng_for(e, t)
         cand = np.arange(N_s)
         if self.cfg.visible_only:
             v = np.flatnonzero(vis2[1])
@@ -278,10 +328,14 @@ class PlayDataset:
                 cand = v
         sidx = _choose(rng, cand, self.cfg.num_scene_points)
         scene = scene_all[:, sidx][sel]  # (H+2, S, 3)
-        goal_all = np.asarray(a["goal"][:], dtype=np.float32)
+        gframe = self.goal_frame(e, t, rng)
+        if gframe == T - 1:
+            goal_all = np.asarray(a["goal"][:], dtype=np.float32)
+        else:
+            goal_all = np.asarray(a["scene_points"][gframe], dtype=np.float32)
         gcand = np.arange(goal_all.shape[0])
         if self.cfg.visible_only:
-            v = np.flatnonzero(np.asarray(a["visible"][T - 1], dtype=bool))
+            v = np.flatnonzero(np.asarray(a["visible"][gframe], dtype=bool))
             if v.size:
                 gcand = v
         gidx = _choose(rng, gcand, self.cfg.num_goal_points)
@@ -291,8 +345,8 @@ class PlayDataset:
         ag = np.asarray(a["action_grasp"][t:min(t + H, T - 1)], dtype=bool)
         aj = aj[act_sel - t]
         ag = ag[act_sel - t]
-        joints = np.asarray(a["joints"][t - 1:t + 1], dtype=np.float32)
-        grasp = np.asarray(a["grasp"][t - 1:t + 1], dtype=bool)
+        joints = np.asarray(a["joints"][[prev, t]], dtype=np.float32)
+        grasp = np.asarray(a["grasp"][[prev, t]], dtype=bool)
 
         out = {
             "robot_hist": robot[:2],
@@ -308,6 +362,7 @@ class PlayDataset:
             "episode": np.asarray(e, dtype=np.int64),
             "t": np.asarray(t, dtype=np.int64),
             "scene_index": sidx.astype(np.int64),
+            "goal_frame": np.asarray(gframe, dtype=np.int64),
         }
         ob = a["obstacle_points"]
         n_o = ob.shape[-2]

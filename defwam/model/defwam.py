@@ -13,6 +13,14 @@ projection. A shared head maps each frame-t robot and scene feature to H x 3 dis
 Loss (Eq. 2): per point, the elementwise Huber loss (delta ``huber_delta`` in flow units) between predicted and
 ground-truth displacements P_{t+h} - P_t, summed over x, y, z and h = 1..H, averaged over the union of robot
 and valid scene points; ``robot_only_loss`` (the DefWAM-grip ablation) averages over robot points only.
+
+Heads (``head``): ``"regression"`` is the paper's deterministic shared flow head. ``"wta"`` (not in the paper)
+predicts ``num_modes`` = K joint robot + scene flow hypotheses per point plus K mode logits from the pooled
+features; training takes, per sample, the hypothesis with the lowest flow loss (winner-takes-all, relaxed by
+``wta_epsilon`` so no hypothesis dies) and a cross-entropy on the logits toward the winner. Play data from
+one state continues in several ways (which bead, which direction); a regressor averages them and the
+gripper hovers between beads, a WTA head keeps each continuation sharp. ``forward`` returns the most likely
+mode (or the one asked for); ``forward_modes`` returns all K with their logits.
 """
 
 from __future__ import annotations
@@ -56,6 +64,17 @@ class DefWAMConfig:
         shuffle_orders: shuffle serialization orders per level during training.
         head_hidden: hidden width of the flow head (None = 2 x backbone output width).
         backbone_overrides: further ``PTv3Config`` fields overriding the preset (e.g. ``enc_depths``).
+        head: ``"regression"`` (the paper's deterministic flow head) or ``"wta"`` (K hypotheses + mode logits,
+            winner-takes-all training; see the module docstring).
+        num_modes: K, hypotheses of the ``wta`` head (>= 2; ignored by ``regression``).
+        wta_epsilon: relaxed WTA: share of the flow loss spread evenly over all K hypotheses (the winner gets
+            the rest), in [0, 1).
+        mode_loss_weight: weight of the mode-logit cross-entropy (``wta``).
+        robot_loss_weight: weight of each robot point against each scene point in the union average of the
+            flow loss (1 = the paper's plain union average).
+        step_scaled_flow: measure the flow at step h in units of ``flow_scale * h / H`` instead of
+            ``flow_scale`` (output and loss), so the first steps' centimetres count as much as the last
+            steps' decimetres (the Huber delta then scales with h too).
     """
 
     preset: str = "small"
@@ -74,6 +93,12 @@ class DefWAMConfig:
     shuffle_orders: bool = True
     head_hidden: int | None = None
     backbone_overrides: dict = field(default_factory=dict)
+    head: str = "regression"
+    num_modes: int = 6
+    wta_epsilon: float = 0.05
+    mode_loss_weight: float = 0.1
+    robot_loss_weight: float = 1.0
+    step_scaled_flow: bool = False
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -95,6 +120,16 @@ class DefWAMConfig:
             raise ValueError(f"patch_size must be >= 1 or None, got {self.patch_size}")
         if self.head_hidden is not None and self.head_hidden < 1:
             raise ValueError(f"head_hidden must be >= 1 or None, got {self.head_hidden}")
+        if self.head not in ("regression", "wta"):
+            raise ValueError(f"head must be 'regression' or 'wta', got {self.head!r}")
+        if not isinstance(self.num_modes, int) or self.num_modes < 1 or (self.head == "wta" and self.num_modes < 2):
+            raise ValueError(f"num_modes must be an int >= 2 for head 'wta', got {self.num_modes!r}")
+        if not 0.0 <= float(self.wta_epsilon) < 1.0:
+            raise ValueError(f"wta_epsilon must be in [0, 1), got {self.wta_epsilon!r}")
+        for name in ("mode_loss_weight", "robot_loss_weight"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         self.backbone_overrides = dict(self.backbone_overrides or {})
         self.backbone()  # validates the resulting backbone config
 
@@ -109,6 +144,11 @@ class DefWAMConfig:
             over["patch_size"] = (self.patch_size,) * len(PRESETS[self.preset]["enc_channels"])
         over.update(self.backbone_overrides)
         return preset_config(self.preset, **over)
+
+    @property
+    def modes(self) -> int:
+        """Hypotheses the head predicts (1 for ``regression``)."""
+        return self.num_modes if self.head == "wta" else 1
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -157,9 +197,15 @@ class DefWAM(nn.Module):
         nn.init.normal_(self.frame_embedding.weight, std=0.5)
         c = self.backbone.out_channels
         hid = self.cfg.head_hidden or 2 * c
-        self.head = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, hid), nn.GELU(), nn.Linear(hid, 3 * self.cfg.horizon))
+        k = self.cfg.modes
+        self.head = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, hid), nn.GELU(), nn.Linear(hid, 3 * self.cfg.horizon * k))
         nn.init.zeros_(self.head[-1].bias)
         nn.init.normal_(self.head[-1].weight, std=0.01)
+        if k > 1:
+            # mode logits from the mean and max over every token's feature (robot, scene and goal)
+            self.mode_head = nn.Sequential(nn.LayerNorm(2 * c), nn.Linear(2 * c, hid), nn.GELU(), nn.Linear(hid, k))
+            nn.init.zeros_(self.mode_head[-1].bias)
+            nn.init.normal_(self.mode_head[-1].weight, std=0.01)
         self.register_buffer("center", torch.tensor(self.cfg.center, dtype=torch.float32), persistent=False)
 
     # ------------------------------------------------------------------ inputs
@@ -185,8 +231,8 @@ class DefWAM(nn.Module):
         _check_finite({"robot_hist": rh, "scene_hist": sh, "goal": goal})
         return rh.float(), sh.float(), goal.to(dev).float(), sv, gv
 
-    def forward(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """Predict flows.
+    def forward(self, batch: dict, mode: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predict flows (of the most likely mode, or of ``mode`` (B,) long, for the ``wta`` head).
 
         Args:
             batch: ``robot_hist`` (B, 2, N_r, 3), ``scene_hist`` (B, 2, N_s, 3), ``goal`` (B, N_g, 3) metres, frames
@@ -196,6 +242,26 @@ class DefWAM(nn.Module):
             robot_flow (B, H, N_r, 3), scene_flow (B, H, N_s, 3): displacements from frame t, metres (float32;
             zero at invalid scene points).
         """
+        out = self.forward_modes(batch)
+        r, sflow, logits = out["robot_flow"], out["scene_flow"], out["mode_logits"]
+        if logits is None:
+            return r[:, 0].contiguous(), sflow[:, 0].contiguous()
+        if mode is None:
+            mode = logits.argmax(dim=1)
+        mode = torch.as_tensor(mode, device=r.device).long().reshape(-1)
+        ar = torch.arange(r.shape[0], device=r.device)
+        return r[ar, mode].contiguous(), sflow[ar, mode].contiguous()
+
+    def step_scale(self, device=None) -> torch.Tensor:
+        """(H,) metres per flow unit at each horizon step (``flow_scale``, or ``flow_scale * h / H``)."""
+        h = self.cfg.horizon
+        if self.cfg.step_scaled_flow:
+            return self.cfg.flow_scale * torch.arange(1, h + 1, device=device, dtype=torch.float32) / h
+        return torch.full((h,), float(self.cfg.flow_scale), device=device)
+
+    def forward_modes(self, batch: dict) -> dict:
+        """Every hypothesis: ``robot_flow`` (B, K, H, N_r, 3), ``scene_flow`` (B, K, H, N_s, 3) metres and
+        ``mode_logits`` (B, K) (None for the ``regression`` head, K = 1). Inputs as :meth:`forward`."""
         rh, sh, goal, sv, gv = self._inputs(batch)
         b, _, nr, _ = rh.shape
         ns, ng = sh.shape[2], goal.shape[1]
@@ -235,56 +301,98 @@ class DefWAM(nn.Module):
         point = self.backbone(point, extra)
         out = point.feat
         padded = out.new_zeros(b * tcount, out.shape[1]).index_copy(0, flat, out).view(b, tcount, -1)
-        h = self.cfg.horizon
+        h, k = self.cfg.horizon, self.cfg.modes
         robot_feat = padded[:, nr: 2 * nr]
         scene_feat = padded[:, 2 * nr + ns: 2 * nr + 2 * ns]
-        flows = self.head(torch.cat([robot_feat, scene_feat], dim=1)).float()  # (B, N_r + N_s, 3H)
-        flows = flows.view(b, nr + ns, h, 3).permute(0, 2, 1, 3) * self.cfg.flow_scale  # (B, H, N, 3)
-        robot_flow = flows[:, :, :nr]
-        scene_flow = flows[:, :, nr:] * sv[:, None, :, None]
-        return robot_flow.contiguous(), scene_flow.contiguous()
+        flows = self.head(torch.cat([robot_feat, scene_feat], dim=1)).float()  # (B, N_r + N_s, K * 3H)
+        scale = self.step_scale(flows.device)  # (H,)
+        flows = flows.view(b, nr + ns, k, h, 3).permute(0, 2, 3, 1, 4) * scale[:, None, None]  # (B, K, H, N, 3)
+        robot_flow = flows[:, :, :, :nr]
+        scene_flow = flows[:, :, :, nr:] * sv[:, None, None, :, None]
+        logits = None
+        if k > 1:
+            vmask = valid[..., None]
+            cnt = vmask.sum(dim=1).clamp(min=1)
+            mean = (padded * vmask).sum(dim=1) / cnt
+            mx = padded.masked_fill(~vmask, float("-inf")).amax(dim=1)
+            logits = self.mode_head(torch.cat([mean, mx], dim=1)).float()  # (B, K)
+        return {"robot_flow": robot_flow.contiguous(), "scene_flow": scene_flow.contiguous(), "mode_logits": logits}
+
 
     def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        """Huber flow loss (Eq. 2).
+        """Huber flow loss (Eq. 2), winner-takes-all over the hypotheses of the ``wta`` head.
 
         Args:
             batch: forward's keys plus ``robot_flow`` (B, H, N_r, 3) and ``scene_flow`` (B, H, N_s, 3) metres.
         Returns:
             (scalar loss, parts) with parts ``loss_robot`` / ``loss_scene`` (mean per-point loss of each kind),
-            ``robot_l2`` / ``scene_l2`` (mean displacement error, metres, over h and points) as floats.
+            ``robot_l2`` / ``scene_l2`` (mean displacement error, metres, over h and points) as floats; with
+            the ``wta`` head these are of the winning hypothesis, plus ``loss_mode`` (the logit cross-entropy)
+            and ``mode_acc`` (share of samples whose most likely mode is the winner).
         """
-        pred_r, pred_s = self(batch)
+        out = self.forward_modes(batch)
+        pred_r, pred_s, logits = out["robot_flow"], out["scene_flow"], out["mode_logits"]  # (B, K, H, N, 3)
         gt_r = _check_points("robot_flow", batch["robot_flow"], 4).to(pred_r.device).float()
         gt_s = _check_points("scene_flow", batch["scene_flow"], 4).to(pred_r.device).float()
-        if gt_r.shape != pred_r.shape or gt_s.shape != pred_s.shape:
-            raise ValueError(f"robot_flow must be {tuple(pred_r.shape)} and scene_flow {tuple(pred_s.shape)}, "
+        if gt_r.shape != pred_r[:, 0].shape or gt_s.shape != pred_s[:, 0].shape:
+            raise ValueError(f"robot_flow must be {tuple(pred_r[:, 0].shape)} and scene_flow {tuple(pred_s[:, 0].shape)}, "
                              f"got {tuple(gt_r.shape)} / {tuple(gt_s.shape)}")
         _check_finite({"robot_flow": gt_r, "scene_flow": gt_s})
         b, _, ns, _ = gt_s.shape
         sv = batch.get("scene_valid")
         sv = torch.ones(b, ns, dtype=torch.bool, device=pred_r.device) if sv is None else sv.to(pred_r.device).bool()
-        fs, d = self.cfg.flow_scale, self.cfg.huber_delta
-        per_r = F.huber_loss(pred_r / fs, gt_r / fs, reduction="none", delta=d).sum(dim=(1, 3))  # (B, N_r)
-        per_s = F.huber_loss(pred_s / fs, gt_s / fs, reduction="none", delta=d).sum(dim=(1, 3)) * sv  # (B, N_s)
-        n_r = per_r.numel()
-        n_s = sv.sum()
-        loss_r = per_r.mean()
-        loss_s = per_s.sum() / n_s.clamp(min=1)
-        if self.cfg.robot_only_loss:
-            loss = loss_r
+        d = self.cfg.huber_delta
+        fs = self.step_scale(pred_r.device)[None, None, :, None, None]  # (1, 1, H, 1, 1)
+        per_r = F.huber_loss(pred_r / fs, (gt_r[:, None] / fs).expand_as(pred_r), reduction="none", delta=d).sum(dim=(2, 4))  # (B, K, N_r)
+        per_s = F.huber_loss(pred_s / fs, (gt_s[:, None] / fs).expand_as(pred_s), reduction="none", delta=d).sum(dim=(2, 4))
+        per_s = per_s * sv[:, None]  # (B, K, N_s)
+        wr = float(self.cfg.robot_loss_weight)
+        nr = per_r.shape[2]
+        n_s_b = sv.sum(dim=1).float()  # (B,)
+        k = pred_r.shape[1]
+        if k == 1:
+            per_r1, per_s1 = per_r[:, 0], per_s[:, 0]
+            n_r = per_r1.numel()
+            n_s = sv.sum()
+            loss_r = per_r1.mean()
+            loss_s = per_s1.sum() / n_s.clamp(min=1)
+            if self.cfg.robot_only_loss:
+                loss = loss_r
+            elif wr == 1.0:
+                loss = (per_r1.sum() + per_s1.sum()) / (n_r + n_s)
+            else:
+                loss = (wr * per_r1.sum() + per_s1.sum()) / (wr * n_r + n_s)
+            win = torch.zeros(b, dtype=torch.long, device=pred_r.device)
+            parts = {}
         else:
-            loss = (per_r.sum() + per_s.sum()) / (n_r + n_s)
+            # per-sample, per-hypothesis loss; the winner is the hypothesis with the lowest one
+            if self.cfg.robot_only_loss:
+                per_k = per_r.mean(dim=2)  # (B, K)
+            else:
+                per_k = (wr * per_r.sum(dim=2) + per_s.sum(dim=2)) / (wr * nr + n_s_b)[:, None]
+            win = per_k.detach().argmin(dim=1)  # (B,)
+            ar = torch.arange(b, device=pred_r.device)
+            eps = float(self.cfg.wta_epsilon)
+            flow_loss = ((1.0 - eps) * per_k[ar, win] + eps * per_k.mean(dim=1)).mean()
+            loss_mode = F.cross_entropy(logits, win)
+            loss = flow_loss + float(self.cfg.mode_loss_weight) * loss_mode
+            loss_r = per_r[ar, win].mean()
+            loss_s = per_s[ar, win].sum() / sv.sum().clamp(min=1)
+            parts = {"loss_mode": float(loss_mode.detach()),
+                     "mode_acc": float((logits.detach().argmax(dim=1) == win).float().mean())}
         with torch.no_grad():
-            l2_r = (pred_r - gt_r).norm(dim=-1).mean()
-            l2_s = ((pred_s - gt_s).norm(dim=-1) * sv[:, None]).sum() / (n_s * gt_s.shape[1]).clamp(min=1)
+            ar = torch.arange(b, device=pred_r.device)
+            pr, ps = pred_r[ar, win], pred_s[ar, win]
+            l2_r = (pr - gt_r).norm(dim=-1).mean()
+            l2_s = ((ps - gt_s).norm(dim=-1) * sv[:, None]).sum() / (sv.sum() * gt_s.shape[1]).clamp(min=1)
         parts = {"loss_robot": float(loss_r.detach()), "loss_scene": float(loss_s.detach()),
-                 "robot_l2": float(l2_r), "scene_l2": float(l2_s)}
+                 "robot_l2": float(l2_r), "scene_l2": float(l2_s), **parts}
         return loss, parts
 
     @torch.no_grad()
     def predict(self, robot_hist: torch.Tensor, scene_hist: torch.Tensor, goal: torch.Tensor,
                 scene_valid: torch.Tensor | None = None, goal_valid: torch.Tensor | None = None,
-                **extra) -> tuple[torch.Tensor, torch.Tensor]:
+                mode: torch.Tensor | None = None, **extra) -> tuple[torch.Tensor, torch.Tensor]:
         """Inference in eval mode without gradients (the module's training flag is restored).
 
         Args:
@@ -292,10 +400,21 @@ class DefWAM(nn.Module):
             scene_hist: (B, 2, N_s, 3) scene points at [t-1, t].
             goal: (B, N_g, 3) goal points.
             scene_valid / goal_valid: optional (B, N_s) / (B, N_g) bool masks.
+            mode: optional (B,) long, the hypothesis to return (``wta`` head; default the most likely).
             extra: optional colour keys (see ``forward``).
         Returns:
             robot_flow (B, H, N_r, 3), scene_flow (B, H, N_s, 3), metres, on the model's device.
         """
+        return self._run_eval(lambda batch: self(batch, mode=mode), robot_hist, scene_hist, goal,
+                              scene_valid, goal_valid, extra)
+
+    @torch.no_grad()
+    def predict_modes(self, robot_hist, scene_hist, goal, scene_valid=None, goal_valid=None, **extra) -> dict:
+        """:meth:`forward_modes` in eval mode without gradients (inputs as :meth:`predict`): ``robot_flow``
+        (B, K, H, N_r, 3), ``scene_flow`` (B, K, H, N_s, 3), ``mode_logits`` (B, K) or None."""
+        return self._run_eval(self.forward_modes, robot_hist, scene_hist, goal, scene_valid, goal_valid, extra)
+
+    def _run_eval(self, fn, robot_hist, scene_hist, goal, scene_valid, goal_valid, extra):
         dev = next(self.parameters()).device
         to = lambda x: None if x is None else torch.as_tensor(x, device=dev)  # noqa: E731
         batch = {"robot_hist": to(robot_hist), "scene_hist": to(scene_hist), "goal": to(goal)}
@@ -307,6 +426,6 @@ class DefWAM(nn.Module):
         was = self.training
         self.eval()
         try:
-            return self(batch)
+            return fn(batch)
         finally:
             self.train(was)

@@ -12,7 +12,14 @@ on the method (baselines implement the same two calls).
    see :mod:`defwam.policy.steering`, and the chosen sample's depth-0 flow);
 3. IK targets ``P_t + flow_h`` for h = 1..H, solved by ``DLSIK`` warm-started from the current joints and
    then from each previous step's solution;
-4. grasp_h = predicted gripper width at step h < ``RobotConfig.grasp_threshold`` (gripper only);
+4. grasp (gripper only): the command of plan step h is read from the predicted gripper width's change over
+   that step, w(t+h+1) - w(t+h) (w(t) observed): closing -> closed, opening -> open, no change -> closed
+   iff w(t+h+1) < ``RobotConfig.grasp_threshold``. The command sent after frame t+h first shows in frame
+   t+h+1, and a closing finger needs two frames to cross the threshold, so thresholding the width alone
+   reads each grasp / release late (``grasp_rule="threshold"`` keeps that rule);
+4b. multimodal predictors (``predict_modes``, the ``wta`` head): the first plan takes the most likely mode;
+   later plans take, among modes with probability >= ``mode_min_prob``, the one whose robot path continues
+   the previous plan best (``mode_select="consistent"``), so the gripper does not flip between beads;
 5. receding horizon: the plan's first ``execute_steps`` (k) actions are executed, one per ``act`` call,
    then it replans from the newest observation.
 
@@ -34,7 +41,7 @@ import torch
 
 from .steering import Predictor, SteeringConfig, steer
 
-__all__ = ["Policy", "PolicyConfig", "DefWAMPolicy", "select_indices", "find_key"]
+__all__ = ["Policy", "PolicyConfig", "DefWAMPolicy", "grasp_commands", "select_indices", "find_key"]
 
 
 @runtime_checkable
@@ -60,6 +67,12 @@ class PolicyConfig:
     steering: :class:`SteeringConfig` (K samples, sigma, depth D, margins, seed).
     seed: seed of the scene / goal point subsampling (the steering offsets use ``steering.seed``).
     device: torch device for the model inputs and the IK ("cpu", "cuda", "cuda:0").
+    grasp_rule: "width-change" (default: a step's command from the predicted width change over it) or
+        "threshold" (predicted width at the step's end below the threshold; reads commands late).
+    grasp_change_eps: metres of predicted width change that count as closing / opening.
+    mode_select: multimodal predictors: "consistent" (continue the previous plan) or "likely" (always the
+        most likely mode).
+    mode_min_prob: modes less likely than this are never chosen by "consistent" (the most likely always can).
     """
 
     execute_steps: int = 2
@@ -69,6 +82,10 @@ class PolicyConfig:
     steering: SteeringConfig = field(default_factory=SteeringConfig)
     seed: int = 0
     device: str = "cpu"
+    grasp_rule: str = "width-change"
+    grasp_change_eps: float = 0.005
+    mode_select: str = "consistent"
+    mode_min_prob: float = 0.05
 
     def __post_init__(self):
         if isinstance(self.steering, dict):
@@ -81,6 +98,14 @@ class PolicyConfig:
                 raise ValueError(f"PolicyConfig.{name} must be None or an integer >= 1, got {v}")
         if not isinstance(self.device, str) or not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ValueError(f"PolicyConfig.device must be 'cpu' or 'cuda[:i]', got {self.device!r}")
+        if self.grasp_rule not in ("width-change", "threshold"):
+            raise ValueError(f"PolicyConfig.grasp_rule must be 'width-change' or 'threshold', got {self.grasp_rule!r}")
+        if self.mode_select not in ("consistent", "likely"):
+            raise ValueError(f"PolicyConfig.mode_select must be 'consistent' or 'likely', got {self.mode_select!r}")
+        if not (0.0 <= float(self.grasp_change_eps) < 0.1):
+            raise ValueError(f"PolicyConfig.grasp_change_eps must be in [0, 0.1) m, got {self.grasp_change_eps!r}")
+        if not (0.0 <= float(self.mode_min_prob) <= 1.0):
+            raise ValueError(f"PolicyConfig.mode_min_prob must be in [0, 1], got {self.mode_min_prob!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -104,6 +129,22 @@ def find_key(d, key: str, kind: type = int):
                 return kind(v)
             todo.extend(v for v in cur.values() if isinstance(v, dict))
     return None
+
+
+def grasp_commands(width, width_now, threshold: float, rule: str = "width-change", eps: float = 0.005):
+    """Grasp command (E, H) bool of each plan step from predicted gripper widths.
+
+    width: (E, H) predicted width (metres) at frames t+1 .. t+H; width_now: (E,) observed width at t.
+    "width-change": step h closes when the width falls by more than ``eps`` from frame t+h to t+h+1, opens
+    when it grows by more than ``eps``, else keeps closed iff the width at t+h+1 is below ``threshold``.
+    "threshold": closed iff the width at t+h+1 is below ``threshold``.
+    """
+    closed = width < threshold
+    if rule == "threshold":
+        return closed
+    before = torch.cat([width_now.reshape(-1, 1).to(width.dtype), width[:, :-1]], dim=1)
+    d = width - before
+    return torch.where(d < -eps, torch.ones_like(closed), torch.where(d > eps, torch.zeros_like(closed), closed))
 
 
 def select_indices(rng: np.random.Generator, candidates: np.ndarray, k: int | None) -> np.ndarray:
@@ -194,6 +235,7 @@ class DefWAMPolicy:
         self._prev_robot = np.array(obs.robot_points, dtype=np.float32, copy=True)
         self._prev_scene = np.array(obs.scene_points, dtype=np.float32, copy=True)
         self._plan = None
+        self._mode = None
         self.num_envs = E
 
     @property
@@ -239,12 +281,15 @@ class DefWAMPolicy:
         scene_hist = torch.stack([prev_s, cur_s], 1)
         t0 = time.perf_counter()
         steer_info = None
+        mode_info = None
         with torch.no_grad():
             if self.cfg.steer:
                 obst = [np.asarray(obs.obstacle_points[e], dtype=np.float32) for e in range(E)]
                 res = steer(self.predictor, robot_hist, scene_hist, self._goal_model, obst, self.cfg.steering, self._gen)
                 r_flow, s_flow = res.robot_flow, res.scene_flow
                 steer_info = [res.info(e) for e in range(E)]
+            elif self._multimodal():
+                r_flow, s_flow, mode_info = self._predict_mode(robot_hist, scene_hist, cur_r)
             else:
                 r_flow, s_flow = self.predictor.predict(robot_hist, scene_hist, self._goal_model)
             if dev.type == "cuda":
@@ -257,7 +302,8 @@ class DefWAMPolicy:
             H = targets.shape[1]
             if self.is_gripper:
                 width = self.robot.gripper_width(targets.reshape(E * H, *targets.shape[2:])).reshape(E, H)
-                grasp = width < float(self.robot.cfg.grasp_threshold)
+                grasp = grasp_commands(width, self.robot.gripper_width(cur_r), float(self.robot.cfg.grasp_threshold),
+                                       self.cfg.grasp_rule, float(self.cfg.grasp_change_eps))
             else:
                 width = torch.full((E, H), float("nan"), device=dev)
                 grasp = torch.zeros(E, H, dtype=torch.bool, device=dev)
@@ -277,7 +323,35 @@ class DefWAMPolicy:
         }
         if steer_info is not None:
             out["steering"] = steer_info
+        if mode_info is not None:
+            out.update(mode_info)
         return out
+
+    def _multimodal(self) -> bool:
+        cfg = getattr(self.predictor, "cfg", None)
+        return hasattr(self.predictor, "predict_modes") and int(getattr(cfg, "modes", 1)) > 1
+
+    def _predict_mode(self, robot_hist, scene_hist, cur_r):
+        """All modes -> the chosen one per env: (robot_flow (E,H,N_r,3), scene_flow (E,H,S,3), info)."""
+        out = self.predictor.predict_modes(robot_hist, scene_hist, self._goal_model)
+        rf, sf, logits = out["robot_flow"], out["scene_flow"], out["mode_logits"]  # (E, K, H, N, 3)
+        E, K = logits.shape
+        prob = torch.softmax(logits.float(), dim=1)
+        mode = prob.argmax(dim=1)
+        prev = self._plan
+        if self.cfg.mode_select == "consistent" and prev is not None and self._mode is not None:
+            s = int(self._plan_step)  # plan steps executed since the previous plan
+            H = rf.shape[2]
+            if s < H:
+                old = torch.as_tensor(prev["pred_robot"][:, s:], device=rf.device)  # (E, H-s, N_r, 3)
+                new = cur_r[:, None, None] + rf[:, :, : H - s]  # (E, K, H-s, N_r, 3)
+                cost = (new - old[:, None]).norm(dim=-1).mean(dim=(2, 3))  # (E, K) metres
+                allowed = (prob >= float(self.cfg.mode_min_prob)) | (torch.arange(K, device=rf.device)[None] == mode[:, None])
+                mode = cost.masked_fill(~allowed, float("inf")).argmin(dim=1)
+        self._mode = mode
+        ar = torch.arange(E, device=rf.device)
+        info = {"mode": mode.cpu().numpy().astype(np.int64), "mode_prob": prob.cpu().numpy().astype(np.float32)}
+        return rf[ar, mode], sf[ar, mode], info
 
     def act(self, observation):
         """One env step: returns ``(Action, info)``; replans every ``execute_steps`` calls.
