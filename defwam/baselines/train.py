@@ -1,0 +1,621 @@
+"""Training of the diffusion baselines (GC-DP3, SculptDiff) on the play dataset.
+
+``defwam train --method gc-dp3|sculptdiff ...`` lands in :func:`run_cli`; from Python:
+``train_baseline(BaselineTrainConfig(model=DiffusionConfig(...), ...), ds_train, ds_val, out_dir)`` with any
+map dataset of ``PlayDataset`` sample dicts (keys ``robot_hist``, ``scene_hist``, ``goal``, ``joints_hist``,
+``grasp_hist``, ``action_joints (H, dof)``, ``action_grasp (H,)``; the dataset's ``horizon`` = the model's H).
+
+Recipe (DP3): AdamW (lr 1e-4 in DP3, weight decay 1e-6), linear warm-up + cosine decay, gradient clipping,
+an EMA of the weights (power schedule 0.75, max 0.9999) that is what checkpoints hold for inference;
+denoising loss with ``diffusers``' DDPM noise schedule. Batches, noise and timesteps are pure functions of
+(seed, step), so ``--resume`` continues the same stream (raw weights, EMA and optimizer are saved).
+The action normaliser (per-joint min / max over the training samples' joint targets and states) is
+computed once at the start (``normalizer_samples`` samples) and saved in the weights.
+
+SculptDiff: before the policy is trained, its PointBERT encoder is pretrained for ``pretrain_steps`` by
+masked point modelling (Point-MAE style, :class:`~defwam.baselines.nets.PointMAE`) on the training
+samples' scene clouds (frame t) and goal clouds (``out/pretrain/`` keeps its log and weights; a resumed run
+reuses them). Then the whole network is trained, the encoder with ``encoder_lr_scale`` x the learning rate
+(or frozen with ``freeze_encoder``).
+
+Validation (every ``val_every`` steps, EMA weights, fixed noise): denoising loss on up to ``val_batches``
+batches, and closed-form action errors of DDIM samples for up to ``val_sample_count`` samples:
+``val_joint_err`` (mean |q_pred - q_true| over joints and the first ``execute_steps`` steps, radians) and
+``val_grasp_acc``. ``checkpoint_best`` = lowest ``val_joint_err``.
+
+Outputs in ``out_dir``: ``log.csv``, ``curves.png``, ``summary.json``, ``checkpoint_last/``, ``checkpoint_best/``
+(see :mod:`defwam.baselines.checkpoint`).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict, dataclass, field, fields
+
+__all__ = ["BaselineTrainConfig", "train_baseline", "pretrain_point_mae", "action_ranges", "run_cli", "LOG_FIELDS"]
+
+LOG_FIELDS = ["step", "lr", "loss", "loss_joints", "loss_grasp", "grad_norm", "ema_decay", "val_loss", "val_joint_err",
+              "val_grasp_acc", "elapsed_s", "samples_per_s"]
+
+
+def _model_cfg_cls():
+    from .model import DiffusionConfig
+
+    return DiffusionConfig
+
+
+@dataclass
+class BaselineTrainConfig:
+    """Training options of a diffusion baseline (saved in every checkpoint).
+
+    model: a :class:`~defwam.baselines.model.DiffusionConfig` (or its dict).
+    steps: optimisation steps; batch_size: samples per step.
+    lr: peak learning rate (AdamW); weight_decay: AdamW weight decay; betas: AdamW betas.
+    warmup_steps: linear warm-up steps; min_lr_ratio: final cosine learning rate / lr.
+    grad_clip: maximum gradient norm (0 = none).
+    ema: keep an EMA of the weights (saved as the inference weights); ema_power, ema_max: its decay
+        1 - (1 + step) ** -ema_power, capped at ema_max.
+    val_every: validate every this many steps (and at the end; 0 = only at the end); val_batches: batches
+        of the denoising validation loss; val_sample_count: samples whose actions are sampled for the action errors.
+    execute_steps: plan steps compared in ``val_joint_err`` (the executed part, DP3: 8).
+    ckpt_every: write checkpoint_last every this many steps (and at the end); log_every: CSV row interval.
+    seed: initialisation, batches, noise; device: "cpu" | "cuda" | "cuda:N"; num_workers: DataLoader workers.
+    normalizer_samples: training samples read to fit the per-joint action range.
+    pretrain_steps: SculptDiff masked-point-modelling pretraining steps (0 = none; ignored for gc-dp3).
+    pretrain_lr, pretrain_batch_size, mask_ratio: its learning rate, batch size (clouds) and masked share.
+    encoder_lr_scale: SculptDiff encoder learning rate relative to ``lr`` after pretraining.
+    freeze_encoder: SculptDiff: keep the pretrained encoder fixed.
+    progress: tqdm progress bar.
+    """
+
+    model: object = None
+    steps: int = 20000
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    betas: tuple = (0.95, 0.999)
+    warmup_steps: int = 500
+    min_lr_ratio: float = 0.0
+    grad_clip: float = 1.0
+    ema: bool = True
+    ema_power: float = 0.75
+    ema_max: float = 0.9999
+    val_every: int = 500
+    val_batches: int = 10
+    val_sample_count: int = 32
+    execute_steps: int = 8
+    ckpt_every: int = 1000
+    log_every: int = 10
+    seed: int = 0
+    device: str = "cpu"
+    num_workers: int = 0
+    normalizer_samples: int = 2048
+    pretrain_steps: int = 0
+    pretrain_lr: float = 1e-3
+    pretrain_batch_size: int = 32
+    mask_ratio: float = 0.6
+    encoder_lr_scale: float = 0.1
+    freeze_encoder: bool = False
+    progress: bool = True
+
+    def __post_init__(self):
+        DiffusionConfig = _model_cfg_cls()
+        if self.model is None:
+            self.model = DiffusionConfig()
+        if isinstance(self.model, dict):
+            self.model = DiffusionConfig.from_dict(self.model)
+        if not isinstance(self.model, DiffusionConfig):
+            raise ValueError(f"BaselineTrainConfig.model must be a DiffusionConfig, got {type(self.model).__name__}")
+        for name in ("steps", "batch_size", "log_every", "val_batches", "val_sample_count", "execute_steps",
+                     "normalizer_samples", "pretrain_batch_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"BaselineTrainConfig.{name} must be an int >= 1, got {v!r}")
+        for name in ("warmup_steps", "val_every", "ckpt_every", "num_workers", "pretrain_steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"BaselineTrainConfig.{name} must be an int >= 0, got {v!r}")
+        for name in ("lr", "pretrain_lr", "ema_power"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"BaselineTrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.weight_decay < 0 or self.grad_clip < 0 or not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"BaselineTrainConfig: weight_decay ({self.weight_decay}) and grad_clip ({self.grad_clip}) "
+                             f"must be >= 0, min_lr_ratio ({self.min_lr_ratio}) in [0, 1]")
+        if not 0 < self.ema_max < 1:
+            raise ValueError(f"BaselineTrainConfig.ema_max must be in (0, 1), got {self.ema_max!r}")
+        if not 0 < self.mask_ratio < 1:
+            raise ValueError(f"BaselineTrainConfig.mask_ratio must be in (0, 1), got {self.mask_ratio!r}")
+        if not self.encoder_lr_scale >= 0:
+            raise ValueError(f"BaselineTrainConfig.encoder_lr_scale must be >= 0, got {self.encoder_lr_scale!r}")
+        self.betas = tuple(float(b) for b in self.betas)
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"BaselineTrainConfig.betas must be two numbers in [0, 1), got {self.betas!r}")
+        if not (self.device == "cpu" or self.device == "cuda" or self.device.startswith("cuda:")):
+            raise ValueError(f"BaselineTrainConfig.device must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+        if self.execute_steps > self.model.horizon:
+            raise ValueError(f"BaselineTrainConfig.execute_steps ({self.execute_steps}) exceeds the horizon ({self.model.horizon})")
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["model"] = self.model.to_dict()
+        d["betas"] = list(self.betas)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BaselineTrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"BaselineTrainConfig: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+# ---------------------------------------------------------------------- helpers
+def lr_at(step: int, cfg: BaselineTrainConfig) -> float:
+    """Linear warm-up over ``warmup_steps`` then cosine decay to ``min_lr_ratio * lr`` at ``steps``."""
+    import math
+
+    warm = min(cfg.warmup_steps, cfg.steps)
+    if warm and step < warm:
+        return cfg.lr * (step + 1) / warm
+    prog = min(1.0, (step - warm) / max(1, cfg.steps - warm))
+    lo = cfg.lr * cfg.min_lr_ratio
+    return lo + 0.5 * (cfg.lr - lo) * (1 + math.cos(math.pi * prog))
+
+
+def batch_indices(n: int, batch_size: int, seed: int, step: int) -> list[tuple[int, int]]:
+    """(sample index, epoch) of batch ``step``: consecutive slices of per-epoch seeded permutations."""
+    import torch
+
+    out, cache = [], {}
+    for pos in range(step * batch_size, (step + 1) * batch_size):
+        epoch, i = divmod(pos, n)
+        if epoch not in cache:
+            cache[epoch] = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
+        out.append((int(cache[epoch][i]), epoch))
+    return out
+
+
+class _Steps:
+    """Batch sampler over steps [start, end) yielding (index, epoch) lists (see :func:`batch_indices`)."""
+
+    def __init__(self, n, batch_size, seed, start, end):
+        self.n, self.b, self.seed, self.start, self.end = n, batch_size, seed, start, end
+
+    def __iter__(self):
+        for s in range(self.start, self.end):
+            yield batch_indices(self.n, self.b, self.seed, s)
+
+    def __len__(self):
+        return max(0, self.end - self.start)
+
+
+class _EpochView:
+    """Map-style view indexed by (index, epoch): sets the dataset's subsampling epoch (if it has one)."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, key):
+        i, epoch = key
+        if callable(getattr(self.dataset, "set_epoch", None)):
+            self.dataset.set_epoch(int(epoch))
+        return self.dataset[int(i)]
+
+
+REQUIRED_KEYS = ("robot_hist", "scene_hist", "goal", "joints_hist", "grasp_hist", "action_joints", "action_grasp")
+
+
+def check_sample(sample: dict, cfg) -> None:
+    for k in REQUIRED_KEYS:
+        if k not in sample:
+            raise ValueError(f"baseline training samples need key {k!r} (got {sorted(sample)})")
+    H, dof = tuple(sample["action_joints"].shape)
+    if H != cfg.horizon:
+        raise ValueError(f"samples have {H} action steps, the model horizon is {cfg.horizon} (PlayDataset(horizon=...))")
+    if dof != cfg.dof:
+        raise ValueError(f"samples have {dof} joints, the model dof is {cfg.dof}")
+
+
+def action_ranges(dataset, max_samples: int = 2048):
+    """Per-joint (lo, hi) over ``action_joints`` and ``joints_hist`` of up to ``max_samples`` evenly spaced samples."""
+    import numpy as np
+    import torch
+
+    n = len(dataset)
+    idx = np.unique(np.linspace(0, n - 1, min(n, max_samples)).round().astype(int))
+    lo = hi = None
+    for i in idx:
+        s = dataset[int(i)]
+        q = torch.cat([torch.as_tensor(s["action_joints"]).float(), torch.as_tensor(s["joints_hist"]).float()], 0)
+        a, b = q.min(0).values, q.max(0).values
+        lo = a if lo is None else torch.minimum(lo, a)
+        hi = b if hi is None else torch.maximum(hi, b)
+    if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+        raise ValueError("non-finite joint values in the training data")
+    return lo, hi
+
+
+def _to(batch, device):
+    import torch
+
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def _plot(csv_path, png_path, columns=("loss", "val_loss")) -> None:
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    for c in columns:
+        pts = [(int(r["step"]), float(r[c])) for r in rows if r.get(c) not in (None, "")]
+        if pts:
+            ax[0].plot(*zip(*pts), label=c, marker="o" if c.startswith("val") else None, ms=3)
+    pts = [(int(r["step"]), float(r["val_joint_err"])) for r in rows if r.get("val_joint_err") not in (None, "")]
+    if pts:
+        ax[1].plot(*zip(*pts), marker="o", ms=3, label="val joint error (rad)")
+    for a in ax:
+        a.set_xlabel("step")
+        a.legend()
+    ax[0].set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=90)
+    plt.close(fig)
+
+
+class EMA:
+    """Exponential moving average of a module's parameters and buffers (DP3's power schedule)."""
+
+    def __init__(self, model, power: float = 0.75, max_decay: float = 0.9999):
+        import copy
+
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.power, self.max_decay, self.decay = power, max_decay, 0.0
+
+    def update(self, model, step: int) -> None:
+        import torch
+
+        self.decay = d = min(self.max_decay, max(0.0, 1 - (1 + step) ** -self.power))
+        with torch.no_grad():
+            for pe, p in zip(self.model.parameters(), model.parameters()):
+                pe.mul_(d).add_(p.detach(), alpha=1 - d)
+            for be, b in zip(self.model.buffers(), model.buffers()):
+                be.copy_(b)
+
+
+def evaluate(model, dataset, cfg: BaselineTrainConfig, device) -> dict:
+    """Validation figures (module docstring) with fixed noise (generator seeded by ``cfg.seed``)."""
+    import numpy as np
+    import torch
+    from torch.utils.data import DataLoader
+
+    was = model.training
+    model.eval()
+    g = torch.Generator().manual_seed(cfg.seed + 12345)
+    losses = []
+    loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False)
+    with torch.no_grad():
+        for i, b in enumerate(loader):
+            if i >= cfg.val_batches:
+                break
+            loss, _ = model.loss(_to(b, device), generator=g)
+            losses.append(float(loss))
+        n = len(dataset)
+        idx = np.unique(np.linspace(0, n - 1, min(n, cfg.val_sample_count)).round().astype(int)).tolist()
+        items = [dataset[i] for i in idx]
+        b = _to({k: torch.stack([torch.as_tensor(it[k]) for it in items]) for k in REQUIRED_KEYS}, device)
+        q, grasp = model.predict_actions(b, generator=torch.Generator().manual_seed(cfg.seed))
+        k = cfg.execute_steps
+        err = (q[:, :k] - b["action_joints"][:, :k].float()).abs().mean()
+        acc = (grasp[:, :k] == (b["action_grasp"][:, :k] > 0.5)).float().mean()
+    model.train(was)
+    return {"loss": float(np.mean(losses)) if losses else float("nan"), "joint_err": float(err), "grasp_acc": float(acc)}
+
+
+# ---------------------------------------------------------------------- pretraining
+def pretrain_point_mae(encoder, dataset, cfg: BaselineTrainConfig, out_dir, device) -> dict:
+    """Masked point modelling of ``encoder`` (a PointBERTEncoder) on scene (frame t) and goal clouds.
+
+    Writes ``out_dir/pretrain_log.csv`` and ``out_dir/encoder.safetensors`` + ``pretrain.json``; when those
+    exist already (a resumed run), loads the weights instead. Returns the pretraining summary dict.
+    """
+    import csv
+    import json
+    import time
+    from pathlib import Path
+
+    import torch
+    from safetensors.torch import load_file, save_file
+    from torch.utils.data import DataLoader
+
+    from .nets import PointMAE
+
+    out = Path(out_dir)
+    done = out / "pretrain.json"
+    if done.is_file() and (out / "encoder.safetensors").is_file():
+        encoder.load_state_dict(load_file(str(out / "encoder.safetensors"), device="cpu"))
+        return json.loads(done.read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed + 1)
+    mae = PointMAE(encoder, mask_ratio=cfg.mask_ratio).to(device).train()
+    opt = torch.optim.AdamW(mae.parameters(), lr=cfg.pretrain_lr, weight_decay=0.05)
+    half = max(1, cfg.pretrain_batch_size // 2)  # each sample gives its scene (frame t) and its goal cloud
+    loader = DataLoader(_EpochView(dataset), batch_sampler=_Steps(len(dataset), half, cfg.seed + 7, 0, cfg.pretrain_steps),
+                        num_workers=cfg.num_workers)
+    t0 = time.perf_counter()
+    rows, first = [], None
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.pretrain_steps, desc="pretrain (masked points)", dynamic_ncols=True, mininterval=1.0)
+    for step, b in enumerate(loader):
+        lr = cfg.pretrain_lr * min(1.0, (step + 1) / max(1, cfg.pretrain_steps // 10))
+        for gr in opt.param_groups:
+            gr["lr"] = lr
+        scene = b["scene_hist"][:, 1].float()
+        goal = b["goal"].float()
+        n = min(scene.shape[1], goal.shape[1])
+        clouds = torch.cat([scene[:, :n], goal[:, :n]], 0).to(device)
+        clouds = (clouds - torch.tensor((0.5, 0.0, 0.2), device=device)) / 0.3
+        loss = mae.loss(clouds, generator=torch.Generator().manual_seed(cfg.seed * 7919 + step))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(mae.parameters(), 1.0)
+        opt.step()
+        v = float(loss.detach())
+        first = v if first is None else first
+        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.pretrain_steps:
+            rows.append({"step": step + 1, "lr": lr, "loss": v, "elapsed_s": round(time.perf_counter() - t0, 3)})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{v:.4f}", refresh=False)
+    if bar is not None:
+        bar.close()
+    with open(out / "pretrain_log.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "lr", "loss", "elapsed_s"])
+        w.writeheader()
+        w.writerows(rows)
+    save_file({k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}, str(out / "encoder.safetensors"))
+    summary = {"steps": cfg.pretrain_steps, "mask_ratio": cfg.mask_ratio, "first_loss": first,
+               "final_loss": rows[-1]["loss"] if rows else None, "wall_s": time.perf_counter() - t0,
+               "method": "Point-MAE-style masked point modelling on the play scenes (departure: SculptDiff uses a "
+                         "ShapeNet-pretrained PointBERT)"}
+    done.write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+# ---------------------------------------------------------------------- train
+def train_baseline(config: BaselineTrainConfig, dataset_train, dataset_val=None, out_dir="runs/gc-dp3",
+                   resume: bool = False, data_config: dict | None = None, stop_after: int | None = None,
+                   task: str | None = None):
+    """Train a diffusion baseline (module docstring). Returns ``(model with EMA weights, summary)``;
+    summary: ``step``, ``final_train_loss``, ``val``, ``best_val`` (lowest val joint error), ``pretrain``, ``out_dir``."""
+    import csv
+    import json
+    import time
+    from pathlib import Path
+
+    import torch
+    from torch.utils.data import DataLoader
+
+    from .checkpoint import load_baseline_checkpoint, load_train_state, save_baseline_checkpoint
+    from .model import GoalDiffusionPolicy
+
+    if not isinstance(config, BaselineTrainConfig):
+        raise ValueError(f"config must be a BaselineTrainConfig, got {type(config).__name__}")
+    if len(dataset_train) == 0:
+        raise ValueError("the training dataset is empty")
+    mcfg = config.model
+    check_sample(dataset_train[0], mcfg)
+    if dataset_val is not None and len(dataset_val) == 0:
+        dataset_val = None
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    device = torch.device(config.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but CUDA is not available")
+    last_dir, best_dir = out / "checkpoint_last", out / "checkpoint_best"
+
+    torch.manual_seed(config.seed)
+    model = GoalDiffusionPolicy(mcfg)
+    start_step, best_val, pre_summary = 0, float("inf"), None
+    opt_state = ema_state = None
+    if resume:
+        if not (last_dir / "config.json").is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {last_dir}")
+        ema_model, info = load_baseline_checkpoint(last_dir)
+        if info["model_config"] != mcfg.to_dict():
+            raise ValueError(f"resume: {last_dir} has a different model config than the one passed")
+        raw, opt_state = load_train_state(last_dir)
+        model.load_state_dict(raw if raw is not None else ema_model.state_dict())
+        ema_state = ema_model.state_dict()
+        start_step = int(info["step"])
+        best_val = float(info.get("best_val") or float("inf"))
+        pre_summary = info.get("pretrain")
+        data_config = data_config if data_config is not None else info.get("data_config")
+        task = task or info.get("task")
+    else:
+        lo, hi = action_ranges(dataset_train, config.normalizer_samples)
+        model.set_normalizer(lo, hi)
+        if mcfg.method == "sculptdiff" and config.pretrain_steps > 0:
+            pre_summary = pretrain_point_mae(model.point_encoder, dataset_train, config, out / "pretrain", device)
+    model.to(device).train()
+
+    enc_params = list(model.point_encoder.parameters()) if mcfg.method == "sculptdiff" else []
+    enc_ids = {id(p) for p in enc_params}
+    if config.freeze_encoder and enc_params:
+        for p in enc_params:
+            p.requires_grad_(False)
+    rest = [p for p in model.parameters() if id(p) not in enc_ids]
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if enc_params and not config.freeze_encoder:
+        scale = config.encoder_lr_scale if pre_summary else 1.0  # from scratch: full learning rate
+        groups.append({"params": enc_params, "lr_scale": scale})
+    opt = torch.optim.AdamW(groups, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
+    if opt_state is not None:
+        opt.load_state_dict(opt_state)
+    ema = EMA(model, config.ema_power, config.ema_max) if config.ema else None
+    if ema is not None and ema_state is not None:
+        ema.model.load_state_dict(ema_state)
+
+    csv_path = out / "log.csv"
+    rows = []
+    if resume and csv_path.is_file():
+        with open(csv_path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start_step]
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+        w.writeheader()
+        w.writerows({k: r.get(k, "") for k in LOG_FIELDS} for r in rows)
+
+    end_step = config.steps if stop_after is None else min(config.steps, start_step + max(0, int(stop_after)))
+    loader = DataLoader(_EpochView(dataset_train), batch_sampler=_Steps(len(dataset_train), config.batch_size, config.seed,
+                                                                       start_step, end_step),
+                        num_workers=config.num_workers, pin_memory=device.type == "cuda")
+    extra_base = {"task": task, "train_config": config.to_dict(), "data_config": data_config, "pretrain": pre_summary}
+
+    def infer_model():
+        return ema.model if ema is not None else model
+
+    def checkpoint(step, target, val):
+        save_baseline_checkpoint(target, infer_model(), extra={**extra_base, "step": step, "best_val": best_val,
+                                                               "val": val, "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+                                 raw_state=model.state_dict() if target == last_dir else None,
+                                 optimizer=opt if target == last_dir else None)
+
+    bar = None
+    if config.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.steps, initial=start_step, desc=f"train {mcfg.method}", dynamic_ncols=True, mininterval=1.0)
+    t0 = time.perf_counter()
+    step, last_loss, last_val = start_step, float("nan"), None
+    clip = config.grad_clip if config.grad_clip > 0 else float("inf")
+    for s, batch in zip(range(start_step, end_step), loader):
+        lr = lr_at(s, config)
+        for gr in opt.param_groups:
+            gr["lr"] = lr * gr.get("lr_scale", 1.0)
+        batch = _to(batch, device)
+        loss, parts = model.loss(batch, generator=torch.Generator().manual_seed(config.seed * 1_000_003 + 7 * s + 1))
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite loss {float(loss)} at step {s}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], clip)
+        opt.step()
+        step = s + 1
+        if ema is not None:
+            ema.update(model, s)
+        last_loss = float(loss.detach())
+        row = None
+        if step % config.log_every == 0 or step == config.steps:
+            el = time.perf_counter() - t0
+            row = {"step": step, "lr": lr, "loss": last_loss, **parts, "grad_norm": float(gn),
+                   "ema_decay": ema.decay if ema is not None else "", "elapsed_s": round(el, 3),
+                   "samples_per_s": round((step - start_step) * config.batch_size / max(el, 1e-9), 3)}
+        do_val = dataset_val is not None and ((config.val_every and step % config.val_every == 0) or step == config.steps)
+        if do_val:
+            last_val = evaluate(infer_model(), dataset_val, config, device)
+            row = row or {"step": step, "lr": lr, "loss": last_loss, **parts, "grad_norm": float(gn)}
+            row.update({f"val_{k}": v for k, v in last_val.items()})
+            if last_val["joint_err"] < best_val:
+                best_val = last_val["joint_err"]
+                checkpoint(step, best_dir, last_val)
+        if row is not None:
+            with open(csv_path, "a", newline="") as f:
+                csv.DictWriter(f, fieldnames=LOG_FIELDS).writerow({k: row.get(k, "") for k in LOG_FIELDS})
+        if (config.ckpt_every and step % config.ckpt_every == 0) or step == end_step:
+            checkpoint(step, last_dir, last_val)
+        if bar is not None:
+            bar.update(1)
+            post = {"loss": f"{last_loss:.4f}"}
+            if last_val:
+                post["val_err"] = f"{last_val['joint_err']:.3f}"
+            bar.set_postfix(post, refresh=False)
+    if bar is not None:
+        bar.close()
+    if dataset_val is None and not best_dir.exists() and step == config.steps:
+        checkpoint(step, best_dir, None)
+    try:
+        _plot(csv_path, out / "curves.png")
+    except Exception as e:  # pragma: no cover - plotting is a convenience
+        print(f"curves.png not written: {e}")
+    summary = {"method": mcfg.method, "step": step, "final_train_loss": last_loss, "val": last_val,
+               "best_val_joint_err": best_val if best_val < float("inf") else None, "pretrain": pre_summary,
+               "out_dir": str(out)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return infer_model(), summary
+
+
+# ---------------------------------------------------------------------- CLI (through `defwam train --method`)
+def add_baseline_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the diffusion baselines, added to ``defwam train`` (only argparse is imported here)."""
+    g = parser.add_argument_group("diffusion baselines (--method gc-dp3 | sculptdiff)")
+    g.add_argument("--action-horizon", type=int, default=16, help="predicted action steps H (DP3: 16)")
+    g.add_argument("--inference-steps", type=int, default=10, help="DDIM steps at inference (DP3: 10)")
+    g.add_argument("--train-timesteps", type=int, default=100, help="diffusion steps of the noise schedule (DP3: 100)")
+    g.add_argument("--baseline-lr", type=float, default=None, help="learning rate of the baselines (default: --lr)")
+    g.add_argument("--pretrain-steps", type=int, default=2000, help="SculptDiff masked-point pretraining steps (0: none)")
+    g.add_argument("--freeze-encoder", action="store_true", help="SculptDiff: keep the pretrained encoder fixed")
+    g.add_argument("--no-ema", action="store_true", help="no EMA of the weights")
+
+
+def run_cli(args) -> int:
+    """``defwam train --method gc-dp3|sculptdiff``: PlayDataset(horizon=--action-horizon) -> train_baseline."""
+    import json
+    from pathlib import Path
+
+    import torch
+
+    from defwam.data import PlayDataset
+
+    from .model import DiffusionConfig
+
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
+    root = Path(args.data)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--data: no such directory: {root}")
+    for name in ("steps", "batch_size", "action_horizon", "inference_steps", "train_timesteps"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.pretrain_steps < 0:
+        raise ValueError(f"--pretrain-steps must be >= 0, got {args.pretrain_steps}")
+    kw = dict(horizon=args.action_horizon, num_scene_points=args.num_scene_points, num_goal_points=args.num_goal_points,
+              seed=args.seed, visible_only=bool(getattr(args, "visible_only", False)))
+    ds_train = PlayDataset(root, "train", **kw)
+    ds_val = PlayDataset(root, "val", **kw)
+    if len(ds_train) == 0:
+        raise ValueError(f"{root}: no training samples with horizon {args.action_horizon} (episodes too short?)")
+    dof = int(ds_train[0]["action_joints"].shape[1])
+    mcfg = DiffusionConfig(method=args.method, preset=args.preset, dof=dof, horizon=args.action_horizon,
+                           num_inference_steps=args.inference_steps, num_train_timesteps=args.train_timesteps)
+    cfg = BaselineTrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch_size,
+                              lr=args.baseline_lr if args.baseline_lr is not None else args.lr,
+                              warmup_steps=args.warmup_steps, val_every=args.val_every, val_batches=args.val_batches,
+                              ckpt_every=args.ckpt_every, log_every=args.log_every, seed=args.seed, device=args.device,
+                              num_workers=args.workers, pretrain_steps=args.pretrain_steps if args.method == "sculptdiff" else 0,
+                              freeze_encoder=args.freeze_encoder, ema=not args.no_ema, progress=not args.no_progress,
+                              execute_steps=min(8, args.action_horizon))
+    meta = getattr(ds_train, "meta", None) or {}
+    data_config = {"root": str(root.resolve()), **ds_train.cfg.to_dict(), "meta": meta}
+    data_config.pop("split", None)
+    print(f"train {args.method}: {len(ds_train)} samples, val: {len(ds_val)} samples, preset {args.preset}, "
+          f"H={args.action_horizon}, dof={dof}, device {args.device}")
+    _, summary = train_baseline(cfg, ds_train, ds_val if len(ds_val) else None, args.out, resume=args.resume,
+                                data_config=json.loads(json.dumps(data_config, default=str)),
+                                stop_after=args.stop_after, task=meta.get("task"))
+    print(json.dumps(summary))
+    return 0
