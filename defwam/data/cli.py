@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="processes, each with a disjoint set of episode ids (default 1)")
     parser.add_argument("--device", default="cpu", help="simulator / IK device: cpu or cuda[:i] (default cpu)")
     parser.add_argument("--steps", type=int, default=100, help="recorded control steps per episode at 10 Hz (default 100)")
+    parser.add_argument("--action-noise", type=float, default=0.0,
+                        help="corrective data: std (m) of an AR(1) offset on the executed TCP targets (default 0)")
+    parser.add_argument("--action-noise-corr", type=float, default=0.8, help="AR(1) coefficient of that offset (default 0.8)")
     parser.add_argument("--batch", type=int, default=1, help="environments stepped together per process (default 1)")
     parser.add_argument("--partial", action="store_true", help="record partial (camera-visible) observation masks")
     parser.add_argument("--home-start", action="store_true", help="start every episode from the home pose (default: random start configuration)")
@@ -57,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = DatagenConfig(task=args.env, episodes=args.episodes, out=args.out, seed=args.seed, workers=args.workers,
                         device=args.device, steps=args.steps, batch=args.batch, partial=args.partial,
+                        action_noise=args.action_noise, action_noise_corr=args.action_noise_corr,
                         random_start=not args.home_start, hang_share=args.hang_share, threads=args.threads)
     res = generate(cfg, progress=not args.no_progress)
     c = res["counts"]

@@ -51,6 +51,9 @@ class DatagenConfig:
         threads: torch threads per process.
         env_overrides: extra keyword arguments for ``defwam.sim.make_env`` (EnvConfig fields).
         policy: overrides of the task's play-program config (RopePlayConfig / GranularPlayConfig fields).
+        action_noise: corrective-data noise: std (m) of the AR(1) offset on executed TCP targets
+            (``PlayPolicyConfig.tcp_noise``; 0 = none).
+        action_noise_corr: its AR(1) coefficient per step.
     """
 
     task: str = "rope"
@@ -67,6 +70,8 @@ class DatagenConfig:
     threads: int = 1
     env_overrides: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)
+    action_noise: float = 0.0
+    action_noise_corr: float = 0.8
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -85,6 +90,10 @@ class DatagenConfig:
             raise ValueError(f"hang_share must be in [0, 1], got {self.hang_share!r}")
         if not isinstance(self.threads, int) or self.threads < 1:
             raise ValueError(f"threads must be an int >= 1, got {self.threads!r}")
+        if not (0.0 <= float(self.action_noise) <= 0.05):
+            raise ValueError(f"action_noise must be in [0, 0.05] m, got {self.action_noise!r}")
+        if not (0.0 <= float(self.action_noise_corr) < 1.0):
+            raise ValueError(f"action_noise_corr must be in [0, 1), got {self.action_noise_corr!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
         clash = {"task", "num_envs", "device", "partial"} & set(self.env_overrides)
@@ -222,7 +231,9 @@ def run_batch(env, robot, cfg: DatagenConfig, episode_ids: list[int]) -> list[st
         hang_flags.append(hang)
         programs.append(name)
     pos, yaw = tcp_pos_yaw(robot, obs.joints)
-    policy = ScriptedPlayPolicy(robot, factories, rngs, obs, pos, yaw, gripper, cfg=PlayPolicyConfig(wind_down=min(10, cfg.steps // 5)),
+    policy = ScriptedPlayPolicy(robot, factories, rngs, obs, pos, yaw, gripper, cfg=PlayPolicyConfig(wind_down=min(10, cfg.steps // 5),
+                                tcp_noise=float(cfg.action_noise), tcp_noise_corr=float(cfg.action_noise_corr),
+                                noise_seed=int(seeds[0])),
                                 obstacles_fn=obstacles_fn, total_steps=cfg.steps)
     rec = _Recorder()
     rec.frame(obs)

@@ -212,6 +212,12 @@ class PlayPolicyConfig:
         wind_down: final control steps of an episode spent releasing and retreating (0 = none).
         open_width: finger opening (one finger, metres) commanded while the gripper is open.
         closed_width: finger opening commanded while closed (the simulator stops the finger at the rope).
+        tcp_noise: corrective-data noise (DART-style): std, metres, of an AR(1) offset added to the EXECUTED
+            TCP target of every step (0 = none). The follower's own commanded TCP stays on its plan, so the
+            next steps pull the robot back: the data shows recoveries from states off the nominal path.
+        tcp_noise_corr: AR(1) coefficient of that offset per step (0 = white; 0.8 = deviations persisting
+            ~5 steps); the stationary std is ``tcp_noise``.
+        noise_seed: seed of the noise stream (per policy instance; generate.py derives it per episode batch).
     """
 
     yaw_rate: float = 1.2
@@ -220,6 +226,9 @@ class PlayPolicyConfig:
     wind_down: int = 10
     open_width: float = 0.04
     closed_width: float = 0.0
+    tcp_noise: float = 0.0
+    tcp_noise_corr: float = 0.8
+    noise_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.yaw_rate <= 0:
@@ -230,6 +239,10 @@ class PlayPolicyConfig:
             raise ValueError(f"wind_down must be >= 0, got {self.wind_down}")
         if self.max_settle < 0:
             raise ValueError(f"max_settle must be >= 0, got {self.max_settle}")
+        if not (0.0 <= self.tcp_noise <= 0.05):
+            raise ValueError(f"tcp_noise must be in [0, 0.05] m, got {self.tcp_noise}")
+        if not (0.0 <= self.tcp_noise_corr < 1.0):
+            raise ValueError(f"tcp_noise_corr must be in [0, 1), got {self.tcp_noise_corr}")
 
 
 class ScriptedPlayPolicy:
@@ -262,6 +275,8 @@ class ScriptedPlayPolicy:
         E = len(factories)
         self.E = E
         self.q_prev = np.asarray(first_obs.joints, dtype=np.float32).copy()
+        self._noise = np.zeros((E, 3))
+        self._noise_rng = np.random.default_rng([int(self.cfg.noise_seed), 991])
         self.runners = []
         for e in range(E):
             view = self._view(first_obs, e, tcp_start[e], float(yaw_start[e]))
@@ -304,6 +319,12 @@ class ScriptedPlayPolicy:
             view = self._view(obs, e, r.pos, r.yaw)
             pos[e], yaw[e], grasp[e], phase[e] = r.step(view, float(q_err[e]), self.dt, c.yaw_rate, c.settle_tol, c.max_settle)
         opening = np.where(grasp, c.closed_width, c.open_width).astype(np.float32) if self.gripper else None
+        if c.tcp_noise > 0:
+            a = c.tcp_noise_corr
+            self._noise = a * self._noise + math.sqrt(1 - a * a) * c.tcp_noise * self._noise_rng.standard_normal((E, 3))
+            off = self._noise.copy()
+            off[:, 2] = np.maximum(off[:, 2], -0.5 * c.tcp_noise)  # never push much below the planned height
+            pos = pos + off
         q = solve_tcp_q(self.robot, pos, yaw, self.q_prev, opening)
         self.q_prev = q
         return q, grasp if self.gripper else np.zeros(E, dtype=bool), phase

@@ -1,0 +1,212 @@
+"""Does DefWAM learn from play data? Small-data, closed-loop proof (issue 11), CPU, one thread.
+
+    python bench/learn.py                       # both heads, the default (<= 20 min on the 2-core sandbox)
+    python bench/learn.py --heads wta --steps 600 --quick
+
+Builds its own data (rope play, ``--train-episodes`` episodes for training + ``--heldout-episodes`` for the
+goal-swap probe), trains a ``tiny`` DefWAM per head, then measures for each head:
+
+- ``overfit_final_over_init_median``: closed loop (the real rope simulator, IK, grasp extraction) on the
+  training episodes' own start/goal pairs (exact starts); median over pairs of final / initial per-particle
+  L2 to the goal. Target <= 0.4.
+- ``goal_swap_sensitivity``: on held-out samples, mean |predicted 8-step robot motion (own goal) -
+  motion (another episode's goal)| / mean |motion (own goal)|; motion = the mean robot-point displacement
+  at step H. Target >= 0.5.
+- ``grasp_success_rate``: share of those closed-loop runs in which the gripper held a bead at some step.
+- ``velocity_dependence``: mean |motion(history [P_{t-1}, P_t]) - motion(history [P_t, P_t])| / mean |motion|
+  on held-out samples (how much the prediction rests on the velocity it sees).
+
+Prints a table and, as the last line, one JSON object with every figure per head.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]  # bench/*.py must not shadow stdlib modules
+sys.path.insert(0, str(_HERE.parent))
+
+
+def make_data(root: Path, episodes: int, steps: int, seed: int, noise: float, batch: int) -> float:
+    from defwam.data.generate import DatagenConfig, generate
+
+    t0 = time.perf_counter()
+    generate(DatagenConfig(task="rope", episodes=episodes, steps=steps, out=str(root), seed=seed, batch=batch,
+                           action_noise=noise), progress=False)
+    return time.perf_counter() - t0
+
+
+def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, dict]:
+    import torch
+
+    from defwam.data import PlayDataset
+    from defwam.model import DefWAMConfig
+    from defwam.train import TrainConfig, train
+
+    mcfg = DefWAMConfig(preset="tiny", horizon=args.horizon, head=head, num_modes=args.num_modes,
+                        step_scaled_flow=args.step_scaled, robot_loss_weight=args.robot_loss_weight,
+                        huber_delta=args.huber_delta)
+    cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch, lr=args.lr, warmup_steps=min(100, args.steps // 10),
+                      val_every=0, ckpt_every=args.steps, log_every=max(1, args.steps // 20), seed=args.seed,
+                      augment=args.augment, tensorboard=False, progress=False)
+    ds = PlayDataset(data, "all", horizon=args.horizon, seed=args.seed, goal_final_prob=args.goal_final_prob,
+                     goal_release_prob=args.goal_release_prob, rest_start=args.rest_start,
+                     history_dropout=args.history_dropout)
+    torch.manual_seed(args.seed)
+    t0 = time.perf_counter()
+    model, summary = train(cfg, ds, None, str(out), data_config={"root": str(data), **ds.cfg.to_dict()})
+    return model.eval(), time.perf_counter() - t0, {"samples": len(ds), **{k: summary.get(k) for k in ("final_loss", "samples_per_s") if k in summary}}
+
+
+def closed_loop(model, data: Path, args) -> dict:
+    """Closed loop on the dataset's own start/goal pairs, all episodes batched in one env."""
+    import torch
+
+    from defwam.data import goals_from_dataset
+    from defwam.policy import DefWAMPolicy, PolicyConfig
+    from defwam.policy.rollout import RolloutConfig, run_rollouts
+    from defwam.sim import make_env
+
+    specs = goals_from_dataset(data, split="all")
+    E = len(specs)
+    env = make_env("rope", num_envs=E)
+    pol = DefWAMPolicy(model, env.robot, PolicyConfig(execute_steps=args.execute_steps, seed=args.seed))
+    sc = {"particles": np.stack([s.start_scene_points for s in specs]).astype(np.float64),
+          "q": np.stack([s.start_joints for s in specs]).astype(np.float64)}
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        recs = run_rollouts(env, pol, np.stack([s.goal_points for s in specs]), task="rope",
+                            cfg=RolloutConfig(max_steps=args.rollout_steps, patience=args.patience),
+                            seeds=[s.seed for s in specs], scene_config=sc)
+    ratio, init, final, grasped = [], [], [], []
+    for r in recs:
+        s = r.summary
+        init.append(float(s["initial_distance"]))
+        final.append(float(s["final_distance"]))
+        ratio.append(final[-1] / max(init[-1], 1e-9))
+        grasped.append(bool(np.asarray(r["held"]).any()))
+    return {"final_over_init": ratio, "init_l2": init, "final_l2": final, "grasped": grasped,
+            "final_over_init_median": float(np.median(ratio)), "grasp_success_rate": float(np.mean(grasped)),
+            "rollout_s": time.perf_counter() - t0}
+
+
+def probes(model, heldout: Path, args) -> dict:
+    """Goal-swap sensitivity and velocity dependence on held-out samples."""
+    import torch
+
+    from defwam.data import PlayDataset
+
+    ds = PlayDataset(heldout, "all", horizon=args.horizon, seed=123)
+    rng = np.random.default_rng(0)
+    idx = rng.choice(len(ds), size=min(args.probe_samples, len(ds)), replace=False)
+    samples = [ds[int(i)] for i in idx]
+    rh = torch.stack([s["robot_hist"] for s in samples])
+    sh = torch.stack([s["scene_hist"] for s in samples])
+    goal = torch.stack([s["goal"] for s in samples])
+    ep = np.array([int(s["episode"]) for s in samples])
+    # swapped goal: the goal of a sample from another episode
+    perm = np.array([next(j for j in np.roll(np.arange(len(ep)), -k - 1) if ep[j] != ep[k]) if (ep != ep[k]).any() else k
+                     for k in range(len(ep))])
+    with torch.no_grad():
+        def motion(r, s, g):
+            out = []
+            for a in range(0, len(r), 16):
+                f, _ = model.predict(r[a:a + 16], s[a:a + 16], g[a:a + 16])
+                out.append(f[:, -1].mean(dim=1))  # (B, 3) mean robot displacement at step H
+            return torch.cat(out)
+
+        own = motion(rh, sh, goal)
+        swap = motion(rh, sh, goal[perm])
+        still = motion(torch.stack([rh[:, 1], rh[:, 1]], 1), torch.stack([sh[:, 1], sh[:, 1]], 1), goal)
+        gt = torch.stack([s["robot_flow"][-1].mean(dim=0) for s in samples])
+    mag = own.norm(dim=1).mean()
+    return {"goal_swap_sensitivity": float((own - swap).norm(dim=1).mean() / mag.clamp(min=1e-9)),
+            "velocity_dependence": float((own - still).norm(dim=1).mean() / mag.clamp(min=1e-9)),
+            "motion_cm": float(mag) * 100, "motion_gt_cm": float(gt.norm(dim=1).mean()) * 100,
+            "motion_err_cm": float((own - gt).norm(dim=1).mean()) * 100}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--heads", default="wta,regression")
+    ap.add_argument("--train-episodes", type=int, default=8)
+    ap.add_argument("--heldout-episodes", type=int, default=16)
+    ap.add_argument("--episode-steps", type=int, default=40)
+    ap.add_argument("--action-noise", type=float, default=0.0, help="corrective-data noise of the training data (m)")
+    ap.add_argument("--steps", type=int, default=1500, help="training steps per head")
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--horizon", type=int, default=8)
+    ap.add_argument("--num-modes", type=int, default=6)
+    ap.add_argument("--huber-delta", type=float, default=1.0)
+    ap.add_argument("--robot-loss-weight", type=float, default=1.0)
+    ap.add_argument("--step-scaled", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--goal-final-prob", type=float, default=0.5)
+    ap.add_argument("--goal-release-prob", type=float, default=0.5)
+    ap.add_argument("--rest-start", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--history-dropout", type=float, default=0.2)
+    ap.add_argument("--augment", action=argparse.BooleanOptionalAction, default=False)
+    ap.add_argument("--execute-steps", type=int, default=2)
+    ap.add_argument("--rollout-steps", type=int, default=60)
+    ap.add_argument("--patience", type=int, default=40)
+    ap.add_argument("--probe-samples", type=int, default=96)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--workdir", default=None, help="keep data and runs here (default: a temp dir)")
+    ap.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
+    args = ap.parse_args()
+    if args.quick:
+        args.steps, args.train_episodes, args.heldout_episodes, args.probe_samples = 60, 2, 2, 16
+        args.rollout_steps, args.patience = 10, 0
+    import torch
+
+    torch.set_num_threads(args.threads)
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="defwam-learn-"))
+    work.mkdir(parents=True, exist_ok=True)
+    t_all = time.perf_counter()
+    tr, ho = work / "train", work / "heldout"
+    gen_s = make_data(tr, args.train_episodes, args.episode_steps, args.seed, args.action_noise, args.train_episodes)
+    gen_s += make_data(ho, args.heldout_episodes, args.episode_steps, args.seed + 10_000, 0.0, min(8, args.heldout_episodes))
+    results = {}
+    for head in [h for h in args.heads.split(",") if h]:
+        model, train_s, tinfo = train_head(head, tr, work / f"run_{head}", args)
+        cl = closed_loop(model, tr, args)
+        pr = probes(model, ho, args)
+        results[head] = {"overfit_final_over_init_median": cl["final_over_init_median"],
+                         "grasp_success_rate": cl["grasp_success_rate"], **pr,
+                         "final_over_init": [round(v, 3) for v in cl["final_over_init"]],
+                         "init_l2_cm": [round(100 * v, 2) for v in cl["init_l2"]],
+                         "final_l2_cm": [round(100 * v, 2) for v in cl["final_l2"]],
+                         "train_s": round(train_s, 1), "rollout_s": round(cl["rollout_s"], 1), **tinfo}
+        r = results[head]
+        print(f"[{head}] final/init median {r['overfit_final_over_init_median']:.3f}  grasp {r['grasp_success_rate']:.2f}  "
+              f"goal-swap {r['goal_swap_sensitivity']:.3f}  velocity-dep {r['velocity_dependence']:.3f}  "
+              f"motion {r['motion_cm']:.2f} cm (gt {r['motion_gt_cm']:.2f}, err {r['motion_err_cm']:.2f})  "
+              f"train {train_s:.0f} s  rollout {cl['rollout_s']:.0f} s", flush=True)
+    print()
+    print(f"{'head':<12}{'final/init med':>16}{'grasp':>8}{'goal-swap':>11}{'vel-dep':>9}{'motion err cm':>15}")
+    for head, r in results.items():
+        print(f"{head:<12}{r['overfit_final_over_init_median']:>16.3f}{r['grasp_success_rate']:>8.2f}"
+              f"{r['goal_swap_sensitivity']:>11.3f}{r['velocity_dependence']:>9.3f}{r['motion_err_cm']:>15.2f}")
+    out = {"bench": "learn", "device": "cpu", "threads": args.threads, "datagen_s": round(gen_s, 1),
+           "total_s": round(time.perf_counter() - t_all, 1),
+           "settings": {k: v for k, v in vars(args).items() if k not in ("workdir",)}, "heads": results}
+    for head, r in results.items():  # flat headline figures
+        for k in ("overfit_final_over_init_median", "goal_swap_sensitivity", "grasp_success_rate"):
+            out[f"{k}_{head}"] = r[k]
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,183 @@
+"""Issue 11 (make DefWAM learn): the multimodal head, goal relabelling, rest starts, history dropout, corrective
+noise in play, and the policy's mode selection — each against the real model / simulator / dataset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from defwam.model.defwam import DefWAM, DefWAMConfig
+
+
+def _toy_batch(b, rng, sign):
+    """One fixed cloud; the robot flow target is +x or -x (per sample), growing linearly with h."""
+    g = torch.Generator().manual_seed(0)
+    rh = (torch.rand(1, 2, 16, 3, generator=g) * 0.1 + torch.tensor([0.45, -0.05, 0.05])).expand(b, -1, -1, -1)
+    sh = (torch.rand(1, 2, 12, 3, generator=g) * 0.1 + torch.tensor([0.45, -0.05, 0.0])).expand(b, -1, -1, -1)
+    goal = (torch.rand(1, 12, 3, generator=g) * 0.1 + torch.tensor([0.45, -0.05, 0.0])).expand(b, -1, -1)
+    h = torch.arange(1, 5, dtype=torch.float32).view(1, 4, 1, 1)
+    d = torch.as_tensor(sign, dtype=torch.float32).view(b, 1, 1, 1) * torch.tensor([0.02, 0.0, 0.0])
+    return {"robot_hist": rh.contiguous(), "scene_hist": sh.contiguous(), "goal": goal.contiguous(),
+            "robot_flow": (h * d).expand(b, 4, 16, 3).contiguous(), "scene_flow": torch.zeros(b, 4, 12, 3)}
+
+
+@pytest.mark.parametrize("head", ["wta", "regression"])
+def test_wta_head_keeps_both_modes_where_regression_averages(head):
+    """Same input, two continuations (+x / -x, 8 cm at h = 4): the WTA head's hypotheses cover both within
+    1 cm with ~50/50 mode probabilities; the regressor predicts something in between (>= 3 cm off both)."""
+    torch.manual_seed(0)
+    m = DefWAM(DefWAMConfig(preset="tiny", horizon=4, head=head, num_modes=2, drop_path=0.0, shuffle_orders=False))
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    rng = np.random.default_rng(0)
+    for _ in range(120):
+        sign = rng.choice([-1.0, 1.0], size=8)
+        loss, parts = m.loss(_toy_batch(8, rng, sign))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    b = _toy_batch(1, rng, [1.0])
+    m.eval()
+    with torch.no_grad():
+        out = m.forward_modes(b)
+    end = out["robot_flow"][0, :, -1].mean(dim=1)[:, 0]  # (K,) x displacement at h = 4
+    if head == "wta":
+        assert out["robot_flow"].shape == (1, 2, 4, 16, 3) and out["mode_logits"].shape == (1, 2)
+        assert sorted(end.tolist())[0] < -0.07 and sorted(end.tolist())[1] > 0.07, end
+        p = torch.softmax(out["mode_logits"], dim=1)[0]
+        assert 0.2 < float(p[0]) < 0.8, p
+        # forward / predict return the most likely mode, or the one asked for
+        r, _ = m.predict(b["robot_hist"], b["scene_hist"], b["goal"], mode=torch.tensor([1]))
+        assert torch.allclose(r, out["robot_flow"][:, 1])
+        assert {"loss_mode", "mode_acc"} <= set(parts)
+    else:
+        # between the modes, far from both (the averaged motion that makes the gripper hover between beads)
+        assert out["mode_logits"] is None and abs(float(end[0])) < 0.05, end
+
+
+def test_step_scaled_flow_and_robot_weight_change_the_loss_not_the_output_units():
+    torch.manual_seed(0)
+    base = DefWAM(DefWAMConfig(preset="tiny", horizon=4))
+    scaled = DefWAM(DefWAMConfig(preset="tiny", horizon=4, step_scaled_flow=True, robot_loss_weight=4.0))
+    scaled.load_state_dict(base.state_dict())
+    assert torch.allclose(scaled.step_scale(), torch.tensor([0.0125, 0.025, 0.0375, 0.05]))
+    b = _toy_batch(2, None, [1.0, -1.0])
+    with torch.no_grad():
+        r0, _ = base.predict(b["robot_hist"], b["scene_hist"], b["goal"])
+        r1, _ = scaled.predict(b["robot_hist"], b["scene_hist"], b["goal"])
+    # same weights: step h's output is scaled by h / H (metres out either way)
+    assert torch.allclose(r1, r0 * (torch.arange(1, 5).view(1, 4, 1, 1) / 4), atol=1e-6)
+    for bad in ({"head": "mdn"}, {"head": "wta", "num_modes": 1}, {"wta_epsilon": 1.0}, {"robot_loss_weight": -1}):
+        with pytest.raises(ValueError):
+            DefWAMConfig(preset="tiny", **bad)
+
+
+@pytest.fixture(scope="module")
+def rope_data(tmp_path_factory):
+    from defwam.data.generate import DatagenConfig, generate
+
+    root = tmp_path_factory.mktemp("learn") / "rope"
+    generate(DatagenConfig(task="rope", episodes=2, steps=40, out=str(root), seed=3, batch=2), progress=False)
+    return root
+
+
+def test_rest_starts_history_dropout_and_goal_relabelling(rope_data):
+    from defwam.data import PlayDataset, storage
+
+    plain = PlayDataset(rope_data, "all", horizon=4)
+    ds = PlayDataset(rope_data, "all", horizon=4, rest_start=True)
+    assert len(ds) == len(plain) + 2 and 0 not in plain.index[:, 1]
+    s0 = ds[0]
+    assert int(s0["t"]) == 0 and torch.equal(s0["robot_hist"][0], s0["robot_hist"][1])
+    assert torch.equal(s0["scene_hist"][0], s0["scene_hist"][1])
+    g = storage.open_episode(rope_data, 0)
+    rp = np.asarray(g["robot_points"][:])
+    assert np.allclose(s0["robot_flow"].numpy(), rp[1:5] - rp[0], atol=1e-6)
+
+    drop = PlayDataset(rope_data, "all", horizon=4, history_dropout=0.5)
+    still = [torch.equal(drop[i]["robot_hist"][0], drop[i]["robot_hist"][1]) for i in range(len(drop))]
+    moving = [not torch.equal(plain[i]["robot_hist"][0], plain[i]["robot_hist"][1]) for i in range(len(plain))]
+    frac = np.mean([s for s, mv in zip(still, moving) if mv])
+    assert 0.3 < frac < 0.7, frac
+    # the flows are unchanged by history dropout (targets are from t)
+    assert torch.equal(drop[5]["robot_flow"], plain[5]["robot_flow"])
+
+    # the paper's relabelling (default): the final frame
+    T = plain.num_frames(0)
+    assert all(int(plain[i]["goal_frame"]) == T - 1 for i in range(0, len(plain), 7))
+    # the uniform t + delta rule: goal = scene at that frame, delta in [H, T-1-t]
+    uni = PlayDataset(rope_data, "all", horizon=4, goal_final_prob=0.0, goal_release_prob=0.0)
+    sp = np.asarray(g["scene_points"][:])
+    frames = []
+    for i in range(len(uni)):
+        s = uni[i]
+        if int(s["episode"]) != 0:
+            continue
+        t, f = int(s["t"]), int(s["goal_frame"])
+        assert min(t + 4, T - 1) <= f <= T - 1
+        frames.append(f)
+        assert np.allclose(np.sort(s["goal"].numpy(), axis=0), np.sort(sp[f], axis=0))
+    assert len(set(frames)) > 5
+    # "after the next release": the frame release_settle steps after the first open-after-closed command
+    rel = PlayDataset(rope_data, "all", horizon=4, goal_final_prob=0.0, goal_release_prob=1.0, release_settle=3)
+    ag = np.asarray(g["action_grasp"][:], bool)
+    release = np.flatnonzero(ag[:-1] & ~ag[1:]) + 1
+    assert release.size >= 1
+    s = rel[1]
+    assert int(s["goal_frame"]) == max(int(s["t"]) + 4, int(release[0]) + 3)
+
+
+def test_corrective_noise_perturbs_the_executed_path_reproducibly(tmp_path):
+    from defwam.data import storage
+    from defwam.data.generate import DatagenConfig, generate
+
+    def run(name, noise, seed=4):
+        root = tmp_path / name
+        generate(DatagenConfig(task="rope", episodes=1, steps=30, out=str(root), seed=seed, action_noise=noise), progress=False)
+        return np.asarray(storage.open_episode(root, 0)["robot_points"][:])
+
+    clean, noisy, again = run("a", 0.0), run("b", 0.01), run("c", 0.01)
+    assert np.array_equal(noisy, again)
+    dev = np.linalg.norm(noisy - clean, axis=-1).mean(-1)
+    assert dev[0] == 0 and 0.002 < dev[1:].mean() < 0.03, dev
+    with pytest.raises(ValueError):
+        DatagenConfig(task="rope", action_noise=0.5)
+
+
+class _TwoModes:
+    """A multimodal predictor: mode 0 moves the robot +y, mode 1 -y; the likelier mode alternates per call."""
+
+    def __init__(self):
+        self.cfg = type("C", (), {"modes": 2})()
+        self.calls = 0
+
+    def predict_modes(self, rh, sh, goal):
+        self.calls += 1
+        B, _, nr, _ = rh.shape
+        h = torch.arange(1, 5, dtype=torch.float32).view(1, 1, 4, 1, 1)
+        d = torch.tensor([[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]).view(1, 2, 1, 1, 3)
+        rf = (h * d).expand(B, 2, 4, nr, 3).clone()
+        lg = torch.tensor([[1.0, 0.0]] if self.calls % 2 else [[0.0, 1.0]]).expand(B, 2)
+        return {"robot_flow": rf, "scene_flow": torch.zeros(B, 2, 4, sh.shape[2], 3), "mode_logits": lg}
+
+
+@pytest.mark.parametrize("select", ["consistent", "likely"])
+def test_policy_keeps_one_mode_across_replans(select):
+    from defwam.policy.policy import DefWAMPolicy, PolicyConfig
+    from defwam.robot import RobotConfig, RobotModel
+    from defwam.sim.types import Observation
+
+    robot = RobotModel(RobotConfig(kind="gripper"))
+    q = robot.home_q[None]
+    obs = Observation(robot_points=robot.fk_points(q).numpy(), scene_points=np.full((1, 8, 3), 0.5, np.float32),
+                      visible=np.ones((1, 8), bool), obstacle_points=np.zeros((1, 0, 3), np.float32),
+                      joints=q.numpy(), grasp=np.zeros(1, bool), held=np.zeros((1, 8), bool),
+                      particle_vel=np.zeros((1, 8, 3), np.float32), t=0)
+    pol = DefWAMPolicy(_TwoModes(), robot, PolicyConfig(execute_steps=1, mode_select=select))
+    pol.reset(obs, obs.scene_points[0])
+    modes = []
+    for _ in range(4):
+        _, info = pol.act(obs)
+        modes.append(int(info["plan"]["mode"][0]))
+    assert modes[0] == 0
+    assert modes == ([0, 0, 0, 0] if select == "consistent" else [0, 1, 0, 1])
