@@ -1,163 +1,137 @@
 """FastAPI routes: a thin face over :class:`app.service.Service` (OpenAPI docs at ``/docs``).
 
-Every body is a pydantic model; point clouds are checked for shape, NaN/inf, emptiness, size and the
-workspace (by the service), and any refusal is a 4xx with a ``detail`` message saying what is wrong.
-Nothing is written before all inputs of a request are valid.
+Every body is a pydantic model (:mod:`app.schemas`); point clouds are checked for shape, NaN/inf, emptiness,
+size and the workspace (by the service), and any refusal is a 4xx with a ``detail`` message saying what is
+wrong. Nothing is written before all inputs of a request are valid.
+
+Bounded work: request bodies are capped before they are parsed (:class:`app.guard.BodyLimitMiddleware`, 413),
+JSON bodies are parsed and validated in a worker thread (not on the event loop), uploads are parsed in a
+worker thread, the job queue is bounded (429 with ``Retry-After``). Every request passes
+:class:`app.guard.Guard` (Host / Origin allow-list; the access token when one is set).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Literal
 
-from fastapi import FastAPI, File, Request, UploadFile
+from fastapi import Depends, FastAPI, File, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import ValidationError
+from pydantic.json_schema import models_json_schema
+from starlette.concurrency import run_in_threadpool
 
 from app import goal_edit
-from app.service import RendererUnavailable, Service, ServiceError
-from app.store import NotFound, StoreError
+from app.guard import BodyLimitMiddleware, Guard, GuardMiddleware
+from app.schemas import (  # noqa: F401 - re-exported for callers of the old names
+    BODY_MODELS,
+    ERROR_RESPONSES,
+    CameraIn,
+    GoalIn,
+    GoalPut,
+    RolloutRequest,
+    ScreenshotRequest,
+    SessionCreate,
+    SessionPatch,
+    SteeringIn,
+    Strict,
+    Vec3,
+    check_ply_header,
+)
+from app.service import Conflict, QueueFull, RendererUnavailable, Service, ServiceError
+from app.store import Damaged, NotFound, StoreError
 
-Vec3 = tuple[float, float, float]
-
-
-def _finite_cloud(v):
-    if v is None:
-        return v
-    if len(v) == 0:
-        raise ValueError("point cloud is empty")
-    if len(v) > goal_edit.MAX_POINTS:
-        raise ValueError(f"too many points ({len(v)} > {goal_edit.MAX_POINTS})")
-    for i, p in enumerate(v):
-        if not all(math.isfinite(c) for c in p):
-            raise ValueError(f"point {i} contains NaN or inf")
-    return v
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class CameraIn(Strict):
-    """Camera: position and look-at point in metres (world frame, z up), vertical field of view in degrees."""
-
-    position: Vec3 | None = None
-    look_at: Vec3 | None = None
-    fov: float | None = Field(None, gt=5, lt=120)
-
-    @field_validator("position", "look_at")
-    @classmethod
-    def _fin(cls, v):
-        if v is not None and not all(math.isfinite(c) for c in v):
-            raise ValueError("must be finite")
-        return v
+MAX_BODY_BYTES = 16 * 1024 * 1024
+"""Default cap on JSON request bodies (a 200,000-point goal at full float precision is ~13 MB)."""
+MAX_UPLOAD_BYTES = 64 * 1024 * 1024
+"""Default cap on goal file uploads (multipart)."""
 
 
-class GoalIn(Strict):
-    """One goal: exactly one of the session's goal (``session: true``), a preset name, or points (N_s, 3)."""
-
-    session: bool | None = None
-    preset: str | None = Field(None, max_length=64)
-    points: list[Vec3] | None = None
-    name: str | None = Field(None, max_length=64)
-
-    _check_points = field_validator("points")(classmethod(lambda cls, v: _finite_cloud(v)))
-
-    @model_validator(mode="after")
-    def _one(self):
-        n = sum(x is not None and x is not False for x in (self.session, self.preset, self.points))
-        if n != 1:
-            raise ValueError("a goal needs exactly one of 'session', 'preset' or 'points'")
-        return self
+def _parse_body(model, raw: bytes):
+    """JSON bytes -> ``model`` (run in a worker thread); problems raise :class:`RequestValidationError`."""
+    try:
+        obj = json.loads(raw) if raw else None
+    except (ValueError, RecursionError) as exc:
+        raise RequestValidationError([{"type": "json_invalid", "loc": ("body",), "msg": f"invalid JSON: {exc}"[:300]}]) from None
+    if obj is None:
+        raise RequestValidationError([{"type": "missing", "loc": ("body",), "msg": "a JSON object body is required"}])
+    try:
+        return model.model_validate(obj)
+    except ValidationError as exc:
+        raise RequestValidationError([dict(e, loc=("body", *e.get("loc", ()))) for e in exc.errors(include_url=False)]) from None
 
 
-class SessionCreate(Strict):
-    task: Literal["rope", "rope-hang", "granular"]
-    seed: int = Field(0, ge=0, lt=2**31)
-    name: str = Field("", max_length=200)
-    notes: str = Field("", max_length=10000)
-    goal_preset: str | None = Field(None, max_length=64)
-    goal: list[Vec3] | None = None
-    scene_config: dict | None = None
-    camera: CameraIn | None = None
+def json_body(model):
+    """A dependency giving the request body as ``model``, parsed and validated off the event loop."""
 
-    _check_goal = field_validator("goal")(classmethod(lambda cls, v: _finite_cloud(v)))
+    async def dep(request: Request):
+        raw = await request.body()
+        return await run_in_threadpool(_parse_body, model, raw)
+
+    return Depends(dep)
 
 
-class SessionPatch(Strict):
-    name: str | None = Field(None, max_length=200)
-    notes: str | None = Field(None, max_length=10000)
-    camera: CameraIn | None = None
-
-
-class GoalPut(Strict):
-    points: list[Vec3]
-    name: str = Field("custom", max_length=64)
-
-    _check_points = field_validator("points")(classmethod(lambda cls, v: _finite_cloud(v)))
-
-
-class SteeringIn(Strict):
-    enabled: bool = False
-    num_samples: int = Field(8, ge=1, le=64)
-    sigma: float = Field(0.01, ge=0.0, le=0.2)
-    depth: int = Field(2, ge=1, le=16)
-
-
-class RolloutRequest(Strict):
-    """A batch of rollouts: every goal x every seed becomes one job."""
-
-    session_id: str = Field(..., max_length=64)
-    goals: list[GoalIn] | None = Field(None, max_length=64)
-    seeds: list[int] | None = Field(None, max_length=64)
-    max_steps: int = Field(40, ge=1, le=2000)
-    steering: SteeringIn = Field(default_factory=SteeringIn)
-    checkpoint: str | None = Field(None, max_length=128)
-    label: str = Field("", max_length=200)
-
-    @field_validator("seeds")
-    @classmethod
-    def _seeds(cls, v):
-        if v is not None:
-            if len(v) == 0:
-                raise ValueError("seeds must not be empty")
-            if any(s < 0 or s >= 2**31 for s in v):
-                raise ValueError("seeds must be in [0, 2^31)")
-        return v
-
-
-class ScreenshotRequest(Strict):
-    session_id: str = Field(..., max_length=64)
-    rollout_id: str | None = Field(None, max_length=64)
-    step: int = Field(0, ge=0)
-    depth: int = Field(0, ge=0, le=64)
-    camera: CameraIn | None = None
-    width: int = Field(1280, ge=64, le=1920)
-    height: int = Field(720, ge=64, le=1080)
-    save: bool = True
+def _body_doc(model) -> dict:
+    return {"requestBody": {"required": True, "content": {"application/json": {
+        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}
 
 
 def _cam(c: CameraIn | None) -> dict | None:
     return None if c is None else c.model_dump(exclude_none=True)
 
 
-def create_app(service: Service) -> FastAPI:
-    """The FastAPI application over ``service``."""
-    app = FastAPI(title="defwam inspector API", version="0.1.0",
-                  description="Sessions, batch rollouts and screenshots of the DefWAM inspector.")
+def create_app(service: Service, *, guard: Guard | None | Literal[False] = None, max_body_bytes: int = MAX_BODY_BYTES,
+               max_upload_bytes: int = MAX_UPLOAD_BYTES) -> FastAPI:
+    """The FastAPI application over ``service``.
+
+    Args:
+        guard: Host / Origin / token checks (default: loopback only, no token; ``False``: none, for in-process
+            use behind another guard).
+        max_body_bytes: cap on JSON bodies (413 beyond), checked before parsing.
+        max_upload_bytes: cap on goal uploads (413 beyond).
+    """
+    if guard is None:
+        guard = Guard("127.0.0.1")
+    app = FastAPI(title="defwam inspector API", version="0.2.0", responses=ERROR_RESPONSES,
+                  description="Sessions, batch rollouts and screenshots of the DefWAM inspector. Every refusal is a 4xx "
+                              "with a `detail` message; 422 answers add per-field `errors`.")
+    app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes, max_upload_bytes=max_upload_bytes)
+    if guard:
+        app.add_middleware(GuardMiddleware, guard=guard)  # added last = outermost: checked before the body is read
+
+    def err(status: int, exc: Exception, headers: dict | None = None) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)[:2000]}, status_code=status, headers=headers)
 
     @app.exception_handler(ServiceError)
     async def _svc(_: Request, exc: ServiceError):
-        return JSONResponse({"detail": str(exc)}, status_code=503 if isinstance(exc, RendererUnavailable) else 422)
+        return err(503 if isinstance(exc, RendererUnavailable) else 422, exc)
+
+    @app.exception_handler(QueueFull)
+    async def _full(_: Request, exc: QueueFull):
+        return err(429, exc, {"Retry-After": str(int(math.ceil(exc.retry_after)))})
+
+    @app.exception_handler(Conflict)
+    async def _conflict(_: Request, exc: Conflict):
+        return err(409, exc)
 
     @app.exception_handler(NotFound)
     async def _nf(_: Request, exc: NotFound):
-        return JSONResponse({"detail": str(exc)}, status_code=404)
+        return err(404, exc)
+
+    @app.exception_handler(Damaged)
+    async def _damaged(_: Request, exc: Damaged):
+        return err(409, exc)
 
     @app.exception_handler(StoreError)
     async def _st(_: Request, exc: StoreError):
-        return JSONResponse({"detail": str(exc)}, status_code=400)
+        return err(400, exc)
+
+    @app.exception_handler(goal_edit.GoalError)
+    async def _goal(_: Request, exc: goal_edit.GoalError):
+        return err(422, exc)
 
     @app.exception_handler(RequestValidationError)
     async def _val(_: Request, exc: RequestValidationError):
@@ -178,7 +152,7 @@ def create_app(service: Service) -> FastAPI:
         return service.tasks()
 
     @app.get("/api/presets")
-    def list_presets(task: str | None = None):
+    def list_presets(task: str | None = Query(None, max_length=64)):
         from app import presets
 
         ts = [task] if task else list(presets.TASKS)
@@ -188,21 +162,22 @@ def create_app(service: Service) -> FastAPI:
             raise ServiceError(str(exc)) from None
 
     @app.get("/api/presets/{task}/{name}")
-    def get_preset(task: str, name: str, session_id: str | None = None):
+    def get_preset(task: str, name: str, session_id: str | None = Query(None, max_length=64)):
         obst = service.get_session(session_id).get("obstacles") if session_id else None
         pts = service.preset(task, name, obstacles=obst)
         return {"task": task, "name": name, "points": pts.tolist()}
 
     @app.get("/api/checkpoints")
-    def checkpoints(task: str | None = None):
+    def checkpoints(task: str | None = Query(None, max_length=64)):
         return service.checkpoints(task)
 
     @app.get("/api/sessions")
     def list_sessions():
+        """All sessions; a damaged one is listed as ``{"id", "broken": true, "error"}``."""
         return service.list_sessions()
 
-    @app.post("/api/sessions", status_code=201)
-    def create_session(body: SessionCreate):
+    @app.post("/api/sessions", status_code=201, openapi_extra=_body_doc(SessionCreate))
+    def create_session(body: SessionCreate = json_body(SessionCreate)):
         meta = service.create_session(
             body.task, seed=body.seed, scene_config=body.scene_config, goal=body.goal, goal_preset=body.goal_preset,
             name=body.name, notes=body.notes, camera=_cam(body.camera))
@@ -215,8 +190,8 @@ def create_app(service: Service) -> FastAPI:
             meta = dict(meta, arrays={k: v.tolist() for k, v in service.session_arrays(sid).items()})
         return meta
 
-    @app.patch("/api/sessions/{sid}")
-    def patch_session(sid: str, body: SessionPatch):
+    @app.patch("/api/sessions/{sid}", openapi_extra=_body_doc(SessionPatch))
+    def patch_session(sid: str, body: SessionPatch = json_body(SessionPatch)):
         return service.update_session(sid, name=body.name, notes=body.notes, camera=_cam(body.camera))
 
     @app.delete("/api/sessions/{sid}", status_code=204)
@@ -235,20 +210,28 @@ def create_app(service: Service) -> FastAPI:
                             headers={"Content-Disposition": f'attachment; filename="{sid}-goal.ply"'})
         return {"points": pts.tolist()}
 
-    @app.put("/api/sessions/{sid}/goal")
-    def put_goal(sid: str, body: GoalPut):
+    @app.put("/api/sessions/{sid}/goal", openapi_extra=_body_doc(GoalPut))
+    def put_goal(sid: str, body: GoalPut = json_body(GoalPut)):
         return service.set_goal(sid, body.points, goal_name=body.name)
+
+    def _load_upload(sid: str, filename: str, data: bytes) -> dict:
+        service.get_session(sid)  # 404 / 409 before parsing
+        try:
+            if filename.lower().endswith(".ply"):
+                check_ply_header(filename, data)
+            pts = goal_edit.load_points_file(filename, data)
+        except goal_edit.GoalError as exc:
+            raise ServiceError(str(exc)) from None
+        except Exception as exc:  # any other parser failure is still the file's fault
+            raise ServiceError(f"{filename}: could not read the file ({type(exc).__name__}: {exc})"[:500]) from None
+        return service.set_goal(sid, pts, goal_name=f"upload:{filename[:40]}")
 
     @app.post("/api/sessions/{sid}/goal/upload")
     async def upload_goal(sid: str, file: UploadFile = File(...)):
-        data = await file.read(64 * 1024 * 1024 + 1)
-        if len(data) > 64 * 1024 * 1024:
-            raise ServiceError("file too large (> 64 MiB)")
-        try:
-            pts = goal_edit.load_points_file(file.filename or "upload", data)
-        except goal_edit.GoalError as exc:
-            raise ServiceError(str(exc)) from None
-        return service.set_goal(sid, pts, goal_name=f"upload:{(file.filename or '')[:40]}")
+        data = await file.read(max_upload_bytes + 1)
+        if len(data) > max_upload_bytes:
+            raise ServiceError(f"file too large (> {max_upload_bytes} bytes)")
+        return await run_in_threadpool(_load_upload, sid, (file.filename or "upload")[:200], data)
 
     @app.get("/api/sessions/{sid}/rollouts/{rid}")
     def get_rollout(sid: str, rid: str, arrays: bool = False):
@@ -266,7 +249,13 @@ def create_app(service: Service) -> FastAPI:
     def get_rollout_file(sid: str, rid: str, fname: Literal["record.npz", "record.json"]):
         npz, js = service.store.rollout_files(sid, rid)
         p = npz if fname == "record.npz" else js
-        return Response(p.read_bytes(), media_type="application/octet-stream" if fname.endswith("npz") else "application/json",
+        if not p.is_file():
+            raise NotFound(f"rollout {rid!r} of session {sid!r}: {fname} is missing")
+        try:
+            data = p.read_bytes()
+        except OSError as exc:
+            raise NotFound(f"rollout {rid!r}: {fname} cannot be read ({exc})") from None
+        return Response(data, media_type="application/octet-stream" if fname.endswith("npz") else "application/json",
                         headers={"Content-Disposition": f'attachment; filename="{sid}-{rid}-{fname}"'})
 
     @app.get("/api/sessions/{sid}/screenshots/{name}")
@@ -276,18 +265,24 @@ def create_app(service: Service) -> FastAPI:
             raise NotFound(f"screenshot {name!r} not found")
         return Response(p.read_bytes(), media_type="image/png")
 
-    @app.post("/api/rollouts", status_code=202)
-    def post_rollouts(body: RolloutRequest):
+    @app.post("/api/rollouts", status_code=202, openapi_extra=_body_doc(RolloutRequest))
+    def post_rollouts(body: RolloutRequest = json_body(RolloutRequest)):
         jobs = service.submit_rollouts(
             body.session_id,
-            goals=[g.model_dump(exclude_none=True) for g in body.goals] if body.goals else None,
+            goals=[g.model_dump(exclude_none=True) for g in body.goals] if body.goals is not None else None,
             seeds=body.seeds, max_steps=body.max_steps, steering=body.steering.model_dump(),
             checkpoint=body.checkpoint, label=body.label)
         return {"job_ids": [j.id for j in jobs], "jobs": [f"/api/jobs/{j.id}" for j in jobs]}
 
     @app.get("/api/jobs")
-    def list_jobs():
-        return [j.public() for j in service.jobs.list()]
+    def list_jobs(status: Literal["queued", "running", "done", "failed", "cancelled"] | None = None,
+                  session_id: str | None = Query(None, max_length=64),
+                  limit: int = Query(100, ge=1, le=1000, description="newest first")):
+        """Jobs, newest first (at most ``limit``; the server keeps a bounded history of finished jobs)."""
+        jobs = [j for j in service.jobs.list() if (status is None or j.status == status)
+                and (session_id is None or j.spec.session_id == session_id)]
+        jobs.sort(key=lambda j: j.created, reverse=True)
+        return [j.public() for j in jobs[:limit]]
 
     @app.get("/api/jobs/{job_id}")
     def get_job(job_id: str):
@@ -300,8 +295,9 @@ def create_app(service: Service) -> FastAPI:
     def cancel_job(job_id: str):
         return service.cancel_job(job_id)
 
-    @app.post("/api/screenshots", responses={200: {"content": {"image/png": {}}}})
-    def post_screenshot(body: ScreenshotRequest):
+    @app.post("/api/screenshots", responses={200: {"content": {"image/png": {}}}, 503: {"model": ERROR_RESPONSES[404]["model"],
+              "description": "No screenshot renderer"}}, openapi_extra=_body_doc(ScreenshotRequest))
+    def post_screenshot(body: ScreenshotRequest = json_body(ScreenshotRequest)):
         png, info = service.screenshot(
             body.session_id, rollout_id=body.rollout_id, step=body.step, depth=body.depth, camera=_cam(body.camera),
             width=body.width, height=body.height, save=body.save)
@@ -310,4 +306,19 @@ def create_app(service: Service) -> FastAPI:
             headers["X-Screenshot"] = f"/api/sessions/{body.session_id}/screenshots/{info['name']}"
         return Response(png, media_type="image/png", headers=headers)
 
+    def openapi():
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        _, defs = models_json_schema([(m, "validation") for m in BODY_MODELS], ref_template="#/components/schemas/{model}")
+        comps = schema.setdefault("components", {}).setdefault("schemas", {})
+        for name, sch in defs.get("$defs", {}).items():
+            comps.setdefault(name, sch)
+        if guard and guard.token:
+            schema["components"]["securitySchemes"] = {"token": {"type": "http", "scheme": "bearer"}}
+            schema["security"] = [{"token": []}]
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi
     return app

@@ -24,15 +24,30 @@ import numpy as np
 SAND_BOX_MARGIN = 0.01
 
 
+class SceneRejected(ValueError):
+    """``Env.reset`` refused a scene_config (the service maps it to HTTP 422)."""
+
+
+def task_compatible(task: str, checkpoint_task: str | None) -> bool:
+    """Can a checkpoint trained for ``checkpoint_task`` drive ``task``? The same task, a rope checkpoint on
+    rope-hang (same robot, same particle count), or an unknown task (no ``task`` in config.json: it cannot be
+    checked, so it is allowed and fails in the worker if it does not fit)."""
+    return checkpoint_task is None or checkpoint_task == task or (task == "rope-hang" and checkpoint_task == "rope")
+
+
 class Backend:
     """Adapter over ``defwam.sim`` / ``defwam.robot`` / ``defwam.model`` / ``defwam.policy``.
 
     Args:
         device: torch / warp device for rollouts ("cpu", "cuda").
-        torch_threads: if set, ``torch.set_num_threads`` for rollout work.
+        torch_threads: ``torch.set_num_threads`` in each thread that runs rollout / preview work (default 1:
+            on a shared 2-core machine more threads made a 60-step rope rollout 30x slower); 0 or None leaves
+            torch's own setting.
     """
 
-    def __init__(self, device: str = "cpu", torch_threads: int | None = None) -> None:
+    def __init__(self, device: str = "cpu", torch_threads: int | None = 1) -> None:
+        if torch_threads is not None and int(torch_threads) < 0:
+            raise ValueError(f"torch_threads must be >= 0, got {torch_threads}")
         self.device = device
         self.torch_threads = torch_threads
         self._lock = threading.RLock()
@@ -62,6 +77,32 @@ class Backend:
         kw = {"rope_length": float(r.length), "bead_radius": float(r.radius)}
         return {"num_particles": int(r.num_particles), "robot": cfg.robot_kind, "preset_kwargs": kw,
                 "particle_radius": float(r.radius)}
+
+    @functools.lru_cache(maxsize=8)
+    def scene_facts(self, task: str) -> dict:
+        """What ``scene_config`` may hold for ``task`` (see :func:`app.schemas.validate_scene_config`): allowed
+        keys, rope shapes / sand piles, particle count, robot dof and joint limits, the workspace box and where
+        explicit particles may lie (workspace for ropes, the sand tray for granular), stand ranges (m)."""
+        from defwam.sim.config import WORKSPACE, EnvConfig
+        from defwam.sim.scenes import PILE_SHAPES, ROPE_SHAPES
+
+        cfg = EnvConfig(task=task)
+        info = self.task_info(task)
+        rm = self.robot(info["robot"])
+        ws = np.array(WORKSPACE, dtype=np.float64).T  # (2, 3)
+        keys = ["particles", "q"] + (["pile"] if task == "granular" else ["shape", "center", "yaw"])
+        if task == "rope-hang":
+            keys.append("stand")
+        if task == "granular":
+            (x0, x1), (y0, y1), (z0, z1) = cfg.granular.tray_bounds
+            pbox = [[x0, y0, z0], [x1, y1, z1]]
+        else:
+            pbox = ws.tolist()
+        return {"keys": keys, "shapes": list(ROPE_SHAPES) + ["random"], "piles": list(PILE_SHAPES) + ["random"],
+                "num_particles": info["num_particles"], "dof": int(rm.dof),
+                "q_lower": rm.lower.numpy().astype(np.float64).tolist(), "q_upper": rm.upper.numpy().astype(np.float64).tolist(),
+                "workspace": ws.tolist(), "particle_box": pbox,
+                "stand": {"height": (0.05, 0.35), "peg_length": (0.03, 0.2)}}  # as checked by defwam.sim.scenes.make_stand
 
     # --- environments and robots -----------------------------------------------------------------------
     def _env(self, task: str):
@@ -94,7 +135,10 @@ class Backend:
 
                 self._reset_envs[task] = make_env(task, num_envs=1, device=self.device)
             env = self._reset_envs[task]
-            obs = env.reset(int(seed), scene_config=scene_config)
+            try:
+                obs = env.reset(int(seed), scene_config=scene_config)
+            except (ValueError, TypeError, IndexError, KeyError) as exc:  # the simulator refuses this scene
+                raise SceneRejected(f"scene_config refused by the simulator: {exc}"[:500]) from None
             obstacles = self.obstacles(env)
         arrays = {
             "scene_points": obs.scene_points[0].astype(np.float32),
@@ -146,12 +190,16 @@ class Backend:
             if info is None:
                 continue
             t = info.get("task")
-            if task is not None and t is not None and t != task and not (task == "rope-hang" and t == "rope"):
+            if task is not None and not task_compatible(task, t):
                 continue
             out.append({"name": d.relative_to(root).as_posix(), "path": str(d), "task": t, "mtime": d.stat().st_mtime,
                         "preset": info.get("preset")})
         out.sort(key=lambda c: (c["task"] != task, Path(c["path"]).name != "checkpoint_best", -c["mtime"]))
         return out
+
+    def checkpoint_info(self, path: Path) -> dict | None:
+        """``{"task", "preset"}`` of a checkpoint directory (from its config.json), or None if it is not one."""
+        return _read_ckpt_info(Path(path))
 
     def model(self, path: Path):
         """Load (cached by path + mtime) a checkpoint with ``defwam.model.load_checkpoint``."""
@@ -263,5 +311,5 @@ def _read_ckpt_info(d: Path) -> dict | None:
     return {"task": _find(info, "task"), "preset": _find(info.get("model_config", {}), "preset")}
 
 
-__all__ = ["Backend"]
+__all__ = ["Backend", "SceneRejected", "task_compatible"]
 

@@ -9,7 +9,10 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import math
+import statistics
 import threading
 import time
 import traceback
@@ -21,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from app import goal_edit, presets
-from app.store import NotFound, SessionStore, StoreError, check_id, new_id
+from app.store import Damaged, JobStore, NotFound, SessionStore, StoreError, check_id, new_id
 
 TASKS = ("rope", "rope-hang", "granular")
 
@@ -105,7 +108,17 @@ class Job:
     traceback: str | None = None
     rollout_id: str | None = None
     metrics: dict | None = None
+    resumed: bool = False
+    """True when the job was queued before a restart and re-queued by the new server."""
+    note: str | None = None
+    """What happened to the job besides its status (re-queued after a shutdown, ...)."""
     cancel_event: threading.Event = field(default_factory=threading.Event, repr=False)
+    user_cancelled: bool = field(default=False, repr=False)
+    requeue_on_cancel: bool = field(default=False, repr=False)
+
+    @property
+    def finished_status(self) -> bool:
+        return self.status in FINISHED
 
     def public(self) -> dict:
         s = self.spec
@@ -120,25 +133,83 @@ class Job:
             "goal_name": s.goal_name,
             "steering": dataclasses.asdict(s.steering),
             "checkpoint": s.checkpoint,
+            "label": s.label,
             "created": self.created,
             "started": self.started,
             "finished": self.finished,
             "error": self.error,
             "rollout_id": self.rollout_id,
             "metrics": self.metrics,
+            "resumed": self.resumed,
+            "note": self.note,
         }
+
+    def record(self) -> dict:
+        """What :class:`~app.store.JobStore` keeps on disk (the goal points are stored beside it)."""
+        out = self.public()
+        out["traceback"] = self.traceback
+        s = self.spec
+        out["spec"] = {"session_id": s.session_id, "seed": s.seed, "goal_name": s.goal_name, "max_steps": s.max_steps,
+                       "steering": dataclasses.asdict(s.steering), "checkpoint": s.checkpoint, "label": s.label}
+        return out
+
+    @classmethod
+    def from_record(cls, rec: dict, goal: np.ndarray | None) -> "Job":
+        sp = rec["spec"]
+        spec = RolloutSpec(str(sp["session_id"]), int(sp["seed"]), np.zeros((0, 3), np.float32) if goal is None else goal,
+                           goal_name=str(sp.get("goal_name", "session")), max_steps=int(sp.get("max_steps", 40)),
+                           steering=SteeringSpec(**sp.get("steering", {})), checkpoint=sp.get("checkpoint"),
+                           label=str(sp.get("label", "")))
+        job = cls(str(rec["id"]), spec)
+        for k in ("status", "progress", "step", "created", "started", "finished", "error", "traceback", "rollout_id",
+                  "metrics", "resumed", "note"):
+            if k in rec:
+                setattr(job, k, rec[k])
+        return job
+
+
+FINISHED = ("done", "failed", "cancelled")
+
+
+class QueueFull(ServiceError):
+    """The job queue is full (HTTP 429); ``retry_after`` estimates when there is room again (seconds)."""
+
+    def __init__(self, msg: str, retry_after: float) -> None:
+        super().__init__(msg)
+        self.retry_after = retry_after
+
+
+class Conflict(ServiceError):
+    """The request clashes with the stored state: an existing id, a quota reached (HTTP 409)."""
 
 
 class JobPool:
-    """Background worker threads running jobs; each job's exception is caught and stored on the job."""
+    """Background worker threads running jobs; each job's exception is caught and stored on the job.
 
-    def __init__(self, workers: int = 1) -> None:
+    Bounded: at most ``max_pending`` jobs queued or running (:class:`QueueFull` beyond), and at most
+    ``max_history`` finished jobs kept (the oldest are dropped, from memory and disk). With a ``store``
+    (:class:`~app.store.JobStore`) every job is written to disk on each status change (and at most once a
+    second while it runs), so :meth:`restore` can bring them back after a restart.
+    """
+
+    def __init__(self, workers: int = 1, *, max_pending: int = 256, max_history: int = 500, store=None) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
+        if max_pending < 1:
+            raise ValueError(f"max_pending must be >= 1, got {max_pending}")
+        if max_history < 0:
+            raise ValueError(f"max_history must be >= 0, got {max_history}")
+        self.workers, self.max_pending, self.max_history = int(workers), int(max_pending), int(max_history)
         self._ex = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="defwam-job")
         self._jobs: dict[str, Job] = {}
-        self._lock = threading.Lock()
+        self._futures: dict[str, object] = {}
+        self._lock = threading.RLock()
+        self._io_lock = threading.Lock()
         self._listeners: list[Callable[[Job], None]] = []
+        self._store = store
+        self._last_saved: dict[str, float] = {}
+        self._durations: list[float] = []
+        self._closing = False
 
     def add_listener(self, fn: Callable[[Job], None]) -> None:
         """``fn(job)`` is called (from the worker thread) on every status/progress change."""
@@ -150,34 +221,114 @@ class JobPool:
                 fn(job)
             except Exception:
                 pass
+        if job.status == "running" and time.time() - self._last_saved.get(job.id, 0.0) > 1.0:
+            self._save(job)
+
+    def _save(self, job: Job, goal: bool = False) -> None:
+        if self._store is None:
+            return
+        with self._io_lock:
+            if job.id not in self._jobs:  # pruned meanwhile
+                return
+            try:
+                self._store.save(job.id, job.record(), job.spec.goal if goal else None)
+                self._last_saved[job.id] = time.time()
+            except Exception:  # a full disk must not kill the worker; the job still runs in memory
+                pass
+
+    def _changed(self, job: Job) -> None:
+        """A status change: listeners, disk, and (for a finished job) history pruning."""
+        for fn in list(self._listeners):
+            try:
+                fn(job)
+            except Exception:
+                pass
+        self._save(job)
+        if job.finished_status:
+            if self._store is not None:
+                self._store.drop_goal(job.id)
+            self._prune()
+
+    def pending(self) -> int:
+        with self._lock:
+            return sum(j.status in ("queued", "running") for j in self._jobs.values())
+
+    def retry_after(self, n_new: int = 1) -> float:
+        """Seconds until ``n_new`` more jobs would fit, from the mean duration of the last finished jobs."""
+        with self._lock:
+            mean = statistics.fmean(self._durations) if self._durations else 10.0
+            excess = self.pending() + n_new - self.max_pending
+        return float(min(3600.0, max(1.0, math.ceil(mean * max(1, math.ceil(excess / self.workers))))))
+
+    def submit_many(self, jobs: list[Job], fn: Callable[[Job], None]) -> list[Job]:
+        """Queue all ``jobs`` or none: :class:`QueueFull` when they do not fit in ``max_pending``."""
+        with self._lock:
+            if self._closing:
+                raise QueueFull("the server is shutting down", 5.0)
+            if len(jobs) > self.max_pending:
+                raise ServiceError(f"batch of {len(jobs)} jobs is larger than the job queue ({self.max_pending})")
+            pending = self.pending()
+            if pending + len(jobs) > self.max_pending:
+                raise QueueFull(f"job queue full: {pending} jobs queued or running, {len(jobs)} more would exceed the "
+                                f"limit of {self.max_pending}; retry later", self.retry_after(len(jobs)))
+            for job in jobs:
+                self._jobs[job.id] = job
+        for job in jobs:
+            self._save(job, goal=True)
+            self._start(job, fn)
+        return jobs
 
     def submit(self, job: Job, fn: Callable[[Job], None]) -> Job:
-        with self._lock:
-            self._jobs[job.id] = job
+        return self.submit_many([job], fn)[0]
 
+    def _start(self, job: Job, fn: Callable[[Job], None]) -> None:
         def run() -> None:
+            if self._closing:
+                return
             if job.cancel_event.is_set():
                 job.status, job.finished = "cancelled", time.time()
-                self.notify(job)
+                self._changed(job)
                 return
             job.status, job.started = "running", time.time()
-            self.notify(job)
+            self._changed(job)
             try:
                 fn(job)
                 job.status = "done"
                 job.progress = 1.0
             except Cancelled:
+                if job.requeue_on_cancel and not job.user_cancelled:
+                    job.status, job.note = "queued", f"interrupted by a server shutdown at step {job.step}; re-queued"
+                    job.step, job.progress, job.started = 0, 0.0, None
+                    self._changed(job)
+                    return
                 job.status = "cancelled"
             except BaseException as exc:  # noqa: BLE001 - a failing rollout must never take the server down
                 job.status = "failed"
                 job.error = f"{type(exc).__name__}: {exc}"
                 job.traceback = traceback.format_exc()
-            finally:
-                job.finished = time.time()
-                self.notify(job)
+            job.finished = time.time()
+            if job.status == "done" and job.started:
+                with self._lock:
+                    self._durations = (self._durations + [job.finished - job.started])[-20:]
+            self._changed(job)
 
-        self._ex.submit(run)
-        return job
+        try:
+            self._futures[job.id] = self._ex.submit(run)
+        except RuntimeError:  # executor shut down
+            pass
+
+    def _prune(self) -> None:
+        with self._lock:
+            done = sorted((j for j in self._jobs.values() if j.finished_status), key=lambda j: (j.finished or 0.0, j.created))
+            drop = done[: max(0, len(done) - self.max_history)]
+            for j in drop:
+                del self._jobs[j.id]
+                self._futures.pop(j.id, None)
+                self._last_saved.pop(j.id, None)
+        if self._store is not None:
+            with self._io_lock:
+                for j in drop:
+                    self._store.delete(j.id)
 
     def get(self, job_id: str) -> Job:
         with self._lock:
@@ -190,19 +341,85 @@ class JobPool:
         with self._lock:
             return list(self._jobs.values())
 
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            out = {s: 0 for s in ("queued", "running", "done", "failed", "cancelled")}
+            for j in self._jobs.values():
+                out[j.status] = out.get(j.status, 0) + 1
+            return out
+
     def cancel(self, job_id: str) -> Job:
         job = self.get(job_id)
+        if job.finished_status:
+            return job
+        job.user_cancelled = True
         job.cancel_event.set()
         if job.status == "queued":
             job.status = "cancelled"
             job.finished = time.time()
-            self.notify(job)
+            self._changed(job)
         return job
 
-    def shutdown(self) -> None:
-        for j in self.list():
+    def restore(self, fn: Callable[[Job], None], resume: bool = True) -> dict:
+        """Load the jobs on disk after a restart: queued ones are re-queued (``resume``; else failed), ones that
+        were running when the server died are marked failed with the reason, finished ones are kept as history.
+        Returns counts ``{"resumed", "failed", "kept", "unreadable"}``."""
+        out = {"resumed": 0, "failed": 0, "kept": 0, "unreadable": 0}
+        if self._store is None:
+            return out
+        records, bad = self._store.load_all()
+        out["unreadable"] = len(bad)
+        requeue: list[Job] = []
+        for rec in records:
+            try:
+                job = Job.from_record(rec, self._store.goal(rec["id"]))
+            except Exception:
+                out["unreadable"] += 1
+                continue
+            with self._lock:
+                self._jobs[job.id] = job
+            if job.status == "running":
+                job.status, job.finished = "failed", time.time()
+                job.error = (f"interrupted: the server stopped while this job was running (step {job.step}/"
+                             f"{job.spec.max_steps}); submit it again")
+                out["failed"] += 1
+                self._changed(job)
+            elif job.status == "queued":
+                if not resume or len(job.spec.goal) == 0:
+                    job.status, job.finished = "failed", time.time()
+                    job.error = ("interrupted: queued when the server stopped and not resumed" if not resume else
+                                 "interrupted: queued when the server stopped; its goal file is missing, so it cannot resume")
+                    out["failed"] += 1
+                    self._changed(job)
+                else:
+                    job.resumed = True
+                    requeue.append(job)
+            else:
+                out["kept"] += 1
+        for job in requeue[: self.max_pending]:
+            self._save(job)
+            self._start(job, fn)
+            out["resumed"] += 1
+        for job in requeue[self.max_pending:]:
+            job.status, job.finished, job.error = "failed", time.time(), "interrupted: the job queue is full after the restart"
+            out["failed"] += 1
+            self._changed(job)
+        self._prune()
+        return out
+
+    def shutdown(self, timeout: float = 10.0) -> None:
+        """Stop: no new jobs; running jobs are interrupted at their next step and put back in the queue (on
+        disk, so the next server resumes them), queued ones stay queued; waits up to ``timeout`` s."""
+        with self._lock:
+            self._closing = True
+            running = [j for j in self._jobs.values() if j.status == "running"]
+            futs = [self._futures[j.id] for j in running if j.id in self._futures]
+        for j in running:
+            j.requeue_on_cancel = True
             j.cancel_event.set()
         self._ex.shutdown(wait=False, cancel_futures=True)
+        if futs:
+            concurrent.futures.wait(futs, timeout=timeout)
 
 
 def camera_default(task: str) -> dict:
@@ -238,7 +455,15 @@ class Service:
         checkpoint_dir: directory of checkpoints (each a sub-directory loadable by ``defwam.model``).
         workers: rollout worker threads.
         backend: the simulator/policy adapter (default: :class:`app.backend.Backend`).
-        torch_threads: torch intra-op threads for rollouts (None: leave torch's setting).
+        torch_threads: torch intra-op threads in each rollout worker (default 1; 0 or None: torch's setting).
+        device: torch / warp device for rollouts.
+        max_pending_jobs: jobs queued or running at once; more answer :class:`QueueFull` (HTTP 429).
+        job_history: finished jobs kept (memory and disk); the oldest are dropped.
+        max_sessions: session quota; creating one more answers :class:`Conflict` (HTTP 409).
+        max_rollouts_per_session: rollouts stored per session (done + pending); more answer :class:`Conflict`.
+        persist_jobs: keep job records under ``<sessions_dir>/.jobs/`` so they survive a restart.
+        resume_jobs: on start, re-queue jobs that were queued when the last server stopped (else mark them
+            failed). Jobs that were running when it died are always marked failed with the reason.
     """
 
     def __init__(
@@ -248,20 +473,34 @@ class Service:
         *,
         workers: int = 1,
         backend=None,
-        torch_threads: int | None = None,
+        torch_threads: int | None = 1,
         device: str = "cpu",
+        max_pending_jobs: int = 256,
+        job_history: int = 500,
+        max_sessions: int = 1000,
+        max_rollouts_per_session: int = 1000,
+        persist_jobs: bool = True,
+        resume_jobs: bool = True,
     ) -> None:
+        for name, v in (("max_sessions", max_sessions), ("max_rollouts_per_session", max_rollouts_per_session)):
+            if int(v) < 1:
+                raise ValueError(f"{name} must be >= 1, got {v}")
         self.store = SessionStore(sessions_dir)
+        self.max_sessions, self.max_rollouts_per_session = int(max_sessions), int(max_rollouts_per_session)
         self.checkpoint_dir = Path(checkpoint_dir)
         if backend is None:
             from app.backend import Backend
 
             backend = Backend(device=device, torch_threads=torch_threads)
         self.backend = backend
-        self.jobs = JobPool(workers)
+        self.jobs = JobPool(workers, max_pending=max_pending_jobs, max_history=job_history,
+                            store=JobStore(self.store.root / ".jobs") if persist_jobs else None)
         self._renderer = None
         self._render_lock = threading.Lock()
         self.started = time.time()
+        self._create_lock = threading.Lock()
+        self.restored = self.jobs.restore(self._run_job, resume=resume_jobs)
+        """What :meth:`JobPool.restore` did at start: counts of resumed / failed / kept / unreadable jobs."""
 
     # --- tasks, presets, checkpoints --------------------------------------------------------------------
     def tasks(self) -> list[dict]:
@@ -277,13 +516,28 @@ class Service:
         return self.backend.list_checkpoints(self.checkpoint_dir, task)
 
     def resolve_checkpoint(self, task: str, name: str | None) -> Path:
-        """The checkpoint directory for ``name`` (validated), or the newest one for ``task``."""
+        """The checkpoint directory for ``name`` (validated), or the default one for ``task``.
+
+        A named checkpoint must be a checkpoint directory (config.json + model.safetensors) whose task (read
+        from config.json) fits ``task``: the same task, or a rope checkpoint for rope-hang (same robot and
+        particle count, as the checkpoint list offers it); one without a task in its config cannot be checked
+        and is allowed. Anything else is refused (:class:`ServiceError`)."""
+        from app.backend import task_compatible
+
         if name:
             if not _safe_name(name):
                 raise ServiceError(f"invalid checkpoint name {name!r}")
             p = (self.checkpoint_dir / name).resolve()
             if not p.is_relative_to(self.checkpoint_dir.resolve()) or not p.is_dir():
                 raise ServiceError(f"checkpoint {name!r} not found in {self.checkpoint_dir}")
+            info = self.backend.checkpoint_info(p)
+            if info is None:
+                raise ServiceError(f"checkpoint {name!r} is not a checkpoint (needs config.json and model.safetensors)")
+            if info.get("broken"):
+                raise ServiceError(f"checkpoint {name!r}: config.json cannot be read")
+            if not task_compatible(task, info.get("task")):
+                raise ServiceError(f"checkpoint {name!r} was trained for task {info.get('task')!r} and cannot drive a "
+                                   f"{task!r} session; choose one of {[c['name'] for c in self.checkpoints(task)]}")
             return p
         cks = self.checkpoints(task)
         if not cks:
@@ -341,15 +595,31 @@ class Service:
         if session_id is not None:
             check_id(session_id, "session id")
             if self.store.exists(session_id):
-                raise ServiceError(f"session {session_id!r} already exists")
-        if scene_config is not None and not isinstance(scene_config, dict):
-            raise ServiceError("scene_config must be an object")
+                raise Conflict(f"session {session_id!r} already exists")
+        from app.backend import SceneRejected
+        from app.schemas import SceneConfigError, validate_scene_config
+
+        try:
+            scene_config = validate_scene_config(task, scene_config, self.backend.scene_facts(task))
+        except SceneConfigError as exc:
+            raise ServiceError(str(exc)) from None
         cam = validate_camera(camera, task)
         if goal is not None:
             goal_pts, gname = self.validate_goal(task, goal), "custom"
         elif goal_preset is not None and goal_preset not in presets.preset_names(task):
             raise ServiceError(f"unknown preset {goal_preset!r} for task {task!r}; choose one of {presets.preset_names(task)}")
-        init = self.backend.initial_state(task, int(seed), scene_config)
+        if self.store.count() >= self.max_sessions:
+            raise Conflict(f"session quota reached ({self.max_sessions} sessions); delete some first")
+        try:
+            init = self.backend.initial_state(task, int(seed), scene_config or None)
+        except SceneRejected as exc:
+            raise ServiceError(str(exc)) from None
+        if "center" in scene_config or "yaw" in scene_config:
+            lo, hi = self.workspace()
+            sp = init["arrays"]["scene_points"]
+            if ((sp[:, :2] < lo[:2]) | (sp[:, :2] > hi[:2])).any():
+                raise ServiceError(f"scene_config: the rope does not fit inside the workspace x[{lo[0]:g}, {hi[0]:g}] "
+                                   f"y[{lo[1]:g}, {hi[1]:g}] m at center={scene_config.get('center')}; move the centre inwards")
         if goal is None:
             gname = goal_preset or presets.preset_names(task)[0]
             goal_pts = self.preset(task, gname, obstacles=init["obstacles"])
@@ -366,11 +636,21 @@ class Service:
             "created": time.time(),
             "updated": time.time(),
         }
-        sid = self.store.create(meta, init["arrays"], goal_pts, sid=session_id)
+        with self._create_lock:  # quota check and creation together
+            if self.store.count() >= self.max_sessions:
+                raise Conflict(f"session quota reached ({self.max_sessions} sessions); delete some first")
+            try:
+                sid = self.store.create(meta, init["arrays"], goal_pts, sid=session_id)
+            except StoreError as exc:
+                if "already exists" in str(exc):
+                    raise Conflict(str(exc)) from None
+                raise
         return self.get_session(sid)
 
     def list_sessions(self) -> list[dict]:
-        return [self._summary(m) for m in self.store.list()]
+        """Summaries of all sessions; a damaged one (unreadable session.json) is listed as ``{"id", "broken":
+        true, "error"}`` instead of failing the whole list."""
+        return [m if m.get("broken") else self._summary(m) for m in self.store.list_entries()]
 
     @staticmethod
     def _summary(m: dict) -> dict:
@@ -417,7 +697,13 @@ class Service:
         from defwam.policy import RolloutRecord
 
         summary = self.store.rollout_summary(sid, rid)
-        return summary, RolloutRecord.load(self.store.rollout_dir(sid, rid))
+        d = self.store.listed_rollout_dir(sid, rid)
+        try:
+            return summary, RolloutRecord.load(d)
+        except FileNotFoundError as exc:
+            raise NotFound(f"rollout {rid!r} of session {sid!r}: a record file is missing ({exc.filename or exc})") from None
+        except Exception as exc:  # truncated npz / json
+            raise Damaged(f"rollout {rid!r} of session {sid!r} is damaged: {type(exc).__name__}: {exc}"[:400]) from None
 
     # --- rollouts -------------------------------------------------------------------------------------
     def submit_rollouts(
@@ -436,18 +722,26 @@ class Service:
         All inputs are validated before any job is queued (all or nothing)."""
         meta = self.store.meta(sid)
         task = meta["task"]
-        goals = goals or [{"session": True}]
+        if goals is not None and len(goals) == 0:
+            raise ServiceError("goals must not be empty (omit it for the session's goal)")
+        goals = [{"session": True}] if goals is None else list(goals)
         seeds = [meta["seed"]] if seeds is None else list(seeds)
         if not seeds:
-            raise ServiceError("seeds must not be empty")
-        if len(goals) * len(seeds) > 256:
-            raise ServiceError(f"batch too large: {len(goals)} goals x {len(seeds)} seeds > 256 jobs")
+            raise ServiceError("seeds must not be empty (omit it for the session's seed)")
+        n_jobs = len(goals) * len(seeds)
+        if n_jobs > min(256, self.jobs.max_pending):
+            raise ServiceError(f"batch too large: {len(goals)} goals x {len(seeds)} seeds > {min(256, self.jobs.max_pending)} jobs")
+        pending_here = sum(j.spec.session_id == sid and j.status in ("queued", "running") for j in self.jobs.list())
+        stored = len(meta.get("rollouts", []))
+        if stored + pending_here + n_jobs > self.max_rollouts_per_session:
+            raise Conflict(f"session {sid!r} would exceed {self.max_rollouts_per_session} rollouts ({stored} stored, "
+                           f"{pending_here} pending, {n_jobs} requested); use a new session")
         try:
             steer = SteeringSpec(**(steering or {}))
         except TypeError as exc:
             raise ServiceError(f"steering: {exc}") from None
-        if checkpoint:
-            self.resolve_checkpoint(task, checkpoint)
+        ck_path = self.resolve_checkpoint(task, checkpoint)  # refused now, not in the worker
+        checkpoint = Path(ck_path).resolve().relative_to(self.checkpoint_dir.resolve()).as_posix()
         resolved: list[tuple[str, np.ndarray]] = []
         for i, g in enumerate(goals):
             if g.get("points") is not None:
@@ -467,7 +761,7 @@ class Service:
             for gn, gp in resolved
             for s in seeds
         ]
-        return [self.jobs.submit(Job(new_id("j"), sp), self._run_job) for sp in specs]
+        return self.jobs.submit_many([Job(new_id("j"), sp) for sp in specs], self._run_job)
 
     def _run_job(self, job: Job) -> None:
         spec = job.spec
@@ -565,17 +859,20 @@ class Service:
         return png, info
 
     def health(self) -> dict:
-        jobs = self.jobs.list()
+        """Cheap status: uptime, session count (cached, no session.json read), job counts, renderer, limits."""
         return {
             "status": "ok",
             "uptime_s": round(time.time() - self.started, 1),
-            "sessions": len(self.store.list()),
-            "jobs": {s: sum(j.status == s for j in jobs) for s in ("queued", "running", "done", "failed", "cancelled")},
+            "sessions": self.store.count(),
+            "jobs": self.jobs.counts(),
             "renderer": self.can_render,
+            "limits": {"max_pending_jobs": self.jobs.max_pending, "job_history": self.jobs.max_history,
+                       "max_sessions": self.max_sessions, "max_rollouts_per_session": self.max_rollouts_per_session},
         }
 
-    def shutdown(self) -> None:
-        self.jobs.shutdown()
+    def shutdown(self, timeout: float = 10.0) -> None:
+        """Stop the job pool: running jobs are interrupted and re-queued on disk (resumed by the next start)."""
+        self.jobs.shutdown(timeout=timeout)
 
 
 def _safe_name(name: str) -> bool:
@@ -584,5 +881,6 @@ def _safe_name(name: str) -> bool:
     return bool(re.match(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}(/[A-Za-z0-9][A-Za-z0-9._-]{0,127})?$", name)) and ".." not in name
 
 
-__all__ = ["Service", "ServiceError", "RendererUnavailable", "StoreError", "NotFound", "RolloutSpec", "SteeringSpec", "Job", "JobPool",
+__all__ = ["Service", "ServiceError", "RendererUnavailable", "StoreError", "NotFound", "Damaged", "QueueFull", "Conflict",
+           "RolloutSpec", "SteeringSpec", "Job", "JobPool",
            "validate_camera", "camera_default", "Cancelled"]

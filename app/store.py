@@ -50,6 +50,10 @@ class NotFound(StoreError):
     """The session / rollout / screenshot does not exist."""
 
 
+class Damaged(StoreError):
+    """The item exists but its files cannot be read (truncated JSON, missing arrays or rollout folder): HTTP 409."""
+
+
 def check_id(value: str, what: str = "id") -> str:
     """Return ``value`` if it is a valid id (see :data:`ID_RE`), else raise :class:`StoreError`."""
     if not isinstance(value, str) or not ID_RE.match(value):
@@ -135,6 +139,8 @@ class SessionStore:
         self.root = Path(root).resolve()
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
+        self._meta_cache: dict[str, tuple[tuple, dict]] = {}  # sid -> ((ino, mtime_ns, ctime_ns, size), meta)
+        self._count_cache: tuple[int, int] | None = None  # (root mtime_ns, count)
 
     # --- paths ---------------------------------------------------------------------------------------
     def session_dir(self, sid: str) -> Path:
@@ -186,37 +192,93 @@ class SessionStore:
             _fsync_dir(self.root)
         return sid
 
+    def _session_dirs(self) -> list[Path]:
+        return [d for d in sorted(self.root.iterdir())
+                if not d.name.startswith(".") and ID_RE.match(d.name) and (d / "session.json").is_file()]
+
     def list(self) -> list[dict]:
-        """Metas of all sessions (sorted by id), skipping unreadable ones and temp dirs."""
+        """Metas of all readable sessions (sorted by id), skipping damaged ones and temp dirs."""
+        return [m for m in self.list_entries() if not m.get("broken")]
+
+    def list_entries(self) -> list[dict]:
+        """Every session (sorted by id): its meta, or ``{"id", "broken": True, "error"}`` when its session.json
+        cannot be read. Metas are cached by the file's mtime and size, so listing rereads only changed files."""
         out = []
-        for d in sorted(self.root.iterdir()):
-            if d.name.startswith(".") or not ID_RE.match(d.name) or not (d / "session.json").is_file():
-                continue
+        for d in self._session_dirs():
             try:
-                out.append(json.loads((d / "session.json").read_text()))
-            except (OSError, json.JSONDecodeError):
-                continue
+                out.append(self._read_meta(d))
+            except Damaged as exc:
+                out.append({"id": d.name, "broken": True, "error": str(exc)})
         return out
 
+    def count(self) -> int:
+        """Number of sessions, cached by the root directory's mtime (sessions appear / vanish by rename, which
+        updates it): no session.json is read."""
+        try:
+            mt = self.root.stat().st_mtime_ns
+        except OSError:
+            return 0
+        c = self._count_cache
+        if c is None or c[0] != mt:
+            c = self._count_cache = (mt, len(self._session_dirs()))
+        return c[1]
+
+    def _read_meta(self, d: Path) -> dict:
+        p = d / "session.json"
+        try:
+            st = p.stat()
+            key = (st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size)
+            hit = self._meta_cache.get(d.name)
+            if hit is not None and hit[0] == key:
+                return json.loads(json.dumps(hit[1]))  # a private copy
+            meta = json.loads(p.read_bytes())
+        except FileNotFoundError:
+            raise NotFound(f"session {d.name!r} not found") from None
+        except (OSError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            raise Damaged(f"session {d.name!r} is damaged: session.json cannot be read ({type(exc).__name__}: {exc})"[:400]) from None
+        if not isinstance(meta, dict) or not isinstance(meta.get("task"), str):
+            raise Damaged(f"session {d.name!r} is damaged: session.json holds no session (an object with 'task')")
+        if not isinstance(meta.get("rollouts", []), list) or not isinstance(meta.get("screenshots", []), list):
+            raise Damaged(f"session {d.name!r} is damaged: 'rollouts' / 'screenshots' in session.json are not lists")
+        meta["id"] = d.name
+        if len(self._meta_cache) > 4096:
+            self._meta_cache.clear()
+        self._meta_cache[d.name] = (key, meta)
+        return json.loads(json.dumps(meta))
+
     def meta(self, sid: str) -> dict:
-        d = self._existing(sid)
-        return json.loads((d / "session.json").read_text())
+        """session.json of ``sid`` (:class:`NotFound` / :class:`Damaged` when missing / unreadable)."""
+        return self._read_meta(self._existing(sid))
 
     def update_meta(self, sid: str, fn) -> dict:
         """Read-modify-write session.json under the lock: ``fn(meta) -> None`` edits ``meta`` in place."""
         with self._lock:
             d = self._existing(sid)
-            meta = json.loads((d / "session.json").read_text())
+            meta = self._read_meta(d)
             fn(meta)
             meta["id"] = sid
+            self._meta_cache.pop(sid, None)
             atomic_write_json(d / "session.json", meta)
+            self._meta_cache.pop(sid, None)  # the next read refills it from the new file
             return meta
 
+    def _npz(self, sid: str, name: str) -> dict[str, np.ndarray]:
+        p = self._existing(sid) / name
+        try:
+            return read_npz(p)
+        except Exception as exc:  # missing, truncated, not a zip, pickled content ...
+            raise Damaged(f"session {sid!r} is damaged: {name} cannot be read ({type(exc).__name__}: {exc})"[:400]) from None
+
     def state(self, sid: str) -> dict[str, np.ndarray]:
-        return read_npz(self._existing(sid) / "state.npz")
+        """Initial-state arrays of ``sid`` (:class:`Damaged` when state.npz is missing / unreadable)."""
+        return self._npz(sid, "state.npz")
 
     def goal(self, sid: str) -> np.ndarray:
-        return read_npz(self._existing(sid) / "goal.npz")["points"]
+        """Goal points ``(N, 3)`` of ``sid`` (:class:`Damaged` when goal.npz is missing / unreadable)."""
+        z = self._npz(sid, "goal.npz")
+        if "points" not in z or z["points"].ndim != 2 or z["points"].shape[-1] != 3:
+            raise Damaged(f"session {sid!r} is damaged: goal.npz holds no (N, 3) 'points'")
+        return z["points"]
 
     def set_goal(self, sid: str, goal: np.ndarray) -> None:
         with self._lock:
@@ -225,6 +287,7 @@ class SessionStore:
     def delete(self, sid: str) -> None:
         with self._lock:
             d = self._existing(sid)
+            self._meta_cache.pop(sid, None)
             trash = self.root / f".{sid}.{uuid.uuid4().hex[:6]}.deleted"
             os.rename(d, trash)  # atomic disappearance, then cleanup
             shutil.rmtree(trash, ignore_errors=True)
@@ -267,10 +330,18 @@ class SessionStore:
                 return r
         raise NotFound(f"rollout {rid!r} not found in session {sid!r}")
 
-    def rollout_files(self, sid: str, rid: str) -> tuple[Path, Path]:
-        """(record.npz, record.json) of a listed rollout."""
+    def listed_rollout_dir(self, sid: str, rid: str) -> Path:
+        """The folder of a rollout listed in session.json; :class:`NotFound` when it is not listed or when its
+        folder is missing (deleted by hand)."""
         self.rollout_summary(sid, rid)
         d = self.rollout_dir(sid, rid)
+        if not d.is_dir():
+            raise NotFound(f"rollout {rid!r} is listed in session {sid!r} but its folder rollouts/{rid}/ is missing")
+        return d
+
+    def rollout_files(self, sid: str, rid: str) -> tuple[Path, Path]:
+        """(record.npz, record.json) paths of a listed rollout (:class:`NotFound` if its folder is missing)."""
+        d = self.listed_rollout_dir(sid, rid)
         return d / "record.npz", d / "record.json"
 
     # --- screenshots ---------------------------------------------------------------------------------
@@ -287,3 +358,61 @@ class SessionStore:
 
         self.update_meta(sid, add)
         return p
+
+
+class JobStore:
+    """Rollout job records on disk, so jobs survive a restart: ``<root>/<job id>.json`` (status, progress,
+    outcome, the rollout spec) and ``<root>/<job id>.goal.npy`` (the goal points ``(N_s, 3)`` float32, kept
+    only while the job may still run). Written atomically; unreadable records are skipped (and reported)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root).resolve()
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def _path(self, jid: str, suffix: str) -> Path:
+        check_id(jid, "job id")
+        return self.root / f"{jid}{suffix}"
+
+    def save(self, jid: str, record: dict, goal: np.ndarray | None = None) -> None:
+        """Write the job's record (and its goal points when given)."""
+        if goal is not None:
+            buf = io.BytesIO()
+            np.save(buf, np.asarray(goal, dtype=np.float32), allow_pickle=False)
+            atomic_write_bytes(self._path(jid, ".goal.npy"), buf.getvalue())
+        atomic_write_bytes(self._path(jid, ".json"), json.dumps(record, default=_json_default).encode())
+
+    def goal(self, jid: str) -> np.ndarray | None:
+        """The job's goal points, or None when the file is gone / unreadable."""
+        try:
+            return np.load(self._path(jid, ".goal.npy"), allow_pickle=False)
+        except Exception:
+            return None
+
+    def drop_goal(self, jid: str) -> None:
+        try:
+            os.unlink(self._path(jid, ".goal.npy"))
+        except OSError:
+            pass
+
+    def delete(self, jid: str) -> None:
+        for suffix in (".json", ".goal.npy"):
+            try:
+                os.unlink(self._path(jid, suffix))
+            except OSError:
+                pass
+
+    def load_all(self) -> tuple[list[dict], list[str]]:
+        """(records sorted by creation time, names of unreadable record files)."""
+        out, bad = [], []
+        for p in sorted(self.root.glob("*.json")):
+            if p.name.startswith(".") or not ID_RE.match(p.stem):
+                continue
+            try:
+                rec = json.loads(p.read_bytes())
+                if not isinstance(rec, dict) or rec.get("id") != p.stem or not isinstance(rec.get("spec"), dict):
+                    raise ValueError("not a job record")
+                out.append(rec)
+            except (OSError, ValueError):
+                bad.append(p.name)
+        out.sort(key=lambda r: (float(r.get("created") or 0.0), r["id"]))
+        return out, bad

@@ -1,5 +1,13 @@
 """``defwam serve``: the inspector (viser UI) beside the FastAPI service (uvicorn), loopback by default.
 
+Safe by default: both servers bind 127.0.0.1; every request's ``Host`` (and, for state-changing requests and
+websockets, ``Origin``) must name this server (:mod:`app.guard`); binding beyond loopback needs an access
+token (``--token`` or ``DEFWAM_TOKEN``; one is generated and printed when neither is given). Bounded: request
+bodies are capped, the job queue and job history are bounded, sessions have a quota, rollouts use one torch
+thread per worker unless told otherwise. Jobs are kept on disk: SIGTERM / Ctrl-C stops cleanly (running jobs
+are re-queued, the headless browser and its profile folder are removed), and the next start resumes queued
+jobs; jobs that were running when a server died are marked failed with the reason.
+
 Imports only argparse at top level; the app is imported lazily in ``run`` (``defwam`` never imports ``app``
 otherwise).
 """
@@ -10,30 +18,109 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default="127.0.0.1", help="bind address for both servers (default: loopback)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="bind address for both servers (default: loopback; anything else requires a token)")
     p.add_argument("--port", type=int, default=8080, help="viser UI port (a busy port moves to the next free one)")
-    p.add_argument("--api-port", type=int, default=8000, help="FastAPI port (docs at /docs)")
+    p.add_argument("--api-port", type=int, default=8000, help="FastAPI port (docs at /docs); a busy port is an error")
+    p.add_argument("--token", default=None,
+                   help="access token for REST and UI (default: $DEFWAM_TOKEN; generated and printed when binding "
+                        "beyond loopback without one)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="extra host name accepted in Host / Origin headers (repeatable; '*' accepts any)")
     p.add_argument("--checkpoint-dir", default="static/checkpoints", help="directory of checkpoints (newest per task is the default)")
-    p.add_argument("--sessions", default="sessions", help="session store directory")
+    p.add_argument("--sessions", default="sessions", help="session store directory (jobs are kept in its .jobs/)")
     p.add_argument("--workers", type=int, default=1, help="rollout worker threads")
     p.add_argument("--device", default="cpu", help="torch / warp device for rollouts (cpu, cuda)")
-    p.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads for rollouts")
+    p.add_argument("--torch-threads", type=int, default=1,
+                   help="torch intra-op threads per rollout worker (default 1; 0: torch's default)")
+    p.add_argument("--max-body-mb", type=float, default=16.0, help="cap on JSON request bodies, MiB (413 beyond)")
+    p.add_argument("--max-upload-mb", type=float, default=64.0, help="cap on goal file uploads, MiB (413 beyond)")
+    p.add_argument("--max-queued-jobs", type=int, default=256, help="jobs queued or running at once (429 beyond)")
+    p.add_argument("--job-history", type=int, default=500, help="finished jobs kept (older ones are dropped)")
+    p.add_argument("--max-sessions", type=int, default=1000, help="session quota (409 beyond)")
+    p.add_argument("--max-rollouts-per-session", type=int, default=1000, help="rollouts per session (409 beyond)")
+    p.add_argument("--no-resume-jobs", action="store_true",
+                   help="mark jobs still queued from the last run as failed instead of running them")
     p.add_argument("--render-port", type=int, default=None,
                    help="port of the private viser server the headless screenshot browser watches (default: --port + 10)")
     p.add_argument("--no-screenshots", action="store_true", help="do not start headless chromium (POST /api/screenshots -> 503)")
     p.add_argument("--open-session", default=None, help="session id opened in new browser tabs (default: the first demo)")
 
 
-def run(args: argparse.Namespace) -> int:
-    import logging
-    import sys
-    import threading
-
+def _check_args(args: argparse.Namespace) -> None:
     for name, v in (("--port", args.port), ("--api-port", args.api_port)):
         if not (1 <= v <= 65535):
             raise ValueError(f"{name} must be in 1..65535, got {v}")
-    if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.render_port is not None and not (1 <= args.render_port <= 65535):
+        raise ValueError(f"--render-port must be in 1..65535, got {args.render_port}")
+    for name in ("workers", "max_queued_jobs", "max_sessions", "max_rollouts_per_session"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.job_history < 0:
+        raise ValueError(f"--job-history must be >= 0, got {args.job_history}")
+    if args.torch_threads < 0:
+        raise ValueError(f"--torch-threads must be >= 0, got {args.torch_threads}")
+    for name in ("max_body_mb", "max_upload_mb"):
+        v = getattr(args, name)
+        if not (v > 0 and v <= 4096):
+            raise ValueError(f"--{name.replace('_', '-')} must be in (0, 4096] MiB, got {v}")
+    if args.token is not None and len(args.token) < 8:
+        raise ValueError("--token must be at least 8 characters")
+
+
+def bind_socket(host: str, port: int):
+    """A listening TCP socket on (host, port); raises OSError (e.g. address in use) before anything is printed."""
+    import socket
+
+    family, stype, proto, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    s = socket.socket(family, stype, proto)
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if family == socket.AF_INET6:
+            s.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)
+        s.bind(addr)
+        s.listen(2048)
+    except BaseException:
+        s.close()
+        raise
+    s.set_inheritable(True)
+    return s
+
+
+def _url(host: str, port: int, path: str = "/", token: str | None = None) -> str:
+    h = f"[{host}]" if ":" in host else host
+    return f"http://{h}:{port}{path}" + (f"?token={token}" if token else "")
+
+
+def run(args: argparse.Namespace) -> int:
+    import logging
+    import os
+    import signal
+    import sys
+    import threading
+
+    _check_args(args)
+    from app.guard import Guard, guard_viser, is_loopback
+
+    try:
+        api_sock = bind_socket(args.host, args.api_port)
+    except OSError as exc:
+        print(f"defwam serve: cannot bind the REST API to {args.host}:{args.api_port}: {exc.strerror or exc}"
+              " (is another server running? choose --api-port)", file=sys.stderr)
+        return 2
+
+    stop: list[int] = []
+
+    def on_signal(sig, _frame):  # recorded; uvicorn's own handler (installed while it serves) stops the server
+        stop.append(sig)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    token = args.token or os.environ.get("DEFWAM_TOKEN") or None
+    generated = False
+    if token is None and not is_loopback(args.host):
+        token, generated = Guard.new_token(), True
+    guard = Guard(args.host, token=token, allow_hosts=args.allow_host)
 
     import uvicorn
     import viser
@@ -42,40 +129,63 @@ def run(args: argparse.Namespace) -> int:
     from app.service import Service
     from app.ui import InspectorUI
 
-    service = Service(args.sessions, args.checkpoint_dir, workers=args.workers, device=args.device,
-                      torch_threads=args.torch_threads)
-    server = viser.ViserServer(host=args.host, port=args.port, label="defwam inspector", verbose=False)
-    InspectorUI(server, service, default_session=args.open_session)
-    ui_port = server.get_port()
-    renderer = None
-    if not args.no_screenshots:
-        from app.screenshot import HeadlessRenderer
-
-        renderer = HeadlessRenderer(service, host="127.0.0.1", port=args.render_port or ui_port + 10)
-        service.set_renderer(renderer)
-
-        def warm():
-            try:
-                renderer.start(wait=True)
-            except Exception as exc:  # screenshots unavailable; the rest keeps running
-                print(f"defwam serve: screenshots disabled: {exc}", file=sys.stderr)
-                service.set_renderer(None)
-
-        threading.Thread(target=warm, daemon=True).start()
-    cks = service.checkpoints()
-    print(f"defwam inspector UI:  http://{args.host}:{ui_port}/", flush=True)
-    print(f"defwam REST API:      http://{args.host}:{args.api_port}/docs", flush=True)
-    print(f"sessions: {service.store.root} ({len(service.list_sessions())}) · checkpoints: {args.checkpoint_dir} ({len(cks)})",
-          flush=True)
-    if not cks:
-        print("note: no checkpoint found; rollouts and previews need one (defwam train ... --out static/checkpoints/<name>)",
-              file=sys.stderr)
-    logging.getLogger("uvicorn.access").setLevel(logging.WARNING)
+    service = server = renderer = None
     try:
-        uvicorn.run(create_app(service), host=args.host, port=args.api_port, log_level="warning")
+        service = Service(args.sessions, args.checkpoint_dir, workers=args.workers, device=args.device,
+                          torch_threads=args.torch_threads or None, max_pending_jobs=args.max_queued_jobs,
+                          job_history=args.job_history, max_sessions=args.max_sessions,
+                          max_rollouts_per_session=args.max_rollouts_per_session, resume_jobs=not args.no_resume_jobs)
+        with guard_viser(guard):
+            server = viser.ViserServer(host=args.host, port=args.port, label="defwam inspector", verbose=False)
+        InspectorUI(server, service, default_session=args.open_session)
+        ui_port = server.get_port()
+        if not args.no_screenshots:
+            from app.screenshot import HeadlessRenderer
+
+            with guard_viser(Guard("127.0.0.1")):  # private, loopback: only the headless browser talks to it
+                renderer = HeadlessRenderer(service, host="127.0.0.1", port=args.render_port or ui_port + 10)
+            service.set_renderer(renderer)
+
+            def warm():
+                try:
+                    renderer.start(wait=True)
+                except Exception as exc:  # screenshots unavailable; the rest keeps running
+                    print(f"defwam serve: screenshots disabled: {exc}", file=sys.stderr)
+                    service.set_renderer(None)
+
+            threading.Thread(target=warm, daemon=True).start()
+        cks = service.checkpoints()
+        print(f"defwam inspector UI:  {_url(args.host, ui_port, '/', token if not is_loopback(args.host) else None)}", flush=True)
+        print(f"defwam REST API:      {_url(args.host, args.api_port, '/docs', token if not is_loopback(args.host) else None)}",
+              flush=True)
+        if token:
+            how = "generated; set --token or DEFWAM_TOKEN to choose it" if generated else "given"
+            print(f"access token ({how}): {token}  (REST: 'Authorization: Bearer <token>'; browser: ?token=<token>)", flush=True)
+        r = service.restored
+        print(f"sessions: {service.store.root} ({service.store.count()}) · checkpoints: {args.checkpoint_dir} ({len(cks)})"
+              + (f" · jobs from the last run: {r['resumed']} resumed, {r['failed']} failed (interrupted)"
+                 if r["resumed"] or r["failed"] else ""), flush=True)
+        if not cks:
+            print("note: no checkpoint found; rollouts and previews need one (defwam train ... --out static/checkpoints/<name>)",
+                  file=sys.stderr)
+        logging.getLogger("uvicorn.access").setLevel(logging.WARNING)
+        app = create_app(service, guard=guard, max_body_bytes=int(args.max_body_mb * 2**20),
+                         max_upload_bytes=int(args.max_upload_mb * 2**20))
+        userver = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.api_port, log_level="warning",
+                                                timeout_graceful_shutdown=5))
+        if not stop:
+            userver.run(sockets=[api_sock])
     finally:
-        service.shutdown()
+        # runs on SIGTERM / SIGINT too: uvicorn re-raises the signal into on_signal, which only records it
+        if service is not None:
+            service.shutdown(timeout=10.0)
         if renderer is not None:
             renderer.stop()
-        server.stop()
+        if server is not None:
+            server.stop()
+        api_sock.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    if stop:
+        print(f"defwam serve: stopped ({signal.Signals(stop[0]).name})", flush=True)
     return 0

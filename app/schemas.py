@@ -1,0 +1,373 @@
+"""Shared request / response schemas of the service (pydantic) and the input checks the REST API and the UI share.
+
+- Request bodies (:class:`SessionCreate`, :class:`GoalPut`, :class:`RolloutRequest`, ...): strict (unknown
+  fields refused), point clouds checked for shape, NaN/inf, emptiness and size.
+- Error bodies (:class:`ErrorOut`, :class:`ValidationErrorOut`): every 4xx answer is ``{"detail": str}``;
+  422 answers add ``errors`` (one entry per field) when the problem is in the request's shape.
+- :func:`validate_scene_config`: a session's ``scene_config`` checked key by key against the task's facts
+  (``Backend.scene_facts``): allowed keys, types, finite numbers, points inside the workspace / sand tray,
+  joint positions inside the joint limits. Returns the normalised dict (plain lists / floats / strings).
+- :func:`check_ply_header`: the header of an uploaded ``.ply`` checked line by line with clear messages
+  (before :func:`app.goal_edit.load_points_file` reads the vertices).
+
+Pure Python + numpy: no ``defwam`` import (the facts come from :mod:`app.backend`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from app import goal_edit
+
+Vec3 = tuple[float, float, float]
+
+
+class SceneConfigError(ValueError):
+    """A ``scene_config`` the simulator cannot use; the message names the key and the value (HTTP 422)."""
+
+
+# ---------------------------------------------------------------------------------------------- errors
+class ErrorOut(BaseModel):
+    """Any refused request (400 bad id, 401 no token, 403 origin/host, 404 unknown, 409 conflict / damaged
+    data / quota, 413 body too large, 429 queue full, 503 renderer missing)."""
+
+    detail: str = Field(..., description="What is wrong, in words")
+
+
+class FieldError(BaseModel):
+    loc: list[str] = Field(..., description="Where: 'body' then the field path")
+    msg: str = Field(..., description="What is wrong with that field")
+
+
+class ValidationErrorOut(BaseModel):
+    """422: the request is well-formed HTTP but its content is invalid."""
+
+    detail: str = Field(..., description="All problems joined with '; '")
+    errors: list[FieldError] = Field(default_factory=list, description="Per-field problems (request shape errors)")
+
+
+ERROR_RESPONSES = {
+    400: {"model": ErrorOut, "description": "Invalid id"},
+    401: {"model": ErrorOut, "description": "Missing or wrong token (non-loopback binds)"},
+    403: {"model": ErrorOut, "description": "Foreign Origin or Host header"},
+    404: {"model": ErrorOut, "description": "Unknown session / rollout / job / screenshot"},
+    409: {"model": ErrorOut, "description": "Damaged session data, an existing id, or a quota reached"},
+    413: {"model": ErrorOut, "description": "Request body larger than the server's cap"},
+    422: {"model": ValidationErrorOut, "description": "Invalid input (the message says which field and why)"},
+    429: {"model": ErrorOut, "description": "Job queue full (see the Retry-After header, seconds)"},
+}
+
+
+# ---------------------------------------------------------------------------------------------- requests
+def _finite_cloud(v):
+    if v is None:
+        return v
+    if len(v) == 0:
+        raise ValueError("point cloud is empty")
+    if len(v) > goal_edit.MAX_POINTS:
+        raise ValueError(f"too many points ({len(v)} > {goal_edit.MAX_POINTS})")
+    for i, p in enumerate(v):
+        if not all(math.isfinite(c) for c in p):
+            raise ValueError(f"point {i} contains NaN or inf")
+    return v
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CameraIn(Strict):
+    """Camera: position and look-at point in metres (world frame, z up), vertical field of view in degrees."""
+
+    position: Vec3 | None = None
+    look_at: Vec3 | None = None
+    fov: float | None = Field(None, gt=5, lt=120)
+
+    @field_validator("position", "look_at")
+    @classmethod
+    def _fin(cls, v):
+        if v is not None and not all(math.isfinite(c) for c in v):
+            raise ValueError("must be finite")
+        return v
+
+
+class GoalIn(Strict):
+    """One goal: exactly one of the session's goal (``session: true``), a preset name, or points (N_s, 3)."""
+
+    session: bool | None = None
+    preset: str | None = Field(None, max_length=64)
+    points: list[Vec3] | None = None
+    name: str | None = Field(None, max_length=64)
+
+    _check_points = field_validator("points")(classmethod(lambda cls, v: _finite_cloud(v)))
+
+    @model_validator(mode="after")
+    def _one(self):
+        n = sum(x is not None and x is not False for x in (self.session, self.preset, self.points))
+        if n != 1:
+            raise ValueError("a goal needs exactly one of 'session', 'preset' or 'points'")
+        return self
+
+
+class SessionCreate(Strict):
+    """A new session: the task, the reset seed (initial state), optional scene settings and goal."""
+
+    task: Literal["rope", "rope-hang", "granular"]
+    seed: int = Field(0, ge=0, lt=2**31)
+    name: str = Field("", max_length=200)
+    notes: str = Field("", max_length=10000)
+    goal_preset: str | None = Field(None, max_length=64)
+    goal: list[Vec3] | None = None
+    scene_config: dict | None = Field(
+        None, description="Scene settings (keys by task): shape, center [x, y] (m), yaw (rad) for rope / rope-hang; "
+        "stand {position [x, y], height, peg_yaw, peg_length} for rope-hang; pile for granular; particles (N_s, 3) "
+        "and q (dof,) for all. Checked: known keys, types, finite numbers, inside the workspace / sand tray.")
+    camera: CameraIn | None = None
+
+    _check_goal = field_validator("goal")(classmethod(lambda cls, v: _finite_cloud(v)))
+
+
+class SessionPatch(Strict):
+    name: str | None = Field(None, max_length=200)
+    notes: str | None = Field(None, max_length=10000)
+    camera: CameraIn | None = None
+
+
+class GoalPut(Strict):
+    points: list[Vec3]
+    name: str = Field("custom", max_length=64)
+
+    _check_points = field_validator("points")(classmethod(lambda cls, v: _finite_cloud(v)))
+
+
+class SteeringIn(Strict):
+    enabled: bool = False
+    num_samples: int = Field(8, ge=1, le=64)
+    sigma: float = Field(0.01, ge=0.0, le=0.2)
+    depth: int = Field(2, ge=1, le=16)
+
+
+class RolloutRequest(Strict):
+    """A batch of rollouts: every goal x every seed becomes one job. Omit ``goals`` for the session's goal and
+    ``seeds`` for the session's seed; an empty list is refused for both."""
+
+    session_id: str = Field(..., max_length=64)
+    goals: list[GoalIn] | None = Field(None, max_length=64)
+    seeds: list[int] | None = Field(None, max_length=64)
+    max_steps: int = Field(40, ge=1, le=2000)
+    steering: SteeringIn = Field(default_factory=SteeringIn)
+    checkpoint: str | None = Field(None, max_length=128)
+    label: str = Field("", max_length=200)
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, v):
+        if v is not None:
+            if len(v) == 0:
+                raise ValueError("seeds must not be empty (omit it for the session's seed)")
+            if any(s < 0 or s >= 2**31 for s in v):
+                raise ValueError("seeds must be in [0, 2^31)")
+        return v
+
+    @field_validator("goals")
+    @classmethod
+    def _goals(cls, v):
+        if v is not None and len(v) == 0:
+            raise ValueError("goals must not be empty (omit it for the session's goal)")
+        return v
+
+
+class ScreenshotRequest(Strict):
+    session_id: str = Field(..., max_length=64)
+    rollout_id: str | None = Field(None, max_length=64)
+    step: int = Field(0, ge=0)
+    depth: int = Field(0, ge=0, le=64)
+    camera: CameraIn | None = None
+    width: int = Field(1280, ge=64, le=1920)
+    height: int = Field(720, ge=64, le=1080)
+    save: bool = True
+
+
+BODY_MODELS = (SessionCreate, SessionPatch, GoalPut, RolloutRequest, ScreenshotRequest)
+
+
+# ---------------------------------------------------------------------------------------------- scene_config
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _finite(key: str, v) -> float:
+    if not _is_number(v) or not math.isfinite(float(v)):
+        raise SceneConfigError(f"scene_config['{key}'] must be a finite number, got {v!r}"[:300])
+    return float(v)
+
+
+def _vec(key: str, v, n: int) -> list[float]:
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        raise SceneConfigError(f"scene_config['{key}'] must be a list of {n} numbers, got {v!r}"[:300])
+    return [_finite(f"{key}[{i}]", x) for i, x in enumerate(v)]
+
+
+def _inside(key: str, xy: list[float], box: np.ndarray) -> None:
+    lo, hi = box[0], box[1]
+    for i, axis in enumerate("xyz"[: len(xy)]):
+        if not (lo[i] <= xy[i] <= hi[i]):
+            raise SceneConfigError(f"scene_config['{key}']: {axis}={xy[i]:g} m is outside the workspace "
+                                   f"[{lo[i]:g}, {hi[i]:g}] m")
+
+
+def validate_scene_config(task: str, sc, facts: dict) -> dict:
+    """Check ``sc`` (a session's ``scene_config``) for ``task`` and return it normalised.
+
+    ``facts`` is :meth:`app.backend.Backend.scene_facts` for the task: ``keys`` (allowed keys), ``shapes`` /
+    ``piles`` (allowed names, ``random`` included), ``num_particles``, ``dof``, ``q_lower`` / ``q_upper`` (rad or
+    m), ``workspace`` ``(2, 3)``, ``particle_box`` ``(2, 3)`` (where explicit particles may lie: the workspace,
+    or the sand tray), ``stand`` (ranges ``height`` / ``peg_length`` in m). Raises :class:`SceneConfigError`.
+    """
+    if sc is None:
+        return {}
+    if not isinstance(sc, dict):
+        raise SceneConfigError(f"scene_config must be an object, got {type(sc).__name__}")
+    unknown = sorted(set(sc) - set(facts["keys"]))
+    if unknown:
+        raise SceneConfigError(f"scene_config: unknown key(s) {unknown[:10]} for task {task!r}; known: {sorted(facts['keys'])}")
+    ws = np.asarray(facts["workspace"], dtype=np.float64)
+    out: dict = {}
+    for key, v in sc.items():
+        if key in ("shape", "pile"):
+            allowed = facts["shapes"] if key == "shape" else facts["piles"]
+            if not isinstance(v, str) or v not in allowed:
+                raise SceneConfigError(f"scene_config['{key}'] must be one of {list(allowed)}, got {v!r}"[:300])
+            out[key] = v
+        elif key == "center":
+            xy = _vec("center", v, 2)
+            _inside("center", xy, ws)
+            out[key] = xy
+        elif key == "yaw":
+            y = _finite("yaw", v)
+            if abs(y) > 100.0:
+                raise SceneConfigError(f"scene_config['yaw'] must be within [-100, 100] rad, got {y:g}")
+            out[key] = y
+        elif key == "stand":
+            out[key] = _stand(v, facts, ws)
+        elif key == "particles":
+            if not isinstance(v, (list, tuple)):
+                raise SceneConfigError(f"scene_config['particles'] must be a list of [x, y, z] points, got {type(v).__name__}")
+            n = facts["num_particles"]
+            if len(v) != n:
+                raise SceneConfigError(f"scene_config['particles']: expected {n} points (the task's particle count), got {len(v)}")
+            box = np.asarray(facts["particle_box"], dtype=np.float64)
+            try:
+                pts = goal_edit.validate_points(v, expected_n=n, box=box, tolerance=0.0, name="scene_config['particles']")
+            except goal_edit.GoalError as exc:
+                raise SceneConfigError(str(exc).replace("workspace", "workspace / tray")) from None
+            out[key] = pts.astype(np.float64).tolist()
+        elif key == "q":
+            dof = int(facts["dof"])
+            q = _vec("q", v, dof)
+            lo, hi = facts["q_lower"], facts["q_upper"]
+            for i, x in enumerate(q):
+                if not (lo[i] - 1e-6 <= x <= hi[i] + 1e-6):
+                    raise SceneConfigError(f"scene_config['q'][{i}]={x:g} is outside the joint limits [{lo[i]:.4g}, {hi[i]:.4g}]")
+            out[key] = q
+        else:  # pragma: no cover - keys are checked above
+            raise SceneConfigError(f"scene_config: unsupported key {key!r}")
+    return out
+
+
+def _stand(v, facts: dict, ws: np.ndarray) -> dict:
+    if not isinstance(v, dict):
+        raise SceneConfigError(f"scene_config['stand'] must be an object with any of position, height, peg_yaw, "
+                               f"peg_length, got {v!r}"[:300])
+    allowed = ("position", "height", "peg_yaw", "peg_length")
+    unknown = sorted(set(v) - set(allowed))
+    if unknown:
+        raise SceneConfigError(f"scene_config['stand']: unknown key(s) {unknown[:10]}; known: {list(allowed)}")
+    out: dict = {}
+    rng = facts.get("stand", {})
+    for k, x in v.items():
+        if k == "position":
+            xy = _vec("stand.position", x, 2)
+            _inside("stand.position", xy, ws)
+            out[k] = xy
+        else:
+            f = _finite(f"stand.{k}", x)
+            if k in rng:
+                lo, hi = rng[k]
+                if not (lo <= f <= hi):
+                    raise SceneConfigError(f"scene_config['stand']['{k}']={f:g} must be in [{lo:g}, {hi:g}] m")
+            elif abs(f) > 100.0:
+                raise SceneConfigError(f"scene_config['stand']['{k}']={f:g} must be within [-100, 100]")
+            out[k] = f
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- PLY header
+PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+
+
+def check_ply_header(name: str, data: bytes, max_points: int = goal_edit.MAX_POINTS) -> None:
+    """Refuse a malformed PLY header with a message saying which line is wrong (:class:`goal_edit.GoalError`).
+
+    Checks: ``ply`` magic, an ``end_header`` line followed by a newline, a ``format`` line with a known format
+    and a version, ``element <name> <count>`` with a whole non-negative count (<= ``max_points`` for the
+    vertices), ``property <type> <name>`` / ``property list <type> <type> <name>`` with a name, and no unknown
+    keywords. Files that do not start with ``ply`` are left to the reader (which reports them).
+    """
+    if not data.startswith(b"ply"):
+        return
+    end = data.find(b"end_header")
+    if end < 0:
+        raise goal_edit.GoalError(f"{name}: PLY header has no 'end_header' line")
+    nl = data.find(b"\n", end)
+    if nl < 0:
+        raise goal_edit.GoalError(f"{name}: PLY header: no newline after 'end_header'")
+    if data[end:nl].strip() != b"end_header":
+        raise goal_edit.GoalError(f"{name}: PLY header: unexpected text after 'end_header'")
+    try:
+        lines = data[:end].decode("ascii").splitlines()
+    except UnicodeDecodeError:
+        raise goal_edit.GoalError(f"{name}: PLY header is not ASCII text") from None
+    if not lines or lines[0].strip() != "ply":
+        raise goal_edit.GoalError(f"{name}: PLY header must start with a line 'ply'")
+    fmt, element = None, None
+    for no, line in enumerate(lines[1:], start=2):
+        tok = line.split()
+        if not tok or tok[0] in ("comment", "obj_info"):
+            continue
+        where = f"{name}: PLY header line {no} ({line.strip()[:60]!r})"
+        if tok[0] == "format":
+            if len(tok) != 3:
+                raise goal_edit.GoalError(f"{where}: expected 'format <{'|'.join(PLY_FORMATS)}> 1.0'")
+            if tok[1] not in PLY_FORMATS:
+                raise goal_edit.GoalError(f"{where}: unknown format {tok[1]!r}; one of {list(PLY_FORMATS)}")
+            fmt = tok[1]
+        elif tok[0] == "element":
+            if len(tok) != 3:
+                raise goal_edit.GoalError(f"{where}: expected 'element <name> <count>'")
+            if not tok[2].isdigit():
+                raise goal_edit.GoalError(f"{where}: element count must be a whole number >= 0, got {tok[2]!r}")
+            count = int(tok[2])
+            element = tok[1]
+            if element == "vertex" and count > max_points:
+                raise goal_edit.GoalError(f"{where}: too many vertices ({count} > {max_points})")
+        elif tok[0] == "property":
+            if element is None:
+                raise goal_edit.GoalError(f"{where}: property before any element")
+            want = 5 if len(tok) > 1 and tok[1] == "list" else 3
+            if len(tok) != want:
+                raise goal_edit.GoalError(f"{where}: expected 'property <type> <name>'" if want == 3 else
+                                          f"{where}: expected 'property list <count type> <item type> <name>'")
+        else:
+            raise goal_edit.GoalError(f"{where}: unknown keyword {tok[0]!r}")
+    if fmt is None:
+        raise goal_edit.GoalError(f"{name}: PLY header has no 'format' line")
+
+
+__all__ = ["ErrorOut", "ValidationErrorOut", "FieldError", "ERROR_RESPONSES", "CameraIn", "GoalIn", "SessionCreate",
+           "SessionPatch", "GoalPut", "SteeringIn", "RolloutRequest", "ScreenshotRequest", "BODY_MODELS",
+           "SceneConfigError", "validate_scene_config", "check_ply_header", "Vec3"]
