@@ -1,4 +1,5 @@
-"""``defwam rollout``: one closed-loop DefWAM rollout (optionally with steering), saved as a RolloutRecord.
+"""``defwam rollout``: one closed-loop rollout of any method's checkpoint (DefWAM with optional steering,
+DefWAM-grip / -partial, GC-DP3, SculptDiff; loaded through ``defwam.policy.factory``), saved as a RolloutRecord.
 
 Prints a readable summary; the LAST line is one JSON object (final goal distance, success, steps, timings,
 record path).
@@ -11,7 +12,8 @@ import argparse
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True, choices=["rope", "rope-hang", "granular"])
-    p.add_argument("--checkpoint", required=True, help="DefWAM checkpoint directory (config.json + model.safetensors)")
+    p.add_argument("--checkpoint", required=True,
+                   help="checkpoint directory (config.json + model.safetensors) of any method; its config.json names it")
     g = p.add_argument_group("goal (one of)")
     g.add_argument("--goal", default=None, help=".npy file with an (N, 3) goal point cloud, metres")
     g.add_argument("--data", default=None, help="play dataset: use a held-out (validation) episode's start and goal")
@@ -29,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="env seed (with --goal) and policy seed")
     p.add_argument("--max-steps", type=int, default=None, help="env step budget (default: the task's)")
     p.add_argument("--patience", type=int, default=40, help="stop after this many steps without improvement (0: never)")
-    p.add_argument("--execute-steps", type=int, default=2, help="k plan steps executed per prediction")
+    p.add_argument("--execute-steps", type=int, default=None,
+                   help="k plan steps executed per prediction (default: the method's; DefWAM 2, diffusion baselines 8)")
     p.add_argument("--num-scene-points", type=int, default=None, help="model scene points (default: checkpoint's data config)")
     p.add_argument("--num-goal-points", type=int, default=None, help="model goal points (default: checkpoint's data config)")
     p.add_argument("--partial", action="store_true", help="partial (camera-visible) observations")
@@ -55,20 +58,32 @@ def make_robot_for(env):
 
 
 def build(args, task: str):
-    """(env factory(num_envs=1), policy factory(seed), checkpoint info) from parsed CLI args (shared with
-    ``defwam eval``); envs are built once per size and reused."""
+    """(env factory(num_envs=1), policy factory(seed), :class:`~defwam.policy.factory.CheckpointInfo`) from parsed
+    CLI args (shared with ``defwam eval``); the checkpoint is loaded once through the factory (any method), envs
+    are built once per size and reused. A DefWAM-partial checkpoint turns on partial views; steering needs a
+    DefWAM method; a checkpoint of another task is refused."""
+    import sys
+
     import torch
 
-    from defwam.model import load_checkpoint
-    from defwam.policy.policy import DefWAMPolicy, PolicyConfig, find_key
+    from defwam.policy.factory import load_policy_maker
     from defwam.policy.steering import SteeringConfig
     from defwam.sim import make_env
 
     if args.threads:
         torch.set_num_threads(int(args.threads))
-    model, info = load_checkpoint(args.checkpoint, device=args.device)
+    if args.execute_steps is not None and args.execute_steps < 1:
+        raise ValueError(f"--execute-steps must be >= 1, got {args.execute_steps}")
+    maker, info = load_policy_maker(args.checkpoint, device=args.device)
+    info.check_task(task)
+    if getattr(args, "steer", False) and info.is_diffusion:
+        raise ValueError(f"--steer: {info.label} predicts no scene flow; steering needs a DefWAM checkpoint")
     env_kw = {"device": getattr(args, "sim_device", None) or args.device}
-    if getattr(args, "partial", False):
+    partial = bool(getattr(args, "partial", False))
+    if info.method == "defwam-partial" and not partial:
+        print(f"{info.label} checkpoint: evaluating on partial (camera-visible) views", file=sys.stderr)
+        partial = True
+    if partial:
         env_kw["partial"] = True
     envs: dict[int, object] = {}
 
@@ -82,14 +97,14 @@ def build(args, task: str):
     steering = SteeringConfig(samples=args.samples, sigma=args.sigma, depth=args.depth, advance=args.advance,
                               robot_margin=args.robot_margin, scene_margin=args.scene_margin,
                               ignore_current_contacts=bool(getattr(args, "ignore_current_contacts", False)), seed=args.seed)
-    n_s = args.num_scene_points if args.num_scene_points is not None else find_key(info, "num_scene_points")
-    n_g = args.num_goal_points if args.num_goal_points is not None else find_key(info, "num_goal_points")
 
     def make_policy(seed: int):
+        common = {"num_scene_points": args.num_scene_points, "num_goal_points": args.num_goal_points, "seed": int(seed)}
+        if info.is_diffusion:
+            return maker(robot, {**common, "execute_steps": args.execute_steps or 8})
         st = SteeringConfig.from_dict({**steering.to_dict(), "seed": int(seed)})
-        cfg = PolicyConfig(execute_steps=args.execute_steps, num_scene_points=n_s, num_goal_points=n_g,
-                           steer=bool(args.steer), steering=st, seed=int(seed), device=args.device)
-        return DefWAMPolicy(model, robot, cfg)
+        return maker(robot, {**common, "execute_steps": args.execute_steps or 2, "steer": bool(args.steer),
+                             "steering": st.to_dict()})
 
     return env_for, make_policy, info
 
@@ -102,7 +117,6 @@ def run(args) -> int:
     import numpy as np
 
     from defwam.eval.harness import _StartedEnv, prepare_start, trial_specs
-    from defwam.policy.policy import find_key
     from defwam.policy.rollout import RolloutConfig, run_rollout
     from defwam.policy.tasks import load_goal
 
@@ -120,15 +134,15 @@ def run(args) -> int:
     env = env_for(1)
     policy = make_policy(args.seed)
     rcfg = RolloutConfig(max_steps=args.max_steps, patience=args.patience)
-    extra = {"checkpoint": str(args.checkpoint), "command": "defwam rollout"}
+    extra = {"checkpoint": str(args.checkpoint), "method": info.method, "command": "defwam rollout"}
     if args.goal:
         goal = load_goal(args.goal)
         extra["goal_file"] = str(args.goal)
         rec = run_rollout(env, policy, goal, task=args.task, cfg=rcfg, seed=args.seed, config=extra)
     else:
-        vf = find_key(info, "val_fraction", float)
+        vf = info.val_fraction
         specs = trial_specs(args.data, val_fraction=0.1 if vf is None else vf,
-                            split_seed=find_key(info, "split_seed") or 0, task=args.task)
+                            split_seed=info.split_seed or 0, task=args.task)
         if not 0 <= args.episode < len(specs):
             raise ValueError(f"--episode must be in [0, {len(specs)}), got {args.episode}")
         spec = specs[args.episode]
@@ -139,7 +153,7 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"rollout-{args.task}-{args.seed}"
     rec.save(out)
     s = rec.summary
-    print(f"task {s['task']}  steps {s['steps']} (+{s['settle_steps']} settle)  stop: {s['stop_reason']}")
+    print(f"method {info.label}  task {s['task']}  steps {s['steps']} (+{s['settle_steps']} settle)  stop: {s['stop_reason']}")
     print(f"goal distance: {s['initial_distance']:.4f} m -> {s['final_distance']:.4f} m (best {s['best_distance']:.4f})")
     fm = s["final_metrics"]
     print("final: " + "  ".join(f"{k} {v:.4f}" for k, v in fm.items()))
@@ -151,7 +165,7 @@ def run(args) -> int:
     print(f"timings: policy {t['policy_step_ms']:.1f} ms/step (predict {t['predict_ms']:.1f} ms, IK {t['ik_ms']:.1f} ms), "
           f"env {1e3 * t['env_s'] / max(s['steps'], 1):.1f} ms/step, total {time.perf_counter() - t0:.1f} s")
     print(f"record: {out}")
-    last = {"task": s["task"], "final_distance": s["final_distance"], "initial_distance": s["initial_distance"],
+    last = {"task": s["task"], "method": info.method, "final_distance": s["final_distance"], "initial_distance": s["initial_distance"],
             "success": s.get("success"), "steps": s["steps"], "stop_reason": s["stop_reason"],
             "fallbacks": s["fallbacks"], "timings": {k: (None if v != v else v) for k, v in t.items()}, "record": str(out)}
     print(json.dumps(last, allow_nan=False, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
