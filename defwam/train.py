@@ -571,6 +571,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after N steps of this call (checkpointed; continue with --resume)")
+    from defwam.baselines.train import add_method_arguments  # --method and the diffusion baselines' options (issue 14)
+
+    add_method_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -584,6 +587,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    from defwam.baselines.train import dispatch_method, stamp_checkpoints
+
+    rc = dispatch_method(args)  # diffusion baselines train in defwam.baselines; ablations set their flags
+    if rc is not None:
+        return rc
     root = Path(args.data)
     if not root.is_dir():
         raise FileNotFoundError(f"--data: no such directory: {root}")
@@ -606,5 +614,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"train: {len(ds_train)} samples, val: {len(ds_val)} samples, preset {args.preset}, device {args.device}")
     _, summary = train(cfg, ds_train, ds_val if len(ds_val) else None, args.out, resume=args.resume,
                        data_config=json.loads(json.dumps(data_config, default=str)), stop_after=args.stop_after)
+    stamp_checkpoints(args.out, args)
     print(json.dumps(summary))
     return 0

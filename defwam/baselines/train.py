@@ -32,7 +32,8 @@ from __future__ import annotations
 import argparse
 from dataclasses import asdict, dataclass, field, fields
 
-__all__ = ["BaselineTrainConfig", "train_baseline", "pretrain_point_mae", "action_ranges", "run_cli", "LOG_FIELDS"]
+__all__ = ["BaselineTrainConfig", "train_baseline", "pretrain_point_mae", "action_ranges", "run_cli", "LOG_FIELDS",
+           "METHOD_CHOICES", "add_method_arguments", "dispatch_method", "stamp_checkpoints"]
 
 LOG_FIELDS = ["step", "lr", "loss", "loss_joints", "loss_grasp", "grad_norm", "ema_decay", "val_loss", "val_joint_err",
               "val_grasp_acc", "elapsed_s", "samples_per_s"]
@@ -572,6 +573,43 @@ def add_baseline_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--no-ema", action="store_true", help="no EMA of the weights")
 
 
+METHOD_CHOICES = ("defwam", "defwam-grip", "defwam-partial", "gc-dp3", "sculptdiff")
+
+
+def add_method_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--method`` and the baselines' options for ``defwam train``."""
+    parser.add_argument("--method", default="defwam", choices=METHOD_CHOICES,
+                        help="defwam | defwam-grip (= --robot-only-loss) | defwam-partial (= --visible-only) | "
+                             "gc-dp3 | sculptdiff (diffusion baselines, defwam.baselines); recorded in the checkpoint")
+    add_baseline_arguments(parser)
+
+
+def dispatch_method(args):
+    """For ``defwam train``'s ``run``: trains a diffusion baseline and returns its exit code, or (DefWAM
+    methods) sets the ablation's flags on ``args`` and returns None so DefWAM training goes on."""
+    method = getattr(args, "method", "defwam") or "defwam"
+    if method not in METHOD_CHOICES:
+        raise ValueError(f"--method must be one of {METHOD_CHOICES}, got {method!r}")
+    if method in ("gc-dp3", "sculptdiff"):
+        return run_cli(args)
+    if method == "defwam-grip":
+        args.robot_only_loss = True
+    if method == "defwam-partial":
+        args.visible_only = True
+    return None
+
+
+def stamp_checkpoints(out_dir, args) -> None:
+    """Record ``args.method`` in the DefWAM run's checkpoint_last / checkpoint_best config.json."""
+    from pathlib import Path
+
+    from defwam.policy.factory import stamp_method
+
+    method = getattr(args, "method", "defwam") or "defwam"
+    for d in ("checkpoint_last", "checkpoint_best"):
+        stamp_method(Path(out_dir) / d, method)
+
+
 def run_cli(args) -> int:
     """``defwam train --method gc-dp3|sculptdiff``: PlayDataset(horizon=--action-horizon) -> train_baseline."""
     import json
@@ -595,8 +633,10 @@ def run_cli(args) -> int:
         raise ValueError(f"--pretrain-steps must be >= 0, got {args.pretrain_steps}")
     kw = dict(horizon=args.action_horizon, num_scene_points=args.num_scene_points, num_goal_points=args.num_goal_points,
               seed=args.seed, visible_only=bool(getattr(args, "visible_only", False)))
-    ds_train = PlayDataset(root, "train", **kw)
-    ds_val = PlayDataset(root, "val", **kw)
+    learn = {k: getattr(args, k) for k in ("goal_final_prob", "goal_release_prob", "rest_start", "history_dropout")
+             if getattr(args, k, None) is not None}  # the same goal relabelling / history options as DefWAM's run
+    ds_train = PlayDataset(root, "train", **kw, **learn)
+    ds_val = PlayDataset(root, "val", **kw, **({"rest_start": learn["rest_start"]} if "rest_start" in learn else {}))
     if len(ds_train) == 0:
         raise ValueError(f"{root}: no training samples with horizon {args.action_horizon} (episodes too short?)")
     dof = int(ds_train[0]["action_joints"].shape[1])
