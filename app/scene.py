@@ -5,8 +5,13 @@ headless screenshot renderer, so both draw exactly the same picture. Colours (RG
 screenshot can be checked for them:
 
 - goal: magenta :data:`GOAL_RGB`; current rope: blue; current sand: tan
-- imagined futures: pale lilac (translucent look: small, light points); colliding imagined points: red;
-  the chosen (executed) future: green; obstacles: slate grey; robot: light grey meshes.
+- imagined futures: pale lilac (translucent look: small, light points); colliding imagined points (robot or
+  scene): red; the chosen (executed) future: green; obstacles: slate grey; robot: light grey meshes.
+- ghosted robot futures: the same colours as translucent meshes (a sample colliding at the shown frame red).
+- rollout comparison overlays: start state grey, final state orange, the compared rollout teal.
+
+Every node belongs to one *layer* (:data:`LAYERS`); ``SceneView.set_layer(name, visible)`` hides or shows a
+layer, and nodes created later honour it.
 """
 
 from __future__ import annotations
@@ -24,6 +29,61 @@ COLLIDE_RGB = (235, 30, 30)
 CHOSEN_RGB = (20, 190, 60)
 OBSTACLE_RGB = (110, 120, 135)
 ROBOT_RGB = (205, 208, 215)
+START_RGB = (125, 125, 135)
+FINAL_RGB = (245, 140, 20)
+COMPARE_RGB = (0, 150, 150)
+GHOST_OPACITY = 0.35
+
+LAYERS = ("robot", "scene", "goal", "obstacles", "futures", "ghost", "table", "compare")
+"""Layer names of :meth:`SceneView.set_layer`."""
+
+LEGEND = (
+    ("goal", GOAL_RGB), ("rope / sand now", ROPE_RGB), ("imagined future", FUTURE_RGB), ("chosen future", CHOSEN_RGB),
+    ("colliding (robot or scene)", COLLIDE_RGB), ("obstacle", OBSTACLE_RGB), ("start (compare)", START_RGB),
+    ("final (compare)", FINAL_RGB), ("other rollout", COMPARE_RGB),
+)
+"""(label, RGB) pairs shown in the inspector's legend."""
+
+
+def layer_of(key: str) -> str:
+    """The layer of a :class:`SceneView` node key."""
+    head = key.split("/", 1)[0]
+    return {"particles": "scene", "goal": "goal", "robot_points": "robot", "robot": "robot", "obstacle": "obstacles",
+            "obstacle_points": "obstacles", "future": "futures", "ghost": "ghost", "grid": "table",
+            "workspace": "table", "compare": "compare"}.get(head, "scene")
+
+
+def camera_preset(name: str, points: np.ndarray, *, fov_deg: float = 50.0, tcp=None, margin: float = 1.25) -> dict:
+    """Camera ``{position, look_at}`` (metres) for preset ``name`` framing ``points (N, 3)``.
+
+    ``top``: straight down onto the points' centre; ``side``: level, from -y; ``frame``: the default oblique
+    view direction, far enough that the points' bounding sphere fills the view; ``gripper``: looking at
+    ``tcp (3,)`` from the oblique direction, close up.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) == 0:
+        pts = np.array([[0.5, 0.0, 0.05]])
+    lo, hi = pts.min(0), pts.max(0)
+    c = 0.5 * (lo + hi)
+    r = max(0.5 * float(np.linalg.norm(hi - lo)), 0.08)
+    dist = margin * r / np.tan(np.radians(fov_deg) / 2)
+    oblique = np.array([0.9, -0.47, 0.28]) - np.array([0.5, 0.02, 0.1])
+    oblique /= np.linalg.norm(oblique)
+    if name == "top":
+        pos = c + np.array([-1e-3, 0.0, dist])  # a hair off vertical: orbit controls need a defined azimuth
+    elif name == "side":
+        pos = c + np.array([0.0, -dist, 0.02])
+    elif name == "frame":
+        pos = c + oblique * dist
+    elif name == "gripper":
+        if tcp is None:
+            raise ValueError("camera preset 'gripper' needs the tcp position")
+        c = np.asarray(tcp, dtype=np.float64).reshape(3)
+        pos = c + oblique * 0.35
+    else:
+        raise ValueError(f"unknown camera preset {name!r}; choose top, side, frame or gripper")
+    return {"position": pos.tolist(), "look_at": c.tolist()}
 
 
 def _wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
@@ -108,6 +168,26 @@ class SceneView:
         self._nodes: dict[str, object] = {}
         self.task = "rope"
         self.particle_size = 0.01
+        self.layers: dict[str, bool] = {name: True for name in LAYERS}
+        self._want_visible: dict[str, bool] = {}
+
+    def set_layer(self, layer: str, visible: bool) -> None:
+        """Show or hide every node of ``layer`` (one of :data:`LAYERS`), now and for nodes made later."""
+        if layer not in LAYERS:
+            raise ValueError(f"unknown layer {layer!r}; choose one of {LAYERS}")
+        self.layers[layer] = bool(visible)
+        for key, h in self._nodes.items():
+            if layer_of(key) == layer:
+                h.visible = bool(visible) and self._want_visible.get(key, True)
+        if layer == "robot":
+            for fr in self._link_frames.values():
+                fr.visible = bool(visible)
+
+    def visible_nodes(self) -> dict[str, bool]:
+        """{node key: visible} of every drawn node (what a test or a screenshot check reads)."""
+        out = {k: bool(h.visible) for k, h in self._nodes.items()}
+        out.update({f"robot/{k}": bool(fr.visible) for k, fr in self._link_frames.items()})
+        return out
 
     def _n(self, name: str) -> str:
         return f"{self.root}/{name}"
@@ -118,6 +198,8 @@ class SceneView:
         col = np.asarray(colors, dtype=np.uint8)
         if col.ndim == 1:
             col = _colors(len(points), col)
+        self._want_visible[key] = bool(visible)
+        visible = bool(visible) and self.layers.get(layer_of(key), True)
         h = self._nodes.get(key)
         if h is not None and getattr(h, "_n", None) == len(points) and getattr(h, "_size", None) == size:
             h.points = points
@@ -133,8 +215,15 @@ class SceneView:
 
     def _remove(self, key: str) -> None:
         h = self._nodes.pop(key, None)
+        self._want_visible.pop(key, None)
         if h is not None:
             h.remove()
+
+    def _track(self, key: str, h):
+        """Register a non-point node under ``key`` with its layer's visibility applied."""
+        self._nodes[key] = h
+        h.visible = self.layers.get(layer_of(key), True)
+        return h
 
     # --- static parts ----------------------------------------------------------------------------------
     def setup(self, task: str, obstacles: list[dict], workspace: np.ndarray, particle_radius: float) -> None:
@@ -142,13 +231,14 @@ class SceneView:
         self.task = task
         self.particle_size = float(max(2.2 * particle_radius, 0.006))
         if "grid" not in self._nodes:
-            self._nodes["grid"] = self.scene.add_grid(self._n("table"), width=1.6, height=1.6, cell_size=0.1,
-                                                      section_size=0.5, position=(0.4, 0.0, 0.0), plane="xy")
+            self._track("grid", self.scene.add_grid(self._n("table"), width=1.6, height=1.6, cell_size=0.1,
+                                                    section_size=0.5, position=(0.4, 0.0, 0.0), plane="xy"))
         lo, hi = np.asarray(workspace[0]), np.asarray(workspace[1])
         c = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
         segs = np.array([[[*c[i], 0.0005], [*c[(i + 1) % 4], 0.0005]] for i in range(4)], dtype=np.float32)
         self._remove("workspace")
-        self._nodes["workspace"] = self.scene.add_line_segments(self._n("workspace"), segs, colors=(150, 150, 150), thickness=2.0, thickness_units="screen")
+        self._track("workspace", self.scene.add_line_segments(self._n("workspace"), segs, colors=(150, 150, 150), thickness=2.0,
+                                                              thickness_units="screen"))
         for k in [k for k in self._nodes if k.startswith("obstacle/")]:
             self._remove(k)
         for i, o in enumerate(obstacles or []):
@@ -171,7 +261,7 @@ class SceneView:
                     self.scene.add_icosphere(f"{name}/cap_{s}", radius=r, color=OBSTACLE_RGB, position=(0.0, 0.0, sign * hl))
         else:
             return
-        self._nodes[key] = h
+        self._track(key, h)
 
     # --- dynamic parts ---------------------------------------------------------------------------------
     def show_robot(self, kind: str, joints: np.ndarray | None, points: np.ndarray | None = None) -> None:
@@ -183,7 +273,7 @@ class SceneView:
                         h.remove()
                     self._link_frames = {}
                     for link, (v, f) in robot_link_meshes(kind).items():
-                        fr = self.scene.add_frame(self._n(f"robot/{link}"), show_axes=False)
+                        fr = self.scene.add_frame(self._n(f"robot/{link}"), show_axes=False, visible=self.layers["robot"])
                         self.scene.add_mesh_simple(self._n(f"robot/{link}/mesh"), v, f, color=ROBOT_RGB, flat_shading=False)
                         self._link_frames[link] = fr
                     self._robot_kind = kind
@@ -217,11 +307,21 @@ class SceneView:
         self._points("obstacle_points", points, (60, 60, 70), 0.004, visible=visible)
 
     def show_futures(self, scene_futures: np.ndarray | None, collide: np.ndarray | None = None, chosen: int = 0,
-                     robot_futures: np.ndarray | None = None, only_chosen: bool = False) -> None:
-        """K imagined futures at one imagination frame: ``scene_futures (K, N_s, 3)``, ``collide (K, N_s)``.
+                     robot_futures: np.ndarray | None = None, only_chosen: bool = False, *,
+                     robot_collide: np.ndarray | None = None, isolate: int | None = None,
+                     robot_points: str = "chosen") -> None:
+        """K imagined futures at one imagination frame.
 
-        Non-chosen samples are pale (small light points), colliding points red, the chosen sample green;
-        ``robot_futures (K, N_r, 3)`` draws the chosen sample's imagined robot points (green).
+        Args:
+            scene_futures: ``(K, N_s, 3)`` imagined scene points (None removes every future node).
+            collide: ``(K, N_s)`` bool scene collision flags at this frame (drawn red).
+            chosen: index of the executed sample (drawn green).
+            robot_futures: ``(K, N_r, 3)`` imagined robot points.
+            only_chosen: draw only the chosen sample.
+            robot_collide: ``(K, N_r)`` bool robot collision flags at this frame (drawn red).
+            isolate: draw only this sample (overrides ``only_chosen``).
+            robot_points: which samples' robot points to draw: ``"all"``, ``"chosen"`` (the shown chosen
+                sample), or ``"colliding"`` (only the colliding points, red: the ghosted robot draws the rest).
         """
         keys = [k for k in self._nodes if k.startswith("future/")]
         if scene_futures is None:
@@ -231,10 +331,9 @@ class SceneView:
         K, N = scene_futures.shape[:2]
         if collide is None:
             collide = np.zeros((K, N), bool)
+        shown = [isolate] if isolate is not None and 0 <= isolate < K else ([chosen] if only_chosen else list(range(K)))
         want = set()
-        for k in range(K):
-            if only_chosen and k != chosen:
-                continue
+        for k in shown:
             is_c = k == chosen
             col = _colors(N, CHOSEN_RGB if is_c else FUTURE_RGB)
             col[np.asarray(collide[k], bool)] = COLLIDE_RGB
@@ -243,12 +342,78 @@ class SceneView:
             want.add(key)
             self._points(key, scene_futures[k], col, size)
         if robot_futures is not None:
-            key = "future/robot"
-            want.add(key)
-            self._points(key, robot_futures[chosen], CHOSEN_RGB, 0.004)
+            R = robot_futures.shape[1]
+            rcol = np.zeros((K, R), bool) if robot_collide is None else np.asarray(robot_collide, bool)
+            for k in shown:
+                is_c = k == chosen
+                if robot_points == "colliding":
+                    pts = robot_futures[k][rcol[k]]
+                    if len(pts) == 0:
+                        continue
+                    col = COLLIDE_RGB
+                elif robot_points == "all" or (robot_points == "chosen" and (is_c or rcol[k].any() or isolate is not None)):
+                    pts = robot_futures[k]
+                    col = _colors(R, CHOSEN_RGB if is_c else FUTURE_RGB)
+                    col[rcol[k]] = COLLIDE_RGB
+                else:
+                    continue
+                key = f"future/robot_{k}"
+                want.add(key)
+                self._points(key, pts, col, 0.0045 if not rcol[k].any() else 0.006)
         for k in keys:
             if k not in want:
                 self._remove(k)
+
+    def show_ghost(self, kind: str, poses: dict[str, np.ndarray] | None, colors: dict[str, np.ndarray] | None = None,
+                   opacity: float = GHOST_OPACITY) -> None:
+        """Ghosted robots: per link ``poses[link] (M, 4, 4)`` world poses of M translucent instances coloured
+        ``colors[link] (M, 3) uint8``; links missing from ``poses`` (or ``poses=None``) are removed."""
+        keys = [k for k in self._nodes if k.startswith("ghost/")]
+        if not poses:
+            for k in keys:
+                self._remove(k)
+            return
+        meshes = robot_link_meshes(kind)
+        want = set()
+        for link, T in poses.items():
+            if link not in meshes or len(T) == 0:
+                continue
+            T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+            M = len(T)
+            pos = T[:, :3, 3].astype(np.float32)
+            wxyz = np.stack([_wxyz_from_matrix(R) for R in T[:, :3, :3]]).astype(np.float32)
+            col = np.asarray((colors or {}).get(link, np.tile(FUTURE_RGB, (M, 1))), dtype=np.uint8).reshape(M, 3)
+            key = f"ghost/{link}"
+            want.add(key)
+            h = self._nodes.get(key)
+            if h is not None and getattr(h, "_m", None) == M:
+                h.batched_positions = pos
+                h.batched_wxyzs = wxyz
+                h.batched_colors = col
+                continue
+            if h is not None:
+                self._remove(key)
+            v, f = meshes[link]
+            h = self.scene.add_batched_meshes_simple(self._n(key), v, f, batched_wxyzs=wxyz, batched_positions=pos,
+                                                     batched_colors=col, opacity=float(opacity), lod="off",
+                                                     cast_shadow=False, receive_shadow=False)
+            h._m = M
+            self._track(key, h)
+        for k in keys:
+            if k not in want:
+                self._remove(k)
+
+    def show_overlay(self, name: str, points: np.ndarray | None, rgb, size_factor: float = 0.8) -> None:
+        """A comparison overlay ``compare/<name>``: ``points (N, 3)`` in one colour (None removes it)."""
+        key = f"compare/{name}"
+        if points is None:
+            self._remove(key)
+            return
+        self._points(key, points, rgb, self.particle_size * size_factor)
+
+    def clear_overlays(self) -> None:
+        for k in [k for k in self._nodes if k.startswith("compare/")]:
+            self._remove(k)
 
     def clear(self) -> None:
         for k in list(self._nodes):

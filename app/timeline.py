@@ -23,7 +23,15 @@ class Futures:
     chosen: executed sample index; fallback: every sample collided.
     num_frames: F = D*H imagination frames available; frame: the clamped index used.
     plan: index of the prediction; made_at: env step the prediction was made at.
-    collision_count: (K,) colliding (point, depth, step) triples per sample (zeros without steering).
+    collision_count: (K,) colliding (point, depth, step) triples per sample over all D*H frames, robot and
+        scene points together (the steering criterion; zeros without steering).
+    robot_collide: (K, N_r) bool, per-point robot collision flags at this frame.
+    frame_counts: (K,) colliding points (robot + scene) of each sample at this frame.
+    counts_per_frame: (K, F) colliding points (robot + scene) of each sample at every imagination frame;
+        ``counts_per_frame.sum(1) == collision_count``.
+    q: (dof,) the recorded IK solution (``ik_q``) of the chosen sample at this frame where the record has
+        one (first imagination depth only: the executed plan), else None (the ghost solves IK itself).
+    horizon: H (imagination frame f = depth * H + h).
     """
 
     scene: np.ndarray
@@ -36,6 +44,55 @@ class Futures:
     plan: int
     made_at: int
     collision_count: np.ndarray
+    robot_collide: np.ndarray | None = None
+    frame_counts: np.ndarray | None = None
+    counts_per_frame: np.ndarray | None = None
+    q: np.ndarray | None = None
+    horizon: int = 1
+
+    def __post_init__(self) -> None:
+        K = len(self.scene)
+        if self.robot_collide is None:
+            self.robot_collide = np.zeros(self.robot.shape[:2], bool)
+        if self.frame_counts is None:
+            self.frame_counts = (np.asarray(self.collide, bool).sum(1) + np.asarray(self.robot_collide, bool).sum(1)).astype(np.int64)
+        if self.counts_per_frame is None:
+            self.counts_per_frame = np.zeros((K, self.num_frames), np.int64)
+            self.counts_per_frame[:, self.frame] = self.frame_counts
+
+    @property
+    def colliding(self) -> np.ndarray:
+        """(K,) bool: the sample has colliding points (robot or scene) at this frame."""
+        return np.asarray(self.frame_counts) > 0
+
+    def first_collision_frame(self, k: int) -> int | None:
+        """The first imagination frame at which sample ``k`` collides, or None."""
+        nz = np.flatnonzero(np.asarray(self.counts_per_frame[k]) > 0)
+        return int(nz[0]) if len(nz) else None
+
+    def reason(self, k: int) -> str:
+        """Why sample ``k`` was chosen or rejected (steering picks the first collision-free sample in index
+        order, else the least colliding one)."""
+        cc = np.asarray(self.collision_count)
+        if len(cc) <= 1:
+            return "chosen: the only future (no steering)" if k == self.chosen else "not executed"
+        n = int(cc[k])
+        if k == self.chosen:
+            if self.fallback:
+                return f"chosen (fallback): every sample collides; fewest collisions ({n})"
+            return "chosen: first collision-free sample" if n == 0 else f"chosen ({n} collisions)"
+        if n > 0:
+            return f"rejected: {n} collisions"
+        return f"rejected: collision-free, but sample {self.chosen} comes first"
+
+
+def _counts_per_frame(rc: np.ndarray | None, sc: np.ndarray | None, K: int, D: int, H: int) -> np.ndarray:
+    """(K, D*H) colliding points per sample per imagination frame from (K, D, H, N) flag arrays."""
+    out = np.zeros((K, D * H), np.int64)
+    for c in (rc, sc):
+        if c is not None:
+            out += np.asarray(c, bool).reshape(K, D * H, -1).sum(-1)
+    return out
 
 
 def num_frames(arrays: dict) -> int:
@@ -90,14 +147,23 @@ def futures(arrays: dict, t: int, f: int) -> Futures | None:
         scene = np.asarray(im_s[:, d, h], dtype=np.float32)
         robot = np.asarray(arrays["imagined_robot"][p][:, d, h], dtype=np.float32)
         sc = arrays.get("scene_collision")
+        rc = arrays.get("robot_collision")
+        K, D = im_s.shape[:2]
         collide = np.asarray(sc[p][:, d, h], bool) if sc is not None else np.zeros(scene.shape[:2], bool)
+        rcol = np.asarray(rc[p][:, d, h], bool) if rc is not None else np.zeros(robot.shape[:2], bool)
         chosen = int(arrays["steer_chosen"][p])
         fallback = bool(arrays["steer_fallback"][p])
-        cc = np.asarray(arrays["steer_collision_count"][p]) if "steer_collision_count" in arrays else np.zeros(len(scene), np.int64)
-        return Futures(scene, collide, robot, chosen, fallback, F, f, p, made_at, cc)
+        cpf = _counts_per_frame(None if rc is None else rc[p], None if sc is None else sc[p], K, D, H)
+        cc = np.asarray(arrays["steer_collision_count"][p]) if "steer_collision_count" in arrays else cpf.sum(1)
+        q = None
+        if d == 0 and "ik_q" in arrays:
+            q = np.asarray(arrays["ik_q"][p][h], np.float32)
+        return Futures(scene, collide, robot, chosen, fallback, F, f, p, made_at, cc, rcol, cpf[:, f], cpf, q, H)
     scene = np.asarray(arrays["pred_scene"][p][f], dtype=np.float32)[None]
     robot = np.asarray(arrays["pred_robot"][p][f], dtype=np.float32)[None]
-    return Futures(scene, np.zeros(scene.shape[:2], bool), robot, 0, False, F, f, p, made_at, np.zeros(1, np.int64))
+    q = np.asarray(arrays["ik_q"][p][f], np.float32) if "ik_q" in arrays else None
+    return Futures(scene, np.zeros(scene.shape[:2], bool), robot, 0, False, F, f, p, made_at, np.zeros(1, np.int64),
+                   q=q, horizon=F)
 
 
 def preview_futures(info: dict, f: int) -> Futures:
@@ -107,10 +173,67 @@ def preview_futures(info: dict, f: int) -> Futures:
     F = D * H
     f = int(np.clip(f, 0, F - 1))
     d, h = divmod(f, H)
+    im_r = np.asarray(info["imagined_robot"])
+    sc = np.asarray(info["scene_collision"]).astype(bool)
+    rc = np.asarray(info["robot_collision"]).astype(bool) if info.get("robot_collision") is not None else None
+    cpf = _counts_per_frame(rc, sc, K, D, H)
     return Futures(
         scene=im_s[:, d, h].astype(np.float32),
-        collide=np.asarray(info["scene_collision"])[:, d, h].astype(bool),
-        robot=np.asarray(info["imagined_robot"])[:, d, h].astype(np.float32),
+        collide=sc[:, d, h],
+        robot=im_r[:, d, h].astype(np.float32),
         chosen=int(info["chosen"]), fallback=bool(info["fallback"]), num_frames=F, frame=f, plan=0, made_at=0,
-        collision_count=np.asarray(info.get("collision_count", np.zeros(K, np.int64))),
+        collision_count=np.asarray(info.get("collision_count", cpf.sum(1))),
+        robot_collide=rc[:, d, h] if rc is not None else None, frame_counts=cpf[:, f], counts_per_frame=cpf, horizon=H,
     )
+
+
+def collision_marks(arrays: dict) -> list[int]:
+    """Executed steps whose plan had at least one colliding imagined sample (slider marks / jump targets)."""
+    if "steer_collision_count" not in arrays or "pred_index" not in arrays:
+        return []
+    bad = np.asarray(arrays["steer_collision_count"]).sum(1) > 0
+    out = []
+    for p in np.flatnonzero(bad):
+        steps = np.flatnonzero(np.asarray(arrays["pred_index"]) == p)
+        if len(steps):
+            out.append(int(steps[0]))
+    return out
+
+
+def axis_range(values, min_span: float = 0.004, pad: float = 0.08) -> tuple[float, float]:
+    """A y-axis range for ``values`` whose ticks read as distinct numbers: at least ``min_span`` wide (metres),
+    padded by ``pad`` of the span, rounded outwards to 1e-3. A near-constant series (e.g. 0.16649..0.16651)
+    otherwise gets an axis a few micrometres tall whose 3-decimal tick labels all read "0.167"."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return 0.0, 1.0
+    lo, hi = float(v.min()), float(v.max())
+    span = max(hi - lo, min_span)
+    mid = 0.5 * (lo + hi)
+    lo, hi = mid - 0.5 * span * (1 + 2 * pad), mid + 0.5 * span * (1 + 2 * pad)
+    lo = np.floor(lo * 1e3) / 1e3
+    hi = np.ceil(hi * 1e3) / 1e3
+    if lo < 0 <= float(v.min()):
+        lo, hi = 0.0, max(hi, span)
+    return float(lo), float(hi)
+
+
+def axis_ticks(lo: float, hi: float, target: int = 5) -> list[float]:
+    """Nice tick values (1/2/5 x 10^k steps) within [lo, hi]; what the plot's y axis shows."""
+    if not hi > lo:
+        return [lo]
+    raw = (hi - lo) / max(target, 1)
+    mag = 10 ** np.floor(np.log10(raw))
+    step = next(m * mag for m in (1, 2, 5, 10) if m * mag >= raw)
+    first = np.ceil(lo / step - 1e-9) * step
+    return [float(round(x, 10)) for x in np.arange(first, hi + 1e-12, step)]
+
+
+def tick_labels(ticks: list[float]) -> list[str]:
+    """Labels for ``ticks`` with just enough decimals that neighbours differ."""
+    if len(ticks) < 2:
+        return [f"{t:.3f}" for t in ticks]
+    step = min(abs(b - a) for a, b in zip(ticks, ticks[1:]))
+    dec = max(0, int(np.ceil(-np.log10(step) - 1e-9)))
+    return [f"{t:.{dec}f}" for t in ticks]

@@ -4,10 +4,25 @@ A thin face over :class:`app.service.Service`: every browser tab gets its own :c
 panel and scene, on ``client.gui`` / ``client.scene``), so several users (and the headless screenshot
 client) never disturb each other. All callbacks are plain ``def`` (viser runs them in its thread pool);
 nothing here calls ``get_render`` from an ``async`` callback.
+
+What a researcher sees (issue 17):
+
+- Imagined futures at the chosen imagination frame: the scene points of every sample (chosen green, others
+  lilac, points colliding at that frame red, robot and scene alike) and the imagined robot as a ghosted
+  robot (the IK solution's meshes, translucent; :mod:`app.ghost`), or as raw predicted points.
+- A per-sample list (collisions at this frame / in total, first colliding frame, why it was chosen or
+  rejected); a sample can be isolated.
+- Camera presets (top, side, frame scene + goal, gripper; follow gripper), per-layer visibility, a legend
+  floating in the view, keyboard playback (space: play/pause, left/right: step, up/down: imagination frame;
+  viser's command palette hotkeys), a goal-distance plot with a current-step marker and a readable axis, a
+  step slider under it marked at steps whose futures collide.
+- A second rollout overlaid for comparison (its state at the same step, the start and final states, success
+  or fail badges), a job queue with progress, cancel and errors.
 """
 
 from __future__ import annotations
 
+import io
 import threading
 import time
 import traceback
@@ -15,11 +30,24 @@ import traceback
 import numpy as np
 
 from app import goal_edit, presets, timeline
-from app.scene import GOAL_RGB, SceneView
+from app.scene import (CHOSEN_RGB, COLLIDE_RGB, COMPARE_RGB, FINAL_RGB, FUTURE_RGB, GOAL_RGB, LAYERS, LEGEND, START_RGB,
+                       SceneView, camera_preset)
 from app.service import Service, ServiceError
 
 _HEX_GOAL = "#%02x%02x%02x" % GOAL_RGB
 INITIAL = "(initial state)"
+NO_COMPARE = "(none)"
+ALL_SAMPLES = "all samples"
+ROBOT_FUTURE_MODES = ("ghost robot (IK meshes)", "predicted points", "off")
+CAMERA_PRESETS = ("Top", "Side", "Frame", "Gripper")
+LAYER_LABELS = {"robot": "Robot", "scene": "Rope / sand", "goal": "Goal", "obstacles": "Obstacles",
+                "futures": "Imagined futures", "ghost": "Ghosted robot", "table": "Table + workspace",
+                "compare": "Comparison overlays"}
+FINISHED = ("done", "failed", "cancelled")
+
+
+def _hex(rgb) -> str:
+    return "#%02x%02x%02x" % tuple(int(c) for c in rgb)
 
 
 def _label(meta: dict) -> str:
@@ -31,6 +59,52 @@ def _id_from_label(label: str) -> str | None:
     if "[" in label and label.endswith("]"):
         return label.rsplit("[", 1)[1][:-1]
     return None
+
+
+def _steered(r: dict) -> bool:
+    st = r.get("steering") or {}
+    return bool(st.get("enabled")) and int(st.get("num_samples", 1)) > 1
+
+
+def rollout_label(r: dict) -> str:
+    """Dropdown label of a rollout summary: id first (the UI parses it back), goal, seed, steering K."""
+    st = r.get("steering") or {}
+    steer = f" · steer K={st.get('num_samples')}" if st.get("enabled") else " · no steering"
+    return f"{r['id']} · goal {r.get('goal_name', '')} · seed {r.get('seed')}{steer}"
+
+
+def default_rollout(rollouts: list[dict]) -> str | None:
+    """The rollout a session opens at: the newest steered one with K > 1 (its steering inspector has
+    something to show), else the newest."""
+    if not rollouts:
+        return None
+    steered = [r for r in rollouts if _steered(r)]
+    return (steered or rollouts)[-1]["id"]
+
+
+def outcome_badge(metrics: dict | None) -> str:
+    """HTML badge: success / fail where the task defines success (rope-hang), else improved / not improved."""
+    m = metrics or {}
+    fd, i0 = m.get("final_distance"), m.get("initial_distance")
+    dist = f" · final {fd:.4f} m" if isinstance(fd, (int, float)) and np.isfinite(fd) else ""
+    if m.get("success") is not None:
+        ok = bool(m["success"])
+        text, col = ("✓ success", "#14a03c") if ok else ("✗ fail", "#d22")
+    elif isinstance(fd, (int, float)) and isinstance(i0, (int, float)):
+        ok = fd < i0
+        text, col = ("↓ improved", "#14a03c") if ok else ("– not improved", "#b07000")
+    else:
+        text, col = ("? unknown", "#888")
+    return (f"<span style='background:{col};color:white;border-radius:4px;padding:1px 6px;font-weight:600'>"
+            f"{text}</span>{dist}")
+
+
+def legend_html() -> str:
+    rows = "".join(
+        f"<div style='display:flex;align-items:center;gap:6px;margin:1px 0'><span style='display:inline-block;width:12px;"
+        f"height:12px;border-radius:6px;background:{_hex(rgb)}'></span><span>{name}</span></div>" for name, rgb in LEGEND)
+    return (f"<div class='defwam-legend' style='font-size:12px;line-height:1.3'>{rows}"
+            "<div style='margin-top:4px;color:#666'>keys: space play · ←/→ step · ↑/↓ imagination frame</div></div>")
 
 
 class ClientUI:
@@ -45,8 +119,14 @@ class ClientUI:
         self.meta: dict | None = None
         self.state: dict | None = None
         self.history: goal_edit.GoalHistory | None = None
+        self.initial_goal_name = "session"
         self.record = None  # RolloutRecord arrays of the selected rollout
+        self.summary: dict | None = None
         self.rollout_id: str | None = None
+        self.compare_record = None
+        self.compare_summary: dict | None = None
+        self.compare_id: str | None = None
+        self._records: dict = {}  # (sid, rid) -> (summary, arrays), small cache for comparisons
         self.preview_info: dict | None = None
         self.preview_seq = 0
         self.last_edit_t = 0.0
@@ -55,10 +135,16 @@ class ClientUI:
         self.last_preview_breakdown: dict = {}
         self.preview_done = threading.Event()
         self.job_id: str | None = None
+        self.session_jobs: list[str] = []  # ids of jobs launched from this client (newest last)
+        self.futures: timeline.Futures | None = None  # what the steering inspector shows now
+        self.ghost_error: float | None = None  # mean |FK(ghost q) - imagined robot points| of the shown samples, m
+        self.last_screenshot: dict | None = None
         self.closed = False
         self._frame_dirty = True
         self._sculpt_anchor: np.ndarray | None = None
         self._gizmo_base: np.ndarray | None = None
+        self._camera_ready = False
+        self._jobs_text = ""
         self._building = True
         self._build_gui()
         self._building = False
@@ -90,20 +176,22 @@ class ClientUI:
 
         tabs = gui.add_tab_group()
         self.tabs = tabs
-        tab_goal, tab_roll, tab_insp, tab_sess = (tabs.add_tab("Goal"), tabs.add_tab("Rollout"), tabs.add_tab("Inspect"),
-                                                  tabs.add_tab("Session"))
+        tab_goal, tab_roll, tab_insp, tab_view, tab_sess = (tabs.add_tab("Goal"), tabs.add_tab("Rollout"), tabs.add_tab("Inspect"),
+                                                            tabs.add_tab("View"), tabs.add_tab("Session"))
         with tab_sess:
             self.dd_session = gui.add_dropdown("Session", self._session_options())
             self.btn_load = gui.add_button("Load session")
             self.btn_load.on_click(lambda _e: self._safe(self._on_load))
-            self.dd_task = gui.add_dropdown("Task", ("rope", "rope-hang", "granular"), initial_value="rope")
-            self.num_seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
-            self.btn_new = gui.add_button("New session")
-            self.btn_new.on_click(lambda _e: self._safe(self._on_new))
             self.txt_name = gui.add_text("Name", "")
             self.txt_notes = gui.add_text("Notes", "")
             self.btn_save = gui.add_button("Save session")
             self.btn_save.on_click(lambda _e: self._safe(self._on_save))
+            gui.add_markdown("**New session**")
+            self.dd_task = gui.add_dropdown("Task", ("rope", "rope-hang", "granular"), initial_value="rope")
+            self.num_seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
+            self.txt_new_name = gui.add_text("New name", "", hint="empty: '<task> seed <seed>'")
+            self.btn_new = gui.add_button("New session")
+            self.btn_new.on_click(lambda _e: self._safe(self._on_new))
 
         with tab_goal:
             self.dd_preset = gui.add_dropdown("Preset", presets.preset_names("rope"))
@@ -118,6 +206,7 @@ class ClientUI:
             self.btn_yaw = gui.add_button("Apply rotation")
             self.btn_yaw.on_click(lambda _e: self._safe(self._on_yaw))
             self.cb_sculpt = gui.add_checkbox("Sculpt: click the goal", False)
+            self.cb_sculpt.on_update(lambda _e: self._safe(self._on_sculpt_toggle))
             self.sl_brush = gui.add_slider("Brush radius (m)", min=0.01, max=0.2, step=0.005, initial_value=0.05)
             self.btn_history = gui.add_button_group("History", ("Undo", "Redo"))
             self.btn_history.on_click(lambda e: self._safe(self._on_undo if e.target.value == "Undo" else self._on_redo))
@@ -133,6 +222,8 @@ class ClientUI:
 
         with tab_roll:
             self.dd_ckpt = gui.add_dropdown("Checkpoint", ("newest",))
+            self.md_ckpt = gui.add_markdown("")
+            self.dd_ckpt.on_update(lambda _e: self._safe(self._show_checkpoint_info))
             self.sl_steps = gui.add_slider("Max steps", min=2, max=200, step=1, initial_value=30)
             self.cb_steer = gui.add_checkbox("Steering", True)
             self.sl_k = gui.add_slider("K samples", min=1, max=16, step=1, initial_value=6)
@@ -145,38 +236,94 @@ class ClientUI:
             self.progress = gui.add_progress_bar(0.0)
             self.md_job = gui.add_markdown("")
             self.cb_preview = gui.add_checkbox("Live preview of imagined futures", True)
+            with gui.add_folder("Job queue"):
+                self.html_jobs = gui.add_html("<i>no jobs yet</i>")
+                self.dd_job = gui.add_dropdown("Job", ("(none)",))
+                self.btn_cancel_job = gui.add_button("Cancel selected job", color="red")
+                self.btn_cancel_job.on_click(lambda _e: self._safe(self._on_cancel_selected))
 
         with tab_insp, gui.add_folder("Timeline"):
             self.dd_rollout = gui.add_dropdown("Rollout", (INITIAL,))
             self.dd_rollout.on_update(lambda _e: self._safe(self._on_pick_rollout))
-            self.sl_step = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0, disabled=True)
-            self.sl_step.on_update(lambda _e: self._safe(self.redraw))
+            self.md_badge = gui.add_html("")
+            self.plot = gui.add_uplot(
+                (np.arange(2, dtype=np.float64), np.zeros(2), np.full(2, np.nan)),
+                ({"label": "step"}, {"label": "goal distance (m)", "stroke": _HEX_GOAL, "width": 2},
+                 {"label": "now", "stroke": "#222", "width": 0, "points": {"show": True, "size": 11, "fill": "#222"}}),
+                title="Goal distance (m) per step · ● = shown step", aspect=2.0,
+                scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.0)}}, legend={"show": False})
+            self.sl_step = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0, disabled=True,
+                                          hint="click the track or a mark (steps whose imagined futures collide) to jump")
+            self.sl_step.on_update(lambda _e: self._safe(self._on_step))
+            self.btn_transport = gui.add_button_group("Playback", ("⏮", "◀", "⏯", "▶", "⏭"))
+            self.btn_transport.on_click(lambda e: self._safe(self._on_transport, e.target.value))
             self.cb_play = gui.add_checkbox("Playing", False)
             self.sl_fps = gui.add_slider("FPS", min=1, max=30, step=1, initial_value=8)
-            self.plot = gui.add_uplot(
-                (np.arange(2, dtype=np.float64), np.zeros(2)),
-                ({"label": "step"}, {"label": "goal distance (m)", "stroke": _HEX_GOAL, "width": 2}),
-                title="Goal distance (m) per step", aspect=2.0, scales={"x": {"time": False}, "y": {"auto": True}},
-                legend={"show": False})
             self.md_metrics = gui.add_markdown("")
 
         with tab_insp, gui.add_folder("Steering inspector"):
             self.cb_futures = gui.add_checkbox("Show imagined futures", True)
-            self.cb_futures.on_update(lambda _e: self._safe(self.redraw))
+            self.cb_futures.on_update(lambda _e: self._safe(self._on_futures_toggle))
             self.cb_only_chosen = gui.add_checkbox("Chosen future only", False)
-            self.cb_only_chosen.on_update(lambda _e: self._safe(self.redraw))
+            self.cb_only_chosen.on_update(lambda _e: self._safe(self.redraw, False))
+            self.dd_robot_future = gui.add_dropdown("Imagined robot", ROBOT_FUTURE_MODES, initial_value=ROBOT_FUTURE_MODES[0])
+            self.dd_robot_future.on_update(lambda _e: self._safe(self.redraw, False))
             self.sl_imag = gui.add_slider("Imagination depth", min=0, max=1, step=1, initial_value=0, disabled=True)
-            self.sl_imag.on_update(lambda _e: self._safe(self.redraw))
+            self.sl_imag.on_update(lambda _e: self._safe(self.redraw, False))
+            self.dd_sample = gui.add_dropdown("Isolate sample", (ALL_SAMPLES,))
+            self.dd_sample.on_update(lambda _e: self._safe(self.redraw, False))
+            self.btn_first_collision = gui.add_button("Jump to the sample's first collision")
+            self.btn_first_collision.on_click(lambda _e: self._safe(self._on_first_collision))
             self.md_inspect = gui.add_markdown("")
+            self.html_samples = gui.add_html("")
 
-        with tab_insp, gui.add_folder("View"):
-            self.cb_goal = gui.add_checkbox("Show goal", True)
-            self.cb_goal.on_update(lambda _e: self._safe(self.redraw))
-            self.cb_obst_pts = gui.add_checkbox("Show obstacle points", False)
-            self.cb_obst_pts.on_update(lambda _e: self._safe(self.redraw))
-            self.btn_shot = gui.add_button("Screenshot (PNG)")
-            self.btn_shot.on_click(lambda _e: self._safe(self._on_screenshot))
-            self.md_shot = gui.add_markdown("")
+        with tab_insp, gui.add_folder("Compare rollouts"):
+            self.dd_compare = gui.add_dropdown("Compare with", (NO_COMPARE,))
+            self.dd_compare.on_update(lambda _e: self._safe(self._on_pick_compare))
+            self.cb_ov_start = gui.add_checkbox("Overlay start state", False)
+            self.cb_ov_start.on_update(lambda _e: self._safe(self.redraw))
+            self.cb_ov_final = gui.add_checkbox("Overlay final state", False)
+            self.cb_ov_final.on_update(lambda _e: self._safe(self.redraw))
+            self.html_compare = gui.add_html("")
+
+        with tab_view:
+            with gui.add_folder("Camera"):
+                self.btn_camera = gui.add_button_group("Preset", CAMERA_PRESETS)
+                self.btn_camera.on_click(lambda e: self._safe(self.camera_preset, e.target.value.lower()))
+                self.cb_follow = gui.add_checkbox("Follow gripper", False)
+                self.cb_follow.on_update(lambda _e: self._safe(self._follow))
+            with gui.add_folder("Layers"):
+                self.cb_layers = {}
+                for name in LAYERS:
+                    cb = gui.add_checkbox(LAYER_LABELS[name], True)
+                    cb.on_update(lambda _e, n=name: self._safe(self._on_layer, n))
+                    self.cb_layers[name] = cb
+                self.cb_goal = self.cb_layers["goal"]
+                self.cb_obst_pts = gui.add_checkbox("Obstacle points (steering's view)", False)
+                self.cb_obst_pts.on_update(lambda _e: self._safe(self.redraw))
+                self.cb_legend = gui.add_checkbox("Legend", True)
+                self.cb_legend.on_update(lambda _e: self._safe(self._on_legend))
+            with gui.add_folder("Screenshot"):
+                self.btn_shot = gui.add_button("Screenshot (PNG)")
+                self.btn_shot.on_click(lambda _e: self._safe(self._on_screenshot))
+                self.md_shot = gui.add_markdown("")
+                self.img_shot = gui.add_image(np.full((9, 16, 3), 255, np.uint8), label="last screenshot", visible=False)
+
+        # the legend floats in the view (bottom left)
+        self.legend_panel = gui.add_panel()
+        with self.legend_panel.add_tab("Legend"):
+            self.html_legend = gui.add_html(legend_html())
+        self.legend_panel.float(x=12, y=-12, width=230)
+
+        # keyboard playback through viser's command palette hotkeys (ignored while typing in inputs)
+        self.commands = {}
+        for label, key, fn in (("Play / pause", "space", self._toggle_play), ("Next step", "arrowright", lambda: self._step_by(1)),
+                               ("Previous step", "arrowleft", lambda: self._step_by(-1)),
+                               ("Next imagination frame", "arrowup", lambda: self._imag_by(1)),
+                               ("Previous imagination frame", "arrowdown", lambda: self._imag_by(-1))):
+            cmd = gui.add_command(label, hotkey=key)
+            cmd.on_trigger(lambda _e, fn=fn: self._safe(fn))
+            self.commands[key] = cmd
 
         self.gizmo = None
         self.sculpt_gizmo = None
@@ -212,23 +359,27 @@ class ClientUI:
             self.load_session(sid)
 
     def _on_new(self) -> None:
-        meta = self.service.create_session(self.dd_task.value, seed=int(self.num_seed.value), name=self.txt_name.value or "")
+        # The new session's name comes from its own field, never from the loaded session's "Name".
+        meta = self.service.create_session(self.dd_task.value, seed=int(self.num_seed.value), name=self.txt_new_name.value.strip())
+        self.txt_new_name.value = ""
         self.dd_session.options = self._session_options()
         self.load_session(meta["id"])
 
     def _on_save(self) -> None:
         if not self.sid:
             return
-        self.service.set_goal(self.sid, self.history.current, goal_name=self.meta.get("goal_name", "custom"))
+        self.service.set_goal(self.sid, self.history.current, goal_name=self.goal_name())
         cam = self.client.camera
         camera = {"position": np.asarray(cam.position).tolist(), "look_at": np.asarray(cam.look_at).tolist(),
                   "fov": float(np.degrees(cam.fov))}
         self.meta = self.service.update_session(self.sid, name=self.txt_name.value, notes=self.txt_notes.value, camera=camera)
         self.dd_session.options = self._session_options()
+        self.dd_session.value = _label(self.meta)
         self.status(f"saved session **{self.meta['name']}**")
 
     def load_session(self, sid: str, rollout_id: str | None = None) -> None:
-        """Open session ``sid``: scene, goal, camera, rollout list (and the newest rollout)."""
+        """Open session ``sid``: scene, goal, camera, rollout list (and its default rollout: the newest
+        steered one with K > 1, else the newest)."""
         with self.lock:
             meta = self.service.get_session(sid)
             arrays = self.service.session_arrays(sid)
@@ -236,23 +387,57 @@ class ClientUI:
             info = self.service.backend.task_info(task)
             self.sid, self.meta, self.state = sid, meta, arrays
             self.history = goal_edit.GoalHistory(arrays["goal"])
+            self.initial_goal_name = meta.get("goal_name") or "session"
+            self.preview_seq += 1  # a preview still running for the previous session is stale
+            self._hide_sculpt()
+            self.cb_move.value = False
+            if self.gizmo is not None:
+                self.gizmo.visible = False
             self.view.clear()
             self._frame_dirty = True
             self.view.setup(task, meta.get("obstacles", []), self.service.workspace(), info.get("particle_radius", 0.005))
-            self.dd_preset.options = tuple(presets.preset_names(task))
-            if meta.get("goal_name") in self.dd_preset.options:
-                self.dd_preset.value = meta["goal_name"]
-            self.dd_session.value = _label(meta) if _label(meta) in self.dd_session.options else self.dd_session.value
-            self.txt_name.value = meta.get("name", "")
-            self.txt_notes.value = meta.get("notes", "")
-            cks = self.service.checkpoints(task)
-            self.dd_ckpt.options = ("newest",) + tuple(c["name"] for c in cks)
+            self._building = True
+            try:
+                self.dd_preset.options = tuple(presets.preset_names(task))
+                if meta.get("goal_name") in self.dd_preset.options:
+                    self.dd_preset.value = meta["goal_name"]
+                self.dd_session.options = self._session_options()
+                self.dd_session.value = _label(meta) if _label(meta) in self.dd_session.options else self.dd_session.value
+                self.txt_name.value = meta.get("name", "")
+                self.txt_notes.value = meta.get("notes", "")
+                cks = self.service.checkpoints(task)
+                self.dd_ckpt.options = ("newest",) + tuple(c["name"] for c in cks)
+                self.dd_ckpt.value = "newest"
+            finally:
+                self._building = False
+            self._show_checkpoint_info()
             self.preview_info = None
+            self.compare_record, self.compare_summary, self.compare_id = None, None, None
             self._set_camera(meta.get("camera"))
             rollouts = meta.get("rollouts", [])
-            self._refresh_rollouts(rollout_id or (rollouts[-1]["id"] if rollouts else None))
+            self._refresh_rollouts(rollout_id or default_rollout(rollouts))
             self._goal_changed(label=None)
             self.status(f"session **{meta.get('name')}** ({task}, seed {meta.get('seed')}, {len(rollouts)} rollouts)")
+
+    def goal_name(self) -> str:
+        """Name of the goal as it is now (the edit that produced the current history state; the session's own
+        goal name for the state it was loaded with), so a rollout is labelled with the goal it really used."""
+        if self.history is None:
+            return "session"
+        return self.initial_goal_name if self.history.label == "initial" else self.history.label
+
+    def _show_checkpoint_info(self) -> None:
+        if self._building or not self.meta:
+            return
+        cks = self.service.checkpoints(self.meta["task"])
+        name = self.dd_ckpt.value
+        ck = cks[0] if (name == "newest" and cks) else next((c for c in cks if c["name"] == name), None)
+        if ck is None:
+            self.md_ckpt.content = "_no checkpoint for this task_"
+            return
+        ev = ck.get("eval") or ck.get("metrics") or {}
+        nums = " · ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in list(ev.items())[:4]) if isinstance(ev, dict) else ""
+        self.md_ckpt.content = f"checkpoint `{ck['name']}`" + (f" · shipped eval: {nums}" if nums else " · no eval numbers shipped")
 
     def _set_camera(self, cam: dict | None) -> None:
         """Point this client's camera as in ``cam`` (after the browser reported its first camera state,
@@ -272,27 +457,92 @@ class ClientUI:
                     c.look_at = tuple(cam["look_at"])
                     if cam.get("fov"):
                         c.fov = float(np.radians(cam["fov"]))
+                self._camera_ready = True
             except Exception as exc:  # noqa: BLE001
                 self.status(f"camera not set: {exc}")
 
         threading.Thread(target=apply, daemon=True).start()
 
+    # ------------------------------------------------------------------ camera / layers / legend
+    def _tcp(self) -> np.ndarray | None:
+        """World position of the tool centre point at the shown frame."""
+        import torch
+
+        from app.scene import RobotPoser
+
+        joints = timeline.frame(self.record, int(self.sl_step.value))["joints"] if self.record is not None else self.state["joints"]
+        kind = self.meta.get("robot", {}).get("kind", "paddle" if self.meta["task"] == "granular" else "gripper")
+        with torch.no_grad():
+            T = RobotPoser.model(kind).tcp_pose(torch.as_tensor(np.asarray(joints, np.float32))[None])
+        return T[0, :3, 3].double().cpu().numpy()
+
+    def camera_preset(self, name: str) -> dict:
+        """Move the camera to preset ``name`` (top, side, frame, gripper); returns {position, look_at}."""
+        if self.sid is None:
+            raise ServiceError("open a session first")
+        scene = timeline.frame(self.record, int(self.sl_step.value))["scene"] if self.record is not None else self.state["scene_points"]
+        pts = np.concatenate([np.asarray(scene, np.float64), np.asarray(self.history.current, np.float64)])
+        cam = self.client.camera
+        fov = float(np.degrees(cam.fov)) if cam.fov else 50.0
+        out = camera_preset(name, pts, fov_deg=fov, tcp=self._tcp() if name == "gripper" else None)
+        with self.client.atomic():
+            cam.up_direction = (0.0, 0.0, 1.0)
+            cam.position = tuple(out["position"])
+            cam.look_at = tuple(out["look_at"])
+        if name != "gripper" and self.cb_follow.value:
+            self.cb_follow.value = False
+        self.status(f"camera: {name}")
+        return out
+
+    def _follow(self) -> None:
+        """With "Follow gripper" on, keep the camera's offset and look at the gripper at the shown frame."""
+        if not self.cb_follow.value or self.sid is None:
+            return
+        cam = self.client.camera
+        tcp = self._tcp()
+        off = np.asarray(cam.position, np.float64) - np.asarray(cam.look_at, np.float64)
+        if not np.isfinite(off).all() or np.linalg.norm(off) < 1e-3 or np.linalg.norm(off) > 2.0:
+            off = np.asarray(camera_preset("gripper", tcp[None], tcp=tcp)["position"]) - tcp
+        with self.client.atomic():
+            cam.look_at = tuple(tcp)
+            cam.position = tuple(tcp + off)
+
+    def _on_layer(self, name: str) -> None:
+        self.view.set_layer(name, bool(self.cb_layers[name].value))
+
+    def _on_legend(self) -> None:
+        self.legend_panel.visible = bool(self.cb_legend.value)
+
     # ------------------------------------------------------------------ rollouts / timeline
+    def _rollout_data(self, rid: str):
+        """(summary, arrays) of rollout ``rid`` of this session (cached: comparisons reload often)."""
+        key = (self.sid, rid)
+        if key not in self._records:
+            summary, rec = self.service.rollout(self.sid, rid)
+            if len(self._records) >= 4:
+                self._records.pop(next(iter(self._records)))
+            self._records[key] = (summary, rec.arrays)
+        return self._records[key]
+
     def _refresh_rollouts(self, select: str | None) -> None:
         rolls = (self.meta or {}).get("rollouts", [])
-        labels = tuple(f"{r['id']} · {r.get('goal_name', '')} · seed {r.get('seed')}{' · steer' if (r.get('steering') or {}).get('enabled') else ''}"
-                       for r in rolls)
+        labels = tuple(rollout_label(r) for r in rolls)
         self._building = True
         try:
             self.dd_rollout.options = (INITIAL,) + labels
             self.dd_rollout.value = INITIAL
+            if select:
+                lab = next((lab for lab in labels if lab.startswith(select + " ")), None)
+                if lab:
+                    self.dd_rollout.value = lab
         finally:
             self._building = False
-        if select:
-            lab = next((lab for lab in labels if lab.startswith(select + " ")), None)
-            if lab:
-                self.dd_rollout.value = lab
+        self.record, self.rollout_id = None, None  # force a reload of the selection
         self._on_pick_rollout()
+
+    def _compare_options(self) -> tuple[str, ...]:
+        rolls = (self.meta or {}).get("rollouts", [])
+        return (NO_COMPARE,) + tuple(rollout_label(r) for r in rolls if r["id"] != self.rollout_id)
 
     def _on_pick_rollout(self) -> None:
         if self._building:
@@ -301,98 +551,251 @@ class ClientUI:
         rid = val.split(" ", 1)[0] if val and val != INITIAL else None
         if rid == self.rollout_id and self.record is not None:
             return
-        self.record, self.rollout_id = None, None
-        if rid and self.sid:
-            summary, rec = self.service.rollout(self.sid, rid)
-            self.record, self.rollout_id = rec.arrays, rid
-            n = timeline.num_frames(rec.arrays)
-            self.sl_step.max = max(n - 1, 1)
-            self.sl_step.value = 0
-            self.sl_step.disabled = False
-            F = timeline.imagination_frames(rec.arrays)
-            self.sl_imag.max = max(F - 1, 1)
-            self.sl_imag.value = min(self.sl_imag.value, max(F - 1, 0))
-            self.sl_imag.disabled = F == 0
-            gd = rec.arrays.get("goal_distance", np.zeros(n))
-            self.plot.data = (np.arange(len(gd), dtype=np.float64), np.asarray(gd, dtype=np.float64))
-            m = summary.get("metrics", {})
-            keys = ("initial_distance", "final_distance", "chamfer", "emd", "iou")
-            parts = [f"{k.replace('_distance', '')}: {m[k]:.4f}" for k in keys if isinstance(m.get(k), float) and np.isfinite(m[k])]
-            if m.get("success") is not None:
-                parts.append(f"success: {m['success']}")
-            self.md_metrics.content = f"**{rid}** · {summary.get('steps')} steps · " + " · ".join(parts)
-        else:
-            self.sl_step.disabled = True
-            self.plot.data = (np.arange(2, dtype=np.float64), np.zeros(2))
-            self.md_metrics.content = "_no rollout yet_"
+        self.record, self.rollout_id, self.summary = None, None, None
+        self._building = True
+        try:
+            if rid and self.sid:
+                summary, arrays = self._rollout_data(rid)
+                self.record, self.rollout_id, self.summary = arrays, rid, summary
+                n = timeline.num_frames(arrays)
+                self.sl_step.max = max(n - 1, 1)
+                self.sl_step.value = 0
+                self.sl_step.disabled = False
+                _set_marks(self.sl_step, tuple((s, "✕") for s in timeline.collision_marks(arrays)[:12]))
+                F = timeline.imagination_frames(arrays)
+                self.sl_imag.max = max(F - 1, 1)
+                self.sl_imag.value = min(self.sl_imag.value, max(F - 1, 0))
+                self.sl_imag.disabled = F == 0
+                m = summary.get("metrics", {})
+                keys = ("initial_distance", "final_distance", "chamfer", "emd", "iou")
+                parts = [f"{k.replace('_distance', '')}: {m[k]:.4f}" for k in keys if isinstance(m.get(k), float) and np.isfinite(m[k])]
+                if m.get("success") is not None:
+                    parts.append(f"success: {m['success']}")
+                st = summary.get("steering") or {}
+                steer = f"steering K={st.get('num_samples')} D={st.get('depth')}" if st.get("enabled") else "no steering"
+                self.md_metrics.content = (f"**{rid}** · goal **{summary.get('goal_name')}** · {steer} · {summary.get('steps')} steps · "
+                                           + " · ".join(parts))
+                self.md_badge.content = outcome_badge(m)
+            else:
+                self.sl_step.value = 0
+                self.sl_step.disabled = True
+                _set_marks(self.sl_step, ())
+                self.md_metrics.content = "_no rollout selected: the live preview shows futures from the initial state_"
+                self.md_badge.content = ""
+            opts = self._compare_options()
+            self.dd_compare.options = opts
+            if self.compare_id is None or self.compare_id == self.rollout_id or not any(o.startswith(f"{self.compare_id} ") for o in opts):
+                self.dd_compare.value = NO_COMPARE
+                self.compare_record, self.compare_summary, self.compare_id = None, None, None
+        finally:
+            self._building = False
+        self._update_plot()
         self.redraw()
+
+    def _on_pick_compare(self) -> None:
+        if self._building:
+            return
+        val = self.dd_compare.value
+        rid = val.split(" ", 1)[0] if val and val != NO_COMPARE else None
+        if rid:
+            self.compare_summary, self.compare_record = self._rollout_data(rid)
+            self.compare_id = rid
+        else:
+            self.compare_record, self.compare_summary, self.compare_id = None, None, None
+        self._update_plot()
+        self.redraw()
+
+    def _update_plot(self) -> None:
+        """Goal distance per step (this rollout, and the compared one), the shown step as a dot, a y axis
+        spanning at least 4 mm so its ticks read as distinct values."""
+        if self.record is None:
+            self.plot.data = (np.arange(2, dtype=np.float64), np.zeros(2), np.full(2, np.nan))
+            self.plot.scales = {"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.0)}}
+            return
+        gd = np.asarray(self.record.get("goal_distance", np.zeros(timeline.num_frames(self.record))), np.float64)
+        series = [gd]
+        if self.compare_record is not None and "goal_distance" in self.compare_record:
+            series.append(np.asarray(self.compare_record["goal_distance"], np.float64))
+        n = max(len(s) for s in series)
+        pad = [np.concatenate([s, np.full(n - len(s), np.nan)]) for s in series]
+        t = int(self.sl_step.value)
+        marker = np.full(n, np.nan)
+        if t < len(gd):
+            marker[t] = gd[t]
+        lo, hi = timeline.axis_range(np.concatenate(series))
+        specs = [{"label": "step"}, {"label": "goal distance (m)", "stroke": _HEX_GOAL, "width": 2},
+                 {"label": "now", "stroke": "#222", "width": 0, "points": {"show": True, "size": 11, "fill": "#222"}}]
+        data = [np.arange(n, dtype=np.float64), pad[0], marker]
+        if len(pad) > 1:
+            specs.append({"label": f"{self.compare_id}", "stroke": _hex(COMPARE_RGB), "width": 2, "dash": [6, 4]})
+            data.append(pad[1])
+        with self.client.atomic():
+            if len(self.plot.series) != len(specs):
+                self.plot.series = tuple(specs)
+            self.plot.scales = {"x": {"time": False, "auto": False, "range": (0.0, float(max(n - 1, 1)))},
+                                "y": {"auto": False, "range": (lo, hi)}}
+            self.plot.data = tuple(data)
+        self.plot_range = (lo, hi)
+
+    def _update_marker(self) -> None:
+        if self.record is None or len(self.plot.data) < 3:
+            return
+        data = list(self.plot.data)
+        gd = data[1]
+        marker = np.full(len(gd), np.nan)
+        t = int(self.sl_step.value)
+        if t < len(gd):
+            marker[t] = gd[t]
+        data[2] = marker
+        self.plot.data = tuple(data)
+
+    def _on_step(self) -> None:
+        if self._building:
+            return
+        self._update_marker()
+        self.redraw()
+        self._follow()
+
+    def _step_by(self, d: int) -> None:
+        if self.record is None or self.sl_step.disabled:
+            return
+        self.sl_step.value = int(np.clip(int(self.sl_step.value) + d, 0, self.sl_step.max))
+
+    def _imag_by(self, d: int) -> None:
+        if self.sl_imag.disabled:
+            return
+        self.sl_imag.value = int(np.clip(int(self.sl_imag.value) + d, 0, self.sl_imag.max))
+
+    def _toggle_play(self) -> None:
+        self.cb_play.value = not bool(self.cb_play.value)
+
+    def _on_transport(self, which: str) -> None:
+        if which == "⏯":
+            self._toggle_play()
+        elif which == "◀":
+            self._step_by(-1)
+        elif which == "▶":
+            self._step_by(1)
+        elif which == "⏮" and self.record is not None:
+            self.sl_step.value = 0
+        elif which == "⏭" and self.record is not None:
+            self.sl_step.value = int(self.sl_step.max)
 
     def _on_launch(self) -> None:
         if not self.sid:
             raise ServiceError("open or create a session first")
-        self.service.set_goal(self.sid, self.history.current, goal_name=self.meta.get("goal_name", "custom"))
+        gname = self.goal_name()
+        self.service.set_goal(self.sid, self.history.current, goal_name=gname)
         ck = None if self.dd_ckpt.value == "newest" else self.dd_ckpt.value
         steering = {"enabled": bool(self.cb_steer.value), "num_samples": int(self.sl_k.value),
                     "sigma": float(self.sl_sigma.value), "depth": int(self.sl_depth.value)}
-        jobs = self.service.submit_rollouts(self.sid, max_steps=int(self.sl_steps.value), steering=steering, checkpoint=ck,
-                                            label="ui")
+        jobs = self.service.submit_rollouts(self.sid, goals=[{"session": True}], max_steps=int(self.sl_steps.value),
+                                            steering=steering, checkpoint=ck, label="ui")
         self.job_id = jobs[0].id
+        self.session_jobs.append(self.job_id)
         self.btn_cancel.disabled = False
-        self.btn_launch.disabled = True
         self.progress.value = 0.0
         self.progress.animated = True
-        self.md_job.content = f"job `{self.job_id}` queued"
+        self.md_job.content = f"job `{self.job_id}` queued (goal **{gname}**)"
+        self._refresh_jobs(force=True)
         threading.Thread(target=self._watch_job, args=(self.job_id, self.sid), daemon=True).start()
 
     def _on_cancel(self) -> None:
         if self.job_id:
             self.service.cancel_job(self.job_id)
+            self._refresh_jobs(force=True)
+
+    def _on_cancel_selected(self) -> None:
+        jid = self.dd_job.value.split(" ", 1)[0]
+        if jid and jid != "(none)":
+            j = self.service.cancel_job(jid)
+            self.status(f"job `{jid}`: cancel requested ({j['status']})")
+            self._refresh_jobs(force=True)
 
     def _watch_job(self, job_id: str, sid: str) -> None:
+        j = None
         while not self.closed:
             j = self.service.job(job_id)
-            try:
-                self.progress.value = float(np.clip(100 * j["progress"], 0, 100))
-                self.md_job.content = f"job `{job_id}`: **{j['status']}** step {j['step']}/{j['max_steps']}"
-            except Exception:
-                return
-            if j["status"] in ("done", "failed", "cancelled"):
+            if job_id == self.job_id:
+                try:
+                    self.progress.value = float(np.clip(100 * j["progress"], 0, 100))
+                    self.md_job.content = f"job `{job_id}`: **{j['status']}** step {j['step']}/{j['max_steps']}"
+                except Exception:
+                    return
+            if j["status"] in FINISHED:
                 break
             time.sleep(0.2)
-        if self.closed:
+        if self.closed or j is None:
+            return
+        self._refresh_jobs(force=True)
+        if job_id != self.job_id:
             return
         self.btn_cancel.disabled = True
-        self.btn_launch.disabled = False
         self.progress.animated = False
         if j["status"] == "failed":
             self.md_job.content = f"job `{job_id}` **failed**: {j['error']}"
+        elif j["status"] == "cancelled":
+            self.md_job.content = f"job `{job_id}` **cancelled** at step {j['step']}"
         elif j["status"] == "done" and self.sid == sid:
             with self.lock:
                 self.meta = self.service.get_session(sid)
-                self._refresh_rollouts(j["rollout_id"])
-            self.md_job.content = f"job `{job_id}` **done** → rollout `{j['rollout_id']}`"
+                self._refresh_rollouts(j["rollout_id"])  # the finished rollout is selected and shown
+            self.md_job.content = f"job `{job_id}` **done** → rollout `{j['rollout_id']}` (selected in Inspect)"
+
+    def _refresh_jobs(self, force: bool = False) -> None:
+        """The job queue / history of this session: status, progress, errors (newest first)."""
+        if self.sid is None:
+            return
+        jobs = [j.public() for j in self.service.jobs.list() if j.spec.session_id == self.sid]
+        jobs.sort(key=lambda j: j["created"], reverse=True)
+        rows = []
+        for j in jobs[:10]:
+            col = {"done": "#14a03c", "failed": "#d22", "cancelled": "#888", "running": "#1c6fd1", "queued": "#b07000"}[j["status"]]
+            err = f"<br><span style='color:#d22'>{_esc(j['error'])}</span>" if j.get("error") else ""
+            res = f" → {j['rollout_id']}" if j.get("rollout_id") else ""
+            rows.append(f"<tr><td><code>{j['id']}</code></td><td style='color:{col};font-weight:600'>{j['status']}</td>"
+                        f"<td>{int(round(100 * j['progress']))}% ({j['step']}/{j['max_steps']})</td>"
+                        f"<td>{_esc(str(j['goal_name']))}{res}{err}</td></tr>")
+        text = ("<table class='defwam-jobs' style='font-size:12px;width:100%'><tr><th>job</th><th>status</th><th>progress</th>"
+                f"<th>goal / result</th></tr>{''.join(rows)}</table>") if rows else "<i>no jobs for this session yet</i>"
+        if text == self._jobs_text and not force:
+            return
+        self._jobs_text = text
+        self.html_jobs.content = text
+        active = tuple(f"{j['id']} · {j['status']}" for j in jobs if j["status"] not in FINISHED)
+        self.dd_job.options = active or ("(none)",)
 
     def _play_loop(self) -> None:
+        last_jobs = 0.0
         while not self.closed:
             fps = float(self.sl_fps.value) if not self.closed else 8.0
             time.sleep(1.0 / max(fps, 1.0))
-            if self.cb_play.value and self.record is not None and not self.sl_step.disabled:
-                nxt = int(self.sl_step.value) + 1
-                self.sl_step.value = 0 if nxt > self.sl_step.max else nxt  # on_update redraws
+            try:
+                if self.cb_play.value and self.record is not None and not self.sl_step.disabled:
+                    nxt = int(self.sl_step.value) + 1
+                    self.sl_step.value = 0 if nxt > self.sl_step.max else nxt  # on_update redraws
+                if time.time() - last_jobs > 0.5:
+                    last_jobs = time.time()
+                    with self.lock:
+                        self._refresh_jobs()
+            except Exception:  # noqa: BLE001 - the client went away mid-update
+                if self.closed:
+                    return
 
     # ------------------------------------------------------------------ drawing
     def redraw(self, frame: bool = True) -> None:
         """Draw the executed frame at the step slider (unless ``frame=False``), the goal, and the imagined futures."""
         if self.sid is None or self._building:
             return
-        if not frame:
-            self.view.show_goal(self.history.current, visible=bool(self.cb_goal.value))
+        if not frame and not self._frame_dirty:
+            self.view.show_goal(self.history.current, visible=True)
             self._draw_futures()
             return
         task = self.meta["task"]
         kind = self.meta.get("robot", {}).get("kind", "paddle" if task == "granular" else "gripper")
+        t = int(self.sl_step.value)
         if self.record is not None:
-            fr = timeline.frame(self.record, int(self.sl_step.value))
+            fr = timeline.frame(self.record, t)
             scene, robot, joints = fr["scene"], fr["robot"], fr["joints"]
             obst = self.record.get("obstacle_points")
         else:
@@ -401,30 +804,156 @@ class ClientUI:
             fr = None
         self.view.show_particles(scene)
         self.view.show_robot(kind, joints, robot)
-        self.view.show_goal(self.history.current, visible=bool(self.cb_goal.value))
+        self.view.show_goal(self.history.current, visible=True)
         self.view.show_obstacle_points(obst, bool(self.cb_obst_pts.value))
+        self._draw_overlays(t)
         self._frame_dirty = False
         self._draw_futures()
         if fr is not None:
             self.md_metrics.content = self.md_metrics.content.split(" ‖ ")[0] + f" ‖ step {fr['t']}: distance {fr['distance']:.4f} m"
 
+    def _draw_overlays(self, t: int) -> None:
+        """Comparison overlays: start / final state of this rollout, the compared rollout at the same step."""
+        rec = self.record
+        self.view.show_overlay("start", rec["scene_points"][0] if rec is not None and self.cb_ov_start.value else None, START_RGB)
+        self.view.show_overlay("final", rec["scene_points"][-1] if rec is not None and self.cb_ov_final.value else None, FINAL_RGB)
+        cr = self.compare_record
+        if cr is None:
+            self.view.show_overlay("other", None, COMPARE_RGB)
+            self.html_compare.content = "<i>pick a second rollout of this session to overlay it (teal) and compare</i>"
+            return
+        ct = int(np.clip(t, 0, timeline.num_frames(cr) - 1))
+        self.view.show_overlay("other", cr["scene_points"][ct], COMPARE_RGB, 0.7)
+
+        def row(name, summary, arrays, tt):
+            m = (summary or {}).get("metrics", {})
+            st = (summary or {}).get("steering") or {}
+            steer = f"steer K={st.get('num_samples')}" if st.get("enabled") else "no steering"
+            d = timeline.frame(arrays, tt)["distance"]
+            return (f"<tr><td><b>{name}</b></td><td>{steer}</td><td>{outcome_badge(m)}</td>"
+                    f"<td>step {tt}: {d:.4f} m</td></tr>")
+
+        self.html_compare.content = (
+            "<table class='defwam-compare' style='font-size:12px;width:100%'>"
+            + row(f"{self.rollout_id} (shown)", self.summary, rec, t)
+            + row(f"<span style='color:{_hex(COMPARE_RGB)}'>{self.compare_id}</span> (overlay)", self.compare_summary, cr, ct)
+            + "</table>")
+
+    def _on_futures_toggle(self) -> None:
+        self.cb_layers["futures"].value = bool(self.cb_futures.value)
+        self.cb_layers["ghost"].value = bool(self.cb_futures.value)
+        self.view.set_layer("futures", bool(self.cb_futures.value))
+        self.view.set_layer("ghost", bool(self.cb_futures.value))
+        self._draw_futures()
+
+    def current_futures(self) -> timeline.Futures | None:
+        """The futures the steering inspector shows (rollout at the step slider, or the live preview)."""
+        if self.record is not None:
+            return timeline.futures(self.record, int(self.sl_step.value), int(self.sl_imag.value))
+        if self.preview_info is not None:
+            return timeline.preview_futures(self.preview_info, int(self.sl_imag.value))
+        return None
+
+    def _isolated(self, K: int) -> int | None:
+        v = self.dd_sample.value
+        if v == ALL_SAMPLES or not v.startswith("#"):
+            return None
+        k = int(v[1:].split(" ", 1)[0])
+        return k if 0 <= k < K else None
+
+    def _sample_options(self, fut: timeline.Futures) -> tuple[str, ...]:
+        return (ALL_SAMPLES,) + tuple(f"#{k} · {int(fut.collision_count[k])} collisions"
+                                      f"{' · chosen' if k == fut.chosen else ''}" for k in range(len(fut.scene)))
+
     def _draw_futures(self) -> None:
-        fut = None
-        if self.cb_futures.value:
-            if self.record is not None:
-                fut = timeline.futures(self.record, int(self.sl_step.value), int(self.sl_imag.value))
-            elif self.preview_info is not None:
-                fut = timeline.preview_futures(self.preview_info, int(self.sl_imag.value))
-        if fut is not None:
-            self.view.show_futures(fut.scene, fut.collide, fut.chosen, fut.robot, only_chosen=bool(self.cb_only_chosen.value))
-            ncol = int(fut.collide.any(axis=1).sum())
-            self.md_inspect.content = (
-                f"plan {fut.plan} (made at step {fut.made_at}) · frame {fut.frame + 1}/{fut.num_frames} · "
-                f"K={len(fut.scene)} · chosen **{fut.chosen}**{' (fallback: all collide)' if fut.fallback else ''} · "
-                f"{ncol} sample(s) colliding at this frame · collisions per sample: {np.asarray(fut.collision_count).tolist()}")
-        else:
+        fut = self.current_futures() if self.cb_futures.value else None
+        self.futures = fut
+        if fut is None:
             self.view.show_futures(None)
+            self.view.show_ghost("gripper", None)
+            self.ghost_error = None
             self.md_inspect.content = "_no imagined futures (launch a steered rollout or enable the live preview)_"
+            self.html_samples.content = ""
+            return
+        K = len(fut.scene)
+        opts = self._sample_options(fut)
+        if tuple(self.dd_sample.options) != opts:
+            keep = self._isolated(K)
+            self._building = True
+            try:
+                self.dd_sample.options = opts
+                self.dd_sample.value = opts[keep + 1] if keep is not None else ALL_SAMPLES
+            finally:
+                self._building = False
+        iso = self._isolated(K)
+        mode = self.dd_robot_future.value
+        ghost = mode == ROBOT_FUTURE_MODES[0]
+        self.view.show_futures(fut.scene, fut.collide, fut.chosen, None if mode == "off" else fut.robot,
+                               only_chosen=bool(self.cb_only_chosen.value), robot_collide=fut.robot_collide, isolate=iso,
+                               robot_points="colliding" if ghost else "all")
+        if ghost:
+            self._draw_ghost(fut, iso)
+        else:
+            self.view.show_ghost(self._kind(), None)
+            self.ghost_error = None
+        ncol = int(fut.colliding.sum())
+        cc = np.asarray(fut.collision_count).tolist()
+        d, h = divmod(fut.frame, max(fut.horizon, 1))
+        self.md_inspect.content = (
+            f"plan {fut.plan} (made at step {fut.made_at}) · frame {fut.frame + 1}/{fut.num_frames} · "
+            f"K={K} · depth {d + 1}, horizon step {h + 1} · chosen **{fut.chosen}**{' (fallback: all collide)' if fut.fallback else ''} · "
+            f"**{ncol} sample(s) colliding at this frame** · collisions per sample (all frames): {cc}")
+        self.html_samples.content = self._samples_table(fut, iso)
+
+    def _samples_table(self, fut: timeline.Futures, iso: int | None) -> str:
+        rows = []
+        for k in range(len(fut.scene)):
+            first = fut.first_collision_frame(k)
+            here = int(fut.frame_counts[k])
+            col = _hex(COLLIDE_RGB) if here else (_hex(CHOSEN_RGB) if k == fut.chosen else "#444")
+            mark = "▶ " if iso == k else ""
+            rows.append(f"<tr style='color:{col}'><td>{mark}#{k}</td><td>{here}</td><td>{int(fut.collision_count[k])}</td>"
+                        f"<td>{'-' if first is None else first + 1}</td><td>{_esc(fut.reason(k))}</td></tr>")
+        return ("<table class='defwam-samples' style='font-size:12px;width:100%'><tr><th>sample</th><th>here</th><th>total</th>"
+                "<th>1st hit</th><th>why</th></tr>" + "".join(rows) + "</table>"
+                "<div style='font-size:11px;color:#666'>here: colliding points at this frame · total: over all D×H frames "
+                "(the steering criterion) · 1st hit: first colliding imagination frame · isolate one above</div>")
+
+    def _kind(self) -> str:
+        task = self.meta["task"] if self.meta else "rope"
+        return (self.meta or {}).get("robot", {}).get("kind", "paddle" if task == "granular" else "gripper")
+
+    def _draw_ghost(self, fut: timeline.Futures, iso: int | None) -> None:
+        """Ghosted robots of the shown samples: gripper links for each, the whole arm for the chosen (or
+        isolated) one; IK on the imagined points, or the record's own IK solution where it has one."""
+        from app import ghost
+
+        K = len(fut.scene)
+        shown = [iso] if iso is not None else ([fut.chosen] if self.cb_only_chosen.value else list(range(K)))
+        if self.record is not None:
+            q0 = self.record["joints"][int(np.clip(fut.made_at, 0, timeline.num_frames(self.record) - 1))]
+            key = (self.sid, self.rollout_id, fut.plan, fut.frame)
+        else:
+            q0 = self.state["joints"]
+            key = ("preview", self.sid, self.preview_seq, id(self.preview_info), fut.frame)
+        poses, cols, err = ghost.ghost_instances(self._kind(), fut, q0, key=key, shown=shown, main=iso)
+        self.ghost_error = err
+        self.ghost_samples = shown
+        self.view.show_ghost(self._kind(), poses, cols)
+
+    def _on_first_collision(self) -> None:
+        fut = self.current_futures()
+        if fut is None:
+            raise ServiceError("no imagined futures here")
+        iso = self._isolated(len(fut.scene))
+        cands = [iso] if iso is not None else list(range(len(fut.scene)))
+        firsts = [(fut.first_collision_frame(k), k) for k in cands if fut.first_collision_frame(k) is not None]
+        if not firsts:
+            self.status("no collisions in these futures")
+            return
+        f, k = min(firsts)
+        self.sl_imag.value = f
+        self.status(f"sample #{k} first collides at imagination frame {f + 1}")
 
     # ------------------------------------------------------------------ goal editing
     def _apply_goal(self, pts: np.ndarray, label: str) -> None:
@@ -432,12 +961,12 @@ class ClientUI:
         info = self.service.backend.task_info(self.meta["task"])
         pts = goal_edit.keep_sensible(pts, box, z_floor=float(info.get("particle_radius", 0.0)) * 0.5)
         self.history.push(pts, label)
-        self.meta["goal_name"] = label
         self._goal_changed(label)
 
     def _goal_changed(self, label: str | None) -> None:
         self.last_edit_t = getattr(self, "edit_started", None) or time.perf_counter()
         self.edit_started = None
+        self.meta["goal_name"] = self.goal_name()
         g = self.history.current
         c = g.mean(axis=0)
         dist = ""
@@ -450,8 +979,8 @@ class ClientUI:
         except Exception:  # noqa: BLE001 - the metric is informative only
             pass
         self.md_goal.content = (f"{dist}{len(g)} points · centre ({c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}) · "
-                                f"last edit: {self.history.label} · undo {'✓' if self.history.can_undo else '–'} "
-                                f"redo {'✓' if self.history.can_redo else '–'}")
+                                f"last edit: {self.history.label} · goal name: **{self.goal_name()}** · "
+                                f"undo {'✓' if self.history.can_undo else '–'} redo {'✓' if self.history.can_redo else '–'}")
         self._update_gizmo()
         if self.cb_preview.value and self.record is None:
             self._request_preview()
@@ -519,48 +1048,72 @@ class ClientUI:
         """Goal edits show the live preview at the session's initial state (no rollout selected)."""
         if self.record is not None:
             self._frame_dirty = True
-        self.record, self.rollout_id = None, None
+        self.record, self.rollout_id, self.summary = None, None, None
         self._building = True  # the dropdown change must not redraw before the edit is applied
         try:
             self.dd_rollout.value = INITIAL
+            self.sl_step.value = 0
+            _set_marks(self.sl_step, ())
         finally:
             self._building = False
         self.sl_step.disabled = True
-        self.plot.data = (np.arange(2, dtype=np.float64), np.zeros(2))
+        self.md_badge.content = ""
+        self._update_plot()
+
+    def _hide_sculpt(self) -> None:
+        """Drop the sculpt handle: after any edit other than a sculpt drag, its anchor no longer lies on the goal."""
+        self._sculpt_anchor = None
+        if self.sculpt_gizmo is not None:
+            self.sculpt_gizmo.visible = False
+
+    def _on_sculpt_toggle(self) -> None:
+        if not self.cb_sculpt.value:
+            self._hide_sculpt()
+            self.status("sculpt off")
+        else:
+            self.status("sculpt: click a goal point, then drag the small gizmo")
 
     def _on_preset(self) -> None:
         if not self.sid:
             return
         self.edit_started = time.perf_counter()
         pts = self.service.preset(self.meta["task"], self.dd_preset.value, obstacles=self.meta.get("obstacles"))
+        self._hide_sculpt()
         self._leave_rollout()
         self._apply_goal(pts, self.dd_preset.value)
 
     def _on_scale(self) -> None:
+        self._hide_sculpt()
         self._leave_rollout()
         self._apply_goal(goal_edit.transform(self.history.current, scale=float(self.sl_scale.value)), f"scale {self.sl_scale.value:.2f}")
         self.sl_scale.value = 1.0
 
     def _on_yaw(self) -> None:
+        self._hide_sculpt()
         self._leave_rollout()
         self._apply_goal(goal_edit.transform(self.history.current, yaw=np.radians(float(self.sl_yaw.value))), f"rotate {self.sl_yaw.value:.0f}°")
         self.sl_yaw.value = 0
 
     def _on_undo(self) -> None:
         self.history.undo()
+        self._hide_sculpt()
         self._leave_rollout()
         self._goal_changed("undo")
+        self.status(f"undo → goal **{self.goal_name()}**")
 
     def _on_redo(self) -> None:
         self.history.redo()
+        self._hide_sculpt()
         self._leave_rollout()
         self._goal_changed("redo")
+        self.status(f"redo → goal **{self.goal_name()}**")
 
     def _on_from_state(self) -> None:
         if self.record is not None:
             pts = timeline.frame(self.record, int(self.sl_step.value))["scene"]
         else:
             pts = self.state["scene_points"]
+        self._hide_sculpt()
         self._leave_rollout()
         self._apply_goal(np.array(pts, dtype=np.float32), "current state")
 
@@ -568,13 +1121,16 @@ class ClientUI:
         f = self.up_goal.value
         pts = goal_edit.load_points_file(f.name, f.content)
         pts = self.service.validate_goal(self.meta["task"], pts)
+        self._hide_sculpt()
         self._leave_rollout()
         self._apply_goal(pts, f"upload {f.name[:30]}")
 
     def _on_download(self, fmt: str) -> None:
         g = self.history.current
         data = goal_edit.to_npy(g) if fmt == "npy" else goal_edit.to_ply(g)
-        self.client.send_file_download(f"{self.sid}-goal.{fmt}", data)
+        name = f"{self.sid}-goal.{fmt}"
+        self.client.send_file_download(name, data, save_immediately=True)  # a download, not a toast with a link
+        self.status(f"downloaded `{name}` ({len(data)} bytes)")
 
     def _update_gizmo(self) -> None:
         if self._building or self.history is None:
@@ -606,6 +1162,7 @@ class ClientUI:
         if getattr(ev, "phase", "end") != "end":
             self.view.show_goal(moved, visible=True)
             return
+        self._hide_sculpt()
         self._leave_rollout()
         self._apply_goal(moved, "move")
 
@@ -642,6 +1199,7 @@ class ClientUI:
             return
         self.sculpt(self._sculpt_anchor, disp)
         self._sculpt_anchor = np.asarray(self.sculpt_gizmo.position, dtype=np.float64)
+        self.sculpt_gizmo.visible = True  # keep sculpting from where the drag ended
 
     def sculpt(self, center, displacement) -> None:
         """Move goal points near ``center`` by ``displacement`` with the brush falloff (one undoable edit)."""
@@ -655,7 +1213,6 @@ class ClientUI:
         t0 = time.perf_counter()
         img = self.client.get_render(720, 1280, transport_format="png", timeout=20.0)
         from PIL import Image
-        import io
 
         buf = io.BytesIO()
         Image.fromarray(img).save(buf, format="PNG")
@@ -663,11 +1220,31 @@ class ClientUI:
         name = f"ui-{time.strftime('%Y%m%d-%H%M%S')}"
         self.service.store.save_screenshot(self.sid, name, png, {"rollout_id": self.rollout_id, "step": int(self.sl_step.value),
                                                                  "depth": int(self.sl_imag.value), "render_s": time.perf_counter() - t0})
-        self.client.send_file_download(f"{self.sid}-{name}.png", png)
-        self.md_shot.content = f"saved `{name}.png` into the session ({(time.perf_counter() - t0):.2f} s)"
+        self.client.send_file_download(f"{self.sid}-{name}.png", png, save_immediately=True)
+        small = np.asarray(Image.fromarray(np.asarray(img)[..., :3]).resize((320, 180)))
+        self.img_shot.image = small
+        self.img_shot.visible = True
+        path = f"/api/sessions/{self.sid}/screenshots/{name}"
+        self.last_screenshot = {"name": name, "path": path}
+        self.md_shot.content = (f"saved {name}.png into the session ({(time.perf_counter() - t0):.2f} s) and downloaded it · "
+                                f"REST: [`{path}`]({path}) (on the API port)")
 
     def close(self) -> None:
         self.closed = True
+
+
+def _set_marks(slider, marks: tuple) -> None:
+    """Marks under a slider (viser keeps them as a private prop, set at creation; updated here)."""
+    try:
+        from viser._gui_api import _build_slider_marks
+
+        slider._marks = _build_slider_marks(tuple(marks)) if marks else None
+    except Exception:  # noqa: BLE001 - marks are a convenience
+        pass
+
+
+def _esc(s: str) -> str:
+    return str(s).replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
 
 
 class InspectorUI:

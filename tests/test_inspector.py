@@ -1,0 +1,330 @@
+"""The inspector as a researcher uses it (issue 17), in a real browser: a real viser server + InspectorUI, Debian
+Chromium through Playwright, the shipped rope-hang demo session (its steered rollout was made by the shipped
+checkpoint and has imagined futures that collide with the peg) and a tiny random-init checkpoint for new
+rollouts. Checks collision highlights and their counts, the ghosted robot, the plot axis, layers, camera
+presets, the legend, keyboard playback, stale-state fixes, comparisons, the job queue and downloads."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app import timeline
+from app.scene import CHOSEN_RGB, COLLIDE_RGB, FUTURE_RGB
+from app.testing import ROOT, free_port, tiny_checkpoint
+
+DEMO = ROOT / "sessions" / "demo-rope-hang"
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(not Path("/usr/bin/chromium").exists(), reason="needs Debian chromium"),
+              pytest.mark.skipif(not (DEMO / "session.json").exists(), reason="needs the shipped demo-rope-hang session")]
+
+
+def _until(cond, timeout=30.0, what="condition"):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def ui(tmp_path_factory):
+    import viser
+    from playwright.sync_api import sync_playwright
+
+    from app.screenshot import launch_chromium
+    from app.service import Service
+    from app.ui import InspectorUI
+
+    root = tmp_path_factory.mktemp("inspector")
+    shutil.copytree(DEMO, root / "sessions" / DEMO.name)
+    tiny_checkpoint(root / "ck", name="tiny-rope-hang", task="rope-hang")
+    svc = Service(root / "sessions", root / "ck")
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    insp = InspectorUI(server, svc)
+    with sync_playwright() as pw:
+        ctx, _ = launch_chromium(pw, user_data_dir=str(root / "profile"), viewport=(1280, 800))
+        page = ctx.pages[0] if ctx.pages else ctx.new_page()
+        page.goto(f"http://127.0.0.1:{server.get_port()}/")
+        cu = _until(lambda: next(iter(insp.clients.values()), None), what="client connect")
+        _until(lambda: cu.sid is not None and cu.rollout_id is not None, what="session load")
+        page.get_by_role("button", name="Apply preset").wait_for(timeout=60000)
+        page.add_style_tag(content=".mantine-Notifications-root, .mantine-Notification-root {display: none !important}")
+        yield cu, svc, page
+        ctx.close()
+    server.stop()
+    svc.shutdown()
+
+
+def _steered(svc, sid):
+    return next(r for r in svc.get_session(sid)["rollouts"] if (r.get("steering") or {}).get("enabled"))
+
+
+def _colliding_frame(cu):
+    """(plan, imagination frame, step) of the first frame whose imagined futures collide."""
+    a = cu.record
+    cc = a["steer_collision_count"]
+    p = int(np.flatnonzero(cc.sum(1) > 0)[0])
+    step = int(np.flatnonzero(a["pred_index"] == p)[0])
+    per = a["robot_collision"][p].sum(-1) + a["scene_collision"][p].sum(-1)  # (K, D, H)
+    K, D, H = per.shape
+    f = int(np.flatnonzero(per.reshape(K, D * H).sum(0) > 0)[0])
+    return p, f, step
+
+
+def test_default_rollout_is_the_steered_one_and_collisions_are_red_with_agreeing_counts(ui):
+    cu, svc, page = ui
+    st = _steered(svc, cu.sid)
+    assert cu.rollout_id == st["id"] and st["steering"]["num_samples"] > 1  # not the K = 1 rollout
+    cu.dd_robot_future.value = "predicted points"
+    p, f, step = _colliding_frame(cu)
+    cu.sl_step.value = step
+    cu.sl_imag.value = f
+    fut = cu.futures
+    a = cu.record
+    assert fut.plan == p and fut.frame == f
+    D, H = a["robot_collision"].shape[2:4]
+    rc = a["robot_collision"][p][:, f // H, f % H]
+    sc = a["scene_collision"][p][:, f // H, f % H]
+    here = rc.sum(1) + sc.sum(1)
+    assert here.sum() > 0 and np.array_equal(fut.frame_counts, here)
+    # per-sample totals: the steering criterion, equal to the per-frame flags summed over all frames
+    assert np.array_equal(fut.collision_count, a["steer_collision_count"][p])
+    assert np.array_equal(fut.counts_per_frame.sum(1), fut.collision_count)
+    n = int((here > 0).sum())
+    assert f"**{n} sample(s) colliding at this frame**" in cu.md_inspect.content
+    assert f"collisions per sample (all frames): {a['steer_collision_count'][p].tolist()}" in cu.md_inspect.content
+    # the colliding points are red in the scene state, the others keep their sample's colour
+    for k in range(len(here)):
+        col = np.asarray(cu.view._nodes[f"future/robot_{k}"].colors)
+        red = (col == COLLIDE_RGB).all(1)
+        assert np.array_equal(red, rc[k]), k
+        base = CHOSEN_RGB if k == fut.chosen else FUTURE_RGB
+        assert (col[~rc[k]] == base).all()
+        scol = np.asarray(cu.view._nodes[f"future/scene_{k}"].colors)
+        assert np.array_equal((scol == COLLIDE_RGB).all(1), sc[k])
+    # the browser shows the same counts: the sample table lists one row per sample with its total
+    page.get_by_role("tab", name="Inspect").click()
+    _until(lambda: f"{n} sample(s) colliding at this frame" in page.inner_text("body"), what="count text in the page")
+    rows = page.locator("table.defwam-samples tr").all_inner_texts()[1:]
+    assert len(rows) == len(here)
+    for k, row in enumerate(rows):
+        cells = row.split("\t")
+        assert cells[0].strip().endswith(f"#{k}") and int(cells[1]) == here[k] and int(cells[2]) == a["steer_collision_count"][p][k]
+    # pixels: isolate the most colliding sample, frame the gripper; red appears with futures shown, not without
+    k = int(np.argmax(here))
+    cu.dd_sample.value = cu.dd_sample.options[k + 1]
+    assert set(cu.view._nodes) >= {f"future/robot_{k}"} and f"future/robot_{(k + 1) % len(here)}" not in cu.view._nodes
+    cu.camera_preset("gripper")
+    page.get_by_role("tab", name="Inspect").click()
+
+    def red_px():
+        page.wait_for_timeout(600)
+        from PIL import Image
+        import io
+
+        img = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(int)
+        return int((np.abs(img - np.array(COLLIDE_RGB)).max(-1) < 30).sum())
+
+    on = red_px()
+    cu.cb_layers["futures"].value = False
+    off = red_px()
+    cu.cb_layers["futures"].value = True
+    assert on > off + 15, (on, off)
+    cu.dd_sample.value = "all samples"
+
+
+def test_ghosted_robot_future(ui):
+    cu, svc, page = ui
+    p, f, step = _colliding_frame(cu)
+    cu.sl_step.value = step
+    cu.sl_imag.value = 0
+    page.get_by_role("tab", name="Inspect").click()
+    page.get_by_label("Imagined robot", exact=True).click()
+    page.get_by_role("option", name="ghost robot (IK meshes)").click()
+    _until(lambda: cu.dd_robot_future.value.startswith("ghost") and "ghost/panda_hand" in cu.view._nodes, what="ghost drawn")
+    fut = cu.futures
+    K = len(fut.scene)
+    hand = cu.view._nodes["ghost/panda_hand"]
+    assert len(hand.batched_positions) == K and hand.opacity is not None and hand.opacity < 1
+    assert len(cu.view._nodes["ghost/panda_link3"].batched_positions) == 1  # the arm only for the chosen sample
+    # the chosen sample at the first imagination frame is the executed plan: the record's own IK solution
+    from app import ghost
+
+    gs = ghost.solver("gripper")
+    T = gs.link_poses(cu.record["ik_q"][p][0][None])["panda_hand"][0]
+    assert np.allclose(hand.batched_positions[fut.chosen], T[:3, 3], atol=1e-4)
+    # the ghosts' IK fits the imagined points (the model's imagined hands are nearly rigid)
+    assert cu.ghost_error is not None and cu.ghost_error < 0.03, cu.ghost_error
+    # a colliding sample's ghost is red
+    cu.sl_imag.value = f
+    cols = np.asarray(cu.view._nodes["ghost/panda_hand"].batched_colors)
+    for k in range(K):
+        want = COLLIDE_RGB if cu.futures.frame_counts[k] > 0 else (CHOSEN_RGB if k == fut.chosen else FUTURE_RGB)
+        assert tuple(cols[k]) == tuple(want)
+    # raw predicted points instead: no ghost nodes, robot points for every sample
+    cu.dd_robot_future.value = "predicted points"
+    assert not any(k.startswith("ghost/") for k in cu.view._nodes)
+    assert all(f"future/robot_{k}" in cu.view._nodes for k in range(K))
+    cu.dd_robot_future.value = "ghost robot (IK meshes)"
+
+
+def test_plot_marker_and_readable_axis(ui):
+    cu, svc, page = ui
+    page.get_by_role("tab", name="Inspect").click()
+    cu.sl_step.value = 5
+    gd = cu.record["goal_distance"]
+    assert np.ptp(gd) < 1e-3  # the demo's distance barely moves: the case where ticks used to repeat
+    lo, hi = cu.plot_range
+    assert hi - lo >= 0.004 and lo <= gd.min() and hi >= gd.max()
+    marker = np.asarray(cu.plot.data[2])
+    assert np.flatnonzero(np.isfinite(marker)).tolist() == [5] and marker[5] == pytest.approx(gd[5])
+    # the y-axis labels uPlot actually drew are all distinct
+    labels = _until(lambda: page.evaluate(
+        "() => { const u = Object.values((window.__viserTestpoints||{}).uplots||{}).map(x => x.chart)"
+        ".filter(c => c.series.length >= 3 && c.axes[1]._values); return u.length ? u[0].axes[1]._values : null }"),
+        what="uplot axis labels")
+    assert len(labels) >= 3 and len(set(labels)) == len(labels), labels
+
+
+def test_layers_camera_legend_and_keyboard(ui):
+    cu, svc, page = ui
+    legend = page.locator(".defwam-legend")
+    assert legend.count() == 1 and "colliding (robot or scene)" in legend.inner_text()
+    page.get_by_role("tab", name="View").click()
+    page.get_by_label("Robot", exact=True).uncheck()
+    _until(lambda: not any(v for k, v in cu.view.visible_nodes().items() if k.startswith("robot/")), what="robot hidden")
+    assert cu.view.visible_nodes()["particles"]
+    page.get_by_label("Robot", exact=True).check()
+    _until(lambda: all(v for k, v in cu.view.visible_nodes().items() if k.startswith("robot/")), what="robot shown")
+    page.get_by_role("button", name="Top", exact=True).click()
+
+    def is_top():
+        pos, la = np.asarray(cu.client.camera.position), np.asarray(cu.client.camera.look_at)
+        return pos[2] - la[2] > 0.3 and np.linalg.norm((pos - la)[:2]) < 0.01
+
+    _until(is_top, what="top-down camera")
+    page.get_by_role("button", name="Side", exact=True).click()
+    _until(lambda: abs(np.asarray(cu.client.camera.position)[2] - np.asarray(cu.client.camera.look_at)[2]) < 0.05, what="side camera")
+    # keyboard: arrows step, space plays / pauses (focus on the canvas, not an input)
+    cu.cb_play.value = False
+    cu.sl_step.value = 3
+    page.mouse.click(700, 400)
+    page.keyboard.press("ArrowRight")
+    _until(lambda: int(cu.sl_step.value) == 4, what="ArrowRight steps")
+    page.keyboard.press("ArrowLeft")
+    page.keyboard.press("ArrowLeft")
+    _until(lambda: int(cu.sl_step.value) == 2, what="ArrowLeft steps back")
+    i0 = int(cu.sl_imag.value)
+    page.keyboard.press("ArrowUp")
+    _until(lambda: int(cu.sl_imag.value) == min(i0 + 1, cu.sl_imag.max), what="ArrowUp imagination frame")
+    page.keyboard.press("Space")
+    _until(lambda: cu.cb_play.value, what="space plays")
+    _until(lambda: int(cu.sl_step.value) not in (2,), what="playback advances")
+    page.keyboard.press("Space")
+    _until(lambda: not cu.cb_play.value, what="space pauses")
+
+
+def test_compare_two_rollouts(ui):
+    cu, svc, page = ui
+    rolls = svc.get_session(cu.sid)["rollouts"]
+    other = next(r for r in rolls if r["id"] != cu.rollout_id)
+    cu.sl_step.value = 10
+    cu.dd_compare.value = next(o for o in cu.dd_compare.options if o.startswith(other["id"] + " "))
+    _, rec = svc.rollout(cu.sid, other["id"])
+    pts = np.asarray(cu.view._nodes["compare/other"].points, np.float32)
+    assert np.allclose(pts, rec.arrays["scene_points"][10], atol=2e-3)  # viser keeps float16
+    cu.cb_ov_start.value = True
+    cu.cb_ov_final.value = True
+    assert np.allclose(np.asarray(cu.view._nodes["compare/final"].points), cu.record["scene_points"][-1], atol=2e-3)
+    assert np.allclose(np.asarray(cu.view._nodes["compare/start"].points), cu.record["scene_points"][0], atol=2e-3)
+    page.get_by_role("tab", name="Inspect").click()
+    txt = page.locator("table.defwam-compare").inner_text()
+    assert cu.rollout_id in txt and other["id"] in txt and txt.count("fail") + txt.count("success") == 2
+    assert len(cu.plot.data) == 4  # the compared rollout's distance curve too
+    cu.dd_compare.value = "(none)"
+    cu.cb_ov_start.value = cu.cb_ov_final.value = False
+    assert not any(k.startswith("compare/") for k in cu.view._nodes)
+
+
+def test_stale_state_jobs_and_downloads(ui):
+    import viser.transforms  # noqa: F401
+    from types import SimpleNamespace
+
+    cu, svc, page = ui
+    demo_name = cu.meta["name"]
+    # the goal used by a launched rollout is the goal as it is after undo, not the undone edit's label
+    cu._safe(cu._on_preset)
+    preset = cu.dd_preset.value
+    cu._safe(cu._on_from_state)
+    assert cu.goal_name() == "current state"
+    # sculpt, then undo: the sculpt handle and its status go away
+    cu.cb_sculpt.value = True
+    g = cu.history.current
+    cu._safe(cu._on_scene_click, SimpleNamespace(ray_origin=(g[5, 0], g[5, 1], 1.0), ray_direction=(0.0, 0.0, -1.0)))
+    assert cu.sculpt_gizmo is not None and cu.sculpt_gizmo.visible
+    cu._safe(cu._on_undo)
+    assert not cu.sculpt_gizmo.visible and "sculpt" not in cu.md_status.content
+    cu.cb_sculpt.value = False
+    cu._safe(cu._on_undo)  # back to the preset
+    assert cu.goal_name() == preset
+    cu.sl_steps.value = 2
+    cu.sl_k.value = 2
+    cu.sl_depth.value = 1
+    cu._safe(cu._on_launch)
+    first = cu.job_id
+    cu._safe(cu._on_launch)  # a second job waits in the queue (one worker): cancel it from the queue
+    second = cu.job_id
+    cu._refresh_jobs(force=True)
+    sel = next(o for o in cu.dd_job.options if o.startswith(second))
+    cu.dd_job.value = sel
+    cu._safe(cu._on_cancel_selected)
+    _until(lambda: svc.job(first)["status"] in ("done", "failed", "cancelled"), timeout=120, what="first job")
+    assert svc.job(first)["status"] == "done", svc.job(first)
+    assert svc.job(second)["status"] == "cancelled"
+    rid = svc.job(first)["rollout_id"]
+    assert svc.store.rollout_summary(cu.sid, rid)["goal_name"] == preset
+    # the job table shows both outcomes
+    page.get_by_role("tab", name="Rollout").click()
+    _until(lambda: "cancelled" in page.locator("table.defwam-jobs").inner_text() and "done" in page.locator("table.defwam-jobs").inner_text(),
+           what="job table")
+    # the (most recently launched) job was cancelled, so the earlier finished rollout is selected on request
+    cu._safe(cu._refresh_rollouts, rid)
+    assert cu.rollout_id == rid
+
+    # downloads are downloads (not a toast with a link)
+    page.get_by_role("tab", name="Goal").click()
+    with page.expect_download(timeout=20000) as dl:
+        page.get_by_role("button", name="Download goal .npy").click()
+    d = dl.value
+    assert d.suggested_filename == f"{cu.sid}-goal.npy"
+    got = np.load(d.path(), allow_pickle=False)
+    assert np.allclose(got, cu.history.current)
+
+    # a new session is named for itself, not after the session loaded before it
+    page.get_by_role("tab", name="Session").click()
+    cu.dd_task.value = "rope"
+    cu.num_seed.value = 5
+    cu._safe(cu._on_new)
+    assert cu.meta["task"] == "rope" and cu.meta["name"] == "rope seed 5" != demo_name
+    assert cu.txt_name.value == "rope seed 5"
+
+
+def test_finished_rollout_is_selected(ui):
+    cu, svc, page = ui
+    assert cu.meta["task"] == "rope"  # the session made by the previous test
+    cu.sl_steps.value = 2
+    cu.cb_steer.value = False
+    cu._safe(cu._on_launch)
+    jid = cu.job_id
+    _until(lambda: cu.rollout_id is not None and svc.job(jid)["status"] == "done", timeout=120, what="rollout selected")
+    rid = svc.job(jid)["rollout_id"]
+    assert cu.rollout_id == rid
+    page.get_by_role("tab", name="Inspect").click()
+    _until(lambda: rid in page.get_by_label("Rollout", exact=True).input_value(), what="dropdown shows the new rollout")
