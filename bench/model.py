@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+# bench/ must not stay on sys.path: bench/profile.py would shadow the standard library's ``profile``
+sys.path[:] = [q for q in sys.path if Path(q or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import torch  # noqa: E402
@@ -35,8 +37,9 @@ from defwam.model import DefWAM, DefWAMConfig  # noqa: E402
 SCALES = {"rope": (256, 160, 160), "granular": (256, 1200, 1000)}
 
 
-def make_batch(scale: str, batch: int, horizon: int, seed: int = 0) -> dict:
-    n_r, n_s, n_g = SCALES[scale]
+def make_batch(scale: str, batch: int, horizon: int, seed: int = 0, sizes: tuple | None = None) -> dict:
+    """Synthetic batch of ``scale``'s layout; ``sizes`` = (N_r, N_s, N_g) overrides the point counts."""
+    n_r, n_s, n_g = sizes or SCALES[scale]
     g = torch.Generator().manual_seed(seed)
     out = {k: [] for k in ("robot_hist", "scene_hist", "goal", "robot_flow", "scene_flow")}
     for _ in range(batch):

@@ -7,6 +7,13 @@ the n mod K tail points read their output from it. A cloud of n <= K points is o
 to K with filler slots that are masked out of the keys, so padded slots never change a real point's output
 (and no query row is ever fully masked). Batches without any padding call SDPA without a mask, so the GPU can
 use its flash kernel.
+
+Compute (issue 12): the partition depends only on the cloud sizes and is built once per level and batch
+(``Point.cache``); per order, the slot -> point and point -> slot index maps and their transposed tables are
+built once and shared by every block of the level (encoder and decoder) and by the backward. Both gathers
+(qkv rows into slots, slot outputs back to points) backpropagate by gathers (``gather.gather_rows``): a point
+is read by at most 2 real slots (its own patch and the last patch's repetition); filler slots are masked keys
+whose outputs are never read, so their gradient is exactly zero and they are left out of the tables.
 """
 
 from __future__ import annotations
@@ -16,6 +23,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from .gather import gather_rows, inverse_table
 
 
 @dataclass
@@ -116,10 +125,34 @@ class SerializedAttention(nn.Module):
         slot_pts, pt_slot = idx
         p, k = slot_pts.shape
         h, c = self.num_heads, self.channels
-        qkv = self.qkv(feat)[slot_pts.reshape(-1)].view(p, k, 3, h, c // h).permute(2, 0, 3, 1, 4)
+        qkv = self.qkv(feat)
+        back_in = back_out = None
+        if torch.is_grad_enabled() and qkv.requires_grad:
+            bkey = f"{ikey}_back"
+            backs = point.cache.get(bkey)
+            if backs is None:
+                backs = _back_tables(slot_pts, pt_slot, part.key_mask, feat.shape[0])
+                point.cache[bkey] = backs
+            back_in, back_out = backs
+        qkv = gather_rows(qkv, slot_pts.reshape(-1), back_in).view(p, k, 3, h, c // h).permute(2, 0, 3, 1, 4)
         q, kk, v = qkv.unbind(0)  # (P, H, K, d)
         mask = None if part.key_mask is None else part.key_mask[:, None, None, :]
         out = F.scaled_dot_product_attention(q, kk, v, attn_mask=mask,
                                              dropout_p=self.attn_drop if self.training else 0.0)
-        out = out.transpose(1, 2).reshape(p * k, c)[pt_slot]
+        out = gather_rows(out.transpose(1, 2).reshape(p * k, c), pt_slot, back_out)
         return self.proj_drop(self.proj(out))
+
+
+def _back_tables(slot_pts: torch.Tensor, pt_slot: torch.Tensor, key_mask: torch.Tensor | None, n: int):
+    """Transposed index tables for the two gathers (see the module docstring); no host sync."""
+    p, k = slot_pts.shape
+    flat = slot_pts.reshape(-1)
+    slots = torch.arange(p * k, device=flat.device)
+    if key_mask is not None:  # filler slots carry zero gradient: leave them out
+        real = key_mask.reshape(-1)
+        flat = torch.where(real, flat, torch.full_like(flat, n))  # row n: a dummy source, dropped below
+        back_in = inverse_table(flat, n + 1, values=slots, pad=p * k, max_count=2)[:n]
+    else:
+        back_in = inverse_table(flat, n, values=slots, pad=p * k, max_count=2)
+    back_out = inverse_table(pt_slot, p * k, pad=n, max_count=1)
+    return back_in, back_out

@@ -22,8 +22,10 @@ from dataclasses import asdict, dataclass, fields
 
 import torch
 from torch import nn
+from torch.profiler import record_function
 
 from .attention import SerializedAttention
+from .gather import gather_rows, inverse_table
 from .point import Point
 from .serialization import ORDERS, sort_codes
 from .sparse_conv import SubMConv3d, build_rulebook
@@ -169,7 +171,8 @@ class MLP(nn.Module):
 def _rulebook(point: Point, kernel: int):
     key = f"rulebook_{kernel}"
     if key not in point.cache:
-        point.cache[key] = build_rulebook(point.grid_coord, point.batch, kernel)
+        with record_function("ptv3.structure"):
+            point.cache[key] = build_rulebook(point.grid_coord, point.batch, kernel)
     return point.cache[key]
 
 
@@ -191,9 +194,13 @@ class Block(nn.Module):
 
     def forward(self, point: Point, order_index: int) -> Point:
         x = point.feat
-        x = x + self.cpe_norm(self.cpe_proj(self.cpe_conv(x, _rulebook(point, self.cpe_kernel))))
-        x = x + self.drop_path(self.attn(self.norm1(x), point, order_index))
-        x = x + self.drop_path(self.mlp(self.norm2(x)))
+        rb = _rulebook(point, self.cpe_kernel)
+        with record_function("ptv3.cpe"):
+            x = x + self.cpe_norm(self.cpe_proj(self.cpe_conv(x, rb)))
+        with record_function("ptv3.attn"):
+            x = x + self.drop_path(self.attn(self.norm1(x), point, order_index))
+        with record_function("ptv3.mlp"):
+            x = x + self.drop_path(self.mlp(self.norm2(x)))
         point.feat = x
         return point
 
@@ -211,6 +218,10 @@ class SerializedPooling(nn.Module):
         self.act = nn.GELU()
 
     def forward(self, point: Point, shuffle: bool) -> Point:
+        with record_function("ptv3.pool"):
+            return self._forward(point, shuffle)
+
+    def _forward(self, point: Point, shuffle: bool) -> Point:
         if point.depth < self.shift:
             raise ValueError(f"cannot pool a level of depth {point.depth} by {self.shift} bits")
         code = point.code >> (3 * self.shift)  # (k, N); batch bits shift along
@@ -245,7 +256,15 @@ class SerializedUnpooling(nn.Module):
         parent = point.pooling_parent
         if parent is None:
             raise ValueError("unpooling needs a pooled Point")
-        parent.feat = self.proj_skip(parent.feat) + self.proj(point.feat)[point.pooling_inverse]
+        with record_function("ptv3.unpool"):
+            coarse = self.proj(point.feat)
+            back = None
+            if torch.is_grad_enabled() and coarse.requires_grad:
+                back = point.cache.get("unpool_back")
+                if back is None:  # (M, max cluster size) parent points of each cluster
+                    back = inverse_table(point.pooling_inverse, point.num_points)
+                    point.cache["unpool_back"] = back
+            parent.feat = self.proj_skip(parent.feat) + gather_rows(coarse, point.pooling_inverse, back)
         return parent
 
 
@@ -306,10 +325,11 @@ class PTv3(nn.Module):
             the level-0 Point with ``feat`` (N, out_channels), in input point order.
         """
         shuffle = self.training and self.cfg.shuffle_orders
-        x = self.embed_proj(point.feat)
-        if extra_embedding is not None:
-            x = x + extra_embedding
-        point.feat = self.embed_act(self.embed_norm(x))
+        with record_function("ptv3.embed"):
+            x = self.embed_proj(point.feat)
+            if extra_embedding is not None:
+                x = x + extra_embedding
+            point.feat = self.embed_act(self.embed_norm(x))
         for st, blocks in enumerate(self.enc):
             if st > 0:
                 point = self.down[st - 1](point, shuffle)

@@ -14,6 +14,17 @@ Implementation: voxel keys (cloud, x+c, y+c, z+c) packed into int64 with a per-a
 ``torch.unique`` (sorted), ``searchsorted`` of the k^3 shifted keys, a gather of the (V, k^3, C_in) neighbour
 features (missing neighbours read a zero row) and one (V, k^3*C_in) x (k^3*C_in, C_out) matmul.
 
+Compute (issue 12): the rulebook is built once per level and batch and shared by every block (encoder and
+decoder) and by the backward. Two kernels, same numbers up to float rounding, both with a gather-based backward
+(custom autograd functions; no scatter-add of gradients):
+- ``"dense"`` (CUDA default): one (V, k^3*C_in) x (k^3*C_in, C_out) matmul over the gathered neighbour map;
+  backward: dW = G^T dout, d_in = the same convolution of dout with the flipped, transposed weights
+  (submanifold neighbour maps are symmetric: v+d is a neighbour of v iff v is one of v+d at -d).
+- ``"pairs"`` (CPU default): the centre offset as one matmul plus, per other offset, a matmul over only the
+  occupied (out, in) pairs (typically 4-13 of the 26, so 2-5x fewer FLOPs), accumulated with ``index_add_``
+  (serial and deterministic on the CPU); backward the transposed pairs.
+Several points per voxel: the voxel mean and the broadcast back are gather-only segment sums (``gather``).
+
 Weight layout: ``weight[(dx+c)*k*k + (dy+c)*k + (dz+c), c_in, c_out]`` (x slowest, like spconv's KRSC
 offsets), so ``weight.view(k, k, k, C_in, C_out).permute(4, 3, 0, 1, 2)`` is the matching ``conv3d`` weight.
 """
@@ -25,6 +36,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+from .gather import gather_rows, inverse_table, segment_sum
 
 
 @dataclass
@@ -46,10 +59,43 @@ class Rulebook:
     neighbors: torch.Tensor
     kernel_size: int
     unique: bool = False
+    _pairs: tuple | None = None
+    _members: torch.Tensor | None = None
 
     @property
     def num_voxels(self) -> int:
         return int(self.voxel_count.shape[0])
+
+    def pairs(self) -> tuple[torch.Tensor, torch.Tensor, list]:
+        """Occupied (out, in) pairs of the non-centre offsets, grouped by offset (built once, one host sync).
+
+        Returns ``pair_out`` (P,), ``pair_in`` (P,) row indices (voxels; points when ``unique``) and
+        ``spans``: a list of (offset index, start, end) into the pair arrays, for non-empty offsets only."""
+        if self._pairs is None:
+            nb = self.neighbors
+            v, kk = nb.shape
+            centre = kk // 2
+            missing = nb.shape[0]
+            cols = torch.cat([torch.arange(centre, device=nb.device), torch.arange(centre + 1, kk, device=nb.device)])
+            sub = nb[:, cols].t()  # (kk-1, V), offset-major
+            found = sub < missing
+            counts = found.sum(1).tolist()  # the host sync
+            flat = found.reshape(-1).nonzero().squeeze(1)
+            pair_out = flat % v
+            pair_in = sub.reshape(-1)[flat]
+            spans, pos = [], 0
+            for j, c in enumerate(counts):
+                if c:
+                    spans.append((int(cols[j]), pos, pos + c))
+                pos += c
+            self._pairs = (pair_out, pair_in, spans)
+        return self._pairs
+
+    def members(self) -> torch.Tensor:
+        """(V, m) point indices of each voxel, ascending, padded with N (several points per voxel only)."""
+        if self._members is None:
+            self._members = inverse_table(self.voxel_of_point, self.num_voxels)
+        return self._members
 
 
 def kernel_offsets(kernel_size: int, device=None) -> torch.Tensor:
@@ -87,18 +133,125 @@ def build_rulebook(grid_coord: torch.Tensor, batch: torch.Tensor, kernel_size: i
     v = uniq.shape[0]
     off = kernel_offsets(kernel_size, g.device)
     off_key = (off[:, 0] * r + off[:, 1]) * r + off[:, 2]  # exact shift of the packed key (no carries)
-    nkey = uniq[:, None] + off_key[None, :]  # (V, k^3)
+    kk = off.shape[0]
+    half = kk // 2  # offsets 0..half-1; offset kk-1-i is the negation of offset i; half is the centre
+    nkey = uniq[:, None] + off_key[None, :half]  # (V, half)
     pos = torch.searchsorted(uniq, nkey).clamp_(max=v - 1)
     found = uniq[pos] == nkey
+    ar = torch.arange(v, device=g.device)
+    nb = torch.full((v + 1, kk), v, dtype=torch.long, device=g.device)  # row v: trash for the transposed writes
+    nb[:v, :half] = torch.where(found, pos, torch.full_like(pos, v))
+    nb[:v, half] = ar
+    # symmetry: u = v + d  <=>  v = u + (-d), so the second half is the transpose of the first (no search)
+    rows = torch.where(found, pos, torch.full_like(pos, v))  # (V, half) target rows, v = trash
+    cols = (kk - 1 - torch.arange(half, device=g.device)).expand(v, half)
+    nb[rows, cols] = ar[:, None].expand(v, half)
+    nb = nb[:v]
     if v == n:  # one point per voxel: index points directly
         point_of_voxel = torch.empty_like(inv).scatter_(0, inv, torch.arange(n, device=g.device))
-        neighbors = torch.where(found, point_of_voxel[pos], torch.full_like(pos, n))[inv]
+        pv = torch.cat([point_of_voxel, point_of_voxel.new_full((1,), n)])
+        neighbors = pv[nb][inv]
         return Rulebook(inv, counts.to(torch.float32), neighbors, kernel_size, unique=True)
-    neighbors = torch.where(found, pos, torch.full_like(pos, v))
-    return Rulebook(inv, counts.to(torch.float32), neighbors, kernel_size)
+    return Rulebook(inv, counts.to(torch.float32), nb, kernel_size)
 
 
-def submanifold_conv(feat: torch.Tensor, rulebook: Rulebook, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+class _DenseConv(torch.autograd.Function):
+    """out = G @ W (+ bias), G = (V, k^3*C_in) gathered neighbour rows; gather-based backward."""
+
+    @staticmethod
+    @torch.amp.custom_fwd(device_type="cuda")
+    def forward(ctx, x, weight, bias, neighbors):
+        kk, cin, cout = weight.shape
+        g = torch.cat([x, x.new_zeros(1, cin)]).index_select(0, neighbors.reshape(-1)).view(x.shape[0], kk * cin)
+        w = weight.reshape(kk * cin, cout)
+        dt = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else g.dtype
+        g, w = g.to(dt), w.to(dt)
+        out = torch.addmm(bias.to(dt), g, w) if bias is not None else g @ w
+        ctx.save_for_backward(x, weight, neighbors)
+        ctx.has_bias = bias is not None
+        ctx.dt = dt
+        return out
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type="cuda")
+    def backward(ctx, dout):
+        x, weight, neighbors = ctx.saved_tensors
+        kk, cin, cout = weight.shape
+        v = x.shape[0]
+        dt = ctx.dt
+        dout = dout.to(dt)
+        dx = dw = db = None
+        if ctx.needs_input_grad[1]:
+            g = torch.cat([x, x.new_zeros(1, cin)]).index_select(0, neighbors.reshape(-1)).view(v, kk * cin).to(dt)
+            dw = (g.t() @ dout).view(kk, cin, cout).to(weight.dtype)
+        if ctx.needs_input_grad[0]:
+            d = torch.cat([dout, dout.new_zeros(1, cout)]).index_select(0, neighbors.reshape(-1)).view(v, kk * cout)
+            wf = weight.flip(0).transpose(1, 2).reshape(kk * cout, cin).to(dt)  # W'[d] = W[-d]^T
+            dx = (d @ wf).to(x.dtype)
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            db = dout.to(weight.dtype).sum(0)
+        return dx, dw, db, None
+
+
+class _PairsConv(torch.autograd.Function):
+    """Centre offset as one matmul + per-offset matmuls over occupied pairs, accumulated with index_add_."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, pair_out, pair_in, spans):
+        kk, cin, cout = weight.shape
+        centre = kk // 2
+        dt = x.dtype
+        w = weight.to(dt)
+        out = torch.addmm(bias.to(dt), x, w[centre]) if bias is not None else x @ w[centre]
+        if spans:
+            xg = x.index_select(0, pair_in)
+            y = xg.new_empty(xg.shape[0], cout)
+            for d, a, b in spans:
+                torch.mm(xg[a:b], w[d], out=y[a:b])
+            out.index_add_(0, pair_out, y)
+        ctx.save_for_backward(x, weight, pair_out, pair_in)
+        ctx.spans, ctx.has_bias = spans, bias is not None
+        return out
+
+    @staticmethod
+    def backward(ctx, dout):
+        x, weight, pair_out, pair_in = ctx.saved_tensors
+        spans = ctx.spans
+        kk, cin, cout = weight.shape
+        centre = kk // 2
+        dout = dout.contiguous().to(x.dtype)
+        w = weight.to(x.dtype)
+        dx = dw = db = None
+        need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        dy = dout.index_select(0, pair_out) if spans else None
+        if need_w:
+            dw = torch.zeros_like(weight)
+            dw[centre] = (x.t() @ dout).to(weight.dtype)
+            if spans:
+                xg = x.index_select(0, pair_in)
+                for d, a, b in spans:
+                    dw[d] = (xg[a:b].t() @ dy[a:b]).to(weight.dtype)
+        if need_x:
+            dx = dout @ w[centre].t()
+            if spans:
+                dxg = dx.new_empty(dy.shape[0], cin)
+                for d, a, b in spans:
+                    torch.mm(dy[a:b], w[d].t(), out=dxg[a:b])
+                dx.index_add_(0, pair_in, dxg)
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            db = dout.sum(0).to(weight.dtype)
+        return dx, dw, db, None, None, None
+
+
+def _conv_rows(x, rulebook: Rulebook, weight, bias, mode: str):
+    if mode == "dense":
+        return _DenseConv.apply(x, weight, bias, rulebook.neighbors)
+    pair_out, pair_in, spans = rulebook.pairs()
+    return _PairsConv.apply(x, weight, bias, pair_out, pair_in, spans)
+
+
+def submanifold_conv(feat: torch.Tensor, rulebook: Rulebook, weight: torch.Tensor, bias: torch.Tensor | None,
+                     mode: str | None = None) -> torch.Tensor:
     """Apply a submanifold convolution.
 
     Args:
@@ -106,29 +259,26 @@ def submanifold_conv(feat: torch.Tensor, rulebook: Rulebook, weight: torch.Tenso
         rulebook: from ``build_rulebook`` for these points.
         weight: (k^3, C_in, C_out).
         bias: (C_out,) or None.
+        mode: "dense" (one fused matmul over the neighbour map) or "pairs" (per-offset matmuls over occupied
+            pairs); None = "pairs" on the CPU, "dense" elsewhere. Same result up to float rounding.
     Returns:
         (N, C_out) point features (points of one voxel share their output).
     """
     kk, cin, cout = weight.shape
     if kk != rulebook.kernel_size**3 or feat.shape[1] != cin:
         raise ValueError(f"weight {tuple(weight.shape)} does not match kernel {rulebook.kernel_size} / features {tuple(feat.shape)}")
-    w = weight.reshape(kk * cin, cout)
-    if rulebook.unique:  # neighbours are point indices; row N is the zero row
-        padded = torch.cat([feat, feat.new_zeros(1, cin)], dim=0)
-        gathered = padded[rulebook.neighbors].reshape(feat.shape[0], kk * cin)
-        w = w.to(gathered.dtype)
-        if bias is not None:
-            return torch.addmm(bias.to(gathered.dtype), gathered, w)
-        return gathered @ w
-    v = rulebook.num_voxels
-    vox = feat.new_zeros(v, cin).index_add(0, rulebook.voxel_of_point, feat)
-    vox = vox / rulebook.voxel_count.to(feat.dtype)[:, None]
-    vox = torch.cat([vox, vox.new_zeros(1, cin)], dim=0)  # row V: unoccupied neighbour
-    gathered = vox[rulebook.neighbors].reshape(v, kk * cin)  # (V, k^3*C_in)
-    out = torch.matmul(gathered, w.to(gathered.dtype))
-    if bias is not None:
-        out = out + bias.to(out.dtype)
-    return out[rulebook.voxel_of_point]
+    if mode is None:
+        mode = "pairs" if feat.device.type == "cpu" else "dense"
+    if mode not in ("dense", "pairs"):
+        raise ValueError(f"mode must be 'dense', 'pairs' or None, got {mode!r}")
+    if rulebook.unique:  # rows are points
+        return _conv_rows(feat, rulebook, weight, bias, mode)
+    members = rulebook.members()
+    vox = segment_sum(feat, members, rulebook.voxel_of_point)
+    vox = vox / rulebook.voxel_count.to(vox.dtype)[:, None]
+    out = _conv_rows(vox, rulebook, weight, bias, mode)
+    back = members if out.requires_grad else None
+    return gather_rows(out, rulebook.voxel_of_point, back)
 
 
 class SubMConv3d(nn.Module):
@@ -155,8 +305,8 @@ class SubMConv3d(nn.Module):
         k = self.kernel_size
         return self.weight.view(k, k, k, self.in_channels, self.out_channels).permute(4, 3, 0, 1, 2)
 
-    def forward(self, feat: torch.Tensor, rulebook: Rulebook) -> torch.Tensor:
-        return submanifold_conv(feat, rulebook, self.weight, self.bias)
+    def forward(self, feat: torch.Tensor, rulebook: Rulebook, mode: str | None = None) -> torch.Tensor:
+        return submanifold_conv(feat, rulebook, self.weight, self.bias, mode)
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, bias={self.bias is not None}"

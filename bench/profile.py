@@ -1,0 +1,154 @@
+"""Where the time of a DefWAM training step goes: torch.profiler over forward + backward (+ AdamW step).
+
+    python bench/profile.py [--device cpu|cuda] [--presets tiny,small] [--scales rope,granular] [--batch 8]
+                            [--steps 3] [--threads 1] [--amp] [--top 25] [--trace DIR]
+
+For each preset x scale: a DefWAM (seeded init, train mode) on a synthetic batch shaped like ``bench/train.py``'s
+(rope: 256 robot + 80 rope + 80 goal points per sample; granular: 256 + 1024 + 1024), 2 warm-up steps, then
+``--steps`` profiled training steps. Prints (1) the top ``--top`` operators by self time (CPU; CUDA kernels too
+on CUDA), (2) the time per phase from the ``record_function`` scopes of the backbone (``ptv3.*``: structure =
+per-batch serialization, neighbour maps and patch layouts; embed / cpe / attn / mlp / pool / unpool) and
+the model (``defwam.*``), and (3) forward vs backward vs optimizer wall time (measured without the profiler).
+``--trace DIR`` also writes a Chrome trace per case. The last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+_BENCH = Path(__file__).resolve().parent
+# this file is named like the standard library's ``profile`` (which torch._dynamo imports): keep bench/ off sys.path
+sys.path[:] = [q for q in sys.path if Path(q or ".").resolve() != _BENCH]
+sys.path.insert(0, str(_BENCH.parent))
+
+import torch  # noqa: E402
+from torch.profiler import ProfilerActivity, profile  # noqa: E402
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _phase_times(model, opt, batch, device, amp, runs=5):
+    """Median ms of forward (loss), backward and optimizer step, without the profiler."""
+    fw, bw, op = [], [], []
+    for i in range(runs + 1):
+        _sync(device)
+        t0 = time.perf_counter()
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+            loss, _ = model.loss(batch)
+        _sync(device)
+        t1 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        _sync(device)
+        t2 = time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        _sync(device)
+        t3 = time.perf_counter()
+        if i:
+            fw.append(1e3 * (t1 - t0))
+            bw.append(1e3 * (t2 - t1))
+            op.append(1e3 * (t3 - t2))
+    return statistics.median(fw), statistics.median(bw), statistics.median(op)
+
+
+def profile_case(preset, scale, batch_size, steps, device, amp, top, trace_dir):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_bench_train", _BENCH / "train.py")
+    bench_train = importlib.util.module_from_spec(spec)
+    sys.modules["_bench_train"] = bench_train
+    spec.loader.exec_module(bench_train)
+    synthetic_batch = bench_train.synthetic_batch
+
+    from defwam.model import DefWAM, DefWAMConfig
+    from defwam.train import make_optimizer
+
+    torch.manual_seed(0)
+    model = DefWAM(DefWAMConfig(preset=preset, velocity_feature=True)).to(device).train()
+    opt = make_optimizer(model, lr=1e-4, weight_decay=0.05)
+    batch = {k: v.to(device) for k, v in synthetic_batch(scale, batch_size, 8, seed=0).items()}
+    amp = amp and device.type == "cuda"
+
+    def step():
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+            loss, _ = model.loss(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+
+    for _ in range(2):
+        step()
+    _sync(device)
+    fw, bw, op = _phase_times(model, opt, batch, device, amp)
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=acts, record_shapes=False) as prof:
+        for _ in range(steps):
+            step()
+        _sync(device)
+    if trace_dir:
+        Path(trace_dir).mkdir(parents=True, exist_ok=True)
+        prof.export_chrome_trace(str(Path(trace_dir) / f"trace_{preset}_{scale}_{device.type}.json"))
+    ka = prof.key_averages()
+    sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    print(f"\n## {preset} @ {scale}, batch {batch_size}, {steps} profiled steps, device {device}"
+          f"{' bf16' if amp else ''}: forward {fw:.1f} ms, backward {bw:.1f} ms, clip+AdamW {op:.1f} ms "
+          f"({batch_size / ((fw + bw + op) / 1e3):.1f} samples/s)")
+    print(ka.table(sort_by=sort, row_limit=top, max_name_column_width=48))
+    # phases from our record_function scopes (inclusive CPU time; CUDA: device time of the kernels inside)
+    scopes = {}
+    for e in ka:
+        if e.key.startswith(("ptv3.", "defwam.")):
+            dev_t = getattr(e, "device_time_total", None) or getattr(e, "cuda_time_total", 0)
+            scopes[e.key] = {"cpu_ms": e.cpu_time_total / 1e3 / steps, "device_ms": dev_t / 1e3 / steps,
+                             "calls": e.count // steps}
+    print(f"{'scope (per step, forward only)':34} {'calls':>5} {'cpu ms':>8} {'device ms':>9}")
+    for k, v in sorted(scopes.items(), key=lambda kv: -kv[1]["cpu_ms"]):
+        print(f"{k:34} {v['calls']:>5} {v['cpu_ms']:>8.2f} {v['device_ms']:>9.2f}")
+    top_ops = []
+    for e in sorted(ka, key=lambda e: -getattr(e, sort.replace("_total", "_total"), 0))[:top]:
+        top_ops.append({"op": e.key, "calls": e.count // steps,
+                        "self_cpu_ms": round(e.self_cpu_time_total / 1e3 / steps, 3)})
+    return {"preset": preset, "scale": scale, "batch": batch_size, "device": str(device), "amp": amp,
+            "forward_ms": round(fw, 2), "backward_ms": round(bw, 2), "optim_ms": round(op, 2),
+            "samples_per_s": round(batch_size / ((fw + bw + op) / 1e3), 2),
+            "scopes": {k: {kk: round(vv, 3) for kk, vv in v.items()} for k, v in scopes.items()},
+            "top_ops": top_ops}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--presets", default="tiny,small")
+    p.add_argument("--scales", default="rope,granular")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--amp", action="store_true", help="bf16 autocast (CUDA only)")
+    p.add_argument("--top", type=int, default=25)
+    p.add_argument("--trace", default=None, help="directory for Chrome traces")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    print(f"# DefWAM profile - {platform.node()}, torch {torch.__version__}, device {device}"
+          + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else f", {args.threads} thread(s)"))
+    results = []
+    for preset in [s for s in args.presets.split(",") if s]:
+        for scale in [s for s in args.scales.split(",") if s]:
+            results.append(profile_case(preset, scale, args.batch, args.steps, device, args.amp, args.top, args.trace))
+    print(json.dumps({"bench": "profile", "device": str(device), "torch": torch.__version__, "results": results}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

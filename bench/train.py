@@ -1,0 +1,203 @@
+"""Training throughput of DefWAM: samples/s of the real ``DefWAM.loss`` + backward + grad clip + AdamW step.
+
+    python bench/train.py [--device cpu|cuda] [--preset tiny] [--batch 16] [--scale rope|granular]
+                          [--steps 20] [--warmup 3] [--threads 1] [--amp] [--compile] [--forward-runs 20]
+
+Synthetic batches shaped like the play-data samples (layout as ``bench/model.py``: a robot arm + gripper above
+the table, a rope on the table or a sand bed in a tray; each step gets a different batch from a pool of 4):
+  rope      N_r 256 robot, N_s 80 rope particles, N_g 80 goal points  (2*256 + 2*80 + 80 = 752 points/sample)
+  granular  N_r 256 robot, N_s 1024 particles, N_g 1024 goal points  (2*256 + 2*1024 + 1024 = 3584 points/sample)
+(the shipped rope / granular checkpoints' data configs). The step is ``defwam.train.train_step`` (the one the
+training loop runs: bf16 autocast on CUDA with ``--amp``, ``torch.compile`` of the backbone blocks with
+``--compile``). Samples/s = batch * steps / wall time of ``--steps`` timed steps after ``--warmup`` (synchronised on
+CUDA). Also: eval forward latency at batch 1 and at ``--batch`` (median of ``--forward-runs``). CUDA GPU
+utilisation is sampled with ``torch.cuda.utilization()`` (NVML) every 50 ms during the timed steps; ``null`` where
+unavailable. Prints a table; the last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+_BENCH = Path(__file__).resolve().parent
+# bench/ must not stay on sys.path: bench/profile.py would shadow the standard library's ``profile``
+sys.path[:] = [q for q in sys.path if Path(q or ".").resolve() != _BENCH]
+sys.path.insert(0, str(_BENCH.parent))
+
+import torch  # noqa: E402
+
+SCALES = {"rope": (256, 80, 80), "granular": (256, 1024, 1024)}
+
+
+def synthetic_batch(scale: str, batch: int, horizon: int, seed: int = 0) -> dict:
+    """A training batch (robot_hist, scene_hist, goal, robot_flow, scene_flow) of ``scale`` (CPU tensors)."""
+    return _sibling("model").make_batch(scale, batch, horizon, seed=seed, sizes=SCALES[scale])
+
+
+def _sibling(name: str):
+    """Import bench/<name>.py by path (bench/ is kept off sys.path)."""
+    import importlib.util
+
+    key = f"_bench_{name}"
+    if key not in sys.modules:
+        spec = importlib.util.spec_from_file_location(key, _BENCH / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[key] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[key]
+
+
+class _UtilSampler:
+    """Samples ``torch.cuda.utilization()`` in a background thread (percent, NVML)."""
+
+    def __init__(self, device, period: float = 0.05):
+        self.device, self.period, self.values, self._stop = device, period, [], threading.Event()
+        self.ok = False
+        try:
+            torch.cuda.utilization(device)
+            self.ok = True
+        except Exception:  # pynvml missing or no NVML
+            self.ok = False
+
+    def __enter__(self):
+        if self.ok:
+            self._t = threading.Thread(target=self._run, daemon=True)
+            self._t.start()
+        return self
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                self.values.append(float(torch.cuda.utilization(self.device)))
+            except Exception:
+                return
+            time.sleep(self.period)
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        if self.ok:
+            self._t.join(timeout=1)
+
+    def mean(self):
+        return round(statistics.fmean(self.values), 1) if self.values else None
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "base"])
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--scale", default="rope", choices=sorted(SCALES))
+    p.add_argument("--steps", type=int, default=20, help="timed training steps")
+    p.add_argument("--warmup", type=int, default=3, help="untimed training steps first (compile happens here)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--amp", action="store_true", help="bf16 autocast (CUDA only)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the backbone blocks")
+    p.add_argument("--forward-runs", type=int, default=20, help="eval forward latency runs (0 = skip)")
+    p.add_argument("--horizon", type=int, default=8)
+    p.add_argument("--velocity-feature", action="store_true", help="model with the velocity input (as shipped)")
+    args = p.parse_args(argv)
+    for name in ("batch", "steps", "threads"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1")
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda but CUDA is not available")
+    from defwam.model import DefWAM, DefWAMConfig
+    from defwam.train import make_optimizer, train_step
+
+    torch.manual_seed(0)
+    model = DefWAM(DefWAMConfig(preset=args.preset, horizon=args.horizon, velocity_feature=args.velocity_feature))
+    model.to(device).train()
+    opt = make_optimizer(model, lr=1e-4, weight_decay=0.05, betas=(0.9, 0.999))
+    step_fn = train_step(model, opt, device, amp=args.amp, compile=args.compile, grad_clip=1.0)
+    pool = [{k: v.to(device) for k, v in synthetic_batch(args.scale, args.batch, args.horizon, seed=s).items()}
+            for s in range(4)]
+    n_pts = 2 * pool[0]["robot_hist"].shape[2] + 2 * pool[0]["scene_hist"].shape[2] + pool[0]["goal"].shape[1]
+    t_warm = time.perf_counter()
+    for i in range(args.warmup):
+        step_fn(pool[i % len(pool)])
+    _sync(device)
+    warm_s = time.perf_counter() - t_warm
+    util = _UtilSampler(device) if device.type == "cuda" else None
+    step_ms = []
+    losses = []
+    with util if util is not None else _Null():
+        t0 = time.perf_counter()
+        for i in range(args.steps):
+            ts = time.perf_counter()
+            loss = step_fn(pool[i % len(pool)])[0]
+            if device.type == "cpu":
+                step_ms.append((time.perf_counter() - ts) * 1000)
+            losses.append(loss)
+        _sync(device)
+        wall = time.perf_counter() - t0
+    final_loss = float(torch.stack([x.detach().float() for x in losses]).mean())
+    sps = args.batch * args.steps / wall
+    # eval forward latency
+    fwd1 = fwdb = None
+    if args.forward_runs > 0:
+        model.eval()
+        res = []
+        for bsz in (1, args.batch):
+            b = {k: v[:bsz] for k, v in pool[0].items() if k in ("robot_hist", "scene_hist", "goal")}
+            with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=args.amp and device.type == "cuda"):
+                for _ in range(3):
+                    model(b)
+                _sync(device)
+                ts = []
+                for _ in range(args.forward_runs):
+                    t1 = time.perf_counter()
+                    model(b)
+                    _sync(device)
+                    ts.append((time.perf_counter() - t1) * 1000)
+            res.append(statistics.median(ts))
+        fwd1, fwdb = res
+        model.train()
+    gpu_util = util.mean() if util is not None else None
+    dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or platform.machine())
+    print(f"# DefWAM training throughput - {platform.node()} {dev_name}, torch {torch.__version__}, "
+          f"device {device}, threads {args.threads}")
+    header = (f"{'preset':6} {'scale':8} {'pts/smp':>7} {'batch':>5} {'amp':>3} {'cmp':>3} {'samples/s':>9} "
+              f"{'step ms':>8} {'fwd1 ms':>8} {'fwdB ms':>8} {'gpu %':>5} {'warm s':>6}")
+    print(header)
+    print("-" * len(header))
+    fmt = lambda v, w, d=1: f"{v:>{w}.{d}f}" if v is not None else f"{'-':>{w}}"  # noqa: E731
+    print(f"{args.preset:6} {args.scale:8} {n_pts:>7} {args.batch:>5} {int(args.amp):>3} {int(args.compile):>3} "
+          f"{sps:>9.1f} {1000 * wall / args.steps:>8.1f} {fmt(fwd1, 8, 2)} {fmt(fwdb, 8, 2)} {fmt(gpu_util, 5)} "
+          f"{warm_s:>6.1f}")
+    out = {"bench": "train", "samples_per_s": round(sps, 2), "device": str(device), "device_name": dev_name,
+           "preset": args.preset, "batch": args.batch, "scale": args.scale, "points_per_sample": int(n_pts),
+           "gpu_util": gpu_util, "amp": bool(args.amp), "compile": bool(args.compile), "threads": args.threads,
+           "steps": args.steps, "step_ms_mean": round(1000 * wall / args.steps, 2),
+           "step_ms_median": round(statistics.median(step_ms), 2) if step_ms else None,
+           "forward_ms_b1": None if fwd1 is None else round(fwd1, 3),
+           "forward_ms_batch": None if fwdb is None else round(fwdb, 3), "warmup_s": round(warm_s, 2),
+           "mean_loss": round(final_loss, 5), "torch": torch.__version__}
+    print(json.dumps(out))
+    return 0
+
+
+class _Null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+if __name__ == "__main__":
+    sys.exit(main())
