@@ -266,7 +266,8 @@ def _plot(csv_path, png_path, columns=("loss", "val_loss")) -> None:
         ax[1].plot(*zip(*pts), marker="o", ms=3, label="val joint error (rad)")
     for a in ax:
         a.set_xlabel("step")
-        a.legend()
+        if a.get_legend_handles_labels()[0]:
+            a.legend()
     ax[0].set_yscale("log")
     fig.tight_layout()
     fig.savefig(png_path, dpi=90)
