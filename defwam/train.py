@@ -54,6 +54,8 @@ def _train_config_cls():
             seed: seed of initialisation, batch sampling, augmentation and the global RNG.
             device: "cpu", "cuda" or "cuda:N".
             amp: bf16 autocast on CUDA (ignored on CPU).
+            compile: ``torch.compile`` the backbone's per-level dense work (``PTv3.compile_blocks``; shapes vary per
+                batch, so it is compiled with dynamic shapes); off by default (compile time; CPU needs a C++ compiler).
             num_workers: DataLoader worker processes.
             augment: enable the rotation / translation augmentation.
             rot_max_deg: rotation about z drawn uniformly in [-rot_max_deg, rot_max_deg] degrees.
@@ -79,6 +81,7 @@ def _train_config_cls():
         seed: int = 0
         device: str = "cpu"
         amp: bool = True
+        compile: bool = False
         num_workers: int = 0
         augment: bool = True
         rot_max_deg: float = 45.0
@@ -174,10 +177,14 @@ def lr_at(step: int, cfg) -> float:
 class StepBatchSampler:
     """Batch indices as a pure function of (seed, step): consecutive slices of per-epoch permutations."""
 
-    def __init__(self, n: int, batch_size: int, seed: int, start_step: int, end_step: int):
+    def __init__(self, n: int, batch_size: int, seed: int, start_step: int, end_step: int, rank: int = 0,
+                 world_size: int = 1):
         if n < 1:
             raise ValueError("the training dataset is empty")
+        if world_size < 1 or not 0 <= rank < world_size or batch_size % world_size:
+            raise ValueError(f"batch_size {batch_size} must be divisible by world_size {world_size} (rank {rank})")
         self.n, self.b, self.seed, self.start, self.end = n, batch_size, seed, start_step, end_step
+        self.rank, self.world = rank, world_size  # data parallel: each rank yields its slice of the global batch
         self._perm_epoch, self._perm = -1, None
         self.with_epoch = False  # yield (index, epoch) pairs, for datasets wrapped in _EpochItems
 
@@ -201,8 +208,11 @@ class StepBatchSampler:
         return out
 
     def __iter__(self):
+        per = self.b // self.world
+        lo = self.rank * per
         for s in range(self.start, self.end):
-            yield self.indices_with_epoch(s) if self.with_epoch else self.indices(s)
+            items = self.indices_with_epoch(s)[lo: lo + per]
+            yield items if self.with_epoch else [i for i, _ in items]
 
     def __len__(self) -> int:
         return max(0, self.end - self.start)
@@ -232,19 +242,23 @@ POSITION_KEYS = ("robot_hist", "scene_hist", "goal", "obstacle")
 FLOW_KEYS = ("robot_flow", "scene_flow")
 
 
-def augment_batch(batch: dict, seed: int, step: int, rot_max_deg: float, translate_max: float, center_xy) -> dict:
+def augment_batch(batch: dict, seed: int, step: int, rot_max_deg: float, translate_max: float, center_xy,
+                  sample_slice: tuple | None = None) -> dict:
     """Rotate every sample about the vertical axis through ``center_xy`` and shift it in xy (seeded by step).
 
     Positions p (any of ``POSITION_KEYS``, (B, ..., 3)) map to R (p - c) + c + t; flows (``FLOW_KEYS``) to R f.
+    ``sample_slice=(start, total)``: ``batch`` holds samples start.. of a global batch of ``total`` (data-parallel
+    ranks), so each sample gets the same transform as in a single-process run.
     """
     import math
 
     import torch
 
     b = batch["robot_hist"].shape[0]
+    lo, total = (0, b) if sample_slice is None else (int(sample_slice[0]), int(sample_slice[1]))
     g = torch.Generator().manual_seed(seed * 7_919 + 104_729 * step + 1)
-    ang = (torch.rand(b, generator=g) * 2 - 1) * math.radians(rot_max_deg)
-    tr = (torch.rand(b, 2, generator=g) * 2 - 1) * translate_max
+    ang = ((torch.rand(total, generator=g) * 2 - 1) * math.radians(rot_max_deg))[lo: lo + b]
+    tr = ((torch.rand(total, 2, generator=g) * 2 - 1) * translate_max)[lo: lo + b]
     dev = batch["robot_hist"].device
     cos, sin = torch.cos(ang), torch.sin(ang)
     rot = torch.zeros(b, 3, 3)
@@ -265,6 +279,50 @@ def augment_batch(batch: dict, seed: int, step: int, rot_max_deg: float, transla
             shape = x.shape
             out[k] = torch.bmm(x.reshape(b, -1, 3), rot.transpose(1, 2)).reshape(shape)
     return out
+
+
+def make_optimizer(model, lr: float, weight_decay: float, betas=(0.9, 0.999)):
+    """AdamW with decoupled weight decay on matrices only (biases, norms and embeddings undecayed)."""
+    import torch
+
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (no_decay if p.ndim < 2 or "embedding" in name else decay).append(p)
+    # fused: one multi-tensor kernel for the update (CPU and CUDA, torch >= 2.4) instead of ~10 ops per tensor
+    return torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=tuple(betas), fused=True)
+
+
+def train_step(model, opt, device, amp: bool = False, compile: bool = False, grad_clip: float = 1.0,
+               loss_fn=None):
+    """The optimisation step of the training loop as a callable ``step(batch) -> (loss, parts, grad_norm)``.
+
+    ``loss`` and ``grad_norm`` are detached 0-dim tensors on ``device`` (reading them is the caller's host
+    sync); ``parts`` is what ``DefWAM.loss`` returns. ``amp``: bf16 autocast (CUDA only). ``compile``: compile
+    the backbone's per-level dense work with ``torch.compile`` (see ``PTv3.compile_blocks``). ``loss_fn(batch)``
+    defaults to ``model.loss`` (pass a DistributedDataParallel wrapper's forward for DDP, see ``train``).
+    """
+    import torch
+
+    device = torch.device(device)
+    use_amp = bool(amp) and device.type == "cuda"
+    if compile:
+        core = getattr(model, "module", model)
+        core.backbone.compile_blocks()
+    loss_fn = loss_fn or model.loss
+    params = [p for p in model.parameters() if p.requires_grad]
+    clip = float(grad_clip) if grad_clip and grad_clip > 0 else float("inf")
+
+    def step(batch):
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+            loss, parts = loss_fn(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(params, clip, foreach=True)
+        opt.step()
+        return loss.detach(), parts, gn.detach()
+
+    return step
 
 
 def _to_device(batch: dict, device) -> dict:
@@ -358,6 +416,41 @@ def evaluate(model, dataset, cfg, device) -> dict:
     return {k: v / max(n, 1) for k, v in tot.items()}
 
 
+def _distributed_setup(device_str: str):
+    """(rank, world_size, device, initialised_here) from the torchrun environment (WORLD_SIZE, RANK, LOCAL_RANK).
+
+    world_size 1 (no torchrun): nothing happens. Otherwise the default process group is initialised (unless it
+    already is): NCCL on CUDA, with each process on ``cuda:LOCAL_RANK``; gloo on the CPU."""
+    import os
+
+    import torch
+
+    device = torch.device(device_str)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, device, False
+    import torch.distributed as dist
+
+    rank = int(os.environ["RANK"])
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
+        torch.cuda.set_device(device)
+    mine = False
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+        mine = True
+    if dist.get_world_size() != world or dist.get_rank() != rank:
+        raise RuntimeError(f"process group (rank {dist.get_rank()}/{dist.get_world_size()}) does not match "
+                           f"RANK={rank} WORLD_SIZE={world}")
+    return rank, world, device, mine
+
+
+def _rank_step_seed(seed: int, rank: int, step: int) -> int:
+    """Global-RNG seed of (seed, rank, step) for data-parallel runs (drop path, order shuffles): per rank, and
+    resumable without saving every rank's RNG state."""
+    return (seed * 1_000_003 + 104_729 * step + 7_919 * rank + 17) % (2**63)
+
+
 # ---------------------------------------------------------------------- train
 def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume: bool = False,
           data_config: dict | None = None, stop_after: int | None = None):
@@ -373,6 +466,14 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
         data_config: JSON-able description of the data, saved in checkpoints.
         stop_after: stop after this many steps of this call (writing ``checkpoint_last``), as if interrupted;
             the schedule still spans ``config.steps`` and ``resume=True`` continues (time-limited jobs).
+
+    Data parallel: launched by ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1), every process runs this
+    function; DistributedDataParallel averages gradients (NCCL on CUDA, each process on ``cuda:LOCAL_RANK``; gloo
+    on the CPU). ``batch_size`` is the GLOBAL batch (divisible by N): every step each rank takes its slice of the
+    same seeded global batch (with the same augmentation as a single process), so a step equals the
+    single-process step whenever the loss normaliser is the same on every rank (equal valid point counts); the
+    global RNG (drop path, shuffles) is reseeded per (seed, rank, step). Only rank 0 writes logs, TensorBoard,
+    plots and checkpoints; resume reads ``checkpoint_last`` on every rank.
     Returns:
         (model, summary dict with ``step``, ``final_train_loss``, ``val`` (last validation), ``best_val``,
         ``out_dir``).
@@ -394,9 +495,12 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    device = torch.device(config.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
+    if torch.device(config.device).type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device 'cuda' requested but CUDA is not available")
+    rank, world, device, own_group = _distributed_setup(config.device)
+    is_main = rank == 0
+    if config.batch_size % world:
+        raise ValueError(f"batch_size {config.batch_size} must be divisible by the number of processes {world}")
     last_dir, best_dir = out / "checkpoint_last", out / "checkpoint_best"
 
     start_step, best_val = 0, float("inf")
@@ -425,25 +529,37 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
     if resume:
         model.load_state_dict(load_file(str(last_dir / "model.safetensors"), device="cpu"), strict=True)
     model.to(device).train()
-    decay, no_decay = [], []
-    for name, p in model.named_parameters():
-        (no_decay if p.ndim < 2 or "embedding" in name else decay).append(p)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": config.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=config.lr, betas=config.betas)
+    opt = make_optimizer(model, config.lr, config.weight_decay, config.betas)
     if resume:
         load_optimizer_state(last_dir, opt)
+    loss_fn = model.loss
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        class _Loss(torch.nn.Module):  # DDP hooks run through forward(): forward = DefWAM.loss
+            def __init__(self, m):
+                super().__init__()
+                self.m = m
+
+            def forward(self, batch):
+                return self.m.loss(batch)
+
+        loss_fn = DistributedDataParallel(_Loss(model), device_ids=[device.index] if device.type == "cuda" else None)
+    step_fn = train_step(model, opt, device, amp=config.amp, compile=config.compile, grad_clip=config.grad_clip,
+                         loss_fn=loss_fn)
 
     csv_path = out / "log.csv"
     rows = []
-    if resume and csv_path.is_file():  # keep rows up to the resumed step (a crash may have logged beyond it)
+    if is_main and resume and csv_path.is_file():  # keep rows up to the resumed step (a crash may have logged beyond it)
         with open(csv_path, newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start_step]
-    with open(csv_path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-        w.writeheader()
-        w.writerows({k: r.get(k, "") for k in LOG_FIELDS} for r in rows)
+    if is_main:
+        with open(csv_path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            w.writeheader()
+            w.writerows({k: r.get(k, "") for k in LOG_FIELDS} for r in rows)
     writer = None
-    if config.tensorboard:
+    if config.tensorboard and is_main:
         try:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -451,25 +567,31 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
         except ImportError:  # pragma: no cover - tensorboard is a dependency
             writer = None
 
-    sampler = StepBatchSampler(len(dataset_train), config.batch_size, config.seed, start_step, config.steps)
+    sampler = StepBatchSampler(len(dataset_train), config.batch_size, config.seed, start_step, config.steps,
+                               rank=rank, world_size=world)
     source = dataset_train
     if callable(getattr(dataset_train, "set_epoch", None)):
         sampler.with_epoch, source = True, _EpochItems(dataset_train)
     loader = DataLoader(source, batch_sampler=sampler, num_workers=config.num_workers,
                         pin_memory=device.type == "cuda", persistent_workers=False)
     batches = iter(loader)  # creating the iterator draws from the global RNG: do it before restoring the state
-    if resume:
+    if resume and world == 1:
         _set_rng_state(load_rng_state(last_dir), device)
     center_xy = config.aug_center or config.model.center[:2]
-    use_amp = config.amp and device.type == "cuda"
+    per_rank = config.batch_size // world
+    aug_slice = (rank * per_rank, config.batch_size) if world > 1 else None
     extra_base = {"train_config": config.to_dict(), "data_config": data_config}
 
     def checkpoint(step: int, target: Path, val: dict | None) -> None:
+        if not is_main:
+            return
         save_checkpoint(target, model, extra={**extra_base, "step": step, "best_val": best_val,
                                               "val": val, "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
                         optimizer=opt, rng=_rng_state(device))
 
     def log(row: dict) -> None:
+        if not is_main:
+            return
         with open(csv_path, "a", newline="") as f:
             csv.DictWriter(f, fieldnames=LOG_FIELDS).writerow({k: row.get(k, "") for k in LOG_FIELDS})
         if writer is not None:
@@ -478,7 +600,7 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
                     writer.add_scalar(("val/" + k[4:]) if k.startswith("val_") else f"train/{k}", float(v), row["step"])
 
     bar = None
-    if config.progress:
+    if config.progress and is_main:
         from tqdm import tqdm
 
         bar = tqdm(total=config.steps, initial=start_step, desc="train", dynamic_ncols=True, mininterval=1.0)
@@ -491,25 +613,31 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
         lr = lr_at(step, config)
         for gr in opt.param_groups:
             gr["lr"] = lr
+        if world > 1:
+            torch.manual_seed(_rank_step_seed(config.seed, rank, step))
         batch = _to_device(batch, device)
         if config.augment:
-            batch = augment_batch(batch, config.seed, step, config.rot_max_deg, config.translate_max, center_xy)
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
-            loss, parts = model.loss(batch)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"non-finite loss {float(loss)} at step {step}")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip if config.grad_clip > 0 else float("inf"))
-        opt.step()
+            batch = augment_batch(batch, config.seed, step, config.rot_max_deg, config.translate_max, center_xy,
+                                  sample_slice=aug_slice)
+        loss, parts, gn = step_fn(batch)  # autocast, forward, backward, clip, AdamW (DDP: gradients averaged)
+        last_loss = float(loss)
+        if last_loss != last_loss or abs(last_loss) == float("inf"):
+            raise FloatingPointError(f"non-finite loss {last_loss} at step {step}")
         step += 1  # steps completed
-        last_loss = float(loss.detach())
         row = None
+        if world > 1 and (step % config.log_every == 0 or step == config.steps):
+            import torch.distributed as dist
+
+            keys = list(parts)
+            vals = torch.tensor([last_loss] + [float(parts[k]) for k in keys], dtype=torch.float64, device=device)
+            dist.all_reduce(vals)  # logged numbers: means over ranks
+            vals = (vals / world).tolist()
+            last_loss, parts = vals[0], dict(zip(keys, vals[1:]))
         if step % config.log_every == 0 or step == config.steps:
             el = time.perf_counter() - t0
             row = {"step": step, "lr": lr, "loss": last_loss, **parts, "grad_norm": float(gn), "elapsed_s": round(el, 3),
                    "samples_per_s": round((step - start_step) * config.batch_size / max(el, 1e-9), 3)}
-        do_val = dataset_val is not None and ((config.val_every and step % config.val_every == 0) or step == config.steps)
+        do_val = is_main and dataset_val is not None and ((config.val_every and step % config.val_every == 0) or step == config.steps)
         if do_val:
             last_val = evaluate(model, dataset_val, config, device)
             row = row or {"step": step, "lr": lr, "loss": last_loss, **parts, "grad_norm": float(gn)}
@@ -533,10 +661,18 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
         bar.close()
     if writer is not None:
         writer.close()
-    plot_curves(csv_path, out / "curves.png")
     summary = {"step": step, "final_train_loss": last_loss, "val": last_val,
-               "best_val": best_val if best_val < float("inf") else None, "out_dir": str(out)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+               "best_val": best_val if best_val < float("inf") else None, "out_dir": str(out),
+               "world_size": world}
+    if is_main:
+        plot_curves(csv_path, out / "curves.png")
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()  # rank 0's files are complete before any process returns
+        if own_group:
+            dist.destroy_process_group()
     return model, summary
 
 
@@ -568,6 +704,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-augment", action="store_true", help="disable rotation/translation augmentation")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the backbone blocks (dynamic shapes)")
+    parser.add_argument("--no-amp", action="store_true", help="no bf16 autocast on CUDA")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after N steps of this call (checkpointed; continue with --resume)")
@@ -604,7 +742,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                       val_every=args.val_every, val_batches=args.val_batches, ckpt_every=args.ckpt_every,
                       log_every=args.log_every, seed=args.seed, device=args.device, num_workers=args.workers,
-                      augment=not args.no_augment, progress=not args.no_progress)
+                      augment=not args.no_augment, progress=not args.no_progress,
+                      compile=args.compile, amp=not args.no_amp)
     kw = dict(horizon=args.horizon, num_scene_points=args.num_scene_points, num_goal_points=args.num_goal_points,
               seed=args.seed, visible_only=args.visible_only)
     ds_train = PlayDataset(root, "train", **kw)
