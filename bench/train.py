@@ -12,7 +12,9 @@ training loop runs: bf16 autocast on CUDA with ``--amp``, ``torch.compile`` of t
 ``--compile``). Samples/s = batch * steps / wall time of ``--steps`` timed steps after ``--warmup`` (synchronised on
 CUDA). Also: eval forward latency at batch 1 and at ``--batch`` (median of ``--forward-runs``). CUDA GPU
 utilisation is sampled with ``torch.cuda.utilization()`` (NVML) every 50 ms during the timed steps; ``null`` where
-unavailable. Prints a table; the last line is one JSON object.
+unavailable. On the CPU ``samples_per_cpu_s`` divides by the process's CPU time instead of wall time (robust to
+other jobs on a shared machine; with --threads 1 it is the single-core rate). Prints a table; the last line is
+one JSON object.
 """
 
 from __future__ import annotations
@@ -137,6 +139,7 @@ def main(argv=None) -> int:
     losses = []
     with util if util is not None else _Null():
         t0 = time.perf_counter()
+        c0 = time.process_time()
         for i in range(args.steps):
             ts = time.perf_counter()
             loss = step_fn(pool[i % len(pool)])[0]
@@ -145,8 +148,11 @@ def main(argv=None) -> int:
             losses.append(loss)
         _sync(device)
         wall = time.perf_counter() - t0
+        cpu_s = time.process_time() - c0
     final_loss = float(torch.stack([x.detach().float() for x in losses]).mean())
     sps = args.batch * args.steps / wall
+    # CPU: samples per second of this process's CPU time (all threads) -- robust to other load on a shared machine
+    sps_cpu = args.batch * args.steps / cpu_s if device.type == "cpu" and cpu_s > 0 else None
     # eval forward latency
     fwd1 = fwdb = None
     if args.forward_runs > 0:
@@ -172,14 +178,15 @@ def main(argv=None) -> int:
     print(f"# DefWAM training throughput - {platform.node()} {dev_name}, torch {torch.__version__}, "
           f"device {device}, threads {args.threads}")
     header = (f"{'preset':6} {'scale':8} {'pts/smp':>7} {'batch':>5} {'amp':>3} {'cmp':>3} {'samples/s':>9} "
-              f"{'step ms':>8} {'fwd1 ms':>8} {'fwdB ms':>8} {'gpu %':>5} {'warm s':>6}")
+              f"{'/cpu-s':>7} {'step ms':>8} {'fwd1 ms':>8} {'fwdB ms':>8} {'gpu %':>5} {'warm s':>6}")
     print(header)
     print("-" * len(header))
     fmt = lambda v, w, d=1: f"{v:>{w}.{d}f}" if v is not None else f"{'-':>{w}}"  # noqa: E731
     print(f"{args.preset:6} {args.scale:8} {n_pts:>7} {args.batch:>5} {int(args.amp):>3} {int(args.compile):>3} "
-          f"{sps:>9.1f} {1000 * wall / args.steps:>8.1f} {fmt(fwd1, 8, 2)} {fmt(fwdb, 8, 2)} {fmt(gpu_util, 5)} "
+          f"{sps:>9.1f} {fmt(sps_cpu, 7)} {1000 * wall / args.steps:>8.1f} {fmt(fwd1, 8, 2)} {fmt(fwdb, 8, 2)} {fmt(gpu_util, 5)} "
           f"{warm_s:>6.1f}")
-    out = {"bench": "train", "samples_per_s": round(sps, 2), "device": str(device), "device_name": dev_name,
+    out = {"bench": "train", "samples_per_s": round(sps, 2),
+           "samples_per_cpu_s": None if sps_cpu is None else round(sps_cpu, 2), "device": str(device), "device_name": dev_name,
            "preset": args.preset, "batch": args.batch, "scale": args.scale, "points_per_sample": int(n_pts),
            "gpu_util": gpu_util, "amp": bool(args.amp), "compile": bool(args.compile), "threads": args.threads,
            "steps": args.steps, "step_ms_mean": round(1000 * wall / args.steps, 2),
