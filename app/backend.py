@@ -97,7 +97,9 @@ class Backend:
             (x0, x1), (y0, y1), (z0, z1) = cfg.granular.tray_bounds
             pbox = [[x0, y0, z0], [x1, y1, z1]]
         else:
-            pbox = ws.tolist()
+            from app.schemas import SCENE_MARGIN
+
+            pbox = (ws + np.array([[-SCENE_MARGIN, -SCENE_MARGIN, 0.0], [SCENE_MARGIN, SCENE_MARGIN, 0.0]])).tolist()
         return {"keys": keys, "shapes": list(ROPE_SHAPES) + ["random"], "piles": list(PILE_SHAPES) + ["random"],
                 "num_particles": info["num_particles"], "dof": int(rm.dof),
                 "q_lower": rm.lower.numpy().astype(np.float64).tolist(), "q_upper": rm.upper.numpy().astype(np.float64).tolist(),

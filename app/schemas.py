@@ -26,6 +26,12 @@ from app import goal_edit
 Vec3 = tuple[float, float, float]
 
 
+SCENE_MARGIN = 0.1
+"""How far (m, in x and y) rope particles set by ``scene_config`` (explicit ``particles``, or ``center`` / ``yaw``)
+may lie beyond the workspace: the rope (0.5 m) is longer than the workspace is deep (0.4 m), so even the
+simulator's own centred straight rope pokes out 0.05 m on both sides."""
+
+
 class SceneConfigError(ValueError):
     """A ``scene_config`` the simulator cannot use; the message names the key and the value (HTTP 422)."""
 

@@ -597,7 +597,7 @@ class Service:
             if self.store.exists(session_id):
                 raise Conflict(f"session {session_id!r} already exists")
         from app.backend import SceneRejected
-        from app.schemas import SceneConfigError, validate_scene_config
+        from app.schemas import SCENE_MARGIN, SceneConfigError, validate_scene_config
 
         try:
             scene_config = validate_scene_config(task, scene_config, self.backend.scene_facts(task))
@@ -615,11 +615,14 @@ class Service:
         except SceneRejected as exc:
             raise ServiceError(str(exc)) from None
         if "center" in scene_config or "yaw" in scene_config:
+            # a rope longer than the workspace is wide pokes out a little even when centred (as the simulator's
+            # own random scenes do); more than SCENE_MARGIN beyond it is refused
             lo, hi = self.workspace()
             sp = init["arrays"]["scene_points"]
-            if ((sp[:, :2] < lo[:2]) | (sp[:, :2] > hi[:2])).any():
-                raise ServiceError(f"scene_config: the rope does not fit inside the workspace x[{lo[0]:g}, {hi[0]:g}] "
-                                   f"y[{lo[1]:g}, {hi[1]:g}] m at center={scene_config.get('center')}; move the centre inwards")
+            if ((sp[:, :2] < lo[:2] - SCENE_MARGIN) | (sp[:, :2] > hi[:2] + SCENE_MARGIN)).any():
+                raise ServiceError(f"scene_config: the rope does not fit: at center={scene_config.get('center')} it lies more "
+                                   f"than {SCENE_MARGIN} m outside the workspace x[{lo[0]:g}, {hi[0]:g}] y[{lo[1]:g}, {hi[1]:g}] m; "
+                                   "move the centre inwards or turn the rope (yaw)")
         if goal is None:
             gname = goal_preset or presets.preset_names(task)[0]
             goal_pts = self.preset(task, gname, obstacles=init["obstacles"])
@@ -663,7 +666,8 @@ class Service:
         return self.store.meta(sid)
 
     def session_arrays(self, sid: str) -> dict[str, np.ndarray]:
-        """Initial state arrays plus ``goal``."""
+        """Initial state arrays plus ``goal`` (:class:`Damaged` when the session's files cannot be read)."""
+        self.store.meta(sid)  # a session with an unreadable session.json is damaged as a whole
         arr = self.store.state(sid)
         arr["goal"] = self.store.goal(sid)
         return arr
@@ -839,6 +843,7 @@ class Service:
             raise ServiceError(f"width/height must be within 64..1920 x 64..1080, got {width}x{height}")
         if rollout_id is not None:
             rm = self.store.rollout_summary(sid, rollout_id)
+            self.store.listed_rollout_dir(sid, rollout_id)  # NotFound when its folder is gone
             last = int(rm.get("frames", rm.get("steps", 0) + 1)) - 1
             if not (0 <= step <= last):
                 raise ServiceError(f"step must be in [0, {last}] for rollout {rollout_id}, got {step}")

@@ -92,6 +92,34 @@ def _url(host: str, port: int, path: str = "/", token: str | None = None) -> str
     return f"http://{h}:{port}{path}" + (f"?token={token}" if token else "")
 
 
+def private_tmpdir():
+    """A temp folder of this server (``defwam-serve-<random>`` with a ``pid`` file) made the process's TMPDIR, so
+    the headless browser's profile and Chromium's own temp files land inside and are removed with it on exit.
+    Folders left by servers that were killed (their pid is gone) are removed first."""
+    import os
+    import shutil
+    import tempfile
+
+    base = tempfile.gettempdir()
+    for d in os.listdir(base):
+        if not d.startswith("defwam-serve-"):
+            continue
+        p = os.path.join(base, d)
+        try:
+            pid = int(open(os.path.join(p, "pid")).read().strip())
+            os.kill(pid, 0)  # alive: leave it
+        except ProcessLookupError:
+            shutil.rmtree(p, ignore_errors=True)
+        except (OSError, ValueError):
+            pass
+    d = tempfile.mkdtemp(prefix="defwam-serve-", dir=base)
+    with open(os.path.join(d, "pid"), "w") as f:
+        f.write(str(os.getpid()))
+    os.environ["TMPDIR"] = d
+    tempfile.tempdir = d
+    return d
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
     import os
@@ -115,6 +143,11 @@ def run(args: argparse.Namespace) -> int:
         stop.append(sig)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    import shutil
+    import tempfile
+
+    old_tmp = os.environ.get("TMPDIR"), tempfile.tempdir
+    tmp = private_tmpdir()
 
     token = args.token or os.environ.get("DEFWAM_TOKEN") or None
     generated = False
@@ -184,6 +217,12 @@ def run(args: argparse.Namespace) -> int:
         if server is not None:
             server.stop()
         api_sock.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old_tmp[0] is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = old_tmp[0]
+        tempfile.tempdir = old_tmp[1]
         for s, h in old.items():
             signal.signal(s, h)
     if stop:
