@@ -42,12 +42,13 @@ DIFFUSION_METHODS = ("gc-dp3", "sculptdiff")
 PRESETS = {
     # down_dims, encoder MLP, step embedding, PointBERT (groups, group size, dim, depth, heads)
     "tiny": dict(down_dims=(32, 64, 128), encoder_hidden=(32, 64, 128), step_embed_dim=64,
-                 pb_num_groups=16, pb_group_size=16, pb_dim=64, pb_depth=2, pb_heads=4),
+                 pb_num_groups=16, pb_group_size=16, pb_dim=64, pb_depth=2, pb_heads=4, pb_mlp=(32, 64, 128)),
     "small": dict(down_dims=(128, 256, 512), encoder_hidden=(64, 128, 256), step_embed_dim=128,
-                  pb_num_groups=32, pb_group_size=16, pb_dim=128, pb_depth=4, pb_heads=4),
-    # DP3's U-Net widths; PointBERT's published transformer (12 x 384, 6 heads, 64 groups of 32)
+                  pb_num_groups=32, pb_group_size=16, pb_dim=128, pb_depth=4, pb_heads=4, pb_mlp=(64, 128, 256)),
+    # DP3's U-Net widths; PointBERT's published transformer (12 x 384, 6 heads, 64 groups of 32, mini-PointNet
+    # 128-256 / 512-384)
     "base": dict(down_dims=(512, 1024, 2048), encoder_hidden=(64, 128, 256), step_embed_dim=128,
-                 pb_num_groups=64, pb_group_size=32, pb_dim=384, pb_depth=12, pb_heads=6),
+                 pb_num_groups=64, pb_group_size=32, pb_dim=384, pb_depth=12, pb_heads=6, pb_mlp=(128, 256, 512)),
 }
 
 
@@ -73,9 +74,12 @@ class DiffusionConfig:
     step_embed_dim: diffusion-step embedding size (None = preset).
     robot_points_in_cloud: add the robot's points (label channel 1) to the observed cloud (None = True for
         gc-dp3, False for sculptdiff, whose encoder sees the deformable only).
+    robot_cloud_points: at most this many robot points join the cloud (a fixed stride over the robot's
+        point order, so the same links keep their points; None = all). DP3 also downsamples its cloud.
     share_goal_encoder: gc-dp3: encode the goal with the scene encoder's weights (SculptDiff always shares
         its PointBERT, with separate projections).
     pb_num_groups, pb_group_size, pb_dim, pb_depth, pb_heads: PointBERT patches / transformer (None = preset).
+    pb_mlp: PointBERT mini-PointNet widths (first MLP c1 -> c2, second 2 c2 -> c3 -> pb_dim; None = preset).
     center, coord_scale: input coordinates are (p - center) / coord_scale (metres).
     """
 
@@ -97,12 +101,14 @@ class DiffusionConfig:
     n_groups: int = 8
     step_embed_dim: int | None = None
     robot_points_in_cloud: bool | None = None
+    robot_cloud_points: int | None = 64
     share_goal_encoder: bool = False
     pb_num_groups: int | None = None
     pb_group_size: int | None = None
     pb_dim: int | None = None
     pb_depth: int | None = None
     pb_heads: int | None = None
+    pb_mlp: tuple | None = None
     center: tuple = (0.5, 0.0, 0.2)
     coord_scale: float = 0.3
 
@@ -118,6 +124,12 @@ class DiffusionConfig:
             self.robot_points_in_cloud = self.method == "gc-dp3"
         self.encoder_hidden = tuple(int(x) for x in self.encoder_hidden)
         self.down_dims = tuple(int(x) for x in self.down_dims)
+        self.pb_mlp = tuple(int(x) for x in self.pb_mlp)
+        if len(self.pb_mlp) != 3 or min(self.pb_mlp) < 1:
+            raise ValueError(f"DiffusionConfig.pb_mlp must be three widths >= 1, got {self.pb_mlp}")
+        if self.robot_cloud_points is not None and (int(self.robot_cloud_points) != self.robot_cloud_points
+                                                    or self.robot_cloud_points < 1):
+            raise ValueError(f"DiffusionConfig.robot_cloud_points must be None or >= 1, got {self.robot_cloud_points}")
         self.center = tuple(float(x) for x in self.center)
         for name in ("dof", "horizon", "num_train_timesteps", "num_inference_steps", "encoder_dim", "state_dim",
                      "kernel_size", "n_groups", "step_embed_dim", "pb_num_groups", "pb_group_size", "pb_dim",
@@ -144,7 +156,7 @@ class DiffusionConfig:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        for k in ("encoder_hidden", "down_dims", "center"):
+        for k in ("encoder_hidden", "down_dims", "center", "pb_mlp"):
             d[k] = list(d[k])
         return d
 
@@ -187,7 +199,8 @@ class GoalDiffusionPolicy(nn.Module):
             self.scene_encoder = DP3Encoder(cin, cfg.encoder_hidden, E)
             self.goal_encoder = None if cfg.share_goal_encoder else DP3Encoder(cin, cfg.encoder_hidden, E)
         else:
-            self.point_encoder = PointBERTEncoder(cfg.pb_num_groups, cfg.pb_group_size, cfg.pb_dim, cfg.pb_depth, cfg.pb_heads)
+            self.point_encoder = PointBERTEncoder(cfg.pb_num_groups, cfg.pb_group_size, cfg.pb_dim, cfg.pb_depth, cfg.pb_heads,
+                                                  mlp=cfg.pb_mlp)
             self.scene_proj = nn.Sequential(nn.Linear(self.point_encoder.out_dim, E), nn.LayerNorm(E))
             self.goal_proj = nn.Sequential(nn.Linear(self.point_encoder.out_dim, E), nn.LayerNorm(E))
         self.state_mlp = nn.Sequential(nn.Linear(cfg.dof + 1, cfg.state_dim), nn.ReLU(), nn.Linear(cfg.state_dim, cfg.state_dim))
@@ -239,7 +252,12 @@ class GoalDiffusionPolicy(nn.Module):
         """The conditioning vector (B, 2 E + 2 state_dim + E)."""
         sh = self._pts(batch["scene_hist"])
         B = sh.shape[0]
-        rh = self._pts(batch["robot_hist"]) if self.cfg.robot_points_in_cloud else None
+        rh = None
+        if self.cfg.robot_points_in_cloud:
+            rh = self._pts(batch["robot_hist"])
+            n, k = rh.shape[2], self.cfg.robot_cloud_points
+            if k is not None and n > k:
+                rh = rh[:, :, :: -(-n // k)]
         scene = self._cloud_features(sh.reshape(B * 2, *sh.shape[2:]),
                                      None if rh is None else rh.reshape(B * 2, *rh.shape[2:]), goal=False).reshape(B, -1)
         goal = self._cloud_features(self._pts(batch["goal"]), None, goal=True)

@@ -175,10 +175,11 @@ def chamfer_l2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 class MiniPointNet(nn.Module):
     """PointBERT's patch embedding: shared MLP, max-pool, concat global to each point, MLP, max-pool."""
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, mlp: tuple[int, int, int] = (128, 256, 512)):
         super().__init__()
-        self.first = nn.Sequential(nn.Linear(3, 128), nn.LayerNorm(128), nn.ReLU(), nn.Linear(128, 256))
-        self.second = nn.Sequential(nn.Linear(512, 512), nn.LayerNorm(512), nn.ReLU(), nn.Linear(512, dim))
+        c1, c2, c3 = mlp
+        self.first = nn.Sequential(nn.Linear(3, c1), nn.LayerNorm(c1), nn.ReLU(), nn.Linear(c1, c2))
+        self.second = nn.Sequential(nn.Linear(2 * c2, c3), nn.LayerNorm(c3), nn.ReLU(), nn.Linear(c3, dim))
 
     def forward(self, patches: torch.Tensor) -> torch.Tensor:  # (B, G, k, 3) -> (B, G, dim)
         f = self.first(patches)
@@ -190,10 +191,11 @@ class PointBERTEncoder(nn.Module):
     """FPS + kNN patches -> mini-PointNet tokens -> transformer. ``forward(points (B, N, 3)) -> (B, 2*dim)``
     (CLS token and max-pooled patch tokens, as PointBERT's classification head reads them)."""
 
-    def __init__(self, num_groups: int = 32, group_size: int = 16, dim: int = 128, depth: int = 4, heads: int = 4):
+    def __init__(self, num_groups: int = 32, group_size: int = 16, dim: int = 128, depth: int = 4, heads: int = 4,
+                 mlp: tuple[int, int, int] = (128, 256, 512)):
         super().__init__()
         self.num_groups, self.group_size, self.dim = num_groups, group_size, dim
-        self.embed = MiniPointNet(dim)
+        self.embed = MiniPointNet(dim, mlp)
         self.pos = nn.Sequential(nn.Linear(3, 128), nn.GELU(), nn.Linear(128, dim))
         self.cls = nn.Parameter(torch.zeros(1, 1, dim))
         self.cls_pos = nn.Parameter(torch.zeros(1, 1, dim))
