@@ -225,7 +225,7 @@ def test_closed_loop_rollout_in_the_rope_simulator(dp3_run, play):
 
 
 def test_cli_train_eval_and_compare(play, dp3_run, tmp_path, capsys):
-    from defwam.baselines.compare import CompareConfig, MethodSpec, compare, parse_methods
+    from defwam.baselines.compare import CompareConfig, MethodSpec, compare, parse_methods  # noqa: F401
     from defwam.cli import main
     from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
 
@@ -250,8 +250,19 @@ def test_cli_train_eval_and_compare(play, dp3_run, tmp_path, capsys):
     save_checkpoint(tmp_path / "dw", DefWAM(DefWAMConfig(preset="tiny", horizon=4)),
                     extra={"data_config": {"val_fraction": 0.34, "split_seed": 0}})
     methods = [MethodSpec("DefWAM", str(tmp_path / "dw")), MethodSpec("GC-DP3", str(dp3_run["out"] / "checkpoint_best"))]
-    rep = compare(methods, CompareConfig(task="rope", data=str(play), trials=2, max_steps=3, filmstrip_trials=0), tmp_path / "cmp",
-                  progress=False)
+    import argparse
+
+    from defwam.baselines import compare as cmp_cli
+
+    parser = argparse.ArgumentParser()
+    cmp_cli.add_arguments(parser)
+    capsys.readouterr()
+    assert cmp_cli.run(parser.parse_args(["--task", "rope", "--data", str(play), "--trials", "2", "--max-steps", "3",
+                                          "--out", str(tmp_path / "cmp"), "--no-progress", "--methods",
+                                          f"DefWAM={tmp_path / 'dw'},GC-DP3={dp3_run['out'] / 'checkpoint_best'}"])) == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(last["methods"]) == {"DefWAM", "GC-DP3"} and last["trials"] == 2
+    rep = json.loads((tmp_path / "cmp" / "compare.json").read_text())
     assert rep["same_pairs_and_seeds"] and set(rep["methods"]) == {"DefWAM", "GC-DP3"}
     md = (tmp_path / "cmp" / "compare.md").read_text()
     assert "| DefWAM |" in md and "| GC-DP3 |" in md and "Init L2" in md

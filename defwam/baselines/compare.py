@@ -18,21 +18,16 @@ Outputs in ``out``:
   for granular with "Init CD");
 - ``compare.json``: the per-method summaries.
 
-The lead registers the ``defwam compare`` subcommand; :func:`parse_methods` reads ``label=path[:steer]``
-lists for it.
+Subcommand shape (``add_arguments(parser)`` / ``run(args) -> int``, only argparse and dataclasses imported at
+top level), so ``defwam compare`` can be registered as ``compare -> defwam.baselines.compare``; until then
+``python -m defwam.baselines.compare --task rope --methods DefWAM=ckpt_a,GC-DP3=ckpt_b --data DIR --out DIR``.
+:func:`parse_methods` reads ``label=path[:steer]`` lists.
 """
 
 from __future__ import annotations
 
-import csv
-import io
-import json
-import re
-import time
+import argparse
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
-
-import numpy as np
 
 __all__ = ["MethodSpec", "CompareConfig", "compare", "parse_methods", "comparison_markdown", "METRICS"]
 
@@ -143,6 +138,8 @@ def parse_methods(text: str) -> list[MethodSpec]:
 
 
 def _slug(label: str) -> str:
+    import re
+
     s = re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
     return s or "method"
 
@@ -181,13 +178,22 @@ def comparison_markdown(task: str, results: dict[str, dict], title: str = "") ->
     return "\n".join(lines) + "\n"
 
 
-def _read_rows(path: Path) -> list[dict]:
+def _read_rows(path) -> list[dict]:
+    import csv
+
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
 
 
 def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool = True) -> dict:
     """Run every method (see the module docstring); returns ``{"methods": {label: summary}, "config": ...}``."""
+    import csv
+    import io
+    import time
+    from pathlib import Path
+
+    import numpy as np
+
     from defwam.eval import plots
     from defwam.eval.harness import EvalConfig, run_eval, trial_specs
     from defwam.policy.factory import load_policy_maker
@@ -303,3 +309,66 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
               "wall_s": time.perf_counter() - t_all}
     atomic_write_json(out / "compare.json", report)
     return report
+
+
+# ---------------------------------------------------------------------- subcommand
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, choices=["rope", "rope-hang", "granular"])
+    p.add_argument("--methods", required=True,
+                   help="comma-separated LABEL=CHECKPOINT[:steer] (or bare CHECKPOINT[:steer]: the method's name), e.g. "
+                        "DefWAM=runs/a/checkpoint_best,GC-DP3=runs/b/checkpoint_best,DefWAM+steer=runs/a/checkpoint_best:steer")
+    p.add_argument("--data", required=True, help="play dataset whose validation split gives the held-out pairs")
+    p.add_argument("--out", required=True)
+    p.add_argument("--trials", type=int, default=30)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pairs", type=int, default=None)
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--val-fraction", type=float, default=None)
+    p.add_argument("--split-seed", type=int, default=None)
+    p.add_argument("--all-goals", action="store_true", help="rope-hang: also goals that are not a hung rope")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--patience", type=int, default=40)
+    p.add_argument("--samples", type=int, default=8, help="steering samples K (methods with :steer)")
+    p.add_argument("--sigma", type=float, default=0.01)
+    p.add_argument("--depth", type=int, default=2)
+    p.add_argument("--ignore-current-contacts", action="store_true")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--sim-device", default=None)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--records", action="store_true", help="keep every trial's rollout record")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args) -> int:
+    import json
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(int(args.threads))
+    methods = parse_methods(args.methods)
+    for m in methods:
+        if m.steer:
+            m.steering = {"samples": args.samples, "sigma": args.sigma, "depth": args.depth,
+                          "ignore_current_contacts": bool(args.ignore_current_contacts)}
+    cfg = CompareConfig(task=args.task, data=str(args.data), trials=args.trials, seed=args.seed, pairs=args.pairs,
+                        batch=args.batch, val_fraction=args.val_fraction, split_seed=args.split_seed,
+                        hung_goals_only=False if args.all_goals else None, max_steps=args.max_steps,
+                        patience=args.patience, device=args.device, sim_device=args.sim_device, save_records=args.records)
+    rep = compare(methods, cfg, args.out, progress=not args.no_progress)
+    from pathlib import Path
+
+    print(Path(args.out, "compare.md").read_text())
+    print(f"outputs in {args.out}: compare.md, compare.csv, compare.json, compare_box.png, one folder per method")
+    last = {label: {k: v for k, v in s.items() if k != "config"} for label, s in rep["methods"].items()}
+    print(json.dumps({"task": args.task, "trials": args.trials, "methods": last, "warnings": rep["warnings"]}, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    _p = argparse.ArgumentParser(prog="python -m defwam.baselines.compare", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(_p)
+    sys.exit(run(_p.parse_args()))
