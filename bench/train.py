@@ -57,20 +57,33 @@ def _sibling(name: str):
 
 
 class _UtilSampler:
-    """Samples ``torch.cuda.utilization()`` in a background thread (percent, NVML)."""
+    """GPU utilisation (percent) sampled during the timed steps: ``torch.cuda.utilization()`` (NVML through
+    pynvml) every 50 ms in a thread, else ``nvidia-smi -lms 100`` in a subprocess, else nothing (``mean() is None``)."""
 
     def __init__(self, device, period: float = 0.05):
         self.device, self.period, self.values, self._stop = device, period, [], threading.Event()
-        self.ok = False
+        self.mode = None
         try:
             torch.cuda.utilization(device)
-            self.ok = True
+            self.mode = "nvml"
         except Exception:  # pynvml missing or no NVML
-            self.ok = False
+            import shutil
+
+            if shutil.which("nvidia-smi"):
+                self.mode = "smi"
 
     def __enter__(self):
-        if self.ok:
+        if self.mode == "nvml":
             self._t = threading.Thread(target=self._run, daemon=True)
+            self._t.start()
+        elif self.mode == "smi":
+            import subprocess
+
+            idx = self.device.index if self.device.index is not None else torch.cuda.current_device()
+            self._p = subprocess.Popen(["nvidia-smi", "-i", str(idx), "--query-gpu=utilization.gpu",
+                                        "--format=csv,noheader,nounits", "-lms", "100"],
+                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            self._t = threading.Thread(target=self._read, daemon=True)
             self._t.start()
         return self
 
@@ -82,10 +95,23 @@ class _UtilSampler:
                 return
             time.sleep(self.period)
 
+    def _read(self):
+        for line in self._p.stdout:
+            try:
+                self.values.append(float(line.strip()))
+            except ValueError:
+                pass
+
     def __exit__(self, *exc):
         self._stop.set()
-        if self.ok:
-            self._t.join(timeout=1)
+        if self.mode == "smi":
+            self._p.terminate()
+            try:
+                self._p.wait(timeout=2)
+            except Exception:
+                self._p.kill()
+        if self.mode is not None:
+            self._t.join(timeout=2)
 
     def mean(self):
         return round(statistics.fmean(self.values), 1) if self.values else None
@@ -104,6 +130,8 @@ def main(argv=None) -> int:
     p.add_argument("--scale", default="rope", choices=sorted(SCALES))
     p.add_argument("--steps", type=int, default=20, help="timed training steps")
     p.add_argument("--warmup", type=int, default=3, help="untimed training steps first (compile happens here)")
+    p.add_argument("--max-seconds", type=float, default=None,
+                   help="stop the timed steps after this many seconds (at least 2 steps; samples/s from the steps done)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--amp", action="store_true", help="bf16 autocast (CUDA only)")
     p.add_argument("--compile", action="store_true", help="torch.compile the backbone blocks")
@@ -146,13 +174,16 @@ def main(argv=None) -> int:
             if device.type == "cpu":
                 step_ms.append((time.perf_counter() - ts) * 1000)
             losses.append(loss)
+            if args.max_seconds is not None and i >= 1 and time.perf_counter() - t0 > args.max_seconds:
+                break
+        steps_done = len(losses)
         _sync(device)
         wall = time.perf_counter() - t0
         cpu_s = time.process_time() - c0
     final_loss = float(torch.stack([x.detach().float() for x in losses]).mean())
-    sps = args.batch * args.steps / wall
+    sps = args.batch * steps_done / wall
     # CPU: samples per second of this process's CPU time (all threads) -- robust to other load on a shared machine
-    sps_cpu = args.batch * args.steps / cpu_s if device.type == "cpu" and cpu_s > 0 else None
+    sps_cpu = args.batch * steps_done / cpu_s if device.type == "cpu" and cpu_s > 0 else None
     # eval forward latency
     fwd1 = fwdb = None
     if args.forward_runs > 0:
@@ -183,13 +214,13 @@ def main(argv=None) -> int:
     print("-" * len(header))
     fmt = lambda v, w, d=1: f"{v:>{w}.{d}f}" if v is not None else f"{'-':>{w}}"  # noqa: E731
     print(f"{args.preset:6} {args.scale:8} {n_pts:>7} {args.batch:>5} {int(args.amp):>3} {int(args.compile):>3} "
-          f"{sps:>9.1f} {fmt(sps_cpu, 7)} {1000 * wall / args.steps:>8.1f} {fmt(fwd1, 8, 2)} {fmt(fwdb, 8, 2)} {fmt(gpu_util, 5)} "
+          f"{sps:>9.1f} {fmt(sps_cpu, 7)} {1000 * wall / steps_done:>8.1f} {fmt(fwd1, 8, 2)} {fmt(fwdb, 8, 2)} {fmt(gpu_util, 5)} "
           f"{warm_s:>6.1f}")
     out = {"bench": "train", "samples_per_s": round(sps, 2),
            "samples_per_cpu_s": None if sps_cpu is None else round(sps_cpu, 2), "device": str(device), "device_name": dev_name,
            "preset": args.preset, "batch": args.batch, "scale": args.scale, "points_per_sample": int(n_pts),
            "gpu_util": gpu_util, "amp": bool(args.amp), "compile": bool(args.compile), "threads": args.threads,
-           "steps": args.steps, "step_ms_mean": round(1000 * wall / args.steps, 2),
+           "steps": steps_done, "step_ms_mean": round(1000 * wall / steps_done, 2),
            "step_ms_median": round(statistics.median(step_ms), 2) if step_ms else None,
            "forward_ms_b1": None if fwd1 is None else round(fwd1, 3),
            "forward_ms_batch": None if fwdb is None else round(fwdb, 3), "warmup_s": round(warm_s, 2),

@@ -191,16 +191,24 @@ class Block(nn.Module):
         self.norm2 = nn.LayerNorm(channels)
         self.mlp = MLP(channels, int(round(channels * mlp_ratio)))
         self.drop_path = DropPath(drop_path)
+        self._cpe_fn = self._cpe_residual  # replaced by compiled versions in PTv3.compile_blocks
+        self._mlp_fn = self._mlp_residual
+
+    def _cpe_residual(self, x, conv_out):
+        return x + self.cpe_norm(self.cpe_proj(conv_out))
+
+    def _mlp_residual(self, x):
+        return x + self.drop_path(self.mlp(self.norm2(x)))
 
     def forward(self, point: Point, order_index: int) -> Point:
         x = point.feat
         rb = _rulebook(point, self.cpe_kernel)
         with record_function("ptv3.cpe"):
-            x = x + self.cpe_norm(self.cpe_proj(self.cpe_conv(x, rb)))
+            x = self._cpe_fn(x, self.cpe_conv(x, rb))
         with record_function("ptv3.attn"):
             x = x + self.drop_path(self.attn(self.norm1(x), point, order_index))
         with record_function("ptv3.mlp"):
-            x = x + self.drop_path(self.mlp(self.norm2(x)))
+            x = self._mlp_fn(x)
         point.feat = x
         return point
 
@@ -307,6 +315,29 @@ class PTv3(nn.Module):
                       cfg.qkv_bias, cfg.cpe_kernel) for j in range(cfg.dec_depths[st])))
         self.out_channels = cfg.dec_channels[0] if s > 1 else cfg.enc_channels[0]
         self.apply(self._init)
+
+    def compile_blocks(self, **kwargs) -> None:
+        """``torch.compile`` the dense per-point work of every block (xCPE projection + norm + residual; norm + MLP
+        + drop path + residual) with dynamic shapes (point counts change every batch). The structure (sorting,
+        neighbour maps, patches) and the gathers stay eager: their shapes are data dependent. Idempotent.
+        ``kwargs`` go to ``torch.compile`` (default ``dynamic=True``)."""
+        kw = {"dynamic": True, **kwargs}
+        import torch._dynamo
+
+        # every block is its own compiled callable (guards on the module): allow one entry per block and level
+        n_blocks = sum(len(b) for b in list(self.enc) + list(self.dec))
+        for name in ("recompile_limit", "cache_size_limit"):  # the name changed across torch versions
+            if hasattr(torch._dynamo.config, name):
+                setattr(torch._dynamo.config, name, max(getattr(torch._dynamo.config, name), 8 * n_blocks))
+        if hasattr(torch._dynamo.config, "accumulated_recompile_limit"):
+            torch._dynamo.config.accumulated_recompile_limit = max(torch._dynamo.config.accumulated_recompile_limit, 64 * n_blocks)
+        for blocks in list(self.enc) + list(self.dec):
+            for blk in blocks:
+                if getattr(blk, "_compiled", False):
+                    continue
+                blk._cpe_fn = torch.compile(blk._cpe_residual, **kw)
+                blk._mlp_fn = torch.compile(blk._mlp_residual, **kw)
+                blk._compiled = True
 
     @staticmethod
     def _init(m: nn.Module) -> None:
