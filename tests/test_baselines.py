@@ -176,6 +176,12 @@ def test_factory_dispatches_on_the_method(dp3_run, play, tmp_path):
         pol = policy_from_checkpoint(path, robot)
         assert type(pol) is cls and pol.checkpoint.method == method
     assert read_checkpoint_info(tmp_path / "sd" / "checkpoint_best").num_scene_points is None  # no data_config passed
+    # a DefWAM PolicyConfig given for a baseline passes only the shared fields (not DefWAM's execute_steps=2)
+    from defwam.policy.policy import PolicyConfig
+
+    pol = policy_from_checkpoint(dp3_run["out"] / "checkpoint_best", robot, PolicyConfig(execute_steps=2, seed=3))
+    assert pol.cfg.execute_steps == 8 and pol.cfg.seed == 3
+    assert policy_from_checkpoint(dp3_run["out"] / "checkpoint_best", robot, {"execute_steps": 4}).cfg.execute_steps == 4
     # the stamped method wins over the inference; the DefWAM loader still reads the checkpoint
     assert stamp_method(tmp_path / "dw", "defwam-partial")
     assert read_checkpoint_info(tmp_path / "dw").method == "defwam-partial"

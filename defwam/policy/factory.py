@@ -161,22 +161,33 @@ def read_checkpoint_info(path) -> CheckpointInfo:
                           split_seed=num(dc, "split_seed"), raw=raw)
 
 
-def _as_dict(cfg) -> dict:
+COMMON_KEYS = ("seed", "device", "num_scene_points", "num_goal_points")
+
+
+def _as_dict(cfg, target: str) -> dict:
+    """``cfg`` as a dict for the ``target`` policy kind ("defwam" | "diffusion"). A config object of the OTHER
+    kind contributes only the fields both share (``COMMON_KEYS``): its ``execute_steps`` default (DefWAM 2,
+    DP3 8) is not the target's. Dicts are taken as given."""
     if cfg is None:
         return {}
     if isinstance(cfg, dict):
         return dict(cfg)
-    if hasattr(cfg, "to_dict"):
-        return cfg.to_dict()
-    raise TypeError(f"policy config must be a dict, a PolicyConfig or a DiffusionPolicyConfig, got {type(cfg).__name__}")
+    if not hasattr(cfg, "to_dict"):
+        raise TypeError(f"policy config must be a dict, a PolicyConfig or a DiffusionPolicyConfig, got {type(cfg).__name__}")
+    d = cfg.to_dict()
+    is_diffusion_cfg = type(cfg).__name__ == "DiffusionPolicyConfig"
+    if is_diffusion_cfg != (target == "diffusion"):
+        d = {k: d[k] for k in COMMON_KEYS if k in d}
+    return d
 
 
 def load_policy_maker(path, device: str = "cpu") -> tuple[Callable[..., Any], CheckpointInfo]:
     """Load a checkpoint's weights once: ``(make(robot, cfg=None, **overrides) -> Policy, CheckpointInfo)``.
 
     ``cfg``: a ``PolicyConfig`` (DefWAM methods), a ``DiffusionPolicyConfig`` (diffusion methods) or a dict;
-    keys the target config does not have are dropped when they belong to the other method's config
-    (``steer`` / ``steering`` for a diffusion policy raise: baselines have no scene prediction to steer with).
+    a config object of the other kind gives only the shared fields (seed, device, point counts); dict keys the
+    target config does not have are dropped (``steer=True`` for a diffusion policy raises: baselines have no
+    scene prediction to steer with).
     Point counts left None come from the checkpoint's data config.
     """
     info = read_checkpoint_info(path)
@@ -188,7 +199,7 @@ def load_policy_maker(path, device: str = "cpu") -> tuple[Callable[..., Any], Ch
         keys = set(DiffusionPolicyConfig.__dataclass_fields__)
 
         def make(robot, cfg=None, **overrides):
-            d = {**_as_dict(cfg), **overrides}
+            d = {**_as_dict(cfg, "diffusion"), **overrides}
             if d.pop("steer", False):
                 raise ValueError(f"{info.label} has no scene prediction: steering works only with DefWAM methods")
             d = {k: v for k, v in d.items() if k in keys}
@@ -204,7 +215,7 @@ def load_policy_maker(path, device: str = "cpu") -> tuple[Callable[..., Any], Ch
     keys = set(PolicyConfig.__dataclass_fields__)
 
     def make(robot, cfg=None, **overrides):
-        d = {k: v for k, v in {**_as_dict(cfg), **overrides}.items() if k in keys}
+        d = {k: v for k, v in {**_as_dict(cfg, "defwam"), **overrides}.items() if k in keys}
         d["device"] = str(device)
         for key in ("num_scene_points", "num_goal_points"):
             if d.get(key) is None:
@@ -224,7 +235,7 @@ def policy_from_checkpoint(path, robot, cfg=None, device: str = "cpu"):
     ``checkpoint`` (its :class:`CheckpointInfo`).
     """
     info = read_checkpoint_info(path)
-    d = _as_dict(cfg)
+    d = _as_dict(cfg, "diffusion" if info.is_diffusion else "defwam")
     if info.is_diffusion:
         from defwam.baselines.policy import DiffusionPolicy, DiffusionPolicyConfig
 
