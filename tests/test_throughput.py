@@ -171,3 +171,94 @@ def test_backbone_train_forward_backward_unchanged(ref, preset, prefix, seed):
     key = str(ref[f"{tag}_grad_cpe_name"])
     g = grads[key].numpy()
     np.testing.assert_allclose(g, ref[f"{tag}_grad_cpe"], rtol=2e-3, atol=2e-5 * float(np.abs(g).max()))
+
+
+# ---------------------------------------------------------------------- the new kernels against plain autograd
+def test_inverse_table_and_gather_backward_equal_autograd():
+    from defwam.model.gather import gather_rows, inverse_table, segment_sum
+
+    g = torch.Generator().manual_seed(0)
+    idx = torch.randint(0, 7, (40,), generator=g)
+    back = inverse_table(idx, 9)  # rows 7, 8 never read
+    assert back.shape == (9, int(torch.bincount(idx).max()))
+    for r in range(9):
+        listed = [int(j) for j in back[r] if j < 40]
+        assert listed == [j for j in range(40) if int(idx[j]) == r]
+    x = torch.randn(9, 5, dtype=torch.double, requires_grad=True)
+    w = torch.randn(40, 5, dtype=torch.double)
+    (gx,) = torch.autograd.grad((gather_rows(x, idx, back) * w).sum(), x)
+    (rx,) = torch.autograd.grad((x[idx] * w).sum(), x)
+    torch.testing.assert_close(gx, rx, rtol=0, atol=1e-12)
+    # segment sums: y[v] = sum of the rows of x in segment v, backward dx = dy[seg]
+    seg = torch.randint(0, 6, (40,), generator=g)
+    members = inverse_table(seg, 6)
+    xs = torch.randn(40, 3, dtype=torch.double, requires_grad=True)
+    y = segment_sum(xs, members, seg)
+    ref = torch.zeros(6, 3, dtype=torch.double).index_add(0, seg, xs)
+    torch.testing.assert_close(y, ref)
+    assert torch.autograd.gradcheck(lambda t: segment_sum(t, members, seg), (xs,))
+    # a bounded multiplicity drops only the overflow entries
+    capped = inverse_table(torch.tensor([0, 0, 0, 1]), 2, max_count=2)
+    assert capped.tolist() == [[0, 1], [3, 4]]
+
+
+@pytest.mark.parametrize("shared_voxels", [False, True])
+@pytest.mark.parametrize("mode", ["dense", "pairs"])
+def test_sparse_conv_kernels_gradcheck(mode, shared_voxels):
+    """Both conv kernels (fused dense with the flipped-weight backward; per-offset pairs) pass gradcheck and
+    match plain-autograd gathers, with one and with several points per voxel."""
+    from defwam.model.sparse_conv import build_rulebook, submanifold_conv
+
+    g = torch.Generator().manual_seed(1)
+    n = 150
+    grid = torch.randint(0, 5, (n, 3), generator=g)
+    batch = torch.sort(torch.randint(0, 2, (n,), generator=g)).values
+    if not shared_voxels:  # keep the first point of every voxel
+        key = batch * 1000 + grid[:, 0] * 100 + grid[:, 1] * 10 + grid[:, 2]
+        _, inv = torch.unique(key, return_inverse=True)
+        first = torch.full((int(inv.max()) + 1,), n).scatter_reduce(0, inv, torch.arange(n), "amin")
+        keep = torch.sort(first).values
+        grid, batch, n = grid[keep], batch[keep], keep.shape[0]
+    rb = build_rulebook(grid, batch, 3)
+    assert rb.unique == (not shared_voxels)
+    x = torch.randn(n, 3, dtype=torch.double, generator=g, requires_grad=True)
+    w = torch.randn(27, 3, 2, dtype=torch.double, generator=g, requires_grad=True)
+    b = torch.randn(2, dtype=torch.double, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, w, b: submanifold_conv(x, rb, w, b, mode), (x, w, b))
+    # plain autograd reference (the implementation before issue 12)
+    if rb.unique:
+        ref = torch.addmm(b, torch.cat([x, x.new_zeros(1, 3)])[rb.neighbors].reshape(n, -1), w.reshape(-1, 2))
+    else:
+        v = rb.num_voxels
+        vox = x.new_zeros(v, 3).index_add(0, rb.voxel_of_point, x) / rb.voxel_count.double()[:, None]
+        vox = torch.cat([vox, vox.new_zeros(1, 3)])
+        ref = (vox[rb.neighbors].reshape(v, -1) @ w.reshape(-1, 2) + b)[rb.voxel_of_point]
+    torch.testing.assert_close(submanifold_conv(x, rb, w, b, mode), ref, rtol=1e-10, atol=1e-10)
+
+
+def test_attention_backward_equals_plain_autograd_with_masked_patches():
+    """Clouds longer and shorter than K (repeated last patch and masked filler slots): the gather-based
+    backward equals autograd through plain indexing."""
+    from defwam.model.attention import SerializedAttention, build_patches
+    from defwam.model.point import Point
+
+    g = torch.Generator().manual_seed(2)
+    sizes = [150, 40, 64]
+    coord = torch.cat([torch.rand(s, 3, generator=g) * 0.3 for s in sizes])
+    batch = torch.cat([torch.full((s,), i) for i, s in enumerate(sizes)])
+    point = Point.build(coord, batch, 3, torch.zeros(coord.shape[0], 1), grid_size=0.01, depth=6)
+    attn = SerializedAttention(8, 2, 64).double()
+    feat = torch.randn(coord.shape[0], 8, dtype=torch.double, generator=g, requires_grad=True)
+    wout = torch.randn(coord.shape[0], 8, dtype=torch.double, generator=g)
+    for oi in (0, 3):
+        (got,) = torch.autograd.grad((attn(feat, point, oi) * wout).sum(), feat)
+        part = build_patches(point.offset, 64)
+        slot_pts = point.order[oi][part.position]
+        pt_slot = part.slot_of_position[point.inverse[oi]]
+        p, k = slot_pts.shape
+        qkv = attn.qkv(feat)[slot_pts.reshape(-1)].view(p, k, 3, 2, 4).permute(2, 0, 3, 1, 4)
+        mask = None if part.key_mask is None else part.key_mask[:, None, None, :]
+        o = torch.nn.functional.scaled_dot_product_attention(*qkv.unbind(0), attn_mask=mask)
+        ref_out = attn.proj(o.transpose(1, 2).reshape(p * k, 8)[pt_slot])
+        (ref,) = torch.autograd.grad((ref_out * wout).sum(), feat)
+        torch.testing.assert_close(got, ref, rtol=1e-9, atol=1e-11)
