@@ -274,7 +274,8 @@ class SceneView:
                     self._link_frames = {}
                     for link, (v, f) in robot_link_meshes(kind).items():
                         fr = self.scene.add_frame(self._n(f"robot/{link}"), show_axes=False, visible=self.layers["robot"])
-                        self.scene.add_mesh_simple(self._n(f"robot/{link}/mesh"), v, f, color=ROBOT_RGB, flat_shading=False)
+                        self.scene.add_mesh_simple(self._n(f"robot/{link}/mesh"), v, f, color=ROBOT_RGB, flat_shading=False,
+                                                   cast_shadow=False, receive_shadow=False)
                         self._link_frames[link] = fr
                     self._robot_kind = kind
                 poses = RobotPoser.poses(kind, joints)

@@ -728,18 +728,18 @@ class ClientUI:
         if self.closed or j is None:
             return
         self._refresh_jobs(force=True)
-        if job_id != self.job_id:
-            return
-        self.btn_cancel.disabled = True
-        self.progress.animated = False
+        latest = job_id == self.job_id
+        if latest:
+            self.btn_cancel.disabled = True
+            self.progress.animated = False
         if j["status"] == "failed":
             self.md_job.content = f"job `{job_id}` **failed**: {j['error']}"
-        elif j["status"] == "cancelled":
+        elif j["status"] == "cancelled" and latest:
             self.md_job.content = f"job `{job_id}` **cancelled** at step {j['step']}"
         elif j["status"] == "done" and self.sid == sid:
-            with self.lock:
+            with self.lock:  # every rollout this client launched is selected and shown when it finishes
                 self.meta = self.service.get_session(sid)
-                self._refresh_rollouts(j["rollout_id"])  # the finished rollout is selected and shown
+                self._refresh_rollouts(j["rollout_id"])
             self.md_job.content = f"job `{job_id}` **done** → rollout `{j['rollout_id']}` (selected in Inspect)"
 
     def _refresh_jobs(self, force: bool = False) -> None:

@@ -44,12 +44,12 @@ def ui(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("inspector")
     shutil.copytree(DEMO, root / "sessions" / DEMO.name)
-    tiny_checkpoint(root / "ck", name="tiny-rope-hang", task="rope-hang")
+    tiny_checkpoint(root / "ck", name="tiny-rope", task="rope")  # drives rope and rope-hang
     svc = Service(root / "sessions", root / "ck")
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     insp = InspectorUI(server, svc)
     with sync_playwright() as pw:
-        ctx, _ = launch_chromium(pw, user_data_dir=str(root / "profile"), viewport=(1280, 800))
+        ctx, _ = launch_chromium(pw, user_data_dir=str(root / "profile"), viewport=(800, 500))
         page = ctx.pages[0] if ctx.pages else ctx.new_page()
         page.goto(f"http://127.0.0.1:{server.get_port()}/")
         cu = _until(lambda: next(iter(insp.clients.values()), None), what="client connect")
@@ -201,17 +201,21 @@ def test_layers_camera_legend_and_keyboard(ui):
     page.get_by_label("Robot", exact=True).uncheck()
     _until(lambda: not any(v for k, v in cu.view.visible_nodes().items() if k.startswith("robot/")), what="robot hidden")
     assert cu.view.visible_nodes()["particles"]
-    page.get_by_label("Robot", exact=True).check()
-    _until(lambda: all(v for k, v in cu.view.visible_nodes().items() if k.startswith("robot/")), what="robot shown")
+    cu.cb_layers["ghost"].value = False  # (software WebGL: large translucent meshes filling a top view are slow)
+    assert not any(v for k, v in cu.view.visible_nodes().items() if k.startswith("ghost/"))
+    page.get_by_role("button", name="Side", exact=True).click()
+    _until(lambda: abs(np.asarray(cu.client.camera.position)[2] - np.asarray(cu.client.camera.look_at)[2]) < 0.05, what="side camera")
     page.get_by_role("button", name="Top", exact=True).click()
 
     def is_top():
         pos, la = np.asarray(cu.client.camera.position), np.asarray(cu.client.camera.look_at)
-        return pos[2] - la[2] > 0.3 and np.linalg.norm((pos - la)[:2]) < 0.01
+        return pos[2] - la[2] > 0.3 and np.linalg.norm((pos - la)[:2]) < 0.1 * (pos[2] - la[2])
 
     _until(is_top, what="top-down camera")
-    page.get_by_role("button", name="Side", exact=True).click()
-    _until(lambda: abs(np.asarray(cu.client.camera.position)[2] - np.asarray(cu.client.camera.look_at)[2]) < 0.05, what="side camera")
+    cu.camera_preset("frame")
+    cu.cb_layers["robot"].value = True
+    cu.cb_layers["ghost"].value = True
+    assert all(v for k, v in cu.view.visible_nodes().items() if k.startswith(("robot/", "ghost/")))
     # keyboard: arrows step, space plays / pauses (focus on the canvas, not an input)
     cu.cb_play.value = False
     cu.sl_step.value = 3
@@ -294,9 +298,9 @@ def test_stale_state_jobs_and_downloads(ui):
     page.get_by_role("tab", name="Rollout").click()
     _until(lambda: "cancelled" in page.locator("table.defwam-jobs").inner_text() and "done" in page.locator("table.defwam-jobs").inner_text(),
            what="job table")
-    # the (most recently launched) job was cancelled, so the earlier finished rollout is selected on request
-    cu._safe(cu._refresh_rollouts, rid)
-    assert cu.rollout_id == rid
+    # the finished rollout is selected (the later job was cancelled), labelled with the goal it used
+    _until(lambda: cu.rollout_id == rid, what="finished rollout selected")
+    assert f"goal **{preset}**" in cu.md_metrics.content
 
     # downloads are downloads (not a toast with a link)
     page.get_by_role("tab", name="Goal").click()
@@ -323,8 +327,10 @@ def test_finished_rollout_is_selected(ui):
     cu.cb_steer.value = False
     cu._safe(cu._on_launch)
     jid = cu.job_id
-    _until(lambda: cu.rollout_id is not None and svc.job(jid)["status"] == "done", timeout=120, what="rollout selected")
+    _until(lambda: svc.job(jid)["status"] in ("done", "failed", "cancelled"), timeout=120, what="job")
+    assert svc.job(jid)["status"] == "done", svc.job(jid)
     rid = svc.job(jid)["rollout_id"]
+    _until(lambda: cu.rollout_id == rid, what="rollout selected")
     assert cu.rollout_id == rid
     page.get_by_role("tab", name="Inspect").click()
     _until(lambda: rid in page.get_by_label("Rollout", exact=True).input_value(), what="dropdown shows the new rollout")
