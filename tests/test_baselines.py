@@ -281,3 +281,27 @@ def test_cli_train_eval_and_compare(play, dp3_run, tmp_path, capsys):
     assert specs[0].label == "DefWAM + steering" and specs[0].steer and specs[1].label == "X"
     with pytest.raises(ValueError, match="unique"):
         compare(methods + [methods[0]], CompareConfig(task="rope", data=str(play), trials=1), tmp_path / "dup", progress=False)
+
+
+def test_action_frames_round_trip_and_normalise_to_the_data_range():
+    from defwam.baselines.model import DiffusionConfig, GoalDiffusionPolicy
+
+    g = torch.Generator().manual_seed(0)
+    q_now = torch.rand(3, 8, generator=g) * 2 - 1
+    q = q_now[:, None] + 0.05 * (torch.rand(3, 16, 8, generator=g) * 2 - 1)
+    grasp = (torch.rand(3, 16, generator=g) > 0.5).float()
+    for frame in ("absolute", "relative"):
+        m = GoalDiffusionPolicy(DiffusionConfig(method="gc-dp3", preset="tiny", action_frame=frame))
+        m.set_normalizer(q.reshape(-1, 8).min(0).values, q.reshape(-1, 8).max(0).values,
+                         (q - q_now[:, None]).reshape(-1, 8).min(0).values, (q - q_now[:, None]).reshape(-1, 8).max(0).values)
+        x = m.actions_to_model(q, grasp, q_now)
+        assert float(x.abs().max()) <= 1.0                            # inside the clipped sampling range
+        back, gb = m.model_to_actions(x, q_now)
+        torch.testing.assert_close(back, q, atol=1e-5, rtol=0)
+        assert torch.equal(gb, grasp > 0.5)
+    # the relative frame spends the [-1, 1] range on the offsets: 16x finer here than the absolute one
+    rel = GoalDiffusionPolicy(DiffusionConfig(method="gc-dp3", preset="tiny", action_frame="relative"))
+    rel.set_normalizer(-torch.ones(8), torch.ones(8), -0.05 * torch.ones(8), 0.05 * torch.ones(8))
+    assert float((rel.delta_hi - rel.delta_lo).max()) < float((rel.joint_hi - rel.joint_lo).min()) / 10
+    with pytest.raises(ValueError, match="action_frame"):
+        DiffusionConfig(action_frame="polar")

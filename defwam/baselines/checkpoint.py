@@ -91,7 +91,13 @@ def load_baseline_checkpoint(path, device="cpu"):
         raise ValueError(f"{p}: not a baseline checkpoint (format {info.get('format')!r})")
     cfg = DiffusionConfig.from_dict(info["model_config"])
     model = GoalDiffusionPolicy(cfg)
-    model.load_state_dict(load_file(str(p / "model.safetensors"), device="cpu"), strict=True)
+    state = load_file(str(p / "model.safetensors"), device="cpu")
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    # checkpoints written before the relative action frame existed lack its (then unused) offset range
+    allowed = {"delta_lo", "delta_hi"} if cfg.action_frame == "absolute" else set()
+    if unexpected or set(missing) - allowed:
+        raise ValueError(f"{p}: weights do not match the model config (missing {sorted(set(missing) - allowed)}, "
+                         f"unexpected {sorted(unexpected)})")
     return model.to(device).eval(), info
 
 

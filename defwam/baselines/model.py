@@ -66,6 +66,9 @@ class DiffusionConfig:
     beta_schedule: diffusers beta schedule name.
     prediction_type: "sample" (DP3) or "epsilon" (Diffusion Policy).
     clip_sample: clip the denoised sample to [-1, 1] in each scheduler step.
+    action_frame: "absolute" (DP3: the joint targets themselves, normalised by the data's per-joint range) or
+        "relative" (the targets minus the current joints q_t, normalised by the data's range of those offsets:
+        a finer resolution for the small per-step motions; the grasp channel is the same in both).
     encoder_dim: size of each point-cloud feature (DP3: 64).
     state_dim: size of each frame's proprioception feature.
     encoder_hidden: DP3 per-point MLP widths (None = preset).
@@ -93,6 +96,7 @@ class DiffusionConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "sample"
     clip_sample: bool = True
+    action_frame: str = "absolute"
     encoder_dim: int = 64
     state_dim: int = 64
     encoder_hidden: tuple | None = None
@@ -149,6 +153,8 @@ class DiffusionConfig:
             raise ValueError(f"DiffusionConfig.down_dims {self.down_dims} must be divisible by n_groups={self.n_groups}")
         if self.pb_dim % self.pb_heads:
             raise ValueError(f"DiffusionConfig.pb_dim ({self.pb_dim}) must be divisible by pb_heads ({self.pb_heads})")
+        if self.action_frame not in ("absolute", "relative"):
+            raise ValueError(f"DiffusionConfig.action_frame must be 'absolute' or 'relative', got {self.action_frame!r}")
         if self.prediction_type not in ("sample", "epsilon"):
             raise ValueError(f"DiffusionConfig.prediction_type must be 'sample' or 'epsilon', got {self.prediction_type!r}")
         if len(self.center) != 3 or not self.coord_scale > 0:
@@ -187,7 +193,8 @@ class GoalDiffusionPolicy(nn.Module):
     Batch keys (leading B): ``robot_hist (B,2,N_r,3)``, ``scene_hist (B,2,S,3)``, ``goal (B,G,3)``,
     ``joints_hist (B,2,dof)``, ``grasp_hist (B,2)`` (0/1); for ``loss`` also ``action_joints (B,H,dof)``
     and ``action_grasp (B,H)`` (0/1). Metres / radians.
-    Buffers ``joint_lo`` / ``joint_hi`` (dof,) hold the normalisation range (set by :meth:`set_normalizer`).
+    Buffers ``joint_lo`` / ``joint_hi`` (dof,) hold the joint normalisation range, ``delta_lo`` / ``delta_hi``
+    (dof,) the range of target - q_t offsets (``action_frame="relative"``); set by :meth:`set_normalizer`.
     """
 
     def __init__(self, cfg: DiffusionConfig):
@@ -208,20 +215,30 @@ class GoalDiffusionPolicy(nn.Module):
         self.unet = ConditionalUnet1D(cfg.dof + 1, cond_dim, cfg.step_embed_dim, cfg.down_dims, cfg.kernel_size, cfg.n_groups)
         self.register_buffer("joint_lo", torch.full((cfg.dof,), -3.0))
         self.register_buffer("joint_hi", torch.full((cfg.dof,), 3.0))
+        self.register_buffer("delta_lo", torch.full((cfg.dof,), -0.5))
+        self.register_buffer("delta_hi", torch.full((cfg.dof,), 0.5))
         self.register_buffer("center", torch.tensor(cfg.center, dtype=torch.float32))
         self.train_scheduler, self.infer_scheduler = make_schedulers(cfg)
 
     # ------------------------------------------------------------------ normalisation
-    def set_normalizer(self, lo: torch.Tensor, hi: torch.Tensor, margin: float = 0.1, min_range: float = 0.05) -> None:
-        """Per-joint range from data (min / max), widened by ``margin`` of the range each side and to at least
-        ``min_range`` (radians / metres): normalised value -1 at lo, +1 at hi."""
-        lo, hi = torch.as_tensor(lo, dtype=torch.float32), torch.as_tensor(hi, dtype=torch.float32)
-        if lo.shape != (self.cfg.dof,) or hi.shape != (self.cfg.dof,):
-            raise ValueError(f"normaliser ranges must be ({self.cfg.dof},), got {tuple(lo.shape)}, {tuple(hi.shape)}")
-        mid, half = (lo + hi) / 2, (hi - lo) / 2
-        half = torch.maximum(half * (1 + margin), torch.full_like(half, min_range / 2))
-        self.joint_lo.copy_(mid - half)
-        self.joint_hi.copy_(mid + half)
+    def set_normalizer(self, lo: torch.Tensor, hi: torch.Tensor, delta_lo: torch.Tensor | None = None,
+                       delta_hi: torch.Tensor | None = None, margin: float = 0.1, min_range: float = 0.05,
+                       min_delta_range: float = 0.01) -> None:
+        """Per-joint ranges from data (min / max of joints, and of target - q_t offsets), widened by ``margin``
+        of the range each side and to at least ``min_range`` / ``min_delta_range`` (radians / metres):
+        normalised value -1 at lo, +1 at hi."""
+        def fit(a, b, dst_lo, dst_hi, floor):
+            a, b = torch.as_tensor(a, dtype=torch.float32), torch.as_tensor(b, dtype=torch.float32)
+            if a.shape != (self.cfg.dof,) or b.shape != (self.cfg.dof,):
+                raise ValueError(f"normaliser ranges must be ({self.cfg.dof},), got {tuple(a.shape)}, {tuple(b.shape)}")
+            mid, half = (a + b) / 2, (b - a) / 2
+            half = torch.maximum(half * (1 + margin), torch.full_like(half, floor / 2))
+            dst_lo.copy_(mid - half)
+            dst_hi.copy_(mid + half)
+
+        fit(lo, hi, self.joint_lo, self.joint_hi, min_range)
+        if delta_lo is not None and delta_hi is not None:
+            fit(delta_lo, delta_hi, self.delta_lo, self.delta_hi, min_delta_range)
 
     def norm_joints(self, q: torch.Tensor) -> torch.Tensor:
         return 2 * (q - self.joint_lo) / (self.joint_hi - self.joint_lo) - 1
@@ -267,18 +284,27 @@ class GoalDiffusionPolicy(nn.Module):
         return torch.cat([scene, state, goal], -1)
 
     # ------------------------------------------------------------------ training / inference
-    def actions_to_model(self, action_joints: torch.Tensor, action_grasp: torch.Tensor) -> torch.Tensor:
-        """(B, H, dof), (B, H) 0/1 -> (B, H, dof + 1) normalised."""
-        return torch.cat([self.norm_joints(action_joints.float()), action_grasp.float()[..., None] * 2 - 1], -1)
+    def actions_to_model(self, action_joints: torch.Tensor, action_grasp: torch.Tensor, q_now: torch.Tensor) -> torch.Tensor:
+        """(B, H, dof) targets, (B, H) 0/1 grasp, (B, dof) current joints -> (B, H, dof + 1) normalised."""
+        q = action_joints.float()
+        if self.cfg.action_frame == "relative":
+            j = 2 * (q - q_now.float()[:, None] - self.delta_lo) / (self.delta_hi - self.delta_lo) - 1
+        else:
+            j = self.norm_joints(q)
+        return torch.cat([j, action_grasp.float()[..., None] * 2 - 1], -1)
 
-    def model_to_actions(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, H, dof + 1) normalised -> joint targets (B, H, dof), grasp (B, H) bool."""
-        return self.unnorm_joints(x[..., :-1]), x[..., -1] > 0
+    def model_to_actions(self, x: torch.Tensor, q_now: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, H, dof + 1) normalised, (B, dof) current joints -> joint targets (B, H, dof), grasp (B, H) bool."""
+        if self.cfg.action_frame == "relative":
+            q = (x[..., :-1] + 1) / 2 * (self.delta_hi - self.delta_lo) + self.delta_lo + q_now.float()[:, None]
+        else:
+            q = self.unnorm_joints(x[..., :-1])
+        return q, x[..., -1] > 0
 
     def loss(self, batch: dict, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
         """Denoising MSE (prediction target per ``prediction_type``); parts: ``loss``, ``loss_joints``,
         ``loss_grasp``. ``generator`` (CPU) draws the noise and timesteps (reproducible steps)."""
-        x0 = self.actions_to_model(batch["action_joints"], batch["action_grasp"])
+        x0 = self.actions_to_model(batch["action_joints"], batch["action_grasp"], batch["joints_hist"][:, -1])
         if x0.shape[1] != self.cfg.horizon:
             raise ValueError(f"action sequences have {x0.shape[1]} steps, the model's horizon is {self.cfg.horizon}")
         dev = x0.device
@@ -315,4 +341,4 @@ class GoalDiffusionPolicy(nn.Module):
     def predict_actions(self, batch: dict, generator: torch.Generator | None = None,
                         num_inference_steps: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Joint targets (B, H, dof) and grasp (B, H) bool from :meth:`sample`."""
-        return self.model_to_actions(self.sample(batch, generator, num_inference_steps))
+        return self.model_to_actions(self.sample(batch, generator, num_inference_steps), batch["joints_hist"][:, -1])

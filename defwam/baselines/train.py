@@ -21,7 +21,8 @@ reuses them). Then the whole network is trained, the encoder with ``encoder_lr_s
 Validation (every ``val_every`` steps, EMA weights, fixed noise): denoising loss on up to ``val_batches``
 batches, and closed-form action errors of DDIM samples for up to ``val_sample_count`` samples:
 ``val_joint_err`` (mean |q_pred - q_true| over joints and the first ``execute_steps`` steps, radians) and
-``val_grasp_acc``. ``checkpoint_best`` = lowest ``val_joint_err``.
+``val_grasp_acc``, beside the same errors of holding the current joints and grasp state
+(``val_hold_joint_err``, ``val_hold_grasp_acc``: the figure to beat). ``checkpoint_best`` = lowest ``val_joint_err``.
 
 Outputs in ``out_dir``: ``log.csv``, ``curves.png``, ``summary.json``, ``checkpoint_last/``, ``checkpoint_best/``
 (see :mod:`defwam.baselines.checkpoint`).
@@ -36,7 +37,7 @@ __all__ = ["BaselineTrainConfig", "train_baseline", "pretrain_point_mae", "actio
            "METHOD_CHOICES", "add_method_arguments", "dispatch_method", "stamp_checkpoints"]
 
 LOG_FIELDS = ["step", "lr", "loss", "loss_joints", "loss_grasp", "grad_norm", "ema_decay", "val_loss", "val_joint_err",
-              "val_grasp_acc", "elapsed_s", "samples_per_s"]
+              "val_grasp_acc", "val_hold_joint_err", "val_hold_grasp_acc", "elapsed_s", "samples_per_s"]
 
 
 def _model_cfg_cls():
@@ -222,22 +223,26 @@ def check_sample(sample: dict, cfg) -> None:
 
 
 def action_ranges(dataset, max_samples: int = 2048):
-    """Per-joint (lo, hi) over ``action_joints`` and ``joints_hist`` of up to ``max_samples`` evenly spaced samples."""
+    """Per-joint ``(lo, hi, delta_lo, delta_hi)`` (dof,) each: min / max over ``action_joints`` and
+    ``joints_hist``, and over the offsets ``action_joints - joints_hist[-1]``, of up to ``max_samples`` evenly
+    spaced samples."""
     import numpy as np
     import torch
 
     n = len(dataset)
     idx = np.unique(np.linspace(0, n - 1, min(n, max_samples)).round().astype(int))
-    lo = hi = None
+    r = [None] * 4
     for i in idx:
         s = dataset[int(i)]
-        q = torch.cat([torch.as_tensor(s["action_joints"]).float(), torch.as_tensor(s["joints_hist"]).float()], 0)
-        a, b = q.min(0).values, q.max(0).values
-        lo = a if lo is None else torch.minimum(lo, a)
-        hi = b if hi is None else torch.maximum(hi, b)
-    if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+        aj = torch.as_tensor(s["action_joints"]).float()
+        jh = torch.as_tensor(s["joints_hist"]).float()
+        q = torch.cat([aj, jh], 0)
+        d = aj - jh[-1]
+        for k, v in enumerate((q.min(0).values, q.max(0).values, d.min(0).values, d.max(0).values)):
+            r[k] = v if r[k] is None else (torch.minimum if k % 2 == 0 else torch.maximum)(r[k], v)
+    if not all(torch.isfinite(v).all() for v in r):
         raise ValueError("non-finite joint values in the training data")
-    return lo, hi
+    return tuple(r)
 
 
 def _to(batch, device):
@@ -319,10 +324,15 @@ def evaluate(model, dataset, cfg: BaselineTrainConfig, device) -> dict:
         b = _to({k: torch.stack([torch.as_tensor(it[k]) for it in items]) for k in REQUIRED_KEYS}, device)
         q, grasp = model.predict_actions(b, generator=torch.Generator().manual_seed(cfg.seed))
         k = cfg.execute_steps
-        err = (q[:, :k] - b["action_joints"][:, :k].float()).abs().mean()
-        acc = (grasp[:, :k] == (b["action_grasp"][:, :k] > 0.5)).float().mean()
+        true_q, true_g = b["action_joints"][:, :k].float(), b["action_grasp"][:, :k] > 0.5
+        err = (q[:, :k] - true_q).abs().mean()
+        acc = (grasp[:, :k] == true_g).float().mean()
+        # reference: holding the current joints and grasp state
+        hold_err = (b["joints_hist"][:, -1:].float() - true_q).abs().mean()
+        hold_acc = ((b["grasp_hist"][:, -1:] > 0.5) == true_g).float().mean()
     model.train(was)
-    return {"loss": float(np.mean(losses)) if losses else float("nan"), "joint_err": float(err), "grasp_acc": float(acc)}
+    return {"loss": float(np.mean(losses)) if losses else float("nan"), "joint_err": float(err), "grasp_acc": float(acc),
+            "hold_joint_err": float(hold_err), "hold_grasp_acc": float(hold_acc)}
 
 
 # ---------------------------------------------------------------------- pretraining
@@ -449,8 +459,7 @@ def train_baseline(config: BaselineTrainConfig, dataset_train, dataset_val=None,
         data_config = data_config if data_config is not None else info.get("data_config")
         task = task or info.get("task")
     else:
-        lo, hi = action_ranges(dataset_train, config.normalizer_samples)
-        model.set_normalizer(lo, hi)
+        model.set_normalizer(*action_ranges(dataset_train, config.normalizer_samples))
         if mcfg.method == "sculptdiff" and config.pretrain_steps > 0:
             pre_summary = pretrain_point_mae(model.point_encoder, dataset_train, config, out / "pretrain", device)
     model.to(device).train()
@@ -572,6 +581,8 @@ def add_baseline_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--pretrain-steps", type=int, default=2000, help="SculptDiff masked-point pretraining steps (0: none)")
     g.add_argument("--freeze-encoder", action="store_true", help="SculptDiff: keep the pretrained encoder fixed")
     g.add_argument("--no-ema", action="store_true", help="no EMA of the weights")
+    g.add_argument("--action-frame", default="absolute", choices=["absolute", "relative"],
+                   help="absolute joint targets (DP3) or targets relative to the current joints")
 
 
 METHOD_CHOICES = ("defwam", "defwam-grip", "defwam-partial", "gc-dp3", "sculptdiff")
@@ -642,7 +653,8 @@ def run_cli(args) -> int:
         raise ValueError(f"{root}: no training samples with horizon {args.action_horizon} (episodes too short?)")
     dof = int(ds_train[0]["action_joints"].shape[1])
     mcfg = DiffusionConfig(method=args.method, preset=args.preset, dof=dof, horizon=args.action_horizon,
-                           num_inference_steps=args.inference_steps, num_train_timesteps=args.train_timesteps)
+                           num_inference_steps=args.inference_steps, num_train_timesteps=args.train_timesteps,
+                           action_frame=args.action_frame)
     cfg = BaselineTrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch_size,
                               lr=args.baseline_lr if args.baseline_lr is not None else args.lr,
                               warmup_steps=args.warmup_steps, val_every=args.val_every, val_batches=args.val_batches,
