@@ -100,7 +100,9 @@ def profile_case(preset, scale, batch_size, steps, device, amp, top, trace_dir):
         Path(trace_dir).mkdir(parents=True, exist_ok=True)
         prof.export_chrome_trace(str(Path(trace_dir) / f"trace_{preset}_{scale}_{device.type}.json"))
     ka = prof.key_averages()
-    sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    sort = "self_cpu_time_total"
+    if device.type == "cuda":  # the attribute was renamed from *_cuda_* to *_device_* in torch 2.4+
+        sort = "self_device_time_total" if hasattr(ka[0], "self_device_time_total") else "self_cuda_time_total"
     print(f"\n## {preset} @ {scale}, batch {batch_size}, {steps} profiled steps, device {device}"
           f"{' bf16' if amp else ''}: forward {fw:.1f} ms, backward {bw:.1f} ms, clip+AdamW {op:.1f} ms "
           f"({batch_size / ((fw + bw + op) / 1e3):.1f} samples/s)")
@@ -116,9 +118,11 @@ def profile_case(preset, scale, batch_size, steps, device, amp, top, trace_dir):
     for k, v in sorted(scopes.items(), key=lambda kv: -kv[1]["cpu_ms"]):
         print(f"{k:34} {v['calls']:>5} {v['cpu_ms']:>8.2f} {v['device_ms']:>9.2f}")
     top_ops = []
-    for e in sorted(ka, key=lambda e: -getattr(e, sort.replace("_total", "_total"), 0))[:top]:
-        top_ops.append({"op": e.key, "calls": e.count // steps,
-                        "self_cpu_ms": round(e.self_cpu_time_total / 1e3 / steps, 3)})
+    for e in sorted(ka, key=lambda e: -getattr(e, sort, 0))[:top]:
+        row = {"op": e.key, "calls": e.count // steps, "self_cpu_ms": round(e.self_cpu_time_total / 1e3 / steps, 3)}
+        if device.type == "cuda":
+            row["self_device_ms"] = round(getattr(e, sort, 0) / 1e3 / steps, 3)
+        top_ops.append(row)
     return {"preset": preset, "scale": scale, "batch": batch_size, "device": str(device), "amp": amp,
             "forward_ms": round(fw, 2), "backward_ms": round(bw, 2), "optim_ms": round(op, 2),
             "samples_per_s": round(batch_size / ((fw + bw + op) / 1e3), 2),

@@ -155,25 +155,29 @@ def build_rulebook(grid_coord: torch.Tensor, batch: torch.Tensor, kernel_size: i
     return Rulebook(inv, counts.to(torch.float32), nb, kernel_size)
 
 
+def _compute_dtype(x: torch.Tensor) -> torch.dtype:
+    """The matmul dtype: the autocast dtype of x's device type when autocast is on there, else x's dtype."""
+    dev = x.device.type
+    return torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
+
+
 class _DenseConv(torch.autograd.Function):
     """out = G @ W (+ bias), G = (V, k^3*C_in) gathered neighbour rows; gather-based backward."""
 
     @staticmethod
-    @torch.amp.custom_fwd(device_type="cuda")
     def forward(ctx, x, weight, bias, neighbors):
         kk, cin, cout = weight.shape
-        g = torch.cat([x, x.new_zeros(1, cin)]).index_select(0, neighbors.reshape(-1)).view(x.shape[0], kk * cin)
-        w = weight.reshape(kk * cin, cout)
-        dt = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else g.dtype
-        g, w = g.to(dt), w.to(dt)
-        out = torch.addmm(bias.to(dt), g, w) if bias is not None else g @ w
+        dt = _compute_dtype(x)
+        with torch.autocast(x.device.type, enabled=False):
+            g = torch.cat([x, x.new_zeros(1, cin)]).to(dt).index_select(0, neighbors.reshape(-1)).view(x.shape[0], kk * cin)
+            w = weight.reshape(kk * cin, cout).to(dt)
+            out = torch.addmm(bias.to(dt), g, w) if bias is not None else g @ w
         ctx.save_for_backward(x, weight, neighbors)
         ctx.has_bias = bias is not None
         ctx.dt = dt
         return out
 
     @staticmethod
-    @torch.amp.custom_bwd(device_type="cuda")
     def backward(ctx, dout):
         x, weight, neighbors = ctx.saved_tensors
         kk, cin, cout = weight.shape
@@ -182,7 +186,7 @@ class _DenseConv(torch.autograd.Function):
         dout = dout.to(dt)
         dx = dw = db = None
         if ctx.needs_input_grad[1]:
-            g = torch.cat([x, x.new_zeros(1, cin)]).index_select(0, neighbors.reshape(-1)).view(v, kk * cin).to(dt)
+            g = torch.cat([x, x.new_zeros(1, cin)]).to(dt).index_select(0, neighbors.reshape(-1)).view(v, kk * cin)
             dw = (g.t() @ dout).view(kk, cin, cout).to(weight.dtype)
         if ctx.needs_input_grad[0]:
             d = torch.cat([dout, dout.new_zeros(1, cout)]).index_select(0, neighbors.reshape(-1)).view(v, kk * cout)
@@ -200,22 +204,23 @@ class _PairsConv(torch.autograd.Function):
     def forward(ctx, x, weight, bias, pair_out, pair_in, spans):
         kk, cin, cout = weight.shape
         centre = kk // 2
-        dt = x.dtype
-        w = weight.to(dt)
-        out = torch.addmm(bias.to(dt), x, w[centre]) if bias is not None else x @ w[centre]
-        if spans:
-            xg = x.index_select(0, pair_in)
-            y = xg.new_empty(xg.shape[0], cout)
-            for d, a, b in spans:
-                torch.mm(xg[a:b], w[d], out=y[a:b])
-            out.index_add_(0, pair_out, y)
-        ctx.save_for_backward(x, weight, pair_out, pair_in)
-        ctx.spans, ctx.has_bias = spans, bias is not None
+        dt = _compute_dtype(x)
+        with torch.autocast(x.device.type, enabled=False):
+            xc, w = x.to(dt), weight.to(dt)
+            out = torch.addmm(bias.to(dt), xc, w[centre]) if bias is not None else xc @ w[centre]
+            if spans:
+                xg = xc.index_select(0, pair_in)
+                y = xg.new_empty(xg.shape[0], cout)
+                for d, a, b in spans:
+                    torch.mm(xg[a:b], w[d], out=y[a:b])
+                out.index_add_(0, pair_out, y)
+        ctx.save_for_backward(xc, weight, pair_out, pair_in)
+        ctx.spans, ctx.has_bias, ctx.in_dtype = spans, bias is not None, x.dtype
         return out
 
     @staticmethod
     def backward(ctx, dout):
-        x, weight, pair_out, pair_in = ctx.saved_tensors
+        x, weight, pair_out, pair_in = ctx.saved_tensors  # x in the compute dtype
         spans = ctx.spans
         kk, cin, cout = weight.shape
         centre = kk // 2
@@ -238,8 +243,9 @@ class _PairsConv(torch.autograd.Function):
                 for d, a, b in spans:
                     torch.mm(dy[a:b], w[d].t(), out=dxg[a:b])
                 dx.index_add_(0, pair_in, dxg)
+            dx = dx.to(ctx.in_dtype)
         if ctx.has_bias and ctx.needs_input_grad[2]:
-            db = dout.sum(0).to(weight.dtype)
+            db = dout.to(weight.dtype).sum(0)
         return dx, dw, db, None, None, None
 
 
