@@ -174,7 +174,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
     @app.get("/api/sessions")
     def list_sessions():
         """All sessions; a damaged one is listed as ``{"id", "broken": true, "error"}``."""
-        return service.list_sessions()
+        return JSONResponse(service.list_sessions())  # plain JSON data: skip FastAPI's slow generic encoder
 
     @app.post("/api/sessions", status_code=201, openapi_extra=_body_doc(SessionCreate))
     def create_session(body: SessionCreate = json_body(SessionCreate)):

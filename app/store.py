@@ -132,6 +132,11 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def copy_meta(meta: dict) -> dict:
+    """A private deep copy of a JSON-like meta dict (callers may edit what :meth:`SessionStore.meta` returns)."""
+    return json.loads(json.dumps(meta))
+
+
 class SessionStore:
     """Sessions as directories under ``root``; thread-safe (one lock per store for meta updates)."""
 
@@ -206,7 +211,7 @@ class SessionStore:
         out = []
         for d in self._session_dirs():
             try:
-                out.append(self._read_meta(d))
+                out.append(dict(self._read_meta(d, copy=False)))  # shallow: nested values are the cache's, read-only
             except Damaged as exc:
                 out.append({"id": d.name, "broken": True, "error": str(exc)})
         return out
@@ -223,14 +228,14 @@ class SessionStore:
             c = self._count_cache = (mt, len(self._session_dirs()))
         return c[1]
 
-    def _read_meta(self, d: Path) -> dict:
+    def _read_meta(self, d: Path, copy: bool = True) -> dict:
         p = d / "session.json"
         try:
             st = p.stat()
             key = (st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size)
             hit = self._meta_cache.get(d.name)
             if hit is not None and hit[0] == key:
-                return json.loads(json.dumps(hit[1]))  # a private copy
+                return copy_meta(hit[1]) if copy else hit[1]
             meta = json.loads(p.read_bytes())
         except FileNotFoundError:
             raise NotFound(f"session {d.name!r} not found") from None
@@ -244,7 +249,7 @@ class SessionStore:
         if len(self._meta_cache) > 4096:
             self._meta_cache.clear()
         self._meta_cache[d.name] = (key, meta)
-        return json.loads(json.dumps(meta))
+        return copy_meta(meta) if copy else meta
 
     def meta(self, sid: str) -> dict:
         """session.json of ``sid`` (:class:`NotFound` / :class:`Damaged` when missing / unreadable)."""

@@ -227,4 +227,9 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(s, h)
     if stop:
         print(f"defwam serve: stopped ({signal.Signals(stop[0]).name})", flush=True)
+        # everything is shut down and on disk; skip the interpreter's module teardown (torch / warp take ~3 s)
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
