@@ -173,8 +173,28 @@ def test_backbone_train_forward_backward_unchanged(ref, preset, prefix, seed):
     np.testing.assert_allclose(g, ref[f"{tag}_grad_cpe"], rtol=2e-3, atol=2e-5 * float(np.abs(g).max()))
 
 
+@pytest.mark.parametrize("prefix,seed", [("rope", 3), ("gran", 5)])
+def test_backbone_unchanged_on_the_cuda_code_path(ref, monkeypatch, prefix, seed):
+    """The kernels CUDA runs (fused dense conv, transposed-table gathers), exercised on the CPU."""
+    import defwam.model.gather as G
+    import defwam.model.sparse_conv as S
+
+    monkeypatch.setattr(G, "FORCE_TABLES", True)
+    monkeypatch.setattr(S, "DEFAULT_MODE", "dense")
+    test_backbone_train_forward_backward_unchanged(ref, "tiny", prefix, seed)
+
+
 # ---------------------------------------------------------------------- the new kernels against plain autograd
-def test_inverse_table_and_gather_backward_equal_autograd():
+@pytest.fixture(params=[False, True], ids=["cpu-index-add", "tables"])
+def table_path(request, monkeypatch):
+    """Run a test with the CPU kernels (index_add_) and with the transposed-table kernels that CUDA uses."""
+    import defwam.model.gather as G
+
+    monkeypatch.setattr(G, "FORCE_TABLES", request.param)
+    return request.param
+
+
+def test_inverse_table_and_gather_backward_equal_autograd(table_path):
     from defwam.model.gather import gather_rows, inverse_table, segment_sum
 
     g = torch.Generator().manual_seed(0)
@@ -204,7 +224,7 @@ def test_inverse_table_and_gather_backward_equal_autograd():
 
 @pytest.mark.parametrize("shared_voxels", [False, True])
 @pytest.mark.parametrize("mode", ["dense", "pairs"])
-def test_sparse_conv_kernels_gradcheck(mode, shared_voxels):
+def test_sparse_conv_kernels_gradcheck(mode, shared_voxels, table_path):
     """Both conv kernels (fused dense with the flipped-weight backward; per-offset pairs) pass gradcheck and
     match plain-autograd gathers, with one and with several points per voxel."""
     from defwam.model.sparse_conv import build_rulebook, submanifold_conv
@@ -236,7 +256,7 @@ def test_sparse_conv_kernels_gradcheck(mode, shared_voxels):
     torch.testing.assert_close(submanifold_conv(x, rb, w, b, mode), ref, rtol=1e-10, atol=1e-10)
 
 
-def test_attention_backward_equals_plain_autograd_with_masked_patches():
+def test_attention_backward_equals_plain_autograd_with_masked_patches(table_path):
     """Clouds longer and shorter than K (repeated last patch and masked filler slots): the gather-based
     backward equals autograd through plain indexing."""
     from defwam.model.attention import SerializedAttention, build_patches

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .gather import gather_rows, inverse_table
+from .gather import gather_rows, inverse_table, use_tables
 
 
 @dataclass
@@ -127,7 +127,7 @@ class SerializedAttention(nn.Module):
         h, c = self.num_heads, self.channels
         qkv = self.qkv(feat)
         back_in = back_out = None
-        if torch.is_grad_enabled() and qkv.requires_grad:
+        if use_tables(qkv):  # CUDA: transposed tables for gather-based backward (CPU: serial index_add_)
             bkey = f"{ikey}_back"
             backs = point.cache.get(bkey)
             if backs is None:

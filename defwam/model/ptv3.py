@@ -25,7 +25,7 @@ from torch import nn
 from torch.profiler import record_function
 
 from .attention import SerializedAttention
-from .gather import gather_rows, inverse_table
+from .gather import gather_rows, inverse_table, use_tables
 from .point import Point
 from .serialization import ORDERS, sort_codes
 from .sparse_conv import SubMConv3d, build_rulebook
@@ -267,7 +267,7 @@ class SerializedUnpooling(nn.Module):
         with record_function("ptv3.unpool"):
             coarse = self.proj(point.feat)
             back = None
-            if torch.is_grad_enabled() and coarse.requires_grad:
+            if use_tables(coarse):
                 back = point.cache.get("unpool_back")
                 if back is None:  # (M, max cluster size) parent points of each cluster
                     back = inverse_table(point.pooling_inverse, point.num_points)

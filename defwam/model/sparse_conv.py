@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .gather import gather_rows, inverse_table, segment_sum
+from .gather import gather_rows, inverse_table, segment_sum, use_tables
 
 
 @dataclass
@@ -153,6 +153,9 @@ def build_rulebook(grid_coord: torch.Tensor, batch: torch.Tensor, kernel_size: i
         neighbors = pv[nb][inv]
         return Rulebook(inv, counts.to(torch.float32), neighbors, kernel_size, unique=True)
     return Rulebook(inv, counts.to(torch.float32), nb, kernel_size)
+
+
+DEFAULT_MODE: str | None = None  # override the per-device kernel choice ("dense" / "pairs"), e.g. in tests
 
 
 def _compute_dtype(x: torch.Tensor) -> torch.dtype:
@@ -274,16 +277,16 @@ def submanifold_conv(feat: torch.Tensor, rulebook: Rulebook, weight: torch.Tenso
     if kk != rulebook.kernel_size**3 or feat.shape[1] != cin:
         raise ValueError(f"weight {tuple(weight.shape)} does not match kernel {rulebook.kernel_size} / features {tuple(feat.shape)}")
     if mode is None:
-        mode = "pairs" if feat.device.type == "cpu" else "dense"
+        mode = DEFAULT_MODE or ("pairs" if feat.device.type == "cpu" else "dense")
     if mode not in ("dense", "pairs"):
         raise ValueError(f"mode must be 'dense', 'pairs' or None, got {mode!r}")
     if rulebook.unique:  # rows are points
         return _conv_rows(feat, rulebook, weight, bias, mode)
-    members = rulebook.members()
-    vox = segment_sum(feat, members, rulebook.voxel_of_point)
+    members = rulebook.members() if use_tables(feat) else None  # CPU: index_add_ (serial) instead
+    vox = segment_sum(feat, members, rulebook.voxel_of_point, rulebook.num_voxels)
     vox = vox / rulebook.voxel_count.to(vox.dtype)[:, None]
     out = _conv_rows(vox, rulebook, weight, bias, mode)
-    back = members if out.requires_grad else None
+    back = rulebook.members() if use_tables(out) else None
     return gather_rows(out, rulebook.voxel_of_point, back)
 
 
