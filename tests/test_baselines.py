@@ -305,3 +305,24 @@ def test_action_frames_round_trip_and_normalise_to_the_data_range():
     assert float((rel.delta_hi - rel.delta_lo).max()) < float((rel.joint_hi - rel.joint_lo).min()) / 10
     with pytest.raises(ValueError, match="action_frame"):
         DiffusionConfig(action_frame="polar")
+
+
+def test_train_method_flag_sets_the_ablations_and_stamps_the_checkpoint(tmp_path):
+    import argparse
+
+    from defwam.baselines.train import dispatch_method, stamp_checkpoints
+    from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
+    from defwam.policy.factory import read_checkpoint_info
+    from defwam.train import add_arguments
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    for method, flag in (("defwam-grip", "robot_only_loss"), ("defwam-partial", "visible_only")):
+        args = p.parse_args(["--data", "d", "--out", str(tmp_path / method), "--method", method])
+        assert not getattr(args, flag)
+        assert dispatch_method(args) is None and getattr(args, flag)       # DefWAM training goes on, flag set
+        save_checkpoint(tmp_path / method / "checkpoint_last", DefWAM(DefWAMConfig(preset="tiny", horizon=4)))
+        stamp_checkpoints(tmp_path / method, args)
+        assert read_checkpoint_info(tmp_path / method / "checkpoint_last").method == method
+    with pytest.raises(SystemExit):
+        p.parse_args(["--data", "d", "--out", "o", "--method", "dp2"])
