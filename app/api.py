@@ -16,7 +16,7 @@ import json
 import math
 from typing import Literal
 
-from fastapi import Depends, FastAPI, File, Query, Request, UploadFile
+from fastapi import Depends, FastAPI, File, Path, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
@@ -38,11 +38,13 @@ from app.schemas import (  # noqa: F401 - re-exported for callers of the old nam
     SessionPatch,
     SteeringIn,
     Strict,
+    TaskName,
     Vec3,
     check_ply_header,
 )
+from app.schemas import _ID_DOC
 from app.service import Conflict, QueueFull, RendererUnavailable, Service, ServiceError
-from app.store import Damaged, NotFound, StoreError
+from app.store import Damaged, NotFound, StoreError, check_id
 
 MAX_BODY_BYTES = 16 * 1024 * 1024
 """Default cap on JSON request bodies (a 200,000-point goal at full float precision is ~13 MB)."""
@@ -77,6 +79,14 @@ def json_body(model):
 def _body_doc(model) -> dict:
     return {"requestBody": {"required": True, "content": {"application/json": {
         "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}
+
+
+def _id(what: str):
+    """A path parameter holding an id: pattern documented, checked by the store (400 with the rule in words)."""
+    return Path(..., max_length=64, description=f"{what} id", json_schema_extra=_ID_DOC)
+
+
+SID, RID, JID, SHOT = _id("session"), _id("rollout"), _id("job"), _id("screenshot")
 
 
 def _cam(c: CameraIn | None) -> dict | None:
@@ -152,7 +162,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
         return service.tasks()
 
     @app.get("/api/presets")
-    def list_presets(task: str | None = Query(None, max_length=64)):
+    def list_presets(task: TaskName | None = None):
         from app import presets
 
         ts = [task] if task else list(presets.TASKS)
@@ -162,13 +172,18 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
             raise ServiceError(str(exc)) from None
 
     @app.get("/api/presets/{task}/{name}")
-    def get_preset(task: str, name: str, session_id: str | None = Query(None, max_length=64)):
+    def get_preset(task: TaskName, name: str = Path(..., max_length=64),
+                   session_id: str | None = Query(None, max_length=64, json_schema_extra=_ID_DOC)):
+        from app import presets
+
+        if name not in presets.preset_names(task):
+            raise NotFound(f"no preset {name!r} for task {task!r}; choose one of {presets.preset_names(task)}")
         obst = service.get_session(session_id).get("obstacles") if session_id else None
         pts = service.preset(task, name, obstacles=obst)
         return {"task": task, "name": name, "points": pts.tolist()}
 
     @app.get("/api/checkpoints")
-    def checkpoints(task: str | None = Query(None, max_length=64)):
+    def checkpoints(task: TaskName | None = None):
         return service.checkpoints(task)
 
     @app.get("/api/sessions")
@@ -184,23 +199,23 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
         return meta
 
     @app.get("/api/sessions/{sid}")
-    def get_session(sid: str, arrays: bool = False):
+    def get_session(sid: str = SID, arrays: bool = False):
         meta = service.get_session(sid)
         if arrays:
             meta = dict(meta, arrays={k: v.tolist() for k, v in service.session_arrays(sid).items()})
         return meta
 
     @app.patch("/api/sessions/{sid}", openapi_extra=_body_doc(SessionPatch))
-    def patch_session(sid: str, body: SessionPatch = json_body(SessionPatch)):
+    def patch_session(sid: str = SID, body: SessionPatch = json_body(SessionPatch)):
         return service.update_session(sid, name=body.name, notes=body.notes, camera=_cam(body.camera))
 
     @app.delete("/api/sessions/{sid}", status_code=204)
-    def delete_session(sid: str):
+    def delete_session(sid: str = SID):
         service.delete_session(sid)
         return Response(status_code=204)
 
     @app.get("/api/sessions/{sid}/goal")
-    def get_goal(sid: str, format: Literal["json", "npy", "ply"] = "json"):
+    def get_goal(sid: str = SID, format: Literal["json", "npy", "ply"] = "json"):
         pts = service.session_arrays(sid)["goal"]
         if format == "npy":
             return Response(goal_edit.to_npy(pts), media_type="application/octet-stream",
@@ -211,7 +226,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
         return {"points": pts.tolist()}
 
     @app.put("/api/sessions/{sid}/goal", openapi_extra=_body_doc(GoalPut))
-    def put_goal(sid: str, body: GoalPut = json_body(GoalPut)):
+    def put_goal(sid: str = SID, body: GoalPut = json_body(GoalPut)):
         return service.set_goal(sid, body.points, goal_name=body.name)
 
     def _load_upload(sid: str, filename: str, data: bytes) -> dict:
@@ -227,14 +242,14 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
         return service.set_goal(sid, pts, goal_name=f"upload:{filename[:40]}")
 
     @app.post("/api/sessions/{sid}/goal/upload")
-    async def upload_goal(sid: str, file: UploadFile = File(...)):
+    async def upload_goal(sid: str = SID, file: UploadFile = File(...)):
         data = await file.read(max_upload_bytes + 1)
         if len(data) > max_upload_bytes:
             raise ServiceError(f"file too large (> {max_upload_bytes} bytes)")
         return await run_in_threadpool(_load_upload, sid, (file.filename or "upload")[:200], data)
 
     @app.get("/api/sessions/{sid}/rollouts/{rid}")
-    def get_rollout(sid: str, rid: str, arrays: bool = False):
+    def get_rollout(sid: str = SID, rid: str = RID, arrays: bool = False):
         summary, rec = service.rollout(sid, rid)
         out = dict(summary, summary=rec.summary, config=rec.config,
                    arrays_shapes={k: list(v.shape) for k, v in rec.arrays.items()},
@@ -246,7 +261,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
         return out
 
     @app.get("/api/sessions/{sid}/rollouts/{rid}/{fname}")
-    def get_rollout_file(sid: str, rid: str, fname: Literal["record.npz", "record.json"]):
+    def get_rollout_file(fname: Literal["record.npz", "record.json"], sid: str = SID, rid: str = RID):
         npz, js = service.store.rollout_files(sid, rid)
         p = npz if fname == "record.npz" else js
         if not p.is_file():
@@ -259,7 +274,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
                         headers={"Content-Disposition": f'attachment; filename="{sid}-{rid}-{fname}"'})
 
     @app.get("/api/sessions/{sid}/screenshots/{name}")
-    def get_screenshot(sid: str, name: str):
+    def get_screenshot(sid: str = SID, name: str = SHOT):
         p = service.store.screenshot_path(sid, name)
         if not p.is_file():
             raise NotFound(f"screenshot {name!r} not found")
@@ -276,23 +291,25 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
 
     @app.get("/api/jobs")
     def list_jobs(status: Literal["queued", "running", "done", "failed", "cancelled"] | None = None,
-                  session_id: str | None = Query(None, max_length=64),
+                  session_id: str | None = Query(None, max_length=64, json_schema_extra=_ID_DOC),
                   limit: int = Query(100, ge=1, le=1000, description="newest first")):
         """Jobs, newest first (at most ``limit``; the server keeps a bounded history of finished jobs)."""
+        if session_id is not None:
+            check_id(session_id, "session id")
         jobs = [j for j in service.jobs.list() if (status is None or j.status == status)
                 and (session_id is None or j.spec.session_id == session_id)]
         jobs.sort(key=lambda j: j.created, reverse=True)
         return [j.public() for j in jobs[:limit]]
 
     @app.get("/api/jobs/{job_id}")
-    def get_job(job_id: str):
+    def get_job(job_id: str = JID):
         out = service.job(job_id)
         if out["rollout_id"]:
             out["rollout"] = f"/api/sessions/{out['session_id']}/rollouts/{out['rollout_id']}"
         return out
 
     @app.post("/api/jobs/{job_id}/cancel")
-    def cancel_job(job_id: str):
+    def cancel_job(job_id: str = JID):
         return service.cancel_job(job_id)
 
     @app.post("/api/screenshots", responses={200: {"content": {"image/png": {}}}, 503: {"model": ERROR_RESPONSES[404]["model"],

@@ -16,7 +16,7 @@ Pure Python + numpy: no ``defwam`` import (the facts come from :mod:`app.backend
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -24,6 +24,12 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from app import goal_edit
 
 Vec3 = tuple[float, float, float]
+TaskName = Literal["rope", "rope-hang", "granular"]
+ID_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
+"""Session / rollout / job / screenshot ids (as :data:`app.store.ID_RE`)."""
+_ID_DOC = {"pattern": ID_PATTERN}  # documented; checked by the store (400 "invalid ... id" with the rule in words)
+SessionId = Annotated[str, Field(max_length=64, description="a session id", json_schema_extra=_ID_DOC)]
+Seed = Annotated[int, Field(ge=0, lt=2**31)]
 
 
 SCENE_MARGIN = 0.1
@@ -82,6 +88,9 @@ def _finite_cloud(v):
     return v
 
 
+_CLOUD = {"minItems": 1, "maxItems": goal_edit.MAX_POINTS}  # in the schema; checked (with clearer words) by _finite_cloud
+
+
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -104,9 +113,14 @@ class CameraIn(Strict):
 class GoalIn(Strict):
     """One goal: exactly one of the session's goal (``session: true``), a preset name, or points (N_s, 3)."""
 
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"oneOf": [
+        {"required": ["session"], "properties": {"session": {"const": True}}},
+        {"required": ["preset"], "properties": {"preset": {"type": "string"}}},
+        {"required": ["points"], "properties": {"points": {"type": "array"}}}]})
+
     session: bool | None = None
-    preset: str | None = Field(None, max_length=64)
-    points: list[Vec3] | None = None
+    preset: str | None = Field(None, min_length=1, max_length=64)
+    points: list[Vec3] | None = Field(None, json_schema_extra=_CLOUD)
     name: str | None = Field(None, max_length=64)
 
     _check_points = field_validator("points")(classmethod(lambda cls, v: _finite_cloud(v)))
@@ -119,17 +133,34 @@ class GoalIn(Strict):
         return self
 
 
+_NUM = {"type": "number"}
+_SCENE_PROPS = {  # documentation of scene_config (validate_scene_config checks it per task, with words)
+    "shape": {"enum": ["straight", "bent", "coiled", "random"], "description": "rope / rope-hang"},
+    "center": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2, "description": "rope / rope-hang: [x, y] m"},
+    "yaw": {"type": "number", "minimum": -100, "maximum": 100, "description": "rope / rope-hang: rad"},
+    "pile": {"enum": ["mound", "ridge", "spread", "random"], "description": "granular"},
+    "stand": {"type": "object", "additionalProperties": False, "description": "rope-hang", "properties": {
+        "position": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2},
+        "height": {"type": "number", "minimum": 0.05, "maximum": 0.35},
+        "peg_yaw": {"type": "number", "minimum": -100, "maximum": 100},
+        "peg_length": {"type": "number", "minimum": 0.03, "maximum": 0.2}}},
+    "particles": {"type": "array", "items": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
+                  "description": "(N_s, 3) m, N_s the task's particle count"},
+    "q": {"type": "array", "items": _NUM, "description": "(dof,) joint positions inside the joint limits"},
+}
+
+
 class SessionCreate(Strict):
     """A new session: the task, the reset seed (initial state), optional scene settings and goal."""
 
-    task: Literal["rope", "rope-hang", "granular"]
+    task: TaskName
     seed: int = Field(0, ge=0, lt=2**31)
     name: str = Field("", max_length=200)
     notes: str = Field("", max_length=10000)
-    goal_preset: str | None = Field(None, max_length=64)
-    goal: list[Vec3] | None = None
+    goal_preset: str | None = Field(None, min_length=1, max_length=64)
+    goal: list[Vec3] | None = Field(None, json_schema_extra=_CLOUD)
     scene_config: dict | None = Field(
-        None, description="Scene settings (keys by task): shape, center [x, y] (m), yaw (rad) for rope / rope-hang; "
+        None, json_schema_extra={"additionalProperties": False, "properties": _SCENE_PROPS}, description="Scene settings (keys by task): shape, center [x, y] (m), yaw (rad) for rope / rope-hang; "
         "stand {position [x, y], height, peg_yaw, peg_length} for rope-hang; pile for granular; particles (N_s, 3) "
         "and q (dof,) for all. Checked: known keys, types, finite numbers, inside the workspace / sand tray.")
     camera: CameraIn | None = None
@@ -144,7 +175,7 @@ class SessionPatch(Strict):
 
 
 class GoalPut(Strict):
-    points: list[Vec3]
+    points: list[Vec3] = Field(..., json_schema_extra=_CLOUD)
     name: str = Field("custom", max_length=64)
 
     _check_points = field_validator("points")(classmethod(lambda cls, v: _finite_cloud(v)))
@@ -161,9 +192,9 @@ class RolloutRequest(Strict):
     """A batch of rollouts: every goal x every seed becomes one job. Omit ``goals`` for the session's goal and
     ``seeds`` for the session's seed; an empty list is refused for both."""
 
-    session_id: str = Field(..., max_length=64)
-    goals: list[GoalIn] | None = Field(None, max_length=64)
-    seeds: list[int] | None = Field(None, max_length=64)
+    session_id: SessionId
+    goals: list[GoalIn] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1})
+    seeds: list[Seed] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1})
     max_steps: int = Field(40, ge=1, le=2000)
     steering: SteeringIn = Field(default_factory=SteeringIn)
     checkpoint: str | None = Field(None, max_length=128)
@@ -188,8 +219,8 @@ class RolloutRequest(Strict):
 
 
 class ScreenshotRequest(Strict):
-    session_id: str = Field(..., max_length=64)
-    rollout_id: str | None = Field(None, max_length=64)
+    session_id: SessionId
+    rollout_id: str | None = Field(None, max_length=64, json_schema_extra=_ID_DOC)
     step: int = Field(0, ge=0)
     depth: int = Field(0, ge=0, le=64)
     camera: CameraIn | None = None
