@@ -217,9 +217,21 @@ class HeadlessRenderer:
             fut = None
         v.show_goal(goal)
         if fut is not None:
-            v.show_futures(fut.scene, fut.collide, fut.chosen, fut.robot)
+            # the same picture as the inspector's default: colliding points red (robot and scene), the imagined
+            # robot as translucent IK meshes (app.ghost)
+            v.show_futures(fut.scene, fut.collide, fut.chosen, fut.robot, robot_collide=fut.robot_collide, robot_points="colliding")
+            try:
+                from app import ghost
+
+                q0 = rec["joints"][int(np.clip(fut.made_at, 0, timeline.num_frames(rec) - 1))]
+                poses, cols, _ = ghost.ghost_instances(kind, fut, q0, key=("render", sid, rid, fut.plan, fut.frame))
+                v.show_ghost(kind, poses, cols)
+            except Exception:  # noqa: BLE001 - a ghost that cannot be solved leaves the points
+                v.show_futures(fut.scene, fut.collide, fut.chosen, fut.robot, robot_collide=fut.robot_collide, robot_points="all")
+                v.show_ghost(kind, None)
         else:
             v.show_futures(None)
+            v.show_ghost(kind, None)
 
     def render(self, sid: str, rid: str | None, step: int, depth: int, camera: dict, width: int, height: int) -> bytes:
         """PNG bytes of the drawn scene seen from ``camera`` ({position, look_at, fov (deg)})."""

@@ -254,7 +254,7 @@ class ClientUI:
                 scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.0)}}, legend={"show": False})
             self.sl_step = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0, disabled=True,
                                           hint="click the track or a mark (steps whose imagined futures collide) to jump")
-            self.sl_step.on_update(lambda _e: self._safe(self._on_step))
+            self.sl_step.on_update(lambda e: (self._note_slider_key(e), self._safe(self._on_step)))
             self.btn_transport = gui.add_button_group("Playback", ("⏮", "◀", "⏯", "▶", "⏭"))
             self.btn_transport.on_click(lambda e: self._safe(self._on_transport, e.target.value))
             self.cb_play = gui.add_checkbox("Playing", False)
@@ -269,7 +269,7 @@ class ClientUI:
             self.dd_robot_future = gui.add_dropdown("Imagined robot", ROBOT_FUTURE_MODES, initial_value=ROBOT_FUTURE_MODES[0])
             self.dd_robot_future.on_update(lambda _e: self._safe(self.redraw, False))
             self.sl_imag = gui.add_slider("Imagination depth", min=0, max=1, step=1, initial_value=0, disabled=True)
-            self.sl_imag.on_update(lambda _e: self._safe(self.redraw, False))
+            self.sl_imag.on_update(lambda e: (self._note_slider_key(e), self._safe(self.redraw, False)))
             self.dd_sample = gui.add_dropdown("Isolate sample", (ALL_SAMPLES,))
             self.dd_sample.on_update(lambda _e: self._safe(self.redraw, False))
             self.btn_first_collision = gui.add_button("Jump to the sample's first collision")
@@ -317,12 +317,13 @@ class ClientUI:
 
         # keyboard playback through viser's command palette hotkeys (ignored while typing in inputs)
         self.commands = {}
+        self._slider_key_t = 0.0
         for label, key, fn in (("Play / pause", "space", self._toggle_play), ("Next step", "arrowright", lambda: self._step_by(1)),
                                ("Previous step", "arrowleft", lambda: self._step_by(-1)),
                                ("Next imagination frame", "arrowup", lambda: self._imag_by(1)),
                                ("Previous imagination frame", "arrowdown", lambda: self._imag_by(-1))):
             cmd = gui.add_command(label, hotkey=key)
-            cmd.on_trigger(lambda _e, fn=fn: self._safe(fn))
+            cmd.on_trigger(lambda _e, fn=fn, key=key: self._on_hotkey(key, fn))
             self.commands[key] = cmd
 
         self.gizmo = None
@@ -556,7 +557,6 @@ class ClientUI:
         try:
             if rid and self.sid:
                 summary, arrays = self._rollout_data(rid)
-                self.record, self.rollout_id, self.summary = arrays, rid, summary
                 n = timeline.num_frames(arrays)
                 self.sl_step.max = max(n - 1, 1)
                 self.sl_step.value = 0
@@ -576,6 +576,7 @@ class ClientUI:
                 self.md_metrics.content = (f"**{rid}** · goal **{summary.get('goal_name')}** · {steer} · {summary.get('steps')} steps · "
                                            + " · ".join(parts))
                 self.md_badge.content = outcome_badge(m)
+                self.record, self.summary, self.rollout_id = arrays, summary, rid  # last: watchers poll rollout_id
             else:
                 self.sl_step.value = 0
                 self.sl_step.disabled = True
@@ -665,6 +666,22 @@ class ClientUI:
         if self.sl_imag.disabled:
             return
         self.sl_imag.value = int(np.clip(int(self.sl_imag.value) + d, 0, self.sl_imag.max))
+
+    def _note_slider_key(self, event) -> None:
+        """Remember when a slider moved by the user's own input (a focused slider takes arrow keys itself)."""
+        if getattr(event, "client", None) is not None:
+            self._slider_key_t = time.monotonic()
+
+    def _on_hotkey(self, key: str, fn) -> None:
+        """A hotkey from the browser. Arrow keys on a focused slider move that slider *and* reach the page's
+        hotkeys; the slider's own update arrives at about the same time, so an arrow hotkey waits a moment
+        and is dropped when a slider just moved by user input (no double steps)."""
+        if key.startswith("arrow"):
+            t0 = time.monotonic()
+            time.sleep(0.25)
+            if self._slider_key_t >= t0 - 0.5:
+                return
+        self._safe(fn)
 
     def _toggle_play(self) -> None:
         self.cb_play.value = not bool(self.cb_play.value)
@@ -1211,7 +1228,7 @@ class ClientUI:
         if not self.sid:
             return
         t0 = time.perf_counter()
-        img = self.client.get_render(720, 1280, transport_format="png", timeout=20.0)
+        img = self.client.get_render(720, 1280, transport_format="png", timeout=60.0)
         from PIL import Image
 
         buf = io.BytesIO()

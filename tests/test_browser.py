@@ -84,7 +84,7 @@ def test_ui_end_to_end(served):
 
     server, root = served
     with sync_playwright() as pw:
-        ctx, _ = launch_chromium(pw, user_data_dir=str(root / "profile"), viewport=(1200, 800))
+        ctx, _ = launch_chromium(pw, user_data_dir=str(root / "profile"), viewport=(800, 500))
         try:
             page = ctx.pages[0] if ctx.pages else ctx.new_page()
             page.goto(server.ui_url)
@@ -135,8 +135,12 @@ def test_ui_end_to_end(served):
             _wait_text(page, r"frame 4/8 · K=6")
 
             # screenshot from the UI: rendered by this browser, saved into the session (and offered for download)
-            page.get_by_role("button", name="Screenshot (PNG)").click()
+            page.get_by_role("tab", name="View").click()
+            with page.expect_download(timeout=60000) as dl:  # saved into the session and downloaded
+                page.get_by_role("button", name="Screenshot (PNG)").click()
+            assert dl.value.suggested_filename.endswith(".png")
             txt = _wait_text(page, r"saved ui-[0-9-]+\.png into the session")
+            assert page.get_by_role("img", name="last screenshot").count() + page.locator("img").count() >= 1
             name = re.search(r"saved (ui-[0-9-]+)\.png", txt).group(1)
             meta = server.api.get("/api/sessions/demo-rope-hang").json()
             info = next(s for s in meta["screenshots"] if s["name"] == name)

@@ -45,7 +45,7 @@ def ui(tmp_path_factory):
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     insp = InspectorUI(server, svc)
     with sync_playwright() as pw:
-        ctx, _ = launch_chromium(pw, user_data_dir=str(root / "profile"), viewport=(1024, 700))
+        ctx, _ = launch_chromium(pw, user_data_dir=str(root / "profile"), viewport=(800, 500))
         page = ctx.pages[0] if ctx.pages else ctx.new_page()
         page.goto(f"http://127.0.0.1:{server.get_port()}/")
         cu = _until(lambda: next(iter(insp.clients.values()), None), what="client connect")

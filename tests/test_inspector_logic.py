@@ -1,0 +1,196 @@
+"""Pure-python parts of the inspector (issue 17): collision counts per frame and per sample, chosen/rejected
+reasons, plot axis ranges whose ticks differ, camera presets, the default rollout, the scene layers and
+future colours on a real viser scene (no browser), and the ghosted robot's IK against known joints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app import timeline
+from app.scene import CHOSEN_RGB, COLLIDE_RGB, FUTURE_RGB, camera_preset
+
+
+def _steered_record():
+    """P=2 plans, K=3 samples, D=2, H=2, N_s=4 scene points, N_r=5 robot points; sample 1 of plan 0 has robot
+    collisions at frames 1 and 3, sample 2 scene collisions at frame 2; plan 1 all collide (fallback)."""
+    P, K, D, H, N, R, T = 2, 3, 2, 2, 4, 5, 4
+    rc = np.zeros((P, K, D, H, R), bool)
+    sc = np.zeros((P, K, D, H, N), bool)
+    rc[0, 1, 0, 1, :2] = True   # frame 1: 2 robot points
+    rc[0, 1, 1, 1, 4] = True    # frame 3: 1 robot point
+    sc[0, 2, 1, 0, :3] = True   # frame 2: 3 scene points
+    rc[1, :, 0, 0, 0] = True    # plan 1: every sample collides at frame 0
+    rc[1, 0, 0, 0, 1] = True
+    a = {
+        "scene_points": np.zeros((T + 1, N, 3), np.float32), "robot_points": np.zeros((T + 1, R, 3), np.float32),
+        "joints": np.zeros((T + 1, 8), np.float32), "goal_distance": np.full(T + 1, 0.1665, np.float32),
+        "pred_index": np.array([0, 0, 1, 1]), "pred_t": np.array([0, 2]),
+        "pred_scene": np.zeros((P, H, N, 3), np.float32), "pred_robot": np.zeros((P, H, R, 3), np.float32),
+        "ik_q": np.arange(P * H * 8, dtype=np.float32).reshape(P, H, 8),
+        "imagined_scene": np.zeros((P, K, D, H, N, 3), np.float16), "imagined_robot": np.zeros((P, K, D, H, R, 3), np.float16),
+        "robot_collision": rc, "scene_collision": sc,
+        "steer_collision_count": rc.reshape(P, K, -1).sum(-1) + sc.reshape(P, K, -1).sum(-1),
+        "steer_chosen": np.array([0, 1]), "steer_fallback": np.array([False, True]),
+    }
+    return a
+
+
+def test_collision_counts_per_frame_agree_with_the_per_sample_totals():
+    a = _steered_record()
+    for f in range(4):
+        fut = timeline.futures(a, t=0, f=f)
+        d, h = divmod(f, 2)
+        want = a["robot_collision"][0][:, d, h].sum(-1) + a["scene_collision"][0][:, d, h].sum(-1)
+        assert np.array_equal(fut.frame_counts, want), f
+        assert np.array_equal(fut.robot_collide, a["robot_collision"][0][:, d, h])
+        assert np.array_equal(fut.counts_per_frame.sum(1), a["steer_collision_count"][0])
+        assert np.array_equal(fut.colliding, want > 0)
+    fut = timeline.futures(a, t=0, f=1)
+    assert fut.frame_counts.tolist() == [0, 2, 0] and fut.collision_count.tolist() == [0, 3, 3]
+    assert fut.first_collision_frame(1) == 1 and fut.first_collision_frame(2) == 2 and fut.first_collision_frame(0) is None
+    # the executed plan's IK solution is known for the chosen sample at the first imagination depth only
+    assert np.array_equal(timeline.futures(a, 0, 1).q, a["ik_q"][0][1]) and timeline.futures(a, 0, 2).q is None
+
+
+def test_chosen_and_rejected_reasons():
+    a = _steered_record()
+    fut = timeline.futures(a, t=0, f=0)
+    assert fut.reason(0) == "chosen: first collision-free sample"
+    assert fut.reason(1) == "rejected: 3 collisions" and fut.reason(2) == "rejected: 3 collisions"
+    fb = timeline.futures(a, t=2, f=0)  # plan 1: everything collides, sample 1 (1 collision) is the least
+    assert fb.fallback and fb.chosen == 1
+    assert fb.reason(1).startswith("chosen (fallback)") and fb.reason(0) == "rejected: 2 collisions"
+    a["steer_collision_count"][0] = [0, 0, 3]
+    assert timeline.futures(a, 0, 0).reason(1) == "rejected: collision-free, but sample 0 comes first"
+
+
+def test_preview_futures_count_robot_collisions():
+    K, D, H, N, R = 2, 2, 1, 3, 4
+    rc = np.zeros((K, D, H, R), bool)
+    rc[1, 1, 0, :3] = True
+    info = {"imagined_scene": np.zeros((K, D, H, N, 3)), "imagined_robot": np.zeros((K, D, H, R, 3)),
+            "scene_collision": np.zeros((K, D, H, N), bool), "robot_collision": rc, "chosen": 0, "fallback": False,
+            "collision_count": np.array([0, 3])}
+    f = timeline.preview_futures(info, 1)
+    assert f.frame_counts.tolist() == [0, 3] and f.robot_collide[1, :3].all() and f.colliding.tolist() == [False, True]
+
+
+def test_axis_range_gives_distinct_ticks_for_a_flat_series():
+    flat = np.array([0.16649, 0.16650, 0.16651, 0.16650])
+    lo, hi = timeline.axis_range(flat)
+    assert hi - lo >= 0.004 and lo < flat.min() and hi > flat.max()
+    ticks = timeline.axis_ticks(lo, hi)
+    labels = timeline.tick_labels(ticks)
+    assert len(ticks) >= 3 and len(set(labels)) == len(labels), labels
+    lo2, hi2 = timeline.axis_range(np.linspace(0.05, 0.3, 20))
+    assert lo2 <= 0.05 and hi2 >= 0.3 and hi2 - lo2 < 0.4
+    assert timeline.axis_range([np.nan]) == (0.0, 1.0)
+    assert timeline.collision_marks(_steered_record()) == [0, 2]
+
+
+def test_camera_presets_frame_the_points():
+    pts = np.array([[0.35, -0.2, 0.0], [0.65, 0.25, 0.05], [0.5, 0.0, 0.1]])
+    top = camera_preset("top", pts)
+    p, c = np.array(top["position"]), np.array(top["look_at"])
+    assert p[2] - c[2] > 0.3 and np.linalg.norm((p - c)[:2]) < 0.01
+    side = camera_preset("side", pts)
+    assert abs(side["position"][2] - side["look_at"][2]) < 0.05 and side["position"][1] < side["look_at"][1] - 0.3
+    fr = camera_preset("frame", pts, fov_deg=50.0)
+    p, c = np.array(fr["position"]), np.array(fr["look_at"])
+    fwd = (c - p) / np.linalg.norm(c - p)
+    ang = np.degrees(np.arccos(((pts - p) / np.linalg.norm(pts - p, axis=1, keepdims=True)) @ fwd))
+    assert ang.max() < 25.0  # every point inside the vertical half-angle
+    g = camera_preset("gripper", pts, tcp=(0.5, 0.0, 0.2))
+    assert np.allclose(g["look_at"], [0.5, 0.0, 0.2]) and np.linalg.norm(np.subtract(g["position"], g["look_at"])) < 0.5
+    with pytest.raises(ValueError, match="tcp"):
+        camera_preset("gripper", pts)
+    with pytest.raises(ValueError, match="unknown camera preset"):
+        camera_preset("fisheye", pts)
+
+
+def test_default_rollout_and_badges():
+    from app.ui import default_rollout, outcome_badge
+
+    rolls = [{"id": "ra", "steering": {"enabled": True, "num_samples": 8}}, {"id": "rb", "steering": {"enabled": False}},
+             {"id": "rc", "steering": {"enabled": True, "num_samples": 1}}]
+    assert default_rollout(rolls) == "ra"  # the steered K > 1 rollout, not the newest
+    assert default_rollout(rolls[1:]) == "rc" and default_rollout([]) is None
+    assert "fail" in outcome_badge({"success": False, "final_distance": 0.2})
+    assert "success" in outcome_badge({"success": True})
+    assert "improved" in outcome_badge({"success": None, "final_distance": 0.1, "initial_distance": 0.2})
+    assert "not improved" in outcome_badge({"final_distance": 0.3, "initial_distance": 0.2})
+
+
+@pytest.fixture(scope="module")
+def scene():
+    import viser
+
+    from app.testing import free_port
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    yield server.scene
+    server.stop()
+
+
+def test_layers_and_future_colours_on_a_viser_scene(scene):
+    from app.scene import SceneView
+
+    v = SceneView(scene, root="/t", robot_meshes=False)
+    v.setup("rope", [{"type": "box", "half_extents": [0.01, 0.01, 0.01], "position": [0.5, 0, 0.1]}], np.array([[0.3, -0.3, 0], [0.7, 0.3, 0.4]]), 0.005)
+    v.show_particles(np.zeros((4, 3)))
+    K, N, R = 3, 4, 5
+    rc = np.zeros((K, R), bool)
+    rc[2, 1:3] = True
+    sc = np.zeros((K, N), bool)
+    sc[1, 0] = True
+    v.show_futures(np.zeros((K, N, 3)), sc, 0, np.zeros((K, R, 3)), robot_collide=rc, robot_points="all")
+    col = np.asarray(v._nodes["future/robot_2"].colors)
+    assert (col[1:3] == COLLIDE_RGB).all() and (col[[0, 3, 4]] == FUTURE_RGB).all()
+    assert (np.asarray(v._nodes["future/robot_0"].colors) == CHOSEN_RGB).all()
+    assert (np.asarray(v._nodes["future/scene_1"].colors)[0] == COLLIDE_RGB).all()
+    # "colliding" mode (with the ghost): only the colliding robot points, all red
+    v.show_futures(np.zeros((K, N, 3)), sc, 0, np.zeros((K, R, 3)), robot_collide=rc, robot_points="colliding")
+    assert "future/robot_0" not in v._nodes and len(v._nodes["future/robot_2"].points) == 2
+    v.show_futures(np.zeros((K, N, 3)), sc, 0, np.zeros((K, R, 3)), robot_collide=rc, isolate=1)
+    assert [k for k in v._nodes if k.startswith("future/scene")] == ["future/scene_1"]
+    # layers: hidden now and for nodes made later; other layers untouched
+    v.set_layer("futures", False)
+    assert not v.visible_nodes()["future/scene_1"] and v.visible_nodes()["particles"]
+    v.show_futures(np.zeros((K, N, 3)), sc, 0)
+    assert not any(vis for k, vis in v.visible_nodes().items() if k.startswith("future/"))
+    v.set_layer("obstacles", False)
+    assert not v.visible_nodes()["obstacle/0"]
+    v.set_layer("futures", True)
+    assert all(vis for k, vis in v.visible_nodes().items() if k.startswith("future/"))
+    with pytest.raises(ValueError, match="unknown layer"):
+        v.set_layer("sky", False)
+
+
+def test_ghost_ik_recovers_known_joints_and_draws_batched_meshes(scene):
+    import torch
+
+    from app import ghost
+    from app.scene import SceneView
+
+    gs = ghost.solver("gripper")
+    home = gs.model.home_q.numpy()
+    q_true = np.stack([home + d for d in (np.zeros(8), np.r_[0.1, -0.05, 0.05, 0.08, 0, 0.1, 0, 0.0])]).astype(np.float32)
+    with torch.no_grad():
+        pts = gs.model.fk_points(torch.as_tensor(q_true)).numpy()
+    q = gs.solve(pts, home, key="t")
+    assert np.abs(gs.fk_points(q) - pts).max() < 2e-3
+    assert gs.solve(pts + 1.0, home, key="t") is q  # cached by key
+    with pytest.raises(ValueError, match="points must be"):
+        gs.solve(pts[:, :10], home)
+    poses = gs.link_poses(q)
+    v = SceneView(scene, root="/g")
+    v.show_ghost("gripper", {"panda_hand": poses["panda_hand"], "panda_link3": poses["panda_link3"][:1]},
+                 {"panda_hand": np.array([COLLIDE_RGB, CHOSEN_RGB], np.uint8)})
+    h = v._nodes["ghost/panda_hand"]
+    assert h.batched_positions.shape == (2, 3) and np.allclose(h.batched_positions, poses["panda_hand"][:, :3, 3], atol=1e-5)
+    assert tuple(h.batched_colors[0]) == COLLIDE_RGB and h.opacity < 1
+    v.show_ghost("gripper", {"panda_hand": poses["panda_hand"][:1]})
+    assert "ghost/panda_link3" not in v._nodes and len(v._nodes["ghost/panda_hand"].batched_positions) == 1
+    v.show_ghost("gripper", None)
+    assert not any(k.startswith("ghost/") for k in v._nodes)
