@@ -326,3 +326,8 @@ def test_train_method_flag_sets_the_ablations_and_stamps_the_checkpoint(tmp_path
         assert read_checkpoint_info(tmp_path / method / "checkpoint_last").method == method
     with pytest.raises(SystemExit):
         p.parse_args(["--data", "d", "--out", "o", "--method", "dp2"])
+    # DefWAM-partial on play data without camera visibility is refused
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "meta.json").write_text(json.dumps({"env_config": {"partial": False}}))
+    with pytest.raises(ValueError, match="datagen --partial"):
+        dispatch_method(p.parse_args(["--data", str(tmp_path / "full"), "--out", "o", "--method", "defwam-partial"]))

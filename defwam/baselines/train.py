@@ -608,7 +608,23 @@ def dispatch_method(args):
         args.robot_only_loss = True
     if method == "defwam-partial":
         args.visible_only = True
+        _require_partial_data(getattr(args, "data", None))
     return None
+
+
+def _require_partial_data(root) -> None:
+    """DefWAM-partial needs play data recorded with camera visibility (``defwam datagen --partial``); on a
+    dataset without it ``--visible-only`` would silently train on full views."""
+    import json
+    from pathlib import Path
+
+    meta = Path(root or "") / "meta.json"
+    if not meta.is_file():
+        return  # a missing dataset is reported by the trainer
+    env = (json.loads(meta.read_text()).get("env_config") or {})
+    if not env.get("partial", False):
+        raise ValueError(f"--method defwam-partial: {root} has no partial-view visibility (generate it with "
+                         "`defwam datagen --partial`)")
 
 
 def stamp_checkpoints(out_dir, args) -> None:
