@@ -596,6 +596,10 @@ def _survive(sessions, ck, tmpdir):
         r = s1.api.put(f"/api/sessions/{sid}/goal", content=(b" " * 64_000 for _ in range(20)),
                        headers={"content-type": "application/json"})  # chunked, 1.28 MB
         assert r.status_code == 413, r.text
+        with socket.create_connection(("127.0.0.1", s1.api_port), timeout=30) as so:  # 143 MB announced: refused at once
+            so.sendall(f"PUT /api/sessions/{sid}/goal HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                       f"Content-Length: {143 * 10**6}\r\n\r\n{{\"points\": [".encode())
+            assert so.recv(4096).split(b"\r\n", 1)[0].split()[1] == b"413"
         long_job = s1.api.post("/api/rollouts", json={"session_id": sid, "max_steps": 2000}).json()["job_ids"][0]
         s1.wait(long_job, states=("running",))
         t0 = time.time()
