@@ -136,9 +136,11 @@ class Guard:
             ok = bool(oh) and (oh == host or (not self.any_host and oh in self.hosts))
             if not ok:
                 return 403, f"cross-origin request from {origin[:100]!r} refused (Origin must be one of this server's hosts)", False
-        if self.token is None or (not websocket and path in PUBLIC_PATHS):
+        if self.token is None:
             return 0, "", False
         good, from_query = self._token_ok(headers, query)
+        if not websocket and path in PUBLIC_PATHS:  # open to all; /docs?token=... still sets the cookie for its calls
+            return 0, "", good and from_query
         if not good:
             return 401, ("missing or wrong access token: send 'Authorization: Bearer <token>' or open the URL with "
                          "?token=<token> (printed by defwam serve)"), False

@@ -88,6 +88,10 @@ def bind_socket(host: str, port: int):
 
 
 def _url(host: str, port: int, path: str = "/", token: str | None = None) -> str:
+    if host in ("0.0.0.0", "::", ""):  # a wildcard bind: name this machine (an allowed Host)
+        import socket
+
+        host = socket.gethostname()
     h = f"[{host}]" if ":" in host else host
     return f"http://{h}:{port}{path}" + (f"?token={token}" if token else "")
 

@@ -407,6 +407,9 @@ def test_host_origin_and_token_checks(svc):
     guard = Guard("0.0.0.0", token="s3cret-token", allow_hosts=["inspector.lab"])
     with TestClient(create_app(svc, guard=guard), base_url="http://inspector.lab") as c:
         assert c.get("/api/health").status_code == 200  # public
+        assert c.get("/docs").status_code == 200 and "set-cookie" not in c.get("/docs").headers
+        assert "defwam_token=s3cret-token" in c.get("/docs", params={"token": "s3cret-token"}).headers["set-cookie"]
+        c.cookies.clear()
         assert c.get("/openapi.json").json()["components"]["securitySchemes"]["token"]["scheme"] == "bearer"
         r = c.get("/api/sessions")
         assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
