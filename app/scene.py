@@ -34,6 +34,9 @@ FINAL_RGB = (245, 140, 20)
 COMPARE_RGB = (0, 150, 150)
 GHOST_OPACITY = 0.35
 
+NEAR_DEFAULT = 0.01
+"""viser's default near clipping plane (metres)."""
+
 LAYERS = ("robot", "scene", "goal", "obstacles", "futures", "ghost", "table", "compare")
 """Layer names of :meth:`SceneView.set_layer`."""
 
@@ -53,10 +56,12 @@ def layer_of(key: str) -> str:
             "workspace": "table", "compare": "compare"}.get(head, "scene")
 
 
-def camera_preset(name: str, points: np.ndarray, *, fov_deg: float = 50.0, tcp=None, margin: float = 1.25) -> dict:
+def camera_preset(name: str, points: np.ndarray, *, fov_deg: float = 50.0, tcp=None, margin: float = 1.4) -> dict:
     """Camera ``{position, look_at}`` (metres) for preset ``name`` framing ``points (N, 3)``.
 
-    ``top``: straight down onto the points' centre; ``side``: level, from -y; ``frame``: the default oblique
+    ``top``: straight down onto the points' centre, with ``near`` (the near clipping plane,
+    metres from the camera) just above the points' highest z, so the arm over the workspace is cut away;
+    ``side``: level, from -y; ``frame``: the default oblique
     view direction, far enough that the points' bounding sphere fills the view; ``gripper``: looking at
     ``tcp (3,)`` from the oblique direction, close up.
     """
@@ -70,8 +75,12 @@ def camera_preset(name: str, points: np.ndarray, *, fov_deg: float = 50.0, tcp=N
     dist = margin * r / np.tan(np.radians(fov_deg) / 2)
     oblique = np.array([0.9, -0.47, 0.28]) - np.array([0.5, 0.02, 0.1])
     oblique /= np.linalg.norm(oblique)
+    near = NEAR_DEFAULT
     if name == "top":
+        # the near clipping plane just above the highest point of interest: a cutaway that removes the arm
+        # over the workspace (it would hide the rope / sand / goal from straight above)
         pos = c + np.array([-1e-3, 0.0, dist])  # a hair off vertical: orbit controls need a defined azimuth
+        near = max(dist - (hi[2] - c[2]) - 0.06, NEAR_DEFAULT)
     elif name == "side":
         pos = c + np.array([0.0, -dist, 0.02])
     elif name == "frame":
@@ -80,10 +89,11 @@ def camera_preset(name: str, points: np.ndarray, *, fov_deg: float = 50.0, tcp=N
         if tcp is None:
             raise ValueError("camera preset 'gripper' needs the tcp position")
         c = np.asarray(tcp, dtype=np.float64).reshape(3)
-        pos = c + oblique * 0.35
+        above = np.array([0.55, -0.6, 0.58]) / np.linalg.norm([0.55, -0.6, 0.58])  # higher than the arm's elbow
+        pos = c + above * 0.6
     else:
         raise ValueError(f"unknown camera preset {name!r}; choose top, side, frame or gripper")
-    return {"position": pos.tolist(), "look_at": c.tolist()}
+    return {"position": pos.tolist(), "look_at": c.tolist(), "near": float(near)}
 
 
 def _wxyz_from_matrix(R: np.ndarray) -> np.ndarray:

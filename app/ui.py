@@ -40,6 +40,7 @@ NO_COMPARE = "(none)"
 ALL_SAMPLES = "all samples"
 ROBOT_FUTURE_MODES = ("ghost robot (IK meshes)", "predicted points", "off")
 CAMERA_PRESETS = ("Top", "Side", "Frame", "Gripper")
+TRANSPORT = ("«", "‹", "play/pause", "›", "»")  # first, back one, play/pause, forward one, last
 LAYER_LABELS = {"robot": "Robot", "scene": "Rope / sand", "goal": "Goal", "obstacles": "Obstacles",
                 "futures": "Imagined futures", "ghost": "Ghosted robot", "table": "Table + workspace",
                 "compare": "Comparison overlays"}
@@ -162,6 +163,11 @@ class ClientUI:
     def _build_gui(self) -> None:
         gui = self.client.gui
         gui.configure_theme(control_width="large", dark_mode=False)
+        try:  # docked, the panel no longer covers the middle of the view (where the camera presets aim)
+            gui.main_panel.dock_right()
+            gui.main_panel.set_width(400)
+        except Exception:  # noqa: BLE001 - placement is cosmetic
+            pass
         gui.add_markdown("**DefWAM inspector** — author a goal, launch a rollout, scrub imagined futures. "
                          f"Goal: <span style='color:{_HEX_GOAL}'>■ magenta</span>, futures: pale / "
                          "<span style='color:#eb1e1e'>■ colliding</span> / <span style='color:#14be3c'>■ chosen</span>.")
@@ -255,7 +261,7 @@ class ClientUI:
             self.sl_step = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0, disabled=True,
                                           hint="click the track or a mark (steps whose imagined futures collide) to jump")
             self.sl_step.on_update(lambda e: (self._note_slider_key(e), self._safe(self._on_step)))
-            self.btn_transport = gui.add_button_group("Playback", ("⏮", "◀", "⏯", "▶", "⏭"))
+            self.btn_transport = gui.add_button_group("Playback", TRANSPORT)
             self.btn_transport.on_click(lambda e: self._safe(self._on_transport, e.target.value))
             self.cb_play = gui.add_checkbox("Playing", False)
             self.sl_fps = gui.add_slider("FPS", min=1, max=30, step=1, initial_value=8)
@@ -490,6 +496,7 @@ class ClientUI:
             cam.up_direction = (0.0, 0.0, 1.0)
             cam.position = tuple(out["position"])
             cam.look_at = tuple(out["look_at"])
+            cam.near = out["near"]  # the top view cuts the arm away with the near plane; others reset it
         if name != "gripper" and self.cb_follow.value:
             self.cb_follow.value = False
         self.status(f"camera: {name}")
@@ -561,7 +568,7 @@ class ClientUI:
                 self.sl_step.max = max(n - 1, 1)
                 self.sl_step.value = 0
                 self.sl_step.disabled = False
-                _set_marks(self.sl_step, tuple((s, "✕") for s in timeline.collision_marks(arrays)[:12]))
+                _set_marks(self.sl_step, tuple(timeline.collision_marks(arrays)[:24]))
                 F = timeline.imagination_frames(arrays)
                 self.sl_imag.max = max(F - 1, 1)
                 self.sl_imag.value = min(self.sl_imag.value, max(F - 1, 0))
@@ -687,15 +694,16 @@ class ClientUI:
         self.cb_play.value = not bool(self.cb_play.value)
 
     def _on_transport(self, which: str) -> None:
-        if which == "⏯":
+        first, back, play, fwd, last = TRANSPORT
+        if which == play:
             self._toggle_play()
-        elif which == "◀":
+        elif which == back:
             self._step_by(-1)
-        elif which == "▶":
+        elif which == fwd:
             self._step_by(1)
-        elif which == "⏮" and self.record is not None:
+        elif which == first and self.record is not None:
             self.sl_step.value = 0
-        elif which == "⏭" and self.record is not None:
+        elif which == last and self.record is not None:
             self.sl_step.value = int(self.sl_step.max)
 
     def _on_launch(self) -> None:

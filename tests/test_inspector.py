@@ -121,21 +121,28 @@ def test_default_rollout_is_the_steered_one_and_collisions_are_red_with_agreeing
     k = int(np.argmax(here))
     cu.dd_sample.value = cu.dd_sample.options[k + 1]
     assert set(cu.view._nodes) >= {f"future/robot_{k}"} and f"future/robot_{(k + 1) % len(here)}" not in cu.view._nodes
-    cu.camera_preset("gripper")
-    page.get_by_role("tab", name="Inspect").click()
+    hit = cu.futures.robot[k][cu.futures.robot_collide[k]].mean(0)
+    with cu.client.atomic():  # look at the collision from above the peg, robot hidden (it would occlude)
+        cu.client.camera.look_at = tuple(hit)
+        cu.client.camera.position = tuple(hit + np.array([0.15, -0.2, 0.25]))
+    cu.cb_layers["robot"].value = False
+    cu.cb_legend.value = False  # (its swatches are red too)
 
     def red_px():
-        page.wait_for_timeout(600)
+        page.wait_for_timeout(800)
         from PIL import Image
         import io
 
-        img = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(int)
+        img = np.asarray(Image.open(io.BytesIO(page.locator("canvas").first.screenshot())).convert("RGB")).astype(int)
+        img[-100:, :100] = 255  # the orientation gizmo's red x axis
         return int((np.abs(img - np.array(COLLIDE_RGB)).max(-1) < 30).sum())
 
     on = red_px()
     cu.cb_layers["futures"].value = False
     off = red_px()
     cu.cb_layers["futures"].value = True
+    cu.cb_layers["robot"].value = True
+    cu.cb_legend.value = True
     assert on > off + 15, (on, off)
     cu.dd_sample.value = "all samples"
 

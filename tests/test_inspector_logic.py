@@ -94,6 +94,8 @@ def test_camera_presets_frame_the_points():
     top = camera_preset("top", pts)
     p, c = np.array(top["position"]), np.array(top["look_at"])
     assert p[2] - c[2] > 0.3 and np.linalg.norm((p - c)[:2]) < 0.01
+    # the near plane clips everything more than ~6 cm above the highest point (the arm), nothing below it
+    assert p[2] - top["near"] == pytest.approx(pts[:, 2].max() + 0.06, abs=1e-6)
     side = camera_preset("side", pts)
     assert abs(side["position"][2] - side["look_at"][2]) < 0.05 and side["position"][1] < side["look_at"][1] - 0.3
     fr = camera_preset("frame", pts, fov_deg=50.0)
@@ -102,7 +104,7 @@ def test_camera_presets_frame_the_points():
     ang = np.degrees(np.arccos(((pts - p) / np.linalg.norm(pts - p, axis=1, keepdims=True)) @ fwd))
     assert ang.max() < 25.0  # every point inside the vertical half-angle
     g = camera_preset("gripper", pts, tcp=(0.5, 0.0, 0.2))
-    assert np.allclose(g["look_at"], [0.5, 0.0, 0.2]) and np.linalg.norm(np.subtract(g["position"], g["look_at"])) < 0.5
+    assert np.allclose(g["look_at"], [0.5, 0.0, 0.2]) and np.linalg.norm(np.subtract(g["position"], g["look_at"])) < 0.8
     with pytest.raises(ValueError, match="tcp"):
         camera_preset("gripper", pts)
     with pytest.raises(ValueError, match="unknown camera preset"):
