@@ -12,15 +12,14 @@ worker thread, the job queue is bounded (429 with ``Retry-After``). Every reques
 
 from __future__ import annotations
 
-import json
 import math
+import threading
 from typing import Literal
 
 from fastapi import Depends, FastAPI, File, Path, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
-from pydantic import ValidationError
 from pydantic.json_schema import models_json_schema
 from starlette.concurrency import run_in_threadpool
 
@@ -41,6 +40,7 @@ from app.schemas import (  # noqa: F401 - re-exported for callers of the old nam
     TaskName,
     Vec3,
     check_ply_header,
+    parse_json_body,
 )
 from app.schemas import _ID_DOC
 from app.service import Conflict, QueueFull, RendererUnavailable, Service, ServiceError
@@ -52,18 +52,52 @@ MAX_UPLOAD_BYTES = 64 * 1024 * 1024
 """Default cap on goal file uploads (multipart)."""
 
 
-def _parse_body(model, raw: bytes):
-    """JSON bytes -> ``model`` (run in a worker thread); problems raise :class:`RequestValidationError`."""
-    try:
-        obj = json.loads(raw) if raw else None
-    except (ValueError, RecursionError) as exc:
-        raise RequestValidationError([{"type": "json_invalid", "loc": ("body",), "msg": f"invalid JSON: {exc}"[:300]}]) from None
-    if obj is None:
-        raise RequestValidationError([{"type": "missing", "loc": ("body",), "msg": "a JSON object body is required"}])
-    try:
-        return model.model_validate(obj)
-    except ValidationError as exc:
-        raise RequestValidationError([dict(e, loc=("body", *e.get("loc", ()))) for e in exc.errors(include_url=False)]) from None
+LARGE_BODY_BYTES = 1 << 20
+"""JSON bodies from this size on are parsed in a separate parser process (the GIL stays free for the event loop)."""
+
+
+class BodyParser:
+    """Parses JSON bodies off the event loop: small ones in a worker thread, large ones (>= ``large_bytes``) in
+    one lazily started parser process (``spawn``), whose json.loads / validation cannot hold this process's
+    GIL. If the parser process cannot start or dies, bodies are parsed in threads from then on."""
+
+    def __init__(self, large_bytes: int | None = LARGE_BODY_BYTES) -> None:
+        self.large_bytes = large_bytes
+        self._pool = None
+        self._lock = threading.Lock()
+
+    def _executor(self):
+        with self._lock:
+            if self._pool is None:
+                import multiprocessing
+                from concurrent.futures import ProcessPoolExecutor
+
+                self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            return self._pool
+
+    async def parse(self, model, raw: bytes):
+        out = None
+        if self.large_bytes is not None and len(raw) >= self.large_bytes:
+            import asyncio
+            from concurrent.futures.process import BrokenProcessPool
+
+            try:
+                out = await asyncio.get_running_loop().run_in_executor(self._executor(), parse_json_body, model.__name__, raw)
+            except (BrokenProcessPool, OSError):  # no parser process here (e.g. a __main__ that cannot be re-imported)
+                with self._lock:
+                    self._pool, self.large_bytes = None, None  # threads from now on
+        if out is None:
+            out = await run_in_threadpool(parse_json_body, model.__name__, raw)
+        status, value = out
+        if status == "err":
+            raise RequestValidationError(value)
+        return value
+
+    def shutdown(self) -> None:
+        with self._lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
 
 
 def json_body(model):
@@ -71,7 +105,8 @@ def json_body(model):
 
     async def dep(request: Request):
         raw = await request.body()
-        return await run_in_threadpool(_parse_body, model, raw)
+        parser = getattr(request.app.state, "body_parser", None) or BodyParser(None)
+        return await parser.parse(model, raw)
 
     return Depends(dep)
 
@@ -94,7 +129,7 @@ def _cam(c: CameraIn | None) -> dict | None:
 
 
 def create_app(service: Service, *, guard: Guard | None | Literal[False] = None, max_body_bytes: int = MAX_BODY_BYTES,
-               max_upload_bytes: int = MAX_UPLOAD_BYTES) -> FastAPI:
+               max_upload_bytes: int = MAX_UPLOAD_BYTES, large_body_bytes: int | None = LARGE_BODY_BYTES) -> FastAPI:
     """The FastAPI application over ``service``.
 
     Args:
@@ -102,12 +137,16 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
             use behind another guard).
         max_body_bytes: cap on JSON bodies (413 beyond), checked before parsing.
         max_upload_bytes: cap on goal uploads (413 beyond).
+        large_body_bytes: JSON bodies from this size on are parsed in a parser process (None: always a thread).
     """
     if guard is None:
         guard = Guard("127.0.0.1")
+    parser = BodyParser(large_body_bytes)
     app = FastAPI(title="defwam inspector API", version="0.2.0", responses=ERROR_RESPONSES,
                   description="Sessions, batch rollouts and screenshots of the DefWAM inspector. Every refusal is a 4xx "
                               "with a `detail` message; 422 answers add per-field `errors`.")
+    app.state.body_parser = parser
+    app.router.on_shutdown.append(parser.shutdown)
     app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes, max_upload_bytes=max_upload_bytes)
     if guard:
         app.add_middleware(GuardMiddleware, guard=guard)  # added last = outermost: checked before the body is read

@@ -19,7 +19,7 @@ import math
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from app import goal_edit
 
@@ -232,6 +232,27 @@ class ScreenshotRequest(Strict):
 BODY_MODELS = (SessionCreate, SessionPatch, GoalPut, RolloutRequest, ScreenshotRequest)
 
 
+def parse_json_body(model_name: str, raw: bytes):
+    """JSON bytes -> ``("ok", model instance)`` or ``("err", [{"type", "loc", "msg"}])`` for the body model named
+    ``model_name`` (one of :data:`BODY_MODELS`). Pure and picklable both ways, so the API can run it in a
+    parser process (big bodies) or a worker thread; error entries carry no input (a refused 16 MB body is not
+    sent back)."""
+    import json
+
+    model = {m.__name__: m for m in BODY_MODELS}[model_name]
+    try:
+        obj = json.loads(raw) if raw else None
+    except (ValueError, RecursionError) as exc:
+        return "err", [{"type": "json_invalid", "loc": ("body",), "msg": f"invalid JSON: {exc}"[:300]}]
+    if obj is None:
+        return "err", [{"type": "missing", "loc": ("body",), "msg": "a JSON object body is required"}]
+    try:
+        return "ok", model.model_validate(obj)
+    except ValidationError as exc:
+        return "err", [{"type": e["type"], "loc": ("body", *e.get("loc", ())), "msg": e["msg"]}
+                       for e in exc.errors(include_url=False, include_input=False, include_context=False)[:50]]
+
+
 # ---------------------------------------------------------------------------------------------- scene_config
 def _is_number(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
@@ -407,4 +428,4 @@ def check_ply_header(name: str, data: bytes, max_points: int = goal_edit.MAX_POI
 
 __all__ = ["ErrorOut", "ValidationErrorOut", "FieldError", "ERROR_RESPONSES", "CameraIn", "GoalIn", "SessionCreate",
            "SessionPatch", "GoalPut", "SteeringIn", "RolloutRequest", "ScreenshotRequest", "BODY_MODELS",
-           "SceneConfigError", "validate_scene_config", "check_ply_header", "Vec3"]
+           "SceneConfigError", "validate_scene_config", "check_ply_header", "parse_json_body", "Vec3"]

@@ -204,6 +204,7 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--device", default="cpu")
     p.add_argument("--skip-threads", action="store_true")
+    p.add_argument("--only", default=None, help="comma list of store,body,queue,threads")
     args = p.parse_args()
     import torch
 
@@ -215,23 +216,30 @@ def main() -> int:
         ck = tmp / "ck"
         tiny_checkpoint(ck)
         res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu", "date": time.strftime("%Y-%m-%d")}
-        res["store"] = bench_store(args, tmp, ck)
-        res["body"] = bench_body(args, tmp, ck)
-        res["queue"] = bench_queue(args, tmp, ck)
-        if not args.skip_threads:
-            res["threads"] = bench_threads(args, tmp, ck)
+        only = set(args.only.split(",")) if args.only else {"store", "body", "queue", "threads"}
+        if args.skip_threads:
+            only.discard("threads")
+        for name, fn in (("store", bench_store), ("body", bench_body), ("queue", bench_queue), ("threads", bench_threads)):
+            if name in only:
+                res[name] = fn(args, tmp, ck)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    s, b, q = res["store"], res["body"], res["queue"]
-    rows = [("health, %d sessions (median ms)" % s["sessions"], s["health_ms"]),
-            ("GET /api/sessions, cached (median ms)", s["list_sessions_ms"]),
-            ("GET /api/sessions, first (ms)", s["list_first_ms"]),
-            (f"PUT {b['body_mb']} MiB goal ({b['points']} pts): status / s", f"{b['put_status']} / {b['put_s']}"),
-            ("health while it parses: median / max ms", f"{b['health_during_median_ms']} / {b['health_during_max_ms']}"),
-            ("server RSS before / after MiB", f"{b['rss_before_mb']} / {b['rss_after_mb']}"),
-            ("143 MB body: status / s", f"{b['huge_status']} / {b['huge_refused_s']}"),
-            ("jobs accepted before 429 (Retry-After s)", f"{q['accepted']} -> {q['then_status']} ({q['retry_after_s']})"),
-            ("GET /api/jobs?limit=1000 (kB)", q["jobs_list_kb"])]
+    rows = []
+    if "store" in res:
+        s = res["store"]
+        rows += [("health, %d sessions (median ms)" % s["sessions"], s["health_ms"]),
+                 ("GET /api/sessions, cached (median ms)", s["list_sessions_ms"]),
+                 ("GET /api/sessions, first (ms)", s["list_first_ms"])]
+    if "body" in res:
+        b = res["body"]
+        rows += [(f"PUT {b['body_mb']} MiB goal ({b['points']} pts): status / s", f"{b['put_status']} / {b['put_s']}"),
+                 ("health while it parses: median / max ms", f"{b['health_during_median_ms']} / {b['health_during_max_ms']}"),
+                 ("server RSS before / after MiB", f"{b['rss_before_mb']} / {b['rss_after_mb']}"),
+                 ("143 MB body: status / s", f"{b['huge_status']} / {b['huge_refused_s']}")]
+    if "queue" in res:
+        q = res["queue"]
+        rows += [("jobs accepted before 429 (Retry-After s)", f"{q['accepted']} -> {q['then_status']} ({q['retry_after_s']})"),
+                 ("GET /api/jobs?limit=1000 (kB)", q["jobs_list_kb"])]
     for k, v in res.get("threads", {}).items():
         rows.append((f"{args.steps}-step rope rollout, busy neighbour: {k} (s)", v))
     w = max(len(r[0]) for r in rows)
