@@ -9,7 +9,10 @@ For each preset x scale: a DefWAM (seeded init, train mode) on a synthetic batch
 on CUDA), (2) the time per phase from the ``record_function`` scopes of the backbone (``ptv3.*``: structure =
 per-batch serialization, neighbour maps and patch layouts; embed / cpe / attn / mlp / pool / unpool) and
 the model (``defwam.*``), and (3) forward vs backward vs optimizer wall time (measured without the profiler).
-``--trace DIR`` also writes a Chrome trace per case. The last line is one JSON object.
+``--trace DIR`` also writes a Chrome trace per case. ``--ablate`` adds a component split: the CPU time (process
+time; robust to other load) of forward + backward with, in turn, the patch attention replaced by its output
+projection, the xCPE conv by its centre tap (no rulebooks), the MLP by the identity, and the whole backbone by its
+input projection; the differences to the full step are the components' costs. The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -130,6 +133,63 @@ def profile_case(preset, scale, batch_size, steps, device, amp, top, trace_dir):
             "top_ops": top_ops}
 
 
+def ablate(preset, scale, batch_size, device, runs=4):
+    """CPU ms per forward + backward with components stubbed out (see the module docstring)."""
+    import defwam.model.attention as A
+    import defwam.model.ptv3 as P
+    import defwam.model.sparse_conv as S
+    from defwam.model import DefWAM, DefWAMConfig
+
+    spec_train = sys.modules.get("_bench_train")
+    batch = {k: v.to(device) for k, v in spec_train.synthetic_batch(scale, batch_size, 8, seed=0).items()}
+    torch.manual_seed(0)
+    model = DefWAM(DefWAMConfig(preset=preset, velocity_feature=True)).to(device).train()
+
+    def cpu_ms():
+        loss, _ = model.loss(batch)
+        loss.backward()
+        ts = []
+        for _ in range(runs):
+            _sync(device)
+            t0 = time.process_time()
+            loss, _ = model.loss(batch)
+            loss.backward()
+            _sync(device)
+            ts.append(1e3 * (time.process_time() - t0))
+        return statistics.median(ts)
+
+    def bb_stub(self, point, extra=None):
+        x = self.embed_proj(point.feat) + (0 if extra is None else extra)
+        point.feat = torch.nn.functional.pad(x, (0, self.out_channels - x.shape[1])) if self.out_channels > x.shape[1] else x[:, : self.out_channels]
+        return point
+
+    stubs = {
+        "attention": (A.SerializedAttention, "forward", lambda self, feat, point, oi: self.proj(feat)),
+        "sparse_conv+rulebook": (S.SubMConv3d, "forward", lambda self, feat, rb, mode=None: feat @ self.weight[self.weight.shape[0] // 2]),
+        "mlp": (P.MLP, "forward", lambda self, x: x),
+        "backbone": (P.PTv3, "forward", bb_stub),
+    }
+    out = {"full": cpu_ms()}
+    for name, (cls, attr, fn) in stubs.items():
+        orig = getattr(cls, attr)
+        orig_rb = P.build_rulebook
+        setattr(cls, attr, fn)
+        if name == "sparse_conv+rulebook":
+            P.build_rulebook = lambda g, b, k: None
+        try:
+            out[f"without {name}"] = cpu_ms()
+        finally:
+            setattr(cls, attr, orig)
+            P.build_rulebook = orig_rb
+    full = out["full"]
+    print(f"\n## ablation {preset} @ {scale}, batch {batch_size}: CPU ms per forward + backward (median of {runs})")
+    print(f"{'variant':30} {'cpu ms':>8} {'component ms':>12} {'share':>6}")
+    for k, v in out.items():
+        comp = full - v
+        print(f"{k:30} {v:>8.1f} {('' if k == 'full' else f'{comp:.1f}'):>12} {('' if k == 'full' else f'{100 * comp / full:.0f}%'):>6}")
+    return {k: round(v, 2) for k, v in out.items()}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cpu")
@@ -141,6 +201,7 @@ def main(argv=None) -> int:
     p.add_argument("--amp", action="store_true", help="bf16 autocast (CUDA only)")
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--trace", default=None, help="directory for Chrome traces")
+    p.add_argument("--ablate", action="store_true", help="also print the component split (CPU time)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -149,7 +210,10 @@ def main(argv=None) -> int:
     results = []
     for preset in [s for s in args.presets.split(",") if s]:
         for scale in [s for s in args.scales.split(",") if s]:
-            results.append(profile_case(preset, scale, args.batch, args.steps, device, args.amp, args.top, args.trace))
+            r = profile_case(preset, scale, args.batch, args.steps, device, args.amp, args.top, args.trace)
+            if args.ablate:
+                r["ablation_cpu_ms"] = ablate(preset, scale, args.batch, device)
+            results.append(r)
     print(json.dumps({"bench": "profile", "device": str(device), "torch": torch.__version__, "results": results}))
     return 0
 
