@@ -254,6 +254,17 @@ def test_body_caps_before_parsing(svc):
         r = c.put(f"/api/sessions/{sid}/goal", content=b"{", headers={"content-type": "application/json"})
         assert r.status_code == 422 and "invalid JSON" in r.json()["detail"]
         assert c.put(f"/api/sessions/{sid}/goal", json={"points": [[0.5, 0.0, 0.01]] * N_ROPE}).status_code == 200
+    app = create_app(svc, large_body_bytes=1000)  # every body here goes to the parser process
+    with TestClient(app, base_url=BASE) as c:
+        sid = _session(c)
+        pts = [[0.5, 0.01 * (i % 7), 0.01] for i in range(N_ROPE)]
+        r = c.put(f"/api/sessions/{sid}/goal", json={"points": pts, "name": "via-process"})
+        assert r.status_code == 200 and r.json()["goal_name"] == "via-process", r.text
+        assert np.allclose(c.get(f"/api/sessions/{sid}/goal").json()["points"], pts)
+        r = c.put(f"/api/sessions/{sid}/goal", json={"points": pts + [[0, 0]]})
+        assert r.status_code == 422 and "points.80" in r.json()["detail"], r.text
+        parser = app.state.body_parser
+        assert parser._pool is not None and parser.large_bytes == 1000  # the process did it (no fallback)
 
 
 def test_queue_limit_429_with_retry_after(dirs, backend):
