@@ -775,7 +775,7 @@ class ClientUI:
         jobs.sort(key=lambda j: j["created"], reverse=True)
         rows = []
         for j in jobs[:10]:
-            col = {"done": "#14a03c", "failed": "#d22", "cancelled": "#888", "running": "#1c6fd1", "queued": "#b07000"}[j["status"]]
+            col = {"done": "#14a03c", "failed": "#d22", "cancelled": "#888", "running": "#1c6fd1", "queued": "#b07000"}.get(j["status"], "#444")
             err = f"<br><span style='color:#d22'>{_esc(j['error'])}</span>" if j.get("error") else ""
             res = f" → {j['rollout_id']}" if j.get("rollout_id") else ""
             rows.append(f"<tr><td><code>{j['id']}</code></td><td style='color:{col};font-weight:600'>{j['status']}</td>"
