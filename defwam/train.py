@@ -318,7 +318,7 @@ def train_step(model, opt, device, amp: bool = False, compile: bool = False, gra
             loss, parts = loss_fn(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        gn = torch.nn.utils.clip_grad_norm_(params, clip, foreach=True)
+        gn = torch.nn.utils.clip_grad_norm_(params, clip)  # foreach by default on CUDA
         opt.step()
         return loss.detach(), parts, gn.detach()
 
