@@ -104,8 +104,6 @@ def test_two_process_gloo_equals_single_process_and_resumes(tmp_path):
     a = load_file(str(single / "checkpoint_last" / "model.safetensors"))
     b = load_file(str(ddp / "checkpoint_last" / "model.safetensors"))
     assert a.keys() == b.keys()
-    moved = 0
-    init = None
     for k in a:
         torch.testing.assert_close(b[k], a[k], rtol=1e-4, atol=1e-5, msg=lambda m: f"{k}: {m}")
     # the parameters did move (the comparison is not between two untouched initialisations)
