@@ -879,6 +879,46 @@ class Service:
         """Stop the job pool: running jobs are interrupted and re-queued on disk (resumed by the next start)."""
         self.jobs.shutdown(timeout=timeout)
 
+    # --- inspector (issue 17) ---
+    def session_jobs(self, sid: str, limit: int = 20) -> list[dict]:
+        """Public records of the jobs of session ``sid`` (queued, running and finished ones), newest first."""
+        jobs = [j.public() for j in self.jobs.list() if j.spec.session_id == sid]
+        jobs.sort(key=lambda j: j.get("created") or 0.0, reverse=True)
+        return jobs[: max(int(limit), 0)]
+
+    def checkpoint_card(self, task: str, name: str | None = None) -> dict | None:
+        """What the inspector shows next to a checkpoint's name: ``{name, task, step, val, best_val, eval}``
+        from its config.json (training step, validation losses) and, when shipped beside it, ``eval.json``
+        (evaluation numbers, e.g. ``{"success_rate": ..., "l2": ...}``); None if there is no such checkpoint."""
+        import json
+
+        cks = self.checkpoints(task)
+        ck = cks[0] if (name in (None, "", "newest") and cks) else next((c for c in cks if c["name"] == name), None)
+        if ck is None:
+            return None
+        d = Path(ck["path"])
+        out = {"name": ck["name"], "task": ck.get("task"), "step": None, "val": None, "best_val": None, "eval": None}
+
+        def read(p: Path):
+            if not p.is_file() or p.stat().st_size > 4_000_000:
+                return None
+            try:
+                return json.loads(p.read_text())
+            except (OSError, ValueError):
+                return None
+
+        cfg = read(d / "config.json") or {}
+        for k in ("step", "val", "best_val"):
+            v = cfg.get(k)
+            if isinstance(v, (int, float)) and np.isfinite(v):
+                out[k] = v
+            elif isinstance(v, dict):
+                out[k] = {kk: vv for kk, vv in v.items() if isinstance(vv, (int, float)) and np.isfinite(vv)}
+        ev = read(d / "eval.json")
+        if isinstance(ev, dict):
+            out["eval"] = {k: v for k, v in ev.items() if isinstance(v, (int, float, str, bool))}
+        return out
+
 
 def _safe_name(name: str) -> bool:
     import re

@@ -434,17 +434,29 @@ class ClientUI:
         return self.initial_goal_name if self.history.label == "initial" else self.history.label
 
     def _show_checkpoint_info(self) -> None:
+        """The checkpoint's training step and validation numbers (and shipped eval numbers) beside its name."""
         if self._building or not self.meta:
             return
-        cks = self.service.checkpoints(self.meta["task"])
-        name = self.dd_ckpt.value
-        ck = cks[0] if (name == "newest" and cks) else next((c for c in cks if c["name"] == name), None)
-        if ck is None:
+        card = self.service.checkpoint_card(self.meta["task"], self.dd_ckpt.value)
+        if card is None:
             self.md_ckpt.content = "_no checkpoint for this task_"
             return
-        ev = ck.get("eval") or ck.get("metrics") or {}
-        nums = " · ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in list(ev.items())[:4]) if isinstance(ev, dict) else ""
-        self.md_ckpt.content = f"checkpoint `{ck['name']}`" + (f" · shipped eval: {nums}" if nums else " · no eval numbers shipped")
+        parts = [f"checkpoint `{card['name']}`"]
+        if card.get("step") is not None:
+            parts.append(f"trained {card['step']} steps")
+        val = card.get("val")
+        if isinstance(val, dict):
+            nums = [f"{k} {val[k]:.4f} m" for k in ("robot_l2", "scene_l2") if k in val]
+            if "loss" in val:
+                nums.insert(0, f"loss {val['loss']:.3f}")
+            if nums:
+                parts.append("validation: " + ", ".join(nums))
+        ev = card.get("eval")
+        if ev:
+            parts.append("eval: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in list(ev.items())[:5]))
+        else:
+            parts.append("no eval numbers shipped with it")
+        self.md_ckpt.content = " · ".join(parts)
 
     def _set_camera(self, cam: dict | None) -> None:
         """Point this client's camera as in ``cam`` (after the browser reported its first camera state,
@@ -771,8 +783,7 @@ class ClientUI:
         """The job queue / history of this session: status, progress, errors (newest first)."""
         if self.sid is None:
             return
-        jobs = [j.public() for j in self.service.jobs.list() if j.spec.session_id == self.sid]
-        jobs.sort(key=lambda j: j["created"], reverse=True)
+        jobs = self.service.session_jobs(self.sid, limit=50)
         rows = []
         for j in jobs[:10]:
             col = {"done": "#14a03c", "failed": "#d22", "cancelled": "#888", "running": "#1c6fd1", "queued": "#b07000"}.get(j["status"], "#444")

@@ -62,6 +62,17 @@ def ui(tmp_path_factory):
     svc.shutdown()
 
 
+def _shot(page, name: str) -> None:
+    """With DEFWAM_INSPECTOR_SHOTS=<dir>, keep a page screenshot (README material)."""
+    import os
+
+    d = os.environ.get("DEFWAM_INSPECTOR_SHOTS")
+    if d:
+        Path(d).mkdir(parents=True, exist_ok=True)
+        page.wait_for_timeout(1500)
+        page.screenshot(path=str(Path(d) / f"{name}.png"))
+
+
 def _steered(svc, sid):
     return next(r for r in svc.get_session(sid)["rollouts"] if (r.get("steering") or {}).get("enabled"))
 
@@ -138,6 +149,7 @@ def test_default_rollout_is_the_steered_one_and_collisions_are_red_with_agreeing
         return int((np.abs(img - np.array(COLLIDE_RGB)).max(-1) < 30).sum())
 
     on = red_px()
+    _shot(page, "inspector-collisions")
     cu.cb_layers["futures"].value = False
     off = red_px()
     cu.cb_layers["futures"].value = True
@@ -171,6 +183,8 @@ def test_ghosted_robot_future(ui):
     assert cu.ghost_error is not None and cu.ghost_error < 0.03, cu.ghost_error
     # a colliding sample's ghost is red
     cu.sl_imag.value = f
+    cu.camera_preset("frame")
+    _shot(page, "inspector-ghost")
     cols = np.asarray(cu.view._nodes["ghost/panda_hand"].batched_colors)
     for k in range(K):
         want = COLLIDE_RGB if cu.futures.frame_counts[k] > 0 else (CHOSEN_RGB if k == fut.chosen else FUTURE_RGB)
@@ -256,6 +270,9 @@ def test_compare_two_rollouts(ui):
     assert np.allclose(np.asarray(cu.view._nodes["compare/final"].points), cu.record["scene_points"][-1], atol=2e-3)
     assert np.allclose(np.asarray(cu.view._nodes["compare/start"].points), cu.record["scene_points"][0], atol=2e-3)
     page.get_by_role("tab", name="Inspect").click()
+    cu.camera_preset("top")
+    page.locator("table.defwam-compare").scroll_into_view_if_needed()
+    _shot(page, "inspector-compare")
     txt = page.locator("table.defwam-compare").inner_text()
     assert cu.rollout_id in txt and other["id"] in txt and txt.count("fail") + txt.count("success") == 2
     assert len(cu.plot.data) == 4  # the compared rollout's distance curve too
@@ -285,6 +302,7 @@ def test_stale_state_jobs_and_downloads(ui):
     cu.cb_sculpt.value = False
     cu._safe(cu._on_undo)  # back to the preset
     assert cu.goal_name() == preset
+    assert "checkpoint `tiny-rope`" in cu.md_ckpt.content and "no eval numbers" in cu.md_ckpt.content
     cu.sl_steps.value = 2
     cu.sl_k.value = 2
     cu.sl_depth.value = 1

@@ -196,3 +196,24 @@ def test_ghost_ik_recovers_known_joints_and_draws_batched_meshes(scene):
     assert "ghost/panda_link3" not in v._nodes and len(v._nodes["ghost/panda_hand"].batched_positions) == 1
     v.show_ghost("gripper", None)
     assert not any(k.startswith("ghost/") for k in v._nodes)
+
+
+def test_checkpoint_card_reads_the_shipped_checkpoint(tmp_path):
+    from app.service import Service
+    from app.testing import ROOT
+
+    ck = ROOT / "static" / "checkpoints"
+    if not (ck / "rope-hang" / "config.json").exists():
+        pytest.skip("no shipped rope-hang checkpoint")
+    svc = Service(tmp_path / "sessions", ck)
+    try:
+        card = svc.checkpoint_card("rope-hang")
+        import json
+
+        cfg = json.loads((ck / card["name"] / "config.json").read_text())
+        assert card["task"] == "rope-hang" and card["step"] == cfg["step"]
+        assert card["val"]["robot_l2"] == pytest.approx(cfg["val"]["robot_l2"])
+        assert svc.checkpoint_card("rope-hang", "no-such-checkpoint") is None
+        assert svc.session_jobs("nothing") == []
+    finally:
+        svc.shutdown()
