@@ -278,6 +278,8 @@ class ClientUI:
             self.sl_imag.on_update(lambda e: (self._note_slider_key(e), self._safe(self.redraw, False)))
             self.dd_sample = gui.add_dropdown("Isolate sample", (ALL_SAMPLES,))
             self.dd_sample.on_update(lambda _e: self._safe(self.redraw, False))
+            self.btn_samples = gui.add_button_group("Samples", ("all",))
+            self.btn_samples.on_click(lambda e: self._safe(self.isolate, e.target.value))
             self.btn_first_collision = gui.add_button("Jump to the sample's first collision")
             self.btn_first_collision.on_click(lambda _e: self._safe(self._on_first_collision))
             self.md_inspect = gui.add_markdown("")
@@ -921,6 +923,9 @@ class ClientUI:
                 self.dd_sample.value = opts[keep + 1] if keep is not None else ALL_SAMPLES
             finally:
                 self._building = False
+        names = ("all",) + tuple(str(k) for k in range(K))
+        if tuple(self.btn_samples.options) != names:
+            self.btn_samples.options = names
         iso = self._isolated(K)
         mode = self.dd_robot_future.value
         ghost = mode == ROBOT_FUTURE_MODES[0]
@@ -941,6 +946,17 @@ class ClientUI:
             f"**{ncol} sample(s) colliding at this frame** · collisions per sample (all frames): {cc}")
         self.html_samples.content = self._samples_table(fut, iso)
 
+    def isolate(self, which: str | int | None) -> None:
+        """Show only sample ``which`` (an index, or "all" / None for every sample)."""
+        opts = tuple(self.dd_sample.options)
+        if which in (None, "all", ALL_SAMPLES):
+            self.dd_sample.value = ALL_SAMPLES
+            return
+        k = int(which)
+        if not 0 <= k < len(opts) - 1:
+            raise ServiceError(f"no sample {k} here (K={len(opts) - 1})")
+        self.dd_sample.value = opts[k + 1]
+
     def _samples_table(self, fut: timeline.Futures, iso: int | None) -> str:
         rows = []
         for k in range(len(fut.scene)):
@@ -953,7 +969,7 @@ class ClientUI:
         return ("<table class='defwam-samples' style='font-size:12px;width:100%'><tr><th>sample</th><th>here</th><th>total</th>"
                 "<th>1st hit</th><th>why</th></tr>" + "".join(rows) + "</table>"
                 "<div style='font-size:11px;color:#666'>here: colliding points at this frame · total: over all D×H frames "
-                "(the steering criterion) · 1st hit: first colliding imagination frame · isolate one above</div>")
+                "(the steering criterion) · 1st hit: first colliding imagination frame · click a sample above to isolate it</div>")
 
     def _kind(self) -> str:
         task = self.meta["task"] if self.meta else "rope"

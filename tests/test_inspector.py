@@ -130,7 +130,8 @@ def test_default_rollout_is_the_steered_one_and_collisions_are_red_with_agreeing
         assert cells[0].strip().endswith(f"#{k}") and int(cells[1]) == here[k] and int(cells[2]) == a["steer_collision_count"][p][k]
     # pixels: isolate the most colliding sample, frame the gripper; red appears with futures shown, not without
     k = int(np.argmax(here))
-    cu.dd_sample.value = cu.dd_sample.options[k + 1]
+    page.get_by_role("button", name=str(k), exact=True).click()  # the "Samples" buttons isolate one
+    _until(lambda: cu.dd_sample.value == cu.dd_sample.options[k + 1], what="sample isolated by its button")
     assert set(cu.view._nodes) >= {f"future/robot_{k}"} and f"future/robot_{(k + 1) % len(here)}" not in cu.view._nodes
     hit = cu.futures.robot[k][cu.futures.robot_collide[k]].mean(0)
     with cu.client.atomic():  # look at the collision from above the peg, robot hidden (it would occlude)
