@@ -853,7 +853,10 @@ class Service:
             raise RendererUnavailable("no screenshot renderer: start with `defwam serve` (viser + headless chromium)")
         with self._render_lock:
             t0 = time.time()
-            png = self._renderer.render(sid, rollout_id, int(step), int(depth), cam, int(width), int(height))
+            try:
+                png = self._renderer.render(sid, rollout_id, int(step), int(depth), cam, int(width), int(height))
+            except (TimeoutError, RuntimeError, OSError) as exc:  # the headless browser died / hung: 503, not 500
+                raise RendererUnavailable(f"screenshot renderer failed: {type(exc).__name__}: {exc}"[:400]) from None
             dt = time.time() - t0
         info = {"rollout_id": rollout_id, "step": step, "depth": depth, "camera": cam, "width": width, "height": height,
                 "render_s": round(dt, 3), "created": time.time()}
