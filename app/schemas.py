@@ -150,8 +150,19 @@ _SCENE_PROPS = {  # documentation of scene_config (validate_scene_config checks 
 }
 
 
+_SCENE_KEYS_BY_TASK = {"rope": ["shape", "center", "yaw", "particles", "q"],
+                       "rope-hang": ["shape", "center", "yaw", "stand", "particles", "q"],
+                       "granular": ["pile", "particles", "q"]}
+
+
 class SessionCreate(Strict):
     """A new session: the task, the reset seed (initial state), optional scene settings and goal."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"allOf": [
+        {"if": {"properties": {"task": {"const": t}}, "required": ["task"]},
+         "then": {"properties": {"scene_config": {"anyOf": [{"type": "object", "propertyNames": {"enum": keys}},
+                                                             {"type": "null"}]}}}}
+        for t, keys in _SCENE_KEYS_BY_TASK.items()]})
 
     task: TaskName
     seed: int = Field(0, ge=0, lt=2**31)

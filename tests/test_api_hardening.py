@@ -127,7 +127,11 @@ def test_malformed_scene_config_is_422_and_writes_nothing(client):
     assert client.get("/api/sessions").json() == before
 
 
-def test_valid_scene_config_is_used_and_stored(client):
+def test_valid_scene_config_is_used_and_stored(client, backend):
+    from app.schemas import _SCENE_KEYS_BY_TASK
+
+    for task, keys in _SCENE_KEYS_BY_TASK.items():  # the documented keys are the checked ones
+        assert sorted(keys) == sorted(backend.scene_facts(task)["keys"]), task
     sc = {"shape": "straight", "center": [0.5, 0.05], "yaw": 0.0}
     sid = _session(client, scene_config=sc)
     m = client.get(f"/api/sessions/{sid}", params={"arrays": True}).json()
