@@ -366,11 +366,15 @@ class SceneView:
                     pts = robot_futures[k]
                     col = _colors(R, CHOSEN_RGB if is_c else FUTURE_RGB)
                     col[rcol[k]] = COLLIDE_RGB
+                    if rcol[k].any():  # the colliding points again, larger, so they are not lost in the cloud
+                        key = f"future/robot_hit_{k}"
+                        want.add(key)
+                        self._points(key, robot_futures[k][rcol[k]], COLLIDE_RGB, 0.008)
                 else:
                     continue
                 key = f"future/robot_{k}"
                 want.add(key)
-                self._points(key, pts, col, 0.0045 if not rcol[k].any() else 0.006)
+                self._points(key, pts, col, 0.0045 if robot_points != "colliding" else 0.008)
         for k in keys:
             if k not in want:
                 self._remove(k)

@@ -69,8 +69,11 @@ def _shot(page, name: str) -> None:
     d = os.environ.get("DEFWAM_INSPECTOR_SHOTS")
     if d:
         Path(d).mkdir(parents=True, exist_ok=True)
-        page.wait_for_timeout(1500)
+        size = page.viewport_size
+        page.set_viewport_size({"width": 1500, "height": 850})
+        page.wait_for_timeout(4000)
         page.screenshot(path=str(Path(d) / f"{name}.png"))
+        page.set_viewport_size(size)
 
 
 def _steered(svc, sid):
@@ -150,13 +153,14 @@ def test_default_rollout_is_the_steered_one_and_collisions_are_red_with_agreeing
         return int((np.abs(img - np.array(COLLIDE_RGB)).max(-1) < 30).sum())
 
     on = red_px()
-    _shot(page, "inspector-collisions")
     cu.cb_layers["futures"].value = False
     off = red_px()
     cu.cb_layers["futures"].value = True
     cu.cb_layers["robot"].value = True
     cu.cb_legend.value = True
     assert on > off + 15, (on, off)
+    cu.camera_preset("frame")
+    _shot(page, "inspector-collisions")
     cu.dd_sample.value = "all samples"
 
 
