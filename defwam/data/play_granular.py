@@ -51,7 +51,8 @@ LETTERS = ("L", "V", "Z", "S", "C", "U")
 #: Mechanical primitive used as the phase label of each shape where PHASES has no id of the shape's name.
 SHAPE_FALLBACK_PHASE = {"ridge": "push", "mound": "push", "trench": "push", "ring": "push", "arc": "sweep", "letter": "sweep"}
 MODES = ("shapes", "strokes")
-_YAW_LIMIT = 2.6  # |yaw| kept inside the wrist's comfortable range (joint 7: +-2.9 rad)
+_YAW_LIMIT = 2.6  # |yaw| kept inside the wrist's comfortable range (joint 7: +-2.9 rad) where a shape allows
+_YAW_HARD = 2.8  # never beyond this (a mirrored second plough pass may not fit the comfortable range)
 
 
 @dataclass
@@ -97,6 +98,13 @@ class GranularPlayConfig:
         trench_halfwidth: (shapes mode) (lo, hi) half width of a trench (blade face at the end of each push).
         ring_radius: (shapes mode) (lo, hi) radius of a crater ring / arc (TCP path).
         arc_share: (shapes mode) share of "ring" shapes drawn as a ploughed arc instead of a crater.
+        min_push: (shapes mode) ridge pushes shorter than this are left out (a ridge near a wall is pushed
+            from the open side only: a bank).
+        passes: (shapes mode) times each shape's strokes are run (same geometry, the sand re-read each stroke);
+            later passes gather the sand the first one spilled (ploughs go back along the path, mirrored).
+        mound_k4_share: (shapes mode) share of mounds pushed from 4 directions (else 3, blade yaws 60 deg apart).
+        mound_order: (shapes mode) K=4 mounds: "around" (each push 90 degrees on from the last) or "pairs"
+            (opposite pushes back to back).
         arc_span: (shapes mode) (lo, hi) angle covered by an arc.
         plow_angle_range: (shapes mode) (lo, hi) angle of the blade away from face-on while ploughing (arcs,
             letters); the sand slides along the blade (paddle friction 0.4 -> needs > 0.38 rad).
@@ -115,9 +123,9 @@ class GranularPlayConfig:
     weights: tuple[float, float, float, float] = (0.35, 0.25, 0.2, 0.2)
     p_small_turn: float = 0.7
     mode: str = "shapes"
-    shape_weights: tuple[float, float, float, float, float] = (0.2, 0.2, 0.2, 0.2, 0.2)
+    shape_weights: tuple[float, float, float, float, float] = (0.4, 0.1, 0.2, 0.2, 0.1)
     work_depth_range: tuple[float, float] = (0.0005, 0.0015)
-    work_speed_range: tuple[float, float] = (0.05, 0.09)
+    work_speed_range: tuple[float, float] = (0.06, 0.1)
     move_speed: float = 0.4
     yaw_rate: float = 1.2
     descend_speed: float = 0.4
@@ -128,12 +136,16 @@ class GranularPlayConfig:
     axis_share: float = 0.7
     axis_jitter: float = 0.12
     size_range: tuple[float, float] = (0.75, 1.0)
-    shift_range: tuple[float, float] = (0.3, 0.8)
+    shift_range: tuple[float, float] = (0.5, 1.0)
     ridge_halfwidth: tuple[float, float] = (0.005, 0.02)
     mound_radius: tuple[float, float] = (0.01, 0.03)
     trench_halfwidth: tuple[float, float] = (0.035, 0.06)
     ring_radius: tuple[float, float] = (0.06, 0.09)
     arc_share: float = 0.4
+    passes: int = 2
+    min_push: float = 0.04
+    mound_k4_share: float = 0.8
+    mound_order: str = "pairs"
     arc_span: tuple[float, float] = (2.2, 3.6)
     plow_angle_range: tuple[float, float] = (0.75, 1.1)
     letter_height: tuple[float, float] = (0.12, 0.16)
@@ -166,6 +178,12 @@ class GranularPlayConfig:
             raise ValueError(f"axis_share must be in [0, 1], got {self.axis_share}")
         if not 0 <= self.axis_jitter <= math.pi / 4:
             raise ValueError(f"axis_jitter must be in [0, pi/4], got {self.axis_jitter}")
+        if not isinstance(self.passes, int) or not 1 <= self.passes <= 10:
+            raise ValueError(f"passes must be an int in [1, 10], got {self.passes!r}")
+        if not 0 <= self.mound_k4_share <= 1:
+            raise ValueError(f"mound_k4_share must be in [0, 1], got {self.mound_k4_share}")
+        if self.mound_order not in ("around", "pairs"):
+            raise ValueError(f"mound_order must be 'around' or 'pairs', got {self.mound_order!r}")
         if not 0 <= self.arc_share <= 1:
             raise ValueError(f"arc_share must be in [0, 1], got {self.arc_share}")
         if self.margin < 0 or 2 * self.margin >= min(h - l for l, h in zip(self.tray_low, self.tray_high)):
@@ -175,6 +193,8 @@ class GranularPlayConfig:
         for name in ("approach_speed", "move_speed", "descend_speed", "yaw_rate"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0 <= self.min_push <= 0.2:
+            raise ValueError(f"min_push must be in [0, 0.2] m, got {self.min_push}")
         if not 0 <= self.clearance <= 0.1:
             raise ValueError(f"clearance must be in [0, 0.1] m, got {self.clearance}")
         if len(self.blade_half) != 2 or not all(0 < float(v) < 0.5 for v in self.blade_half):
@@ -361,19 +381,22 @@ class _Shaper:
         return [self.wp(p[:2], p[2], y, rep) for p, y in zip(legs, yaws)], yaws[-1]
 
     def wp(self, xy, z, yaw, phase: int, speed: float | None = None, hold: int = 0, settle: bool = False) -> Waypoint:
-        z = min(max(float(z), self.cfg.floor_z + 0.0), 0.35)
+        """A TCP target; (x, y) clipped so the blade's footprint at ``yaw`` stays inside the tray."""
+        xy = self.fit(xy, yaw)
+        z = min(max(float(z), self.cfg.floor_z), 0.35)
         return Waypoint((float(xy[0]), float(xy[1]), z), float(yaw), False, phase, speed or self.cfg.move_speed, hold, settle)
 
     def stroke(self, view: EnvView, path, yaws, phase: int, speed: float | None = None,
-               z: float | None = None, phases=None, turn_in_work: bool = True) -> list[Waypoint]:
+               z: float | None = None, phases=None, turn_in_work: bool = True, start_slack: float = 0.01) -> list[Waypoint]:
         """Free move to path[0] in the sand (``free_move``, phase "reposition"), then the working path
         (TCP points (K, 2) with blade yaws (K,)) at one blade height; ``phases`` (K-1 ids, optional) labels the
         segments toward points 1..K-1 (default ``phase``; "reposition" ones run at ``move_speed``). Points
         are clipped into the tray. ``turn_in_work``: a turn toward yaws[0] longer than the free move finishes
-        during the first working segment (else the blade turns in place at path[0] first)."""
+        during the first working segment (else the blade turns in place at path[0] first), provided the
+        unturned blade fits within ``start_slack`` of path[0] (else the turn finishes before the descent)."""
         rep = PHASES["reposition"]
         path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
-        ys = yaw_sequence(yaws, view.tcp_yaw)
+        ys = np.clip(yaw_sequence(yaws, view.tcp_yaw), -_YAW_HARD, _YAW_HARD)
         pts = np.stack([self.fit(p, y) for p, y in zip(path, ys)])
         z = self.work_z() if z is None else z
         speed = speed or float(self.rng.uniform(*self.cfg.work_speed_range))
@@ -386,10 +409,12 @@ class _Shaper:
             start = np.array([pts[0][0], pts[0][1], z])
             moves, y0 = self.free_move(scene, cur, view.tcp_yaw, start, ys[0])
             if abs(y0 - ys[0]) > 1e-6:
-                start[:2] = self.fit(pts[0], y0)
-                moves, y0 = self.free_move(scene, cur, view.tcp_yaw, start, ys[0])
-                if not turn_in_work:
-                    moves.append(self.wp(start[:2], z, ys[0], rep))
+                moved = self.fit(pts[0], y0)
+                if turn_in_work and np.linalg.norm(moved - pts[0]) <= start_slack:
+                    start[:2] = moved
+                    moves, y0 = self.free_move(scene, cur, view.tcp_yaw, start, ys[0])
+                else:  # the unturned blade would not fit at the start (a wall): finish the turn on the way
+                    moves[-1] = self.wp(start[:2], z, ys[0], rep)
             pts[0] = start[:2]
             wps += moves
         elif abs(ys[0] - view.tcp_yaw) > 0.05 and not turn_in_work:  # already down here: turn in place first
@@ -478,28 +503,29 @@ def _ridge(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
     c0 = g.fit(g.jitter(g.center), th)
     com = float((g.sand_center(view.scene_points) - c0) @ n)
     away = -1.0 if com > 0 else 1.0
-    room = max(0.0, g.reach(c0, away * n, th) - w - 0.04)
+    room = max(0.0, g.reach(c0, away * n, th) - w - 0.01)
     c = c0 + away * float(rng.uniform(*cfg.shift_range)) * room * n
     cols = _columns(g, c, u, n, th, w + 0.03, two=g.size() > 0.5 * (cfg.size_range[0] + cfg.size_range[1]) or rng.random() < 0.5)
     ph = shape_phase("ridge")
     side = -away  # the sand's side first
     if rng.random() < 0.5:
         cols = cols[::-1]
-    for s in (side, -side):
-        for col in cols:
-            base = c + col * u
-            far = g.reach(base, s * n, th)
-            if far <= w + 0.02:
-                continue
-            view = yield g.stroke(view, [base + s * far * n, base + s * w * n], [th, th], ph)
-        cols = cols[::-1]
+    for _ in range(cfg.passes):
+        for s in (side, -side):
+            for col in cols:
+                base = c + col * u
+                far = g.reach(base, s * n, th)
+                if far <= w + cfg.min_push:
+                    continue
+                view = yield g.stroke(view, [base + s * far * n, base + s * w * n], [th, th], ph)
+            cols = cols[::-1]
 
 
 def _mound(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
     """Face-on pushes from K directions toward a centre -> a mound. K = 3 (blade yaws 60 degrees apart, mod pi)
     or 4 (opposite pushes back to back); the blade finishes each turn while already pushing."""
     cfg, rng = g.cfg, g.rng
-    K = int(rng.choice([3, 4]))
+    K = int(rng.choice([3, 4], p=[1.0 - cfg.mound_k4_share, cfg.mound_k4_share]))
     phi0 = g.orientation(view, offset=math.pi / 2)
     r = float(rng.uniform(*cfg.mound_radius)) + cfg.blade_half[1]
     # the centre moves away from the sand's centre of mass (the pushes carry the sand over to it)
@@ -513,15 +539,19 @@ def _mound(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
     sgn = 1.0 if rng.random() < 0.5 else -1.0
     if K == 3:  # directions 0, 240, 120 degrees: blade yaws +90, +330 = -30, +210 = +30 (mod 180): 60 degree steps
         order = [phi0, phi0 + sgn * 4 * math.pi / 3, phi0 + sgn * 2 * math.pi / 3]
-    else:
+    elif cfg.mound_order == "pairs":  # opposite pushes back to back (same blade yaw), one 90 degree turn
         order = [phi0, phi0 + math.pi, phi0 + sgn * math.pi / 2, phi0 + sgn * math.pi / 2 + math.pi]
-    for phi in order:
-        e = _unit(phi)
-        yaw = phi + math.pi / 2
-        far = g.reach(c, e, yaw)
-        if far <= r + 0.02:
-            continue
-        view = yield g.stroke(view, [c + far * e, c + r * e], [yaw, yaw], ph)
+    else:  # "around": 90 degrees on each time, the free moves run outward beside the pile, not over it
+        order = [phi0 + sgn * k * math.pi / 2 for k in range(4)]
+    for k in range(cfg.passes):
+        for phi in (order if k % 2 == 0 else order[::-1]):  # back the same way: no long turn between passes
+            e = _unit(phi)
+            yaw = phi + math.pi / 2
+            far = g.reach(c, e, yaw)
+            if far <= r + 0.02:
+                continue
+            # a turn not finished in the air finishes while pushing, from where the unturned blade fits
+            view = yield g.stroke(view, [c + far * e, c + r * e], [yaw, yaw], ph, start_slack=0.07)
 
 
 def _trench(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
@@ -537,7 +567,7 @@ def _trench(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
         cols = cols[::-1]
     ph = shape_phase("trench")
     s = 1.0 if rng.random() < 0.5 else -1.0
-    for col in cols:
+    for col in [v for _ in range(cfg.passes) for v in cols]:
         base = c + col * u
         wa = min(w, g.reach(base, s * n, th))
         wb = min(w, g.reach(base, -s * n, th))
@@ -569,7 +599,8 @@ def _crater(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
         path += [c + min(R, g.reach(c, e, yaw)) * e, c - min(R, g.reach(c, -e, yaw)) * e]
         yaws += [yaw, yaw]
         phases += [ph, ph]
-    yield g.stroke(view, path, yaws, ph, phases=phases)
+    for _ in range(cfg.passes):
+        view = yield g.stroke(view, path, yaws, ph, phases=phases)
 
 
 def _plow_path(g: _Shaper, pts: np.ndarray, gamma: float, side: float, phase: int, view: EnvView) -> list[Waypoint]:
@@ -591,6 +622,26 @@ def _plow_path(g: _Shaper, pts: np.ndarray, gamma: float, side: float, phase: in
     return g.stroke(view, np.array(path), np.array(yaws), phase)
 
 
+def _range_shift(yaws, limit: float = _YAW_LIMIT) -> float:
+    """The smallest rotation d such that the blade-yaw path ``yaws`` + d (+ some k pi) lies in [-limit, limit]
+    (0 if it cannot: a path wider than 2 * limit)."""
+    y = np.unwrap(np.asarray(yaws, dtype=np.float64), period=math.pi)
+    lo, hi = float(y.min()), float(y.max())
+    best = None
+    for k in range(-5, 6):
+        a, b = -limit - lo - k * math.pi, limit - hi - k * math.pi
+        if a <= b:
+            d = min(max(0.0, a), b)
+            if best is None or abs(d) < abs(best):
+                best = d
+    return 0.0 if best is None else best
+
+
+def _plow_yaws(pts: np.ndarray, gamma: float, side: float) -> np.ndarray:
+    seg = np.diff(pts, axis=0)
+    return np.unwrap(np.arctan2(seg[:, 1], seg[:, 0])) + math.pi / 2 - side * gamma
+
+
 def _arc_points(center, radius: float, a0: float, a1: float, step: float = 0.025) -> np.ndarray:
     n = max(2, int(math.ceil(abs(a1 - a0) * radius / step)) + 1)
     a = np.linspace(a0, a1, n)
@@ -607,6 +658,7 @@ def _arc(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
     side = ccw
     R = g.size() * float(rng.uniform(*cfg.ring_radius))
     a0 = g.orientation(view, offset=ccw * math.pi / 2 + math.pi / 2 - side * gamma)  # yaw at a0 near the current
+    a0 += _range_shift(_plow_yaws(_arc_points((0.0, 0.0), R, a0, a0 + ccw * span), gamma, side))
     c = g.jitter(g.sand_center(view.scene_points))
     for _ in range(30):  # shrink / recentre until the whole arc fits the tray
         pts = _arc_points(c, R, a0, a0 + ccw * span)
@@ -616,7 +668,8 @@ def _arc(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
             break
         c = 0.8 * c + 0.2 * g.center
         R *= 0.95
-    yield _plow_path(g, pts, gamma, side, shape_phase("arc"), view)
+    for k in range(cfg.passes):
+        view = yield _plow_path(g, pts if k % 2 == 0 else pts[::-1], gamma, side if k % 2 == 0 else -side, shape_phase("arc"), view)
 
 
 def _ring(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
@@ -662,6 +715,7 @@ def _letter(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
     seg0 = base[1] - base[0]
     first = math.atan2(seg0[1], seg0[0]) + math.pi / 2 - side * gamma
     rot = g.orientation(view, offset=first)  # first blade yaw near the current one
+    rot += _range_shift(_plow_yaws(base, gamma, side) + rot)
     R = np.array([[math.cos(rot), -math.sin(rot)], [math.sin(rot), math.cos(rot)]])
     h = float(rng.uniform(*cfg.letter_height))
     c = g.jitter(g.sand_center(view.scene_points))
@@ -674,7 +728,8 @@ def _letter(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
             break
         c = 0.8 * c + 0.2 * g.center
         h *= 0.95
-    yield _plow_path(g, pts, gamma, side, shape_phase("letter"), view)
+    for k in range(cfg.passes):
+        view = yield _plow_path(g, pts if k % 2 == 0 else pts[::-1], gamma, side if k % 2 == 0 else -side, shape_phase("letter"), view)
 
 
 _SHAPE_FUNCS = {"ridge": _ridge, "mound": _mound, "trench": _trench, "ring": _ring, "letter": _letter}
