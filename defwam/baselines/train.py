@@ -448,11 +448,13 @@ def train_baseline(config: BaselineTrainConfig, dataset_train, dataset_val=None,
         if not (last_dir / "config.json").is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {last_dir}")
         ema_model, info = load_baseline_checkpoint(last_dir)
-        if info["model_config"] != mcfg.to_dict():
+        if ema_model.cfg.to_dict() != mcfg.to_dict():  # compared after defaults are filled in
             raise ValueError(f"resume: {last_dir} has a different model config than the one passed")
         raw, opt_state = load_train_state(last_dir)
-        model.load_state_dict(raw if raw is not None else ema_model.state_dict())
         ema_state = ema_model.state_dict()
+        if raw is not None:  # older runs lack the (unused) relative-frame range: take it from the EMA model
+            raw = {**{k: v for k, v in ema_state.items() if k in ("delta_lo", "delta_hi")}, **raw}
+        model.load_state_dict(raw if raw is not None else ema_state)
         start_step = int(info["step"])
         best_val = float(info.get("best_val") or float("inf"))
         pre_summary = info.get("pretrain")
