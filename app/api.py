@@ -182,6 +182,21 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
     async def _goal(_: Request, exc: goal_edit.GoalError):
         return err(422, exc)
 
+    from starlette.exceptions import HTTPException as StarletteHTTPException
+    from starlette.routing import Match
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # Allow: every method of every route on this path (Starlette names only the first)
+            methods = set()
+            for r in app.router.routes:
+                if getattr(r, "methods", None) and r.matches(request.scope)[0] != Match.NONE:
+                    methods |= set(r.methods)
+            if methods:
+                headers["Allow"] = ", ".join(sorted(methods))
+        return JSONResponse({"detail": str(exc.detail)}, status_code=exc.status_code, headers=headers or None)
+
     @app.exception_handler(RequestValidationError)
     async def _val(_: Request, exc: RequestValidationError):
         msgs = []

@@ -19,17 +19,32 @@ import math
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Strict as StrictMode
 
-from app import goal_edit
+from app import goal_edit, presets
 
-Vec3 = tuple[float, float, float]
+Num = Annotated[float, StrictMode()]
+"""A JSON number (int or float; booleans and numeric strings are refused, as the schema says)."""
+Vec3 = tuple[Num, Num, Num]
+
+
+def _no_bool(v):
+    if isinstance(v, bool):
+        raise ValueError("must be an integer, not a boolean")
+    return v
+
+
+Int = Annotated[int, BeforeValidator(_no_bool)]
+"""A JSON integer (``true`` / ``false`` are refused; ``3.0`` is accepted as 3, as JSON Schema allows)."""
+Seed = Annotated[int, BeforeValidator(_no_bool), Field(ge=0, lt=2**31)]
+Bool = Annotated[bool, StrictMode()]
+"""A JSON boolean (no 0 / 1 / "yes")."""
 TaskName = Literal["rope", "rope-hang", "granular"]
 ID_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
 """Session / rollout / job / screenshot ids (as :data:`app.store.ID_RE`)."""
 _ID_DOC = {"pattern": ID_PATTERN}  # documented; checked by the store (400 "invalid ... id" with the rule in words)
 SessionId = Annotated[str, Field(max_length=64, description="a session id", json_schema_extra=_ID_DOC)]
-Seed = Annotated[int, Field(ge=0, lt=2**31)]
 
 
 SCENE_MARGIN = 0.1
@@ -100,7 +115,7 @@ class CameraIn(Strict):
 
     position: Vec3 | None = None
     look_at: Vec3 | None = None
-    fov: float | None = Field(None, gt=5, lt=120)
+    fov: Num | None = Field(None, gt=5, lt=120)
 
     @field_validator("position", "look_at")
     @classmethod
@@ -118,7 +133,7 @@ class GoalIn(Strict):
         {"required": ["preset"], "properties": {"preset": {"type": "string"}}},
         {"required": ["points"], "properties": {"points": {"type": "array"}}}]})
 
-    session: bool | None = None
+    session: Bool | None = None
     preset: str | None = Field(None, min_length=1, max_length=64)
     points: list[Vec3] | None = Field(None, json_schema_extra=_CLOUD)
     name: str | None = Field(None, max_length=64)
@@ -161,11 +176,12 @@ class SessionCreate(Strict):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"allOf": [
         {"if": {"properties": {"task": {"const": t}}, "required": ["task"]},
          "then": {"properties": {"scene_config": {"anyOf": [{"type": "object", "propertyNames": {"enum": keys}},
-                                                             {"type": "null"}]}}}}
+                                                             {"type": "null"}]},
+                                 "goal_preset": {"anyOf": [{"enum": presets.preset_names(t)}, {"type": "null"}]}}}}
         for t, keys in _SCENE_KEYS_BY_TASK.items()]})
 
     task: TaskName
-    seed: int = Field(0, ge=0, lt=2**31)
+    seed: Int = Field(0, ge=0, lt=2**31)
     name: str = Field("", max_length=200)
     notes: str = Field("", max_length=10000)
     goal_preset: str | None = Field(None, min_length=1, max_length=64)
@@ -193,10 +209,10 @@ class GoalPut(Strict):
 
 
 class SteeringIn(Strict):
-    enabled: bool = False
-    num_samples: int = Field(8, ge=1, le=64)
-    sigma: float = Field(0.01, ge=0.0, le=0.2)
-    depth: int = Field(2, ge=1, le=16)
+    enabled: Bool = False
+    num_samples: Int = Field(8, ge=1, le=64)
+    sigma: Num = Field(0.01, ge=0.0, le=0.2)
+    depth: Int = Field(2, ge=1, le=16)
 
 
 class RolloutRequest(Strict):
@@ -206,7 +222,7 @@ class RolloutRequest(Strict):
     session_id: SessionId
     goals: list[GoalIn] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1})
     seeds: list[Seed] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1})
-    max_steps: int = Field(40, ge=1, le=2000)
+    max_steps: Int = Field(40, ge=1, le=2000)
     steering: SteeringIn = Field(default_factory=SteeringIn)
     checkpoint: str | None = Field(None, max_length=128)
     label: str = Field("", max_length=200)
@@ -232,12 +248,12 @@ class RolloutRequest(Strict):
 class ScreenshotRequest(Strict):
     session_id: SessionId
     rollout_id: str | None = Field(None, max_length=64, json_schema_extra=_ID_DOC)
-    step: int = Field(0, ge=0)
-    depth: int = Field(0, ge=0, le=64)
+    step: Int = Field(0, ge=0)
+    depth: Int = Field(0, ge=0, le=64)
     camera: CameraIn | None = None
-    width: int = Field(1280, ge=64, le=1920)
-    height: int = Field(720, ge=64, le=1080)
-    save: bool = True
+    width: Int = Field(1280, ge=64, le=1920)
+    height: Int = Field(720, ge=64, le=1080)
+    save: Bool = True
 
 
 BODY_MODELS = (SessionCreate, SessionPatch, GoalPut, RolloutRequest, ScreenshotRequest)
