@@ -418,6 +418,20 @@ class SceneView:
             if k not in want:
                 self._remove(k)
 
+    def show_stroke(self, points: np.ndarray | None) -> None:
+        """A sketched goal stroke ``points (M, 3)`` (goal colour; None or M = 0 removes it)."""
+        if points is None or len(points) == 0:
+            self._remove("goal/stroke_pts")
+            self._remove("goal/stroke")
+            return
+        p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        self._points("goal/stroke_pts", p, GOAL_RGB, 0.012, shape="diamond")
+        self._remove("goal/stroke")
+        if len(p) >= 2:
+            segs = np.stack([p[:-1], p[1:]], axis=1)
+            self._track("goal/stroke", self.scene.add_line_segments(self._n("goal/stroke"), segs, colors=GOAL_RGB,
+                                                                     thickness=3.0, thickness_units="screen"))
+
     def show_overlay(self, name: str, points: np.ndarray | None, rgb, size_factor: float = 0.8) -> None:
         """A comparison overlay ``compare/<name>``: ``points (N, 3)`` in one colour (None removes it)."""
         key = f"compare/{name}"

@@ -214,6 +214,11 @@ class ClientUI:
             self.cb_sculpt = gui.add_checkbox("Sculpt: click the goal", False)
             self.cb_sculpt.on_update(lambda _e: self._safe(self._on_sculpt_toggle))
             self.sl_brush = gui.add_slider("Brush radius (m)", min=0.01, max=0.2, step=0.005, initial_value=0.05)
+            self.cb_sketch = gui.add_checkbox("Sketch (rope): click the table", False,
+                                              hint="click points along the table; the rope goal is laid along the stroke")
+            self.cb_sketch.on_update(lambda _e: self._safe(self._on_sketch_toggle))
+            self.btn_sketch = gui.add_button_group("Sketch", ("Make goal", "Clear stroke"))
+            self.btn_sketch.on_click(lambda e: self._safe(self.sketch_to_goal if e.target.value == "Make goal" else self._sketch_clear))
             self.btn_history = gui.add_button_group("History", ("Undo", "Redo"))
             self.btn_history.on_click(lambda e: self._safe(self._on_undo if e.target.value == "Undo" else self._on_redo))
             self.btn_from_state = gui.add_button("Use current state as goal")
@@ -399,6 +404,7 @@ class ClientUI:
             self.initial_goal_name = meta.get("goal_name") or "session"
             self.preview_seq += 1  # a preview still running for the previous session is stale
             self._hide_sculpt()
+            self.sketch_points = []
             self.cb_move.value = False
             if self.gizmo is not None:
                 self.gizmo.visible = False
@@ -1119,6 +1125,8 @@ class ClientUI:
             self.sculpt_gizmo.visible = False
 
     def _on_sculpt_toggle(self) -> None:
+        if self.cb_sculpt.value and self.cb_sketch.value:
+            self.cb_sketch.value = False
         if not self.cb_sculpt.value:
             self._hide_sculpt()
             self.status("sculpt off")
@@ -1218,7 +1226,62 @@ class ClientUI:
         self._leave_rollout()
         self._apply_goal(moved, "move")
 
+    # ------------------------------------------------------------------ sketching a rope goal
+    def _on_sketch_toggle(self) -> None:
+        if self.cb_sketch.value:
+            if self.meta and self.meta["task"] == "granular":
+                self.cb_sketch.value = False
+                raise ServiceError("sketching lays a rope along a stroke: open a rope or rope-hang session")
+            self.cb_sculpt.value = False
+            self.status("sketch: click points along the table, then **Make goal**")
+        else:
+            self.status("sketch off")
+
+    def _sketch_clear(self) -> None:
+        self.sketch_points = []
+        self.view.show_stroke(None)
+
+    def sketch_add(self, ray_origin, ray_direction) -> np.ndarray | None:
+        """Add the point where a click ray meets the table (at rope height) to the stroke; returns it."""
+        from app import sketch
+
+        info = self.service.backend.task_info(self.meta["task"])
+        z = float(info.get("particle_radius", 0.005))
+        p = sketch.stroke_point(ray_origin, ray_direction, z)
+        if p is None:
+            self.status("sketch: the click did not hit the table")
+            return None
+        lo, hi = np.asarray(self.service.workspace()[0]), np.asarray(self.service.workspace()[1])
+        p[:2] = np.clip(p[:2], lo[:2], hi[:2])
+        self.sketch_points = getattr(self, "sketch_points", []) + [p]
+        self.view.show_stroke(np.asarray(self.sketch_points))
+        self.status(f"sketch: {len(self.sketch_points)} point(s); **Make goal** lays the rope along them")
+        return p
+
+    def sketch_to_goal(self) -> np.ndarray:
+        """The rope goal laid along the stroke (the rope's particle count and length), as one undoable edit."""
+        from app import sketch
+
+        pts = np.asarray(getattr(self, "sketch_points", []), dtype=np.float64).reshape(-1, 3)
+        if len(pts) < 2:
+            raise ServiceError("sketch: click at least 2 points on the table first")
+        if self.meta["task"] == "granular":
+            raise ServiceError("sketching lays a rope along a stroke: open a rope or rope-hang session")
+        n = len(self.history.current)
+        length = sketch.rope_length(self.state["scene_points"])
+        z = float(self.service.backend.task_info(self.meta["task"]).get("particle_radius", 0.005))
+        goal = sketch.rope_from_stroke(pts, n, length, z)
+        self._hide_sculpt()
+        self._leave_rollout()
+        self._apply_goal(goal, "sketch")
+        self._sketch_clear()
+        self.status(f"goal laid along the sketch ({n} particles, rope length {length:.3f} m)")
+        return self.history.current
+
     def _on_scene_click(self, ev) -> None:
+        if getattr(self, "cb_sketch", None) is not None and self.cb_sketch.value and self.history is not None:
+            self.sketch_add(ev.ray_origin, ev.ray_direction)
+            return
         if not self.cb_sculpt.value or self.history is None:
             return
         g = self.history.current

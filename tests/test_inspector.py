@@ -364,3 +364,46 @@ def test_finished_rollout_is_selected(ui):
     assert cu.rollout_id == rid
     page.get_by_role("tab", name="Inspect").click()
     _until(lambda: rid in page.get_by_label("Rollout", exact=True).input_value(), what="dropdown shows the new rollout")
+
+
+def test_sketch_becomes_a_goal(ui):
+    from app import sketch
+
+    cu, svc, page = ui
+    assert cu.meta["task"] == "rope"
+    page.get_by_role("tab", name="Goal").click()
+    page.get_by_label("Sketch (rope): click the table", exact=True).check()
+    _until(lambda: cu.cb_sketch.value, what="sketch mode")
+    cu.camera_preset("top")
+    cu.cb_legend.value = False  # the floating legend would take clicks in its corner
+    page.wait_for_timeout(500)
+    box = page.locator("canvas").first.bounding_box()
+    for i, (fx, fy) in enumerate(((0.3, 0.25), (0.6, 0.25), (0.6, 0.5))):  # an L drawn with the mouse on the table
+        page.mouse.click(box["x"] + fx * box["width"], box["y"] + fy * box["height"])
+        _until(lambda: len(getattr(cu, "sketch_points", [])) == i + 1, what=f"stroke point {i + 1} from a real click")
+    cu.cb_legend.value = True
+    stroke = np.asarray(cu.sketch_points)
+    assert "goal/stroke" in cu.view._nodes
+    page.get_by_role("button", name="Make goal", exact=True).click()
+    _until(lambda: cu.history.label == "sketch", what="goal from the sketch")
+    g = cu.history.current
+    n = len(cu.state["scene_points"])
+    length = sketch.rope_length(cu.state["scene_points"])
+    assert g.shape == (n, 3)
+    assert np.allclose(g[0, :2], stroke[0, :2], atol=1e-4)
+    # the goal follows the stroke: every point within 1 mm of the polyline (or its straight continuation)
+    legs = np.concatenate([stroke[:, :2], stroke[-1:, :2] + 2.0 * (stroke[-1:, :2] - stroke[-2:-1, :2])])
+
+    def dist_to_polyline(p):
+        d = []
+        for a, b in zip(legs[:-1], legs[1:]):
+            t = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0, 1)
+            d.append(np.linalg.norm(p - (a + t * (b - a))))
+        return min(d)
+
+    assert max(dist_to_polyline(p) for p in g[:, :2]) < 1e-3
+    arc = np.linalg.norm(np.diff(g, axis=0), axis=1).sum()
+    assert arc == pytest.approx(length, rel=0.05)  # the rope's own length (corners cut a little)
+    assert "goal/stroke" not in cu.view._nodes  # the stroke is consumed
+    cu._safe(cu._on_undo)
+    assert cu.history.label != "sketch"

@@ -217,3 +217,28 @@ def test_checkpoint_card_reads_the_shipped_checkpoint(tmp_path):
         assert svc.session_jobs("nothing") == []
     finally:
         svc.shutdown()
+
+
+def test_rope_from_stroke_lays_the_rope_along_the_stroke():
+    from app import sketch
+
+    stroke = np.array([[0.4, -0.1, 0.0], [0.6, -0.1, 0.0], [0.6, 0.1, 0.0]])  # an L, 0.4 m long
+    n = 41
+    g = sketch.rope_from_stroke(stroke, n, length=0.4, z=0.005)
+    assert g.shape == (n, 3) and g.dtype == np.float32 and np.allclose(g[:, 2], 0.005)
+    assert np.allclose(g[0], [0.4, -0.1, 0.005]) and np.allclose(g[-1], [0.6, 0.1, 0.005], atol=1e-6)
+    assert np.allclose(g[20], [0.6, -0.1, 0.005], atol=1e-6)  # the corner at half the length
+    step = np.linalg.norm(np.diff(g, axis=0), axis=1)
+    assert np.allclose(step, 0.01, atol=1e-6)  # straight legs: the rope's spacing exactly
+    # a short stroke is continued straight; a long one is cut
+    short = sketch.rope_from_stroke(stroke[:2], n, length=0.4, z=0.0)
+    assert np.allclose(short[-1], [0.8, -0.1, 0.0], atol=1e-6)
+    cut = sketch.rope_from_stroke(stroke, 11, length=0.1, z=0.0)
+    assert np.allclose(cut[-1], [0.5, -0.1, 0.0], atol=1e-6)
+    assert sketch.rope_length(g) == pytest.approx(0.4, abs=1e-5)
+    hit = sketch.stroke_point((0.5, 0.0, 1.0), (0.0, 0.0, -1.0), 0.005)
+    assert np.allclose(hit, [0.5, 0.0, 0.005]) and sketch.stroke_point((0, 0, 1), (0, 0, 1), 0.0) is None
+    with pytest.raises(ValueError, match="2 distinct"):
+        sketch.rope_from_stroke(stroke[:1].repeat(3, 0), n, 0.4, 0.0)
+    with pytest.raises(ValueError, match="NaN"):
+        sketch.rope_from_stroke(np.array([[0, 0, 0], [np.nan, 0, 0]]), n, 0.4, 0.0)

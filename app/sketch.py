@@ -1,0 +1,66 @@
+"""Sketch a rope goal: a stroke clicked on the table becomes a goal cloud laid along it.
+
+Pure numpy. :func:`stroke_point` intersects a click ray with the table plane; :func:`rope_from_stroke`
+places the rope's ``n`` particles along the stroke at the rope's own spacing (its rest length / (n - 1)),
+from the stroke's first point on; a stroke shorter than the rope is continued straight along its last
+segment, a longer one is cut where the rope ends. World frame z up, metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def rope_length(points: np.ndarray) -> float:
+    """Length of a rope polyline ``points (N, 3)`` in particle order (sum of neighbour distances), metres."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def stroke_point(ray_origin, ray_direction, z: float) -> np.ndarray | None:
+    """Where a click ray meets the plane at height ``z`` (metres), or None when it points away from it."""
+    o = np.asarray(ray_origin, dtype=np.float64).reshape(3)
+    d = np.asarray(ray_direction, dtype=np.float64).reshape(3)
+    if not (np.isfinite(o).all() and np.isfinite(d).all()) or abs(d[2]) < 1e-9:
+        return None
+    s = (z - o[2]) / d[2]
+    if s <= 0:
+        return None
+    return o + s * d
+
+
+def rope_from_stroke(stroke: np.ndarray, n: int, length: float, z: float) -> np.ndarray:
+    """``n`` goal points ``(n, 3) float32`` along ``stroke (M, 2|3)`` (x, y used; every point at height ``z``).
+
+    Consecutive points are ``length / (n - 1)`` apart along the stroke; the stroke is continued straight past
+    its last point when it is shorter than ``length``. Raises ValueError for fewer than 2 distinct stroke
+    points, n < 2, or a length that is not positive and finite.
+    """
+    s = np.asarray(stroke, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] not in (2, 3):
+        raise ValueError(f"stroke must be (M, 2) or (M, 3), got {s.shape}")
+    if not np.isfinite(s).all():
+        raise ValueError("stroke contains NaN/inf")
+    if int(n) < 2:
+        raise ValueError(f"n must be >= 2, got {n}")
+    if not (np.isfinite(length) and length > 0):
+        raise ValueError(f"length must be positive, got {length}")
+    xy = s[:, :2]
+    keep = np.r_[True, np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6]
+    xy = xy[keep]
+    if len(xy) < 2:
+        raise ValueError("a stroke needs at least 2 distinct points")
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    cum = np.r_[0.0, np.cumsum(seg)]
+    total = cum[-1]
+    want = np.linspace(0.0, float(length), int(n))
+    out = np.empty((int(n), 2))
+    inside = want <= total
+    out[inside, 0] = np.interp(want[inside], cum, xy[:, 0])
+    out[inside, 1] = np.interp(want[inside], cum, xy[:, 1])
+    if (~inside).any():  # continue straight along the last segment
+        direction = (xy[-1] - xy[-2]) / seg[-1]
+        out[~inside] = xy[-1] + (want[~inside] - total)[:, None] * direction
+    return np.concatenate([out, np.full((int(n), 1), float(z))], axis=1).astype(np.float32)
