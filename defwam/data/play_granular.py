@@ -6,19 +6,25 @@ Two programs, picked by ``GranularPlayConfig.mode``:
   with a random centre, size and orientation, built by pushing and sweeping with the blade:
 
   - ridge:  face-on pushes from both sides (from as far as the tray allows) toward a line, stopping
-    ``ridge_halfwidth`` short of it; one or two blade-length columns along the line.
-  - mound:  face-on pushes from 4 or 6 directions toward a centre (opposite directions back to back, so the
-    blade yaw changes only between pairs).
-  - trench: the blade, parallel to a line, starts on it, pushes out to one side, then back across to the other
-    side in one continuous stroke (a cleared channel between two berms); one or two columns.
-  - ring:   a crater: 2 or 3 diameters through a centre, each pushed out to radius R and back across to -R
-    (a cleared disc inside a polygonal ring berm); or an *arc*: the blade angled to the path
-    (``plow_angle_range``) ploughs along a circular arc, throwing the sand outward (a berm arc).
+    ``ridge_halfwidth`` short of it; one or two blade-length columns along the line. The line is moved
+    (``shift_range``) away from the sand's centre of mass, so the long pushes carry the sand over to it; a
+    line near a wall gets pushes from the open side only (a bank).
+  - mound:  face-on pushes from 4 directions (opposite ones back to back) or 3 (blade yaws 60 degrees apart)
+    toward a centre, also moved away from the sand.
+  - trench: the blade, parallel to a line through the sand, starts on it, pushes out to one side, then back
+    across to the other side in one continuous stroke (a cleared channel between two berms); 1-2 columns.
+  - ring:   a crater: 2 or 3 diameters through the sand's centre, each pushed out to radius R and back across
+    to -R (a cleared disc inside a polygonal ring berm), one continuous stroke; or an *arc*: the blade angled
+    to the path (``plow_angle_range``) ploughs along a circular arc, throwing the sand outward (a berm arc).
   - letter: an L, V, Z, S, C or U drawn as a ploughed furrow (angled blade, the sand thrown to one side).
 
-  Every working stroke runs with the blade's lower edge ``work_depth_range`` above the tray floor (in the
-  sand). Free moves (phase "reposition") rise only ``clearance`` above the sand under the blade's path and
-  shapes start near the blade's current yaw, which keeps them at <= 25 % of the steps (measured).
+  Each shape runs ``passes`` times (later passes gather what the first spilled). Every working stroke runs
+  with the blade's lower edge ``work_depth_range`` (0.5-1.5 mm) above the tray floor: higher blades leave
+  the bottom particle layer behind (measured, see the field). Free moves (phase "reposition") take the
+  fewest-step path that keeps the blade clear of the sand under its footprint (straight, over an apex, or
+  rise - traverse - descend), turn the blade only as far as the move's duration allows (the rest of the turn
+  happens in the sand, while pushing), and shapes start near the blade's current yaw or a tray axis; this
+  keeps repositioning at ~22 % of the steps (measured, RESULTS.md "Granular play (issue 11)").
 
 * ``"strokes"``: the original program (before issue 11): single push / sweep / press / flatten strokes aimed
   at random sand spots (fields ``margin`` .. ``p_small_turn``).
@@ -26,12 +32,12 @@ Two programs, picked by ``GranularPlayConfig.mode``:
 Geometry: the paddle's TCP is the centre of the blade's lower edge; at yaw 0 the blade lies along world x
 (``blade_half`` = half length, half thickness in x/y), so a face-on push in direction ``d`` uses
 yaw = angle(d) + pi/2. The blade is symmetric, so of the equivalent yaws (y + k pi) the one nearest the
-current yaw inside the wrist's comfortable range is used. In shapes mode TCP targets keep the blade's
-footprint (at that yaw) ``wall_clearance`` inside the tray walls.
+current yaw inside the wrist's comfortable range (|yaw| <= 2.6, never beyond 2.8) is used. In shapes mode
+every TCP target keeps the blade's footprint (at that yaw) ``wall_clearance`` inside the tray walls.
 
 Working phases: shape strokes are labelled with the shape's own primitive id ("ridge", "mound", "trench",
-"ring", "letter") where ``play_common.PHASES`` defines one, else with the mechanical primitive ("push" for
-face-on strokes, "sweep" for angled-blade ploughing).
+"ring", "arc", "letter") where ``play_common.PHASES`` defines one, else with the mechanical primitive ("push"
+for face-on strokes, "sweep" for angled-blade ploughing).
 """
 
 from __future__ import annotations
@@ -123,7 +129,7 @@ class GranularPlayConfig:
     weights: tuple[float, float, float, float] = (0.35, 0.25, 0.2, 0.2)
     p_small_turn: float = 0.7
     mode: str = "shapes"
-    shape_weights: tuple[float, float, float, float, float] = (0.4, 0.1, 0.2, 0.2, 0.1)
+    shape_weights: tuple[float, float, float, float, float] = (0.5, 0.05, 0.2, 0.15, 0.1)
     work_depth_range: tuple[float, float] = (0.0005, 0.0015)
     work_speed_range: tuple[float, float] = (0.06, 0.1)
     move_speed: float = 0.4
