@@ -64,3 +64,22 @@ def rope_from_stroke(stroke: np.ndarray, n: int, length: float, z: float) -> np.
         direction = (xy[-1] - xy[-2]) / seg[-1]
         out[~inside] = xy[-1] + (want[~inside] - total)[:, None] * direction
     return np.concatenate([out, np.full((int(n), 1), float(z))], axis=1).astype(np.float32)
+
+
+def shape_from_text(text: str, names: list[str] | tuple[str, ...]) -> str:
+    """The preset name a typed text means: a preset name in any case (``"circle"``, ``"u"``), a single letter
+    or ``"letter X"`` for the letter presets (``"w"`` -> ``"letter-W"``). Raises ValueError naming the
+    choices when nothing matches."""
+    t = " ".join(str(text).strip().split())
+    if not t or len(t) > 40:
+        raise ValueError("type a shape: a letter (e.g. W) or a preset name")
+    by_lower = {n.lower(): n for n in names}
+    if t.lower() in by_lower:
+        return by_lower[t.lower()]
+    key = t.lower().replace("letter", "").replace("-", " ").strip()
+    if len(key) == 1 and f"letter-{key}" in by_lower:
+        return by_lower[f"letter-{key}"]
+    if key in by_lower:
+        return by_lower[key]
+    letters = "".join(n[-1] for n in names if n.startswith("letter-"))
+    raise ValueError(f"no shape {text!r}: type one of the letters {letters} or a preset ({', '.join(n for n in names if not n.startswith('letter-'))})")

@@ -203,6 +203,10 @@ class ClientUI:
             self.dd_preset = gui.add_dropdown("Preset", presets.preset_names("rope"))
             self.btn_preset = gui.add_button("Apply preset")
             self.btn_preset.on_click(lambda _e: self._safe(self._on_preset))
+            self.txt_shape = gui.add_text("Goal from text", "", hint="a letter (e.g. W) or a preset name (circle, U, ...)")
+            self.vec_place = gui.add_vector2("Place at (x, y) m", (0.5, 0.0), step=0.01)
+            self.btn_shape = gui.add_button("Place text goal")
+            self.btn_shape.on_click(lambda _e: self._safe(self.goal_from_text, self.txt_shape.value))
             self.cb_move = gui.add_checkbox("Move goal (gizmo)", False)
             self.cb_move.on_update(lambda _e: self._safe(self._update_gizmo))
             self.sl_scale = gui.add_slider("Scale", min=0.5, max=1.5, step=0.05, initial_value=1.0)
@@ -1226,6 +1230,28 @@ class ClientUI:
         self._leave_rollout()
         self._apply_goal(moved, "move")
 
+    def goal_from_text(self, text: str) -> np.ndarray:
+        """A goal from a typed shape (a letter or a preset name), centred at "Place at (x, y)" and scaled /
+        rotated by the Scale and Rotate sliders; one undoable edit."""
+        from app import sketch
+
+        if not self.sid:
+            raise ServiceError("open a session first")
+        task = self.meta["task"]
+        name = sketch.shape_from_text(text, presets.preset_names(task))
+        pts = self.service.preset(task, name, obstacles=self.meta.get("obstacles"))
+        pts = goal_edit.transform(pts, scale=float(self.sl_scale.value), yaw=np.radians(float(self.sl_yaw.value)))
+        target = np.asarray(self.vec_place.value, dtype=np.float64)
+        lo, hi = np.asarray(self.service.workspace()[0]), np.asarray(self.service.workspace()[1])
+        target = np.clip(target, lo[:2], hi[:2])
+        shift = np.r_[target - pts[:, :2].mean(0), 0.0]
+        self.edit_started = time.perf_counter()
+        self._hide_sculpt()
+        self._leave_rollout()
+        self._apply_goal(goal_edit.transform(pts, translation=shift), f"text {name}")
+        self.status(f"goal from text: **{name}** at ({target[0]:.2f}, {target[1]:.2f})")
+        return self.history.current
+
     # ------------------------------------------------------------------ sketching a rope goal
     def _on_sketch_toggle(self) -> None:
         if self.cb_sketch.value:
@@ -1271,10 +1297,10 @@ class ClientUI:
         length = sketch.rope_length(self.state["scene_points"])
         z = float(self.service.backend.task_info(self.meta["task"]).get("particle_radius", 0.005))
         goal = sketch.rope_from_stroke(pts, n, length, z)
+        self._sketch_clear()
         self._hide_sculpt()
         self._leave_rollout()
         self._apply_goal(goal, "sketch")
-        self._sketch_clear()
         self.status(f"goal laid along the sketch ({n} particles, rope length {length:.3f} m)")
         return self.history.current
 

@@ -407,3 +407,17 @@ def test_sketch_becomes_a_goal(ui):
     assert "goal/stroke" not in cu.view._nodes  # the stroke is consumed
     cu._safe(cu._on_undo)
     assert cu.history.label != "sketch"
+
+    # a goal from typed text: a letter placed where asked
+    cu.sl_scale.value, cu.sl_yaw.value = 1.0, 0
+    cu.vec_place.value = (0.45, 0.1)
+    box_in = page.locator("label", has_text="Goal from text").locator("xpath=ancestor::div[2]").locator("input")
+    box_in.fill("w")
+    box_in.press("Enter")
+    _until(lambda: cu.txt_shape.value == "w", what="typed text reaches the server")
+    page.get_by_role("button", name="Place text goal").click()
+    _until(lambda: cu.history.label == "text letter-W", what="goal from text")
+    g = cu.history.current
+    assert np.allclose(g[:, :2].mean(0), (0.45, 0.1), atol=2e-3) and len(g) == n
+    want = svc.preset("rope", "letter-W")
+    assert np.allclose(g - g.mean(0), want - want.mean(0), atol=1e-4)  # the shape itself, only moved

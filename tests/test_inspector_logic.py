@@ -242,3 +242,17 @@ def test_rope_from_stroke_lays_the_rope_along_the_stroke():
         sketch.rope_from_stroke(stroke[:1].repeat(3, 0), n, 0.4, 0.0)
     with pytest.raises(ValueError, match="NaN"):
         sketch.rope_from_stroke(np.array([[0, 0, 0], [np.nan, 0, 0]]), n, 0.4, 0.0)
+
+
+def test_shape_from_text():
+    from app import presets, sketch
+
+    names = presets.preset_names("rope")
+    assert sketch.shape_from_text("w", names) == "letter-W"
+    assert sketch.shape_from_text(" Letter  z ", names) == "letter-Z"
+    assert sketch.shape_from_text("CIRCLE", names) == "circle"
+    assert sketch.shape_from_text("U", names) == "U"  # the preset U, not the letter
+    with pytest.raises(ValueError, match="letters"):
+        sketch.shape_from_text("Q", names)
+    with pytest.raises(ValueError, match="type a shape"):
+        sketch.shape_from_text("  ", names)
