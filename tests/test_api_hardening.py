@@ -307,8 +307,12 @@ def test_job_history_is_bounded_on_disk_too(dirs, backend):
             jobs = c.get("/api/jobs").json()
             assert len(jobs) == 2 and {j["id"] for j in jobs} == set(ids[-2:])
             assert c.get(f"/api/jobs/{ids[0]}").status_code == 404
-            assert len(list((s.store.root / ".jobs").glob("*.json"))) == 2
-            assert not list((s.store.root / ".jobs").glob("*.goal.npy"))  # goals dropped once finished
+            jobs_dir = s.store.root / ".jobs"
+            t0 = time.time()  # the disk follows the memory right after (outside the pool's lock)
+            while len(list(jobs_dir.glob("*.json"))) != 2 or list(jobs_dir.glob("*.goal.npy")):
+                assert time.time() - t0 < 10, sorted(p.name for p in jobs_dir.iterdir())
+                time.sleep(0.05)
+            assert sorted(p.stem for p in jobs_dir.glob("*.json")) == sorted(ids[-2:])  # goals dropped once finished
             assert len(c.get("/api/jobs", params={"limit": 1}).json()) == 1
             assert c.get("/api/jobs", params={"status": "failed"}).json() == []
             assert len(c.get(f"/api/sessions/{sid}").json()["rollouts"]) == 5  # results stay with the session
@@ -637,6 +641,10 @@ def _survive(sessions, ck, tmpdir):
         assert httpx.get(f"http://127.0.0.1:{s2.api_port}/api/health").status_code == 200
         j = s2.wait(long_job, states=("running",))
         assert j["resumed"] is True and "shutdown" in j["note"]
+        t0 = time.time()
+        while s2.api.get(f"/api/jobs/{long_job}").json()["step"] < 1:  # its "running" record is on disk by now
+            assert time.time() - t0 < 60
+            time.sleep(0.1)
         queued = s2.api.post("/api/rollouts", json={"session_id": sid, "max_steps": 1, "seeds": [3, 4]}).json()["job_ids"]
         assert [s2.api.get(f"/api/jobs/{q}").json()["status"] for q in queued] == ["queued", "queued"]
     finally:
@@ -646,7 +654,7 @@ def _survive(sessions, ck, tmpdir):
     try:
         j = s3.api.get(f"/api/jobs/{long_job}").json()
         assert j["status"] == "failed" and "interrupted" in j["error"] and "running" in j["error"], j
-        done = [s3.wait(q) for q in queued]
+        done = [s3.wait(q, timeout=120) for q in queued]
         assert all(d["status"] == "done" and d["resumed"] for d in done), done
         assert sorted(x["seed"] for x in done) == [3, 4]
         rollouts = s3.api.get(f"/api/sessions/{sid}").json()["rollouts"]
