@@ -83,3 +83,44 @@ def shape_from_text(text: str, names: list[str] | tuple[str, ...]) -> str:
         return by_lower[key]
     letters = "".join(n[-1] for n in names if n.startswith("letter-"))
     raise ValueError(f"no shape {text!r}: type one of the letters {letters} or a preset ({', '.join(n for n in names if not n.startswith('letter-'))})")
+
+
+def inside_polygon(xy: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """(P,) bool: which points ``xy (P, 2)`` lie inside the closed polygon ``poly (M, 2)`` (even-odd rule)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    poly = np.asarray(poly, dtype=np.float64).reshape(-1, 2)
+    x, y = xy[:, 0:1], xy[:, 1:2]
+    a, b = poly, np.roll(poly, -1, axis=0)
+    crosses = (a[None, :, 1] > y) != (b[None, :, 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xint = a[None, :, 0] + (y - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (b[None, :, 1] - a[None, :, 1])
+    return (crosses & (x < xint)).sum(1) % 2 == 1
+
+
+def sand_from_footprint(footprint: np.ndarray, n: int, height: float, z0: float, seed: int = 0) -> np.ndarray:
+    """``n`` sand goal points ``(n, 3) float32`` filling the prism over the painted ``footprint (M >= 3, 2|3)``
+    polygon from ``z0`` up to ``z0 + height`` (metres): a flat-topped height field of that footprint,
+    uniformly (seeded) sampled. Raises ValueError for fewer than 3 points, a degenerate polygon, n < 1 or
+    a height that is not positive and finite."""
+    f = np.asarray(footprint, dtype=np.float64)
+    if f.ndim != 2 or f.shape[1] not in (2, 3) or len(f) < 3:
+        raise ValueError(f"footprint must be (M >= 3, 2|3), got {f.shape}")
+    if not np.isfinite(f).all():
+        raise ValueError("footprint contains NaN/inf")
+    if int(n) < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if not (np.isfinite(height) and height > 0):
+        raise ValueError(f"height must be positive, got {height}")
+    poly = f[:, :2]
+    area = 0.5 * abs(np.dot(poly[:, 0], np.roll(poly[:, 1], -1)) - np.dot(poly[:, 1], np.roll(poly[:, 0], -1)))
+    if area < 1e-5:
+        raise ValueError(f"the footprint encloses {area * 1e4:.2f} cm^2: paint a larger area")
+    rng = np.random.default_rng(int(seed))
+    lo, hi = poly.min(0), poly.max(0)
+    frac = area / float(np.prod(hi - lo))
+    out = np.empty((0, 2))
+    while len(out) < int(n):
+        cand = rng.uniform(lo, hi, size=(int(2 * n / frac) + 16, 2))
+        out = np.concatenate([out, cand[inside_polygon(cand, poly)]])
+    z = rng.uniform(z0, z0 + float(height), size=(int(n), 1))
+    return np.concatenate([out[: int(n)], z], axis=1).astype(np.float32)

@@ -218,8 +218,10 @@ class ClientUI:
             self.cb_sculpt = gui.add_checkbox("Sculpt: click the goal", False)
             self.cb_sculpt.on_update(lambda _e: self._safe(self._on_sculpt_toggle))
             self.sl_brush = gui.add_slider("Brush radius (m)", min=0.01, max=0.2, step=0.005, initial_value=0.05)
-            self.cb_sketch = gui.add_checkbox("Sketch (rope): click the table", False,
-                                              hint="click points along the table; the rope goal is laid along the stroke")
+            self.cb_sketch = gui.add_checkbox("Sketch: click the table", False,
+                                              hint="rope: click points along the table, the rope is laid along the stroke; "
+                                                   "sand: click a footprint polygon, filled up to the sketch height")
+            self.sl_sketch_h = gui.add_slider("Sketch height (sand, m)", min=0.005, max=0.08, step=0.005, initial_value=0.02)
             self.cb_sketch.on_update(lambda _e: self._safe(self._on_sketch_toggle))
             self.btn_sketch = gui.add_button_group("Sketch", ("Make goal", "Clear stroke"))
             self.btn_sketch.on_click(lambda e: self._safe(self.sketch_to_goal if e.target.value == "Make goal" else self._sketch_clear))
@@ -1255,11 +1257,9 @@ class ClientUI:
     # ------------------------------------------------------------------ sketching a rope goal
     def _on_sketch_toggle(self) -> None:
         if self.cb_sketch.value:
-            if self.meta and self.meta["task"] == "granular":
-                self.cb_sketch.value = False
-                raise ServiceError("sketching lays a rope along a stroke: open a rope or rope-hang session")
             self.cb_sculpt.value = False
-            self.status("sketch: click points along the table, then **Make goal**")
+            what = "the corners of a footprint" if self.meta and self.meta["task"] == "granular" else "points along the table"
+            self.status(f"sketch: click {what}, then **Make goal**")
         else:
             self.status("sketch off")
 
@@ -1285,14 +1285,28 @@ class ClientUI:
         return p
 
     def sketch_to_goal(self) -> np.ndarray:
-        """The rope goal laid along the stroke (the rope's particle count and length), as one undoable edit."""
+        """The goal from the sketch, one undoable edit: rope tasks lay the rope along the stroke (its particle
+        count and length); sand fills the painted footprint polygon up to the sketch height."""
         from app import sketch
 
         pts = np.asarray(getattr(self, "sketch_points", []), dtype=np.float64).reshape(-1, 3)
+        if self.meta["task"] == "granular":
+            if len(pts) < 3:
+                raise ServiceError("sketch: click at least 3 footprint corners on the table first")
+            n = len(self.history.current)
+            r = float(self.service.backend.task_info("granular").get("particle_radius", 0.005))
+            try:
+                goal = sketch.sand_from_footprint(pts, n, float(self.sl_sketch_h.value), r, seed=int(self.meta.get("seed", 0)))
+            except ValueError as exc:
+                raise ServiceError(f"sketch: {exc}") from None
+            self._sketch_clear()
+            self._hide_sculpt()
+            self._leave_rollout()
+            self._apply_goal(goal, "sketch")
+            self.status(f"goal: the footprint filled {self.sl_sketch_h.value:.3f} m high ({n} particles)")
+            return self.history.current
         if len(pts) < 2:
             raise ServiceError("sketch: click at least 2 points on the table first")
-        if self.meta["task"] == "granular":
-            raise ServiceError("sketching lays a rope along a stroke: open a rope or rope-hang session")
         n = len(self.history.current)
         length = sketch.rope_length(self.state["scene_points"])
         z = float(self.service.backend.task_info(self.meta["task"]).get("particle_radius", 0.005))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import shutil
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -44,6 +45,8 @@ def ui(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("inspector")
     shutil.copytree(DEMO, root / "sessions" / DEMO.name)
+    if (DEMO.parent / "demo-granular" / "session.json").exists():
+        shutil.copytree(DEMO.parent / "demo-granular", root / "sessions" / "demo-granular")
     tiny_checkpoint(root / "ck", name="tiny-rope", task="rope")  # drives rope and rope-hang
     svc = Service(root / "sessions", root / "ck")
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
@@ -288,7 +291,6 @@ def test_compare_two_rollouts(ui):
 
 def test_stale_state_jobs_and_downloads(ui):
     import viser.transforms  # noqa: F401
-    from types import SimpleNamespace
 
     cu, svc, page = ui
     demo_name = cu.meta["name"]
@@ -372,7 +374,7 @@ def test_sketch_becomes_a_goal(ui):
     cu, svc, page = ui
     assert cu.meta["task"] == "rope"
     page.get_by_role("tab", name="Goal").click()
-    page.get_by_label("Sketch (rope): click the table", exact=True).check()
+    page.get_by_label("Sketch: click the table", exact=True).check()
     _until(lambda: cu.cb_sketch.value, what="sketch mode")
     cu.camera_preset("top")
     cu.cb_legend.value = False  # the floating legend would take clicks in its corner
@@ -421,3 +423,25 @@ def test_sketch_becomes_a_goal(ui):
     assert np.allclose(g[:, :2].mean(0), (0.45, 0.1), atol=2e-3) and len(g) == n
     want = svc.preset("rope", "letter-W")
     assert np.allclose(g - g.mean(0), want - want.mean(0), atol=1e-4)  # the shape itself, only moved
+
+
+def test_sand_footprint_sketch_becomes_a_goal(ui):
+    cu, svc, page = ui
+    if not svc.store.exists("demo-granular"):
+        pytest.skip("no shipped demo-granular session")
+    cu._safe(cu.load_session, "demo-granular")
+    assert cu.meta["task"] == "granular"
+    cu.cb_sketch.value = True
+    corners = [(0.42, -0.08), (0.58, -0.08), (0.58, 0.08), (0.42, 0.08)]
+    for x, y in corners:
+        cu._safe(cu._on_scene_click, SimpleNamespace(ray_origin=(x, y, 1.0), ray_direction=(0.0, 0.0, -1.0)))
+    assert len(cu.sketch_points) == 4
+    cu.sl_sketch_h.value = 0.03
+    cu._safe(cu.sketch_to_goal)
+    assert cu.history.label == "sketch", cu.md_status.content
+    g = cu.history.current
+    assert g.shape == cu.state["scene_points"].shape
+    assert (g[:, 0] >= 0.42 - 1e-4).all() and (g[:, 0] <= 0.58 + 1e-4).all()
+    assert (g[:, 1] >= -0.08 - 1e-4).all() and (g[:, 1] <= 0.08 + 1e-4).all()
+    assert g[:, 2].max() <= 0.035 + 0.01 and np.ptp(g[:, 2]) > 0.02  # filled up to the sketch height
+    cu.cb_sketch.value = False

@@ -256,3 +256,21 @@ def test_shape_from_text():
         sketch.shape_from_text("Q", names)
     with pytest.raises(ValueError, match="type a shape"):
         sketch.shape_from_text("  ", names)
+
+
+def test_sand_from_footprint_fills_the_polygon():
+    from app import sketch
+
+    tri = np.array([[0.4, -0.1], [0.6, -0.1], [0.5, 0.1]])
+    g = sketch.sand_from_footprint(tri, 500, height=0.03, z0=0.005, seed=1)
+    assert g.shape == (500, 3) and g.dtype == np.float32
+    assert sketch.inside_polygon(g[:, :2], tri).all()
+    assert g[:, 2].min() >= 0.005 and g[:, 2].max() <= 0.035
+    assert np.array_equal(g, sketch.sand_from_footprint(tri, 500, 0.03, 0.005, seed=1))  # seeded
+    assert abs(g[:, 0].mean() - 0.5) < 0.01  # uniform over the triangle: centroid (0.5, -0.033)
+    assert abs(g[:, 1].mean() + 0.1 / 3) < 0.01
+    assert sketch.inside_polygon(np.array([[0.5, 0.0], [0.45, 0.05]]), tri).tolist() == [True, False]
+    with pytest.raises(ValueError, match="larger area"):
+        sketch.sand_from_footprint(np.array([[0.4, 0], [0.5, 0], [0.6, 0]]), 10, 0.03, 0.0)
+    with pytest.raises(ValueError, match="M >= 3"):
+        sketch.sand_from_footprint(tri[:2], 10, 0.03, 0.0)
