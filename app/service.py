@@ -922,6 +922,43 @@ class Service:
             out["eval"] = {k: v for k, v in ev.items() if isinstance(v, (int, float, str, bool))}
         return out
 
+    def goal_from_sketch(self, sid: str, points, height: float = 0.02, seed: int = 0) -> np.ndarray:
+        """A goal for session ``sid`` from a sketch (what the UI's Sketch mode does; for a REST route too).
+
+        Rope tasks: ``points (M >= 2, 2|3)`` is a stroke on the table; the rope's particles are laid along it
+        at the rope's own spacing (:func:`app.sketch.rope_from_stroke`, length from the session's initial rope).
+        Granular: ``points (M >= 3, 2|3)`` is a footprint polygon filled up to ``height`` metres
+        (:func:`app.sketch.sand_from_footprint`). Returns validated goal points ``(N, 3) float32``.
+        """
+        from app import sketch
+
+        meta = self.store.meta(sid)
+        task = meta["task"]
+        try:
+            pts = np.asarray(points, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ServiceError("sketch points must be a list of [x, y] or [x, y, z] numbers") from None
+        if pts.ndim != 2 or pts.shape[1] not in (2, 3) or not (2 <= len(pts) <= 4096):
+            raise ServiceError(f"sketch points must be (M, 2|3) with 2 <= M <= 4096, got shape {tuple(pts.shape)}")
+        if not np.isfinite(pts).all():
+            raise ServiceError("sketch points contain NaN/inf")
+        lo, hi = np.asarray(self.workspace()[0]), np.asarray(self.workspace()[1])
+        if (pts[:, :2] < lo[:2] - 1e-6).any() or (pts[:, :2] > hi[:2] + 1e-6).any():
+            raise ServiceError(f"sketch points must lie inside the workspace x/y {lo[:2].tolist()}..{hi[:2].tolist()}")
+        info = self.backend.task_info(task)
+        r = float(info.get("particle_radius", 0.005))
+        state = self.store.state(sid)
+        n = int(info["num_particles"])
+        try:
+            if task == "granular":
+                goal = sketch.sand_from_footprint(pts, n, float(height), r, seed=int(seed))
+            else:
+                goal = sketch.rope_from_stroke(pts, n, sketch.rope_length(state["scene_points"]), r)
+        except ValueError as exc:
+            raise ServiceError(f"sketch: {exc}") from None
+        goal = goal_edit.keep_sensible(goal, self.workspace(), z_floor=0.5 * r)
+        return self.validate_goal(task, goal)
+
 
 def _safe_name(name: str) -> bool:
     import re

@@ -274,3 +274,30 @@ def test_sand_from_footprint_fills_the_polygon():
         sketch.sand_from_footprint(np.array([[0.4, 0], [0.5, 0], [0.6, 0]]), 10, 0.03, 0.0)
     with pytest.raises(ValueError, match="M >= 3"):
         sketch.sand_from_footprint(tri[:2], 10, 0.03, 0.0)
+
+
+def test_service_goal_from_sketch(tmp_path):
+    import shutil
+
+    from app.service import Service, ServiceError
+    from app.testing import ROOT
+
+    for sid in ("demo-rope-hang", "demo-granular"):
+        if not (ROOT / "sessions" / sid / "session.json").exists():
+            pytest.skip(f"no shipped {sid} session")
+        shutil.copytree(ROOT / "sessions" / sid, tmp_path / "sessions" / sid)
+    svc = Service(tmp_path / "sessions", tmp_path / "ck")
+    try:
+        g = svc.goal_from_sketch("demo-rope-hang", [[0.4, -0.1], [0.6, -0.1], [0.6, 0.15]])
+        n = len(svc.session_arrays("demo-rope-hang")["scene_points"])
+        assert g.shape == (n, 3) and np.allclose(g[0, :2], [0.4, -0.1], atol=1e-6)
+        s = svc.goal_from_sketch("demo-granular", [[0.45, -0.05], [0.55, -0.05], [0.55, 0.05], [0.45, 0.05]], height=0.02)
+        assert s.shape == svc.session_arrays("demo-granular")["scene_points"].shape
+        for bad, msg in (([[0.4, 0.0]], "2 <= M"), ([[0.4, 0.0], [np.nan, 0.0]], "NaN"), ([[0.4, 0.0], [2.0, 0.0]], "workspace"),
+                         ("nope", "numbers"), ([1.0, 2.0, 3.0], "shape")):
+            with pytest.raises(ServiceError, match=msg):
+                svc.goal_from_sketch("demo-rope-hang", bad)
+        with pytest.raises(ServiceError, match="larger area"):
+            svc.goal_from_sketch("demo-granular", [[0.4, 0.0], [0.5, 0.0], [0.6, 0.0]])
+    finally:
+        svc.shutdown()
