@@ -1285,37 +1285,21 @@ class ClientUI:
         return p
 
     def sketch_to_goal(self) -> np.ndarray:
-        """The goal from the sketch, one undoable edit: rope tasks lay the rope along the stroke (its particle
-        count and length); sand fills the painted footprint polygon up to the sketch height."""
-        from app import sketch
-
+        """The goal from the sketch, one undoable edit (:meth:`Service.goal_from_sketch`): rope tasks lay the
+        rope along the stroke (its particle count and length); sand fills the painted footprint polygon up
+        to the sketch height."""
         pts = np.asarray(getattr(self, "sketch_points", []), dtype=np.float64).reshape(-1, 3)
-        if self.meta["task"] == "granular":
-            if len(pts) < 3:
-                raise ServiceError("sketch: click at least 3 footprint corners on the table first")
-            n = len(self.history.current)
-            r = float(self.service.backend.task_info("granular").get("particle_radius", 0.005))
-            try:
-                goal = sketch.sand_from_footprint(pts, n, float(self.sl_sketch_h.value), r, seed=int(self.meta.get("seed", 0)))
-            except ValueError as exc:
-                raise ServiceError(f"sketch: {exc}") from None
-            self._sketch_clear()
-            self._hide_sculpt()
-            self._leave_rollout()
-            self._apply_goal(goal, "sketch")
-            self.status(f"goal: the footprint filled {self.sl_sketch_h.value:.3f} m high ({n} particles)")
-            return self.history.current
-        if len(pts) < 2:
-            raise ServiceError("sketch: click at least 2 points on the table first")
-        n = len(self.history.current)
-        length = sketch.rope_length(self.state["scene_points"])
-        z = float(self.service.backend.task_info(self.meta["task"]).get("particle_radius", 0.005))
-        goal = sketch.rope_from_stroke(pts, n, length, z)
+        sand = self.meta["task"] == "granular"
+        if len(pts) < (3 if sand else 2):
+            raise ServiceError(f"sketch: click at least {3 if sand else 2} points on the table first")
+        goal = self.service.goal_from_sketch(self.sid, pts[:, :2], height=float(self.sl_sketch_h.value),
+                                             seed=int(self.meta.get("seed", 0)))
         self._sketch_clear()
         self._hide_sculpt()
         self._leave_rollout()
         self._apply_goal(goal, "sketch")
-        self.status(f"goal laid along the sketch ({n} particles, rope length {length:.3f} m)")
+        what = f"the footprint filled {self.sl_sketch_h.value:.3f} m high" if sand else "laid along the sketch"
+        self.status(f"goal: {what} ({len(goal)} particles)")
         return self.history.current
 
     def _on_scene_click(self, ev) -> None:
