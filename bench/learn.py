@@ -36,12 +36,12 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]  # benc
 sys.path.insert(0, str(_HERE.parent))
 
 
-def make_data(root: Path, episodes: int, steps: int, seed: int, noise: float, batch: int) -> float:
+def make_data(root: Path, episodes: int, steps: int, seed: int, noise: float, batch: int, robot_points: int) -> float:
     from defwam.data.generate import DatagenConfig, generate
 
     t0 = time.perf_counter()
     generate(DatagenConfig(task="rope", episodes=episodes, steps=steps, out=str(root), seed=seed, batch=batch,
-                           action_noise=noise), progress=False)
+                           action_noise=noise, env_overrides={"robot_num_points": robot_points}), progress=False)
     return time.perf_counter() - t0
 
 
@@ -52,19 +52,21 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
     from defwam.model import DefWAMConfig
     from defwam.train import TrainConfig, train
 
-    mcfg = DefWAMConfig(preset="tiny", horizon=args.horizon, head=head, num_modes=args.num_modes,
+    mcfg = DefWAMConfig(preset=args.preset, horizon=args.horizon, head=head, num_modes=args.num_modes,
                         step_scaled_flow=args.step_scaled, robot_loss_weight=args.robot_loss_weight,
-                        huber_delta=args.huber_delta)
+                        huber_delta=args.huber_delta, global_context=args.global_context,
+                        mode_loss_weight=args.mode_loss_weight, robot_relative_weight=args.robot_relative_weight,
+                        **({"backbone_overrides": json.loads(args.backbone)} if args.backbone else {}))
     cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch, lr=args.lr, warmup_steps=min(100, args.steps // 10),
-                      val_every=0, ckpt_every=args.steps, log_every=max(1, args.steps // 20), seed=args.seed,
-                      augment=args.augment, tensorboard=False, progress=False)
+                      val_every=0, ckpt_every=min(args.steps, 400), log_every=max(1, args.steps // 20), seed=args.seed,
+                      augment=args.augment, tensorboard=False, progress=False, device=args.device)
     ds = PlayDataset(data, "all", horizon=args.horizon, seed=args.seed, goal_final_prob=args.goal_final_prob,
                      goal_release_prob=args.goal_release_prob, rest_start=args.rest_start,
                      history_dropout=args.history_dropout)
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
     model, summary = train(cfg, ds, None, str(out), data_config={"root": str(data), **ds.cfg.to_dict()})
-    return model.eval(), time.perf_counter() - t0, {"samples": len(ds), **{k: summary.get(k) for k in ("final_loss", "samples_per_s") if k in summary}}
+    return model.cpu().eval(), time.perf_counter() - t0, {"samples": len(ds), **{k: summary.get(k) for k in ("final_loss", "samples_per_s") if k in summary}}
 
 
 def closed_loop(model, data: Path, args) -> dict:
@@ -78,8 +80,9 @@ def closed_loop(model, data: Path, args) -> dict:
 
     specs = goals_from_dataset(data, split="all")
     E = len(specs)
-    env = make_env("rope", num_envs=E)
-    pol = DefWAMPolicy(model, env.robot, PolicyConfig(execute_steps=args.execute_steps, seed=args.seed))
+    env = make_env("rope", num_envs=E, robot_num_points=args.robot_points)
+    pol = DefWAMPolicy(model, env.robot, PolicyConfig(execute_steps=args.execute_steps, seed=args.seed, min_robot_z=args.min_robot_z,
+                                                     mode_select=args.mode_select, mode_min_prob=args.mode_min_prob))
     sc = {"particles": np.stack([s.start_scene_points for s in specs]).astype(np.float64),
           "q": np.stack([s.start_joints for s in specs]).astype(np.float64)}
     t0 = time.perf_counter()
@@ -141,15 +144,22 @@ def main() -> int:
     ap.add_argument("--train-episodes", type=int, default=8)
     ap.add_argument("--heldout-episodes", type=int, default=16)
     ap.add_argument("--episode-steps", type=int, default=40)
+    ap.add_argument("--robot-points", type=int, default=96,
+                    help="robot surface points of the env (the minimum: 32 per link on hand + fingers; 256 by default elsewhere)")
     ap.add_argument("--action-noise", type=float, default=0.0, help="corrective-data noise of the training data (m)")
     ap.add_argument("--steps", type=int, default=1500, help="training steps per head")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--horizon", type=int, default=8)
     ap.add_argument("--num-modes", type=int, default=6)
+    ap.add_argument("--mode-loss-weight", type=float, default=0.5)
+    ap.add_argument("--robot-relative-weight", type=float, default=4.0)
     ap.add_argument("--huber-delta", type=float, default=1.0)
     ap.add_argument("--robot-loss-weight", type=float, default=1.0)
     ap.add_argument("--step-scaled", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--global-context", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--backbone", default=None, help="JSON of PTv3Config overrides, e.g. '{\"enc_channels\": [32, 64, 128]}'")
+    ap.add_argument("--preset", default="tiny")
     ap.add_argument("--goal-final-prob", type=float, default=0.5)
     ap.add_argument("--goal-release-prob", type=float, default=0.5)
     ap.add_argument("--rest-start", action=argparse.BooleanOptionalAction, default=True)
@@ -157,11 +167,18 @@ def main() -> int:
     ap.add_argument("--augment", action=argparse.BooleanOptionalAction, default=False)
     ap.add_argument("--execute-steps", type=int, default=2)
     ap.add_argument("--rollout-steps", type=int, default=60)
+    ap.add_argument("--min-robot-z", type=float, default=0.0, help="policy table constraint (m)")
+    ap.add_argument("--mode-select", default="consistent", choices=["consistent", "likely"])
+    ap.add_argument("--mode-min-prob", type=float, default=0.3)
     ap.add_argument("--patience", type=int, default=40)
     ap.add_argument("--probe-samples", type=int, default=96)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--workdir", default=None, help="keep data and runs here (default: a temp dir)")
+    ap.add_argument("--workdir", default=None, help="keep data and runs here (default: a temp dir); existing data is reused")
+    ap.add_argument("--device", default="cpu", help="training device (closed loop and probes run on the CPU)")
+    ap.add_argument("--phase", default="all", choices=["all", "train", "eval"],
+                    help="train: only train (checkpoints in WORKDIR/run_TAG); eval: only evaluate those checkpoints")
+    ap.add_argument("--tag", default=None, help="run name (default: the head); one head per run when given")
     ap.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     args = ap.parse_args()
     if args.quick:
@@ -175,13 +192,29 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
     tr, ho = work / "train", work / "heldout"
-    gen_s = make_data(tr, args.train_episodes, args.episode_steps, args.seed, args.action_noise, args.train_episodes)
-    gen_s += make_data(ho, args.heldout_episodes, args.episode_steps, args.seed + 10_000, 0.0, min(8, args.heldout_episodes))
+    gen_s = 0.0
+    if not (tr / "meta.json").exists():
+        gen_s += make_data(tr, args.train_episodes, args.episode_steps, args.seed, args.action_noise, args.train_episodes,
+                           args.robot_points)
+    if not (ho / "meta.json").exists():
+        gen_s += make_data(ho, args.heldout_episodes, args.episode_steps, args.seed + 10_000, 0.0, min(8, args.heldout_episodes),
+                           args.robot_points)
     results = {}
     for head in [h for h in args.heads.split(",") if h]:
-        model, train_s, tinfo = train_head(head, tr, work / f"run_{head}", args)
+        tag = args.tag or head
+        if args.phase == "eval":
+            from defwam.model import load_checkpoint
+
+            model, info = load_checkpoint(work / f"run_{tag}" / "checkpoint_last", device="cpu")
+            train_s, tinfo = float("nan"), {"trained_on": info.get("train_config", {}).get("device")}
+        else:
+            model, train_s, tinfo = train_head(head, tr, work / f"run_{tag}", args)
+            if args.phase == "train":
+                print(json.dumps({"tag": tag, "train_s": round(train_s, 1), **tinfo}), flush=True)
+                continue
         cl = closed_loop(model, tr, args)
         pr = probes(model, ho, args)
+        head = tag
         results[head] = {"overfit_final_over_init_median": cl["final_over_init_median"],
                          "grasp_success_rate": cl["grasp_success_rate"], **pr,
                          "final_over_init": [round(v, 3) for v in cl["final_over_init"]],

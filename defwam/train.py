@@ -707,6 +707,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--compile", action="store_true", help="torch.compile the backbone blocks (dynamic shapes)")
     parser.add_argument("--no-amp", action="store_true", help="no bf16 autocast on CUDA")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    # learning (issue 11): head, loss and relabelling; defaults are what measured best (RESULTS.md)
+    parser.add_argument("--head", default="wta", choices=["regression", "wta"],
+                        help="flow head: the paper's deterministic regression or K-hypothesis winner-takes-all (default wta)")
+    parser.add_argument("--num-modes", type=int, default=6, help="hypotheses of the wta head (default 6)")
+    parser.add_argument("--huber-delta", type=float, default=1.0, help="Huber threshold in flow units (default 1.0)")
+    parser.add_argument("--robot-loss-weight", type=float, default=1.0, help="robot point weight in the flow loss (default 1)")
+    parser.add_argument("--robot-relative-weight", type=float, default=4.0,
+                        help="weight of the loss on robot flow relative to its mean (turn, fingers; 0 = the paper's loss; default 4)")
+    parser.add_argument("--global-context", action=argparse.BooleanOptionalAction, default=True,
+                        help="per-cloud context vector for the flow head (default on)")
+    parser.add_argument("--mode-loss-weight", type=float, default=0.5, help="wta: weight of the mode cross-entropy (default 0.5)")
+    parser.add_argument("--step-scaled-flow", action=argparse.BooleanOptionalAction, default=True,
+                        help="flow at step h in units of flow_scale * h / H (default on)")
+    parser.add_argument("--goal-final-prob", type=float, default=0.5,
+                        help="share of samples whose goal is the episode's final frame (1 = the paper's relabelling; default 0.5)")
+    parser.add_argument("--goal-release-prob", type=float, default=0.5,
+                        help="share of the other goals taken after the next release (rest: uniform t+delta; default 0.5)")
+    parser.add_argument("--rest-start", action=argparse.BooleanOptionalAction, default=True,
+                        help="also train on t = 0 with history [P0, P0] (the policy's first input; default on)")
+    parser.add_argument("--history-dropout", type=float, default=0.2,
+                        help="probability of replacing P_{t-1} by P_t (default 0.2)")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after N steps of this call (checkpointed; continue with --resume)")
     from defwam.baselines.train import add_method_arguments  # --method and the diffusion baselines' options (issue 14)
@@ -738,7 +759,11 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     TrainConfig = __getattr__("TrainConfig")
     mcfg = DefWAMConfig(preset=args.preset, horizon=args.horizon, grid_size=args.grid_size, flow_scale=args.flow_scale,
-                        robot_only_loss=args.robot_only_loss, velocity_feature=args.velocity_feature)
+                        robot_only_loss=args.robot_only_loss, velocity_feature=args.velocity_feature,
+                        head=args.head, num_modes=args.num_modes, huber_delta=args.huber_delta,
+                        robot_loss_weight=args.robot_loss_weight, step_scaled_flow=args.step_scaled_flow,
+                        robot_relative_weight=args.robot_relative_weight, global_context=args.global_context,
+                        mode_loss_weight=args.mode_loss_weight)
     cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                       val_every=args.val_every, val_batches=args.val_batches, ckpt_every=args.ckpt_every,
                       log_every=args.log_every, seed=args.seed, device=args.device, num_workers=args.workers,
@@ -746,8 +771,10 @@ def run(args: argparse.Namespace) -> int:
                       compile=args.compile, amp=not args.no_amp)
     kw = dict(horizon=args.horizon, num_scene_points=args.num_scene_points, num_goal_points=args.num_goal_points,
               seed=args.seed, visible_only=args.visible_only)
-    ds_train = PlayDataset(root, "train", **kw)
-    ds_val = PlayDataset(root, "val", **kw)
+    learn = dict(goal_final_prob=args.goal_final_prob, goal_release_prob=args.goal_release_prob,
+                 rest_start=args.rest_start, history_dropout=args.history_dropout)
+    ds_train = PlayDataset(root, "train", **kw, **learn)
+    ds_val = PlayDataset(root, "val", **kw, rest_start=args.rest_start)  # validation: the paper's final-frame goals
     data_config = {"root": str(root.resolve()), **ds_train.cfg.to_dict(), "meta": getattr(ds_train, "meta", None)}
     data_config.pop("split", None)
     print(f"train: {len(ds_train)} samples, val: {len(ds_val)} samples, preset {args.preset}, device {args.device}")

@@ -157,7 +157,7 @@ class _TwoModes:
         h = torch.arange(1, 5, dtype=torch.float32).view(1, 1, 4, 1, 1)
         d = torch.tensor([[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]).view(1, 2, 1, 1, 3)
         rf = (h * d).expand(B, 2, 4, nr, 3).clone()
-        lg = torch.tensor([[1.0, 0.0]] if self.calls % 2 else [[0.0, 1.0]]).expand(B, 2)
+        lg = torch.tensor([[0.5, 0.0]] if self.calls % 2 else [[0.0, 0.5]]).expand(B, 2)  # p = 0.62 / 0.38
         return {"robot_flow": rf, "scene_flow": torch.zeros(B, 2, 4, sh.shape[2], 3), "mode_logits": lg}
 
 

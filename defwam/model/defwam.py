@@ -72,6 +72,15 @@ class DefWAMConfig:
         mode_loss_weight: weight of the mode-logit cross-entropy (``wta``).
         robot_loss_weight: weight of each robot point against each scene point in the union average of the
             flow loss (1 = the paper's plain union average).
+        robot_relative_weight: weight of an extra loss term on the robot flow relative to the robot's mean
+            flow (each robot point's flow minus the mean over robot points, predicted vs true): the part of the
+            gripper's motion that is not a translation — its turn and, above all, the fingers closing and
+            opening (1 cm per finger per step against 10-30 cm approach flows, so the plain union average
+            learns it last; grasps come from it). 0 = off (the paper's loss).
+        global_context: give the flow head (and the mode head) a per-cloud context vector besides each
+            point's own feature: the mean and max of the backbone's output features over each token kind
+            (robot, scene t-1, scene t, goal), through an MLP. A point then sees where the goal is relative to
+            the gripper even where attention patches do not reach across the cloud (not in the paper).
         step_scaled_flow: measure the flow at step h in units of ``flow_scale * h / H`` instead of
             ``flow_scale`` (output and loss), so the first steps' centimetres count as much as the last
             steps' decimetres (the Huber delta then scales with h too).
@@ -99,6 +108,8 @@ class DefWAMConfig:
     mode_loss_weight: float = 0.1
     robot_loss_weight: float = 1.0
     step_scaled_flow: bool = False
+    global_context: bool = False
+    robot_relative_weight: float = 0.0
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -126,7 +137,7 @@ class DefWAMConfig:
             raise ValueError(f"num_modes must be an int >= 2 for head 'wta', got {self.num_modes!r}")
         if not 0.0 <= float(self.wta_epsilon) < 1.0:
             raise ValueError(f"wta_epsilon must be in [0, 1), got {self.wta_epsilon!r}")
-        for name in ("mode_loss_weight", "robot_loss_weight"):
+        for name in ("mode_loss_weight", "robot_loss_weight", "robot_relative_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -198,12 +209,18 @@ class DefWAM(nn.Module):
         c = self.backbone.out_channels
         hid = self.cfg.head_hidden or 2 * c
         k = self.cfg.modes
-        self.head = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, hid), nn.GELU(), nn.Linear(hid, 3 * self.cfg.horizon * k))
+        cin = c
+        if self.cfg.global_context:
+            # mean + max over 4 token kinds -> one context vector per cloud, concatenated to each point's feature
+            self.context = nn.Sequential(nn.LayerNorm(8 * c), nn.Linear(8 * c, hid), nn.GELU(), nn.Linear(hid, c))
+            cin = 2 * c
+        self.head = nn.Sequential(nn.LayerNorm(cin), nn.Linear(cin, hid), nn.GELU(), nn.Linear(hid, 3 * self.cfg.horizon * k))
         nn.init.zeros_(self.head[-1].bias)
         nn.init.normal_(self.head[-1].weight, std=0.01)
         if k > 1:
             # mode logits from the mean and max over every token's feature (robot, scene and goal)
-            self.mode_head = nn.Sequential(nn.LayerNorm(2 * c), nn.Linear(2 * c, hid), nn.GELU(), nn.Linear(hid, k))
+            cm = c if self.cfg.global_context else 2 * c
+            self.mode_head = nn.Sequential(nn.LayerNorm(cm), nn.Linear(cm, hid), nn.GELU(), nn.Linear(hid, k))
             nn.init.zeros_(self.mode_head[-1].bias)
             nn.init.normal_(self.mode_head[-1].weight, std=0.01)
         self.register_buffer("center", torch.tensor(self.cfg.center, dtype=torch.float32), persistent=False)
@@ -304,18 +321,31 @@ class DefWAM(nn.Module):
         h, k = self.cfg.horizon, self.cfg.modes
         robot_feat = padded[:, nr: 2 * nr]
         scene_feat = padded[:, 2 * nr + ns: 2 * nr + 2 * ns]
-        flows = self.head(torch.cat([robot_feat, scene_feat], dim=1)).float()  # (B, N_r + N_s, K * 3H)
+        point_feat = torch.cat([robot_feat, scene_feat], dim=1)  # (B, N_r + N_s, C)
+        ctx = None
+        if self.cfg.global_context:
+            pools = []
+            for lo, hi in ((0, 2 * nr), (2 * nr, 2 * nr + ns), (2 * nr + ns, 2 * nr + 2 * ns), (2 * nr + 2 * ns, tcount)):
+                f, m = padded[:, lo:hi], valid[:, lo:hi, None]
+                pools.append((f * m).sum(dim=1) / m.sum(dim=1).clamp(min=1))
+                pools.append(f.masked_fill(~m, -1e4).amax(dim=1))
+            ctx = self.context(torch.cat(pools, dim=1))  # (B, C)
+            point_feat = torch.cat([point_feat, ctx[:, None].expand(-1, point_feat.shape[1], -1)], dim=2)
+        flows = self.head(point_feat).float()  # (B, N_r + N_s, K * 3H)
         scale = self.step_scale(flows.device)  # (H,)
         flows = flows.view(b, nr + ns, k, h, 3).permute(0, 2, 3, 1, 4) * scale[:, None, None]  # (B, K, H, N, 3)
         robot_flow = flows[:, :, :, :nr]
         scene_flow = flows[:, :, :, nr:] * sv[:, None, None, :, None]
         logits = None
         if k > 1:
-            vmask = valid[..., None]
-            cnt = vmask.sum(dim=1).clamp(min=1)
-            mean = (padded * vmask).sum(dim=1) / cnt
-            mx = padded.masked_fill(~vmask, float("-inf")).amax(dim=1)
-            logits = self.mode_head(torch.cat([mean, mx], dim=1)).float()  # (B, K)
+            if ctx is not None:
+                logits = self.mode_head(ctx).float()  # (B, K)
+            else:
+                vmask = valid[..., None]
+                cnt = vmask.sum(dim=1).clamp(min=1)
+                mean = (padded * vmask).sum(dim=1) / cnt
+                mx = padded.masked_fill(~vmask, float("-inf")).amax(dim=1)
+                logits = self.mode_head(torch.cat([mean, mx], dim=1)).float()  # (B, K)
         return {"robot_flow": robot_flow.contiguous(), "scene_flow": scene_flow.contiguous(), "mode_logits": logits}
 
 
@@ -346,6 +376,13 @@ class DefWAM(nn.Module):
         per_r = F.huber_loss(pred_r / fs, (gt_r[:, None] / fs).expand_as(pred_r), reduction="none", delta=d).sum(dim=(2, 4))  # (B, K, N_r)
         per_s = F.huber_loss(pred_s / fs, (gt_s[:, None] / fs).expand_as(pred_s), reduction="none", delta=d).sum(dim=(2, 4))
         per_s = per_s * sv[:, None]  # (B, K, N_s)
+        rel = None
+        if self.cfg.robot_relative_weight > 0:
+            # flow relative to the robot's mean flow: turn + finger opening / closing
+            pr_rel = pred_r - pred_r.mean(dim=3, keepdim=True)
+            gt_rel = gt_r - gt_r.mean(dim=2, keepdim=True)
+            rel = F.huber_loss(pr_rel / fs, (gt_rel[:, None] / fs).expand_as(pr_rel), reduction="none", delta=d)
+            rel = rel.sum(dim=(2, 4)).mean(dim=2)  # (B, K) mean over robot points
         wr = float(self.cfg.robot_loss_weight)
         nr = per_r.shape[2]
         n_s_b = sv.sum(dim=1).float()  # (B,)
@@ -364,12 +401,17 @@ class DefWAM(nn.Module):
                 loss = (wr * per_r1.sum() + per_s1.sum()) / (wr * n_r + n_s)
             win = torch.zeros(b, dtype=torch.long, device=pred_r.device)
             parts = {}
+            if rel is not None:
+                loss = loss + float(self.cfg.robot_relative_weight) * rel[:, 0].mean()
+                parts["loss_robot_rel"] = float(rel.detach().mean())
         else:
             # per-sample, per-hypothesis loss; the winner is the hypothesis with the lowest one
             if self.cfg.robot_only_loss:
                 per_k = per_r.mean(dim=2)  # (B, K)
             else:
                 per_k = (wr * per_r.sum(dim=2) + per_s.sum(dim=2)) / (wr * nr + n_s_b)[:, None]
+            if rel is not None:
+                per_k = per_k + float(self.cfg.robot_relative_weight) * rel
             win = per_k.detach().argmin(dim=1)  # (B,)
             ar = torch.arange(b, device=pred_r.device)
             eps = float(self.cfg.wta_epsilon)
@@ -379,6 +421,7 @@ class DefWAM(nn.Module):
             loss_r = per_r[ar, win].mean()
             loss_s = per_s[ar, win].sum() / sv.sum().clamp(min=1)
             parts = {"loss_mode": float(loss_mode.detach()),
+                     **({"loss_robot_rel": float(rel.detach()[ar, win].mean())} if rel is not None else {}),
                      "mode_acc": float((logits.detach().argmax(dim=1) == win).float().mean())}
         with torch.no_grad():
             ar = torch.arange(b, device=pred_r.device)

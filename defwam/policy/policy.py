@@ -73,6 +73,9 @@ class PolicyConfig:
     mode_select: multimodal predictors: "consistent" (continue the previous plan) or "likely" (always the
         most likely mode).
     mode_min_prob: modes less likely than this are never chosen by "consistent" (the most likely always can).
+    min_robot_z: table constraint of the action extraction: each plan step's IK targets are lifted as a
+        whole so that no robot point lies below this height (metres; the table is z = 0). A predicted motion
+        into the table cannot be executed by a real arm either; None = off.
     """
 
     execute_steps: int = 2
@@ -85,7 +88,8 @@ class PolicyConfig:
     grasp_rule: str = "width-change"
     grasp_change_eps: float = 0.005
     mode_select: str = "consistent"
-    mode_min_prob: float = 0.05
+    mode_min_prob: float = 0.3
+    min_robot_z: float | None = 0.0
 
     def __post_init__(self):
         if isinstance(self.steering, dict):
@@ -104,6 +108,8 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.mode_select must be 'consistent' or 'likely', got {self.mode_select!r}")
         if not (0.0 <= float(self.grasp_change_eps) < 0.1):
             raise ValueError(f"PolicyConfig.grasp_change_eps must be in [0, 0.1) m, got {self.grasp_change_eps!r}")
+        if self.min_robot_z is not None and not (-1.0 < float(self.min_robot_z) < 1.0):
+            raise ValueError(f"PolicyConfig.min_robot_z must be None or in (-1, 1) m, got {self.min_robot_z!r}")
         if not (0.0 <= float(self.mode_min_prob) <= 1.0):
             raise ValueError(f"PolicyConfig.mode_min_prob must be in [0, 1], got {self.mode_min_prob!r}")
 
@@ -296,6 +302,9 @@ class DefWAMPolicy:
                 torch.cuda.synchronize(dev)
             t1 = time.perf_counter()
             targets = cur_r[:, None] + r_flow.to(cur_r.dtype)
+            if self.cfg.min_robot_z is not None:  # table constraint: lift a step's targets out of the table
+                lift = (float(self.cfg.min_robot_z) - targets[..., 2].amin(dim=2)).clamp(min=0.0)  # (E, H)
+                targets = targets + torch.stack([torch.zeros_like(lift), torch.zeros_like(lift), lift], -1)[:, :, None]
             pred_scene = cur_s[:, None] + s_flow.to(cur_s.dtype)
             q0 = torch.from_numpy(np.asarray(obs.joints, dtype=np.float32)).to(dev)
             ik = self.ik.solve(targets, q0)
