@@ -18,7 +18,7 @@ Two programs, picked by ``GranularPlayConfig.mode``:
     to the path (``plow_angle_range``) ploughs along a circular arc, throwing the sand outward (a berm arc).
   - letter: an L, V, Z, S, C or U drawn as a ploughed furrow (angled blade, the sand thrown to one side).
 
-  Each shape runs ``passes`` times (later passes gather what the first spilled). Every working stroke runs
+  Each shape runs ``passes`` times (default once). Every working stroke runs
   with the blade's lower edge ``work_depth_range`` (0.5-1.5 mm) above the tray floor: higher blades leave
   the bottom particle layer behind (measured, see the field). Free moves (phase "reposition") take the
   fewest-step path that keeps the blade clear of the sand under its footprint (straight, over an apex, or
@@ -148,7 +148,7 @@ class GranularPlayConfig:
     trench_halfwidth: tuple[float, float] = (0.035, 0.06)
     ring_radius: tuple[float, float] = (0.06, 0.09)
     arc_share: float = 0.4
-    passes: int = 2
+    passes: int = 1
     min_push: float = 0.04
     mound_k4_share: float = 0.8
     mound_order: str = "pairs"
