@@ -296,13 +296,17 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
         w.writerow(row)
     atomic_write_bytes(out / "compare.csv", lambda f: f.write(buf.getvalue().encode()))
     first_rows = next(iter(rows_by.values()))
+
+    def tick(label):  # long labels wrap at " (" so box-plot ticks do not overlap
+        return label.replace(" (", "\n(")
+
     if cfg.task in ("rope", "rope-hang"):
         groups = {"Init L2": [float(r["init_l2"]) for r in first_rows]}
-        groups.update({label: [float(r["final_l2"]) for r in rows] for label, rows in rows_by.items()})
+        groups.update({tick(label): [float(r["final_l2"]) for r in rows] for label, rows in rows_by.items()})
         plots.box_plot(groups, out / "compare_box.png", title=f"{cfg.task}: per-particle L2, {cfg.trials} trials per method")
     else:
         groups = {"Init CD": [float(r["init_chamfer"]) for r in first_rows]}
-        groups.update({label: [float(r["chamfer"]) for r in rows] for label, rows in rows_by.items()})
+        groups.update({tick(label): [float(r["chamfer"]) for r in rows] for label, rows in rows_by.items()})
         plots.box_plot(groups, out / "compare_box.png", ylabel="Chamfer distance to goal (m, mean conv.)",
                        title=f"granular: Chamfer, {cfg.trials} trials per method")
     report = {"config": cfg.to_dict(), "methods": results, "warnings": warnings, "same_pairs_and_seeds": same,
