@@ -181,3 +181,48 @@ def test_policy_keeps_one_mode_across_replans(select):
         modes.append(int(info["plan"]["mode"][0]))
     assert modes[0] == 0
     assert modes == ([0, 0, 0, 0] if select == "consistent" else [0, 1, 0, 1])
+
+
+def test_overfit_one_episode_then_grasp_in_closed_loop(tmp_path):
+    """The fast version of bench/learn.py's overfit check (~30-50 s): a tiny WTA DefWAM trained 300 steps on
+    ONE rope play episode follows that episode in closed loop (the real simulator, IK, grasp extraction) from
+    its exact start with its own final goal, and closes the gripper on the rope. Before issue 11's changes a
+    model overfit on 8 episodes grasped 0/8 of its own training pairs."""
+    from defwam.data import PlayDataset, goals_from_dataset, storage
+    from defwam.data.generate import DatagenConfig, generate
+    from defwam.model import DefWAMConfig
+    from defwam.policy import DefWAMPolicy, PolicyConfig
+    from defwam.policy.rollout import RolloutConfig, run_rollouts
+    from defwam.sim import make_env
+    from defwam.train import TrainConfig, train
+
+    root = tmp_path / "data"
+    generate(DatagenConfig(task="rope", episodes=1, steps=30, out=str(root), seed=0,
+                           env_overrides={"robot_num_points": 96}), progress=False)
+    ds = PlayDataset(root, "all", horizon=8, goal_final_prob=0.5, rest_start=True, history_dropout=0.2)
+    cfg = TrainConfig(model=DefWAMConfig(preset="tiny", head="wta", global_context=True, step_scaled_flow=True,
+                                         robot_relative_weight=4.0, mode_loss_weight=0.5),
+                      steps=300, batch_size=8, lr=2e-3, warmup_steps=20, val_every=0, ckpt_every=300, log_every=50,
+                      augment=False, tensorboard=False, progress=False)
+    model, _ = train(cfg, ds, None, str(tmp_path / "run"))
+    model.eval()
+    # open loop on its own samples: the first step is predicted to a fraction of its size
+    errs, mags = [], []
+    for i in range(len(ds)):
+        s = ds[i]
+        f, _ = model.predict(s["robot_hist"][None], s["scene_hist"][None], s["goal"][None])
+        errs.append(float((f[0, 0] - s["robot_flow"][0]).norm(dim=-1).mean()))
+        mags.append(float(s["robot_flow"][0].norm(dim=-1).mean()))
+    assert np.mean(errs) < 0.3 * np.mean(mags), (np.mean(errs), np.mean(mags))
+    # closed loop from the episode's exact start, its final state as the goal
+    spec = goals_from_dataset(root, split="all")[0]
+    data_grasp = np.asarray(storage.open_episode(root, 0)["action_grasp"][:], bool)
+    assert data_grasp.any()
+    env = make_env("rope", num_envs=1, robot_num_points=96)
+    pol = DefWAMPolicy(model, env.robot, PolicyConfig())
+    rec = run_rollouts(env, pol, spec.goal_points[None], task="rope", cfg=RolloutConfig(max_steps=30, patience=0),
+                       seeds=[spec.seed], scene_config={"particles": spec.start_scene_points[None].astype(np.float64),
+                                                        "q": spec.start_joints[None].astype(np.float64)})[0]
+    assert rec["held"].any(), "the policy never held the rope"
+    first = int(np.argmax(rec["action_grasp"]))
+    assert abs(first - int(np.argmax(data_grasp))) <= 3, (first, int(np.argmax(data_grasp)))
