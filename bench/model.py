@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-# bench/ must not stay on sys.path: bench/profile.py would shadow the standard library's ``profile``
+# bench/ must not stay on sys.path: a bench script named like a stdlib module would shadow the standard library's ``profile``
 sys.path[:] = [q for q in sys.path if Path(q or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 _BENCH = Path(__file__).resolve().parent
-# bench/ must not stay on sys.path: bench/profile.py would shadow the standard library's ``profile``
+# bench/ must not stay on sys.path: a bench script named like a stdlib module would shadow the standard library's ``profile``
 sys.path[:] = [q for q in sys.path if Path(q or ".").resolve() != _BENCH]
 sys.path.insert(0, str(_BENCH.parent))
 

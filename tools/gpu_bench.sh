@@ -5,7 +5,7 @@
 #   QUICK=1 OUT=/tmp/x PY=.venv/bin/python bash tools/gpu_bench.sh   # smoke test on the CPU (~2-3 min)
 #
 # Files: env.txt (GPU, torch, git rev), parity.txt (CUDA vs CPU numerics of the new kernels),
-# train.txt (bench/train.py tables), model.txt (bench/model.py forward latency), profile.txt (bench/profile.py
+# train.txt (bench/train.py tables), model.txt (bench/model.py forward latency), profile.txt (bench/torch_profile.py
 # on CUDA), summary.jsonl (the last JSON line of every bench, one per line, with a "run" label).
 # Every bench runs under its own `timeout` and a failure is recorded as {"run": ..., "failed": rc} in
 # summary.jsonl and never stops the script. Env: PY (python, default python3), DEVICE (default cuda; cpu with
@@ -111,7 +111,7 @@ if [ "$QUICK" = "1" ]; then
   run train_tiny_rope_b16 "$OUT/train.txt" 90 "$PY" bench/train.py --device "$DEVICE" --preset tiny --scale rope --batch 16 $TR
   run train_tiny_granular_b4 "$OUT/train.txt" 90 "$PY" bench/train.py --device "$DEVICE" --preset tiny --scale granular --batch 4 $TR
   run model "$OUT/model.txt" 90 "$PY" bench/model.py --device "$DEVICE" --presets tiny --scales rope --runs 3 --warmup 1 --no-train --threads 1
-  run profile "$OUT/profile.txt" 90 "$PY" bench/profile.py --device "$DEVICE" --presets tiny --scales rope --batch 4 --steps 1 --top 15
+  run profile "$OUT/profile.txt" 90 "$PY" bench/torch_profile.py --device "$DEVICE" --presets tiny --scales rope --batch 4 --steps 1 --top 15
 else
   TR="--steps 30 --warmup 3 --forward-runs 10 --max-seconds 12 --amp --threads 4"
   # issue-12 targets first: small @ rope >= 3000 samples/s, small @ granular >= 800, base @ rope >= 1000
@@ -123,7 +123,7 @@ else
   run train_tiny_rope_b512 "$OUT/train.txt" 50 "$PY" bench/train.py --device "$DEVICE" --preset tiny --scale rope --batch 512 $TR
   run train_small_rope_b32 "$OUT/train.txt" 50 "$PY" bench/train.py --device "$DEVICE" --preset small --scale rope --batch 32 $TR
   run model "$OUT/model.txt" 60 "$PY" bench/model.py --device "$DEVICE" --presets tiny,small,base --scales rope,granular --runs 20 --warmup 3 --no-train
-  run profile "$OUT/profile.txt" 60 "$PY" bench/profile.py --device "$DEVICE" --presets small --scales rope,granular --batch 32 --steps 3 --amp --top 30 --threads 4
+  run profile "$OUT/profile.txt" 60 "$PY" bench/torch_profile.py --device "$DEVICE" --presets small --scales rope,granular --batch 32 --steps 3 --amp --top 30 --threads 4
   # torch.compile of the blocks (compile time counts against the timeout; last, as it is the least certain)
   run train_small_rope_b128_compile "$OUT/train.txt" 120 "$PY" bench/train.py --device "$DEVICE" --preset small --scale rope --batch 128 $TR --compile
 fi

@@ -1,6 +1,6 @@
 """Where the time of a DefWAM training step goes: torch.profiler over forward + backward (+ AdamW step).
 
-    python bench/profile.py [--device cpu|cuda] [--presets tiny,small] [--scales rope,granular] [--batch 8]
+    python bench/torch_profile.py [--device cpu|cuda] [--presets tiny,small] [--scales rope,granular] [--batch 8]
                             [--steps 3] [--threads 1] [--amp] [--top 25] [--trace DIR]
 
 For each preset x scale: a DefWAM (seeded init, train mode) on a synthetic batch shaped like ``bench/train.py``'s
