@@ -147,7 +147,7 @@ def main() -> int:
     ap.add_argument("--robot-points", type=int, default=96,
                     help="robot surface points of the env (the minimum: 32 per link on hand + fingers; 256 by default elsewhere)")
     ap.add_argument("--action-noise", type=float, default=0.0, help="corrective-data noise of the training data (m)")
-    ap.add_argument("--steps", type=int, default=1500, help="training steps per head")
+    ap.add_argument("--steps", type=int, default=3500, help="training steps per head")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--horizon", type=int, default=8)

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("defwam.train", "train DefWAM on a play dataset"),
     "rollout": ("defwam.policy.cli", "closed-loop DefWAM rollout (optionally with steering)"),
     "eval": ("defwam.eval.cli", "seeded closed-loop evaluation with metrics, CSV and plots"),
+    "compare": ("defwam.baselines.compare", "every method on the same held-out pairs and seeds, side by side"),
     "serve": ("defwam.serve_cli", "start the inspector (viser UI + FastAPI)"),
 }
 
