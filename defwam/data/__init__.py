@@ -14,14 +14,14 @@ from defwam.data.storage import (EpisodeData, list_episodes, read_episode, read_
 
 
 def __getattr__(name):  # heavy parts (simulator, plotting) load on first use
+    import importlib
+
     if name in ("DatagenConfig", "generate"):
-        from defwam.data import generate as _g
-
-        return getattr(_g, name)
+        # import_module, not ``from defwam.data import generate``: that re-enters this __getattr__ for the
+        # not yet imported submodule named like the function and recursed without end
+        return getattr(importlib.import_module("defwam.data.generate"), name)
     if name in ("dataset_stats", "plot_init_l2"):
-        from defwam.data import stats as _s
-
-        return getattr(_s, name)
+        return getattr(importlib.import_module("defwam.data.stats"), name)
     raise AttributeError(f"module 'defwam.data' has no attribute {name!r}")
 
 
