@@ -289,7 +289,10 @@ class DefWAM(nn.Module):
         kinds = torch.tensor([TYPE_ROBOT * 3 + FRAME_PREV, TYPE_ROBOT * 3 + FRAME_CUR, TYPE_SCENE * 3 + FRAME_PREV,
                               TYPE_SCENE * 3 + FRAME_CUR, TYPE_GOAL * 3 + FRAME_GOAL], device=dev)
         token = torch.repeat_interleave(kinds, torch.tensor([nr, nr, ns, ns, ng], device=dev), output_size=tcount)
-        flat = valid.reshape(-1).nonzero().squeeze(1)  # (N,) valid tokens; clouds contiguous and ascending
+        if batch.get("scene_valid") is None and batch.get("goal_valid") is None:
+            flat = torch.arange(b * tcount, device=dev)  # every token valid: no host sync for nonzero
+        else:
+            flat = valid.reshape(-1).nonzero().squeeze(1)  # (N,) valid tokens; clouds contiguous and ascending
         coord = pts.reshape(-1, 3)[flat]
         bidx = flat // tcount
         tok = token[flat % tcount]
