@@ -226,3 +226,19 @@ def test_overfit_one_episode_then_grasp_in_closed_loop(tmp_path):
     assert rec["held"].any(), "the policy never held the rope"
     first = int(np.argmax(rec["action_grasp"]))
     assert abs(first - int(np.argmax(data_grasp))) <= 3, (first, int(np.argmax(data_grasp)))
+
+
+def test_granular_stats_report_init_chamfer(tmp_path):
+    from defwam.data import storage
+    from defwam.data.generate import DatagenConfig, generate
+    from defwam.data.stats import dataset_stats, format_stats
+    from defwam.eval.metrics import chamfer
+
+    root = tmp_path / "g"
+    generate(DatagenConfig(task="granular", episodes=1, out=str(root), seed=5, steps=12, batch=1,
+                           env_overrides={"granular": {"num_particles": 1000}}), progress=False)
+    st = dataset_stats(root)
+    g = storage.open_episode(root, 0)
+    want = chamfer(np.asarray(g["scene_points"][0], np.float64), np.asarray(g["goal"][:], np.float64))
+    assert st["init_chamfer"] == pytest.approx([want]) and want > 0
+    assert "Init Chamfer quantiles" in format_stats(st)

@@ -22,7 +22,9 @@ def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
 
     Returns a dict: episodes, frames, frames per episode (min/median/max), grasp_events, release_events,
     episodes_with_grasp, episodes_with_regrasp (>= 2 grasp events), init_l2 (list, metres, per episode),
-    init_l2_quantiles {q: value}, init_l2_mean, init_l2_std, task, phases (counts of primitive names).
+    init_l2_quantiles {q: value}, init_l2_mean, init_l2_std, task, phases (counts of primitive names); for
+    granular datasets also init_chamfer (list, metres: Chamfer distance, mean convention, between each
+    episode's first frame and its goal) and init_chamfer_quantiles (reads those two arrays per episode).
     """
     root = Path(root)
     ids = storage.list_episodes(root)
@@ -55,6 +57,16 @@ def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
         "init_l2_quantiles": {str(q): float(np.nanquantile(l2a, q)) for q in QUANTILES} if len(l2a) else {},
         "phase_steps": phase_counts,
     }
+    if meta.get("task") == "granular" and ids:
+        from defwam.eval.metrics import chamfer
+
+        cd = []
+        for e in ids:
+            g = storage.open_episode(root, e)
+            cd.append(float(chamfer(np.asarray(g["scene_points"][0], np.float64), np.asarray(g["goal"][:], np.float64))))
+        cda = np.asarray(cd)
+        out["init_chamfer"] = cd
+        out["init_chamfer_quantiles"] = {str(q): float(np.nanquantile(cda, q)) for q in QUANTILES}
     return out
 
 
@@ -99,6 +111,9 @@ def format_stats(stats: dict[str, Any]) -> str:
     q = stats.get("init_l2_quantiles") or {}
     if q:
         lines.append("Init L2 quantiles (cm): " + "  ".join(f"q{float(k):.2f}={v * 100:.2f}" for k, v in q.items()))
+    qc = stats.get("init_chamfer_quantiles") or {}
+    if qc:
+        lines.append("Init Chamfer quantiles (cm): " + "  ".join(f"q{float(k):.2f}={v * 100:.2f}" for k, v in qc.items()))
     if stats.get("phase_steps"):
         lines.append("policy steps by primitive: " + ", ".join(f"{k}={v}" for k, v in sorted(stats["phase_steps"].items())))
     return "\n".join(lines)
