@@ -63,22 +63,15 @@ def save_baseline_checkpoint(path_dir, model, extra: dict | None = None, raw_sta
             (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))
         save_file(tensors, str(tmp / "train_state.safetensors"))
     (tmp / "config.json").write_text(json.dumps(info, indent=2, default=_json_default))
-    old = path.with_name(f".{path.name}.old-{os.getpid()}")
-    if path.exists():
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old.exists():
-        shutil.rmtree(old)
-    return path
+    from defwam.model.checkpoint import publish_dir
+
+    return publish_dir(tmp, path)
 
 
 def _resolve(path) -> Path:
-    p = Path(path)
-    if p.is_file():
-        p = p.parent
-    if not (p / "config.json").is_file() or not (p / "model.safetensors").is_file():
-        raise FileNotFoundError(f"not a checkpoint (need config.json + model.safetensors): {path}")
-    return p
+    from defwam.model.checkpoint import resolve_dir
+
+    return resolve_dir(path, "checkpoint")
 
 
 def load_baseline_checkpoint(path, device="cpu"):

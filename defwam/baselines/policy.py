@@ -105,17 +105,11 @@ class DiffusionPolicy:
     # ------------------------------------------------------------------ interface
     def reset(self, observation, goal: np.ndarray) -> None:
         """Start an episode. observation: the env's reset Observation (E envs); goal: (N_g, 3) or (E, N_g, 3)."""
-        from defwam.policy.policy import select_indices
+        from defwam.policy.policy import broadcast_goal, select_indices
 
         obs = observation
         E = obs.robot_points.shape[0]
-        g = np.asarray(goal, dtype=np.float32)
-        if g.ndim == 2:
-            g = np.broadcast_to(g, (E, *g.shape))
-        if g.ndim != 3 or g.shape[0] != E or g.shape[2] != 3:
-            raise ValueError(f"goal must be (N_g, 3) or (E={E}, N_g, 3), got {np.asarray(goal).shape}")
-        if not np.all(np.isfinite(g)):
-            raise ValueError("goal contains NaN or inf")
+        g = broadcast_goal(goal, E)
         if obs.joints.shape[1] != self.model.cfg.dof:
             raise ValueError(f"observation has {obs.joints.shape[1]} joints, the model {self.model.cfg.dof}")
         self._rng = np.random.default_rng(int(self.cfg.seed))

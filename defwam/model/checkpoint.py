@@ -103,6 +103,12 @@ def save_checkpoint(path_dir, model, extra: dict | None = None, optimizer=None,
     if rng:
         save_file({k: v.cpu().contiguous() for k, v in rng.items()}, str(tmp / "rng.safetensors"))
     (tmp / "config.json").write_text(json.dumps(info, indent=2, default=_json_default))
+    return publish_dir(tmp, path)
+
+
+def publish_dir(tmp: Path, path: Path) -> Path:
+    """Move the finished directory ``tmp`` to ``path`` atomically (an existing ``path`` is swapped out and
+    removed only after the new one is in place). Returns ``path``."""
     old = path.with_name(f".{path.name}.old-{os.getpid()}")
     if path.exists():
         os.replace(path, old)
@@ -112,13 +118,18 @@ def save_checkpoint(path_dir, model, extra: dict | None = None, optimizer=None,
     return path
 
 
-def _resolve(path) -> Path:
+def resolve_dir(path, what: str = "DefWAM checkpoint") -> Path:
+    """The checkpoint directory of ``path`` (the directory or a file in it); FileNotFoundError unless it
+    holds config.json + model.safetensors."""
     p = Path(path)
     if p.is_file():
         p = p.parent
     if not (p / "config.json").is_file() or not (p / "model.safetensors").is_file():
-        raise FileNotFoundError(f"not a DefWAM checkpoint (need config.json + model.safetensors): {path}")
+        raise FileNotFoundError(f"not a {what} (need config.json + model.safetensors): {path}")
     return p
+
+
+_resolve = resolve_dir
 
 
 def read_info(path) -> dict:

@@ -137,6 +137,18 @@ def find_key(d, key: str, kind: type = int):
     return None
 
 
+def broadcast_goal(goal, E: int) -> np.ndarray:
+    """A policy's goal as (E, N_g, 3) float32 from (N_g, 3) or (E, N_g, 3); ValueError on a bad shape or NaN."""
+    g = np.asarray(goal, dtype=np.float32)
+    if g.ndim == 2:
+        g = np.broadcast_to(g, (E, *g.shape))
+    if g.ndim != 3 or g.shape[0] != E or g.shape[2] != 3:
+        raise ValueError(f"goal must be (N_g, 3) or (E={E}, N_g, 3), got {np.asarray(goal).shape}")
+    if not np.all(np.isfinite(g)):
+        raise ValueError("goal contains NaN or inf")
+    return g
+
+
 def grasp_commands(width, width_now, threshold: float, rule: str = "width-change", eps: float = 0.005):
     """Grasp command (E, H) bool of each plan step from predicted gripper widths.
 
@@ -224,13 +236,7 @@ class DefWAMPolicy:
         """Start an episode. observation: the env's reset Observation (E envs); goal: (N_g, 3) or (E, N_g, 3)."""
         obs = observation
         E = obs.robot_points.shape[0]
-        g = np.asarray(goal, dtype=np.float32)
-        if g.ndim == 2:
-            g = np.broadcast_to(g, (E, *g.shape))
-        if g.ndim != 3 or g.shape[0] != E or g.shape[2] != 3:
-            raise ValueError(f"goal must be (N_g, 3) or (E={E}, N_g, 3), got {np.asarray(goal).shape}")
-        if not np.all(np.isfinite(g)):
-            raise ValueError("goal contains NaN or inf")
+        g = broadcast_goal(goal, E)
         self._rng = np.random.default_rng(int(self.cfg.seed))
         self._gen = torch.Generator().manual_seed(int(self.cfg.steering.seed))
         gidx = select_indices(self._rng, np.arange(g.shape[1]), self.cfg.num_goal_points)
