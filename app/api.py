@@ -217,21 +217,22 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
 
     @app.get("/api/presets")
     def list_presets(task: TaskName | None = None):
-        from app import presets
+        from defwam.tasks import get_task, task_names
 
-        ts = [task] if task else list(presets.TASKS)
+        ts = [task] if task else task_names()
         try:
-            return {t: presets.preset_names(t) for t in ts}
+            return {t: get_task(t).preset_names() for t in ts}
         except ValueError as exc:
             raise ServiceError(str(exc)) from None
 
     @app.get("/api/presets/{task}/{name}")
     def get_preset(task: TaskName, name: str = Path(..., max_length=64),
                    session_id: str | None = Query(None, max_length=64, json_schema_extra=_ID_DOC)):
-        from app import presets
+        from defwam.tasks import get_task
 
-        if name not in presets.preset_names(task):
-            raise NotFound(f"no preset {name!r} for task {task!r}; choose one of {presets.preset_names(task)}")
+        names = get_task(task).preset_names()
+        if name not in names:
+            raise NotFound(f"no preset {name!r} for task {task!r}; choose one of {names}")
         obst = service.get_session(session_id).get("obstacles") if session_id else None
         pts = service.preset(task, name, obstacles=obst)
         return {"task": task, "name": name, "points": pts.tolist()}

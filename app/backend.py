@@ -21,18 +21,18 @@ import numpy as np
 
 
 
-SAND_BOX_MARGIN = 0.01
-
 
 class SceneRejected(ValueError):
     """``Env.reset`` refused a scene_config (the service maps it to HTTP 422)."""
 
 
 def task_compatible(task: str, checkpoint_task: str | None) -> bool:
-    """Can a checkpoint trained for ``checkpoint_task`` drive ``task``? The same task, a rope checkpoint on
-    rope-hang (same robot, same particle count), or an unknown task (no ``task`` in config.json: it cannot be
-    checked, so it is allowed and fails in the worker if it does not fit)."""
-    return checkpoint_task is None or checkpoint_task == task or (task == "rope-hang" and checkpoint_task == "rope")
+    """Can a checkpoint trained for ``checkpoint_task`` drive ``task``? ``Task.accepts_checkpoint``: the same
+    task, a compatible one (a rope checkpoint on rope-hang: same robot, same particle count), or an unknown task
+    (no ``task`` in config.json: it cannot be checked, so it is allowed and fails in the worker if it does not fit)."""
+    from defwam.tasks import get_task
+
+    return get_task(task).accepts_checkpoint(checkpoint_task)
 
 
 class Backend:
@@ -61,39 +61,29 @@ class Backend:
     @functools.lru_cache(maxsize=8)
     def task_info(self, task: str) -> dict:
         """num_particles, robot kind, and preset keyword arguments (rope length / sand box) for ``task``."""
-        from defwam.sim.config import EnvConfig
+        from defwam.tasks import get_task
 
-        cfg = EnvConfig(task=task)
-        if task == "granular":
-            g = cfg.granular
-            (x0, x1), (y0, y1), (z0, z1) = g.tray_bounds
-            box = np.array([[x0 + SAND_BOX_MARGIN, y0 + SAND_BOX_MARGIN, z0], [x1 - SAND_BOX_MARGIN, y1 - SAND_BOX_MARGIN, min(z1, 0.4)]])
-            spacing = float((g.dx**3 / g.particles_per_cell) ** (1 / 3))
-            kw = {"grain_spacing": spacing, "size": float(min(x1 - x0, y1 - y0) - 2 * SAND_BOX_MARGIN), "box": box.tolist(),
-                  "center": (float(g.tray_center[0]), float(g.tray_center[1]))}
-            return {"num_particles": int(g.num_particles), "robot": cfg.robot_kind, "preset_kwargs": kw,
-                    "particle_radius": spacing / 2}
-        r = cfg.rope
-        kw = {"rope_length": float(r.length), "bead_radius": float(r.radius)}
-        return {"num_particles": int(r.num_particles), "robot": cfg.robot_kind, "preset_kwargs": kw,
-                "particle_radius": float(r.radius)}
+        t = get_task(task)
+        cfg = t.env_config()
+        return {"num_particles": t.num_particles(cfg), "robot": t.robot_kind, "preset_kwargs": t.preset_kwargs(cfg),
+                "particle_radius": t.particle_radius(cfg)}
 
     @functools.lru_cache(maxsize=8)
     def scene_facts(self, task: str) -> dict:
         """What ``scene_config`` may hold for ``task`` (see :func:`app.schemas.validate_scene_config`): allowed
         keys, rope shapes / sand piles, particle count, robot dof and joint limits, the workspace box and where
         explicit particles may lie (workspace for ropes, the sand tray for granular), stand ranges (m)."""
-        from defwam.sim.config import WORKSPACE, EnvConfig
+        from defwam.sim.config import WORKSPACE
         from defwam.sim.scenes import PILE_SHAPES, ROPE_SHAPES
+        from defwam.tasks import get_task
 
-        cfg = EnvConfig(task=task)
+        t = get_task(task)
+        cfg = t.env_config()
         info = self.task_info(task)
         rm = self.robot(info["robot"])
         ws = np.array(WORKSPACE, dtype=np.float64).T  # (2, 3)
-        keys = ["particles", "q"] + (["pile"] if task == "granular" else ["shape", "center", "yaw"])
-        if task == "rope-hang":
-            keys.append("stand")
-        if task == "granular":
+        keys = list(t.scene_keys)
+        if t.material == "sand":  # explicit grains stay in the tray; rope beads near the workspace
             (x0, x1), (y0, y1), (z0, z1) = cfg.granular.tray_bounds
             pbox = [[x0, y0, z0], [x1, y1, z1]]
         else:
@@ -113,7 +103,7 @@ class Backend:
         if envs is None:
             envs = self._local.envs = {}
         if task not in envs:
-            from defwam.sim import make_env
+            from defwam.tasks import make_env
 
             envs[task] = make_env(task, num_envs=1, device=self.device)
         return envs[task]
@@ -133,7 +123,7 @@ class Backend:
         keep their own per-worker environments)."""
         with self._reset_lock:
             if task not in self._reset_envs:
-                from defwam.sim import make_env
+                from defwam.tasks import make_env
 
                 self._reset_envs[task] = make_env(task, num_envs=1, device=self.device)
             env = self._reset_envs[task]

@@ -145,12 +145,14 @@ def capture_inspector(service, session_id: str, out_png, *, viewport=(1600, 900)
 
 
 def main(argv: list[str] | None = None) -> int:
+    from defwam.tasks import task_names
+
     p = argparse.ArgumentParser(prog="python -m app.demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--sessions", default="sessions")
     p.add_argument("--checkpoint-dir", default="static/checkpoints")
     p.add_argument("--checkpoint", default=None, help="checkpoint name in --checkpoint-dir (default: newest per task)")
     p.add_argument("--max-steps", type=int, default=60)
-    p.add_argument("--tasks", nargs="*", default=None, choices=["rope", "rope-hang", "granular"])
+    p.add_argument("--tasks", nargs="*", default=None, choices=task_names())
     p.add_argument("--no-rollouts", action="store_true", help="sessions with goals only (no checkpoint needed)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--torch-threads", type=int, default=None)
@@ -165,8 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = {}
     for item in args.seed:
         task, _, val = item.partition("=")
-        if task not in ("rope", "rope-hang", "granular") or not val.isdigit():
-            p.error(f"--seed expects TASK=N with TASK in rope, rope-hang, granular; got {item!r}")
+        if task not in task_names() or not val.isdigit():
+            p.error(f"--seed expects TASK=N with TASK in {', '.join(task_names())}; got {item!r}")
         seeds[task] = int(val)
     svc = Service(args.sessions, args.checkpoint_dir, device=args.device, torch_threads=args.torch_threads)
     try:

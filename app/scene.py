@@ -302,7 +302,9 @@ class SceneView:
             self._points("robot_points", points, ROBOT_RGB, 0.006)
 
     def show_particles(self, points: np.ndarray) -> None:
-        rgb = SAND_RGB if self.task == "granular" else ROPE_RGB
+        from defwam.tasks import get_task
+
+        rgb = SAND_RGB if get_task(self.task).material == "sand" else ROPE_RGB
         self._points("particles", points, rgb, self.particle_size)
 
     def show_goal(self, points: np.ndarray | None, visible: bool = True) -> None:

@@ -22,7 +22,8 @@ import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic import Strict as StrictMode
 
-from app import goal_edit, presets
+from app import goal_edit
+from defwam.tasks import get_task, task_names
 
 Num = Annotated[float, StrictMode()]
 """A JSON number (int or float; booleans and numeric strings are refused, as the schema says)."""
@@ -40,7 +41,8 @@ Int = Annotated[int, BeforeValidator(_no_bool)]
 Seed = Annotated[int, BeforeValidator(_no_bool), Field(ge=0, lt=2**31)]
 Bool = Annotated[bool, StrictMode()]
 """A JSON boolean (no 0 / 1 / "yes")."""
-TaskName = Literal["rope", "rope-hang", "granular"]
+TaskName = Literal[tuple(task_names())]  # type: ignore[valid-type]
+"""A registered task name (``defwam.tasks``): validated (422 otherwise) and listed as an enum in OpenAPI."""
 ID_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
 """Session / rollout / job / screenshot ids (as :data:`app.store.ID_RE`)."""
 _ID_DOC = {"pattern": ID_PATTERN}  # documented; checked by the store (400 "invalid ... id" with the rule in words)
@@ -165,9 +167,7 @@ _SCENE_PROPS = {  # documentation of scene_config (validate_scene_config checks 
 }
 
 
-_SCENE_KEYS_BY_TASK = {"rope": ["shape", "center", "yaw", "particles", "q"],
-                       "rope-hang": ["shape", "center", "yaw", "stand", "particles", "q"],
-                       "granular": ["pile", "particles", "q"]}
+_SCENE_KEYS_BY_TASK = {t: list(get_task(t).scene_keys) for t in task_names()}
 
 
 class SessionCreate(Strict):
@@ -177,7 +177,7 @@ class SessionCreate(Strict):
         {"if": {"properties": {"task": {"const": t}}, "required": ["task"]},
          "then": {"properties": {"scene_config": {"anyOf": [{"type": "object", "propertyNames": {"enum": keys}},
                                                              {"type": "null"}]},
-                                 "goal_preset": {"anyOf": [{"enum": presets.preset_names(t)}, {"type": "null"}]}}}}
+                                 "goal_preset": {"anyOf": [{"enum": get_task(t).preset_names()}, {"type": "null"}]}}}}
         for t, keys in _SCENE_KEYS_BY_TASK.items()]})
 
     task: TaskName

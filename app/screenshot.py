@@ -203,7 +203,9 @@ class HeadlessRenderer:
             v.clear()
             v.setup(task, meta.get("obstacles", []), self.service.workspace(), info.get("particle_radius", 0.005))
             v._sid = sid
-        kind = meta.get("robot", {}).get("kind", "paddle" if task == "granular" else "gripper")
+        from defwam.tasks import get_task
+
+        kind = meta.get("robot", {}).get("kind", get_task(task).robot_kind)
         if rec is not None:
             fr = timeline.frame(rec, step)
             v.show_particles(fr["scene"])

@@ -23,14 +23,21 @@ from typing import Callable
 
 import numpy as np
 
-from app import goal_edit, presets
+from app import goal_edit
 from app.store import Damaged, JobStore, NotFound, SessionStore, StoreError, check_id, new_id
-
-TASKS = ("rope", "rope-hang", "granular")
+from defwam.tasks import get_task, presets, task_names
 
 
 class ServiceError(ValueError):
     """A request the service refuses (bad input); the message says why (maps to HTTP 4xx)."""
+
+
+def _task(name: str):
+    """The registered task ``name`` (``defwam.tasks``), else :class:`ServiceError` listing the names."""
+    try:
+        return get_task(name)
+    except ValueError as exc:
+        raise ServiceError(str(exc)) from None
 
 
 class RendererUnavailable(ServiceError):
@@ -506,9 +513,9 @@ class Service:
     def tasks(self) -> list[dict]:
         """Per task: name, particle count, robot kind, preset names, checkpoints."""
         out = []
-        for t in TASKS:
+        for t in task_names():
             info = self.backend.task_info(t)
-            out.append(dict(info, name=t, presets=presets.preset_names(t), checkpoints=self.checkpoints(t)))
+            out.append(dict(info, name=t, presets=get_task(t).preset_names(), checkpoints=self.checkpoints(t)))
         return out
 
     def checkpoints(self, task: str | None = None) -> list[dict]:
@@ -547,14 +554,13 @@ class Service:
     def preset(self, task: str, name: str, obstacles: list[dict] | None = None, **kw) -> np.ndarray:
         """Preset goal ``name`` for ``task`` with the task's particle count ``(N_s, 3)`` (``obstacles``: the
         session's, needed by rope-hang's ``hang``)."""
-        if task not in TASKS:
-            raise ServiceError(f"task must be one of {TASKS}, got {task!r}")
+        t = _task(task)
         info = self.backend.task_info(task)
         kwargs = dict(info.get("preset_kwargs", {}), **kw)
         if name == "hang":
             kwargs = {k: v for k, v in kwargs.items() if k in ("rope_length", "bead_radius", "box")}
         try:
-            return presets.make_preset(task, name, info["num_particles"], obstacles=obstacles, **kwargs)
+            return t.make_preset(name, info["num_particles"], obstacles=obstacles, **kwargs)
         except ValueError as exc:
             raise ServiceError(str(exc)) from None
 
@@ -588,8 +594,7 @@ class Service:
         The goal is ``goal`` (validated points), or preset ``goal_preset``, or the task's first preset.
         Everything is validated before anything is written.
         """
-        if task not in TASKS:
-            raise ServiceError(f"task must be one of {TASKS}, got {task!r}")
+        t = _task(task)
         if not (0 <= int(seed) < 2**31):
             raise ServiceError(f"seed must be in [0, 2^31), got {seed}")
         if session_id is not None:
@@ -606,8 +611,8 @@ class Service:
         cam = validate_camera(camera, task)
         if goal is not None:
             goal_pts, gname = self.validate_goal(task, goal), "custom"
-        elif goal_preset is not None and goal_preset not in presets.preset_names(task):
-            raise ServiceError(f"unknown preset {goal_preset!r} for task {task!r}; choose one of {presets.preset_names(task)}")
+        elif goal_preset is not None and goal_preset not in t.preset_names():
+            raise ServiceError(f"unknown preset {goal_preset!r} for task {task!r}; choose one of {t.preset_names()}")
         if self.store.count() >= self.max_sessions:
             raise Conflict(f"session quota reached ({self.max_sessions} sessions); delete some first")
         try:
@@ -624,7 +629,7 @@ class Service:
                                    f"than {SCENE_MARGIN} m outside the workspace x[{lo[0]:g}, {hi[0]:g}] y[{lo[1]:g}, {hi[1]:g}] m; "
                                    "move the centre inwards or turn the rope (yaw)")
         if goal is None:
-            gname = goal_preset or presets.preset_names(task)[0]
+            gname = goal_preset or t.preset_names()[0]
             goal_pts = self.preset(task, gname, obstacles=init["obstacles"])
         meta = {
             "name": name or f"{task} seed {seed}",
@@ -950,7 +955,7 @@ class Service:
         state = self.store.state(sid)
         n = int(info["num_particles"])
         try:
-            if task == "granular":
+            if get_task(task).sketch == "footprint":
                 goal = sketch.sand_from_footprint(pts, n, float(height), r, seed=int(seed))
             else:
                 goal = sketch.rope_from_stroke(pts, n, sketch.rope_length(state["scene_points"]), r)

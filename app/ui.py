@@ -29,7 +29,8 @@ import traceback
 
 import numpy as np
 
-from app import goal_edit, presets, timeline
+from app import goal_edit, timeline
+from defwam.tasks import get_task, task_names
 from app.scene import (CHOSEN_RGB, COLLIDE_RGB, COMPARE_RGB, FINAL_RGB, FUTURE_RGB, GOAL_RGB, LAYERS, LEGEND, START_RGB,
                        SceneView, camera_preset)
 from app.service import Service, ServiceError
@@ -193,14 +194,14 @@ class ClientUI:
             self.btn_save = gui.add_button("Save session")
             self.btn_save.on_click(lambda _e: self._safe(self._on_save))
             gui.add_markdown("**New session**")
-            self.dd_task = gui.add_dropdown("Task", ("rope", "rope-hang", "granular"), initial_value="rope")
+            self.dd_task = gui.add_dropdown("Task", tuple(task_names()), initial_value=task_names()[0])
             self.num_seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
             self.txt_new_name = gui.add_text("New name", "", hint="empty: '<task> seed <seed>'")
             self.btn_new = gui.add_button("New session")
             self.btn_new.on_click(lambda _e: self._safe(self._on_new))
 
         with tab_goal:
-            self.dd_preset = gui.add_dropdown("Preset", presets.preset_names("rope"))
+            self.dd_preset = gui.add_dropdown("Preset", get_task(task_names()[0]).preset_names())
             self.btn_preset = gui.add_button("Apply preset")
             self.btn_preset.on_click(lambda _e: self._safe(self._on_preset))
             self.txt_shape = gui.add_text("Goal from text", "", hint="a letter (e.g. W) or a preset name (circle, U, ...)")
@@ -419,7 +420,7 @@ class ClientUI:
             self.view.setup(task, meta.get("obstacles", []), self.service.workspace(), info.get("particle_radius", 0.005))
             self._building = True
             try:
-                self.dd_preset.options = tuple(presets.preset_names(task))
+                self.dd_preset.options = tuple(get_task(task).preset_names())
                 if meta.get("goal_name") in self.dd_preset.options:
                     self.dd_preset.value = meta["goal_name"]
                 self.dd_session.options = self._session_options()
@@ -504,7 +505,7 @@ class ClientUI:
         from app.scene import RobotPoser
 
         joints = timeline.frame(self.record, int(self.sl_step.value))["joints"] if self.record is not None else self.state["joints"]
-        kind = self.meta.get("robot", {}).get("kind", "paddle" if self.meta["task"] == "granular" else "gripper")
+        kind = self.meta.get("robot", {}).get("kind", get_task(self.meta["task"]).robot_kind)
         with torch.no_grad():
             T = RobotPoser.model(kind).tcp_pose(torch.as_tensor(np.asarray(joints, np.float32))[None])
         return T[0, :3, 3].double().cpu().numpy()
@@ -842,7 +843,7 @@ class ClientUI:
             self._draw_futures()
             return
         task = self.meta["task"]
-        kind = self.meta.get("robot", {}).get("kind", "paddle" if task == "granular" else "gripper")
+        kind = self.meta.get("robot", {}).get("kind", get_task(task).robot_kind)
         t = int(self.sl_step.value)
         if self.record is not None:
             fr = timeline.frame(self.record, t)
@@ -984,8 +985,8 @@ class ClientUI:
                 "(the steering criterion) · 1st hit: first colliding imagination frame · click a sample above to isolate it</div>")
 
     def _kind(self) -> str:
-        task = self.meta["task"] if self.meta else "rope"
-        return (self.meta or {}).get("robot", {}).get("kind", "paddle" if task == "granular" else "gripper")
+        task = self.meta["task"] if self.meta else task_names()[0]
+        return (self.meta or {}).get("robot", {}).get("kind", get_task(task).robot_kind)
 
     def _draw_ghost(self, fut: timeline.Futures, iso: int | None) -> None:
         """Ghosted robots of the shown samples: gripper links for each, the whole arm for the chosen (or
@@ -1035,11 +1036,9 @@ class ClientUI:
         c = g.mean(axis=0)
         dist = ""
         try:
-            from defwam.policy.tasks import get_task, goal_distance
-
             t = get_task(self.meta["task"])
             ref = timeline.frame(self.record, int(self.sl_step.value))["scene"] if self.record is not None else self.state["scene_points"]
-            dist = f"distance to goal ({t.distance}): **{goal_distance(t, ref, g):.4f} m** · "
+            dist = f"distance to goal ({t.metric}): **{t.goal_distance(ref, g):.4f} m** · "
         except Exception:  # noqa: BLE001 - the metric is informative only
             pass
         self.md_goal.content = (f"{dist}{len(g)} points · centre ({c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}) · "
@@ -1240,7 +1239,7 @@ class ClientUI:
         if not self.sid:
             raise ServiceError("open a session first")
         task = self.meta["task"]
-        name = sketch.shape_from_text(text, presets.preset_names(task))
+        name = sketch.shape_from_text(text, get_task(task).preset_names())
         pts = self.service.preset(task, name, obstacles=self.meta.get("obstacles"))
         pts = goal_edit.transform(pts, scale=float(self.sl_scale.value), yaw=np.radians(float(self.sl_yaw.value)))
         target = np.asarray(self.vec_place.value, dtype=np.float64)
@@ -1258,7 +1257,8 @@ class ClientUI:
     def _on_sketch_toggle(self) -> None:
         if self.cb_sketch.value:
             self.cb_sculpt.value = False
-            what = "the corners of a footprint" if self.meta and self.meta["task"] == "granular" else "points along the table"
+            footprint = bool(self.meta) and get_task(self.meta["task"]).sketch == "footprint"
+            what = "the corners of a footprint" if footprint else "points along the table"
             self.status(f"sketch: click {what}, then **Make goal**")
         else:
             self.status("sketch off")
@@ -1289,7 +1289,7 @@ class ClientUI:
         rope along the stroke (its particle count and length); sand fills the painted footprint polygon up
         to the sketch height."""
         pts = np.asarray(getattr(self, "sketch_points", []), dtype=np.float64).reshape(-1, 3)
-        sand = self.meta["task"] == "granular"
+        sand = get_task(self.meta["task"]).sketch == "footprint"
         if len(pts) < (3 if sand else 2):
             raise ServiceError(f"sketch: click at least {3 if sand else 2} points on the table first")
         goal = self.service.goal_from_sketch(self.sid, pts[:, :2], height=float(self.sl_sketch_h.value),

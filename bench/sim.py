@@ -48,7 +48,8 @@ def bench_one(task: str, size: int, E: int, device: str, budget: float) -> dict:
     import numpy as np
     import torch
 
-    from defwam.sim import Action, make_env
+    from defwam.sim import Action
+    from defwam.tasks import make_env
 
     over = _config(task, size)
     if task == "granular":

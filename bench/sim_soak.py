@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 def bounds(env) -> tuple[np.ndarray, np.ndarray]:
     """(lo (3,), hi (3,)) a scene particle of ``env`` must stay inside, metres."""
-    if env.task == "granular":
+    if env.world.material == "sand":
         g = env.cfg.granular
         (x0, x1), (y0, y1), (z0, z1) = g.tray_bounds
         d = g.dx
@@ -42,7 +42,8 @@ def soak(task: str, episodes: int, steps: int = 20, batch: int = 50, seed: int =
     """Run ``episodes`` random-action episodes of ``task``; returns counts of frames and of failures."""
     import torch
 
-    from defwam.sim import Action, make_env
+    from defwam.sim import Action
+    from defwam.tasks import make_env
 
     out = {"task": task, "episodes": 0, "frames": 0, "bad_nan": 0, "bad_bounds": 0, "worst_escape_m": 0.0,
            "max_speed_m_s": 0.0}

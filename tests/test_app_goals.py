@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from app import goal_edit as ge
-from app import presets
 from app.store import SessionStore, StoreError, check_id
+from defwam.tasks import get_task, presets
 
-BOX = presets.DEFAULT_WORKSPACE
+BOX = presets.workspace()
 SAND_BOX = np.array([[0.38, -0.12, 0.0], [0.62, 0.12, 0.4]])
 PEG = {"name": "peg", "type": "cylinder", "position": [0.5, 0.05, 0.15], "quat_wxyz": [0.7071, 0, 0.7071, 0],
        "radius": 0.008, "half_length": 0.05, "axis": [1.0, 0.0, 0.0]}
@@ -20,7 +20,7 @@ PEG = {"name": "peg", "type": "cylinder", "position": [0.5, 0.05, 0.15], "quat_w
 
 def test_hang_preset_drapes_rope_over_the_peg():
     n, r = 80, 0.005
-    p = presets.make_preset("rope-hang", "hang", n, obstacles=[PEG], rope_length=0.5, bead_radius=r)
+    p = get_task("rope-hang").make_preset("hang", n, obstacles=[PEG], rope_length=0.5, bead_radius=r)
     seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
     assert seg.sum() == pytest.approx(0.5, rel=0.02)
     top = p[np.argmax(p[:, 2])]
@@ -31,18 +31,18 @@ def test_hang_preset_drapes_rope_over_the_peg():
     assert p[0, 2] == pytest.approx(r) and p[-1, 2] == pytest.approx(r)  # both ends on the table
     assert np.sign(p[0, 1] - 0.05) != np.sign(p[-1, 1] - 0.05)  # one end on each side of the peg
     with pytest.raises(ValueError, match="peg"):
-        presets.make_preset("rope-hang", "hang", n, obstacles=[])
+        get_task("rope-hang").make_preset("hang", n, obstacles=[])
 
 
 @pytest.mark.parametrize("task,n", [("rope", 80), ("rope-hang", 37), ("granular", 3000)])
 def test_every_preset_has_exact_count_above_table_inside_workspace(task, n):
     kw = {"box": SAND_BOX, "size": 0.22, "center": (0.5, 0.0)} if task == "granular" else {"rope_length": 0.5, "bead_radius": 0.005}
     box = SAND_BOX if task == "granular" else BOX
-    names = presets.preset_names(task)
+    names = get_task(task).preset_names()
     assert {"line", "letter-S"} <= set(names)
     assert ({"U", "S", "circle"} if task != "granular" else {"mound", "ring"}) <= set(names)
     for name in names:
-        p = presets.make_preset(task, name, n, obstacles=[PEG] if name == "hang" else None, **kw)
+        p = get_task(task).make_preset(name, n, obstacles=[PEG] if name == "hang" else None, **kw)
         assert p.shape == (n, 3) and p.dtype == np.float32, name
         assert np.isfinite(p).all(), name
         assert (p[:, 2] > 0).all(), name
@@ -63,14 +63,14 @@ def test_rope_presets_keep_rope_length_and_shape():
     # both ends of the U are at the top (max y), the middle at the bottom
     assert u[0, 1] > u[n // 2, 1] + 0.05 and u[-1, 1] > u[n // 2, 1] + 0.05
     with pytest.raises(ValueError, match="unknown preset"):
-        presets.make_preset("rope", "triangle", n)
+        get_task("rope").make_preset("triangle", n)
 
 
 def test_sand_preset_volume_profile_and_determinism():
     a = presets.sand_preset("mound", 2000, box=SAND_BOX, size=0.2, seed=3)
     b = presets.sand_preset("mound", 2000, box=SAND_BOX, size=0.2, seed=3)
     assert np.array_equal(a, b)
-    c = presets.make_preset("granular", "ring", 2000, box=SAND_BOX, size=0.2)
+    c = get_task("granular").make_preset("ring", 2000, box=SAND_BOX, size=0.2)
     ctr = np.array([0.5, 0.0])
     # a mound is densest (and tallest) near the centre, a ring has a hole there
     ra = np.linalg.norm(a[:, :2] - ctr, axis=1)

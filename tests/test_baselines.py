@@ -112,7 +112,7 @@ def test_ddim_sampling_is_deterministic_given_a_seed(dp3_run):
 
 def _reset_obs(play):
     from defwam.eval.harness import prepare_start, trial_specs
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     env = make_env("rope", robot_num_points=64)
     spec = trial_specs(play, 0.34, 0, task="rope")[0]
@@ -153,7 +153,7 @@ def test_factory_dispatches_on_the_method(dp3_run, play, tmp_path):
     from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
     from defwam.policy.factory import load_policy_maker, policy_from_checkpoint, read_checkpoint_info, stamp_method
     from defwam.policy.policy import DefWAMPolicy
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     robot = make_env("rope", robot_num_points=64).robot
     # SculptDiff: masked-point pretraining of its PointBERT encoder, then a few policy steps
@@ -204,7 +204,7 @@ def test_factory_dispatches_on_the_method(dp3_run, play, tmp_path):
 def test_closed_loop_rollout_in_the_rope_simulator(dp3_run, play):
     from defwam.policy.factory import policy_from_checkpoint
     from defwam.policy.rollout import RolloutConfig, RolloutRecord, run_rollout
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     env, obs, spec = _reset_obs(play)
     pol = policy_from_checkpoint(dp3_run["out"] / "checkpoint_best", env.robot, {"seed": 1})

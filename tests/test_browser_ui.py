@@ -65,9 +65,9 @@ def test_live_preview_shows_imagined_futures(ui):
     assert {f"future/scene_{k}" for k in range(K)} <= set(cu.view._nodes)
     assert cu.last_preview_latency is not None and cu.last_preview_latency < 30
     assert cu.last_first_future_latency is not None and cu.last_first_future_latency <= cu.last_preview_latency
-    from defwam.policy.tasks import goal_distance
+    from defwam.tasks import get_task
 
-    d = goal_distance("rope", cu.state["scene_points"], cu.history.current)
+    d = get_task("rope").goal_distance(cu.state["scene_points"], cu.history.current)
     assert f"distance to goal (l2): **{d:.4f} m**" in cu.md_goal.content
     # scrubbing the imagination depth redraws the futures at that frame
     cu.sl_imag.value = 3

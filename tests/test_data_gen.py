@@ -203,7 +203,7 @@ def test_killed_run_leaves_only_complete_episodes(tmp_path):
 
 def test_goals_from_dataset_reproduce_start(rope_ds):
     from defwam.data import goals_from_dataset
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     cfg, _ = rope_ds
     goals = goals_from_dataset(cfg.out, split="val", val_fraction=0.5)
@@ -220,7 +220,8 @@ def test_goals_from_dataset_reproduce_start(rope_ds):
 def test_waypoint_follower_reaches_targets_at_bounded_speed():
     from defwam.data.generate import tcp_pos_yaw
     from defwam.data.play_common import PHASES, PlayPolicyConfig, ScriptedPlayPolicy, Waypoint
-    from defwam.sim import Action, make_env
+    from defwam.sim import Action
+    from defwam.tasks import make_env
 
     env = make_env("rope", num_envs=2)
     obs = env.reset([1, 2])

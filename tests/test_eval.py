@@ -131,8 +131,8 @@ def test_defwam_eval_end_to_end(tiny_setup, tmp_path, capsys):
 
 def test_rope_hang_pairs_keep_only_hung_goals():
     from defwam.eval.harness import TrialSpec, select_specs
-    from defwam.policy.tasks import find_peg
-    from defwam.sim import make_env
+    from defwam.tasks import find_peg
+    from defwam.tasks import make_env
 
     from test_policy import _draped
 

@@ -245,9 +245,10 @@ def test_rope_from_stroke_lays_the_rope_along_the_stroke():
 
 
 def test_shape_from_text():
-    from app import presets, sketch
+    from app import sketch
+    from defwam.tasks import get_task
 
-    names = presets.preset_names("rope")
+    names = get_task("rope").preset_names()
     assert sketch.shape_from_text("w", names) == "letter-W"
     assert sketch.shape_from_text(" Letter  z ", names) == "letter-Z"
     assert sketch.shape_from_text("CIRCLE", names) == "circle"

@@ -27,7 +27,7 @@ def ckpt(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def hang_env():
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     return make_env("rope-hang")
 
@@ -67,7 +67,7 @@ def test_tiny_checkpoint_closed_loop_with_steering_writes_a_record_that_reloads(
 def test_executed_robot_points_track_the_predicted_robot_flow():
     """A scripted predictor emits a reachable joint-space motion as robot point flow; after IK and the env
     step, the observed robot points must match the predicted points of that step within 2 mm."""
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     env = make_env("rope")
     obs = env.reset(0)
@@ -118,7 +118,7 @@ def test_steering_flags_the_real_stand(hang_env):
 
 
 def test_partial_views_run(ckpt):
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     env = make_env("rope", partial=True)
     goal = env.reset(2).scene_points[0].copy()
@@ -132,7 +132,7 @@ def test_partial_views_run(ckpt):
 
 def test_rollout_cli_prints_json_last_and_writes_the_record(ckpt, tmp_path, capsys):
     from defwam.cli import main
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     goal = make_env("rope").reset(9).scene_points[0]
     np.save(tmp_path / "goal.npy", goal)
@@ -156,7 +156,7 @@ def test_granular_paddle_subsampled_points(tmp_path):
     distance is the Chamfer distance of the full state."""
     from defwam.eval.metrics import chamfer
     from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     torch.manual_seed(1)
     save_checkpoint(tmp_path / "g", DefWAM(DefWAMConfig(preset="tiny", horizon=3)))
@@ -184,7 +184,7 @@ def test_replaying_a_play_episode_through_ik_and_grasp_extraction_reproduces_it(
     from defwam.data import storage
     from defwam.data.generate import DatagenConfig, generate
     from defwam.eval.harness import TrialSpec, _StartedEnv, prepare_start
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     root = tmp_path / "data"
     generate(DatagenConfig(task="rope", episodes=1, steps=60, out=str(root), seed=5), progress=False)
@@ -251,7 +251,7 @@ def test_batched_rollouts_stop_per_env_and_match_single_runs():
     env 1's rope starts 8 cm in the air above its goal and improves while it falls, so it stops later. Each
     record must equal the single-environment rollout of the same start (the rope simulator is per-env)."""
     from defwam.policy.rollout import run_rollouts
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     one = make_env("rope")
     rope0 = one.reset(0).scene_points[0].copy()

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from defwam.sim import Action, EnvConfig, make_env
+from defwam.sim import Action, EnvConfig
+from defwam.tasks import make_env
 from defwam.sim.config import RopeConfig
 from defwam.sim.scripted import grasp_lift_drag_release, run_plan
 
@@ -183,7 +184,9 @@ def test_invalid_inputs_are_rejected_with_clear_errors():
     with pytest.raises(ValueError, match="unknown fields"):
         EnvConfig.from_dict({"task": "rope", "bogus": 1})
     with pytest.raises(ValueError, match="task"):
-        EnvConfig(task="cloth")
+        EnvConfig(task="")
+    with pytest.raises(ValueError, match="unknown task 'cloth'; registered tasks: rope, rope-hang, granular"):
+        make_env("cloth")
     with pytest.raises(ValueError, match="rope.radius"):
         RopeConfig(num_particles=20, radius=0.001)
     with pytest.raises(ValueError, match="granular.substeps"):

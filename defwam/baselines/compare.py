@@ -31,15 +31,14 @@ from dataclasses import asdict, dataclass, field
 
 __all__ = ["MethodSpec", "CompareConfig", "compare", "parse_methods", "comparison_markdown", "METRICS"]
 
-# (summary key, column label, scale, digits)
+# per task metric (``Task.metric``): (summary key, column label, scale, digits)
 METRICS = {
-    "rope": [("init_l2", "Init L2 (m)", 1, 4), ("final_l2", "final L2 (m)", 1, 4), ("chamfer", "CD (m)", 1, 4),
+    "l2": [("init_l2", "Init L2 (m)", 1, 4), ("final_l2", "final L2 (m)", 1, 4), ("chamfer", "CD (m)", 1, 4),
              ("emd", "EMD (m)", 1, 4), ("hausdorff", "HD (m)", 1, 4)],
-    "granular": [("chamfer", "CD (x1e2)", 100, 2), ("emd", "EMD (x1e2)", 100, 2), ("hausdorff", "HD (x1e2)", 100, 2),
+    "chamfer": [("chamfer", "CD (x1e2)", 100, 2), ("emd", "EMD (x1e2)", 100, 2), ("hausdorff", "HD (x1e2)", 100, 2),
                  ("hausdorff_sum", "HD sum conv. (x1e2)", 100, 2), ("iou", "IoU (%)", 100, 2),
                  ("init_chamfer", "Init CD (x1e2)", 100, 2)],
 }
-METRICS["rope-hang"] = METRICS["rope"]
 
 
 @dataclass
@@ -76,7 +75,7 @@ class MethodSpec:
 class CompareConfig:
     """Settings shared by every method of one comparison.
 
-    task: "rope" | "rope-hang" | "granular"; data: play dataset whose validation split gives the pairs.
+    task: a task name (``defwam.tasks``); data: play dataset whose validation split gives the pairs.
     trials: N trials per method; seed: base policy seed (trial i: seed + i); pairs: first P pairs (None = all).
     batch: trials per batched env (the same for every method, so the seeds match).
     val_fraction, split_seed: the dataset split (None = the first checkpoint's, else 0.1 / 0).
@@ -152,23 +151,26 @@ def _fmt(d: dict | None, scale: float, digits: int) -> str:
 
 def comparison_markdown(task: str, results: dict[str, dict], title: str = "") -> str:
     """Markdown tables of per-method summaries ``{label: run_eval summary}``."""
+    from defwam.tasks import get_task
+
+    spec = get_task(task)
     lines = [f"## {title or f'Comparison on {task}'}", ""]
     first = next(iter(results.values()))
     lines.append(f"task `{task}`, {first['trials']} trials per method on {first.get('held_out_pairs', '?')} held-out "
                  "start/goal pairs, the same pairs and policy seeds for every method")
     lines.append("")
-    cols = METRICS[task]
-    lines.append("| method | " + " | ".join(c[1] for c in cols) + (" | success |" if task == "rope-hang" else " |")
+    cols = METRICS[spec.metric]
+    lines.append("| method | " + " | ".join(c[1] for c in cols) + (" | success |" if spec.has_success else " |")
                  + " steps | policy ms/step |")
-    lines.append("|---" * (len(cols) + 3 + (task == "rope-hang")) + "|")
+    lines.append("|---" * (len(cols) + 3 + spec.has_success) + "|")
     for label, s in results.items():
         row = [label] + [_fmt(s.get(k), sc, dg) for k, _, sc, dg in cols]
-        if task == "rope-hang":
+        if spec.has_success:
             row.append(f"{100 * s.get('success_rate', float('nan')):.1f}% ({s.get('successes', 0)}/{s['trials']})"
                        if "success_rate" in s else "n/a")
         row += [_fmt(s.get("steps"), 1, 1), _fmt(s.get("policy_step_ms"), 1, 1)]
         lines.append("| " + " | ".join(row) + " |")
-    if task in ("rope", "rope-hang"):
+    if spec.correspondence:
         lines += ["", "| method | final L2 median (m) | final / initial L2 (mean of per-trial ratios) |", "|---|---|---|"]
         for label, s in results.items():
             med = s.get("final_l2", {}).get("median")
@@ -199,7 +201,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     from defwam.policy.factory import load_policy_maker
     from defwam.policy.rollout import RolloutConfig, atomic_write_bytes, atomic_write_json
     from defwam.policy.steering import SteeringConfig
-    from defwam.sim import make_env
+    from defwam.tasks import get_task, make_env
 
     if not methods:
         raise ValueError("compare: no methods")
@@ -300,7 +302,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     def tick(label):  # long labels wrap at " (" so box-plot ticks do not overlap
         return label.replace(" (", "\n(")
 
-    if cfg.task in ("rope", "rope-hang"):
+    if get_task(cfg.task).correspondence:
         groups = {"Init L2": [float(r["init_l2"]) for r in first_rows]}
         groups.update({tick(label): [float(r["final_l2"]) for r in rows] for label, rows in rows_by.items()})
         plots.box_plot(groups, out / "compare_box.png", title=f"{cfg.task}: per-particle L2, {cfg.trials} trials per method")
@@ -308,7 +310,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
         groups = {"Init CD": [float(r["init_chamfer"]) for r in first_rows]}
         groups.update({tick(label): [float(r["chamfer"]) for r in rows] for label, rows in rows_by.items()})
         plots.box_plot(groups, out / "compare_box.png", ylabel="Chamfer distance to goal (m, mean conv.)",
-                       title=f"granular: Chamfer, {cfg.trials} trials per method")
+                       title=f"{cfg.task}: Chamfer, {cfg.trials} trials per method")
     report = {"config": cfg.to_dict(), "methods": results, "warnings": warnings, "same_pairs_and_seeds": same,
               "wall_s": time.perf_counter() - t_all}
     atomic_write_json(out / "compare.json", report)
@@ -317,7 +319,9 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
 
 # ---------------------------------------------------------------------- subcommand
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, choices=["rope", "rope-hang", "granular"])
+    from defwam.tasks import task_names
+
+    p.add_argument("--task", required=True, choices=task_names())
     p.add_argument("--methods", required=True,
                    help="comma-separated LABEL=CHECKPOINT[:steer] (or bare CHECKPOINT[:steer]: the method's name), e.g. "
                         "DefWAM=runs/a/checkpoint_best,GC-DP3=runs/b/checkpoint_best,DefWAM+steer=runs/a/checkpoint_best:steer")

@@ -11,7 +11,9 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--env", choices=("rope", "rope-hang", "granular"), help="task / environment to play in")
+    from defwam.tasks import task_names
+
+    parser.add_argument("--env", choices=task_names(), help="task / environment to play in")
     parser.add_argument("--episodes", type=int, help="total episodes in the dataset (ids 0..N-1; finished ones are skipped)")
     parser.add_argument("--out", help="dataset directory (zarr root + meta.json)")
     parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")

@@ -28,8 +28,7 @@ import numpy as np
 
 from defwam.data import storage
 from defwam.data.play_common import PHASE_NAMES, PHASES, PlayPolicyConfig, ScriptedPlayPolicy, solve_tcp_q
-
-TASKS = ("rope", "rope-hang", "granular")
+from defwam.tasks import get_task
 
 
 @dataclass
@@ -37,7 +36,7 @@ class DatagenConfig:
     """Settings of one ``defwam datagen`` run (saved in ``meta.json``).
 
     Attributes:
-        task: "rope", "rope-hang" or "granular".
+        task: a registered task name (``defwam.tasks.task_names()``).
         episodes: total number of episodes in the dataset (ids 0 .. episodes-1).
         out: dataset directory.
         seed: base seed (see the module docstring for per-episode seeds).
@@ -49,7 +48,7 @@ class DatagenConfig:
         random_start: start each episode from a random robot configuration (else the home pose).
         hang_share: share of rope-hang episodes running the peg program (the rest play freely near the peg).
         threads: torch threads per process.
-        env_overrides: extra keyword arguments for ``defwam.sim.make_env`` (EnvConfig fields).
+        env_overrides: extra keyword arguments for ``defwam.tasks.make_env`` (EnvConfig fields).
         policy: overrides of the task's play-program config (RopePlayConfig / GranularPlayConfig fields).
         action_noise: corrective-data noise: std (m) of the AR(1) offset on executed TCP targets
             (``PlayPolicyConfig.tcp_noise``; 0 = none).
@@ -74,8 +73,7 @@ class DatagenConfig:
     action_noise_corr: float = 0.8
 
     def __post_init__(self) -> None:
-        if self.task not in TASKS:
-            raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
+        task = get_task(self.task)
         if not isinstance(self.episodes, int) or not 1 <= self.episodes <= 1_000_000:
             raise ValueError(f"episodes must be an int in [1, 1000000], got {self.episodes!r}")
         if not isinstance(self.workers, int) or not 1 <= self.workers <= 256:
@@ -100,11 +98,7 @@ class DatagenConfig:
         if clash:
             raise ValueError(f"env_overrides must not set {sorted(clash)} (use the DatagenConfig fields), got {self.env_overrides!r}")
         try:
-            if self.task == "granular":
-                from defwam.data.play_granular import GranularPlayConfig as _P
-            else:
-                from defwam.data.play_rope import RopePlayConfig as _P
-            _P(**self.policy)
+            task.play_config(self.policy)
         except TypeError as exc:
             raise ValueError(f"policy={self.policy!r}: {exc}") from None
 
@@ -152,38 +146,20 @@ def _env_obstacles(env, E: int) -> Callable[[int], list]:
     return get
 
 
-def random_start_q(robot, task: str, rngs: list[np.random.Generator]) -> np.ndarray:
+def random_start_q(robot, task, rngs: list[np.random.Generator]) -> np.ndarray:
     """Random start joint configurations (E, dof): IK from the home pose to a random TCP pose (top-down,
-    random yaw) above the workspace (clear of the rope / sand / stand)."""
+    random yaw) inside the task's ``start_region`` (clear of the rope / sand / stand)."""
+    task = get_task(task)
     E = len(rngs)
     pos = np.zeros((E, 3))
     yaw = np.zeros(E)
+    (x0, x1), (y0, y1), (z0, z1) = task.start_region
     for e, rng in enumerate(rngs):
-        if task == "granular":
-            pos[e] = (rng.uniform(0.42, 0.58), rng.uniform(-0.08, 0.08), rng.uniform(0.12, 0.22))
-        elif task == "rope-hang":
-            pos[e] = (rng.uniform(0.36, 0.62), rng.uniform(-0.2, 0.2), rng.uniform(0.2, 0.3))
-        else:
-            pos[e] = (rng.uniform(0.36, 0.64), rng.uniform(-0.2, 0.2), rng.uniform(0.1, 0.28))
+        pos[e] = (rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(z0, z1))
         yaw[e] = rng.uniform(-1.2, 1.2)
     home = np.repeat(robot.home_q.detach().cpu().numpy()[None].astype(np.float32), E, 0)
-    opening = np.full(E, 0.04, np.float32) if task != "granular" else None
+    opening = np.full(E, 0.04, np.float32) if task.is_gripper else None
     return solve_tcp_q(robot, pos, yaw, home, opening)
-
-
-def _program_factory(task: str, cfg: DatagenConfig, env, hang: bool):
-    if task == "granular":
-        from defwam.data.play_granular import GranularPlayConfig, granular_program
-
-        gcfg = getattr(getattr(env, "cfg", None), "granular", None)
-        pc = GranularPlayConfig.from_tray(gcfg.tray_bounds, **cfg.policy) if gcfg is not None else GranularPlayConfig(**cfg.policy)
-        return (lambda rng, view: granular_program(rng, view, pc)), "granular"
-    from defwam.data.play_rope import RopePlayConfig, rope_hang_program, rope_program
-
-    rc = RopePlayConfig(**cfg.policy)
-    if hang:
-        return (lambda rng, view: rope_hang_program(rng, view, rc)), "rope_hang"
-    return (lambda rng, view: rope_program(rng, view, rc)), "rope"
 
 
 class _Recorder:
@@ -219,17 +195,13 @@ def run_batch(env, robot, cfg: DatagenConfig, episode_ids: list[int]) -> list[st
         q0 = random_start_q(robot, cfg.task, rngs)
         scene_config = {"q": q0.astype(np.float64)}
     obs = env.reset(seeds, scene_config)
-    gripper = cfg.task != "granular"
+    task = get_task(cfg.task)
+    gripper = task.is_gripper
     obstacles_fn = _env_obstacles(env, E)
-    # play
-    hang_flags, programs = [], []
-    factories = []
-    for e, i in enumerate(episode_ids):
-        hang = cfg.task == "rope-hang" and rngs[e].random() < cfg.hang_share
-        fac, name = _program_factory(cfg.task, cfg, env, hang)
-        factories.append(fac)
-        hang_flags.append(hang)
-        programs.append(name)
+    # play (a task may draw its program from the episode's rng: rope-hang's peg share)
+    plays = [task.play_program(rngs[e], cfg, env) for e in range(E)]
+    hang_flags, programs = [p.hang for p in plays], [p.name for p in plays]
+    factories = [p.make for p in plays]
     pos, yaw = tcp_pos_yaw(robot, obs.joints)
     policy = ScriptedPlayPolicy(robot, factories, rngs, obs, pos, yaw, gripper, cfg=PlayPolicyConfig(wind_down=min(10, cfg.steps // 5),
                                 tcp_noise=float(cfg.action_noise), tcp_noise_corr=float(cfg.action_noise_corr),
@@ -294,14 +266,13 @@ def _jsonable(d) -> dict:
 
 def make_env_and_robot(cfg: DatagenConfig, num_envs: int):
     """The batched Env for ``cfg`` and a RobotModel matching it (the env's own when it exposes one)."""
-    from defwam.sim import make_env
-
-    env = make_env(cfg.task, num_envs=num_envs, device=cfg.device, partial=cfg.partial, **cfg.env_overrides)
+    task = get_task(cfg.task)
+    env = task.make_env(num_envs=num_envs, device=cfg.device, partial=cfg.partial, **cfg.env_overrides)
     robot = getattr(env, "robot", None)
     if robot is None or not hasattr(robot, "solve_tcp"):
         from defwam.robot.model import RobotConfig, RobotModel
 
-        robot = RobotModel(RobotConfig(kind="paddle" if cfg.task == "granular" else "gripper"), device=cfg.device)
+        robot = RobotModel(RobotConfig(kind=task.robot_kind), device=cfg.device)
     return env, robot
 
 

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from defwam.data import storage
+from defwam.tasks import get_task
 
 QUANTILES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
 
@@ -23,7 +24,7 @@ def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
     Returns a dict: episodes, frames, frames per episode (min/median/max), grasp_events, release_events,
     episodes_with_grasp, episodes_with_regrasp (>= 2 grasp events), init_l2 (list, metres, per episode),
     init_l2_quantiles {q: value}, init_l2_mean, init_l2_std, task, phases (counts of primitive names); for
-    granular datasets also init_chamfer (list, metres: Chamfer distance, mean convention, between each
+    datasets of a task without goal correspondence (granular) also init_chamfer (list, metres: Chamfer distance, mean convention, between each
     episode's first frame and its goal) and init_chamfer_quantiles (reads those two arrays per episode).
     """
     root = Path(root)
@@ -57,7 +58,7 @@ def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
         "init_l2_quantiles": {str(q): float(np.nanquantile(l2a, q)) for q in QUANTILES} if len(l2a) else {},
         "phase_steps": phase_counts,
     }
-    if meta.get("task") == "granular" and ids:
+    if meta.get("task") and not get_task(meta["task"]).correspondence and ids:
         from defwam.eval.metrics import chamfer
 
         cd = []

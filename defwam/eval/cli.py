@@ -12,7 +12,9 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, choices=["rope", "rope-hang", "granular"])
+    from defwam.tasks import task_names
+
+    p.add_argument("--task", required=True, choices=task_names())
     p.add_argument("--checkpoint", required=True, help="checkpoint directory of any method (config.json names it)")
     p.add_argument("--trials", type=int, default=30, help="number of closed-loop trials N")
     p.add_argument("--data", required=True, help="play dataset whose validation split gives held-out start/goal pairs")

@@ -38,15 +38,15 @@ COLUMNS = ["trial", "episode_id", "env_seed", "policy_seed", "init_l2", "final_l
 class EvalConfig:
     """Settings of one evaluation run.
 
-    task: "rope" | "rope-hang" | "granular".
+    task: a task name (``defwam.tasks.task_names()``).
     trials: N, number of closed-loop trials (>= 1).
     seed: base policy seed; trial i uses seed + i.
     data: play dataset root whose validation split supplies the held-out start/goal pairs.
     val_fraction, split_seed: the dataset split (must equal the training run's; None = read from the
         checkpoint info, else 0.1 / 0).
     pairs: use only the first ``pairs`` held-out pairs (None = all); e.g. 10 pairs x 3 trials as Table II.
-    hung_goals_only: rope-hang: keep only pairs whose goal is itself a hung rope (passes
-        ``rope_hang_success`` on the episode's stand); None = True for rope-hang, ignored otherwise.
+    hung_goals_only: tasks with a success check (rope-hang): keep only pairs whose goal itself succeeds
+        (``Task.success``: a hung rope on the episode's stand); None = True for such tasks, ignored otherwise.
     batch: E, trials run together on one batched env (one batched prediction per replan for all E;
         each trial stops on its own). Trials of one batch share the policy seed ``seed + first trial``.
     filmstrip_trials: trials drawn in ``filmstrip.png``.
@@ -69,10 +69,12 @@ class EvalConfig:
     voxel_size: float = 0.01
 
     def __post_init__(self):
-        from defwam.policy.tasks import TASKS
+        from defwam.tasks import get_task, task_names
 
-        if self.task not in TASKS:
-            raise ValueError(f"EvalConfig.task must be one of {sorted(TASKS)}, got {self.task!r}")
+        try:
+            get_task(self.task)
+        except ValueError:
+            raise ValueError(f"EvalConfig.task must be one of {task_names()}, got {self.task!r}") from None
         if int(self.trials) != self.trials or self.trials < 1:
             raise ValueError(f"EvalConfig.trials must be an integer >= 1, got {self.trials}")
         if self.val_fraction is not None and not 0 < self.val_fraction < 1:
@@ -122,27 +124,32 @@ def trial_specs(data: str | Path, val_fraction: float = 0.1, split_seed: int = 0
 
 
 def hung_goal_specs(env, specs: list[TrialSpec]) -> list[TrialSpec]:
-    """The rope-hang pairs whose goal rope hangs on the episode's own peg (the stand is rebuilt from the
-    episode seed by ``env.reset``); goals that merely lie near the stand are dropped."""
-    from defwam.policy.tasks import find_peg, rope_hang_success
+    """The pairs whose goal itself passes the task's success check on the episode's own scene (rope-hang: the
+    goal rope hangs on the episode's peg; the stand is rebuilt from the episode seed by ``env.reset``);
+    goals that merely lie near the stand are dropped."""
+    from defwam.tasks import get_task
 
+    task = get_task(env.cfg.task)
     keep = []
     for s in specs:
         env.reset(int(s.env_seed), s.scene_config)
-        ok, _ = rope_hang_success(s.goal, find_peg(env.obstacles), float(env.cfg.rope.radius))
+        ok, _ = task.success(s.goal, env.obstacles[0], env.cfg)
         if ok:
             keep.append(s)
     return keep
 
 
 def select_specs(env, specs: list[TrialSpec], cfg: "EvalConfig") -> list[TrialSpec]:
-    """Apply ``cfg.hung_goals_only`` (rope-hang) and ``cfg.pairs`` to the held-out pairs."""
-    hung = cfg.hung_goals_only if cfg.hung_goals_only is not None else cfg.task == "rope-hang"
-    if hung and cfg.task == "rope-hang":
+    """Apply ``cfg.hung_goals_only`` (tasks with a success check: rope-hang) and ``cfg.pairs`` to the pairs."""
+    from defwam.tasks import get_task
+
+    task = get_task(cfg.task)
+    hung = cfg.hung_goals_only if cfg.hung_goals_only is not None else task.has_success
+    if hung and task.has_success:
         n = len(specs)
         specs = hung_goal_specs(env, specs)
         if not specs:
-            raise ValueError(f"none of the {n} held-out rope-hang goals is a hung rope; pass hung_goals_only=False")
+            raise ValueError(f"none of the {n} held-out {task.name} goals succeeds itself (a hung rope); pass hung_goals_only=False")
     if cfg.pairs is not None:
         specs = specs[: cfg.pairs]
     return specs
@@ -266,6 +273,8 @@ def summarize(rows: list[dict], task: str) -> dict:
 
 def results_markdown(summary: dict, title: str = "") -> str:
     """The results table (markdown): metres for rope, x1e2 and % for granular (paper's Table I units)."""
+    from defwam.tasks import get_task
+
     task = summary["task"]
     lines = [f"## {title or 'DefWAM evaluation'}", "", f"task `{task}`, {summary['trials']} trials", ""]
 
@@ -275,7 +284,7 @@ def results_markdown(summary: dict, title: str = "") -> str:
             return "n/a"
         return f"{d['mean'] * scale:.{digits}f} ± {d['std'] * scale:.{digits}f}"
 
-    if task in ("rope", "rope-hang"):
+    if get_task(task).correspondence:
         lines += ["| metric | mean ± std | median |", "|---|---|---|"]
         for col, name in (("init_l2", "Init L2 (m)"), ("final_l2", "final per-particle L2 (m)"),
                           ("chamfer", "Chamfer, mean conv. (m)"), ("emd", "EMD (m)"), ("hausdorff", "Hausdorff (m)")):
@@ -314,6 +323,9 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rollout_cfg = rollout_cfg or RolloutConfig()
+    from defwam.tasks import get_task
+
+    task = get_task(cfg.task)
     E = int(cfg.batch)
     env = make_env(E)
     n_all = len(specs)
@@ -332,7 +344,7 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
             rec.save(out / "records" / f"trial_{i:03d}", imagined_float16=True)
         if len(film) < cfg.filmstrip_trials:
             film.append(rec)
-        if cfg.task in ("rope", "rope-hang"):
+        if task.correspondence:
             bar.set_postfix(l2=f"{row['final_l2']:.3f}", init=f"{row['init_l2']:.3f}")
         else:
             bar.set_postfix(cd=f"{row['chamfer']:.4f}")
@@ -377,13 +389,13 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     summary["config"] = {"eval": cfg.to_dict(), "rollout": rollout_cfg.to_dict(), **(config or {})}
     summary["held_out_pairs"] = len(specs)
     summary["held_out_pairs_available"] = n_all
-    if cfg.task in ("rope", "rope-hang"):
+    if task.correspondence:
         plots.box_plot({"Init L2": [r["init_l2"] for r in rows], "DefWAM": [r["final_l2"] for r in rows]},
                        out / "box_l2.png", title=f"{cfg.task}: per-particle L2, {len(rows)} trials")
     else:
         plots.box_plot({"Init CD": [r["init_chamfer"] for r in rows], "DefWAM": [r["chamfer"] for r in rows]},
                        out / "box_chamfer.png", ylabel="Chamfer distance to goal (m, mean conv.)",
-                       title=f"granular: Chamfer, {len(rows)} trials")
+                       title=f"{cfg.task}: Chamfer, {len(rows)} trials")
     if film:
         plots.filmstrip(film, out / "filmstrip.png", labels=[f"trial {i}" for i in range(len(film))])
     md = results_markdown(summary, title=f"DefWAM on {cfg.task}")

@@ -1,4 +1,4 @@
-"""defwam.policy: the closed-loop DefWAM policy, inference-time steering, rollouts and tasks.
+"""defwam.policy: the closed-loop DefWAM policy, inference-time steering and rollouts.
 
 Public API (imports are lazy, so ``defwam --help`` stays fast)::
 
@@ -6,7 +6,8 @@ Public API (imports are lazy, so ``defwam --help`` stays fast)::
     Predictor, SteeringConfig, SteeringResult, steer, imagine   # steering.py (paper Sec. III-B)
     collision_flags, nearest_obstacle_distance            # collision.py (point space, margin in metres)
     RolloutRecord, RolloutConfig, run_rollout             # rollout.py (record: npz + JSON, atomic)
-    TaskSpec, TASKS, get_task, load_goal, validate_goal, goal_distance, Peg, find_peg, rope_hang_success
+
+Tasks (goal distance, success, budgets, goal loading) live in ``defwam.tasks``.
 """
 
 from __future__ import annotations
@@ -17,8 +18,6 @@ _WHERE = {
     "imagine": "steering",
     "collision_flags": "collision", "nearest_obstacle_distance": "collision",
     "RolloutRecord": "rollout", "RolloutConfig": "rollout", "run_rollout": "rollout", "final_metrics": "rollout",
-    "TaskSpec": "tasks", "TASKS": "tasks", "get_task": "tasks", "load_goal": "tasks", "validate_goal": "tasks",
-    "goal_distance": "tasks", "Peg": "tasks", "find_peg": "tasks", "rope_hang_success": "tasks",
 }
 __all__ = sorted(_WHERE)
 

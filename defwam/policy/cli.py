@@ -11,11 +11,16 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, choices=["rope", "rope-hang", "granular"])
+    from defwam.tasks import task_names
+
+    p.add_argument("--task", required=True, choices=task_names())
     p.add_argument("--checkpoint", required=True,
                    help="checkpoint directory (config.json + model.safetensors) of any method; its config.json names it")
-    g = p.add_argument_group("goal (one of)")
+    g = p.add_argument_group("goal (one of; default: the task's first goal preset)")
     g.add_argument("--goal", default=None, help=".npy file with an (N, 3) goal point cloud, metres")
+    g.add_argument("--goal-preset", default=None, metavar="NAME",
+                   help="a goal preset of the task (defwam.tasks: Task.preset_names(), e.g. rope: line, U, S, circle, "
+                        "letter-C; rope-hang: hang; granular: mound, ring), fitted to the scene at --seed")
     g.add_argument("--data", default=None, help="play dataset: use a held-out (validation) episode's start and goal")
     g.add_argument("--episode", type=int, default=0, help="index into the dataset's validation episodes (with --data)")
     s = p.add_argument_group("steering")
@@ -50,8 +55,10 @@ def make_robot_for(env):
         return robot
     from defwam.robot import RobotConfig, RobotModel
 
+    from defwam.tasks import get_task
+
     cfg = env.cfg
-    kw = {"kind": cfg.robot_kind}
+    kw = {"kind": get_task(cfg.task).robot_kind}
     if getattr(cfg, "robot_num_points", None):
         kw["num_points"] = cfg.robot_num_points
     return RobotModel(RobotConfig(**kw))
@@ -68,7 +75,7 @@ def build(args, task: str):
 
     from defwam.policy.factory import load_policy_maker
     from defwam.policy.steering import SteeringConfig
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     if args.threads:
         torch.set_num_threads(int(args.threads))
@@ -118,15 +125,16 @@ def run(args) -> int:
 
     from defwam.eval.harness import _StartedEnv, prepare_start, trial_specs
     from defwam.policy.rollout import RolloutConfig, run_rollout
-    from defwam.policy.tasks import load_goal
+    from defwam.tasks import get_task, load_goal
 
-    if args.goal and args.data:
-        raise ValueError("give either --goal or --data, not both")
+    preset = getattr(args, "goal_preset", None)
+    if sum(bool(x) for x in (args.goal, args.data, preset)) > 1:
+        raise ValueError("give one of --goal, --data and --goal-preset")
+    task = get_task(args.task)
     if not args.goal and not args.data:
-        default = Path("static/goals") / f"{args.task}.npy"
-        if not default.exists():
-            raise ValueError("no goal: pass --goal FILE.npy or --data DATASET (held-out episode)")
-        args.goal = str(default)
+        preset = preset or task.preset_names()[0]
+        if preset not in task.preset_names():
+            raise ValueError(f"--goal-preset {preset!r}: not a preset of {task.name}; choose one of {task.preset_names()}")
     if args.max_steps is not None and args.max_steps < 1:
         raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     t0 = time.perf_counter()
@@ -135,9 +143,14 @@ def run(args) -> int:
     policy = make_policy(args.seed)
     rcfg = RolloutConfig(max_steps=args.max_steps, patience=args.patience)
     extra = {"checkpoint": str(args.checkpoint), "method": info.method, "command": "defwam rollout"}
-    if args.goal:
-        goal = load_goal(args.goal)
-        extra["goal_file"] = str(args.goal)
+    if args.goal or preset:
+        if args.goal:
+            goal = load_goal(args.goal)
+            extra["goal_file"] = str(args.goal)
+        else:  # fitted to the scene the rollout starts from (the same seed: rope-hang's peg)
+            env.reset(args.seed)
+            goal = task.default_goal(env, preset)
+            extra["goal_preset"] = preset
         rec = run_rollout(env, policy, goal, task=args.task, cfg=rcfg, seed=args.seed, config=extra)
     else:
         vf = info.val_fraction

@@ -52,7 +52,7 @@ class CheckpointInfo:
 
     path: the checkpoint directory.
     method: one of ``METHODS``.
-    task: "rope" | "rope-hang" | "granular", or None when the checkpoint does not say.
+    task: a task name (``defwam.tasks``), or None when the checkpoint does not say.
     format: the ``format`` field ("defwam-checkpoint" | "defwam-baseline-checkpoint").
     model_config, train_config, data_config: the saved config dicts ({} when absent).
     step: optimisation steps trained (None when unknown).
@@ -101,8 +101,11 @@ class CheckpointInfo:
                 "gc-dp3": "GC-DP3", "sculptdiff": "SculptDiff"}[self.method]
 
     def check_task(self, task: str) -> None:
-        """Raise a ValueError when the checkpoint was trained on another task (rope-hang accepts rope)."""
-        if self.task is not None and task != self.task and not (task == "rope-hang" and self.task == "rope"):
+        """Raise a ValueError when the checkpoint cannot drive ``task`` (``Task.accepts_checkpoint``: the same
+        task or a compatible one, e.g. rope-hang accepts rope)."""
+        from defwam.tasks import get_task
+
+        if not get_task(task).accepts_checkpoint(self.task):
             raise ValueError(f"checkpoint {self.path} was trained on {self.task!r}, not {task!r}")
 
     def to_dict(self) -> dict:

@@ -187,7 +187,7 @@ class RolloutRecord:
 class RolloutConfig:
     """How a closed-loop rollout runs and ends.
 
-    max_steps: env step budget for the policy (None = the task's default, ``TaskSpec.max_steps``).
+    max_steps: env step budget for the policy (None = the task's default, ``Task.max_steps``).
     patience: stop when the goal distance has not improved by ``min_improvement`` for this many env steps
         (0 disables early stopping). Keep it above the time the arm needs to reach the object from its
         start pose (the goal distance does not change while it approaches): default 40 steps = 4 s.
@@ -223,9 +223,9 @@ def final_metrics(task, scene_points: np.ndarray, goal: np.ndarray, seed: int = 
     """Every shape metric of the final full state against the goal (see ``defwam.eval.metrics``)."""
     from defwam.eval.metrics import shape_metrics
 
-    from .tasks import get_task
+    from defwam.tasks import get_task
 
-    t = get_task(task) if isinstance(task, str) else task
+    t = get_task(task)
     return shape_metrics(scene_points, goal, correspondence=t.correspondence, seed=seed)
 
 
@@ -246,7 +246,7 @@ def run_rollout(env, policy, goal, *, task=None, cfg: RolloutConfig | None = Non
     """Run one closed-loop episode on environment ``env`` (``num_envs == 1``) and record it.
 
     env: a ``defwam.sim`` Env; policy: any :class:`~defwam.policy.policy.Policy`; goal: (N_g, 3) metres
-    (validated against the env); task: TaskSpec or name (default: the env's task); seed / scene_config:
+    (validated against the env); task: Task or name (default: the env's task); seed / scene_config:
     passed to ``env.reset``; config: extra provenance merged into ``record.config``; callback: called as
     ``callback(step, observation, info)`` after every env step (progress bars, live views).
 
@@ -292,13 +292,13 @@ def _per_env(items, e: int):
 def _rollout_loop(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, configs, callback) -> list[RolloutRecord]:
     from defwam.sim.types import Action
 
-    from .tasks import find_peg, get_task, goal_distance, rope_hang_success, validate_goal
+    from defwam.tasks import get_task
 
     cfg = cfg or RolloutConfig()
-    task = get_task(task or _env_task(env)) if not hasattr(task, "distance") else task
+    task = get_task(task or _env_task(env))
     t_start = time.perf_counter()
     E = obs.robot_points.shape[0]
-    goals = [validate_goal(g, task, obs.scene_points.shape[1]) for g in goals]
+    goals = [task.validate_goal(g, obs.scene_points.shape[1]) for g in goals]
     if len({g.shape for g in goals}) != 1:
         raise ValueError(f"batched goals must have one shape, got {sorted({g.shape for g in goals})}")
     policy.reset(obs, np.stack(goals) if E > 1 else goals[0])
@@ -322,7 +322,7 @@ def _rollout_loop(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, c
     dists, best = [], []
     for e in range(E):
         push(obs, e)
-        d0 = goal_distance(task, obs.scene_points[e], goals[e])
+        d0 = task.goal_distance(obs.scene_points[e], goals[e])
         dists.append([d0])
         best.append(d0)
     act_q = [[] for _ in range(E)]
@@ -366,7 +366,7 @@ def _rollout_loop(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, c
             push(obs, e)
             act_q[e].append(q[e].copy())
             act_g[e].append(bool(g[e]))
-            d = goal_distance(task, obs.scene_points[e], goals[e])
+            d = task.goal_distance(obs.scene_points[e], goals[e])
             dists[e].append(d)
             if phase[e] == "policy":
                 if info.get("replanned") and "plan" in info:
@@ -420,10 +420,9 @@ def _rollout_loop(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, c
         arrays["plan_step"] = np.asarray(plan_step[e], np.int64)
         arrays.update(_stack_predictions(preds[e], pred_t[e], cfg.record_imagined))
         success = success_details = None
-        if task.name == "rope-hang":
+        if task.has_success:
             try:
-                peg = find_peg(_per_env(all_obstacles, e))
-                success, success_details = rope_hang_success(fo.scene_points[0], peg, float(env.cfg.rope.radius), held=fo.held[0])
+                success, success_details = task.success(fo.scene_points[0], _per_env(all_obstacles, e), env.cfg, held=fo.held[0])
             except (ValueError, AttributeError) as exc:
                 success_details = {"error": str(exc)}
         fm = final_metrics(task, fo.scene_points[0], goals[e], seed=seeds[e])

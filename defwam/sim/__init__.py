@@ -1,13 +1,15 @@
 """defwam.sim: Warp simulators behind one batched Env.
 
-Tasks: "rope" (XPBD rope on a table, two-finger gripper), "rope-hang" (rope + a stand with a horizontal
-peg), "granular" (3D MLS-MPM sand in a tray, paddle). E environments run in one simulator instance.
+Worlds (``defwam.sim.worlds``): an XPBD rope on a table with a two-finger gripper (optionally beside a stand
+with a horizontal peg), or 3D MLS-MPM sand in a tray with a paddle. E environments run in one simulator
+instance. Which world a task name means is ``defwam.tasks``' business (``defwam.tasks.make_env(name)``).
 
 Public API::
 
     WORKSPACE, EnvConfig, RopeConfig, GranularConfig, CameraConfig   # defwam.sim.config (cheap)
     Action, Observation                                              # defwam.sim.types (numpy)
-    Env, make_env                                                    # defwam.sim.env (imports warp, torch)
+    Env                                                              # defwam.sim.env (imports warp, torch)
+    World, RopeWorld, SandWorld                                      # defwam.sim.worlds (cheap)
     Obstacle                                                         # defwam.sim.obstacles
 
 Imports are lazy so that ``defwam --help`` does not load Warp or torch.
@@ -18,9 +20,10 @@ from __future__ import annotations
 from defwam.sim.config import WORKSPACE, CameraConfig, EnvConfig, GranularConfig, RopeConfig
 from defwam.sim.types import Action, Observation
 
-__all__ = ["WORKSPACE", "EnvConfig", "RopeConfig", "GranularConfig", "CameraConfig", "Action", "Observation", "Env", "make_env", "Obstacle"]
+__all__ = ["WORKSPACE", "EnvConfig", "RopeConfig", "GranularConfig", "CameraConfig", "Action", "Observation", "Env",
+           "World", "RopeWorld", "SandWorld", "Obstacle"]
 
-_LAZY = {"Env": "env", "make_env": "env", "Obstacle": "obstacles"}
+_LAZY = {"Env": "env", "World": "worlds", "RopeWorld": "worlds", "SandWorld": "worlds", "Obstacle": "obstacles"}
 
 
 def __getattr__(name):

@@ -12,7 +12,9 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--env", choices=["rope", "rope-hang", "granular"], default="rope", help="task")
+    from defwam.tasks import task_names
+
+    p.add_argument("--env", choices=task_names(), default="rope", help="task")
     p.add_argument("--seed", type=int, default=0, help="reset seed")
     p.add_argument("--steps", type=int, default=None, help="control steps (default: the whole scripted motion; more steps hold the last target)")
     p.add_argument("--record", type=str, default=None, help="write a viser recording (.viser) here")
@@ -28,20 +30,19 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from defwam.sim.env import make_env
-    from defwam.sim.scripted import default_plan, run_plan
+    from defwam.sim.scripted import run_plan
+    from defwam.tasks import get_task
 
     if args.steps is not None and not (1 <= args.steps <= 100000):
         raise ValueError(f"--steps={args.steps}: in [1, 100000]")
     if args.record is not None and not args.record.endswith(".viser"):
         raise ValueError(f"--record={args.record!r}: the file name must end in .viser")
     torch.set_num_threads(1)
-    over = {}
-    if args.num_particles is not None:
-        over["rope" if args.env != "granular" else "granular"] = {"num_particles": int(args.num_particles)}
-    env = make_env(args.env, device=args.device, partial=args.partial, **over)
+    task = get_task(args.env)
+    over = task.num_particles_override(args.num_particles) if args.num_particles is not None else {}
+    env = task.make_env(device=args.device, partial=args.partial, **over)
     obs0 = env.reset(args.seed)
-    plan = default_plan(env, obs0)
+    plan = task.demo_plan(env, obs0)
     if args.steps is not None:
         total = sum(w.steps for w in plan)
         if args.steps < total:  # truncate the plan
@@ -65,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     x = np.stack([o.scene_points[0] for o in observations])
     print(f"env={args.env} seed={args.seed} scene={env.scene_info[0]} steps={len(observations) - 1} wall={dt:.2f}s (incl. IK)")
     print(f"finite={bool(np.isfinite(x).all())} scene points N_s={x.shape[1]} robot points N_r={env.num_robot_points} obstacle points N_o={env.num_obstacle_points}")
-    if args.env != "granular":
+    if task.material == "rope":
         seg = np.linalg.norm(np.diff(x, axis=1), axis=2) / env.cfg.rope.segment_length
         held = [int(o.held[0].sum()) for o in observations]
         print(f"segment length / rest: min {seg.min():.3f} max {seg.max():.3f}; max beads held {max(held)}; max rope height {x[:, :, 2].max():.3f} m")

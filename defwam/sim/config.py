@@ -14,8 +14,6 @@ from typing import Any
 #: Workspace box for the deformable: ((x_min, x_max), (y_min, y_max), (z_min, z_max)), metres.
 WORKSPACE: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = ((0.3, 0.7), (-0.3, 0.3), (0.0, 0.4))
 
-TASKS = ("rope", "rope-hang", "granular")
-
 
 def _check(cond: bool, name: str, value: Any, why: str) -> None:
     if not cond:
@@ -249,7 +247,8 @@ class EnvConfig(_DictMixin):
     """One batched environment: a task, E parallel copies, the robot and observation options."""
 
     task: str = "rope"
-    """"rope" (free rope on the table), "rope-hang" (rope + stand with a peg) or "granular" (sand + paddle)."""
+    """Name of the task the environment runs (``defwam.tasks.task_names()``); which world is simulated is
+    decided by the task (``defwam.tasks.get_task(task).world``), not read from this field by the Env."""
     num_envs: int = 1
     """E: environments stepped together in one simulator instance."""
     device: str = "cpu"
@@ -274,7 +273,7 @@ class EnvConfig(_DictMixin):
     """Depth camera for the partial view."""
 
     def __post_init__(self) -> None:
-        _check(self.task in TASKS, "task", self.task, f"one of {TASKS}")
+        _check(isinstance(self.task, str) and bool(self.task), "task", self.task, "a task name (defwam.tasks.task_names())")
         _check(isinstance(self.num_envs, int) and 1 <= self.num_envs <= 4096, "num_envs", self.num_envs, "int in [1, 4096]")
         _check(isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")), "device", self.device, '"cpu" or "cuda[:i]"')
         _check(self.control_hz == 10.0, "control_hz", self.control_hz, "only 10.0 is supported")
@@ -288,10 +287,6 @@ class EnvConfig(_DictMixin):
                 setattr(self, name, cls.from_dict(v))
             elif not isinstance(v, cls):
                 raise ValueError(f"{name}={v!r}: expected {cls.__name__} or dict")
-
-    @property
-    def robot_kind(self) -> str:
-        return "paddle" if self.task == "granular" else "gripper"
 
 
 _NESTED = {("EnvConfig", "rope"): RopeConfig, ("EnvConfig", "granular"): GranularConfig, ("EnvConfig", "camera"): CameraConfig}

@@ -1,4 +1,7 @@
-"""The batched environment: robot (kinematic, defwam.robot) + rope or sand simulator + observations.
+"""The batched environment: robot (kinematic, defwam.robot) + a world's simulator + observations.
+
+What is simulated (rope, rope + stand, sand) is the ``world`` (``defwam.sim.worlds``) the Env is built with;
+``defwam.tasks`` builds the world for each task name (``defwam.tasks.make_env(name, **overrides)``).
 
 Control at 10 Hz. Per ``step``: joint targets are approached at most ``joint_speed`` (arm, rad/s) and
 ``finger_speed`` (finger, m/s); ONE batched FK call at the new joints gives the collider boxes (fingers /
@@ -23,30 +26,30 @@ import numpy as np
 import torch
 
 from defwam.sim.config import EnvConfig
-from defwam.sim.obstacles import Obstacle, matrix_to_quat_xyzw, pack_obstacles, sample_obstacle_points
-from defwam.sim.scenes import SCENE_KEYS, make_stand, random_rope, random_sand, rope_clear_of
+from defwam.sim.obstacles import Obstacle, matrix_to_quat_xyzw, sample_obstacle_points
+from defwam.sim.scenes import SCENE_KEYS
 from defwam.sim.types import Action, Observation
+from defwam.sim.worlds import World
 
 FRAME_DT = 0.1
 
 
-def make_env(task: str = "rope", **overrides) -> "Env":
-    """Env for ``task`` ("rope" | "rope-hang" | "granular"); overrides are EnvConfig fields (nested configs
-    as dicts or config objects), e.g. ``make_env("granular", num_envs=16, granular={"num_particles": 5000})``."""
-    return Env(EnvConfig(task=task, **overrides))
-
-
 class Env:
-    """E batched environments of one task (see module docstring). Use ``make_env`` or ``Env(EnvConfig(...))``.
+    """E batched environments of one world (see module docstring). Build one with ``defwam.tasks.make_env``
+    (or ``Env(EnvConfig(task=...), world)``).
 
-    Attributes: cfg, robot (defwam.robot.RobotModel, CPU, float64), num_envs, dof, num_scene_points (N_s),
-    num_robot_points (N_r), num_obstacle_points (N_o), obstacles (per env list of Obstacle), t.
+    Attributes: cfg, world (``defwam.sim.worlds.World``), task (``cfg.task``, a label), robot
+    (defwam.robot.RobotModel, CPU, float64), num_envs, dof, num_scene_points (N_s), num_robot_points (N_r),
+    num_obstacle_points (N_o), obstacles (per env list of Obstacle), t.
     """
 
-    def __init__(self, cfg: EnvConfig):
+    def __init__(self, cfg: EnvConfig, world: World):
         from defwam.robot import RobotConfig, RobotModel
 
+        if not isinstance(world, World):
+            raise TypeError(f"Env: world must be a defwam.sim.worlds.World, got {type(world).__name__}")
         self.cfg = cfg
+        self.world = world
         self.task = cfg.task
         self.num_envs = E = cfg.num_envs
         if cfg.device.startswith("cuda"):
@@ -54,7 +57,7 @@ class Env:
 
             if not wp.is_cuda_available():
                 raise ValueError(f"device={cfg.device!r}: Warp sees no CUDA device on this machine")
-        rkw = {"kind": cfg.robot_kind}
+        rkw = {"kind": world.robot_kind}
         if cfg.robot_num_points is not None:
             rkw["num_points"] = cfg.robot_num_points
         self.robot = RobotModel(RobotConfig(**rkw), device="cpu", dtype=torch.float64)
@@ -63,18 +66,10 @@ class Env:
         self.lower = self.robot.lower.numpy().astype(np.float64)
         self.upper = self.robot.upper.numpy().astype(np.float64)
         self.home_q = self.robot.home_q.numpy().astype(np.float64)
-        self.is_gripper = cfg.robot_kind == "gripper"
-        if cfg.task in ("rope", "rope-hang"):
-            from defwam.sim.rope import RopeSim
-
-            self.num_scene_points = cfg.rope.num_particles
-            self.sim = RopeSim(cfg.rope, E, cfg.device, max_boxes=2, max_obstacles=3 if cfg.task == "rope-hang" else 0)
-        else:
-            from defwam.sim.granular import GranularSim
-
-            self.num_scene_points = cfg.granular.num_particles
-            self.sim = GranularSim(cfg.granular, E, cfg.device)
-        self.num_obstacle_points = cfg.num_obstacle_points if cfg.task == "rope-hang" else 0
+        self.is_gripper = world.robot_kind == "gripper"
+        self.num_scene_points = world.num_scene_points(cfg)
+        self.sim = world.make_sim(cfg, E)
+        self.num_obstacle_points = world.num_obstacle_points(cfg)
         self.camera = None
         if cfg.partial:
             from defwam.sim.camera import DepthCamera
@@ -158,28 +153,8 @@ class Env:
         obst_pts = np.zeros((E, self.num_obstacle_points, 3), np.float32)
         for e in range(E):
             rng = rngs[e]
-            if self.task == "rope-hang":
-                self.obstacles[e] = make_stand(rng, sc.get("stand"))
-            if self.task in ("rope", "rope-hang"):
-                if explicit is not None:
-                    parts[e] = explicit[e]
-                else:
-                    for _attempt in range(200):
-                        p, shape = random_rope(self.cfg.rope, rng, sc.get("shape"), sc.get("center"), sc.get("yaw"))
-                        if rope_clear_of(p, self.obstacles[e], 0.015):
-                            break
-                    else:
-                        raise ValueError("scene_config: could not place the rope clear of the stand")
-                    parts[e] = p
-                    self.scene_info[e]["shape"] = shape
-            else:
-                g = self.cfg.granular
-                if explicit is not None:
-                    parts[e] = explicit[e]
-                else:
-                    parts[e], pile = random_sand(g, rng, sc.get("pile"))
-                    self.scene_info[e]["pile"] = pile
-                self.obstacles[e] = _tray_boxes(g)
+            parts[e], self.obstacles[e], info = self.world.sample(self.cfg, rng, sc, None if explicit is None else explicit[e])
+            self.scene_info[e].update(info)
             if self.num_obstacle_points:
                 obst_pts[e] = sample_obstacle_points(self.obstacles[e], self.num_obstacle_points, rng)
         self.obstacle_points = obst_pts
@@ -197,26 +172,14 @@ class Env:
         self.robot_points, self.boxes = self._fk(self.q)
         self.pad = self._pad_frame(self.boxes) if self.is_gripper else None
         self.sim.set_state(parts)
-        if self.task == "rope-hang":
-            self.sim.set_obstacles(pack_obstacles(self.obstacles, 3))
         self.t = 0
         self._ready = True
-        if self.task == "granular":
-            for _ in range(self.cfg.granular.settle_frames):
-                self._advance_physics(self.boxes, self.boxes, self.pad, self.pad)
+        self.world.start(self)
         return self.observe()
 
     # ------------------------------------------------------------------ step
     def _advance_physics(self, b0, b1, pad0=None, pad1=None) -> None:
-        if self.task == "granular":
-            p0, q0, h0, _ = b0
-            p1, q1, _, _ = b1
-            self.sim.set_paddle(p0[:, 0], q0[:, 0], p1[:, 0], q1[:, 0], h0[:, 0], FRAME_DT)
-        else:
-            self.sim.set_boxes(b0[0], b0[1], b1[0], b1[1], b0[2])
-            m0, qq0, *_ = pad0
-            m1, qq1, *_ = pad1
-            self.sim.set_attach_frames(m0, qq0, m1, qq1)
+        self.world.advance(self.sim, b0, b1, pad0, pad1, FRAME_DT)
         self.sim.step_frame(FRAME_DT)
 
     def step(self, action: Action) -> Observation:
@@ -281,7 +244,7 @@ class Env:
             visible = self.camera.visible(x, self.scene_point_radius, occ)
         else:
             visible = np.ones((E, Ns), bool)
-        held = self.sim.held_mask if self.task != "granular" else np.zeros((E, Ns), bool)
+        held = self.world.held(self.sim, E, Ns)
         return Observation(
             robot_points=self.robot_points.copy(),
             scene_points=x.astype(np.float32),
@@ -299,10 +262,7 @@ class Env:
         """Radius a scene particle is drawn / rasterized with, metres."""
         if self.cfg.camera.scene_point_radius is not None:
             return self.cfg.camera.scene_point_radius
-        if self.task == "granular":
-            g = self.cfg.granular
-            return 0.6 * g.dx / g.particles_per_cell ** (1 / 3)
-        return self.cfg.rope.radius
+        return self.world.point_radius(self.cfg)
 
     def obstacles_dict(self) -> list[list[dict]]:
         """Per environment, JSON-friendly obstacle descriptions (type, pose, size) for the UI."""
@@ -316,18 +276,3 @@ class Env:
             tgt[:, -1] = rng.uniform(0.0, 0.04, size=E)
         return Action(np.clip(tgt, self.lower, self.upper).astype(np.float32), rng.uniform(size=E) < 0.5)
 
-
-def _tray_boxes(g) -> list[Obstacle]:
-    """The tray as boxes for the UI (floor + 4 walls, 5 mm thick); the MPM treats them as boundaries."""
-    (x0, x1), (y0, y1), _ = g.tray_bounds
-    t, H, z = 0.005, g.tray_wall_height, g.tray_floor
-    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-    hx, hy = 0.5 * (x1 - x0), 0.5 * (y1 - y0)
-    q = [1, 0, 0, 0]
-    return [
-        Obstacle("box", [cx, cy, z - t], q, [hx + 2 * t, hy + 2 * t, t], name="tray_floor"),
-        Obstacle("box", [x0 - t, cy, z + H / 2], q, [t, hy + 2 * t, H / 2], name="tray_wall_x0"),
-        Obstacle("box", [x1 + t, cy, z + H / 2], q, [t, hy + 2 * t, H / 2], name="tray_wall_x1"),
-        Obstacle("box", [cx, y0 - t, z + H / 2], q, [hx, t, H / 2], name="tray_wall_y0"),
-        Obstacle("box", [cx, y1 + t, z + H / 2], q, [hx, t, H / 2], name="tray_wall_y1"),
-    ]

@@ -22,9 +22,10 @@ OBSTACLE_RGB = (90, 160, 90)
 
 def _scene_colors(env, obs, e: int) -> np.ndarray:
     Ns = obs.scene_points.shape[1]
-    base = SAND_RGB if env.task == "granular" else ROPE_RGB
+    sand = env.world.material == "sand"
+    base = SAND_RGB if sand else ROPE_RGB
     col = np.tile(np.array(base, np.uint8), (Ns, 1))
-    if env.task == "granular":
+    if sand:
         z = obs.scene_points[e, :, 2]
         shade = np.clip(0.35 + 12.0 * z, 0.35, 1.0)
         col = (col.astype(np.float32) * shade[:, None]).astype(np.uint8)
@@ -130,14 +131,14 @@ def snapshot_png(path: str | Path, env, observations: list, frames: list[int], e
     lo, hi = allp.min(0) - 0.05, allp.max(0) + 0.05
     span = float(max(hi[0] - lo[0], hi[1] - lo[1], 0.25))
     cx, cy = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
-    if env.task == "granular":
+    if env.world.material == "sand":
         return _sand_panels(fig, path, env, observations, frames, e, title)
     for i, f in enumerate(frames):
         obs = observations[f]
         ax = fig.add_subplot(1, n, i + 1, projection="3d")
         sp = obs.scene_points[e]
         col = _scene_colors(env, obs, e) / 255.0
-        ax.scatter(sp[:, 0], sp[:, 1], sp[:, 2], c=col, s=3 if env.task == "granular" else 6, depthshade=False)
+        ax.scatter(sp[:, 0], sp[:, 1], sp[:, 2], c=col, s=6, depthshade=False)
         rp = obs.robot_points[e]
         ax.scatter(rp[~fmask, 0], rp[~fmask, 1], rp[~fmask, 2], c=[np.array(ROBOT_RGB) / 255], s=1, depthshade=False)
         ax.scatter(rp[fmask, 0], rp[fmask, 1], rp[fmask, 2], c=[np.array(FINGER_RGB) / 255], s=2, depthshade=False)

@@ -153,10 +153,3 @@ def push_stroke(env, obs, direction: float = math.pi / 2, depth: float = 0.012, 
         Waypoint(np.c_[end[:, :2], np.full(E, 0.12)], yaw, no, 6),
     ]
 
-
-def default_plan(env, obs) -> list[Waypoint]:
-    if env.task == "rope":
-        return grasp_lift_drag_release(env, obs)
-    if env.task == "rope-hang":
-        return hang_on_peg(env, obs)
-    return push_stroke(env, obs)

@@ -1,28 +1,23 @@
-"""Goal presets: named goal point clouds for every task, pure numpy.
+"""Goal-shape generators behind the tasks' goal presets (``Task.preset_names`` / ``Task.make_preset``), numpy.
 
 Every preset returns exactly ``n`` points ``(n, 3) float32`` (metres, world frame, z up) that lie above the
 table (``z >= z_floor``) and inside the workspace box, so a preset is always a physically sensible goal for a
 scene with ``n`` particles.
 
-- Rope presets (``rope``, ``rope-hang``): a curve of the rope's length resampled by arc length into ``n``
+- Rope shapes (rope tasks, ``ROPE_SHAPES`` + letters): a curve of the rope's length resampled by arc length into ``n``
   beads resting on the table: ``line``, ``U``, ``S``, ``circle`` and single-stroke letters
   (``letter-C``, ``letter-J``, ``letter-L``, ``letter-M``, ``letter-N``, ``letter-S``, ``letter-U``,
   ``letter-V``, ``letter-W``, ``letter-Z``).
-- Sand presets (``granular``): a height field whose volume matches the sand's volume, filled with ``n``
+- Sand shapes (sand tasks, ``SAND_SHAPES`` + letters): a height field whose volume matches the sand's volume, filled with ``n``
   jittered points: ``mound``, ``ring``, ``line`` (a ridge) and letters (ridges along the same strokes).
+- ``hang_preset``: the rope draped over a peg (rope-hang's ``hang``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-#: Fallback workspace box ``(2, 3)`` [[x_lo, y_lo, z_lo], [x_hi, y_hi, z_hi]] in metres, used when
-#: ``defwam.sim.WORKSPACE`` is not importable. Same numbers as docs/ARCHITECTURE.md.
-DEFAULT_WORKSPACE = np.array([[0.3, -0.3, 0.0], [0.7, 0.3, 0.4]], dtype=np.float64)
-
-ROPE_TASKS = ("rope", "rope-hang")
-SAND_TASKS = ("granular",)
-TASKS = ROPE_TASKS + SAND_TASKS
+from defwam.sim.config import WORKSPACE
 
 # Single-stroke letters as polylines in a unit box [-0.5, 0.5]^2 (x right, y up), traced in order.
 LETTER_STROKES: dict[str, list[tuple[float, float]]] = {
@@ -44,11 +39,7 @@ SAND_SHAPES = ("mound", "ring", "line")
 
 
 def workspace() -> np.ndarray:
-    """The workspace box ``(2, 3)`` float64 [[lo], [hi]]: ``defwam.sim.WORKSPACE`` when present, else the default."""
-    try:
-        from defwam.sim import WORKSPACE  # type: ignore[attr-defined]
-    except Exception:
-        return DEFAULT_WORKSPACE.copy()
+    """The workspace box ``(2, 3)`` float64 [[lo], [hi]] (``defwam.sim.WORKSPACE``)."""
     return as_box(WORKSPACE)
 
 
@@ -75,15 +66,9 @@ def as_box(ws) -> np.ndarray:
     raise ValueError(f"cannot read a workspace box from shape {arr.shape}")
 
 
-def preset_names(task: str) -> list[str]:
-    """Names of the presets available for ``task`` (rope-hang adds ``hang``: the rope draped over the peg)."""
-    if task == "rope-hang":
-        return ["hang"] + list(ROPE_SHAPES) + [f"letter-{c}" for c in LETTERS]
-    if task in ROPE_TASKS:
-        return list(ROPE_SHAPES) + [f"letter-{c}" for c in LETTERS]
-    if task in SAND_TASKS:
-        return list(SAND_SHAPES) + [f"letter-{c}" for c in LETTERS]
-    raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+def letter_names() -> list[str]:
+    """``letter-C`` ... ``letter-Z``: the single-stroke letters every task offers."""
+    return [f"letter-{c}" for c in LETTERS]
 
 
 def _resample_polyline(poly: np.ndarray, n: int) -> np.ndarray:
@@ -301,19 +286,3 @@ def hang_preset(
     pts[:, :2] = np.clip(pts[:, :2], box[0, :2] + bead_radius, box[1, :2] - bead_radius)
     pts[:, 2] = np.clip(pts[:, 2], bead_radius, box[1, 2])
     return pts.astype(np.float32)
-
-
-def make_preset(task: str, name: str, n: int, *, obstacles: list[dict] | None = None, **kwargs) -> np.ndarray:
-    """The preset ``name`` for ``task`` with exactly ``n`` points ``(n, 3) float32``.
-
-    ``kwargs`` go to :func:`rope_preset` (rope tasks) or :func:`sand_preset` (granular); unknown names raise
-    ``ValueError`` listing the valid ones.
-    """
-    names = preset_names(task)
-    if name not in names:
-        raise ValueError(f"unknown preset {name!r} for task {task!r}; choose one of {names}")
-    if name == "hang":
-        return hang_preset(n, obstacles or [], **kwargs)
-    if task in ROPE_TASKS:
-        return rope_preset(name, n, **kwargs)
-    return sand_preset(name, n, **kwargs)

@@ -1,109 +1,18 @@
-"""Task definitions: goal distance, how a rollout ends, and the rope-hang success check.
+"""rope-hang's success check: is the released, settled rope hanging over the stand's peg? (numpy)
 
-Tasks (``TASKS``):
-
-- ``rope``: reshape a rope on the table to a goal. Goal distance = per-particle L2 (particle i of the goal
-  is particle i of the rope; goals are final rope states).
-- ``rope-hang``: drape the rope over the stand's peg. Goal distance as for ``rope``; success after the
-  robot lets go and the rope settles: see :func:`rope_hang_success`.
-- ``granular``: shape sand with the paddle. Goal distance = Chamfer (mean convention, see
-  ``defwam.eval.metrics``), since sand particles have no meaningful correspondence to a goal cloud.
-
-Goals come from held-out episodes (``defwam.data.goals_from_dataset``) or from a ``.npy`` file of shape
-(N, 3); :func:`validate_goal` checks shape, finiteness and size against the environment.
+``find_peg(obstacles)`` picks the peg among an env's obstacles; ``rope_hang_success(scene, peg, radius,
+held)`` measures the four conditions (on the peg, both sides hanging, not through it, released).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from defwam.eval import metrics
 
-__all__ = ["TaskSpec", "TASKS", "get_task", "load_goal", "validate_goal", "goal_distance", "Peg", "find_peg",
-           "rope_hang_success"]
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    """What a task means for the closed loop.
-
-    name: "rope" | "rope-hang" | "granular" (also the simulator task).
-    distance: goal distance used for early stopping and per-step logging: "l2" (per-particle) or "chamfer".
-    correspondence: goal points correspond one-to-one to scene particles (rope tasks).
-    release_at_end: after the policy stops, open the gripper and hold the arm for ``settle_steps``.
-    settle_steps: env steps simulated after release before the final metrics / success are measured.
-    max_steps: default step budget of a rollout.
-    """
-
-    name: str
-    distance: str
-    correspondence: bool
-    release_at_end: bool
-    settle_steps: int
-    max_steps: int
-
-
-TASKS: dict[str, TaskSpec] = {
-    # budgets: 1.5x the play episodes' default length (100 steps = 10 s), goals are their final states
-    "rope": TaskSpec("rope", "l2", True, False, 0, 150),
-    "rope-hang": TaskSpec("rope-hang", "l2", True, True, 10, 150),
-    "granular": TaskSpec("granular", "chamfer", False, False, 0, 150),
-}
-
-
-def get_task(name: str) -> TaskSpec:
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; choose one of {sorted(TASKS)}")
-    return TASKS[name]
-
-
-def load_goal(path: str | Path) -> np.ndarray:
-    """Load a goal point cloud from a ``.npy`` file holding an (N, 3) float array (metres)."""
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"goal file not found: {p}")
-    if p.suffix != ".npy":
-        raise ValueError(f"goal file must be a .npy array of shape (N, 3), got {p.name}")
-    arr = np.load(p, allow_pickle=False)
-    return np.asarray(arr, dtype=np.float32)
-
-
-def validate_goal(goal, task: TaskSpec | str, num_particles: int, max_points: int = 200_000) -> np.ndarray:
-    """Check a goal against the environment; returns it as (N_g, 3) float32.
-
-    Rope tasks need exactly ``num_particles`` points (one per bead, same order). Granular accepts any
-    count in [1, max_points]. Raises ValueError naming the problem (shape, NaN/inf, size, range).
-    """
-    task = get_task(task) if isinstance(task, str) else task
-    g = np.asarray(goal)
-    if g.ndim != 2 or g.shape[1] != 3:
-        raise ValueError(f"goal must have shape (N, 3), got {g.shape}")
-    if not np.issubdtype(g.dtype, np.number):
-        raise ValueError(f"goal must be numeric, got dtype {g.dtype}")
-    g = g.astype(np.float32)
-    if not np.all(np.isfinite(g)):
-        raise ValueError("goal contains NaN or inf")
-    if task.correspondence and g.shape[0] != num_particles:
-        raise ValueError(f"{task.name} goal must have one point per particle ({num_particles}), got {g.shape[0]}")
-    if not 1 <= g.shape[0] <= max_points:
-        raise ValueError(f"goal must have between 1 and {max_points} points, got {g.shape[0]}")
-    if np.abs(g).max() > 5.0:
-        raise ValueError(f"goal coordinates must be metres in the workspace (|x| <= 5 m), got max {np.abs(g).max():.3g}")
-    return g
-
-
-def goal_distance(task: TaskSpec | str, scene_points: np.ndarray, goal: np.ndarray) -> float:
-    """The task's goal distance (metres) between the full scene state (N_s, 3) and the goal (N_g, 3)."""
-    task = get_task(task) if isinstance(task, str) else task
-    if task.distance == "l2":
-        return metrics.per_particle_l2(scene_points, goal)
-    return metrics.chamfer(scene_points, goal, "mean")
-
-
-# ------------------------------------------------------------------ rope-hang success
+__all__ = ["Peg", "find_peg", "rope_hang_success"]
 
 
 @dataclass
