@@ -102,8 +102,12 @@ class CompareConfig:
     filmstrip_trials: int = 2
 
     def __post_init__(self):
-        if self.task not in METRICS:
-            raise ValueError(f"CompareConfig.task must be one of {sorted(METRICS)}, got {self.task!r}")
+        from defwam.tasks import get_task, task_names
+
+        try:
+            get_task(self.task)
+        except ValueError:
+            raise ValueError(f"CompareConfig.task must be one of {task_names()}, got {self.task!r}") from None
         if int(self.trials) != self.trials or self.trials < 1:
             raise ValueError(f"CompareConfig.trials must be an integer >= 1, got {self.trials}")
         if int(self.batch) != self.batch or self.batch < 1:

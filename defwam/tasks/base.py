@@ -164,10 +164,26 @@ class Task:
         return metrics.chamfer(scene_points, goal, "mean")
 
     def validate_goal(self, goal, num_particles: int, max_points: int = 200_000) -> np.ndarray:
-        """See :func:`defwam.tasks.goals.validate_goal`."""
-        from defwam.tasks.goals import validate_goal
+        """Check a goal against an env with ``num_particles`` particles; returns it as (N_g, 3) float32.
 
-        return validate_goal(goal, self, num_particles, max_points)
+        With ``correspondence`` (rope) exactly ``num_particles`` points (one per bead, same order); otherwise
+        (granular) any count in [1, max_points]. Raises ValueError naming the problem (shape, NaN/inf, size,
+        range)."""
+        g = np.asarray(goal)
+        if g.ndim != 2 or g.shape[1] != 3:
+            raise ValueError(f"goal must have shape (N, 3), got {g.shape}")
+        if not np.issubdtype(g.dtype, np.number):
+            raise ValueError(f"goal must be numeric, got dtype {g.dtype}")
+        g = g.astype(np.float32)
+        if not np.all(np.isfinite(g)):
+            raise ValueError("goal contains NaN or inf")
+        if self.correspondence and g.shape[0] != num_particles:
+            raise ValueError(f"{self.name} goal must have one point per particle ({num_particles}), got {g.shape[0]}")
+        if not 1 <= g.shape[0] <= max_points:
+            raise ValueError(f"goal must have between 1 and {max_points} points, got {g.shape[0]}")
+        if np.abs(g).max() > 5.0:
+            raise ValueError(f"goal coordinates must be metres in the workspace (|x| <= 5 m), got max {np.abs(g).max():.3g}")
+        return g
 
     def success(self, scene_points: np.ndarray, obstacles, env_config: EnvConfig, held=None) -> tuple[bool, dict] | None:
         """Task success of a final (settled) scene ``(N_s, 3)`` among ``obstacles`` (one env's list of

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from defwam.tasks.base import get_task
+
 __all__ = ["load_goal", "validate_goal"]
 
 
@@ -25,27 +27,7 @@ def load_goal(path: str | Path) -> np.ndarray:
 
 
 def validate_goal(goal, task, num_particles: int, max_points: int = 200_000) -> np.ndarray:
-    """Check a goal against the environment; returns it as (N_g, 3) float32.
-
-    task: a ``Task`` or its name. Tasks with correspondence (rope) need exactly ``num_particles`` points
-    (one per bead, same order); the others (granular) accept any count in [1, max_points]. Raises
-    ValueError naming the problem (shape, NaN/inf, size, range).
-    """
-    from defwam.tasks.base import get_task
-
-    task = get_task(task)
-    g = np.asarray(goal)
-    if g.ndim != 2 or g.shape[1] != 3:
-        raise ValueError(f"goal must have shape (N, 3), got {g.shape}")
-    if not np.issubdtype(g.dtype, np.number):
-        raise ValueError(f"goal must be numeric, got dtype {g.dtype}")
-    g = g.astype(np.float32)
-    if not np.all(np.isfinite(g)):
-        raise ValueError("goal contains NaN or inf")
-    if task.correspondence and g.shape[0] != num_particles:
-        raise ValueError(f"{task.name} goal must have one point per particle ({num_particles}), got {g.shape[0]}")
-    if not 1 <= g.shape[0] <= max_points:
-        raise ValueError(f"goal must have between 1 and {max_points} points, got {g.shape[0]}")
-    if np.abs(g).max() > 5.0:
-        raise ValueError(f"goal coordinates must be metres in the workspace (|x| <= 5 m), got max {np.abs(g).max():.3g}")
-    return g
+    """``get_task(task).validate_goal(goal, num_particles, max_points)``: check a goal (N_g, 3) against an env
+    of ``task`` (a Task or its name) with ``num_particles`` particles; returns it as float32 (ValueError names
+    the problem)."""
+    return get_task(task).validate_goal(goal, num_particles, max_points)
