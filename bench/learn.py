@@ -36,13 +36,34 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]  # benc
 sys.path.insert(0, str(_HERE.parent))
 
 
-def make_data(root: Path, episodes: int, steps: int, seed: int, noise: float, batch: int, robot_points: int) -> float:
+def make_data(root: Path, episodes: int, steps: int, seed: int, noise: float, batch: int, robot_points: int,
+              noise_seed_offset: int = 0) -> float:
     from defwam.data.generate import DatagenConfig, generate
 
     t0 = time.perf_counter()
     generate(DatagenConfig(task="rope", episodes=episodes, steps=steps, out=str(root), seed=seed, batch=batch,
-                           action_noise=noise, env_overrides={"robot_num_points": robot_points}), progress=False)
+                           action_noise=noise, noise_seed_offset=noise_seed_offset,
+                           env_overrides={"robot_num_points": robot_points}), progress=False)
     return time.perf_counter() - t0
+
+
+class _Concat:
+    """Several PlayDatasets as one (train() needs len, getitem and set_epoch)."""
+
+    def __init__(self, parts):
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self):
+        return int(self.offsets[-1])
+
+    def __getitem__(self, i):
+        k = int(np.searchsorted(self.offsets, i, side="right") - 1)
+        return self.parts[k][i - int(self.offsets[k])]
+
+    def set_epoch(self, epoch):
+        for p in self.parts:
+            p.set_epoch(epoch)
 
 
 def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, dict]:
@@ -60,12 +81,24 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
     cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch, lr=args.lr, warmup_steps=min(100, args.steps // 10),
                       val_every=0, ckpt_every=min(args.steps, 400), log_every=max(1, args.steps // 20), seed=args.seed,
                       augment=args.augment, tensorboard=False, progress=False, device=args.device)
-    ds = PlayDataset(data, "all", horizon=args.horizon, seed=args.seed, goal_final_prob=args.goal_final_prob,
-                     goal_release_prob=args.goal_release_prob, rest_start=args.rest_start,
-                     history_dropout=args.history_dropout)
+    kw = dict(horizon=args.horizon, seed=args.seed, goal_final_prob=args.goal_final_prob,
+              goal_release_prob=args.goal_release_prob, rest_start=args.rest_start,
+              history_dropout=args.history_dropout, pad_end=args.pad_end)
+    ds = PlayDataset(data, "all", **kw)
+    roots = [data] + [data.parent / f"{data.name}_noise{k}" for k in range(1, args.noise_variants + 1)]
+    train_ds = ds if len(roots) == 1 else _Concat([PlayDataset(r, "all", **kw) for r in roots])
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
-    model, summary = train(cfg, ds, None, str(out), data_config={"root": str(data), **ds.cfg.to_dict()})
+    model, summary = train(cfg, train_ds, None, str(out), data_config={"root": [str(r) for r in roots], **ds.cfg.to_dict()})
+    if args.mode_finetune_steps:
+        from defwam.model import read_info, save_checkpoint
+        from defwam.train import finetune_mode_head
+
+        ft = finetune_mode_head(model, train_ds, args.mode_finetune_steps, batch_size=args.batch, seed=args.seed,
+                                device=args.device)
+        info = read_info(out / "checkpoint_last")
+        info = {k: v for k, v in info.items() if k not in ("format", "format_version", "model_config", "code_version")}
+        save_checkpoint(out / "checkpoint_last", model, extra={**info, "mode_finetune": {"steps": args.mode_finetune_steps, **ft}})
     return model.cpu().eval(), time.perf_counter() - t0, {"samples": len(ds), **{k: summary.get(k) for k in ("final_loss", "samples_per_s") if k in summary}}
 
 
@@ -164,6 +197,12 @@ def main() -> int:
     ap.add_argument("--goal-release-prob", type=float, default=0.5)
     ap.add_argument("--rest-start", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--history-dropout", type=float, default=0.2)
+    ap.add_argument("--mode-finetune-steps", type=int, default=0,
+                    help="after training, this many classifier-only steps (defwam.train.finetune_mode_head)")
+    ap.add_argument("--noise-variants", type=int, default=0,
+                    help="add this many noisy variants (--action-noise, other noise seeds) of the training episodes")
+    ap.add_argument("--pad-end", action=argparse.BooleanOptionalAction, default=False,
+                    help="also train on the last H frames with the future held at the final frame (\"stop at the goal\")")
     ap.add_argument("--augment", action=argparse.BooleanOptionalAction, default=False)
     ap.add_argument("--execute-steps", type=int, default=2)
     ap.add_argument("--rollout-steps", type=int, default=60)
@@ -194,8 +233,12 @@ def main() -> int:
     tr, ho = work / "train", work / "heldout"
     gen_s = 0.0
     if not (tr / "meta.json").exists():
-        gen_s += make_data(tr, args.train_episodes, args.episode_steps, args.seed, args.action_noise, args.train_episodes,
-                           args.robot_points)
+        gen_s += make_data(tr, args.train_episodes, args.episode_steps, args.seed,
+                           0.0 if args.noise_variants else args.action_noise, args.train_episodes, args.robot_points)
+    for k in range(1, args.noise_variants + 1):  # noisy variants of the training episodes (same plans)
+        if not (work / f"train_noise{k}" / "meta.json").exists():
+            gen_s += make_data(work / f"train_noise{k}", args.train_episodes, args.episode_steps, args.seed,
+                               args.action_noise, args.train_episodes, args.robot_points, noise_seed_offset=1000 * k)
     if not (ho / "meta.json").exists():
         gen_s += make_data(ho, args.heldout_episodes, args.episode_steps, args.seed + 10_000, 0.0, min(8, args.heldout_episodes),
                            args.robot_points)

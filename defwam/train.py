@@ -676,6 +676,52 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
     return model, summary
 
 
+def finetune_mode_head(model, dataset, steps: int, batch_size: int = 16, lr: float = 2e-3, seed: int = 0,
+                       device: str = "cpu", log_every: int = 0) -> dict:
+    """Train only the ``wta`` head's mode classifier (``mode_head``) for ``steps`` steps, everything else frozen.
+
+    Joint WTA training leaves the classifier behind the hypotheses it picks between: its winner targets keep
+    changing while the hypotheses move. Measured on bench/learn.py's 8 episodes (RESULTS.md): after 3,500 joint
+    steps the most likely mode at the rest start was the wrong one in 3 of 8 episodes although the right one
+    was 0.2-0.4 cm from the data at h = 2; 300 classifier-only steps made it 8 of 8. Returns {"loss_mode",
+    "mode_acc"} of the last step. The model is left in eval mode on ``device``.
+    """
+    import numpy as np
+    import torch
+
+    if getattr(model, "mode_head", None) is None:
+        raise ValueError("finetune_mode_head needs a multimodal (head='wta') model")
+    dev = torch.device(device)
+    model.to(dev)
+    was = {n: p.requires_grad for n, p in model.named_parameters()}
+    params = []
+    for n, p in model.named_parameters():
+        p.requires_grad_(n.startswith("mode_head."))
+        if p.requires_grad:
+            params.append(p)
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
+    rng = np.random.default_rng([int(seed), 4711])
+    model.train()
+    parts: dict = {}
+    try:
+        for s in range(int(steps)):
+            idx = rng.choice(len(dataset), size=min(batch_size, len(dataset)), replace=False)
+            items = [dataset[int(j)] for j in idx]
+            batch = _to_device({k: torch.stack([it[k] for it in items]) for k in items[0]}, dev)
+            loss, parts = model.loss(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if log_every and s % log_every == 0:
+                print(f"mode finetune {s}: loss_mode {parts.get('loss_mode', float('nan')):.3f} "
+                      f"acc {parts.get('mode_acc', float('nan')):.3f}", flush=True)
+    finally:
+        for n, p in model.named_parameters():
+            p.requires_grad_(was[n])
+        model.eval()
+    return {k: float(parts[k]) for k in ("loss_mode", "mode_acc") if k in parts}
+
+
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="play dataset root (written by `defwam datagen`)")

@@ -54,6 +54,9 @@ class DatagenConfig:
         action_noise: corrective-data noise: std (m) of the AR(1) offset on executed TCP targets
             (``PlayPolicyConfig.tcp_noise``; 0 = none).
         action_noise_corr: its AR(1) coefficient per step.
+        noise_seed_offset: added to the noise stream's seed (0 = the default stream). The play programs draw
+            their choices from another stream, so datasets that differ only in this offset are noisy variants
+            of the same episodes (DART-style recoveries around one plan).
     """
 
     task: str = "rope"
@@ -72,6 +75,7 @@ class DatagenConfig:
     policy: dict = field(default_factory=dict)
     action_noise: float = 0.0
     action_noise_corr: float = 0.8
+    noise_seed_offset: int = 0
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -233,7 +237,7 @@ def run_batch(env, robot, cfg: DatagenConfig, episode_ids: list[int]) -> list[st
     pos, yaw = tcp_pos_yaw(robot, obs.joints)
     policy = ScriptedPlayPolicy(robot, factories, rngs, obs, pos, yaw, gripper, cfg=PlayPolicyConfig(wind_down=min(10, cfg.steps // 5),
                                 tcp_noise=float(cfg.action_noise), tcp_noise_corr=float(cfg.action_noise_corr),
-                                noise_seed=int(seeds[0])),
+                                noise_seed=int(seeds[0]) + int(cfg.noise_seed_offset)),
                                 obstacles_fn=obstacles_fn, total_steps=cfg.steps)
     rec = _Recorder()
     rec.frame(obs)
