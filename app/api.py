@@ -35,7 +35,7 @@ from app.schemas import (  # noqa: F401 - re-exported for callers of the old nam
     ScreenshotRequest,
     SessionCreate,
     SessionPatch,
-    SteeringIn,
+    Steering,
     Strict,
     TaskName,
     Vec3,
@@ -44,7 +44,7 @@ from app.schemas import (  # noqa: F401 - re-exported for callers of the old nam
 )
 from app.schemas import _ID_DOC
 from app.service import Conflict, QueueFull, RendererUnavailable, Service, ServiceError
-from app.store import Damaged, NotFound, StoreError, check_id
+from app.store import Damaged, NotFound, StoreError
 
 MAX_BODY_BYTES = 16 * 1024 * 1024
 """Default cap on JSON request bodies (a 200,000-point goal at full float precision is ~13 MB)."""
@@ -316,30 +316,20 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
 
     @app.get("/api/sessions/{sid}/rollouts/{rid}/{fname}")
     def get_rollout_file(fname: Literal["record.npz", "record.json"], sid: str = SID, rid: str = RID):
-        npz, js = service.store.rollout_files(sid, rid)
-        p = npz if fname == "record.npz" else js
-        if not p.is_file():
-            raise NotFound(f"rollout {rid!r} of session {sid!r}: {fname} is missing")
-        try:
-            data = p.read_bytes()
-        except OSError as exc:
-            raise NotFound(f"rollout {rid!r}: {fname} cannot be read ({exc})") from None
+        data = service.rollout_file(sid, rid, fname)
         return Response(data, media_type="application/octet-stream" if fname.endswith("npz") else "application/json",
                         headers={"Content-Disposition": f'attachment; filename="{sid}-{rid}-{fname}"'})
 
     @app.get("/api/sessions/{sid}/screenshots/{name}")
     def get_screenshot(sid: str = SID, name: str = SHOT):
-        p = service.store.screenshot_path(sid, name)
-        if not p.is_file():
-            raise NotFound(f"screenshot {name!r} not found")
-        return Response(p.read_bytes(), media_type="image/png")
+        return Response(service.screenshot_png(sid, name), media_type="image/png")
 
     @app.post("/api/rollouts", status_code=202, openapi_extra=_body_doc(RolloutRequest))
     def post_rollouts(body: RolloutRequest = json_body(RolloutRequest)):
         jobs = service.submit_rollouts(
             body.session_id,
             goals=[g.model_dump(exclude_none=True) for g in body.goals] if body.goals is not None else None,
-            seeds=body.seeds, max_steps=body.max_steps, steering=body.steering.model_dump(),
+            seeds=body.seeds, max_steps=body.max_steps, steering=body.steering,
             checkpoint=body.checkpoint, label=body.label)
         return {"job_ids": [j.id for j in jobs], "jobs": [f"/api/jobs/{j.id}" for j in jobs]}
 
@@ -348,12 +338,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
                   session_id: str | None = Query(None, max_length=64, json_schema_extra=_ID_DOC),
                   limit: int = Query(100, ge=1, le=1000, description="newest first")):
         """Jobs, newest first (at most ``limit``; the server keeps a bounded history of finished jobs)."""
-        if session_id is not None:
-            check_id(session_id, "session id")
-        jobs = [j for j in service.jobs.list() if (status is None or j.status == status)
-                and (session_id is None or j.spec.session_id == session_id)]
-        jobs.sort(key=lambda j: j.created, reverse=True)
-        return [j.public() for j in jobs[:limit]]
+        return service.list_jobs(status, session_id, limit)
 
     @app.get("/api/jobs/{job_id}")
     def get_job(job_id: str = JID):

@@ -1,9 +1,11 @@
 """The app's only door to the library: simulator, robot, model and policy (``defwam.*``).
 
 :class:`Backend` answers what the service needs: per-task facts (particle count, robot kind, preset
-settings), initial states, the checkpoint list, closed-loop rollouts (with progress callbacks and
-cancellation between steps), and one-shot "imagine" previews (the K steering futures from a state, used by
-the UI right after a goal edit). Environments, robot models and loaded checkpoints are cached.
+settings), initial states, the checkpoint list and identity (``defwam.policy.find_checkpoints`` /
+``CheckpointInfo``: DefWAM and baselines), closed-loop rollouts (with progress callbacks and cancellation between
+steps) of any method's policy (``defwam.policy.from_checkpoint``), and one-shot "imagine" previews (the K steering
+futures from a state, the policy's own ``preview``, used by the UI right after a goal edit). Environments, robot
+models and loaded checkpoints are cached.
 
 Rollouts are ``defwam.policy.RolloutRecord`` objects (run by ``defwam.policy.run_rollout``); their array
 layout is documented in ``defwam/policy/rollout.py`` and read for display by :mod:`app.timeline`.
@@ -28,13 +30,6 @@ class SceneRejected(ValueError):
     """``Env.reset`` refused a scene_config (the service maps it to HTTP 422)."""
 
 
-def task_compatible(task: str, checkpoint_task: str | None) -> bool:
-    """Can a checkpoint trained for ``checkpoint_task`` drive ``task``? The same task, a rope checkpoint on
-    rope-hang (same robot, same particle count), or an unknown task (no ``task`` in config.json: it cannot be
-    checked, so it is allowed and fails in the worker if it does not fit)."""
-    return checkpoint_task is None or checkpoint_task == task or (task == "rope-hang" and checkpoint_task == "rope")
-
-
 class Backend:
     """Adapter over ``defwam.sim`` / ``defwam.robot`` / ``defwam.model`` / ``defwam.policy``.
 
@@ -52,7 +47,7 @@ class Backend:
         self.torch_threads = torch_threads
         self._lock = threading.RLock()
         self._local = threading.local()
-        self._models: dict[str, tuple[object, dict]] = {}
+        self._models: dict[str, object] = {}
         self._robots: dict[str, object] = {}
         self._reset_envs: dict[str, object] = {}
         self._reset_lock = threading.Lock()
@@ -170,49 +165,39 @@ class Backend:
             out.append(json.loads(json.dumps(d, default=lambda v: np.asarray(v).tolist())))
         return out
 
-    # --- checkpoints -----------------------------------------------------------------------------------
+    # --- checkpoints ---------------------------------------------------------------------------------
     def list_checkpoints(self, root: Path, task: str | None = None) -> list[dict]:
-        """Checkpoint directories under ``root`` and one level below (e.g. ``rope/checkpoint_best`` as written
-        by ``defwam train``): name (relative path), path, task (from config.json), mtime. Order: exact task
-        match first, then ``checkpoint_best`` before others, then newest."""
+        """The checkpoints under ``root`` (``defwam.policy.find_checkpoints``: DefWAM and baselines, directly
+        under it or one level below, e.g. ``rope/checkpoint_best``), with ``task`` only those that accept it:
+        name (relative path), path, task, tasks (the tasks it drives), method, label (GC-DP3, ...), preset,
+        predicts_scene (steering / previews possible), mtime. Order: exact task, then DefWAM methods before
+        baselines (the first is the app's default, and steering / previews need a scene prediction), then
+        ``checkpoint_best``, then newest."""
+        from defwam.policy.factory import find_checkpoints
+
         root = Path(root)
-        if not root.is_dir():
-            return []
-        cands = []
-        for d in sorted(root.iterdir()):
-            if not d.is_dir() or d.name.startswith("."):
-                continue
-            if (d / "config.json").is_file():
-                cands.append(d)
-            else:
-                cands.extend(c for c in sorted(d.iterdir()) if c.is_dir() and not c.name.startswith(".") and (c / "config.json").is_file())
-        out = []
-        for d in cands:
-            info = _read_ckpt_info(d)
-            if info is None:
-                continue
-            t = info.get("task")
-            if task is not None and not task_compatible(task, t):
-                continue
-            out.append({"name": d.relative_to(root).as_posix(), "path": str(d), "task": t, "mtime": d.stat().st_mtime,
-                        "preset": info.get("preset")})
-        out.sort(key=lambda c: (c["task"] != task, Path(c["path"]).name != "checkpoint_best", -c["mtime"]))
-        return out
+        infos = find_checkpoints(root, task)
+        infos.sort(key=lambda i: (i.task != task, not i.predicts_scene))  # stable: keeps best-then-newest
+        return [{"name": i.path.relative_to(root).as_posix(), "path": str(i.path), "task": i.task,
+                 "tasks": list(i.tasks) if i.tasks is not None else None, "method": i.method, "label": i.label,
+                 "preset": i.preset, "predicts_scene": i.predicts_scene, "mtime": i.path.stat().st_mtime}
+                for i in infos]
 
-    def checkpoint_info(self, path: Path) -> dict | None:
-        """``{"task", "preset"}`` of a checkpoint directory (from its config.json), or None if it is not one."""
-        return _read_ckpt_info(Path(path))
+    def checkpoint_info(self, path: Path):
+        """The ``defwam.policy.CheckpointInfo`` of a checkpoint directory (FileNotFoundError when it is not one,
+        ValueError when its config.json cannot be read)."""
+        from defwam.policy.factory import CheckpointInfo
 
-    def model(self, path: Path):
-        """Load (cached by path + mtime) a checkpoint with ``defwam.model.load_checkpoint``."""
+        return CheckpointInfo.load(Path(path))
+
+    def loaded(self, path: Path):
+        """The checkpoint at ``path`` loaded by ``defwam.policy.from_checkpoint`` (weights cached by path + mtime)."""
         key = f"{Path(path).resolve()}@{Path(path).stat().st_mtime}"
         with self._lock:
             if key not in self._models:
-                from defwam.model import load_checkpoint
+                from defwam.policy.factory import from_checkpoint
 
-                model, info = load_checkpoint(str(path), device=self.device)
-                model.eval()
-                self._models[key] = (model, info)
+                self._models[key] = from_checkpoint(Path(path), device=self.device)
             return self._models[key]
 
     # --- rollouts --------------------------------------------------------------------------------------
@@ -222,22 +207,22 @@ class Backend:
 
             torch.set_num_threads(self.torch_threads)
 
-    def make_policy(self, task: str, checkpoint: Path, steering: dict, seed: int):
-        """A ``defwam.policy.DefWAMPolicy`` for ``task`` with the (cached) checkpoint and steering settings."""
-        from defwam.policy import DefWAMPolicy, PolicyConfig, SteeringConfig
-        from defwam.policy.policy import find_key
+    def make_policy(self, task: str, checkpoint: Path, steering, seed: int):
+        """A policy for ``task`` from the (cached) checkpoint, any method, with ``steering``
+        (:class:`app.schemas.Steering`; mapped 1:1 onto ``SteeringConfig`` with ``seed``). A checkpoint of
+        another task raises ``defwam.policy.TaskMismatch``; steering a baseline raises ValueError."""
+        from app.schemas import Steering
+        from defwam.policy.steering import SteeringConfig
 
-        model, info = self.model(checkpoint)
+        st = Steering.parse(steering)
+        ck = self.loaded(checkpoint)
+        ck.info.check_task(task)
         robot = self.robot(self.task_info(task)["robot"])
-        steer = bool(steering.get("enabled"))
-        scfg = SteeringConfig(samples=int(steering.get("num_samples", 8)), sigma=float(steering.get("sigma", 0.01)),
-                              depth=int(steering.get("depth", 2)), seed=int(seed))
-        cfg = PolicyConfig(num_scene_points=find_key(info, "num_scene_points"), num_goal_points=find_key(info, "num_goal_points"),
-                           steer=steer, steering=scfg, seed=int(seed), device=self.device)
-        return DefWAMPolicy(model, robot, cfg)
+        scfg = SteeringConfig(**st.config_kwargs(), seed=int(seed))
+        return ck.policy(robot, {"steer": st.enabled, "steering": scfg.to_dict(), "seed": int(seed)})
 
     def rollout(self, *, task: str, seed: int, scene_config: dict | None, goal: np.ndarray, max_steps: int,
-                steering: dict, checkpoint: Path, on_step: Callable[[int], None]):
+                steering, checkpoint: Path, on_step: Callable[[int], None]):
         """Run one closed-loop rollout with ``defwam.policy.run_rollout``; returns its ``RolloutRecord``.
 
         ``on_step(t)`` is called after every env step (it may raise to cancel the rollout). The run uses the
@@ -256,62 +241,33 @@ class Backend:
         return rec
 
     def imagine(self, *, task: str, checkpoint: Path, state: dict[str, np.ndarray], goal: np.ndarray,
-                steering: dict, seed: int = 0) -> dict[str, np.ndarray]:
-        """The K imagined futures from a static state (history = the same frame twice), for UI previews.
+                steering, seed: int = 0) -> dict[str, np.ndarray]:
+        """The K imagined futures from a static state, for UI previews: the policy's own
+        :meth:`~defwam.policy.DefWAMPolicy.preview` right after ``reset`` (history = the state twice; scene and
+        goal subsampled, seeded, to the checkpoint's training point counts, as in a rollout).
 
-        The scene and goal are subsampled (seeded, as the policy does) to the checkpoint's training
-        ``num_scene_points`` / ``num_goal_points`` when it has them. Returns ``SteeringResult.info(0)``:
-        ``imagined_scene (K, D, H, S, 3)``, ``imagined_robot``, ``scene_collision (K, D, H, S)``,
-        ``robot_collision``, ``chosen``, ``fallback``, ``collision_count``, plus ``scene_index (S,)``.
+        Returns ``SteeringResult.info(0)``: ``imagined_scene (K, D, H, S, 3)``, ``imagined_robot``,
+        ``scene_collision (K, D, H, S)``, ``robot_collision``, ``chosen``, ``fallback``, ``collision_count``,
+        plus ``scene_index (S,)``. ValueError for a checkpoint that predicts no scene (a diffusion baseline).
         """
-        import torch
-        from defwam.policy import SteeringConfig, steer
-        from defwam.policy.policy import find_key, select_indices
+        from app.schemas import Steering
+        from defwam.sim.types import Observation
 
         self._threads()
-        model, info = self.model(checkpoint)
-        dev = torch.device(self.device)
-        rng = np.random.default_rng(int(seed))
-        scene = np.asarray(state["scene_points"], dtype=np.float32)
-        goal = np.asarray(goal, dtype=np.float32)
-        gidx = select_indices(rng, np.arange(len(goal)), find_key(info, "num_goal_points"))
-        sidx = select_indices(rng, np.arange(len(scene)), find_key(info, "num_scene_points"))
-        r = torch.as_tensor(state["robot_points"], dtype=torch.float32, device=dev)
-        s = torch.as_tensor(scene[sidx], device=dev)
-        g = torch.as_tensor(goal[gidx], device=dev)[None]
-        obst = np.asarray(state.get("obstacle_points", np.zeros((0, 3))), dtype=np.float32).reshape(-1, 3)
-        cfg = SteeringConfig(samples=int(steering.get("num_samples", 8)), sigma=float(steering.get("sigma", 0.01)),
-                             depth=int(steering.get("depth", 2)), seed=int(seed))
-        with torch.no_grad():
-            res = steer(model, torch.stack([r, r])[None], torch.stack([s, s])[None], g, [obst], cfg)
-        out = res.info(0)
-        out["scene_index"] = sidx
-        return out
+        info = self.loaded(checkpoint).info
+        if not info.predicts_scene:
+            raise ValueError(f"{info.label} predicts no scene flow: no imagined futures to preview (DefWAM methods only)")
+        policy = self.make_policy(task, checkpoint, Steering.parse(steering, enabled=True), seed)
+        scene = np.asarray(state["scene_points"], dtype=np.float32)[None]
+        robot = np.asarray(state["robot_points"], dtype=np.float32)[None]
+        joints = np.asarray(state.get("joints", np.zeros(0)), dtype=np.float32)[None]
+        n = scene.shape[1]
+        obs = Observation(robot_points=robot, scene_points=scene, visible=np.ones((1, n), bool),
+                          obstacle_points=np.asarray(state.get("obstacle_points", np.zeros((0, 3))), np.float32).reshape(1, -1, 3),
+                          joints=joints, grasp=np.zeros(1, bool), held=np.zeros((1, n), bool),
+                          particle_vel=np.zeros_like(scene), t=0)
+        policy.reset(obs, np.asarray(goal, dtype=np.float32))
+        return policy.preview(obs)[0]
 
 
-def _find(d, key: str):
-    """First non-dict value of ``key`` in a nested dict (breadth-first), or None."""
-    todo = [d]
-    while todo:
-        cur = todo.pop(0)
-        if isinstance(cur, dict):
-            if key in cur and not isinstance(cur[key], dict):
-                return cur[key]
-            todo.extend(v for v in cur.values() if isinstance(v, dict))
-    return None
-
-
-def _read_ckpt_info(d: Path) -> dict | None:
-    """Task / preset of a checkpoint directory (config.json + model.safetensors), or None if it is not one."""
-    cfg = d / "config.json"
-    if not cfg.is_file() or not (d / "model.safetensors").is_file():
-        return None
-    try:
-        info = json.loads(cfg.read_text())
-    except (OSError, json.JSONDecodeError):
-        return {"task": None, "preset": None, "broken": True}
-    return {"task": _find(info, "task"), "preset": _find(info.get("model_config", {}), "preset")}
-
-
-__all__ = ["Backend", "SceneRejected", "task_compatible"]
-
+__all__ = ["Backend", "SceneRejected"]

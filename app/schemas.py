@@ -19,7 +19,7 @@ import math
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AliasChoices, BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic import Strict as StrictMode
 
 from app import goal_edit, presets
@@ -208,11 +208,53 @@ class GoalPut(Strict):
     _check_points = field_validator("points")(classmethod(lambda cls, v: _finite_cloud(v)))
 
 
-class SteeringIn(Strict):
+class Steering(Strict):
+    """Inference-time steering of a rollout or a preview (paper Sec. III-B), shared by REST, UI and service.
+
+    Maps 1:1 onto ``defwam.policy.SteeringConfig``: every field but ``enabled`` has the config field's name and
+    default (``enabled`` is ``PolicyConfig.steer``; the config's ``seed`` is the rollout's seed), so
+    ``SteeringConfig(**steering.config_kwargs(), seed=seed)`` is the whole mapping. The app's bounds are
+    tighter than the config's (K <= 64, D <= 16: bounded work per request). ``num_samples`` is accepted for
+    ``samples`` (the name REST clients and stored records used before); records are written with ``samples``.
+    """
+
     enabled: Bool = False
-    num_samples: Int = Field(8, ge=1, le=64)
-    sigma: Num = Field(0.01, ge=0.0, le=0.2)
-    depth: Int = Field(2, ge=1, le=16)
+    """Steer: sample K perturbed histories, imagine D steps ahead, keep the first collision-free one."""
+    samples: Int = Field(8, ge=1, le=64, validation_alias=AliasChoices("samples", "num_samples"),
+                         description="K, perturbed histories (sample 0 unperturbed); `num_samples` is accepted too")
+    sigma: Num = Field(0.01, ge=0.0, le=0.2, description="std of the global offset of the previous robot frame, m")
+    depth: Int = Field(2, ge=1, le=16, description="D, autoregressive imagination steps")
+    advance: Int | None = Field(None, ge=1, le=64, description="predicted step that becomes the next frame (None: H)")
+    robot_margin: Num = Field(0.01, ge=0.0, le=0.1, description="imagined robot points closer than this collide, m")
+    scene_margin: Num = Field(0.006, ge=0.0, le=0.1, description="imagined scene points closer than this collide, m")
+    check_robot: Bool = True
+    check_scene: Bool = True
+    ignore_current_contacts: Bool = False
+
+    @model_validator(mode="after")
+    def _one_check(self):
+        if not (self.check_robot or self.check_scene):
+            raise ValueError("at least one of check_robot / check_scene must be true")
+        return self
+
+    def config_kwargs(self) -> dict:
+        """The ``SteeringConfig`` keyword arguments (all but ``seed``)."""
+        return self.model_dump(exclude={"enabled"})
+
+    @classmethod
+    def parse(cls, value, **defaults) -> "Steering":
+        """``value`` (a :class:`Steering`, a dict or None) as a :class:`Steering` over ``defaults``; a ValueError
+        naming the field when it is invalid (the service turns it into a 422)."""
+        if isinstance(value, cls):
+            return value.model_copy(update=defaults) if defaults else value
+        if value is not None and not isinstance(value, dict):
+            raise ValueError(f"steering must be an object, got {type(value).__name__}")
+        try:
+            return cls.model_validate({**defaults, **(value or {})})
+        except ValidationError as exc:
+            e = exc.errors(include_url=False)[0]
+            loc = ".".join(str(x) for x in e.get("loc", ()))
+            raise ValueError(f"steering{'.' + loc if loc else ''}: {e['msg']}") from None
 
 
 class RolloutRequest(Strict):
@@ -223,7 +265,7 @@ class RolloutRequest(Strict):
     goals: list[GoalIn] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1})
     seeds: list[Seed] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1})
     max_steps: Int = Field(40, ge=1, le=2000)
-    steering: SteeringIn = Field(default_factory=SteeringIn)
+    steering: Steering = Field(default_factory=Steering)
     checkpoint: str | None = Field(None, max_length=128)
     label: str = Field("", max_length=200)
 
@@ -454,5 +496,5 @@ def check_ply_header(name: str, data: bytes, max_points: int = goal_edit.MAX_POI
 
 
 __all__ = ["ErrorOut", "ValidationErrorOut", "FieldError", "ERROR_RESPONSES", "CameraIn", "GoalIn", "SessionCreate",
-           "SessionPatch", "GoalPut", "SteeringIn", "RolloutRequest", "ScreenshotRequest", "BODY_MODELS",
+           "SessionPatch", "GoalPut", "Steering", "RolloutRequest", "ScreenshotRequest", "BODY_MODELS",
            "SceneConfigError", "validate_scene_config", "check_ply_header", "parse_json_body", "Vec3"]

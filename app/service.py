@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import math
 import statistics
 import threading
@@ -24,6 +23,7 @@ from typing import Callable
 import numpy as np
 
 from app import goal_edit, presets
+from app.schemas import Steering
 from app.store import Damaged, JobStore, NotFound, SessionStore, StoreError, check_id, new_id
 
 TASKS = ("rope", "rope-hang", "granular")
@@ -42,28 +42,6 @@ class Cancelled(Exception):
 
 
 @dataclass
-class SteeringSpec:
-    """Inference-time steering settings (paper Sec. III-B)."""
-
-    enabled: bool = False
-    """Steer: sample K perturbed histories, imagine D steps ahead, keep the first collision-free one."""
-    num_samples: int = 8
-    """K, number of perturbed histories (1-64)."""
-    sigma: float = 0.01
-    """Std of the global 3D offset added to the previous robot points, metres (0-0.2)."""
-    depth: int = 2
-    """D, autoregressive imagination steps (1-16)."""
-
-    def __post_init__(self) -> None:
-        if not (1 <= int(self.num_samples) <= 64):
-            raise ServiceError(f"steering.num_samples must be in [1, 64], got {self.num_samples}")
-        if not (0.0 <= float(self.sigma) <= 0.2) or not np.isfinite(self.sigma):
-            raise ServiceError(f"steering.sigma must be in [0, 0.2] m, got {self.sigma}")
-        if not (1 <= int(self.depth) <= 16):
-            raise ServiceError(f"steering.depth must be in [1, 16], got {self.depth}")
-
-
-@dataclass
 class RolloutSpec:
     """One closed-loop rollout to run for a session."""
 
@@ -77,8 +55,8 @@ class RolloutSpec:
     """Where the goal came from (``session``, a preset name, ``custom``)."""
     max_steps: int = 40
     """Control steps (10 Hz) to run (1-2000)."""
-    steering: SteeringSpec = field(default_factory=SteeringSpec)
-    """Steering settings."""
+    steering: Steering = field(default_factory=Steering)
+    """Steering settings (:class:`app.schemas.Steering`, 1:1 with ``defwam.policy.SteeringConfig``)."""
     checkpoint: str | None = None
     """Checkpoint directory name under the checkpoint dir (None: newest for the task)."""
     label: str = ""
@@ -131,7 +109,7 @@ class Job:
             "session_id": s.session_id,
             "seed": s.seed,
             "goal_name": s.goal_name,
-            "steering": dataclasses.asdict(s.steering),
+            "steering": s.steering.model_dump(),
             "checkpoint": s.checkpoint,
             "label": s.label,
             "created": self.created,
@@ -150,7 +128,7 @@ class Job:
         out["traceback"] = self.traceback
         s = self.spec
         out["spec"] = {"session_id": s.session_id, "seed": s.seed, "goal_name": s.goal_name, "max_steps": s.max_steps,
-                       "steering": dataclasses.asdict(s.steering), "checkpoint": s.checkpoint, "label": s.label}
+                       "steering": s.steering.model_dump(), "checkpoint": s.checkpoint, "label": s.label}
         return out
 
     @classmethod
@@ -158,7 +136,7 @@ class Job:
         sp = rec["spec"]
         spec = RolloutSpec(str(sp["session_id"]), int(sp["seed"]), np.zeros((0, 3), np.float32) if goal is None else goal,
                            goal_name=str(sp.get("goal_name", "session")), max_steps=int(sp.get("max_steps", 40)),
-                           steering=SteeringSpec(**sp.get("steering", {})), checkpoint=sp.get("checkpoint"),
+                           steering=Steering.parse(sp.get("steering")), checkpoint=sp.get("checkpoint"),
                            label=str(sp.get("label", "")))
         job = cls(str(rec["id"]), spec)
         for k in ("status", "progress", "step", "created", "started", "finished", "error", "traceback", "rollout_id",
@@ -511,6 +489,12 @@ class Service:
             out.append(dict(info, name=t, presets=presets.preset_names(t), checkpoints=self.checkpoints(t)))
         return out
 
+    def task_info(self, task: str) -> dict:
+        """Facts about ``task``: ``num_particles``, ``robot`` kind, ``particle_radius`` (m), ``preset_kwargs``."""
+        if task not in TASKS:
+            raise ServiceError(f"task must be one of {TASKS}, got {task!r}")
+        return self.backend.task_info(task)
+
     def checkpoints(self, task: str | None = None) -> list[dict]:
         """Checkpoints under the checkpoint dir (newest first), optionally only those for ``task``."""
         return self.backend.list_checkpoints(self.checkpoint_dir, task)
@@ -518,31 +502,35 @@ class Service:
     def resolve_checkpoint(self, task: str, name: str | None) -> Path:
         """The checkpoint directory for ``name`` (validated), or the default one for ``task``.
 
-        A named checkpoint must be a checkpoint directory (config.json + model.safetensors) whose task (read
-        from config.json) fits ``task``: the same task, or a rope checkpoint for rope-hang (same robot and
-        particle count, as the checkpoint list offers it); one without a task in its config cannot be checked
-        and is allowed. Anything else is refused (:class:`ServiceError`)."""
-        from app.backend import task_compatible
-
+        A named checkpoint must be a checkpoint directory (config.json + model.safetensors) whose
+        ``CheckpointInfo`` accepts ``task`` (``accepts_task``: its own task, a rope checkpoint on rope-hang, or
+        a checkpoint that names no task and so cannot be checked). Anything else is refused (:class:`ServiceError`)."""
         if name:
             if not _safe_name(name):
                 raise ServiceError(f"invalid checkpoint name {name!r}")
             p = (self.checkpoint_dir / name).resolve()
             if not p.is_relative_to(self.checkpoint_dir.resolve()) or not p.is_dir():
                 raise ServiceError(f"checkpoint {name!r} not found in {self.checkpoint_dir}")
-            info = self.backend.checkpoint_info(p)
-            if info is None:
-                raise ServiceError(f"checkpoint {name!r} is not a checkpoint (needs config.json and model.safetensors)")
-            if info.get("broken"):
-                raise ServiceError(f"checkpoint {name!r}: config.json cannot be read")
-            if not task_compatible(task, info.get("task")):
-                raise ServiceError(f"checkpoint {name!r} was trained for task {info.get('task')!r} and cannot drive a "
+            try:
+                info = self.backend.checkpoint_info(p)
+            except FileNotFoundError:
+                raise ServiceError(f"checkpoint {name!r} is not a checkpoint (needs config.json and model.safetensors)") from None
+            except ValueError as exc:
+                raise ServiceError(f"checkpoint {name!r}: config.json cannot be read ({exc})"[:500]) from None
+            if not info.accepts_task(task):
+                raise ServiceError(f"checkpoint {name!r} was trained for task {info.task!r} and cannot drive a "
                                    f"{task!r} session; choose one of {[c['name'] for c in self.checkpoints(task)]}")
             return p
         cks = self.checkpoints(task)
         if not cks:
             raise ServiceError(f"no checkpoint for task {task!r} in {self.checkpoint_dir}")
         return Path(cks[0]["path"])
+
+    def _check_predicts_scene(self, path: Path, what: str) -> None:
+        info = self.backend.checkpoint_info(path)
+        if not info.predicts_scene:
+            raise ServiceError(f"checkpoint {path.name!r} is {info.label}, which predicts no scene flow: no {what} "
+                               "(DefWAM checkpoints only)")
 
     def preset(self, task: str, name: str, obstacles: list[dict] | None = None, **kw) -> np.ndarray:
         """Preset goal ``name`` for ``task`` with the task's particle count ``(N_s, 3)`` (``obstacles``: the
@@ -709,6 +697,19 @@ class Service:
         except Exception as exc:  # truncated npz / json
             raise Damaged(f"rollout {rid!r} of session {sid!r} is damaged: {type(exc).__name__}: {exc}"[:400]) from None
 
+    def rollout_file(self, sid: str, rid: str, fname: str) -> bytes:
+        """The bytes of a rollout's ``record.npz`` or ``record.json`` (:class:`NotFound` when missing)."""
+        if fname not in ("record.npz", "record.json"):
+            raise ServiceError(f"rollout files are record.npz and record.json, got {fname!r}")
+        npz, js = self.store.rollout_files(sid, rid)
+        p = npz if fname == "record.npz" else js
+        if not p.is_file():
+            raise NotFound(f"rollout {rid!r} of session {sid!r}: {fname} is missing")
+        try:
+            return p.read_bytes()
+        except OSError as exc:
+            raise NotFound(f"rollout {rid!r}: {fname} cannot be read ({exc})") from None
+
     # --- rollouts -------------------------------------------------------------------------------------
     def submit_rollouts(
         self,
@@ -717,13 +718,14 @@ class Service:
         goals: list[dict] | None = None,
         seeds: list[int] | None = None,
         max_steps: int = 40,
-        steering: dict | None = None,
+        steering: Steering | dict | None = None,
         checkpoint: str | None = None,
         label: str = "",
     ) -> list[Job]:
         """Queue one job per (goal, seed). A goal is ``{"session": true}``, ``{"preset": name}`` or
         ``{"points": [[x,y,z],...]}``; default: the session's goal. Seeds default to the session's seed.
-        All inputs are validated before any job is queued (all or nothing)."""
+        ``steering``: :class:`~app.schemas.Steering` (or its dict); steering needs a checkpoint that predicts
+        the scene (DefWAM methods). All inputs are validated before any job is queued (all or nothing)."""
         meta = self.store.meta(sid)
         task = meta["task"]
         if goals is not None and len(goals) == 0:
@@ -740,11 +742,10 @@ class Service:
         if stored + pending_here + n_jobs > self.max_rollouts_per_session:
             raise Conflict(f"session {sid!r} would exceed {self.max_rollouts_per_session} rollouts ({stored} stored, "
                            f"{pending_here} pending, {n_jobs} requested); use a new session")
-        try:
-            steer = SteeringSpec(**(steering or {}))
-        except TypeError as exc:
-            raise ServiceError(f"steering: {exc}") from None
+        steer = _steering(steering)
         ck_path = self.resolve_checkpoint(task, checkpoint)  # refused now, not in the worker
+        if steer.enabled:
+            self._check_predicts_scene(ck_path, "steering")
         checkpoint = Path(ck_path).resolve().relative_to(self.checkpoint_dir.resolve()).as_posix()
         resolved: list[tuple[str, np.ndarray]] = []
         for i, g in enumerate(goals):
@@ -783,7 +784,7 @@ class Service:
         t0 = time.time()
         rec = self.backend.rollout(
             task=task, seed=spec.seed, scene_config=meta.get("scene_config") or None, goal=spec.goal,
-            max_steps=spec.max_steps, steering=dataclasses.asdict(spec.steering), checkpoint=ck, on_step=on_step)
+            max_steps=spec.max_steps, steering=spec.steering, checkpoint=ck, on_step=on_step)
         rec.config["app"] = {"session_id": spec.session_id, "goal_name": spec.goal_name, "label": spec.label,
                              "job_id": job.id}
         fm = dict(rec.summary.get("final_metrics", {}))
@@ -791,26 +792,38 @@ class Service:
                    "best_distance": rec.summary.get("best_distance"), "success": rec.summary.get("success"),
                    "fallbacks": rec.summary.get("fallbacks"), **fm}
         summary = {"created": time.time(), "seed": spec.seed, "goal_name": spec.goal_name, "steps": rec.num_steps,
-                   "frames": int(rec.arrays["scene_points"].shape[0]), "steering": dataclasses.asdict(spec.steering),
+                   "frames": int(rec.arrays["scene_points"].shape[0]), "steering": spec.steering.model_dump(),
                    "checkpoint": ck.name, "label": spec.label, "wall_s": round(time.time() - t0, 3), "metrics": metrics}
         rid = new_id("r")
         self.store.save_rollout(spec.session_id, rid, lambda d: rec.save(d, imagined_float16=True), summary)
         job.rollout_id = rid
         job.metrics = metrics
 
-    def imagine(self, task: str, state: dict, goal, steering: dict | None = None, checkpoint: str | None = None) -> dict:
+    def imagine(self, task: str, state: dict, goal, steering: Steering | dict | None = None,
+                checkpoint: str | None = None) -> dict:
         """K imagined futures from ``state`` (initial-state arrays) toward ``goal`` (validated), no execution.
 
-        Used by the UI's live preview after every goal edit; returns ``SteeringResult.info`` arrays.
+        Used by the UI's live preview after every goal edit; returns ``SteeringResult.info`` arrays (the
+        policy's own ``preview``). A checkpoint that predicts no scene (a diffusion baseline) is refused.
         """
         pts = self.validate_goal(task, goal)
-        steer = SteeringSpec(**{"enabled": True, **(steering or {})})
+        steer = _steering(steering, enabled=True)
         ck = self.resolve_checkpoint(task, checkpoint)
-        return self.backend.imagine(task=task, checkpoint=ck, state=state, goal=pts,
-                                    steering=dataclasses.asdict(steer))
+        self._check_predicts_scene(ck, "previews of imagined futures")
+        return self.backend.imagine(task=task, checkpoint=ck, state=state, goal=pts, steering=steer)
 
     def job(self, job_id: str) -> dict:
         return self.jobs.get(job_id).public()
+
+    def list_jobs(self, status: str | None = None, session_id: str | None = None, limit: int = 100) -> list[dict]:
+        """Public records of the jobs (optionally of one ``status`` / session), newest first, at most ``limit``
+        (the pool keeps a bounded history of finished jobs)."""
+        if session_id is not None:
+            check_id(session_id, "session id")
+        jobs = [j for j in self.jobs.list() if (status is None or j.status == status)
+                and (session_id is None or j.spec.session_id == session_id)]
+        jobs.sort(key=lambda j: j.created, reverse=True)
+        return [j.public() for j in jobs[: max(int(limit), 0)]]
 
     def cancel_job(self, job_id: str) -> dict:
         return self.jobs.cancel(job_id).public()
@@ -866,6 +879,17 @@ class Service:
             info["name"] = name
         return png, info
 
+    def screenshot_png(self, sid: str, name: str) -> bytes:
+        """A stored screenshot's PNG bytes (:class:`NotFound` when there is none)."""
+        p = self.store.screenshot_path(sid, name)
+        if not p.is_file():
+            raise NotFound(f"screenshot {name!r} not found")
+        return p.read_bytes()
+
+    def save_screenshot(self, sid: str, name: str, png: bytes, info: dict) -> None:
+        """Keep ``png`` as screenshot ``name`` of session ``sid`` (listed in session.json with ``info``)."""
+        self.store.save_screenshot(sid, name, png, info)
+
     def health(self) -> dict:
         """Cheap status: uptime, session count (cached, no session.json read), job counts, renderer, limits."""
         return {
@@ -890,36 +914,26 @@ class Service:
         return jobs[: max(int(limit), 0)]
 
     def checkpoint_card(self, task: str, name: str | None = None) -> dict | None:
-        """What the inspector shows next to a checkpoint's name: ``{name, task, step, val, best_val, eval}``
-        from its config.json (training step, validation losses) and, when shipped beside it, ``eval.json``
-        (evaluation numbers, e.g. ``{"success_rate": ..., "l2": ...}``); None if there is no such checkpoint."""
-        import json
-
+        """What the inspector shows next to a checkpoint's name: ``{name, task, method, label, step, val, best_val,
+        eval}`` from its ``CheckpointInfo`` (training step, validation losses from config.json; eval numbers,
+        e.g. ``{"success_rate": ..., "l2": ...}``, from an ``eval.json`` shipped beside it); None if there is no
+        such checkpoint."""
         cks = self.checkpoints(task)
         ck = cks[0] if (name in (None, "", "newest") and cks) else next((c for c in cks if c["name"] == name), None)
         if ck is None:
             return None
-        d = Path(ck["path"])
-        out = {"name": ck["name"], "task": ck.get("task"), "step": None, "val": None, "best_val": None, "eval": None}
+        try:
+            info = self.backend.checkpoint_info(Path(ck["path"]))
+        except (OSError, ValueError):
+            return None
 
-        def read(p: Path):
-            if not p.is_file() or p.stat().st_size > 4_000_000:
-                return None
-            try:
-                return json.loads(p.read_text())
-            except (OSError, ValueError):
-                return None
+        def finite(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
-        cfg = read(d / "config.json") or {}
-        for k in ("step", "val", "best_val"):
-            v = cfg.get(k)
-            if isinstance(v, (int, float)) and np.isfinite(v):
-                out[k] = v
-            elif isinstance(v, dict):
-                out[k] = {kk: vv for kk, vv in v.items() if isinstance(vv, (int, float)) and np.isfinite(vv)}
-        ev = read(d / "eval.json")
-        if isinstance(ev, dict):
-            out["eval"] = {k: v for k, v in ev.items() if isinstance(v, (int, float, str, bool))}
+        out = {"name": ck["name"], "task": info.task, "method": info.method, "label": info.label, "step": info.step,
+               "val": {k: v for k, v in info.val.items() if finite(v)} or None,
+               "best_val": info.best_val if info.best_val is not None and math.isfinite(info.best_val) else None,
+               "eval": {k: v for k, v in info.eval.items() if isinstance(v, (int, float, str, bool))} or None}
         return out
 
     def goal_from_sketch(self, sid: str, points, height: float = 0.02, seed: int = 0) -> np.ndarray:
@@ -960,6 +974,14 @@ class Service:
         return self.validate_goal(task, goal)
 
 
+def _steering(value, **defaults) -> Steering:
+    """``value`` (a :class:`~app.schemas.Steering`, a dict or None) as a ``Steering``; ServiceError when invalid."""
+    try:
+        return Steering.parse(value, **defaults)
+    except ValueError as exc:
+        raise ServiceError(str(exc)) from None
+
+
 def _safe_name(name: str) -> bool:
     import re
 
@@ -967,5 +989,5 @@ def _safe_name(name: str) -> bool:
 
 
 __all__ = ["Service", "ServiceError", "RendererUnavailable", "StoreError", "NotFound", "Damaged", "QueueFull", "Conflict",
-           "RolloutSpec", "SteeringSpec", "Job", "JobPool",
+           "RolloutSpec", "Steering", "Job", "JobPool",
            "validate_camera", "camera_default", "Cancelled"]

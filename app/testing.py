@@ -30,6 +30,22 @@ def tiny_checkpoint(ckpt_dir: Path, name: str = "tiny-rope", task: str = "rope")
     return save_checkpoint(ckpt_dir / name, DefWAM(DefWAMConfig(preset="tiny", horizon=4)), extra={"task": task})
 
 
+def tiny_baseline_checkpoint(ckpt_dir: Path, name: str = "tiny-dp3", task: str = "rope") -> Path:
+    """A random-init GC-DP3 baseline (preset tiny, gripper dof 8) saved as a baseline checkpoint: it drives
+    rollouts through ``defwam.policy.from_checkpoint`` but predicts no scene (no steering, no previews)."""
+    import torch
+
+    from defwam.baselines.checkpoint import save_baseline_checkpoint
+    from defwam.baselines.model import DiffusionConfig, GoalDiffusionPolicy
+    from defwam.robot import RobotConfig, RobotModel
+
+    torch.manual_seed(0)
+    model = GoalDiffusionPolicy(DiffusionConfig(method="gc-dp3", preset="tiny", dof=8))
+    rm = RobotModel(RobotConfig(kind="gripper"))
+    model.set_normalizer(rm.lower, rm.upper)
+    return save_baseline_checkpoint(ckpt_dir / name, model, extra={"task": task})
+
+
 def broken_checkpoint(ckpt_dir: Path, name: str = "broken") -> Path:
     """A directory that looks like a checkpoint but whose weights cannot be loaded (fails inside the worker)."""
     d = ckpt_dir / name

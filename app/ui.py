@@ -32,6 +32,7 @@ import numpy as np
 from app import goal_edit, presets, timeline
 from app.scene import (CHOSEN_RGB, COLLIDE_RGB, COMPARE_RGB, FINAL_RGB, FUTURE_RGB, GOAL_RGB, LAYERS, LEGEND, START_RGB,
                        SceneView, camera_preset)
+from app.schemas import Steering
 from app.service import Service, ServiceError
 
 _HEX_GOAL = "#%02x%02x%02x" % GOAL_RGB
@@ -62,15 +63,28 @@ def _id_from_label(label: str) -> str | None:
     return None
 
 
+def steering_of(r: dict) -> Steering | None:
+    """The :class:`~app.schemas.Steering` of a rollout summary / job record (stored with ``samples``, or
+    ``num_samples`` by older servers), or None when it has none or it cannot be read."""
+    try:
+        return Steering.parse(r.get("steering")) if r.get("steering") is not None else None
+    except ValueError:
+        return None
+
+
 def _steered(r: dict) -> bool:
-    st = r.get("steering") or {}
-    return bool(st.get("enabled")) and int(st.get("num_samples", 1)) > 1
+    st = steering_of(r)
+    return st is not None and st.enabled and st.samples > 1
+
+
+def _steer_text(r: dict, fmt: str = "steer K={k}") -> str:
+    st = steering_of(r)
+    return fmt.format(k=st.samples, d=st.depth) if st is not None and st.enabled else "no steering"
 
 
 def rollout_label(r: dict) -> str:
     """Dropdown label of a rollout summary: id first (the UI parses it back), goal, seed, steering K."""
-    st = r.get("steering") or {}
-    steer = f" · steer K={st.get('num_samples')}" if st.get("enabled") else " · no steering"
+    steer = f" · {_steer_text(r)}"
     return f"{r['id']} · goal {r.get('goal_name', '')} · seed {r.get('seed')}{steer}"
 
 
@@ -361,14 +375,24 @@ class ClientUI:
             with self.lock:
                 fn(*args)
         except (ServiceError, goal_edit.GoalError, ValueError) as exc:
-            self.status(f"⚠ {exc}")
+            self.error(str(exc))
         except Exception as exc:  # noqa: BLE001
-            self.status(f"⚠ {type(exc).__name__}: {exc}")
+            self.error(f"{type(exc).__name__}: {exc}")
             traceback.print_exc()
 
     def status(self, text: str) -> None:
         try:
             self.md_status.content = text
+        except Exception:
+            pass
+
+    def error(self, text: str) -> None:
+        """A refused action: the status line and a red notification in the browser (closed by the user or after
+        20 s), e.g. a checkpoint trained for another task."""
+        self.status(f"⚠ {text}")
+        try:
+            self.last_notification = self.client.add_notification("defwam: refused", text[:500], color="red",
+                                                                  with_close_button=True, auto_close_seconds=20.0)
         except Exception:
             pass
 
@@ -404,7 +428,7 @@ class ClientUI:
             meta = self.service.get_session(sid)
             arrays = self.service.session_arrays(sid)
             task = meta["task"]
-            info = self.service.backend.task_info(task)
+            info = self.service.task_info(task)
             self.sid, self.meta, self.state = sid, meta, arrays
             self.history = goal_edit.GoalHistory(arrays["goal"])
             self.initial_goal_name = meta.get("goal_name") or "session"
@@ -604,8 +628,7 @@ class ClientUI:
                 parts = [f"{k.replace('_distance', '')}: {m[k]:.4f}" for k in keys if isinstance(m.get(k), float) and np.isfinite(m[k])]
                 if m.get("success") is not None:
                     parts.append(f"success: {m['success']}")
-                st = summary.get("steering") or {}
-                steer = f"steering K={st.get('num_samples')} D={st.get('depth')}" if st.get("enabled") else "no steering"
+                steer = _steer_text(summary, "steering K={k} D={d}")
                 self.md_metrics.content = (f"**{rid}** · goal **{summary.get('goal_name')}** · {steer} · {summary.get('steps')} steps · "
                                            + " · ".join(parts))
                 self.md_badge.content = outcome_badge(m)
@@ -738,8 +761,8 @@ class ClientUI:
         gname = self.goal_name()
         self.service.set_goal(self.sid, self.history.current, goal_name=gname)
         ck = None if self.dd_ckpt.value == "newest" else self.dd_ckpt.value
-        steering = {"enabled": bool(self.cb_steer.value), "num_samples": int(self.sl_k.value),
-                    "sigma": float(self.sl_sigma.value), "depth": int(self.sl_depth.value)}
+        steering = Steering(enabled=bool(self.cb_steer.value), samples=int(self.sl_k.value),
+                            sigma=float(self.sl_sigma.value), depth=int(self.sl_depth.value))
         jobs = self.service.submit_rollouts(self.sid, goals=[{"session": True}], max_steps=int(self.sl_steps.value),
                                             steering=steering, checkpoint=ck, label="ui")
         self.job_id = jobs[0].id
@@ -877,8 +900,7 @@ class ClientUI:
 
         def row(name, summary, arrays, tt):
             m = (summary or {}).get("metrics", {})
-            st = (summary or {}).get("steering") or {}
-            steer = f"steer K={st.get('num_samples')}" if st.get("enabled") else "no steering"
+            steer = _steer_text(summary or {})
             d = timeline.frame(arrays, tt)["distance"]
             return (f"<tr><td><b>{name}</b></td><td>{steer}</td><td>{outcome_badge(m)}</td>"
                     f"<td>step {tt}: {d:.4f} m</td></tr>")
@@ -1022,7 +1044,7 @@ class ClientUI:
     # ------------------------------------------------------------------ goal editing
     def _apply_goal(self, pts: np.ndarray, label: str) -> None:
         box = self.service.workspace()
-        info = self.service.backend.task_info(self.meta["task"])
+        info = self.service.task_info(self.meta["task"])
         pts = goal_edit.keep_sensible(pts, box, z_floor=float(info.get("particle_radius", 0.0)) * 0.5)
         self.history.push(pts, label)
         self._goal_changed(label)
@@ -1058,7 +1080,8 @@ class ClientUI:
         goal = self.history.current
         state = dict(self.state)
         task = self.meta["task"]
-        steering = {"num_samples": int(self.sl_k.value), "sigma": float(self.sl_sigma.value), "depth": int(self.sl_depth.value)}
+        steering = Steering(enabled=True, samples=int(self.sl_k.value), sigma=float(self.sl_sigma.value),
+                            depth=int(self.sl_depth.value))
         ck = None if self.dd_ckpt.value == "newest" else self.dd_ckpt.value
 
         def show(info: dict) -> bool:
@@ -1083,7 +1106,7 @@ class ClientUI:
             # at once; then all K samples D deep (D forwards at batch K) replace it.
             t_start = time.perf_counter()
             try:
-                first = self.service.imagine(task, state, goal, dict(steering, num_samples=1, depth=1), checkpoint=ck)
+                first = self.service.imagine(task, state, goal, steering.model_copy(update={"samples": 1, "depth": 1}), checkpoint=ck)
                 t_first = time.perf_counter()
                 if not show(first):
                     return
@@ -1271,7 +1294,7 @@ class ClientUI:
         """Add the point where a click ray meets the table (at rope height) to the stroke; returns it."""
         from app import sketch
 
-        info = self.service.backend.task_info(self.meta["task"])
+        info = self.service.task_info(self.meta["task"])
         z = float(info.get("particle_radius", 0.005))
         p = sketch.stroke_point(ray_origin, ray_direction, z)
         if p is None:
@@ -1357,7 +1380,7 @@ class ClientUI:
         Image.fromarray(img).save(buf, format="PNG")
         png = buf.getvalue()
         name = f"ui-{time.strftime('%Y%m%d-%H%M%S')}"
-        self.service.store.save_screenshot(self.sid, name, png, {"rollout_id": self.rollout_id, "step": int(self.sl_step.value),
+        self.service.save_screenshot(self.sid, name, png, {"rollout_id": self.rollout_id, "step": int(self.sl_step.value),
                                                                  "depth": int(self.sl_imag.value), "render_s": time.perf_counter() - t0})
         self.client.send_file_download(f"{self.sid}-{name}.png", png, save_immediately=True)
         small = np.asarray(Image.fromarray(np.asarray(img)[..., :3]).resize((320, 180)))

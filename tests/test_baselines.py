@@ -123,13 +123,13 @@ def _reset_obs(play):
 def test_save_load_round_trip_gives_identical_actions(dp3_run, play):
     from defwam.baselines.checkpoint import load_baseline_checkpoint
     from defwam.baselines.policy import DiffusionPolicy, DiffusionPolicyConfig
-    from defwam.policy.factory import policy_from_checkpoint
+    from defwam.policy.factory import from_checkpoint
 
     env, obs, spec = _reset_obs(play)
     ck = dp3_run["out"] / "checkpoint_last"
     mem = DiffusionPolicy(dp3_run["model"], env.robot, DiffusionPolicyConfig(seed=5))
-    loaded = policy_from_checkpoint(ck, env.robot, {"seed": 5})
-    again = policy_from_checkpoint(ck / "model.safetensors", env.robot, {"seed": 5})
+    loaded = from_checkpoint(ck).policy(env.robot, {"seed": 5})
+    again = from_checkpoint(ck / "model.safetensors").policy(env.robot, {"seed": 5})
     actions = []
     for pol in (mem, loaded, again):
         pol.reset(obs, spec.goal)
@@ -141,7 +141,7 @@ def test_save_load_round_trip_gives_identical_actions(dp3_run, play):
     m2, info = load_baseline_checkpoint(ck)
     sd, sd2 = dp3_run["model"].state_dict(), m2.state_dict()
     assert all(torch.equal(sd[k], sd2[k]) for k in sd)                # incl. the action normaliser buffers
-    other = policy_from_checkpoint(ck, env.robot, {"seed": 6})
+    other = from_checkpoint(ck).policy(env.robot, {"seed": 6})
     other.reset(obs, spec.goal)
     assert not np.array_equal(other.act(obs)[1]["plan"]["q"], actions[0][2])  # another seed, another sample
 
@@ -151,7 +151,7 @@ def test_factory_dispatches_on_the_method(dp3_run, play, tmp_path):
     from defwam.baselines.train import train_baseline
     from defwam.data import PlayDataset
     from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
-    from defwam.policy.factory import load_policy_maker, policy_from_checkpoint, read_checkpoint_info, stamp_method
+    from defwam.policy.factory import CheckpointInfo, TaskMismatch, from_checkpoint, stamp_method
     from defwam.policy.policy import DefWAMPolicy
     from defwam.sim import make_env
 
@@ -171,43 +171,43 @@ def test_factory_dispatches_on_the_method(dp3_run, play, tmp_path):
               tmp_path / "dw": ("defwam", DefWAMPolicy), tmp_path / "grip": ("defwam-grip", DefWAMPolicy),
               tmp_path / "part": ("defwam-partial", DefWAMPolicy)}
     for path, (method, cls) in expect.items():
-        info = read_checkpoint_info(path)
+        info = CheckpointInfo.load(path)
         assert info.method == method, path
-        pol = policy_from_checkpoint(path, robot)
+        pol = from_checkpoint(path).policy(robot)
         assert type(pol) is cls and pol.checkpoint.method == method
-    assert read_checkpoint_info(tmp_path / "sd" / "checkpoint_best").num_scene_points is None  # no data_config passed
+    assert CheckpointInfo.load(tmp_path / "sd" / "checkpoint_best").num_scene_points is None  # no data_config passed
     # a DefWAM PolicyConfig given for a baseline passes only the shared fields (not DefWAM's execute_steps=2)
     from defwam.policy.policy import PolicyConfig
 
-    pol = policy_from_checkpoint(dp3_run["out"] / "checkpoint_best", robot, PolicyConfig(execute_steps=2, seed=3))
+    pol = from_checkpoint(dp3_run["out"] / "checkpoint_best").policy(robot, PolicyConfig(execute_steps=2, seed=3))
     assert pol.cfg.execute_steps == 8 and pol.cfg.seed == 3
-    assert policy_from_checkpoint(dp3_run["out"] / "checkpoint_best", robot, {"execute_steps": 4}).cfg.execute_steps == 4
+    assert from_checkpoint(dp3_run["out"] / "checkpoint_best").policy(robot, {"execute_steps": 4}).cfg.execute_steps == 4
     # the stamped method wins over the inference; the DefWAM loader still reads the checkpoint
     assert stamp_method(tmp_path / "dw", "defwam-partial")
-    assert read_checkpoint_info(tmp_path / "dw").method == "defwam-partial"
-    assert type(policy_from_checkpoint(tmp_path / "dw", robot)) is DefWAMPolicy
+    assert CheckpointInfo.load(tmp_path / "dw").method == "defwam-partial"
+    assert type(from_checkpoint(tmp_path / "dw").policy(robot)) is DefWAMPolicy
     # clear errors: unknown method, steering a baseline, another task's checkpoint
     raw = json.loads((tmp_path / "grip" / "config.json").read_text())
     (tmp_path / "grip" / "config.json").write_text(json.dumps({**raw, "method": "cloth-diffusion"}))
     with pytest.raises(ValueError, match="unknown method"):
-        read_checkpoint_info(tmp_path / "grip")
+        CheckpointInfo.load(tmp_path / "grip")
     with pytest.raises(ValueError, match="steering"):
-        policy_from_checkpoint(dp3_run["out"] / "checkpoint_best", robot, {"steer": True})
-    make, info = load_policy_maker(dp3_run["out"] / "checkpoint_best")
-    with pytest.raises(ValueError, match="trained on 'rope'"):
+        from_checkpoint(dp3_run["out"] / "checkpoint_best").policy(robot, {"steer": True})
+    info = from_checkpoint(dp3_run["out"] / "checkpoint_best").info
+    with pytest.raises(TaskMismatch, match="trained on 'rope'"):
         info.check_task("granular")
     info.check_task("rope-hang")                                      # rope checkpoints may drive rope-hang
     with pytest.raises(FileNotFoundError):
-        read_checkpoint_info(tmp_path / "missing")
+        CheckpointInfo.load(tmp_path / "missing")
 
 
 def test_closed_loop_rollout_in_the_rope_simulator(dp3_run, play):
-    from defwam.policy.factory import policy_from_checkpoint
+    from defwam.policy.factory import from_checkpoint
     from defwam.policy.rollout import RolloutConfig, RolloutRecord, run_rollout
     from defwam.sim import make_env
 
     env, obs, spec = _reset_obs(play)
-    pol = policy_from_checkpoint(dp3_run["out"] / "checkpoint_best", env.robot, {"seed": 1})
+    pol = from_checkpoint(dp3_run["out"] / "checkpoint_best").policy(env.robot, {"seed": 1})
     rec = run_rollout(env, pol, spec.goal, task="rope", cfg=RolloutConfig(max_steps=12, patience=0), seed=spec.env_seed,
                       scene_config={**(spec.scene_config or {}), "particles": spec.start_scene.astype(np.float64),
                                     "q": spec.start_joints.astype(np.float64)})
@@ -223,7 +223,7 @@ def test_closed_loop_rollout_in_the_rope_simulator(dp3_run, play):
     assert rec.config["policy"]["execute_steps"] == 8
     # partial views: the model points are visible particles
     penv = make_env("rope", partial=True, robot_num_points=64)
-    ppol = policy_from_checkpoint(dp3_run["out"] / "checkpoint_best", penv.robot, {"seed": 1, "num_scene_points": 40})
+    ppol = from_checkpoint(dp3_run["out"] / "checkpoint_best").policy(penv.robot, {"seed": 1, "num_scene_points": 40})
     prec = run_rollout(penv, ppol, spec.goal, task="rope", cfg=RolloutConfig(max_steps=9, patience=0), seed=0)
     assert not prec["visible"].all()
     for p, t in enumerate(prec["pred_t"]):
@@ -312,7 +312,7 @@ def test_train_method_flag_sets_the_ablations_and_stamps_the_checkpoint(tmp_path
 
     from defwam.baselines.train import dispatch_method, stamp_checkpoints
     from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
-    from defwam.policy.factory import read_checkpoint_info
+    from defwam.policy.factory import CheckpointInfo
     from defwam.train import add_arguments
 
     p = argparse.ArgumentParser()
@@ -323,7 +323,7 @@ def test_train_method_flag_sets_the_ablations_and_stamps_the_checkpoint(tmp_path
         assert dispatch_method(args) is None and getattr(args, flag)       # DefWAM training goes on, flag set
         save_checkpoint(tmp_path / method / "checkpoint_last", DefWAM(DefWAMConfig(preset="tiny", horizon=4)))
         stamp_checkpoints(tmp_path / method, args)
-        assert read_checkpoint_info(tmp_path / method / "checkpoint_last").method == method
+        assert CheckpointInfo.load(tmp_path / method / "checkpoint_last").method == method
     with pytest.raises(SystemExit):
         p.parse_args(["--data", "d", "--out", "o", "--method", "dp2"])
     # DefWAM-partial on play data without camera visibility is refused

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from defwam.policy.policy import DefWAMPolicy, PolicyConfig, find_key, select_indices
+from defwam.policy.factory import CheckpointInfo
+from defwam.policy.policy import DefWAMPolicy, PolicyConfig, select_indices
 from defwam.policy.rollout import RolloutRecord
 from defwam.policy.steering import SteeringConfig
 from defwam.policy.tasks import Peg, find_peg, get_task, rope_hang_success, validate_goal
@@ -144,8 +145,9 @@ def test_policy_steering_info_and_config(robot):
         PolicyConfig(device="tpu")
     with pytest.raises(ValueError):
         pol.reset(obs, np.full((5, 3), np.nan))
-    assert find_key({"a": 1, "train": {"data": {"num_scene_points": 512}}}, "num_scene_points") == 512
-    assert find_key({"num_scene_points": None}, "num_scene_points") is None
+    # a checkpoint's point counts come from its typed info (data_config), not from a search of its JSON
+    assert CheckpointInfo.from_config({"a": 1, "data_config": {"num_scene_points": 512}}, "ck").num_scene_points == 512
+    assert CheckpointInfo.from_config({"data_config": {"num_scene_points": None}}, "ck").num_scene_points is None
     rng = np.random.default_rng(0)
     assert len(select_indices(rng, np.arange(5), 8)) == 8 and set(select_indices(rng, np.arange(5), 8)) == set(range(5))
 

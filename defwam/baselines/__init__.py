@@ -8,6 +8,6 @@
 - :mod:`defwam.baselines.compare`: ``compare`` (every method on the same held-out pairs and seeds)
 
 The ablations DefWAM-grip and DefWAM-partial are DefWAM checkpoints (``defwam train --method defwam-grip``
-/ ``defwam-partial``); every method loads through ``defwam.policy.factory.policy_from_checkpoint``.
+/ ``defwam-partial``); every method loads through ``defwam.policy.factory.from_checkpoint``.
 Importing this package imports nothing heavy.
 """

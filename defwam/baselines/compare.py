@@ -128,9 +128,9 @@ def parse_methods(text: str) -> list[MethodSpec]:
         if steer:
             path = path[: -len(":steer")]
         if not label:
-            from defwam.policy.factory import read_checkpoint_info
+            from defwam.policy.factory import CheckpointInfo
 
-            label = read_checkpoint_info(path).label + (" + steering" if steer else "")
+            label = CheckpointInfo.load(path).label + (" + steering" if steer else "")
         out.append(MethodSpec(label=label, checkpoint=path, steer=steer))
     if not out:
         raise ValueError("no methods given")
@@ -196,7 +196,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
 
     from defwam.eval import plots
     from defwam.eval.harness import EvalConfig, run_eval, trial_specs
-    from defwam.policy.factory import load_policy_maker
+    from defwam.policy.factory import from_checkpoint
     from defwam.policy.rollout import RolloutConfig, atomic_write_bytes, atomic_write_json
     from defwam.policy.steering import SteeringConfig
     from defwam.sim import make_env
@@ -210,8 +210,8 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     out.mkdir(parents=True, exist_ok=True)
     loaded = []
     for m in methods:  # load everything first: a bad checkpoint fails before any trial runs
-        maker, info = load_policy_maker(m.checkpoint, device=cfg.device)
-        info.check_task(cfg.task)
+        loaded = from_checkpoint(m.checkpoint, task=cfg.task, device=cfg.device)
+        maker, info = loaded.policy, loaded.info
         if m.steer and info.is_diffusion:
             raise ValueError(f"{m.label}: steering needs a DefWAM checkpoint, {info.label} predicts no scene flow")
         loaded.append((m, maker, info))

@@ -7,6 +7,7 @@ Public API (imports are lazy, so ``defwam --help`` stays fast)::
     collision_flags, nearest_obstacle_distance            # collision.py (point space, margin in metres)
     RolloutRecord, RolloutConfig, run_rollout             # rollout.py (record: npz + JSON, atomic)
     TaskSpec, TASKS, get_task, load_goal, validate_goal, goal_distance, Peg, find_peg, rope_hang_success
+    CheckpointInfo, TaskMismatch, find_checkpoints, from_checkpoint   # factory.py: any method's checkpoint
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ _WHERE = {
     "RolloutRecord": "rollout", "RolloutConfig": "rollout", "run_rollout": "rollout", "final_metrics": "rollout",
     "TaskSpec": "tasks", "TASKS": "tasks", "get_task": "tasks", "load_goal": "tasks", "validate_goal": "tasks",
     "goal_distance": "tasks", "Peg": "tasks", "find_peg": "tasks", "rope_hang_success": "tasks",
+    "CheckpointInfo": "factory", "TaskMismatch": "factory", "find_checkpoints": "factory", "from_checkpoint": "factory",
 }
 __all__ = sorted(_WHERE)
 

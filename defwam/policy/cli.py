@@ -66,7 +66,7 @@ def build(args, task: str):
 
     import torch
 
-    from defwam.policy.factory import load_policy_maker
+    from defwam.policy.factory import from_checkpoint
     from defwam.policy.steering import SteeringConfig
     from defwam.sim import make_env
 
@@ -74,8 +74,8 @@ def build(args, task: str):
         torch.set_num_threads(int(args.threads))
     if args.execute_steps is not None and args.execute_steps < 1:
         raise ValueError(f"--execute-steps must be >= 1, got {args.execute_steps}")
-    maker, info = load_policy_maker(args.checkpoint, device=args.device)
-    info.check_task(task)
+    loaded = from_checkpoint(args.checkpoint, task=task, device=args.device)  # another task's checkpoint: TaskMismatch
+    maker, info = loaded.policy, loaded.info
     if getattr(args, "steer", False) and info.is_diffusion:
         raise ValueError(f"--steer: {info.label} predicts no scene flow; steering needs a DefWAM checkpoint")
     env_kw = {"device": getattr(args, "sim_device", None) or args.device}

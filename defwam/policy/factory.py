@@ -1,7 +1,13 @@
-"""One way to load any method's checkpoint as a :class:`~defwam.policy.policy.Policy`.
+"""A checkpoint's typed identity and the one way to load any method's checkpoint as a policy.
 
-``policy_from_checkpoint(path, robot, cfg, device)`` reads the checkpoint's ``config.json``
-(:func:`read_checkpoint_info` -> :class:`CheckpointInfo`) and dispatches on its ``method``:
+:class:`CheckpointInfo` is what a checkpoint directory says about itself (read from its ``config.json``, plus an
+``eval.json`` shipped beside it): method, task, model / data / training configs, eval numbers, code version.
+:func:`find_checkpoints` lists the checkpoints under a folder (optionally those that can drive a task), and
+:func:`from_checkpoint` loads one (weights once; ``.policy(robot, cfg)`` makes seeded policies) after checking
+that it fits the task. The CLI (``rollout`` / ``eval`` / ``compare``), the eval harness and the app all load
+through it; nobody else reads config.json.
+
+``from_checkpoint`` dispatches on the checkpoint's ``method``:
 
 ====================  =====================================================  ===========================
 method                what it is                                             policy class
@@ -14,8 +20,13 @@ method                what it is                                             pol
 ====================  =====================================================  ===========================
 
 DefWAM checkpoints written before ``method`` existed are identified from their configs (``robot_only_loss``
--> defwam-grip, ``data_config.visible_only`` -> defwam-partial). :func:`load_policy_maker` loads the weights
-once and returns a maker of seeded policies (what ``defwam eval`` runs per trial).
+-> defwam-grip, ``data_config.visible_only`` -> defwam-partial).
+
+Which tasks a checkpoint drives is the checkpoint's answer (:meth:`CheckpointInfo.accepts_task`): its own task,
+plus the tasks in :data:`ALSO_DRIVES` (a rope checkpoint drives rope-hang: same robot, same particle count; the
+peg only adds obstacle points); a checkpoint that names no task cannot be checked and is accepted. Another
+task's checkpoint is refused with :class:`TaskMismatch` (a ``ValueError``: the CLI prints it and exits 2, the
+REST API answers 422, the UI shows a notification).
 """
 
 from __future__ import annotations
@@ -23,42 +34,41 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-__all__ = ["METHODS", "DEFWAM_METHODS", "DIFFUSION_METHODS", "CheckpointInfo", "read_checkpoint_info",
-           "load_policy_maker", "policy_from_checkpoint", "stamp_method"]
+__all__ = ["METHODS", "DEFWAM_METHODS", "DIFFUSION_METHODS", "ALSO_DRIVES", "CheckpointInfo", "TaskMismatch",
+           "LoadedCheckpoint", "find_checkpoints", "from_checkpoint", "stamp_method"]
 
 DEFWAM_METHODS = ("defwam", "defwam-grip", "defwam-partial")
 DIFFUSION_METHODS = ("gc-dp3", "sculptdiff")
 METHODS = DEFWAM_METHODS + DIFFUSION_METHODS
+LABELS = {"defwam": "DefWAM", "defwam-grip": "DefWAM-grip", "defwam-partial": "DefWAM-partial",
+          "gc-dp3": "GC-DP3", "sculptdiff": "SculptDiff"}
+
+ALSO_DRIVES: dict[str, tuple[str, ...]] = {"rope": ("rope-hang",)}
+"""Tasks a checkpoint trained on the key task drives besides its own (same robot kind and particle count)."""
+
+EVAL_JSON_MAX_BYTES = 4_000_000
+"""An ``eval.json`` beside a checkpoint larger than this is ignored (it is display material, not data)."""
 
 
-def _find_str(d, key: str):
-    """First string value of ``key`` in a nested dict (breadth-first)."""
-    todo = [d]
-    while todo:
-        cur = todo.pop(0)
-        if isinstance(cur, dict):
-            v = cur.get(key)
-            if isinstance(v, str):
-                return v
-            todo.extend(v for v in cur.values() if isinstance(v, dict))
-    return None
+class TaskMismatch(ValueError):
+    """A checkpoint trained for another task was asked to drive ``task`` (the message names both)."""
 
 
 @dataclass
 class CheckpointInfo:
-    """The typed identity of a checkpoint directory (from its ``config.json``).
+    """The typed identity of a checkpoint directory (from its ``config.json`` and an optional ``eval.json``).
 
     path: the checkpoint directory.
     method: one of ``METHODS``.
-    task: "rope" | "rope-hang" | "granular", or None when the checkpoint does not say.
+    task: "rope" | "rope-hang" | "granular" (the task it was trained on), or None when the checkpoint does not say.
     format: the ``format`` field ("defwam-checkpoint" | "defwam-baseline-checkpoint").
     model_config, train_config, data_config: the saved config dicts ({} when absent).
     step: optimisation steps trained (None when unknown).
     best_val: best validation loss (None when unknown).
     val: last validation figures ({}).
-    eval: evaluation numbers stored with the checkpoint ({}; e.g. by ``defwam eval`` / compare).
+    eval: evaluation numbers: config.json's ``eval`` updated with ``eval.json`` beside the checkpoint ({}).
     code_version: code version that wrote it.
     visible_only: trained on camera-visible points (partial views).
     num_scene_points, num_goal_points: the training data's point counts (None = all).
@@ -90,75 +100,149 @@ class CheckpointInfo:
         if self.method not in METHODS:
             raise ValueError(f"CheckpointInfo.method must be one of {METHODS}, got {self.method!r}")
 
+    # ------------------------------------------------------------------ reading
+    @classmethod
+    def load(cls, path) -> "CheckpointInfo":
+        """The info of a checkpoint directory (or a file in it): reads config.json (and eval.json) only.
+
+        FileNotFoundError when it is not a checkpoint (needs config.json + model.safetensors); ValueError when
+        config.json is not a JSON object or names an unknown method."""
+        p = Path(path)
+        if p.is_file():
+            p = p.parent
+        if not (p / "config.json").is_file() or not (p / "model.safetensors").is_file():
+            raise FileNotFoundError(f"not a checkpoint (need config.json + model.safetensors): {path}")
+        try:
+            raw = json.loads((p / "config.json").read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{p / 'config.json'}: not valid JSON ({e})") from e
+        info = cls.from_config(raw, p)
+        ev = p / "eval.json"
+        if ev.is_file() and ev.stat().st_size <= EVAL_JSON_MAX_BYTES:
+            try:
+                shipped = json.loads(ev.read_text())
+            except (OSError, ValueError):
+                shipped = None
+            if isinstance(shipped, dict):
+                info.eval = {**info.eval, **shipped}
+        return info
+
+    @classmethod
+    def from_config(cls, raw: dict, path) -> "CheckpointInfo":
+        """The info described by a config.json dict ``raw`` of the checkpoint at ``path``.
+
+        Fields are read where the writers put them: ``task`` at the top level (baselines, the app's test
+        checkpoints) or in ``data_config`` (``data_config.task`` / ``data_config.meta.task``, as ``defwam train``
+        saves the dataset's meta); point counts, split and ``visible_only`` in ``data_config``."""
+        if not isinstance(raw, dict):
+            raise ValueError(f"{Path(path) / 'config.json'}: expected a JSON object")
+        mc = _dict(raw.get("model_config"))
+        dc = _dict(raw.get("data_config"))
+        tc = _dict(raw.get("train_config"))
+        visible = bool(dc.get("visible_only", False))
+        method = raw.get("method")
+        if method is None:  # DefWAM checkpoints from before the field existed
+            method = "defwam-grip" if mc.get("robot_only_loss") else "defwam-partial" if visible else "defwam"
+        if method not in METHODS:
+            raise ValueError(f"{path}: unknown method {method!r} (known: {', '.join(METHODS)})")
+        task = next((t for t in (raw.get("task"), dc.get("task"), _dict(dc.get("meta")).get("task")) if isinstance(t, str)), None)
+        cv = raw.get("code_version")
+        return cls(path=Path(path), method=method, task=task, format=str(raw.get("format", "defwam-checkpoint")),
+                   model_config=mc, train_config=tc, data_config=dc, step=_num(raw, "step"), best_val=_num(raw, "best_val", float),
+                   val=_dict(raw.get("val")), eval=_dict(raw.get("eval")), code_version=cv if isinstance(cv, str) else None,
+                   visible_only=visible, num_scene_points=_num(dc, "num_scene_points"), num_goal_points=_num(dc, "num_goal_points"),
+                   val_fraction=_num(dc, "val_fraction", float), split_seed=_num(dc, "split_seed"), raw=raw)
+
+    # ------------------------------------------------------------------ questions
     @property
     def is_diffusion(self) -> bool:
+        """A diffusion baseline (no scene prediction: no steering, no imagined futures)."""
         return self.method in DIFFUSION_METHODS
+
+    @property
+    def predicts_scene(self) -> bool:
+        """The method predicts scene flow (DefWAM methods): steering and previews of imagined futures work."""
+        return not self.is_diffusion
 
     @property
     def label(self) -> str:
         """Display name as in the paper: DefWAM, DefWAM-grip, DefWAM-partial, GC-DP3, SculptDiff."""
-        return {"defwam": "DefWAM", "defwam-grip": "DefWAM-grip", "defwam-partial": "DefWAM-partial",
-                "gc-dp3": "GC-DP3", "sculptdiff": "SculptDiff"}[self.method]
+        return LABELS[self.method]
+
+    @property
+    def preset(self) -> str | None:
+        """The model size preset (tiny | small | base) when the model config names one."""
+        p = self.model_config.get("preset")
+        return p if isinstance(p, str) else None
+
+    @property
+    def tasks(self) -> tuple[str, ...] | None:
+        """The tasks this checkpoint drives (its own first), or None when it names no task (unchecked)."""
+        if self.task is None:
+            return None
+        return (self.task, *ALSO_DRIVES.get(self.task, ()))
+
+    def accepts_task(self, task: str) -> bool:
+        """Can this checkpoint drive ``task``? Its own task, one of ``ALSO_DRIVES[its task]``, or any task when
+        the checkpoint names none (it cannot be checked; it fails later if it does not fit)."""
+        return self.tasks is None or task in self.tasks
 
     def check_task(self, task: str) -> None:
-        """Raise a ValueError when the checkpoint was trained on another task (rope-hang accepts rope)."""
-        if self.task is not None and task != self.task and not (task == "rope-hang" and self.task == "rope"):
-            raise ValueError(f"checkpoint {self.path} was trained on {self.task!r}, not {task!r}")
+        """Raise :class:`TaskMismatch` when the checkpoint cannot drive ``task`` (a rope checkpoint drives rope-hang)."""
+        if not self.accepts_task(task):
+            raise TaskMismatch(f"checkpoint {self.path} was trained on {self.task!r}, not {task!r} "
+                               f"(it drives {', '.join(map(repr, self.tasks))})")
 
     def to_dict(self) -> dict:
-        return {"path": str(self.path), "method": self.method, "task": self.task, "format": self.format,
-                "step": self.step, "best_val": self.best_val, "code_version": self.code_version,
-                "visible_only": self.visible_only, "num_scene_points": self.num_scene_points,
-                "num_goal_points": self.num_goal_points, "val_fraction": self.val_fraction, "split_seed": self.split_seed,
-                "eval": self.eval}
+        return {"path": str(self.path), "method": self.method, "label": self.label, "task": self.task,
+                "format": self.format, "preset": self.preset, "step": self.step, "best_val": self.best_val,
+                "code_version": self.code_version, "visible_only": self.visible_only,
+                "num_scene_points": self.num_scene_points, "num_goal_points": self.num_goal_points,
+                "val_fraction": self.val_fraction, "split_seed": self.split_seed, "eval": self.eval}
 
 
-def _resolve_dir(path) -> Path:
-    p = Path(path)
-    if p.is_file():
-        p = p.parent
-    if not (p / "config.json").is_file() or not (p / "model.safetensors").is_file():
-        raise FileNotFoundError(f"not a checkpoint (need config.json + model.safetensors): {path}")
-    return p
+def _dict(v) -> dict:
+    return v if isinstance(v, dict) else {}
 
 
-def read_checkpoint_info(path) -> CheckpointInfo:
-    """The :class:`CheckpointInfo` of a checkpoint directory (or a file in it); reads config.json only."""
-    p = _resolve_dir(path)
-    try:
-        raw = json.loads((p / "config.json").read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p / 'config.json'}: not valid JSON ({e})") from e
-    if not isinstance(raw, dict):
-        raise ValueError(f"{p / 'config.json'}: expected a JSON object")
-    mc = raw.get("model_config") or {}
-    dc = raw.get("data_config") or {}
-    tc = raw.get("train_config") or {}
-    visible = bool(dc.get("visible_only", False))
-    method = raw.get("method")
-    if method is None:  # DefWAM checkpoints from before the field existed
-        if mc.get("robot_only_loss"):
-            method = "defwam-grip"
-        elif visible:
-            method = "defwam-partial"
+def _num(d: dict, key: str, kind=int):
+    v = d.get(key)
+    return kind(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
+def _is_checkpoint_dir(d: Path) -> bool:
+    return d.is_dir() and not d.name.startswith(".") and (d / "config.json").is_file() and (d / "model.safetensors").is_file()
+
+
+def find_checkpoints(root, task: str | None = None) -> list[CheckpointInfo]:
+    """The checkpoints directly under ``root`` and one level down (``rope/checkpoint_best``, as ``defwam train``
+    writes them), DefWAM and baselines alike; with ``task``, only those that accept it.
+
+    Order: the exact task first, then ``checkpoint_best`` before others, then newest (directory mtime).
+    Directories whose config.json cannot be read (or names an unknown method) are skipped: they could be
+    neither checked nor loaded.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    cands = []
+    for d in sorted(root.iterdir()):
+        if not d.is_dir() or d.name.startswith("."):
+            continue
+        if (d / "config.json").is_file():
+            cands.append(d)
         else:
-            method = "defwam"
-    if method not in METHODS:
-        raise ValueError(f"{p}: unknown method {method!r} (known: {', '.join(METHODS)})")
-    task = raw.get("task") if isinstance(raw.get("task"), str) else _find_str(dc, "task")
-
-    def num(d, key, kind=int):
-        v = d.get(key)
-        return kind(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
-
-    step = num(raw, "step")
-    best = num(raw, "best_val", float)
-    return CheckpointInfo(path=p, method=method, task=task, format=str(raw.get("format", "defwam-checkpoint")),
-                          model_config=mc, train_config=tc, data_config=dc, step=step, best_val=best,
-                          val=raw.get("val") or {}, eval=raw.get("eval") or {}, code_version=raw.get("code_version"),
-                          visible_only=visible, num_scene_points=num(dc, "num_scene_points"),
-                          num_goal_points=num(dc, "num_goal_points"), val_fraction=num(dc, "val_fraction", float),
-                          split_seed=num(dc, "split_seed"), raw=raw)
+            cands.extend(c for c in sorted(d.iterdir()) if _is_checkpoint_dir(c))
+    out = []
+    for d in cands:
+        try:
+            info = CheckpointInfo.load(d)
+        except (OSError, ValueError):
+            continue
+        if task is None or info.accepts_task(task):
+            out.append((info, d.stat().st_mtime))
+    out.sort(key=lambda im: (im[0].task != task, im[0].path.name != "checkpoint_best", -im[1]))
+    return [info for info, _ in out]
 
 
 COMMON_KEYS = ("seed", "device", "num_scene_points", "num_goal_points")
@@ -181,77 +265,70 @@ def _as_dict(cfg, target: str) -> dict:
     return d
 
 
-def load_policy_maker(path, device: str = "cpu") -> tuple[Callable[..., Any], CheckpointInfo]:
-    """Load a checkpoint's weights once: ``(make(robot, cfg=None, **overrides) -> Policy, CheckpointInfo)``.
+@dataclass
+class LoadedCheckpoint:
+    """A checkpoint whose weights are loaded (once): its :class:`CheckpointInfo` and a maker of policies.
 
-    ``cfg``: a ``PolicyConfig`` (DefWAM methods), a ``DiffusionPolicyConfig`` (diffusion methods) or a dict;
-    a config object of the other kind gives only the shared fields (seed, device, point counts); dict keys the
-    target config does not have are dropped (``steer=True`` for a diffusion policy raises: baselines have no
-    scene prediction to steer with).
-    Point counts left None come from the checkpoint's data config.
+    ``policy(robot, cfg=None, **overrides)`` (also ``loaded(robot, ...)``) builds a seeded policy sharing the
+    loaded model; ``cfg`` is a ``PolicyConfig`` (DefWAM methods), a ``DiffusionPolicyConfig`` (diffusion
+    methods) or a dict. A config object of the other kind gives only the shared fields (seed, device, point
+    counts); dict keys the target config does not have are dropped; ``steer=True`` for a diffusion policy
+    raises (baselines have no scene prediction to steer with). Point counts left None come from the
+    checkpoint's data config. The policy's ``checkpoint`` attribute is the info.
     """
-    info = read_checkpoint_info(path)
-    if info.is_diffusion:
-        from defwam.baselines.checkpoint import load_baseline_checkpoint
-        from defwam.baselines.policy import DiffusionPolicy, DiffusionPolicyConfig
 
-        model, raw = load_baseline_checkpoint(info.path, device=device)
-        keys = set(DiffusionPolicyConfig.__dataclass_fields__)
+    info: CheckpointInfo
+    model: Any
+    device: str = "cpu"
+    saved: dict = field(default_factory=dict, repr=False)
+    """config.json as the weights loader returned it."""
 
-        def make(robot, cfg=None, **overrides):
+    def policy(self, robot, cfg=None, **overrides):
+        info = self.info
+        if info.is_diffusion:
+            from defwam.baselines.policy import DiffusionPolicy, DiffusionPolicyConfig
+
             d = {**_as_dict(cfg, "diffusion"), **overrides}
             if d.pop("steer", False):
                 raise ValueError(f"{info.label} has no scene prediction: steering works only with DefWAM methods")
+            keys = set(DiffusionPolicyConfig.__dataclass_fields__)
             d = {k: v for k, v in d.items() if k in keys}
-            return DiffusionPolicy.from_loaded(model, raw, robot, DiffusionPolicyConfig.from_dict({**d, "device": str(device)}),
-                                               device=device)
+            pol = DiffusionPolicy.from_loaded(self.model, self.saved, robot,
+                                              DiffusionPolicyConfig.from_dict({**d, "device": str(self.device)}), device=self.device)
+        else:
+            from defwam.policy.policy import DefWAMPolicy, PolicyConfig
 
-        return make, info
-
-    from defwam.model import load_checkpoint
-    from defwam.policy.policy import DefWAMPolicy, PolicyConfig
-
-    model, raw = load_checkpoint(info.path, device=device)
-    keys = set(PolicyConfig.__dataclass_fields__)
-
-    def make(robot, cfg=None, **overrides):
-        d = {k: v for k, v in {**_as_dict(cfg, "defwam"), **overrides}.items() if k in keys}
-        d["device"] = str(device)
-        for key in ("num_scene_points", "num_goal_points"):
-            if d.get(key) is None:
-                d[key] = getattr(info, key)
-        pol = DefWAMPolicy(model, robot, PolicyConfig.from_dict(d))
-        pol.checkpoint_info = raw
+            keys = set(PolicyConfig.__dataclass_fields__)
+            d = {k: v for k, v in {**_as_dict(cfg, "defwam"), **overrides}.items() if k in keys}
+            d["device"] = str(self.device)
+            for key in ("num_scene_points", "num_goal_points"):
+                if d.get(key) is None:
+                    d[key] = getattr(info, key)
+            pol = DefWAMPolicy(self.model, robot, PolicyConfig.from_dict(d))
+            pol.checkpoint_info = self.saved
+        pol.checkpoint = info
         return pol
 
-    return make, info
+    __call__ = policy
 
 
-def policy_from_checkpoint(path, robot, cfg=None, device: str = "cpu"):
-    """A :class:`~defwam.policy.policy.Policy` for any method's checkpoint (dispatch on ``method``).
-
-    DefWAM methods load through ``DefWAMPolicy.from_checkpoint``; diffusion baselines through
-    ``DiffusionPolicy.from_checkpoint``. ``cfg``: see :func:`load_policy_maker`. The returned policy has
-    ``checkpoint`` (its :class:`CheckpointInfo`).
-    """
-    info = read_checkpoint_info(path)
-    d = _as_dict(cfg, "diffusion" if info.is_diffusion else "defwam")
+def from_checkpoint(path, *, task: str | None = None, device: str = "cpu") -> LoadedCheckpoint:
+    """Load any method's checkpoint (a directory or a file in it): read its :class:`CheckpointInfo`, refuse it
+    with :class:`TaskMismatch` when ``task`` is given and the checkpoint cannot drive it (before any weights are
+    read), then load the weights on ``device`` (DefWAM: ``defwam.model.load_checkpoint``; baselines:
+    ``defwam.baselines.checkpoint.load_baseline_checkpoint``). ``.policy(robot, cfg)`` makes policies."""
+    info = CheckpointInfo.load(path)
+    if task is not None:
+        info.check_task(task)
     if info.is_diffusion:
-        from defwam.baselines.policy import DiffusionPolicy, DiffusionPolicyConfig
+        from defwam.baselines.checkpoint import load_baseline_checkpoint
 
-        if d.pop("steer", False):
-            raise ValueError(f"{info.label} has no scene prediction: steering works only with DefWAM methods")
-        keys = set(DiffusionPolicyConfig.__dataclass_fields__)
-        pcfg = DiffusionPolicyConfig.from_dict({k: v for k, v in d.items() if k in keys})
-        pol = DiffusionPolicy.from_checkpoint(info.path, robot, pcfg, device=device)
+        model, saved = load_baseline_checkpoint(info.path, device=device)
     else:
-        from defwam.policy.policy import DefWAMPolicy, PolicyConfig
+        from defwam.model import load_checkpoint
 
-        keys = set(PolicyConfig.__dataclass_fields__)
-        pcfg = PolicyConfig.from_dict({k: v for k, v in d.items() if k in keys}) if d else None
-        pol = DefWAMPolicy.from_checkpoint(info.path, robot, pcfg, device=device)
-    pol.checkpoint = info
-    return pol
+        model, saved = load_checkpoint(info.path, device=device)
+    return LoadedCheckpoint(info, model, str(device), saved)
 
 
 def stamp_method(checkpoint_dir, method: str) -> bool:

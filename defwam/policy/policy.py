@@ -41,7 +41,7 @@ import torch
 
 from .steering import Predictor, SteeringConfig, steer
 
-__all__ = ["Policy", "PolicyConfig", "DefWAMPolicy", "grasp_commands", "select_indices", "find_key"]
+__all__ = ["Policy", "PolicyConfig", "DefWAMPolicy", "grasp_commands", "select_indices"]
 
 
 @runtime_checkable
@@ -123,20 +123,6 @@ class PolicyConfig:
         return cls(**d)
 
 
-def find_key(d, key: str, kind: type = int):
-    """First value of ``key`` in a nested dict (breadth-first) that is a ``kind`` (int or float), or None."""
-    todo = [d]
-    while todo:
-        cur = todo.pop(0)
-        if isinstance(cur, dict):
-            v = cur.get(key)
-            ok = isinstance(v, (int, float)) if kind is float else isinstance(v, int)
-            if ok and not isinstance(v, bool):
-                return kind(v)
-            todo.extend(v for v in cur.values() if isinstance(v, dict))
-    return None
-
-
 def broadcast_goal(goal, E: int) -> np.ndarray:
     """A policy's goal as (E, N_g, 3) float32 from (N_g, 3) or (E, N_g, 3); ValueError on a bad shape or NaN."""
     g = np.asarray(goal, dtype=np.float32)
@@ -190,17 +176,21 @@ class DefWAMPolicy:
     @classmethod
     def from_checkpoint(cls, path, robot, cfg: PolicyConfig | None = None, device: str = "cpu", **kw) -> "DefWAMPolicy":
         """Load a DefWAM checkpoint; scene / goal point counts not set in ``cfg`` come from the checkpoint's
-        training data config (``num_scene_points`` / ``num_goal_points`` anywhere in its info)."""
+        training data config (:class:`~defwam.policy.factory.CheckpointInfo`). Any method's checkpoint:
+        :func:`defwam.policy.factory.from_checkpoint`."""
         from defwam.model import load_checkpoint
+        from defwam.policy.factory import CheckpointInfo
 
-        model, info = load_checkpoint(path, device=device)
+        ck = CheckpointInfo.load(path)
+        model, info = load_checkpoint(ck.path, device=device)
         d = (cfg or PolicyConfig()).to_dict()
         d["device"] = str(device)
         for key in ("num_scene_points", "num_goal_points"):
             if d.get(key) is None:
-                d[key] = find_key(info, key)
+                d[key] = getattr(ck, key)
         pol = cls(model, robot, PolicyConfig.from_dict(d), **kw)
         pol.checkpoint_info = info
+        pol.checkpoint = ck
         return pol
 
     def __init__(self, predictor: Predictor, robot, cfg: PolicyConfig | None = None, ik=None, *,
@@ -268,6 +258,39 @@ class DefWAMPolicy:
             out.append(select_indices(self._rng, cand, k))
         return np.stack(out)
 
+    def _history(self, obs):
+        """(scene_index (E, S), robot_hist (E, 2, N_r, 3), scene_hist (E, 2, S, 3)) the model sees at ``obs``:
+        frames [t-1, t] (the reset frame twice right after ``reset``), S model scene points."""
+        if self._goal_model is None:
+            raise RuntimeError("call reset(observation, goal) before act / plan / preview")
+        E = obs.robot_points.shape[0]
+        if E != self.num_envs:
+            raise ValueError(f"observation has {E} environments, reset had {self.num_envs}")
+        dev = self.device
+        sidx = self._scene_index(obs)
+        ar = np.arange(E)[:, None]
+        cur_r = torch.from_numpy(np.asarray(obs.robot_points, dtype=np.float32)).to(dev)
+        prev_r = torch.from_numpy(self._prev_robot).to(dev)
+        cur_s = torch.from_numpy(np.asarray(obs.scene_points, dtype=np.float32)[ar, sidx]).to(dev)
+        prev_s = torch.from_numpy(self._prev_scene[ar, sidx]).to(dev)
+        return sidx, torch.stack([prev_r, cur_r], 1), torch.stack([prev_s, cur_s], 1)
+
+    def preview(self, observation, steering: SteeringConfig | None = None) -> list[dict]:
+        """The K steering futures the policy would imagine at ``observation`` (its history and subsampled points,
+        as :meth:`plan` sees them), without acting: no IK, no state change (the offsets come from a generator
+        seeded with ``steering.seed``, so the same call gives the same futures). ``steering`` defaults to
+        ``cfg.steering``. Returns one dict per env: :meth:`SteeringResult.info` (``imagined_robot (K, D, H, N_r,
+        3)``, ``imagined_scene (K, D, H, S, 3)``, ``robot_collision``, ``scene_collision``, ``chosen``,
+        ``fallback``, ``collision_count``, ``deltas``) plus ``scene_index (S,)``. The app's live preview."""
+        cfg = steering or self.cfg.steering
+        sidx, robot_hist, scene_hist = self._history(observation)
+        E = robot_hist.shape[0]
+        obst = [np.asarray(observation.obstacle_points[e], dtype=np.float32).reshape(-1, 3) for e in range(E)]
+        with torch.no_grad():
+            res = steer(self.predictor, robot_hist, scene_hist, self._goal_model, obst, cfg,
+                        torch.Generator().manual_seed(int(cfg.seed)))
+        return [dict(res.info(e), scene_index=sidx[e]) for e in range(E)]
+
     def plan(self, observation) -> dict:
         """Predict and solve IK from ``observation`` (no state change except the steering generator).
 
@@ -276,21 +299,11 @@ class DefWAMPolicy:
         ``width`` (E, H) (NaN for the paddle), ``ik_error`` (E, H), ``predict_s``, ``ik_s`` floats, and with
         steering ``steering``: list of E :meth:`SteeringResult.info` dicts.
         """
-        if self._goal_model is None:
-            raise RuntimeError("call reset(observation, goal) before act / plan")
         obs = observation
         dev = self.device
-        E = obs.robot_points.shape[0]
-        if E != self.num_envs:
-            raise ValueError(f"observation has {E} environments, reset had {self.num_envs}")
-        sidx = self._scene_index(obs)
-        ar = np.arange(E)[:, None]
-        cur_r = torch.from_numpy(np.asarray(obs.robot_points, dtype=np.float32)).to(dev)
-        prev_r = torch.from_numpy(self._prev_robot).to(dev)
-        cur_s = torch.from_numpy(np.asarray(obs.scene_points, dtype=np.float32)[ar, sidx]).to(dev)
-        prev_s = torch.from_numpy(self._prev_scene[ar, sidx]).to(dev)
-        robot_hist = torch.stack([prev_r, cur_r], 1)
-        scene_hist = torch.stack([prev_s, cur_s], 1)
+        sidx, robot_hist, scene_hist = self._history(obs)
+        E = robot_hist.shape[0]
+        cur_r, cur_s = robot_hist[:, 1], scene_hist[:, 1]
         t0 = time.perf_counter()
         steer_info = None
         mode_info = None
