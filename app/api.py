@@ -35,6 +35,7 @@ from app.schemas import (  # noqa: F401 - re-exported for callers of the old nam
     ScreenshotRequest,
     SessionCreate,
     SessionPatch,
+    SketchGoal,
     Steering,
     Strict,
     TaskName,
@@ -282,6 +283,15 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
     @app.put("/api/sessions/{sid}/goal", openapi_extra=_body_doc(GoalPut))
     def put_goal(sid: str = SID, body: GoalPut = json_body(GoalPut)):
         return service.set_goal(sid, body.points, goal_name=body.name)
+
+    @app.post("/api/sessions/{sid}/goal/sketch", openapi_extra=_body_doc(SketchGoal))
+    def sketch_goal(sid: str = SID, body: SketchGoal = json_body(SketchGoal)):
+        """A goal from a sketch on the table (rope: a stroke; sand: a footprint filled to ``height``); with
+        ``save`` it becomes the session's goal. Returns the goal points (the task's particle count)."""
+        pts = service.goal_from_sketch(sid, body.points, height=body.height, seed=body.seed)
+        if body.save:
+            service.set_goal(sid, pts, goal_name="sketch")
+        return {"points": pts.tolist(), "num_points": len(pts), "saved": body.save}
 
     def _load_upload(sid: str, filename: str, data: bytes) -> dict:
         service.get_session(sid)  # 404 / 409 before parsing

@@ -287,6 +287,27 @@ class RolloutRequest(Strict):
         return v
 
 
+class SketchGoal(Strict):
+    """A goal drawn on the table (the UI's Sketch mode, :meth:`app.service.Service.goal_from_sketch`): rope tasks
+    take ``points`` as a stroke (M >= 2) along which the rope is laid at its own spacing; granular takes them as
+    a footprint polygon (M >= 3) filled with sand up to ``height``. Points are [x, y] or [x, y, z] (z ignored),
+    metres, inside the workspace in x / y."""
+
+    points: list[Annotated[list[Num], Field(min_length=2, max_length=3)]] = Field(..., min_length=2, max_length=4096)
+    height: Num = Field(0.02, gt=0.0, le=0.2, description="granular: sand height over the footprint, m")
+    seed: Seed = 0
+    save: Bool = Field(False, description="also make it the session's goal (goal name `sketch`)")
+
+    @field_validator("points")
+    @classmethod
+    def _same_width(cls, v):
+        if len({len(p) for p in v}) > 1:
+            raise ValueError("points must all be [x, y] or all be [x, y, z]")
+        if not all(math.isfinite(x) for p in v for x in p):
+            raise ValueError("points contain NaN/inf")
+        return v
+
+
 class ScreenshotRequest(Strict):
     session_id: SessionId
     rollout_id: str | None = Field(None, max_length=64, json_schema_extra=_ID_DOC)
@@ -298,7 +319,7 @@ class ScreenshotRequest(Strict):
     save: Bool = True
 
 
-BODY_MODELS = (SessionCreate, SessionPatch, GoalPut, RolloutRequest, ScreenshotRequest)
+BODY_MODELS = (SessionCreate, SessionPatch, GoalPut, SketchGoal, RolloutRequest, ScreenshotRequest)
 
 
 def parse_json_body(model_name: str, raw: bytes):
@@ -496,5 +517,5 @@ def check_ply_header(name: str, data: bytes, max_points: int = goal_edit.MAX_POI
 
 
 __all__ = ["ErrorOut", "ValidationErrorOut", "FieldError", "ERROR_RESPONSES", "CameraIn", "GoalIn", "SessionCreate",
-           "SessionPatch", "GoalPut", "Steering", "RolloutRequest", "ScreenshotRequest", "BODY_MODELS",
+           "SessionPatch", "GoalPut", "Steering", "SketchGoal", "RolloutRequest", "ScreenshotRequest", "BODY_MODELS",
            "SceneConfigError", "validate_scene_config", "check_ply_header", "parse_json_body", "Vec3"]

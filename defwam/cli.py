@@ -20,8 +20,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "rollout": ("defwam.policy.cli", "closed-loop DefWAM rollout (optionally with steering)"),
     "eval": ("defwam.eval.cli", "seeded closed-loop evaluation with metrics, CSV and plots"),
     "compare": ("defwam.baselines.compare", "every method on the same held-out pairs and seeds, side by side"),
-    "serve": ("defwam.serve_cli", "start the inspector (viser UI + FastAPI)"),
+    "serve": ("app.cli", "start the inspector (viser UI + FastAPI)"),
 }
+"""``serve`` names a module of ``app/`` by string: the inspector's entry point lives with the inspector, and
+``defwam/`` holds no import of ``app/`` (without ``app/`` installed the subcommand is simply absent)."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -8,13 +8,16 @@ thread per worker unless told otherwise. Jobs are kept on disk: SIGTERM / Ctrl-C
 are re-queued, the headless browser and its profile folder are removed), and the next start resumes queued
 jobs; jobs that were running when a server died are marked failed with the reason.
 
-Imports only argparse at top level; the app is imported lazily in ``run`` (``defwam`` never imports ``app``
-otherwise).
+The entry point lives in the app (the only package that knows both servers); the ``defwam`` command
+reaches it by module name (``defwam.cli.COMMANDS["serve"] = "app.cli"``), so ``defwam serve`` and
+``python -m app.cli`` are the same command and ``defwam/`` never imports ``app/``. Imports only argparse at
+top level (``defwam --help`` stays fast); the servers are imported in ``run``.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -128,7 +131,6 @@ def run(args: argparse.Namespace) -> int:
     import logging
     import os
     import signal
-    import sys
     import threading
 
     _check_args(args)
@@ -237,3 +239,14 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.flush()
         os._exit(0)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m app.cli [flags]``: the same as ``defwam serve [flags]``."""
+    from defwam.cli import main as defwam_main
+
+    return defwam_main(["serve", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
