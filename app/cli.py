@@ -132,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     import os
     import signal
     import threading
+    from pathlib import Path
 
     _check_args(args)
     from app.guard import Guard, guard_viser, is_loopback
@@ -201,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
             how = "generated; set --token or DEFWAM_TOKEN to choose it" if generated else "given"
             print(f"access token ({how}): {token}  (REST: 'Authorization: Bearer <token>'; browser: ?token=<token>)", flush=True)
         r = service.restored
-        print(f"sessions: {service.store.root} ({service.store.count()}) · checkpoints: {args.checkpoint_dir} ({len(cks)})"
+        print(f"sessions: {Path(args.sessions).resolve()} ({service.health()['sessions']}) · checkpoints: {args.checkpoint_dir} ({len(cks)})"
               + (f" · jobs from the last run: {r['resumed']} resumed, {r['failed']} failed (interrupted)"
                  if r["resumed"] or r["failed"] else ""), flush=True)
         if not cks:

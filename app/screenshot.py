@@ -183,7 +183,7 @@ class HeadlessRenderer:
 
     # ------------------------------------------------------------------ rendering
     def _session(self, sid: str, rid: str | None):
-        key = (sid, rid, self.service.store.meta(sid).get("updated"))
+        key = (sid, rid, self.service.get_session(sid).get("updated"))
         if key not in self._cache:
             meta = self.service.get_session(sid)
             arrays = self.service.session_arrays(sid)
@@ -197,7 +197,7 @@ class HeadlessRenderer:
         """Draw session ``sid`` (rollout ``rid`` frame ``step``, imagination frame ``depth``) on the private server."""
         meta, arrays, rec = self._session(sid, rid)
         task = meta["task"]
-        info = self.service.backend.task_info(task)
+        info = self.service.task_info(task)
         v = self.view
         if v.task != task or getattr(v, "_sid", None) != sid:
             v.clear()

@@ -155,6 +155,7 @@ class ClientUI:
         self.ghost_error: float | None = None  # mean |FK(ghost q) - imagined robot points| of the shown samples, m
         self.last_screenshot: dict | None = None
         self.closed = False
+        self.last_notification = None  # the newest error notification shown in the browser
         self._frame_dirty = True
         self._sculpt_anchor: np.ndarray | None = None
         self._gizmo_base: np.ndarray | None = None

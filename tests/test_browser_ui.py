@@ -166,3 +166,27 @@ def test_rollout_timeline_and_screenshot_from_ui(ui):
 
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
     assert img.std() > 10 and len(np.unique(img.reshape(-1, 3)[::7], axis=0)) > 50
+
+
+def test_checkpoint_of_another_task_is_a_visible_notification(ui):
+    """A checkpoint trained for another task (here: a stale picker offering a granular checkpoint on a rope
+    session) is refused before any job is queued, with the reason in the status line and in a red
+    notification the browser shows."""
+    import shutil
+
+    cu, svc, page = ui
+    ck = tiny_checkpoint(svc.checkpoint_dir, name="tiny-granular", task="granular")
+    try:
+        assert "tiny-granular" not in [c["name"] for c in svc.checkpoints("rope")]
+        n_jobs = len(svc.list_jobs())
+        cu.dd_ckpt.options = (*cu.dd_ckpt.options, "tiny-granular")
+        cu.dd_ckpt.value = "tiny-granular"
+        cu._safe(cu._on_launch)
+        assert "trained for task 'granular'" in cu.md_status.content and "'rope' session" in cu.md_status.content
+        assert len(svc.list_jobs()) == n_jobs
+        note = cu.last_notification
+        assert note is not None and "trained for task 'granular'" in note._impl.props.body
+        page.locator(".mantine-Notification-root", has_text="trained for task 'granular'").first.wait_for(timeout=30000)
+    finally:
+        shutil.rmtree(ck)
+        cu.dd_ckpt.value = "newest"
