@@ -16,46 +16,38 @@ import torch
 from fastapi.testclient import TestClient
 
 from app.testing import ROOT, tiny_baseline_checkpoint, tiny_checkpoint
+from test_api_hardening import _wait
 
 torch.set_num_threads(1)
 BASE = "http://127.0.0.1"
 
 
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory):
+def svc(tmp_path_factory, request):
+    """A Service over a DefWAM rope checkpoint (drives rope-hang too), a granular one, a GC-DP3 baseline (the
+    newest) and a directory whose config.json cannot be read."""
     from app.service import Service
 
     root = tmp_path_factory.mktemp("boundary")
     ck = root / "ck"
-    tiny_checkpoint(ck)  # DefWAM, task rope (drives rope-hang too)
+    tiny_checkpoint(ck)
     tiny_checkpoint(ck, name="tiny-granular", task="granular")
-    tiny_baseline_checkpoint(ck, name="tiny-dp3", task="rope")  # GC-DP3, written last: the newest
+    tiny_baseline_checkpoint(ck, name="tiny-dp3", task="rope")
     (ck / "unreadable").mkdir()
     (ck / "unreadable" / "config.json").write_text("{not json")
     (ck / "unreadable" / "model.safetensors").write_bytes(b"\0" * 8)
-    s = Service(root / "sessions", ck)
-    yield s
-    s.shutdown(timeout=5)
+    service = Service(root / "sessions", ck)
+    request.addfinalizer(lambda: service.shutdown(timeout=5))
+    return service
 
 
 @pytest.fixture(scope="module")
 def client(svc):
     from app.api import create_app
 
-    with TestClient(create_app(svc), base_url=BASE) as c:
+    c = TestClient(create_app(svc), base_url=BASE)
+    with c:
         yield c
-
-
-def _wait(c, jid, timeout=120.0):
-    import time
-
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        j = c.get(f"/api/jobs/{jid}").json()
-        if j["status"] in ("done", "failed", "cancelled"):
-            return j
-        time.sleep(0.05)
-    raise TimeoutError(jid)
 
 
 # ---------------------------------------------------------------------------------------------- steering
@@ -111,14 +103,14 @@ def test_baselines_in_the_picker_and_run_through_the_factory(client):
     assert r.status_code == 422 and "GC-DP3" in r.json()["detail"] and "steering" in r.json()["detail"], r.text
     r = client.post("/api/rollouts", json={"session_id": sid, "checkpoint": "tiny-dp3", "max_steps": 2})
     assert r.status_code == 202, r.text
-    j = _wait(client, r.json()["job_ids"][0])
+    j = _wait(client, r.json()["job_ids"][0], timeout=120.0)
     assert j["status"] == "done", j["error"]
     rec = client.get(f"/api/sessions/{sid}/rollouts/{j['rollout_id']}").json()
     assert rec["checkpoint"] == "tiny-dp3" and rec["config"]["policy"]["execute_steps"] == 8  # DiffusionPolicy's
     # steering with the old field name still works, and records say `samples`
     r = client.post("/api/rollouts", json={"session_id": sid, "max_steps": 2,
                                            "steering": {"enabled": True, "num_samples": 2, "depth": 1}})
-    j = _wait(client, r.json()["job_ids"][0])
+    j = _wait(client, r.json()["job_ids"][0], timeout=120.0)
     assert j["status"] == "done" and j["steering"]["samples"] == 2 and j["checkpoint"] == "tiny-rope", j
     assert client.get("/api/jobs", params={"session_id": sid, "limit": 1}).json()[0]["id"] == j["id"]
     assert client.get(f"/api/sessions/{sid}").json()["rollouts"][-1]["steering"]["samples"] == 2
