@@ -24,7 +24,7 @@ DEMOS = [
         "name": "Rope-hang: steering around the peg",
         "notes": "Hang the rope over the peg. Rollout 1 steers (K=8 imagined futures, colliding points red, chosen "
                  "future green); rollout 2 is the same start without steering.",
-        "rollouts": [{"steering": {"enabled": True, "num_samples": 8, "sigma": 0.015, "depth": 2}},
+        "rollouts": [{"steering": {"enabled": True, "samples": 8, "sigma": 0.015, "depth": 2}},
                      {"steering": {"enabled": False}}],
     },
     {

@@ -107,7 +107,7 @@ def bench_rest(args, ckdir: Path, tmp: Path) -> dict:
         seeds = list(range(args.batch_seeds))
         # warm-up (model load, kernels)
         s.wait_job(s.api.post("/api/rollouts", json={"session_id": sid, "max_steps": 2}).json()["job_ids"][0])
-        for name, steer in (("plain", {"enabled": False}), ("steer", {"enabled": True, "num_samples": 8, "depth": 2})):
+        for name, steer in (("plain", {"enabled": False}), ("steer", {"enabled": True, "samples": 8, "depth": 2})):
             t0 = time.perf_counter()
             r = s.api.post("/api/rollouts", json={"session_id": sid, "goals": goals, "seeds": seeds, "max_steps": args.steps,
                                                   "steering": steer})

@@ -210,8 +210,8 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     out.mkdir(parents=True, exist_ok=True)
     loaded = []
     for m in methods:  # load everything first: a bad checkpoint fails before any trial runs
-        loaded = from_checkpoint(m.checkpoint, task=cfg.task, device=cfg.device)
-        maker, info = loaded.policy, loaded.info
+        ck = from_checkpoint(m.checkpoint, task=cfg.task, device=cfg.device)
+        maker, info = ck.policy, ck.info
         if m.steer and info.is_diffusion:
             raise ValueError(f"{m.label}: steering needs a DefWAM checkpoint, {info.label} predicts no scene flow")
         loaded.append((m, maker, info))
