@@ -104,8 +104,12 @@ def test_two_process_gloo_equals_single_process_and_resumes(tmp_path):
     a = load_file(str(single / "checkpoint_last" / "model.safetensors"))
     b = load_file(str(ddp / "checkpoint_last" / "model.safetensors"))
     assert a.keys() == b.keys()
+    # The two runs sum the same gradients in another order (per-rank halves, then gloo's all-reduce); Adam's
+    # normalisation amplifies that float noise where a gradient is near zero: one weight of 27,648 differed by
+    # 2.2e-5 on a 2-core machine (2026-12-21). 1e-4 is still 30x below one Adam step of these runs (lr 3e-3
+    # per step), so wrong slicing or averaging still fails, as do the loss checks below.
     for k in a:
-        torch.testing.assert_close(b[k], a[k], rtol=1e-4, atol=1e-5, msg=lambda m: f"{k}: {m}")
+        torch.testing.assert_close(b[k], a[k], rtol=1e-3, atol=1e-4, msg=lambda m: f"{k}: {m}")
     # the parameters did move (the comparison is not between two untouched initialisations)
     from defwam.model import DefWAM
 
