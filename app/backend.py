@@ -5,8 +5,8 @@ settings), initial states, the checkpoint list, closed-loop rollouts (with progr
 cancellation between steps), and one-shot "imagine" previews (the K steering futures from a state, used by
 the UI right after a goal edit). Environments, robot models and loaded checkpoints are cached.
 
-Rollouts are ``defwam.policy.RolloutRecord`` objects (run by ``defwam.policy.run_rollout``); their array
-layout is documented in ``defwam/policy/rollout.py`` and read for display by :mod:`app.timeline`.
+Rollouts are ``defwam.rollout.RolloutRecord`` objects (run by ``defwam.rollout.run_rollout``); their array
+layout is documented in ``defwam/rollout/record.py`` and read for display by :mod:`app.timeline`.
 """
 
 from __future__ import annotations
@@ -238,12 +238,12 @@ class Backend:
 
     def rollout(self, *, task: str, seed: int, scene_config: dict | None, goal: np.ndarray, max_steps: int,
                 steering: dict, checkpoint: Path, on_step: Callable[[int], None]):
-        """Run one closed-loop rollout with ``defwam.policy.run_rollout``; returns its ``RolloutRecord``.
+        """Run one closed-loop rollout with ``defwam.rollout.run_rollout``; returns its ``RolloutRecord``.
 
         ``on_step(t)`` is called after every env step (it may raise to cancel the rollout). The run uses the
         full step budget (no early stop) so timelines of one batch line up.
         """
-        from defwam.policy import RolloutConfig, run_rollout
+        from defwam.rollout import RolloutConfig, run_rollout
 
         self._threads()
         env = self._env(task)

@@ -697,8 +697,8 @@ class Service:
         self.store.delete(sid)
 
     def rollout(self, sid: str, rid: str):
-        """(summary from session.json, ``defwam.policy.RolloutRecord``) of a session's rollout."""
-        from defwam.policy import RolloutRecord
+        """(summary from session.json, ``defwam.rollout.RolloutRecord``) of a session's rollout."""
+        from defwam.rollout import RolloutRecord
 
         summary = self.store.rollout_summary(sid, rid)
         d = self.store.listed_rollout_dir(sid, rid)

@@ -6,7 +6,7 @@ Layout of one session (a user can open every file with numpy / a text editor)::
     sessions/<id>/state.npz              initial observation: scene_points (N_s,3), robot_points (N_r,3),
                                          obstacle_points (N_o,3), joints (dof,)
     sessions/<id>/goal.npz               points (N_s, 3) float32, metres
-    sessions/<id>/rollouts/<rid>/        a defwam.policy.RolloutRecord: record.npz (arrays) + record.json
+    sessions/<id>/rollouts/<rid>/        a defwam.rollout.RolloutRecord: record.npz (arrays) + record.json
     sessions/<id>/screenshots/<name>.png
 
 Every file is written to a temporary name in the same directory, fsynced and renamed over the target, so
@@ -299,7 +299,7 @@ class SessionStore:
 
     # --- rollouts ------------------------------------------------------------------------------------
     def rollout_dir(self, sid: str, rid: str) -> Path:
-        """``sessions/<sid>/rollouts/<rid>/`` (a ``defwam.policy.RolloutRecord`` directory)."""
+        """``sessions/<sid>/rollouts/<rid>/`` (a ``defwam.rollout.RolloutRecord`` directory)."""
         check_id(rid, "rollout id")
         return self._existing(sid) / "rollouts" / rid
 

@@ -1,6 +1,6 @@
 """Reading a ``RolloutRecord``'s arrays for display: the executed frame and the imagined futures at step t.
 
-Pure numpy over the record layout of ``defwam/policy/rollout.py``. Frame ``t`` (0..T) is the state after t env
+Pure numpy over the record layout of ``defwam/rollout/record.py``. Frame ``t`` (0..T) is the state after t env
 steps; the imagination shown at frame t is that of the plan that chose action t (``pred_index[t]``), so the
 futures start where the robot is at frame t. The imagination depth index ``f`` runs over the D*H imagined
 frames of one sample (depth ``f // H``, horizon step ``f % H + 1``).

@@ -75,7 +75,7 @@ def closed_loop(model, data: Path, args) -> dict:
 
     from defwam.data import goals_from_dataset
     from defwam.policy import DefWAMPolicy, PolicyConfig
-    from defwam.policy.rollout import RolloutConfig, run_rollouts
+    from defwam.rollout import RolloutConfig, run_rollouts
     from defwam.sim import make_env
 
     specs = goals_from_dataset(data, split="all")

@@ -58,7 +58,7 @@ def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
         "phase_steps": phase_counts,
     }
     if meta.get("task") == "granular" and ids:
-        from defwam.eval.metrics import chamfer
+        from defwam.metrics import chamfer
 
         cd = []
         for e in ids:

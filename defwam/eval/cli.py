@@ -51,8 +51,8 @@ def run(args) -> int:
     import json
 
     from defwam.eval.harness import EvalConfig, results_markdown, run_eval, trial_specs
-    from defwam.policy.cli import build
-    from defwam.policy.rollout import RolloutConfig
+    from defwam.rollout import RolloutConfig
+    from defwam.rollout.cli import build
 
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
@@ -72,7 +72,7 @@ def run(args) -> int:
     if info.method != "defwam" or args.steer:  # the harness titles its results.md "DefWAM"
         from pathlib import Path
 
-        from defwam.policy.rollout import atomic_write_bytes
+        from defwam.rollout import atomic_write_bytes
 
         atomic_write_bytes(Path(args.out) / "results.md", lambda f: f.write(md.encode()))
     print(md)

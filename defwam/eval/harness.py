@@ -1,30 +1,33 @@
 """Seeded closed-loop evaluation on held-out start/goal pairs (``defwam eval``).
 
 Protocol. The evaluation tasks are the validation-split episodes of a play dataset
-(``defwam.data.goals_from_dataset``, same split rule and seed as training, so no goal was seen in
+(:func:`defwam.rollout.trial_specs`, same split rule and seed as training, so no goal was seen in
 training): each gives a start (the env seed / scene config the episode was reset with, plus its first
 recorded frame's joints and particles) and a goal (its final scene state, hindsight relabelling). Trial i
 uses held-out pair ``i mod P``; when N > P the pairs repeat with a different policy seed (steering offsets,
-point subsampling), as the paper's Table II (10 starts x 3 trials). Each trial: reset the env to the start
-(:func:`prepare_start`), run :func:`defwam.policy.rollout.run_rollout`, measure the final full state.
+point subsampling), as the paper's Table II (10 starts x 3 trials). The harness is the env runner: it builds
+the env once and runs the trials on it, ``cfg.batch`` at a time (:func:`defwam.rollout.run_trial` /
+``run_trials``: reset the env exactly to the start, run the closed loop from there, measure the final full
+state); then it aggregates and writes the outputs.
 
 Outputs in ``out``: ``trials.csv`` (one row per trial, metres / fractions), ``results.md`` (mean +- std,
 granular metrics also x1e2 as the paper's Table I, success rate), ``summary.json``, ``box_l2.png``
 (Fig. 3-style: per-particle L2 at the start ("Init L2") and at the end) or ``box_chamfer.png``
 (granular), ``filmstrip.png`` (top-down views of the first few trials), and ``records/trial_XXX/``
-(each trial's :class:`~defwam.policy.rollout.RolloutRecord`, imagined futures stored as float16).
+(each trial's :class:`~defwam.rollout.RolloutRecord`, imagined futures stored as float16).
 """
 
 from __future__ import annotations
 
 import csv
-import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from defwam.rollout.trial import TrialSpec, prepare_start, prepare_starts, run_trial, run_trials, trial_specs  # noqa: F401 (public here too)
 
 __all__ = ["EvalConfig", "TrialSpec", "trial_specs", "hung_goal_specs", "select_specs", "prepare_start", "prepare_starts", "run_eval", "summarize", "results_markdown",
            "COLUMNS"]
@@ -92,35 +95,6 @@ class EvalConfig:
         return asdict(self)
 
 
-@dataclass
-class TrialSpec:
-    """One held-out start/goal pair. goal: (N_g, 3) metres; start_joints (dof,) / start_scene (N_s, 3) or None."""
-
-    episode_id: int
-    env_seed: int
-    scene_config: dict | None
-    goal: np.ndarray
-    start_joints: np.ndarray | None = None
-    start_scene: np.ndarray | None = None
-
-
-def trial_specs(data: str | Path, val_fraction: float = 0.1, split_seed: int = 0, task: str | None = None) -> list[TrialSpec]:
-    """The validation episodes of a play dataset as :class:`TrialSpec` s (raises if none / wrong task)."""
-    from defwam.data import goals_from_dataset
-
-    root = Path(data)
-    if not root.exists():
-        raise FileNotFoundError(f"dataset not found: {root}")
-    specs = goals_from_dataset(root, split="val", val_fraction=val_fraction, split_seed=split_seed)
-    if not specs:
-        raise ValueError(f"{root}: the validation split has no episodes")
-    if task is not None and specs[0].task and specs[0].task != task:
-        raise ValueError(f"{root} holds {specs[0].task!r} episodes, not {task!r}")
-    return [TrialSpec(episode_id=s.episode_id, env_seed=int(s.seed), scene_config=s.scene_config,
-                      goal=np.asarray(s.goal_points, np.float32), start_joints=np.asarray(s.start_joints, np.float32),
-                      start_scene=np.asarray(s.start_scene_points, np.float32)) for s in specs]
-
-
 def hung_goal_specs(env, specs: list[TrialSpec]) -> list[TrialSpec]:
     """The rope-hang pairs whose goal rope hangs on the episode's own peg (the stand is rebuilt from the
     episode seed by ``env.reset``); goals that merely lie near the stand are dropped."""
@@ -148,78 +122,10 @@ def select_specs(env, specs: list[TrialSpec], cfg: "EvalConfig") -> list[TrialSp
     return specs
 
 
-def prepare_start(env, spec: TrialSpec, max_steps: int = 40):
-    """Reset ``env`` to the episode's start; returns ``(observation, scene mismatch in metres)``.
-
-    The play data's recorded frame 0 comes after an unrecorded prelude that moved the robot from home to a
-    random start pose, so ``reset(seed)`` alone does not reproduce it. The env is reset with the episode's
-    seed (which also rebuilds the same rope-hang stand) and ``scene_config`` extended by the recorded start
-    particles (``"particles"``) and joints (``"q"``), which ``Env.reset`` places exactly (velocities zero;
-    granular sand then settles for ``granular.settle_frames``). Envs without those keys (a ValueError on
-    them) are reset plainly and the arm is driven to the start joints for up to ``max_steps`` steps. The
-    mismatch is the mean per-particle distance between the resulting and the recorded start scene.
-    """
-    from defwam.sim.types import Action
-
-    sc = dict(spec.scene_config or {})
-    exact = dict(sc)
-    if spec.start_scene is not None:
-        exact["particles"] = np.asarray(spec.start_scene, np.float64)
-    if spec.start_joints is not None:
-        exact["q"] = np.asarray(spec.start_joints, np.float64)
-    try:
-        obs = env.reset(int(spec.env_seed), exact)
-    except ValueError:
-        obs = env.reset(int(spec.env_seed), sc or None)
-        if spec.start_joints is not None:
-            target = np.asarray(spec.start_joints, np.float32)[None]
-            for _ in range(max_steps):
-                if np.abs(obs.joints - target).max() < 1e-3:
-                    break
-                obs = env.step(Action(joint_targets=target, grasp=np.zeros(1, bool)))
-    mismatch = 0.0
-    if spec.start_scene is not None and spec.start_scene.shape == obs.scene_points[0].shape:
-        mismatch = float(np.linalg.norm(obs.scene_points[0] - spec.start_scene, axis=1).mean())
-    return obs, mismatch
-
-
-def prepare_starts(env, specs: list[TrialSpec]):
-    """Batched :func:`prepare_start` for an env with ``num_envs == len(specs)``: one reset with per-env
-    seeds, start particles (E, N_s, 3) and joints (E, dof). Returns ``(observation, mismatches (E,))``.
-    The specs' other scene_config keys must agree (they are shared by the batched reset)."""
-    shared = [{k: v for k, v in (s.scene_config or {}).items() if k not in ("particles", "q")} for s in specs]
-    if any(json.dumps(d, sort_keys=True, default=str) != json.dumps(shared[0], sort_keys=True, default=str) for d in shared):
-        raise ValueError("batched starts need identical scene_config keys other than particles / q; use batch=1")
-    sc = dict(shared[0])
-    if all(s.start_scene is not None for s in specs):
-        sc["particles"] = np.stack([np.asarray(s.start_scene, np.float64) for s in specs])
-    if all(s.start_joints is not None for s in specs):
-        sc["q"] = np.stack([np.asarray(s.start_joints, np.float64) for s in specs])
-    obs = env.reset([int(s.env_seed) for s in specs], sc)
-    mism = np.zeros(len(specs))
-    for e, s in enumerate(specs):
-        if s.start_scene is not None and s.start_scene.shape == obs.scene_points[e].shape:
-            mism[e] = float(np.linalg.norm(obs.scene_points[e] - s.start_scene, axis=1).mean())
-    return obs, mism
-
-
-class _StartedEnv:
-    """Wraps an env whose first ``reset`` returns a prepared observation (so run_rollout can reset it)."""
-
-    def __init__(self, env, obs):
-        self._env, self._obs = env, obs
-
-    def reset(self, *a, **k):
-        return self._obs
-
-    def __getattr__(self, name):
-        return getattr(self._env, name)
-
-
 def _row(trial: int, spec: TrialSpec, policy_seed: int, rec, mismatch: float, wall: float) -> dict:
     s = rec.summary
     fm = s["final_metrics"]
-    from defwam.eval.metrics import chamfer, per_particle_l2
+    from defwam.metrics import chamfer, per_particle_l2
 
     start = rec["scene_points"][0]
     goal = rec["goal"]
@@ -305,7 +211,7 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     """
     from tqdm import tqdm
 
-    from defwam.policy.rollout import RolloutConfig, run_rollout, run_rollouts
+    from defwam.rollout import RolloutConfig, atomic_write_bytes, atomic_write_json
 
     from . import plots
 
@@ -345,22 +251,17 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
         t0 = time.perf_counter()
         if E == 1:
             spec = chunk[0]
-            obs, mismatch = prepare_start(env, spec)
-            rec = run_rollout(_StartedEnv(env, obs), make_policy(pseed), spec.goal, task=cfg.task, cfg=rollout_cfg,
-                              seed=spec.env_seed, scene_config=spec.scene_config, config=trial_config(c0, spec, pseed))
+            rec, mismatch = run_trial(env, make_policy(pseed), spec, task=cfg.task, cfg=rollout_cfg,
+                                      config=trial_config(c0, spec, pseed))
             finish(c0, spec, pseed, rec, mismatch, time.perf_counter() - t0)
             continue
         padded = chunk + [chunk[-1]] * (E - len(chunk))          # the padding's results are discarded
-        obs, mism = prepare_starts(env, padded)
-        recs = run_rollouts(_StartedEnv(env, obs), make_policy(pseed), [s.goal for s in padded], task=cfg.task,
-                            cfg=rollout_cfg, seeds=[s.env_seed for s in padded], scene_config={},
-                            configs=[trial_config(c0 + j, s, pseed) for j, s in enumerate(padded)])
+        recs, mism = run_trials(env, make_policy(pseed), padded, task=cfg.task, cfg=rollout_cfg,
+                                configs=[trial_config(c0 + j, s, pseed) for j, s in enumerate(padded)])
         wall = time.perf_counter() - t0
         for j, i in enumerate(idx):
             finish(i, chunk[j], pseed, recs[j], float(mism[j]), wall)
     bar.close()
-
-    from defwam.policy.rollout import atomic_write_bytes, atomic_write_json
 
     def write_csv(f):
         import io

@@ -1,11 +1,11 @@
-"""defwam.policy: the closed-loop DefWAM policy, inference-time steering, rollouts and tasks.
+"""defwam.policy: the closed-loop DefWAM policy, inference-time steering and tasks (rollouts: ``defwam.rollout``).
 
 Public API (imports are lazy, so ``defwam --help`` stays fast)::
 
     Policy, PolicyConfig, DefWAMPolicy                    # policy.py: reset(obs, goal) / act(obs)
     Predictor, SteeringConfig, SteeringResult, steer, imagine   # steering.py (paper Sec. III-B)
     collision_flags, nearest_obstacle_distance            # collision.py (point space, margin in metres)
-    RolloutRecord, RolloutConfig, run_rollout             # rollout.py (record: npz + JSON, atomic)
+    RolloutRecord, RolloutConfig, run_rollout             # old names of defwam.rollout's (rollout.py re-exports)
     TaskSpec, TASKS, get_task, load_goal, validate_goal, goal_distance, Peg, find_peg, rope_hang_success
 """
 

@@ -7,7 +7,7 @@ Tasks (``TASKS``):
 - ``rope-hang``: drape the rope over the stand's peg. Goal distance as for ``rope``; success after the
   robot lets go and the rope settles: see :func:`rope_hang_success`.
 - ``granular``: shape sand with the paddle. Goal distance = Chamfer (mean convention, see
-  ``defwam.eval.metrics``), since sand particles have no meaningful correspondence to a goal cloud.
+  ``defwam.metrics``), since sand particles have no meaningful correspondence to a goal cloud.
 
 Goals come from held-out episodes (``defwam.data.goals_from_dataset``) or from a ``.npy`` file of shape
 (N, 3); :func:`validate_goal` checks shape, finiteness and size against the environment.
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from defwam.eval import metrics
+from defwam import metrics
 
 __all__ = ["TaskSpec", "TASKS", "get_task", "load_goal", "validate_goal", "goal_distance", "Peg", "find_peg",
            "rope_hang_success"]

@@ -1,5 +1,7 @@
 """``defwam rollout``: one closed-loop rollout of any method's checkpoint (DefWAM with optional steering,
 DefWAM-grip / -partial, GC-DP3, SculptDiff; loaded through ``defwam.policy.factory``), saved as a RolloutRecord.
+With ``--data`` it is one trial of the evaluation (:func:`defwam.rollout.run_trial`: a held-out start and goal).
+``build`` (env and policy factories from these flags) is shared with ``defwam eval``.
 
 Prints a readable summary; the LAST line is one JSON object (final goal distance, success, steps, timings,
 record path).
@@ -116,9 +118,8 @@ def run(args) -> int:
 
     import numpy as np
 
-    from defwam.eval.harness import _StartedEnv, prepare_start, trial_specs
-    from defwam.policy.rollout import RolloutConfig, run_rollout
     from defwam.policy.tasks import load_goal
+    from defwam.rollout import RolloutConfig, run_rollout, run_trial, trial_specs
 
     if args.goal and args.data:
         raise ValueError("give either --goal or --data, not both")
@@ -146,10 +147,9 @@ def run(args) -> int:
         if not 0 <= args.episode < len(specs):
             raise ValueError(f"--episode must be in [0, {len(specs)}), got {args.episode}")
         spec = specs[args.episode]
-        obs, mismatch = prepare_start(env, spec)
-        extra.update({"data": str(args.data), "episode_id": spec.episode_id, "start_mismatch": mismatch})
-        rec = run_rollout(_StartedEnv(env, obs), policy, spec.goal, task=args.task, cfg=rcfg, seed=spec.env_seed,
-                          scene_config=spec.scene_config, config=extra)
+        extra.update({"data": str(args.data), "episode_id": spec.episode_id})
+        rec, mismatch = run_trial(env, policy, spec, task=args.task, cfg=rcfg, config=extra)
+        rec.config["start_mismatch"] = mismatch
     out = Path(args.out) if args.out else Path("runs") / f"rollout-{args.task}-{args.seed}"
     rec.save(out)
     s = rec.summary
