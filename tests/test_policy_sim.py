@@ -183,7 +183,7 @@ def test_replaying_a_play_episode_through_ik_and_grasp_extraction_reproduces_it(
     along within 2 mm, and the final state far closer to the goal than the start is."""
     from defwam.data import storage
     from defwam.data.generate import DatagenConfig, generate
-    from defwam.eval.harness import TrialSpec, _StartedEnv, prepare_start
+    from defwam.eval.harness import TrialSpec, prepare_start
     from defwam.sim import make_env
 
     root = tmp_path / "data"
@@ -213,7 +213,7 @@ def test_replaying_a_play_episode_through_ik_and_grasp_extraction_reproduces_it(
     def tick(step, o, info):
         pred.t = step + 1
 
-    rec = run_rollout(_StartedEnv(env, obs), pol, spec.goal, task="rope",
+    rec = run_rollout(env, pol, spec.goal, task="rope", start=obs,
                       cfg=RolloutConfig(max_steps=len(rp) - 1, patience=0), callback=tick)
     g_rep = rec["action_grasp"]
     release = int(len(grasp_data) - np.argmax(grasp_data[::-1]))  # first open step after the last close
