@@ -2,8 +2,9 @@
 
 Robot, scene and goal are all 3D points (world frame: z up, metres, right-handed). Sub-packages follow the
 control loop: ``robot`` (URDF points, FK, IK, grasp) <- ``sim`` (Warp simulators behind one Env) <- ``data``
-(play data, dataset) / ``policy`` (closed loop, steering); ``model`` (PTv3 + DefWAM) <- ``policy`` / ``train``;
-``eval`` (metrics, harness). ``defwam`` never imports ``app``.
+(play data, dataset) / ``policy`` (closed-loop policy, steering); ``model`` (PTv3 + DefWAM) <- ``policy`` / ``train``;
+``policy`` <- ``rollout`` (the loop, records, trials) <- ``eval`` (harness); ``metrics`` is a leaf.
+``defwam`` never imports ``app``.
 """
 
 __version__ = "0.1.0"

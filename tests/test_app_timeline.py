@@ -8,7 +8,7 @@ from app import timeline
 
 
 def _record(steered: bool = True):
-    """A record in the defwam.policy.RolloutRecord layout: T=5 steps, plans at steps 0, 2, 4 (k=2), then 1 settle
+    """A record in the defwam.rollout.RolloutRecord layout: T=5 steps, plans at steps 0, 2, 4 (k=2), then 1 settle
     step; K=3 samples, D=2, H=2, N_s=4 scene points, N_r=2 robot points. Values encode their indices."""
     T, P, K, D, H, N, R = 6, 3, 3, 2, 2, 4, 2
     a = {

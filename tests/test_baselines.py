@@ -203,7 +203,7 @@ def test_factory_dispatches_on_the_method(dp3_run, play, tmp_path):
 
 def test_closed_loop_rollout_in_the_rope_simulator(dp3_run, play):
     from defwam.policy.factory import policy_from_checkpoint
-    from defwam.policy.rollout import RolloutConfig, RolloutRecord, run_rollout
+    from defwam.rollout import RolloutConfig, RolloutRecord, run_rollout
     from defwam.sim import make_env
 
     env, obs, spec = _reset_obs(play)

@@ -85,7 +85,7 @@ def tiny_setup(tmp_path_factory):
 def test_defwam_eval_end_to_end(tiny_setup, tmp_path, capsys):
     from defwam.cli import main
     from defwam.data import goals_from_dataset
-    from defwam.policy.rollout import RolloutRecord
+    from defwam.rollout import RolloutRecord
 
     out = tmp_path / "eval"
     rc = main(["eval", "--task", "rope", "--checkpoint", str(tiny_setup / "ckpt"), "--data", str(tiny_setup / "data"),

@@ -192,7 +192,7 @@ def test_overfit_one_episode_then_grasp_in_closed_loop(tmp_path):
     from defwam.data.generate import DatagenConfig, generate
     from defwam.model import DefWAMConfig
     from defwam.policy import DefWAMPolicy, PolicyConfig
-    from defwam.policy.rollout import RolloutConfig, run_rollouts
+    from defwam.rollout import RolloutConfig, run_rollouts
     from defwam.sim import make_env
     from defwam.train import TrainConfig, train
 

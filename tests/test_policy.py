@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from defwam.policy.policy import DefWAMPolicy, PolicyConfig, find_key, select_indices
-from defwam.policy.rollout import RolloutRecord
+from defwam.rollout import RolloutRecord
 from defwam.policy.steering import SteeringConfig
 from defwam.policy.tasks import Peg, find_peg, get_task, rope_hang_success, validate_goal
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from defwam.policy.policy import DefWAMPolicy, PolicyConfig
-from defwam.policy.rollout import RolloutConfig, RolloutRecord, run_rollout
+from defwam.rollout import RolloutConfig, RolloutRecord, run_rollout
 from defwam.policy.steering import SteeringConfig
 
 from test_policy import DQ, ReachableMotion
@@ -250,7 +250,7 @@ def test_batched_rollouts_stop_per_env_and_match_single_runs():
     """run_rollouts on E = 2: env 0's rope lies at its goal (no improvement -> patience stop after 3 steps),
     env 1's rope starts 8 cm in the air above its goal and improves while it falls, so it stops later. Each
     record must equal the single-environment rollout of the same start (the rope simulator is per-env)."""
-    from defwam.policy.rollout import run_rollouts
+    from defwam.rollout import run_rollouts
     from defwam.sim import make_env
 
     one = make_env("rope")

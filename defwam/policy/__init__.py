@@ -1,11 +1,11 @@
-"""defwam.policy: the closed-loop DefWAM policy, inference-time steering and tasks (rollouts: ``defwam.rollout``).
+"""defwam.policy: the closed-loop DefWAM policy, inference-time steering and tasks (the rollout loop that drives a
+policy in an env and its record: ``defwam.rollout``, which imports this package, never the other way round).
 
 Public API (imports are lazy, so ``defwam --help`` stays fast)::
 
     Policy, PolicyConfig, DefWAMPolicy                    # policy.py: reset(obs, goal) / act(obs)
     Predictor, SteeringConfig, SteeringResult, steer, imagine   # steering.py (paper Sec. III-B)
     collision_flags, nearest_obstacle_distance            # collision.py (point space, margin in metres)
-    RolloutRecord, RolloutConfig, run_rollout             # old names of defwam.rollout's (rollout.py re-exports)
     TaskSpec, TASKS, get_task, load_goal, validate_goal, goal_distance, Peg, find_peg, rope_hang_success
 """
 
@@ -16,7 +16,6 @@ _WHERE = {
     "Predictor": "steering", "SteeringConfig": "steering", "SteeringResult": "steering", "steer": "steering",
     "imagine": "steering",
     "collision_flags": "collision", "nearest_obstacle_distance": "collision",
-    "RolloutRecord": "rollout", "RolloutConfig": "rollout", "run_rollout": "rollout", "final_metrics": "rollout",
     "TaskSpec": "tasks", "TASKS": "tasks", "get_task": "tasks", "load_goal": "tasks", "validate_goal": "tasks",
     "goal_distance": "tasks", "Peg": "tasks", "find_peg": "tasks", "rope_hang_success": "tasks",
 }
