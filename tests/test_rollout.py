@@ -9,6 +9,8 @@ import pytest
 from defwam.rollout import EnvBuffer, RolloutConfig, run_rollout, run_rollouts
 from defwam.sim.types import Observation
 
+from test_eval import tiny_setup  # noqa: F401  (fixture: a 3-episode rope dataset and a tiny checkpoint)
+
 
 def _obs(scene_z: float, E: int = 1) -> Observation:
     """A hand-made observation: E envs, 2 robot points, 3 particles at height scene_z, 8 joints."""
@@ -73,22 +75,6 @@ def test_the_loop_starts_from_a_prepared_observation_without_resetting():
     assert rec.config["scene_config"] is None
     with pytest.raises(ValueError, match="environments"):
         run_rollouts(env, HoldPolicy(), [on_table, on_table], task="rope", start=start)
-
-
-@pytest.fixture(scope="module")
-def tiny_setup(tmp_path_factory):
-    """A 3-episode rope play dataset and a tiny random-init checkpoint (as tests/test_eval.py)."""
-    import torch
-
-    from defwam.data.generate import DatagenConfig, generate
-    from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
-
-    root = tmp_path_factory.mktemp("rolloutsetup")
-    generate(DatagenConfig(task="rope", episodes=3, steps=10, out=str(root / "data"), batch=3), progress=False)
-    torch.manual_seed(0)
-    save_checkpoint(root / "ckpt", DefWAM(DefWAMConfig(preset="tiny", horizon=4)),
-                    extra={"data_config": {"val_fraction": 0.34, "split_seed": 0}})
-    return root
 
 
 def test_defwam_rollout_with_data_is_trial_0_of_defwam_eval(tiny_setup, tmp_path, capsys):

@@ -195,9 +195,9 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     import numpy as np
 
     from defwam.eval import plots
-    from defwam.eval.harness import EvalConfig, run_eval, trial_specs
+    from defwam.eval.harness import EvalConfig, run_eval
     from defwam.policy.factory import load_policy_maker
-    from defwam.rollout import RolloutConfig, atomic_write_bytes, atomic_write_json
+    from defwam.rollout import RolloutConfig, atomic_write_bytes, atomic_write_json, trial_specs
     from defwam.policy.steering import SteeringConfig
     from defwam.sim import make_env
 

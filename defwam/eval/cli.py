@@ -50,8 +50,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     import json
 
-    from defwam.eval.harness import EvalConfig, results_markdown, run_eval, trial_specs
-    from defwam.rollout import RolloutConfig
+    from defwam.eval.harness import EvalConfig, results_markdown, run_eval
+    from defwam.rollout import RolloutConfig, trial_specs
     from defwam.rollout.cli import build
 
     if args.trials < 1:
