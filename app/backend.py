@@ -7,8 +7,8 @@ steps) of any method's policy (``defwam.policy.from_checkpoint``), and one-shot 
 futures from a state, the policy's own ``preview``, used by the UI right after a goal edit). Environments, robot
 models and loaded checkpoints are cached.
 
-Rollouts are ``defwam.policy.RolloutRecord`` objects (run by ``defwam.policy.run_rollout``); their array
-layout is documented in ``defwam/policy/rollout.py`` and read for display by :mod:`app.timeline`.
+Rollouts are ``defwam.rollout.RolloutRecord`` objects (run by ``defwam.rollout.run_rollout``); their array
+layout is documented in ``defwam/rollout/record.py`` and read for display by :mod:`app.timeline`.
 """
 
 from __future__ import annotations
@@ -223,12 +223,12 @@ class Backend:
 
     def rollout(self, *, task: str, seed: int, scene_config: dict | None, goal: np.ndarray, max_steps: int,
                 steering, checkpoint: Path, on_step: Callable[[int], None]):
-        """Run one closed-loop rollout with ``defwam.policy.run_rollout``; returns its ``RolloutRecord``.
+        """Run one closed-loop rollout with ``defwam.rollout.run_rollout``; returns its ``RolloutRecord``.
 
         ``on_step(t)`` is called after every env step (it may raise to cancel the rollout). The run uses the
         full step budget (no early stop) so timelines of one batch line up.
         """
-        from defwam.policy import RolloutConfig, run_rollout
+        from defwam.rollout import RolloutConfig, run_rollout
 
         self._threads()
         env = self._env(task)

@@ -8,7 +8,7 @@ import torch
 
 from defwam.policy.factory import CheckpointInfo
 from defwam.policy.policy import DefWAMPolicy, PolicyConfig, select_indices
-from defwam.policy.rollout import RolloutRecord
+from defwam.rollout import RolloutRecord
 from defwam.policy.steering import SteeringConfig
 from defwam.policy.tasks import Peg, find_peg, get_task, rope_hang_success, validate_goal
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from defwam.policy.policy import DefWAMPolicy, PolicyConfig
-from defwam.policy.rollout import RolloutConfig, RolloutRecord, run_rollout
+from defwam.rollout import RolloutConfig, RolloutRecord, run_rollout
 from defwam.policy.steering import SteeringConfig
 
 from test_policy import DQ, ReachableMotion
@@ -183,7 +183,7 @@ def test_replaying_a_play_episode_through_ik_and_grasp_extraction_reproduces_it(
     along within 2 mm, and the final state far closer to the goal than the start is."""
     from defwam.data import storage
     from defwam.data.generate import DatagenConfig, generate
-    from defwam.eval.harness import TrialSpec, _StartedEnv, prepare_start
+    from defwam.eval.harness import TrialSpec, prepare_start
     from defwam.sim import make_env
 
     root = tmp_path / "data"
@@ -213,7 +213,7 @@ def test_replaying_a_play_episode_through_ik_and_grasp_extraction_reproduces_it(
     def tick(step, o, info):
         pred.t = step + 1
 
-    rec = run_rollout(_StartedEnv(env, obs), pol, spec.goal, task="rope",
+    rec = run_rollout(env, pol, spec.goal, task="rope", start=obs,
                       cfg=RolloutConfig(max_steps=len(rp) - 1, patience=0), callback=tick)
     g_rep = rec["action_grasp"]
     release = int(len(grasp_data) - np.argmax(grasp_data[::-1]))  # first open step after the last close
@@ -250,7 +250,7 @@ def test_batched_rollouts_stop_per_env_and_match_single_runs():
     """run_rollouts on E = 2: env 0's rope lies at its goal (no improvement -> patience stop after 3 steps),
     env 1's rope starts 8 cm in the air above its goal and improves while it falls, so it stops later. Each
     record must equal the single-environment rollout of the same start (the rope simulator is per-env)."""
-    from defwam.policy.rollout import run_rollouts
+    from defwam.rollout import run_rollouts
     from defwam.sim import make_env
 
     one = make_env("rope")
