@@ -145,7 +145,7 @@ def test_rollout_cli_runs_the_tasks_default_goal_preset(tmp_path, capsys, monkey
     """`defwam rollout --task rope --checkpoint static/checkpoints/rope` needs no --goal / --data: the goal is
     the task's first preset fitted to the scene at --seed."""
     from defwam.cli import main
-    from defwam.policy.rollout import RolloutRecord
+    from defwam.rollout import RolloutRecord
 
     monkeypatch.chdir(ROOT)
     out = tmp_path / "rec"

@@ -59,7 +59,7 @@ def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
         "phase_steps": phase_counts,
     }
     if meta.get("task") and not get_task(meta["task"]).correspondence and ids:
-        from defwam.eval.metrics import chamfer
+        from defwam.metrics import chamfer
 
         cd = []
         for e in ids:

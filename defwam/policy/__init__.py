@@ -1,13 +1,13 @@
-"""defwam.policy: the closed-loop DefWAM policy, inference-time steering and rollouts.
+"""defwam.policy: the closed-loop DefWAM policy and inference-time steering (the rollout loop that drives a
+policy in an env and its record: ``defwam.rollout``, which imports this package, never the other way round;
+tasks: goal distance, success, budgets, goal loading: ``defwam.tasks``).
 
 Public API (imports are lazy, so ``defwam --help`` stays fast)::
 
     Policy, PolicyConfig, DefWAMPolicy                    # policy.py: reset(obs, goal) / act(obs)
     Predictor, SteeringConfig, SteeringResult, steer, imagine   # steering.py (paper Sec. III-B)
     collision_flags, nearest_obstacle_distance            # collision.py (point space, margin in metres)
-    RolloutRecord, RolloutConfig, run_rollout             # rollout.py (record: npz + JSON, atomic)
-
-Tasks (goal distance, success, budgets, goal loading) live in ``defwam.tasks``.
+    CheckpointInfo, TaskMismatch, find_checkpoints, from_checkpoint   # factory.py: any method's checkpoint
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ _WHERE = {
     "Predictor": "steering", "SteeringConfig": "steering", "SteeringResult": "steering", "steer": "steering",
     "imagine": "steering",
     "collision_flags": "collision", "nearest_obstacle_distance": "collision",
-    "RolloutRecord": "rollout", "RolloutConfig": "rollout", "run_rollout": "rollout", "final_metrics": "rollout",
+    "CheckpointInfo": "factory", "TaskMismatch": "factory", "find_checkpoints": "factory", "from_checkpoint": "factory",
 }
 __all__ = sorted(_WHERE)
 

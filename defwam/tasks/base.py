@@ -157,7 +157,7 @@ class Task:
 
     def goal_distance(self, scene_points: np.ndarray, goal: np.ndarray) -> float:
         """The task's goal distance (metres) between the full scene state (N_s, 3) and the goal (N_g, 3)."""
-        from defwam.eval import metrics
+        from defwam import metrics
 
         if self.metric == "l2":
             return metrics.per_particle_l2(scene_points, goal)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from defwam.eval import metrics
+from defwam import metrics
 
 __all__ = ["Peg", "find_peg", "rope_hang_success"]
 

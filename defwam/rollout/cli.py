@@ -1,5 +1,7 @@
 """``defwam rollout``: one closed-loop rollout of any method's checkpoint (DefWAM with optional steering,
 DefWAM-grip / -partial, GC-DP3, SculptDiff; loaded through ``defwam.policy.factory``), saved as a RolloutRecord.
+With ``--data`` it is one trial of the evaluation (:func:`defwam.rollout.run_trial`: a held-out start and goal).
+``build`` (env and policy factories from these flags) is shared with ``defwam eval``.
 
 Prints a readable summary; the LAST line is one JSON object (final goal distance, success, steps, timings,
 record path).
@@ -73,7 +75,7 @@ def build(args, task: str):
 
     import torch
 
-    from defwam.policy.factory import load_policy_maker
+    from defwam.policy.factory import from_checkpoint
     from defwam.policy.steering import SteeringConfig
     from defwam.tasks import make_env
 
@@ -81,8 +83,8 @@ def build(args, task: str):
         torch.set_num_threads(int(args.threads))
     if args.execute_steps is not None and args.execute_steps < 1:
         raise ValueError(f"--execute-steps must be >= 1, got {args.execute_steps}")
-    maker, info = load_policy_maker(args.checkpoint, device=args.device)
-    info.check_task(task)
+    loaded = from_checkpoint(args.checkpoint, task=task, device=args.device)  # another task's checkpoint: TaskMismatch
+    maker, info = loaded.policy, loaded.info
     if getattr(args, "steer", False) and info.is_diffusion:
         raise ValueError(f"--steer: {info.label} predicts no scene flow; steering needs a DefWAM checkpoint")
     env_kw = {"device": getattr(args, "sim_device", None) or args.device}
@@ -123,8 +125,7 @@ def run(args) -> int:
 
     import numpy as np
 
-    from defwam.eval.harness import _StartedEnv, prepare_start, trial_specs
-    from defwam.policy.rollout import RolloutConfig, run_rollout
+    from defwam.rollout import RolloutConfig, run_rollout, run_trial, trial_specs
     from defwam.tasks import get_task, load_goal
 
     preset = getattr(args, "goal_preset", None)
@@ -159,10 +160,9 @@ def run(args) -> int:
         if not 0 <= args.episode < len(specs):
             raise ValueError(f"--episode must be in [0, {len(specs)}), got {args.episode}")
         spec = specs[args.episode]
-        obs, mismatch = prepare_start(env, spec)
-        extra.update({"data": str(args.data), "episode_id": spec.episode_id, "start_mismatch": mismatch})
-        rec = run_rollout(_StartedEnv(env, obs), policy, spec.goal, task=args.task, cfg=rcfg, seed=spec.env_seed,
-                          scene_config=spec.scene_config, config=extra)
+        extra.update({"data": str(args.data), "episode_id": spec.episode_id})
+        rec, mismatch = run_trial(env, policy, spec, task=args.task, cfg=rcfg, config=extra)
+        rec.config["start_mismatch"] = mismatch
     out = Path(args.out) if args.out else Path("runs") / f"rollout-{args.task}-{args.seed}"
     rec.save(out)
     s = rec.summary
