@@ -131,13 +131,18 @@ def test_corrective_noise_perturbs_the_executed_path_reproducibly(tmp_path):
     from defwam.data import storage
     from defwam.data.generate import DatagenConfig, generate
 
-    def run(name, noise, seed=4):
+    def run(name, noise, seed=4, offset=0):
         root = tmp_path / name
-        generate(DatagenConfig(task="rope", episodes=1, steps=30, out=str(root), seed=seed, action_noise=noise), progress=False)
+        generate(DatagenConfig(task="rope", episodes=1, steps=30, out=str(root), seed=seed, action_noise=noise,
+                               noise_seed_offset=offset), progress=False)
         return np.asarray(storage.open_episode(root, 0)["robot_points"][:])
 
     clean, noisy, again = run("a", 0.0), run("b", 0.01), run("c", 0.01)
     assert np.array_equal(noisy, again)
+    # another noise stream: another noisy variant of the same episode (bench/learn.py --noise-variants)
+    variant = run("d", 0.01, offset=1000)
+    assert not np.array_equal(variant, noisy) and np.array_equal(variant[0], clean[0])
+    assert 0.002 < np.linalg.norm(variant - clean, axis=-1).mean() < 0.03
     dev = np.linalg.norm(noisy - clean, axis=-1).mean(-1)
     assert dev[0] == 0 and 0.002 < dev[1:].mean() < 0.03, dev
     with pytest.raises(ValueError):
@@ -181,6 +186,76 @@ def test_policy_keeps_one_mode_across_replans(select):
         modes.append(int(info["plan"]["mode"][0]))
     assert modes[0] == 0
     assert modes == ([0, 0, 0, 0] if select == "consistent" else [0, 1, 0, 1])
+
+
+class _CriticModes(_TwoModes):
+    """Mode 0 (p = 0.62) leaves the scene where it is; mode 1 (p = 0.38) carries it 3 cm along +y."""
+
+    def predict_modes(self, rh, sh, goal):
+        out = super().predict_modes(rh, sh, goal)
+        B, S = sh.shape[0], sh.shape[2]
+        out["mode_logits"] = torch.tensor([[0.5, 0.0]]).expand(B, 2)
+        out["scene_flow"][:, 1] = torch.linspace(0.0075, 0.03, 4).view(1, 4, 1, 1) * torch.tensor([0.0, 1.0, 0.0])
+        return out
+
+
+@pytest.mark.parametrize("margin", [None, 0.005, 0.05])
+def test_mode_switch_margin_lets_the_world_model_pick_the_mode_that_reaches_the_goal(margin):
+    from defwam.policy.policy import DefWAMPolicy, PolicyConfig
+    from defwam.robot import RobotConfig, RobotModel
+    from defwam.sim.types import Observation
+
+    robot = RobotModel(RobotConfig(kind="gripper"))
+    q = robot.home_q[None]
+    scene = np.random.default_rng(0).uniform([0.45, -0.05, 0.0], [0.55, 0.05, 0.02], (1, 8, 3)).astype(np.float32)
+    obs = Observation(robot_points=robot.fk_points(q).numpy(), scene_points=scene,
+                      visible=np.ones((1, 8), bool), obstacle_points=np.zeros((1, 0, 3), np.float32),
+                      joints=q.numpy(), grasp=np.zeros(1, bool), held=np.zeros((1, 8), bool),
+                      particle_vel=np.zeros((1, 8, 3), np.float32), t=0)
+    pol = DefWAMPolicy(_CriticModes(), robot, PolicyConfig(execute_steps=1, mode_switch_margin=margin))
+    pol.reset(obs, scene[0] + np.float32([0.0, 0.03, 0.0]))  # the goal: the scene moved 3 cm along +y
+    _, info = pol.act(obs)
+    plan = info["plan"]
+    # None: the likelier mode; 5 mm: mode 1 is predicted ~3 cm closer to the goal, so it wins; 5 cm: too little
+    assert int(plan["mode"][0]) == (1 if margin == 0.005 else 0)
+    if margin is not None:
+        pd = plan["mode_pred_distance"][0]
+        assert pd[1] < 0.005 < 0.02 < pd[0], pd
+    with pytest.raises(ValueError):
+        PolicyConfig(mode_switch_margin=-0.01)
+
+
+def test_finetune_mode_head_trains_only_the_classifier():
+    """The classifier-only stage: every weight but ``mode_head``'s stays; the classifier learns which
+    hypothesis wins (here: the sign of the motion, told apart by nothing but a shifted goal)."""
+    from defwam.train import finetune_mode_head
+
+    torch.manual_seed(0)
+    m = DefWAM(DefWAMConfig(preset="tiny", horizon=4, head="wta", num_modes=2, drop_path=0.0, shuffle_orders=False,
+                            global_context=True))
+    rng = np.random.default_rng(0)
+    items = []
+    for sign in (-1.0, 1.0):
+        b = _toy_batch(1, rng, [sign])
+        b["goal"] = b["goal"] + torch.tensor([0.05 * sign, 0.0, 0.0])  # the goal says which way
+        items.append({k: v[0] for k, v in b.items()})
+    data = items * 8
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)  # hypotheses first: joint WTA training
+    for _ in range(60):
+        batch = {k: torch.stack([it[k] for it in data[:8]]) for k in data[0]}
+        loss, _ = m.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    out = finetune_mode_head(m, data, steps=60, batch_size=8, lr=1e-2, seed=0)
+    after = m.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("mode_head.") for k in changed), changed
+    assert out["mode_acc"] == 1.0 and not m.training
+    assert all(p.requires_grad for p in m.parameters())  # restored
+    with pytest.raises(ValueError):
+        finetune_mode_head(DefWAM(DefWAMConfig(preset="tiny", horizon=4)), data, steps=1)
 
 
 def test_overfit_one_episode_then_grasp_in_closed_loop(tmp_path):

@@ -73,6 +73,9 @@ class PolicyConfig:
     mode_select: multimodal predictors: "consistent" (continue the previous plan) or "likely" (always the
         most likely mode).
     mode_min_prob: modes less likely than this are never chosen by "consistent" (the most likely always can).
+    mode_switch_margin: the world model as critic of its own hypotheses (metres; None = off): after the
+        ``mode_select`` rule has chosen, an allowed mode (probability >= ``mode_min_prob``) whose predicted
+        scene at the plan's end is closer to the goal (Chamfer) by more than this replaces it.
     min_robot_z: table constraint of the action extraction: each plan step's IK targets are lifted as a
         whole so that no robot point lies below this height (metres; the table is z = 0). A predicted motion
         into the table cannot be executed by a real arm either; None = off.
@@ -89,6 +92,7 @@ class PolicyConfig:
     grasp_change_eps: float = 0.005
     mode_select: str = "consistent"
     mode_min_prob: float = 0.3
+    mode_switch_margin: float | None = None
     min_robot_z: float | None = 0.0
 
     def __post_init__(self):
@@ -112,6 +116,8 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.min_robot_z must be None or in (-1, 1) m, got {self.min_robot_z!r}")
         if not (0.0 <= float(self.mode_min_prob) <= 1.0):
             raise ValueError(f"PolicyConfig.mode_min_prob must be in [0, 1], got {self.mode_min_prob!r}")
+        if self.mode_switch_margin is not None and not (0.0 <= float(self.mode_switch_margin) < 1.0):
+            raise ValueError(f"PolicyConfig.mode_switch_margin must be None or in [0, 1) m, got {self.mode_switch_margin!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -376,9 +382,22 @@ class DefWAMPolicy:
                 cost = (new - old[:, None]).norm(dim=-1).mean(dim=(2, 3))  # (E, K) metres
                 allowed = (prob >= float(self.cfg.mode_min_prob)) | (torch.arange(K, device=rf.device)[None] == mode[:, None])
                 mode = cost.masked_fill(~allowed, float("inf")).argmin(dim=1)
+        info = {}
+        if self.cfg.mode_switch_margin is not None:
+            # predicted scene at the plan's end per mode -> symmetric Chamfer to the goal (E, K)
+            end = scene_hist[:, 1][:, None] + sf[:, :, -1]  # (E, K, S, 3)
+            g = self._goal_model[:, None].expand(-1, K, -1, -1)
+            dd = torch.cdist(end.reshape(E * K, *end.shape[2:]).float(), g.reshape(E * K, *g.shape[2:]).float())
+            pd = 0.5 * (dd.min(dim=2).values.mean(dim=1) + dd.min(dim=1).values.mean(dim=1)).view(E, K)
+            allowed = (prob >= float(self.cfg.mode_min_prob)) | (torch.arange(K, device=rf.device)[None] == mode[:, None])
+            best = pd.masked_fill(~allowed, float("inf")).argmin(dim=1)
+            ar = torch.arange(E, device=rf.device)
+            switch = pd[ar, best] < pd[ar, mode] - float(self.cfg.mode_switch_margin)
+            mode = torch.where(switch, best, mode)
+            info["mode_pred_distance"] = pd.cpu().numpy().astype(np.float32)
         self._mode = mode
         ar = torch.arange(E, device=rf.device)
-        info = {"mode": mode.cpu().numpy().astype(np.int64), "mode_prob": prob.cpu().numpy().astype(np.float32)}
+        info.update({"mode": mode.cpu().numpy().astype(np.int64), "mode_prob": prob.cpu().numpy().astype(np.float32)})
         return rf[ar, mode], sf[ar, mode], info
 
     def act(self, observation):
