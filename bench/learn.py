@@ -115,7 +115,8 @@ def closed_loop(model, data: Path, args) -> dict:
     E = len(specs)
     env = make_env("rope", num_envs=E, robot_num_points=args.robot_points)
     pol = DefWAMPolicy(model, env.robot, PolicyConfig(execute_steps=args.execute_steps, seed=args.seed, min_robot_z=args.min_robot_z,
-                                                     mode_select=args.mode_select, mode_min_prob=args.mode_min_prob))
+                                                     mode_select=args.mode_select, mode_min_prob=args.mode_min_prob,
+                                                     mode_switch_margin=args.mode_switch_margin))
     sc = {"particles": np.stack([s.start_scene_points for s in specs]).astype(np.float64),
           "q": np.stack([s.start_joints for s in specs]).astype(np.float64)}
     t0 = time.perf_counter()
@@ -209,6 +210,8 @@ def main() -> int:
     ap.add_argument("--min-robot-z", type=float, default=0.0, help="policy table constraint (m)")
     ap.add_argument("--mode-select", default="consistent", choices=["consistent", "likely"])
     ap.add_argument("--mode-min-prob", type=float, default=0.3)
+    ap.add_argument("--mode-switch-margin", type=float, default=None,
+                    help="policy: switch to an allowed mode predicted closer to the goal by this many metres")
     ap.add_argument("--patience", type=int, default=40)
     ap.add_argument("--probe-samples", type=int, default=96)
     ap.add_argument("--seed", type=int, default=0)
