@@ -361,8 +361,10 @@ def plot_curves(csv_path, png_path) -> None:
     """PNG of train loss (every logged step) and validation loss from ``log.csv``."""
     import csv
 
-    import matplotlib
-
+    try:
+        import matplotlib
+    except ImportError:  # a bare GPU image: the CSV log has the same numbers
+        return
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
