@@ -1,8 +1,8 @@
 """Drawing a session into a viser scene: table, workspace, robot meshes, particles, obstacles, goal, futures.
 
 :class:`SceneView` is used by the interactive UI (one per browser client, on ``client.scene``) and by the
-headless screenshot renderer, so both draw exactly the same picture. Colours (RGB uint8) are fixed so a
-screenshot can be checked for them:
+headless screenshot renderer, so both draw exactly the same picture. Colours (RGB uint8) are the palette of
+:mod:`defwam.viz` (shared with ``defwam sim --record`` recordings), fixed so a screenshot can be checked for them:
 
 - goal: magenta :data:`GOAL_RGB`; current rope: blue; current sand: tan
 - imagined futures: pale lilac (translucent look: small, light points); colliding imagined points (robot or
@@ -21,18 +21,10 @@ import threading
 
 import numpy as np
 
-GOAL_RGB = (230, 30, 200)
-ROPE_RGB = (40, 110, 230)
-SAND_RGB = (200, 160, 90)
-FUTURE_RGB = (196, 178, 226)
-COLLIDE_RGB = (235, 30, 30)
-CHOSEN_RGB = (20, 190, 60)
-OBSTACLE_RGB = (110, 120, 135)
-ROBOT_RGB = (205, 208, 215)
-START_RGB = (125, 125, 135)
-FINAL_RGB = (245, 140, 20)
-COMPARE_RGB = (0, 150, 150)
-GHOST_OPACITY = 0.35
+from defwam import viz
+from defwam.viz import (CHOSEN_RGB, COLLIDE_RGB, COMPARE_RGB, FINAL_RGB, FUTURE_RGB, GHOST_OPACITY, GOAL_RGB,
+                        OBSTACLE_POINT_SIZE, OBSTACLE_POINTS_RGB, OBSTACLE_RGB, ROBOT_POINT_SIZE, ROBOT_RGB, ROPE_RGB,
+                        SAND_RGB, START_RGB)
 
 NEAR_DEFAULT = 0.01
 """viser's default near clipping plane (metres)."""
@@ -156,10 +148,6 @@ class RobotPoser:
         return {k: v[0].double().cpu().numpy() for k, v in P.items()}
 
 
-def _colors(n: int, rgb) -> np.ndarray:
-    return np.tile(np.asarray(rgb, dtype=np.uint8), (n, 1))
-
-
 class SceneView:
     """Everything of one session drawn under ``root`` in a viser ``SceneApi`` (server or client scene).
 
@@ -207,7 +195,7 @@ class SceneView:
         points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
         col = np.asarray(colors, dtype=np.uint8)
         if col.ndim == 1:
-            col = _colors(len(points), col)
+            col = viz.colors(len(points), col)
         self._want_visible[key] = bool(visible)
         visible = bool(visible) and self.layers.get(layer_of(key), True)
         h = self._nodes.get(key)
@@ -218,7 +206,7 @@ class SceneView:
             return h
         if h is not None:
             h.remove()
-        h = self.scene.add_point_cloud(self._n(key), points, col, point_size=size, point_shape=shape, visible=visible)
+        h = viz.add_points(self.scene, self._n(key), points, col, size, shape=shape, visible=visible)
         h._n, h._size = len(points), size
         self._nodes[key] = h
         return h
@@ -239,39 +227,17 @@ class SceneView:
     def setup(self, task: str, obstacles: list[dict], workspace: np.ndarray, particle_radius: float) -> None:
         """Table grid, workspace outline, obstacles (re)drawn for ``task``."""
         self.task = task
-        self.particle_size = float(max(2.2 * particle_radius, 0.006))
+        self.particle_size = viz.particle_size(particle_radius)
         if "grid" not in self._nodes:
-            self._track("grid", self.scene.add_grid(self._n("table"), width=1.6, height=1.6, cell_size=0.1,
-                                                    section_size=0.5, position=(0.4, 0.0, 0.0), plane="xy"))
-        lo, hi = np.asarray(workspace[0]), np.asarray(workspace[1])
-        c = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
-        segs = np.array([[[*c[i], 0.0005], [*c[(i + 1) % 4], 0.0005]] for i in range(4)], dtype=np.float32)
+            self._track("grid", viz.add_table(self.scene, self._n("table")))
         self._remove("workspace")
-        self._track("workspace", self.scene.add_line_segments(self._n("workspace"), segs, colors=(150, 150, 150), thickness=2.0,
-                                                              thickness_units="screen"))
+        self._track("workspace", viz.add_workspace(self.scene, self._n("workspace"), workspace))
         for k in [k for k in self._nodes if k.startswith("obstacle/")]:
             self._remove(k)
         for i, o in enumerate(obstacles or []):
-            self._add_obstacle(i, o)
-
-    def _add_obstacle(self, i: int, o: dict) -> None:
-        kind = o.get("type") or o.get("kind")
-        pos = tuple(float(v) for v in o.get("position", (0, 0, 0)))
-        wxyz = tuple(float(v) for v in o.get("quat_wxyz", (1, 0, 0, 0)))
-        key = f"obstacle/{i}"
-        name = self._n(key)
-        if kind == "box":
-            he = np.asarray(o["half_extents"], dtype=np.float64)
-            h = self.scene.add_box(name, color=OBSTACLE_RGB, dimensions=tuple(2 * he), position=pos, wxyz=wxyz)
-        elif kind in ("cylinder", "capsule"):
-            r, hl = float(o["radius"]), float(o["half_length"])
-            h = self.scene.add_cylinder(name, radius=r, height=max(2 * hl, 1e-4), color=OBSTACLE_RGB, position=pos, wxyz=wxyz)
-            if kind == "capsule":
-                for s, sign in (("a", 1), ("b", -1)):
-                    self.scene.add_icosphere(f"{name}/cap_{s}", radius=r, color=OBSTACLE_RGB, position=(0.0, 0.0, sign * hl))
-        else:
-            return
-        self._track(key, h)
+            h = viz.add_obstacle(self.scene, self._n(f"obstacle/{i}"), o)
+            if h is not None:
+                self._track(f"obstacle/{i}", h)
 
     # --- dynamic parts ---------------------------------------------------------------------------------
     def show_robot(self, kind: str, joints: np.ndarray | None, points: np.ndarray | None = None) -> None:
@@ -299,7 +265,7 @@ class SceneView:
             except Exception:  # fall back to points if meshes / FK are unavailable
                 self.robot_meshes = False
         if points is not None:
-            self._points("robot_points", points, ROBOT_RGB, 0.006)
+            self._points("robot_points", points, ROBOT_RGB, ROBOT_POINT_SIZE)
 
     def show_particles(self, points: np.ndarray) -> None:
         rgb = SAND_RGB if self.task == "granular" else ROPE_RGB
@@ -315,7 +281,7 @@ class SceneView:
         if points is None or len(points) == 0:
             self._remove("obstacle_points")
             return
-        self._points("obstacle_points", points, (60, 60, 70), 0.004, visible=visible)
+        self._points("obstacle_points", points, OBSTACLE_POINTS_RGB, OBSTACLE_POINT_SIZE, visible=visible)
 
     def show_futures(self, scene_futures: np.ndarray | None, collide: np.ndarray | None = None, chosen: int = 0,
                      robot_futures: np.ndarray | None = None, only_chosen: bool = False, *,
@@ -346,7 +312,7 @@ class SceneView:
         want = set()
         for k in shown:
             is_c = k == chosen
-            col = _colors(N, CHOSEN_RGB if is_c else FUTURE_RGB)
+            col = viz.colors(N, CHOSEN_RGB if is_c else FUTURE_RGB)
             col[np.asarray(collide[k], bool)] = COLLIDE_RGB
             size = self.particle_size * (0.85 if is_c else 0.6)
             key = f"future/scene_{k}"
@@ -364,7 +330,7 @@ class SceneView:
                     col = COLLIDE_RGB
                 elif robot_points == "all" or (robot_points == "chosen" and (is_c or rcol[k].any() or isolate is not None)):
                     pts = robot_futures[k]
-                    col = _colors(R, CHOSEN_RGB if is_c else FUTURE_RGB)
+                    col = viz.colors(R, CHOSEN_RGB if is_c else FUTURE_RGB)
                     col[rcol[k]] = COLLIDE_RGB
                     if rcol[k].any():  # the colliding points again, larger, so they are not lost in the cloud
                         key = f"future/robot_hit_{k}"

@@ -1,8 +1,9 @@
 """Recordings of simulated episodes: a viser scene recording (.viser) and matplotlib snapshots (PNG).
 
-``write_viser(path, env, observations)`` lays out per-frame point clouds under ``/frames/t``, one visible at
-a time through the serializer's timeline (``insert_sleep`` at 10 Hz), plus static obstacles, so the file
-plays back in viser's standalone client (``viser-client`` / the embedded HTML player).
+``write_viser(path, env, observations)`` draws the scene and robot point clouds and updates them in place
+along the serializer's timeline (``insert_sleep`` at 10 Hz), plus the table, workspace and obstacles, so the
+file plays back in viser's standalone client (``viser-client`` / the embedded HTML player). Both draw with
+:mod:`defwam.viz`: the inspector's palette, table and obstacle shapes.
 """
 
 from __future__ import annotations
@@ -11,38 +12,42 @@ from pathlib import Path
 
 import numpy as np
 
-ROBOT_RGB = (60, 110, 220)
-FINGER_RGB = (230, 140, 30)
-ROPE_RGB = (200, 40, 40)
-HELD_RGB = (250, 220, 40)
-SAND_RGB = (200, 170, 100)
-HIDDEN_RGB = (150, 150, 150)
-OBSTACLE_RGB = (90, 160, 90)
+from defwam import viz
+
+
+def _material(env) -> str:
+    """The deformable material of ``env``'s task (``defwam.viz.MATERIALS``)."""
+    return "sand" if env.task == "granular" else "rope"
 
 
 def _scene_colors(env, obs, e: int) -> np.ndarray:
-    Ns = obs.scene_points.shape[1]
-    base = SAND_RGB if env.task == "granular" else ROPE_RGB
-    col = np.tile(np.array(base, np.uint8), (Ns, 1))
-    if env.task == "granular":
+    """Particle colours of env ``e`` (held beads yellow, unseen particles grey, sand shaded by height)."""
+    material = _material(env)
+    hidden = ~obs.visible[e] if env.camera is not None else None
+    col = viz.particle_colors(obs.scene_points.shape[1], material, held=obs.held[e], hidden=hidden)
+    if material == "sand":
         z = obs.scene_points[e, :, 2]
         shade = np.clip(0.35 + 12.0 * z, 0.35, 1.0)
         col = (col.astype(np.float32) * shade[:, None]).astype(np.uint8)
-    col[obs.held[e]] = HELD_RGB
-    if env.camera is not None:
-        col[~obs.visible[e]] = HIDDEN_RGB
     return col
+
+
+def _finger_mask(env) -> np.ndarray:
+    return env.robot.finger_mask.numpy() if env.is_gripper else np.zeros(env.num_robot_points, bool)
 
 
 def write_viser(path: str | Path, env, observations: list, env_index: int = 0, fps: float = 10.0) -> Path:
     """Write a viser recording of one environment's episode (observations from reset + every step).
 
     One point cloud for the scene and one for the robot, updated in place every 1 / fps seconds of the
-    recording's timeline; obstacles (and the tray) as meshes; the table as a grid at z = 0."""
+    recording's timeline; obstacles (and the tray) as shapes; the table as a grid at z = 0 with the
+    workspace outlined (``defwam.viz``: the inspector's table, obstacles and colours)."""
     import contextlib
     import io
 
     import viser
+
+    from defwam.sim import WORKSPACE
 
     path = Path(path)
     e = env_index
@@ -53,19 +58,19 @@ def write_viser(path: str | Path, env, observations: list, env_index: int = 0, f
         scene.set_up_direction("+z")
         server.initial_camera.position = (1.15, 0.55, 0.55)
         server.initial_camera.look_at = (0.5, 0.0, 0.06)
-        scene.add_grid("/table", width=1.0, height=1.0, cell_size=0.05, position=(0.5, 0.0, 0.0))
+        viz.add_table(scene, "/table")
+        viz.add_workspace(scene, "/workspace", np.asarray(WORKSPACE, dtype=np.float64).T)
         for k, o in enumerate(env.obstacles[e]):
-            _add_obstacle(scene, f"/obstacles/{k}_{o.name or o.kind}", o)
+            viz.add_obstacle(scene, f"/obstacles/{k}_{o.name or o.kind}", o.to_dict())
         ser = server.get_scene_serializer()
-        fmask = env.robot.finger_mask.numpy() if env.is_gripper else np.zeros(env.num_robot_points, bool)
-        rcol = np.tile(np.array(ROBOT_RGB, np.uint8), (env.num_robot_points, 1))
-        rcol[fmask] = FINGER_RGB
-        psize = 2 * env.scene_point_radius
+        rcol = viz.robot_point_colors(env.num_robot_points, _finger_mask(env))
         o0 = observations[0]
-        scene_pc = scene.add_point_cloud("/scene", o0.scene_points[e], _scene_colors(env, o0, e), point_size=psize, point_shape="circle")
-        robot_pc = scene.add_point_cloud("/robot", o0.robot_points[e], rcol, point_size=0.006, point_shape="circle")
+        scene_pc = viz.add_points(scene, "/scene", o0.scene_points[e], _scene_colors(env, o0, e),
+                                  viz.particle_size(env.scene_point_radius))
+        robot_pc = viz.add_points(scene, "/robot", o0.robot_points[e], rcol, viz.ROBOT_POINT_SIZE)
         if o0.obstacle_points.shape[1]:
-            scene.add_point_cloud("/obstacle_points", o0.obstacle_points[e], np.array(OBSTACLE_RGB, np.uint8), point_size=0.003, point_shape="circle", visible=False)
+            viz.add_points(scene, "/obstacle_points", o0.obstacle_points[e], viz.OBSTACLE_POINTS_RGB,
+                           viz.OBSTACLE_POINT_SIZE, visible=False)
         for obs in observations[1:]:
             ser.insert_sleep(1.0 / fps)
             scene_pc.points = obs.scene_points[e]
@@ -89,34 +94,10 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _accepts_verbose() -> bool:
-    import inspect
-
-    import viser
-
-    return "verbose" in inspect.signature(viser.ViserServer.__init__).parameters
-
-
-def _add_obstacle(scene, name: str, o) -> None:
-    import trimesh
-
-    if o.kind == "box":
-        mesh = trimesh.creation.box(extents=2 * o.size)
-    elif o.kind == "cylinder":
-        mesh = trimesh.creation.cylinder(radius=o.size[0], height=2 * o.size[1], sections=32)
-    else:
-        mesh = trimesh.creation.capsule(radius=o.size[0], height=2 * o.size[1], count=[16, 16])
-    T = np.eye(4)
-    T[:3, :3] = o.rotation
-    T[:3, 3] = o.position
-    mesh.apply_transform(T)
-    scene.add_mesh_simple(name, np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32), color=OBSTACLE_RGB, opacity=0.6 if o.name.startswith("tray") else 1.0)
-
-
 def snapshot_png(path: str | Path, env, observations: list, frames: list[int], env_index: int = 0, title: str = "",
                  elev: float = 28.0, azim: float = -60.0, zoom_to_scene: bool = True) -> Path:
-    """matplotlib 3D panels of selected frames (robot blue / fingers orange, rope red / held yellow, sand
-    shaded by height, hidden particles grey, obstacle points green)."""
+    """matplotlib 3D panels of selected frames in the :mod:`defwam.viz` palette (robot light grey / fingers
+    dark slate, rope blue / held yellow, hidden particles grey, obstacle points near black); sand as top views."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -125,25 +106,25 @@ def snapshot_png(path: str | Path, env, observations: list, frames: list[int], e
     e = env_index
     n = len(frames)
     fig = plt.figure(figsize=(3.2 * n, 3.4), dpi=90)
-    fmask = env.robot.finger_mask.numpy() if env.is_gripper else np.zeros(env.num_robot_points, bool)
+    fmask = _finger_mask(env)
     allp = np.concatenate([observations[f].scene_points[e] for f in frames])
     lo, hi = allp.min(0) - 0.05, allp.max(0) + 0.05
     span = float(max(hi[0] - lo[0], hi[1] - lo[1], 0.25))
     cx, cy = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
-    if env.task == "granular":
+    if _material(env) == "sand":
         return _sand_panels(fig, path, env, observations, frames, e, title)
     for i, f in enumerate(frames):
         obs = observations[f]
         ax = fig.add_subplot(1, n, i + 1, projection="3d")
         sp = obs.scene_points[e]
         col = _scene_colors(env, obs, e) / 255.0
-        ax.scatter(sp[:, 0], sp[:, 1], sp[:, 2], c=col, s=3 if env.task == "granular" else 6, depthshade=False)
+        ax.scatter(sp[:, 0], sp[:, 1], sp[:, 2], c=col, s=6, depthshade=False)
         rp = obs.robot_points[e]
-        ax.scatter(rp[~fmask, 0], rp[~fmask, 1], rp[~fmask, 2], c=[np.array(ROBOT_RGB) / 255], s=1, depthshade=False)
-        ax.scatter(rp[fmask, 0], rp[fmask, 1], rp[fmask, 2], c=[np.array(FINGER_RGB) / 255], s=2, depthshade=False)
+        ax.scatter(rp[~fmask, 0], rp[~fmask, 1], rp[~fmask, 2], c=[np.array(viz.ROBOT_RGB) / 255], s=1, depthshade=False)
+        ax.scatter(rp[fmask, 0], rp[fmask, 1], rp[fmask, 2], c=[np.array(viz.FINGER_RGB) / 255], s=2, depthshade=False)
         if obs.obstacle_points.shape[1]:
             op = obs.obstacle_points[e]
-            ax.scatter(op[:, 0], op[:, 1], op[:, 2], c=[np.array(OBSTACLE_RGB) / 255], s=1, depthshade=False)
+            ax.scatter(op[:, 0], op[:, 1], op[:, 2], c=[np.array(viz.OBSTACLE_POINTS_RGB) / 255], s=1, depthshade=False)
         if zoom_to_scene:
             ax.set_xlim(cx - span / 2, cx + span / 2)
             ax.set_ylim(cy - span / 2, cy + span / 2)
@@ -162,7 +143,7 @@ def snapshot_png(path: str | Path, env, observations: list, frames: list[int], e
 
 
 def _sand_panels(fig, path, env, observations, frames, e, title):
-    """Top views of the sand coloured by particle height (viridis, 0..6 cm), paddle points in red."""
+    """Top views of the sand coloured by particle height (viridis, 0..6 cm), low paddle points in the robot colour."""
     import matplotlib.pyplot as plt
 
     (x0, x1), (y0, y1), _ = env.cfg.granular.tray_bounds
@@ -175,7 +156,7 @@ def _sand_panels(fig, path, env, observations, frames, e, title):
         sc = ax.scatter(sp[order, 0], sp[order, 1], c=sp[order, 2], cmap="viridis", vmin=0.0, vmax=0.06, s=4)
         rp = obs.robot_points[e]
         low = rp[:, 2] < 0.12
-        ax.scatter(rp[low, 0], rp[low, 1], c="red", s=2)
+        ax.scatter(rp[low, 0], rp[low, 1], c=[np.array(viz.ROBOT_RGB) / 255], s=2)
         ax.set_xlim(x0 - 0.01, x1 + 0.01)
         ax.set_ylim(y0 - 0.01, y1 + 0.01)
         ax.set_aspect("equal")
