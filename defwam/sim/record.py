@@ -143,7 +143,8 @@ def snapshot_png(path: str | Path, env, observations: list, frames: list[int], e
 
 
 def _sand_panels(fig, path, env, observations, frames, e, title):
-    """Top views of the sand coloured by particle height (viridis, 0..6 cm), low paddle points in the robot colour."""
+    """Top views of the sand coloured by particle height (viridis, 0..6 cm), the paddle's low points
+    (its blade) dark slate, like gripper fingers."""
     import matplotlib.pyplot as plt
 
     (x0, x1), (y0, y1), _ = env.cfg.granular.tray_bounds
@@ -156,7 +157,7 @@ def _sand_panels(fig, path, env, observations, frames, e, title):
         sc = ax.scatter(sp[order, 0], sp[order, 1], c=sp[order, 2], cmap="viridis", vmin=0.0, vmax=0.06, s=4)
         rp = obs.robot_points[e]
         low = rp[:, 2] < 0.12
-        ax.scatter(rp[low, 0], rp[low, 1], c=[np.array(viz.ROBOT_RGB) / 255], s=2)
+        ax.scatter(rp[low, 0], rp[low, 1], c=[np.array(viz.FINGER_RGB) / 255], s=2)
         ax.set_xlim(x0 - 0.01, x1 + 0.01)
         ax.set_ylim(y0 - 0.01, y1 + 0.01)
         ax.set_aspect("equal")
