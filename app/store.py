@@ -29,10 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
+from defwam.io import FILE_MODE, atomic_write_bytes, atomic_write_json, fsync_dir
+
 #: Valid session / rollout / screenshot ids: lowercase letters, digits, ``-`` and ``_``, 1-64 chars,
 #: starting with a letter or digit.
 ID_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
-FILE_MODE, DIR_MODE = 0o644, 0o755  # plain files a user can open (mkstemp / mkdtemp default to 0600 / 0700)
+DIR_MODE = 0o755  # mkdtemp makes 0700; FILE_MODE (0644, defwam.io) for the files in it
 
 
 def _open_up(d: Path) -> None:
@@ -66,43 +68,6 @@ def new_id(prefix: str = "") -> str:
     return f"{prefix}{uuid.uuid4().hex[:12]}"
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same dir, fsync, rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_dir(path.parent)
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n").encode())
-
-
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     buf = io.BytesIO()
     np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})
@@ -116,20 +81,6 @@ def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def read_npz(path: Path) -> dict[str, np.ndarray]:
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.bool_,)):
-        return bool(o)
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def copy_meta(meta: dict) -> dict:
@@ -194,7 +145,7 @@ class SessionStore:
             except BaseException:
                 shutil.rmtree(tmp, ignore_errors=True)
                 raise
-            _fsync_dir(self.root)
+            fsync_dir(self.root)
         return sid
 
     def _session_dirs(self) -> list[Path]:
@@ -318,7 +269,7 @@ class SessionStore:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        _fsync_dir(final.parent)
+        fsync_dir(final.parent)
         summary = dict(summary, id=rid)
 
         def add(m):
@@ -384,7 +335,7 @@ class JobStore:
             buf = io.BytesIO()
             np.save(buf, np.asarray(goal, dtype=np.float32), allow_pickle=False)
             atomic_write_bytes(self._path(jid, ".goal.npy"), buf.getvalue())
-        atomic_write_bytes(self._path(jid, ".json"), json.dumps(record, default=_json_default).encode())
+        atomic_write_json(self._path(jid, ".json"), record)
 
     def goal(self, jid: str) -> np.ndarray | None:
         """The job's goal points, or None when the file is gone / unreadable."""

@@ -38,7 +38,8 @@ def save_baseline_checkpoint(path_dir, model, extra: dict | None = None, raw_sta
     raw_state: training weights to resume from (when ``model`` holds EMA weights); optimizer: torch optimizer.
     """
     from defwam import code_version
-    from defwam.model.checkpoint import _json_default, optimizer_state_to_tensors
+    from defwam.io import json_dumps, publish_dir
+    from defwam.model.checkpoint import optimizer_state_to_tensors
 
     path = Path(path_dir)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -62,9 +63,7 @@ def save_baseline_checkpoint(path_dir, model, extra: dict | None = None, raw_sta
             tensors.update({f"opt.{k}": v for k, v in ot.items()})
             (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))
         save_file(tensors, str(tmp / "train_state.safetensors"))
-    (tmp / "config.json").write_text(json.dumps(info, indent=2, default=_json_default))
-    from defwam.model.checkpoint import publish_dir
-
+    (tmp / "config.json").write_text(json_dumps(info))
     return publish_dir(tmp, path)
 
 

@@ -197,7 +197,8 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     from defwam.eval import plots
     from defwam.eval.harness import EvalConfig, run_eval, trial_specs
     from defwam.policy.factory import load_policy_maker
-    from defwam.policy.rollout import RolloutConfig, atomic_write_bytes, atomic_write_json
+    from defwam.io import atomic_write_json, atomic_write_text
+    from defwam.policy.rollout import RolloutConfig
     from defwam.policy.steering import SteeringConfig
     from defwam.sim import make_env
 
@@ -277,7 +278,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     md = comparison_markdown(cfg.task, results)
     if warnings:
         md += "\n" + "\n".join(f"- note: {w}" for w in warnings) + "\n"
-    atomic_write_bytes(out / "compare.md", lambda f: f.write(md.encode()))
+    atomic_write_text(out / "compare.md", md)
     keys = ["init_l2", "final_l2", "init_chamfer", "chamfer", "chamfer_sum", "emd", "hausdorff", "hausdorff_sum", "iou",
             "steps", "policy_step_ms"]
     header = ["label", "method", "checkpoint", "trials", "held_out_pairs", "success_rate", "l2_ratio"] + \
@@ -294,7 +295,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
                 v = s.get(k, {}).get(st) if isinstance(s.get(k), dict) else None
                 row[f"{k}_{st}"] = "" if v is None else f"{v:.6g}"
         w.writerow(row)
-    atomic_write_bytes(out / "compare.csv", lambda f: f.write(buf.getvalue().encode()))
+    atomic_write_text(out / "compare.csv", buf.getvalue())
     first_rows = next(iter(rows_by.values()))
 
     def tick(label):  # long labels wrap at " (" so box-plot ticks do not overlap
@@ -311,7 +312,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
                        title=f"granular: Chamfer, {cfg.trials} trials per method")
     report = {"config": cfg.to_dict(), "methods": results, "warnings": warnings, "same_pairs_and_seeds": same,
               "wall_s": time.perf_counter() - t_all}
-    atomic_write_json(out / "compare.json", report)
+    atomic_write_json(out / "compare.json", report, sort_keys=True, strict=True)
     return report
 
 

@@ -46,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from defwam.io import atomic_write_json
+
 EPISODE_RE = re.compile(r"^ep_(\d{6})$")
 TMP_RE = re.compile(r"^ep_\d{6}\.tmp-\d+$")
 META_NAME = "meta.json"
@@ -323,12 +325,7 @@ def write_meta(root: str | os.PathLike, meta: dict[str, Any]) -> Path:
     """Write ``meta.json`` atomically (tmp file + rename)."""
     root = Path(root)
     path = root / META_NAME
-    tmp = root / f"{META_NAME}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(meta, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_json(path, meta, sort_keys=True)
 
 
 def read_meta(root: str | os.PathLike) -> dict[str, Any]:

@@ -72,9 +72,9 @@ def run(args) -> int:
     if info.method != "defwam" or args.steer:  # the harness titles its results.md "DefWAM"
         from pathlib import Path
 
-        from defwam.policy.rollout import atomic_write_bytes
+        from defwam.io import atomic_write_text
 
-        atomic_write_bytes(Path(args.out) / "results.md", lambda f: f.write(md.encode()))
+        atomic_write_text(Path(args.out) / "results.md", md)
     print(md)
     print(f"outputs in {args.out}: results.md, trials.csv, summary.json, plots")
     last = {k: v for k, v in summary.items() if k != "config"}

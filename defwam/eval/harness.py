@@ -360,19 +360,16 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
             finish(i, chunk[j], pseed, recs[j], float(mism[j]), wall)
     bar.close()
 
-    from defwam.policy.rollout import atomic_write_bytes, atomic_write_json
+    import io
 
-    def write_csv(f):
-        import io
+    from defwam.io import atomic_write_json, atomic_write_text
 
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-        f.write(buf.getvalue().encode())
-
-    atomic_write_bytes(out / "trials.csv", write_csv)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    atomic_write_text(out / "trials.csv", buf.getvalue())
     summary = summarize(rows, cfg.task)
     summary["config"] = {"eval": cfg.to_dict(), "rollout": rollout_cfg.to_dict(), **(config or {})}
     summary["held_out_pairs"] = len(specs)
@@ -387,6 +384,6 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     if film:
         plots.filmstrip(film, out / "filmstrip.png", labels=[f"trial {i}" for i in range(len(film))])
     md = results_markdown(summary, title=f"DefWAM on {cfg.task}")
-    atomic_write_bytes(out / "results.md", lambda f: f.write(md.encode()))
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "results.md", md)
+    atomic_write_json(out / "summary.json", summary, sort_keys=True, strict=True)
     return summary

@@ -18,22 +18,12 @@ import shutil
 from pathlib import Path
 
 import torch
+
+from defwam.io import json_dumps, publish_dir, to_jsonable
 from safetensors.torch import load_file, save_file
 
 FORMAT = "defwam-checkpoint"
 FORMAT_VERSION = 1
-
-
-def _json_default(o):
-    if isinstance(o, Path):
-        return str(o)
-    if isinstance(o, tuple):
-        return list(o)
-    if hasattr(o, "to_dict"):
-        return o.to_dict()
-    if hasattr(o, "item"):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def optimizer_state_to_tensors(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
@@ -47,7 +37,7 @@ def optimizer_state_to_tensors(state: dict) -> tuple[dict[str, torch.Tensor], di
             else:
                 scalars.setdefault(str(pid), {})[name] = val
     meta = {"param_groups": state["param_groups"], "scalars": scalars}
-    return tensors, json.loads(json.dumps(meta, default=_json_default))
+    return tensors, to_jsonable(meta)
 
 
 def optimizer_state_from_tensors(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
@@ -102,20 +92,8 @@ def save_checkpoint(path_dir, model, extra: dict | None = None, optimizer=None,
         (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))
     if rng:
         save_file({k: v.cpu().contiguous() for k, v in rng.items()}, str(tmp / "rng.safetensors"))
-    (tmp / "config.json").write_text(json.dumps(info, indent=2, default=_json_default))
+    (tmp / "config.json").write_text(json_dumps(info))
     return publish_dir(tmp, path)
-
-
-def publish_dir(tmp: Path, path: Path) -> Path:
-    """Move the finished directory ``tmp`` to ``path`` atomically (an existing ``path`` is swapped out and
-    removed only after the new one is in place). Returns ``path``."""
-    old = path.with_name(f".{path.name}.old-{os.getpid()}")
-    if path.exists():
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old.exists():
-        shutil.rmtree(old)
-    return path
 
 
 def resolve_dir(path, what: str = "DefWAM checkpoint") -> Path:

@@ -256,16 +256,14 @@ def policy_from_checkpoint(path, robot, cfg=None, device: str = "cpu"):
 
 def stamp_method(checkpoint_dir, method: str) -> bool:
     """Write ``method`` into a DefWAM checkpoint's config.json (atomic replace); False when no checkpoint."""
-    import os
+    from defwam.io import atomic_write_json, read_json
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     p = Path(checkpoint_dir) / "config.json"
     if not p.is_file():
         return False
-    raw = json.loads(p.read_text())
+    raw = read_json(p)
     raw["method"] = method
-    tmp = p.with_name(f".config.json.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(raw, indent=2))
-    os.replace(tmp, p)
+    atomic_write_json(p, raw)
     return True

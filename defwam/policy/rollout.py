@@ -60,59 +60,22 @@ N_o obstacle points, K steering samples, D steering depth; metres, world frame):
 
 from __future__ import annotations
 
+import io
 import json
 import time
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RolloutRecord", "RolloutConfig", "run_rollout", "run_rollouts", "final_metrics", "FORMAT", "VERSION", "atomic_write_bytes", "atomic_write_json"]
+from defwam.io import atomic_write_bytes, atomic_write_json, to_jsonable
+
+__all__ = ["RolloutRecord", "RolloutConfig", "run_rollout", "run_rollouts", "final_metrics", "FORMAT", "VERSION"]
 
 FORMAT = "defwam-rollout"
 VERSION = 1
 _IMAGINED = ("imagined_robot", "imagined_scene")
-
-
-def atomic_write_bytes(path: str | os.PathLike, write_fn) -> None:
-    """Call ``write_fn(file_object)`` on a temp file beside ``path``, fsync, then ``os.replace`` it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write_fn(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def atomic_write_json(path: str | os.PathLike, obj) -> None:
-    data = json.dumps(_jsonable(obj), indent=2, sort_keys=True, allow_nan=False).encode()
-    atomic_write_bytes(path, lambda f: f.write(data))
-
-
-def _jsonable(x):
-    """Convert numpy scalars / arrays inside nested dicts to plain Python for strict JSON (NaN/inf -> None)."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None  # strict JSON (browsers reject NaN / Infinity)
-    return x
 
 
 @dataclass
@@ -150,15 +113,17 @@ class RolloutRecord:
             if imagined_float16 and k in _IMAGINED:
                 a = a.astype(np.float16)
             arrays[k] = a
-        atomic_write_bytes(out / "record.npz", lambda f: np.savez_compressed(f, **arrays))
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        atomic_write_bytes(out / "record.npz", buf.getvalue())
         meta = {
             "format": FORMAT,
             "version": VERSION,
-            "config": _jsonable(self.config),
-            "summary": _jsonable(self.summary),
+            "config": to_jsonable(self.config, strict=True),
+            "summary": to_jsonable(self.summary, strict=True),
             "arrays": {k: {"shape": list(a.shape), "dtype": str(a.dtype)} for k, a in arrays.items()},
         }
-        atomic_write_json(out / "record.json", meta)
+        atomic_write_json(out / "record.json", meta, sort_keys=True, strict=True)
         return out
 
     @classmethod
