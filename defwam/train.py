@@ -29,12 +29,13 @@ LOG_FIELDS = ["step", "lr", "loss", "loss_robot", "loss_scene", "robot_l2", "sce
 
 
 def _train_config_cls():
-    from dataclasses import dataclass, field, fields
+    from dataclasses import dataclass, field
 
-    from defwam.model.defwam import DefWAMConfig
+    from defwam.config import Config
+    from defwam.model.config import DefWAMConfig
 
     @dataclass
-    class TrainConfig:
+    class TrainConfig(Config):
         """Training options (saved in every checkpoint).
 
         Attributes:
@@ -128,22 +129,6 @@ def _train_config_cls():
                     raise ValueError(f"aug_center must be (x, y) or None, got {self.aug_center!r}")
             if not (self.device == "cpu" or self.device == "cuda" or self.device.startswith("cuda:")):
                 raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
-
-        def to_dict(self) -> dict:
-            d = {f.name: getattr(self, f.name) for f in fields(self)}
-            d["model"] = self.model.to_dict()
-            d["betas"] = list(self.betas)
-            if self.aug_center is not None:
-                d["aug_center"] = list(self.aug_center)
-            return d
-
-        @classmethod
-        def from_dict(cls, d: dict) -> "TrainConfig":
-            known = {f.name for f in fields(cls)}
-            unknown = set(d) - known
-            if unknown:
-                raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
-            return cls(**d)
 
     return TrainConfig
 
@@ -677,59 +662,41 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
 
 
 # ---------------------------------------------------------------------- CLI
+#: ``defwam train``'s own defaults where they differ from the dataclasses' (the paper's settings): what
+#: measured best (issue 11, RESULTS.md): the wta head, its loss terms, step-scaled flow and the relabelling.
+MODEL_CLI_DEFAULTS = dict(head="wta", robot_relative_weight=4.0, global_context=True, mode_loss_weight=0.5,
+                          step_scaled_flow=True)
+DATA_CLI_DEFAULTS = dict(goal_final_prob=0.5, goal_release_prob=0.5, rest_start=True, history_dropout=0.2)
+_MODEL_FLAGS = ("preset", "horizon", "grid_size", "flow_scale", "robot_only_loss", "velocity_feature", "head",
+                "num_modes", "huber_delta", "robot_loss_weight", "robot_relative_weight", "global_context",
+                "mode_loss_weight", "step_scaled_flow")
+_TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup_steps", "val_every", "val_batches", "ckpt_every", "log_every",
+                "seed", "device", "num_workers", "augment", "compile", "amp", "progress")
+_DATA_FLAGS = ("num_scene_points", "num_goal_points", "visible_only", "goal_final_prob", "goal_release_prob",
+               "rest_start", "history_dropout")  # horizon and seed: the model's / the run's
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from defwam.config import add_config_args
+    from defwam.data.dataset import PlayDatasetConfig
+    from defwam.model.config import DefWAMConfig
+
     parser.add_argument("--data", required=True, help="play dataset root (written by `defwam datagen`)")
     parser.add_argument("--out", required=True, help="output directory (logs, plots, checkpoints)")
-    parser.add_argument("--preset", default="small", choices=["tiny", "small", "base"], help="backbone size (default small)")
-    parser.add_argument("--steps", type=int, default=20000, help="total optimisation steps (default 20000)")
-    parser.add_argument("--batch-size", type=int, default=16, help="samples per step (default 16)")
-    parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last")
-    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
-    parser.add_argument("--warmup-steps", type=int, default=500)
-    parser.add_argument("--horizon", type=int, default=8, help="flow horizon H (default 8)")
-    parser.add_argument("--num-scene-points", type=int, default=None, help="scene points per sample (default: all)")
-    parser.add_argument("--num-goal-points", type=int, default=None, help="goal points per sample (default: all)")
-    parser.add_argument("--visible-only", action="store_true", help="train on camera-visible points (partial view)")
-    parser.add_argument("--robot-only-loss", action="store_true", help="supervise robot flow only (DefWAM-grip ablation)")
-    parser.add_argument("--velocity-feature", action="store_true",
-                        help="add each point's t-1 -> t displacement as an input feature (needs point correspondence)")
-    parser.add_argument("--grid-size", type=float, default=0.01, help="voxel size in metres (default 0.01)")
-    parser.add_argument("--flow-scale", type=float, default=0.05, help="metres per flow unit (default 0.05)")
-    parser.add_argument("--val-every", type=int, default=500)
-    parser.add_argument("--val-batches", type=int, default=20)
-    parser.add_argument("--ckpt-every", type=int, default=1000)
-    parser.add_argument("--log-every", type=int, default=10)
-    parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0)")
-    parser.add_argument("--no-augment", action="store_true", help="disable rotation/translation augmentation")
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the backbone blocks (dynamic shapes)")
-    parser.add_argument("--no-amp", action="store_true", help="no bf16 autocast on CUDA")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    # learning (issue 11): head, loss and relabelling; defaults are what measured best (RESULTS.md)
-    parser.add_argument("--head", default="wta", choices=["regression", "wta"],
-                        help="flow head: the paper's deterministic regression or K-hypothesis winner-takes-all (default wta)")
-    parser.add_argument("--num-modes", type=int, default=6, help="hypotheses of the wta head (default 6)")
-    parser.add_argument("--huber-delta", type=float, default=1.0, help="Huber threshold in flow units (default 1.0)")
-    parser.add_argument("--robot-loss-weight", type=float, default=1.0, help="robot point weight in the flow loss (default 1)")
-    parser.add_argument("--robot-relative-weight", type=float, default=4.0,
-                        help="weight of the loss on robot flow relative to its mean (turn, fingers; 0 = the paper's loss; default 4)")
-    parser.add_argument("--global-context", action=argparse.BooleanOptionalAction, default=True,
-                        help="per-cloud context vector for the flow head (default on)")
-    parser.add_argument("--mode-loss-weight", type=float, default=0.5, help="wta: weight of the mode cross-entropy (default 0.5)")
-    parser.add_argument("--step-scaled-flow", action=argparse.BooleanOptionalAction, default=True,
-                        help="flow at step h in units of flow_scale * h / H (default on)")
-    parser.add_argument("--goal-final-prob", type=float, default=0.5,
-                        help="share of samples whose goal is the episode's final frame (1 = the paper's relabelling; default 0.5)")
-    parser.add_argument("--goal-release-prob", type=float, default=0.5,
-                        help="share of the other goals taken after the next release (rest: uniform t+delta; default 0.5)")
-    parser.add_argument("--rest-start", action=argparse.BooleanOptionalAction, default=True,
-                        help="also train on t = 0 with history [P0, P0] (the policy's first input; default on)")
-    parser.add_argument("--history-dropout", type=float, default=0.2,
-                        help="probability of replacing P_{t-1} by P_t (default 0.2)")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after N steps of this call (checkpointed; continue with --resume)")
+    add_config_args(parser, __getattr__("TrainConfig"), only=_TRAIN_FLAGS, group="training (TrainConfig)",
+                    names={"num_workers": "--workers", "augment": "--no-augment", "amp": "--no-amp",
+                           "progress": "--no-progress"},
+                    help={"augment": "disable rotation/translation augmentation", "amp": "no bf16 autocast on CUDA",
+                          "progress": "no progress bar", "device": "cpu | cuda | cuda:N"})
+    add_config_args(parser, DefWAMConfig, only=_MODEL_FLAGS, group="model (DefWAMConfig)",
+                    defaults=MODEL_CLI_DEFAULTS, choices={"preset": ["tiny", "small", "base"],
+                                                          "head": ["regression", "wta"]})
+    add_config_args(parser, PlayDatasetConfig, only=_DATA_FLAGS, group="training samples (PlayDatasetConfig)",
+                    defaults=DATA_CLI_DEFAULTS)
     from defwam.baselines.train import add_method_arguments  # --method and the diffusion baselines' options (issue 14)
 
     add_method_arguments(parser)
@@ -741,7 +708,8 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from defwam.data import PlayDataset
+    from defwam.config import config_from_args
+    from defwam.data import PlayDataset, PlayDatasetConfig
     from defwam.model import DefWAMConfig
 
     if args.threads:
@@ -757,24 +725,13 @@ def run(args: argparse.Namespace) -> int:
     for name in ("steps", "batch_size", "horizon"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    TrainConfig = __getattr__("TrainConfig")
-    mcfg = DefWAMConfig(preset=args.preset, horizon=args.horizon, grid_size=args.grid_size, flow_scale=args.flow_scale,
-                        robot_only_loss=args.robot_only_loss, velocity_feature=args.velocity_feature,
-                        head=args.head, num_modes=args.num_modes, huber_delta=args.huber_delta,
-                        robot_loss_weight=args.robot_loss_weight, step_scaled_flow=args.step_scaled_flow,
-                        robot_relative_weight=args.robot_relative_weight, global_context=args.global_context,
-                        mode_loss_weight=args.mode_loss_weight)
-    cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
-                      val_every=args.val_every, val_batches=args.val_batches, ckpt_every=args.ckpt_every,
-                      log_every=args.log_every, seed=args.seed, device=args.device, num_workers=args.workers,
-                      augment=not args.no_augment, progress=not args.no_progress,
-                      compile=args.compile, amp=not args.no_amp)
-    kw = dict(horizon=args.horizon, num_scene_points=args.num_scene_points, num_goal_points=args.num_goal_points,
-              seed=args.seed, visible_only=args.visible_only)
-    learn = dict(goal_final_prob=args.goal_final_prob, goal_release_prob=args.goal_release_prob,
-                 rest_start=args.rest_start, history_dropout=args.history_dropout)
+    mcfg = config_from_args(args, DefWAMConfig)
+    cfg = config_from_args(args, __getattr__("TrainConfig"), model=mcfg)
+    dcfg = config_from_args(args, PlayDatasetConfig, horizon=mcfg.horizon, seed=cfg.seed)
+    kw = {k: getattr(dcfg, k) for k in ("horizon", "num_scene_points", "num_goal_points", "seed", "visible_only")}
+    learn = {k: getattr(dcfg, k) for k in ("goal_final_prob", "goal_release_prob", "rest_start", "history_dropout")}
     ds_train = PlayDataset(root, "train", **kw, **learn)
-    ds_val = PlayDataset(root, "val", **kw, rest_start=args.rest_start)  # validation: the paper's final-frame goals
+    ds_val = PlayDataset(root, "val", **kw, rest_start=dcfg.rest_start)  # validation: the paper's final-frame goals
     data_config = {"root": str(root.resolve()), **ds_train.cfg.to_dict(), "meta": getattr(ds_train, "meta", None)}
     data_config.pop("split", None)
     print(f"train: {len(ds_train)} samples, val: {len(ds_val)} samples, preset {args.preset}, device {args.device}")

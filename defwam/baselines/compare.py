@@ -27,7 +27,9 @@ top level), so ``defwam compare`` can be registered as ``compare -> defwam.basel
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
+
+from defwam.config import Config
 
 __all__ = ["MethodSpec", "CompareConfig", "compare", "parse_methods", "comparison_markdown", "METRICS"]
 
@@ -73,7 +75,7 @@ class MethodSpec:
 
 
 @dataclass
-class CompareConfig:
+class CompareConfig(Config):
     """Settings shared by every method of one comparison.
 
     task: "rope" | "rope-hang" | "granular"; data: play dataset whose validation split gives the pairs.
@@ -113,9 +115,6 @@ class CompareConfig:
             raise ValueError(f"CompareConfig.max_steps must be None or >= 1, got {self.max_steps}")
         if self.patience < 0:
             raise ValueError(f"CompareConfig.patience must be >= 0, got {self.patience}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def parse_methods(text: str) -> list[MethodSpec]:

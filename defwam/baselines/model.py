@@ -28,12 +28,14 @@ does not transform consistently.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
 from .nets import ConditionalUnet1D, DP3Encoder, PointBERTEncoder
+
+from defwam.config import Config
 
 __all__ = ["DIFFUSION_METHODS", "PRESETS", "DiffusionConfig", "GoalDiffusionPolicy", "make_schedulers"]
 
@@ -53,7 +55,7 @@ PRESETS = {
 
 
 @dataclass
-class DiffusionConfig:
+class DiffusionConfig(Config):
     """Configuration of a goal-conditioned diffusion policy (saved in its checkpoint).
 
     method: "gc-dp3" (DP3 point encoders) or "sculptdiff" (PointBERT encoder).
@@ -159,20 +161,6 @@ class DiffusionConfig:
             raise ValueError(f"DiffusionConfig.prediction_type must be 'sample' or 'epsilon', got {self.prediction_type!r}")
         if len(self.center) != 3 or not self.coord_scale > 0:
             raise ValueError(f"DiffusionConfig.center must be (x, y, z) and coord_scale > 0, got {self.center}, {self.coord_scale}")
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        for k in ("encoder_hidden", "down_dims", "center", "pb_mlp"):
-            d[k] = list(d[k])
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "DiffusionConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"DiffusionConfig: unknown keys {sorted(unknown)}")
-        return cls(**d)
 
 
 def make_schedulers(cfg: DiffusionConfig):

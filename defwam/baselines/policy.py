@@ -15,16 +15,18 @@ the FK time.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from defwam.config import Config
 
 __all__ = ["DiffusionPolicyConfig", "DiffusionPolicy"]
 
 
 @dataclass
-class DiffusionPolicyConfig:
+class DiffusionPolicyConfig(Config):
     """Settings of :class:`DiffusionPolicy`.
 
     execute_steps: actions executed per sampled sequence before resampling (DP3: 8), 1..H.
@@ -51,13 +53,6 @@ class DiffusionPolicyConfig:
                 raise ValueError(f"DiffusionPolicyConfig.{name} must be None or an integer >= 1, got {v}")
         if not isinstance(self.device, str) or not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ValueError(f"DiffusionPolicyConfig.device must be 'cpu' or 'cuda[:i]', got {self.device!r}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "DiffusionPolicyConfig":
-        return cls(**d)
 
 
 class DiffusionPolicy:

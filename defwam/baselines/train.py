@@ -31,7 +31,9 @@ Outputs in ``out_dir``: ``log.csv``, ``curves.png``, ``summary.json``, ``checkpo
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
+
+from defwam.config import Config
 
 __all__ = ["BaselineTrainConfig", "train_baseline", "pretrain_point_mae", "action_ranges", "run_cli", "LOG_FIELDS",
            "METHOD_CHOICES", "add_method_arguments", "dispatch_method", "stamp_checkpoints"]
@@ -47,7 +49,7 @@ def _model_cfg_cls():
 
 
 @dataclass
-class BaselineTrainConfig:
+class BaselineTrainConfig(Config):
     """Training options of a diffusion baseline (saved in every checkpoint).
 
     model: a :class:`~defwam.baselines.model.DiffusionConfig` (or its dict).
@@ -136,20 +138,6 @@ class BaselineTrainConfig:
             raise ValueError(f"BaselineTrainConfig.device must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
         if self.execute_steps > self.model.horizon:
             raise ValueError(f"BaselineTrainConfig.execute_steps ({self.execute_steps}) exceeds the horizon ({self.model.horizon})")
-
-    def to_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        d["model"] = self.model.to_dict()
-        d["betas"] = list(self.betas)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "BaselineTrainConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"BaselineTrainConfig: unknown keys {sorted(unknown)}")
-        return cls(**d)
 
 
 # ---------------------------------------------------------------------- helpers

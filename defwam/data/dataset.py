@@ -19,17 +19,18 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from defwam.config import Config
 from defwam.data import storage
 
 
 @dataclass
-class PlayDatasetConfig:
+class PlayDatasetConfig(Config):
     """Options of :class:`PlayDataset` (saved with checkpoints through ``to_dict``).
 
     Attributes:
@@ -106,13 +107,6 @@ class PlayDatasetConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
         if not isinstance(self.release_settle, (int, np.integer)) or self.release_settle < 0:
             raise ValueError(f"release_settle must be an int >= 0, got {self.release_settle!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PlayDatasetConfig":
-        return cls(**d)
 
 
 def split_episodes(episode_ids: list[int], split: str, val_fraction: float = 0.1, split_seed: int = 0) -> list[int]:

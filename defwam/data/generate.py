@@ -20,12 +20,13 @@ import signal
 import sys
 import time
 import traceback
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from defwam.config import Config
 from defwam.data import storage
 from defwam.data.play_common import PHASE_NAMES, PHASES, PlayPolicyConfig, ScriptedPlayPolicy, solve_tcp_q
 
@@ -33,7 +34,7 @@ TASKS = ("rope", "rope-hang", "granular")
 
 
 @dataclass
-class DatagenConfig:
+class DatagenConfig(Config):
     """Settings of one ``defwam datagen`` run (saved in ``meta.json``).
 
     Attributes:
@@ -107,13 +108,6 @@ class DatagenConfig:
             _P(**self.policy)
         except TypeError as exc:
             raise ValueError(f"policy={self.policy!r}: {exc}") from None
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DatagenConfig":
-        return cls(**d)
 
 
 #: Fields that must match between a dataset's meta.json and a run that resumes it.

@@ -22,6 +22,8 @@ from typing import Callable, Generator
 
 import numpy as np
 
+from defwam.config import Config
+
 #: Primitive ids stored per action in each episode (``phase`` array) and their names (``phase_names``).
 PHASES: dict[str, int] = {
     "idle": 0, "approach": 1, "descend": 2, "close": 3, "lift": 4, "drag": 5, "carry": 6, "release": 7,
@@ -202,7 +204,7 @@ class _EnvRunner:
 
 
 @dataclass
-class PlayPolicyConfig:
+class PlayPolicyConfig(Config):
     """Follower settings shared by the scripted play policies.
 
     Attributes:

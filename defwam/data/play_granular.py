@@ -43,11 +43,12 @@ for face-on strokes, "sweep" for angled-blade ploughing).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, Iterator
 
 import numpy as np
 
+from defwam.config import Config
 from defwam.data.play_common import PHASES, EnvView, Program, Waypoint, wrap_angle
 
 #: Shape programs of ``mode="shapes"``, in the order of ``GranularPlayConfig.shape_weights``.
@@ -62,7 +63,7 @@ _YAW_HARD = 2.8  # never beyond this (a mirrored second plough pass may not fit 
 
 
 @dataclass
-class GranularPlayConfig:
+class GranularPlayConfig(Config):
     """Parameters of the granular play programs (metres, m/s, radians).
 
     Attributes:
@@ -225,9 +226,6 @@ class GranularPlayConfig:
         """From ``GranularConfig.tray_bounds`` ((x0, x1), (y0, y1), (z0, z1))."""
         (x0, x1), (y0, y1), (z0, _) = bounds
         return cls(tray_low=(x0, y0), tray_high=(x1, y1), floor_z=z0, **kw)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def shape_phase(shape: str) -> int:

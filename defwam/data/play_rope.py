@@ -17,16 +17,17 @@ primitive id (stored per step in the episode's ``phase`` array).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from defwam.config import Config
 from defwam.data.play_common import PHASES, EnvView, Program, Waypoint, wrap_angle
 
 
 @dataclass
-class RopePlayConfig:
+class RopePlayConfig(Config):
     """Parameters of the rope play programs (metres, m/s, control steps).
 
     Attributes:
@@ -80,9 +81,6 @@ class RopePlayConfig:
             raise ValueError(f"xy_low {self.xy_low} must be below xy_high {self.xy_high}")
         if self.close_steps < 1 or self.release_steps < 1:
             raise ValueError(f"close_steps / release_steps must be >= 1, got {self.close_steps}, {self.release_steps}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass

@@ -20,11 +20,13 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from defwam.config import Config
 
 __all__ = ["EvalConfig", "TrialSpec", "trial_specs", "hung_goal_specs", "select_specs", "prepare_start", "prepare_starts", "run_eval", "summarize", "results_markdown",
            "COLUMNS"]
@@ -35,7 +37,7 @@ COLUMNS = ["trial", "episode_id", "env_seed", "policy_seed", "init_l2", "final_l
 
 
 @dataclass
-class EvalConfig:
+class EvalConfig(Config):
     """Settings of one evaluation run.
 
     task: "rope" | "rope-hang" | "granular".
@@ -87,9 +89,6 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.emd_points must be >= 1, got {self.emd_points}")
         if not self.voxel_size > 0:
             raise ValueError(f"EvalConfig.voxel_size must be > 0, got {self.voxel_size}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass

@@ -18,8 +18,6 @@ shrinking the patch size (``attention``); orders are not shuffled in eval (deter
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-
 import torch
 from torch import nn
 from torch.profiler import record_function
@@ -27,118 +25,9 @@ from torch.profiler import record_function
 from .attention import SerializedAttention
 from .gather import gather_rows, inverse_table, use_tables
 from .point import Point
-from .serialization import ORDERS, sort_codes
+from .config import PRESETS, PTv3Config, preset_config  # noqa: F401 - the backbone config lives in config.py
+from .serialization import sort_codes
 from .sparse_conv import SubMConv3d, build_rulebook
-
-
-def _tuple(v) -> tuple:
-    return tuple(v) if isinstance(v, (list, tuple)) else (v,)
-
-
-@dataclass
-class PTv3Config:
-    """Backbone hyper-parameters.
-
-    Attributes:
-        in_channels: input feature width per point.
-        enc_channels: width per encoder stage (stage 0 = full resolution).
-        enc_depths: blocks per encoder stage.
-        enc_heads: attention heads per encoder stage (channels / heads = head dim).
-        patch_size: attention patch size K per stage (decoder stages use their level's K).
-        dec_channels: width per decoder stage 0..S-2 (stage s returns to level s); output width = dec_channels[0].
-        dec_depths: blocks per decoder stage.
-        dec_heads: heads per decoder stage.
-        mlp_ratio: MLP hidden width / C.
-        drop_path: maximum stochastic-depth rate (linearly increasing over encoder blocks, decreasing in the
-            decoder, as the reference).
-        qkv_bias: bias in the qkv projection.
-        orders: serialization orders cycled through by the blocks of a level.
-        shuffle_orders: shuffle the orders at each level during training.
-        serialization_depth: bits per axis of the level-0 codes (grid coordinates must be < 2**depth).
-        cpe_kernel: kernel size of the xCPE sparse convolution.
-    """
-
-    in_channels: int = 3
-    enc_channels: tuple = (32, 64, 128, 256)
-    enc_depths: tuple = (1, 1, 2, 1)
-    enc_heads: tuple = (2, 4, 8, 16)
-    patch_size: tuple = (128, 128, 128, 128)
-    dec_channels: tuple = (64, 64, 128)
-    dec_depths: tuple = (1, 1, 1)
-    dec_heads: tuple = (4, 4, 8)
-    mlp_ratio: float = 4.0
-    drop_path: float = 0.1
-    qkv_bias: bool = True
-    orders: tuple = ORDERS
-    shuffle_orders: bool = True
-    serialization_depth: int = 10
-    cpe_kernel: int = 3
-
-    def __post_init__(self):
-        for name in ("enc_channels", "enc_depths", "enc_heads", "patch_size", "dec_channels", "dec_depths", "dec_heads", "orders"):
-            setattr(self, name, _tuple(getattr(self, name)))
-        s = len(self.enc_channels)
-        if s < 1:
-            raise ValueError(f"enc_channels must be non-empty, got {self.enc_channels}")
-        if len(self.patch_size) == 1:
-            self.patch_size = self.patch_size * s
-        for name in ("enc_depths", "enc_heads", "patch_size"):
-            if len(getattr(self, name)) != s:
-                raise ValueError(f"{name} must have {s} entries (one per encoder stage), got {getattr(self, name)}")
-        for name in ("dec_channels", "dec_depths", "dec_heads"):
-            if len(getattr(self, name)) != s - 1:
-                raise ValueError(f"{name} must have {s - 1} entries (one per decoder stage), got {getattr(self, name)}")
-        for c, h, name in list(zip(self.enc_channels, self.enc_heads, ["enc"] * s)) + list(zip(self.dec_channels, self.dec_heads, ["dec"] * (s - 1))):
-            if c < 1 or h < 1 or c % h:
-                raise ValueError(f"{name}_channels {c} must be a positive multiple of {name}_heads {h}")
-        if any(d < 1 for d in self.enc_depths + self.dec_depths):
-            raise ValueError(f"depths must be >= 1, got enc {self.enc_depths} dec {self.dec_depths}")
-        if any(p < 1 for p in self.patch_size):
-            raise ValueError(f"patch_size entries must be >= 1, got {self.patch_size}")
-        if self.in_channels < 1:
-            raise ValueError(f"in_channels must be >= 1, got {self.in_channels}")
-        if not 0.0 <= self.drop_path < 1.0:
-            raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path}")
-        if self.mlp_ratio <= 0:
-            raise ValueError(f"mlp_ratio must be > 0, got {self.mlp_ratio}")
-        if not self.orders or any(o not in ORDERS for o in self.orders):
-            raise ValueError(f"orders must be a non-empty subset of {ORDERS}, got {self.orders}")
-        if not (s - 1) < self.serialization_depth <= 16:
-            raise ValueError(f"serialization_depth must be in [{s}, 16] for {s} stages, got {self.serialization_depth}")
-        if self.cpe_kernel % 2 != 1:
-            raise ValueError(f"cpe_kernel must be odd, got {self.cpe_kernel}")
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PTv3Config":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown PTv3Config fields: {sorted(unknown)}")
-        return cls(**d)
-
-
-PRESETS: dict[str, dict] = {
-    # CPU tests: three levels, one block each.
-    "tiny": dict(enc_channels=(16, 32, 64), enc_depths=(1, 1, 1), enc_heads=(1, 2, 4), patch_size=(64, 64, 64),
-                 dec_channels=(16, 32), dec_depths=(1, 1), dec_heads=(1, 2), drop_path=0.0),
-    # CPU inference at rope scale (~1k points).
-    "small": dict(enc_channels=(32, 64, 128, 256), enc_depths=(1, 1, 2, 1), enc_heads=(2, 4, 8, 16),
-                  patch_size=(128, 128, 128, 128), dec_channels=(64, 64, 128), dec_depths=(1, 1, 1),
-                  dec_heads=(4, 4, 8), drop_path=0.1),
-    # GPU training: the reference PTv3 widths/depths (head dim 16), patch 256 (PointWorld's).
-    "base": dict(enc_channels=(32, 64, 128, 256, 512), enc_depths=(2, 2, 2, 6, 2), enc_heads=(2, 4, 8, 16, 32),
-                 patch_size=(256, 256, 256, 256, 256), dec_channels=(64, 64, 128, 256), dec_depths=(2, 2, 2, 2),
-                 dec_heads=(4, 4, 8, 16), drop_path=0.3),
-}
-
-
-def preset_config(name: str, **overrides) -> PTv3Config:
-    if name not in PRESETS:
-        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {name!r}")
-    return PTv3Config(**{**PRESETS[name], **overrides})
 
 
 class DropPath(nn.Module):

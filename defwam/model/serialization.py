@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import torch
 
-ORDERS: tuple[str, ...] = ("z", "z-trans", "hilbert", "hilbert-trans")
+from .config import ORDERS
+
 MAX_DEPTH = 16
 
 

@@ -33,13 +33,15 @@ The goal is subsampled once at ``reset`` to ``num_goal_points`` (None = all).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from .steering import Predictor, SteeringConfig, steer
+
+from defwam.config import Config
 
 __all__ = ["Policy", "PolicyConfig", "DefWAMPolicy", "grasp_commands", "select_indices", "find_key"]
 
@@ -56,7 +58,7 @@ class Policy(Protocol):
 
 
 @dataclass
-class PolicyConfig:
+class PolicyConfig(Config):
     """Settings of :class:`DefWAMPolicy`.
 
     execute_steps: k, plan steps executed before replanning (receding horizon), 1..H.
@@ -112,15 +114,6 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.min_robot_z must be None or in (-1, 1) m, got {self.min_robot_z!r}")
         if not (0.0 <= float(self.mode_min_prob) <= 1.0):
             raise ValueError(f"PolicyConfig.mode_min_prob must be in [0, 1], got {self.mode_min_prob!r}")
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["steering"] = self.steering.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PolicyConfig":
-        return cls(**d)
 
 
 def find_key(d, key: str, kind: type = int):

@@ -69,6 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
+from defwam.config import Config
 from defwam.io import atomic_write_bytes, atomic_write_json, to_jsonable
 
 __all__ = ["RolloutRecord", "RolloutConfig", "run_rollout", "run_rollouts", "final_metrics", "FORMAT", "VERSION"]
@@ -149,7 +150,7 @@ class RolloutRecord:
 
 
 @dataclass
-class RolloutConfig:
+class RolloutConfig(Config):
     """How a closed-loop rollout runs and ends.
 
     max_steps: env step budget for the policy (None = the task's default, ``TaskSpec.max_steps``).
@@ -177,11 +178,6 @@ class RolloutConfig:
             raise ValueError(f"RolloutConfig.min_improvement must be finite and >= 0, got {self.min_improvement}")
         if self.settle_steps is not None and (int(self.settle_steps) != self.settle_steps or self.settle_steps < 0):
             raise ValueError(f"RolloutConfig.settle_steps must be None or an integer >= 0, got {self.settle_steps}")
-
-    def to_dict(self) -> dict:
-        from dataclasses import asdict
-
-        return asdict(self)
 
 
 def final_metrics(task, scene_points: np.ndarray, goal: np.ndarray, seed: int = 0) -> dict[str, float]:

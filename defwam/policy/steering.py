@@ -29,13 +29,15 @@ executed; if every sample collides, the one with the fewest colliding (point, st
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from .collision import collision_flags
+
+from defwam.config import Config
 
 __all__ = ["Predictor", "SteeringConfig", "SteeringResult", "steer", "imagine"]
 
@@ -54,7 +56,7 @@ class Predictor(Protocol):
 
 
 @dataclass
-class SteeringConfig:
+class SteeringConfig(Config):
     """Steering parameters.
 
     samples: K, number of perturbed histories (sample 0 unperturbed), >= 1.
@@ -101,13 +103,6 @@ class SteeringConfig:
                 raise ValueError(f"SteeringConfig.{name} must be finite and >= 0, got {v}")
         if not (self.check_robot or self.check_scene):
             raise ValueError("SteeringConfig: at least one of check_robot / check_scene must be True")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "SteeringConfig":
-        return cls(**d)
 
 
 @dataclass

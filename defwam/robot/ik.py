@@ -10,15 +10,17 @@ stop per batch element. The finger joint is recovered from the finger points lik
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
+
+from defwam.config import Config
 
 WARM_STARTS = ("auto", "sequential", "parallel")
 
 
 @dataclass
-class IKConfig:
+class IKConfig(Config):
     """Settings of ``DLSIK``.
 
     damping: initial lambda of the LM damping term lambda^2 I (same units as J^T J / N: m^2/rad^2).
@@ -88,13 +90,6 @@ class IKConfig:
             raise ValueError(f"IKConfig.parallel_max_batch must be an int >= 1, got {self.parallel_max_batch!r}")
         if self.warm_start not in WARM_STARTS:
             raise ValueError(f"IKConfig.warm_start must be one of {WARM_STARTS}, got {self.warm_start!r}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "IKConfig":
-        return cls(**d)
 
 
 @dataclass

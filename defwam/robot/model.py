@@ -7,12 +7,13 @@ model, IK, UI) gets robot points from ``fk_points`` and so sees the same N_r poi
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from defwam.config import Config
 from defwam.robot.assets import PADDLE_URDF, Geometry, panda_mesh_dir, panda_urdf_path, parse_collisions, parse_mimic
 from defwam.robot.kinematics import KinematicTree, PointKinematics, TreeJoint
 
@@ -36,7 +37,7 @@ _HOME_ARM = {
 
 
 @dataclass
-class RobotConfig:
+class RobotConfig(Config):
     """Which robot, and how it is turned into points.
 
     kind: "gripper" (Franka Panda + hand + two fingers, franka_ros' URDF from example-robot-data) or
@@ -87,18 +88,6 @@ class RobotConfig:
     def point_links(self) -> tuple[str, ...]:
         """The links that carry points (``links`` or the kind's default)."""
         return self.links if self.links is not None else DEFAULT_LINKS[self.kind]
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["links"] = list(self.links) if self.links is not None else None
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "RobotConfig":
-        d = dict(d)
-        if d.get("links") is not None:
-            d["links"] = tuple(d["links"])
-        return cls(**d)
 
 
 def calibrate_grasp_threshold(open_widths, closed_widths) -> float:

@@ -1,15 +1,16 @@
 """Configuration dataclasses for the simulators (numpy/stdlib only, cheap to import).
 
 All lengths in metres, times in seconds, world frame z up. Every config validates itself in
-``__post_init__`` (the error names the field and the value) and round-trips through ``to_dict``/``from_dict``.
+``__post_init__`` (the error names the field and the value) and round-trips through ``to_dict``/``from_dict`` (``defwam.config.Config``).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
+
+from defwam.config import Config
 
 #: Workspace box for the deformable: ((x_min, x_max), (y_min, y_max), (z_min, z_max)), metres.
 WORKSPACE: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = ((0.3, 0.7), (-0.3, 0.3), (0.0, 0.4))
@@ -22,31 +23,8 @@ def _check(cond: bool, name: str, value: Any, why: str) -> None:
         raise ValueError(f"{name}={value!r}: {why}")
 
 
-class _DictMixin:
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)  # type: ignore[arg-type]
-
-    @classmethod
-    def from_dict(cls, d: dict):
-        kwargs = {}
-        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-            if f.name not in d:
-                continue
-            val = d[f.name]
-            sub = _NESTED.get((cls.__name__, f.name))
-            if sub is not None and isinstance(val, dict):
-                val = sub.from_dict(val)
-            elif isinstance(val, list):
-                val = tuple(tuple(v) if isinstance(v, list) else v for v in val)
-            kwargs[f.name] = val
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-        if unknown:
-            raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
-        return cls(**kwargs)
-
-
 @dataclass
-class RopeConfig(_DictMixin):
+class RopeConfig(Config):
     """XPBD rope: a chain of overlapping spherical beads with stretch and bending distance constraints.
 
     Solved per environment by one Warp thread with Gauss-Seidel sweeps (alternating direction), so a
@@ -108,7 +86,7 @@ class RopeConfig(_DictMixin):
 
 
 @dataclass
-class GranularConfig(_DictMixin):
+class GranularConfig(Config):
     """3D MLS-MPM sand (Drucker-Prager plasticity in log-strain space, volume correction) in a tray.
 
     The tray interior is ``tray_center +- tray_half_size`` in x/y with its floor at ``tray_floor``; the
@@ -205,7 +183,7 @@ class GranularConfig(_DictMixin):
 
 
 @dataclass
-class CameraConfig(_DictMixin):
+class CameraConfig(Config):
     """Virtual pinhole depth camera for the partial view (a particle is visible if it is the nearest
     surface along its pixel ray, within ``depth_tolerance``)."""
 
@@ -245,7 +223,7 @@ class CameraConfig(_DictMixin):
 
 
 @dataclass
-class EnvConfig(_DictMixin):
+class EnvConfig(Config):
     """One batched environment: a task, E parallel copies, the robot and observation options."""
 
     task: str = "rope"
@@ -293,5 +271,3 @@ class EnvConfig(_DictMixin):
     def robot_kind(self) -> str:
         return "paddle" if self.task == "granular" else "gripper"
 
-
-_NESTED = {("EnvConfig", "rope"): RopeConfig, ("EnvConfig", "granular"): GranularConfig, ("EnvConfig", "camera"): CameraConfig}

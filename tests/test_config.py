@@ -1,0 +1,200 @@
+"""defwam.config: the Config base (to_dict / from_dict / replace) of every config dataclass, and the
+command-line flags generated from them (``defwam train``)."""
+
+import argparse
+import importlib
+import json
+import pkgutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pytest
+
+from defwam.config import Config, add_config_args, config_from_args, field_docs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _all_configs() -> list[type]:
+    """Every Config subclass in defwam/ and app/ (each module imported, so a new config is found)."""
+    import app
+    import defwam
+
+    for pkg in (defwam, app):
+        for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
+            importlib.import_module(m.name)
+    importlib.import_module("defwam.train").TrainConfig  # built on first use
+    return [c for c in Config.registry() if c.__module__.startswith(("defwam.", "app."))]
+
+
+def _json_round_trip(cfg):
+    return type(cfg).from_dict(json.loads(json.dumps(cfg.to_dict())))
+
+
+def test_every_config_round_trips_through_json():
+    classes = _all_configs()
+    names = {c.__name__ for c in classes}
+    assert {"EnvConfig", "RopeConfig", "RobotConfig", "IKConfig", "DefWAMConfig", "PTv3Config", "TrainConfig",
+            "PolicyConfig", "SteeringConfig", "PlayDatasetConfig", "DatagenConfig", "DiffusionConfig",
+            "BaselineTrainConfig", "EvalConfig"} <= names
+    for cls in classes:
+        cfg = cls()  # every config has defaults for all fields
+        back = _json_round_trip(cfg)
+        assert back == cfg, cls.__name__
+        assert back.to_dict() == cfg.to_dict(), cls.__name__
+        json.dumps(cfg.to_dict(), allow_nan=False)  # plain JSON types only
+        with pytest.raises(ValueError, match=f"{cls.__name__}: unknown fields \\['not_a_field'\\]"):
+            cls.from_dict({"not_a_field": 1})
+
+
+def test_round_trip_of_nested_tuples_and_numpy_values():
+    import defwam.train
+    from defwam.data.dataset import PlayDatasetConfig
+    from defwam.model.config import DefWAMConfig
+    from defwam.policy.policy import PolicyConfig
+    from defwam.robot import RobotConfig
+    from defwam.sim import EnvConfig
+
+    env = EnvConfig(task="granular", camera={"eye": (1.0, 0.5, 0.7)}, granular={"tray_center": (0.45, 0.02)})
+    d = env.to_dict()
+    assert d["camera"]["eye"] == [1.0, 0.5, 0.7] and isinstance(d["granular"]["tray_center"], list)
+    back = _json_round_trip(env)
+    assert back == env and back.camera.eye == (1.0, 0.5, 0.7) and back.granular.tray_center == (0.45, 0.02)
+    rc = RobotConfig(links=("panda_hand", "panda_leftfinger", "panda_rightfinger", "panda_link7"))
+    assert _json_round_trip(rc).links == rc.links
+    tc = defwam.train.TrainConfig(model=DefWAMConfig(preset="tiny", head="wta", backbone_overrides={"enc_depths": (1, 1, 1)}),
+                                  aug_center=(0.5, 0.0), betas=(0.8, 0.9))
+    back = _json_round_trip(tc)
+    assert back == tc or back.to_dict() == tc.to_dict()
+    assert isinstance(back.model, DefWAMConfig) and back.aug_center == (0.5, 0.0) and back.betas == (0.8, 0.9)
+    pc = PolicyConfig(steer=True, steering={"samples": 4})
+    assert _json_round_trip(pc) == pc and _json_round_trip(pc).steering.samples == 4
+    ds = PlayDatasetConfig(horizon=np.int64(4), goal_final_prob=np.float32(0.5))  # numpy scalars -> plain JSON
+    assert ds.to_dict()["horizon"] == 4 and type(ds.to_dict()["horizon"]) is int
+    assert type(ds.to_dict()["goal_final_prob"]) is float
+
+
+def test_replace_validates():
+    from defwam.sim import RopeConfig
+
+    rc = RopeConfig()
+    assert rc.replace(drag=2.0).drag == 2.0 and rc.drag == 1.0
+    with pytest.raises(ValueError, match="rope.drag"):
+        rc.replace(drag=-1.0)
+
+
+@pytest.mark.parametrize("name", ["rope", "rope-hang", "granular"])
+def test_shipped_checkpoint_configs_load_unchanged(name):
+    """config.json written by older code (fewer fields): every saved value survives from_dict -> to_dict."""
+    import defwam.train
+    from defwam.model.config import DefWAMConfig
+
+    raw = json.loads((ROOT / "static" / "checkpoints" / name / "config.json").read_text())
+    m = DefWAMConfig.from_dict(raw["model_config"]).to_dict()
+    assert {k: m[k] for k in raw["model_config"]} == raw["model_config"]
+    t = defwam.train.TrainConfig.from_dict(raw["train_config"]).to_dict()
+    assert {k: t[k] for k in raw["train_config"] if k != "model"} == {k: v for k, v in raw["train_config"].items() if k != "model"}
+
+
+# ---------------------------------------------------------------------- flags from dataclasses
+@dataclass
+class _Demo(Config):
+    """A config for the flag tests.
+
+    Attributes:
+        steps: optimisation steps.
+        lr: peak learning
+            rate (AdamW).
+        name, tag: two strings.
+        mode: one of the modes.
+        limit: optional cap.
+        fast: go fast.
+        shuffle: shuffle each epoch.
+        augment: augment samples.
+        center: (x, y) centre.
+        extra: not on the command line.
+    """
+
+    steps: int = 10
+    lr: float = 1e-3
+    name: str = "a"
+    tag: str = "t"
+    mode: Literal["x", "y"] = "x"
+    limit: int | None = None
+    fast: bool = False
+    shuffle: bool = True
+    augment: bool = True
+    center: tuple[float, float] = (0.5, 0.0)
+    extra: dict = field(default_factory=dict)
+    documented: int = 0
+    """From a field docstring."""
+
+
+def _parser(**kw):
+    p = argparse.ArgumentParser(prog="demo")
+    add_config_args(p, _Demo, skip={"extra"}, names={"augment": "--no-augment", "steps": "--num-steps"}, **kw)
+    return p
+
+
+def test_field_docs_from_attributes_and_field_docstrings():
+    docs = field_docs(_Demo)
+    assert docs["lr"] == "peak learning rate (AdamW)." and docs["name"] == docs["tag"] == "two strings."
+    assert docs["documented"] == "From a field docstring."
+
+
+def test_flags_defaults_and_types():
+    p = _parser()
+    args = p.parse_args([])
+    cfg = config_from_args(args, _Demo)
+    assert cfg == _Demo()
+    args = p.parse_args(["--num-steps", "5", "--lr", "0.5", "--mode", "y", "--limit", "3", "--fast", "--no-shuffle",
+                         "--no-augment", "--center", "0.1", "0.2"])
+    assert args.num_steps == 5 and args.no_augment is True  # the attribute is the flag's name
+    cfg = config_from_args(args, _Demo, extra={"k": 1})
+    assert cfg == _Demo(steps=5, lr=0.5, mode="y", limit=3, fast=True, shuffle=False, augment=False,
+                        center=(0.1, 0.2), extra={"k": 1})
+    with pytest.raises(SystemExit):
+        p.parse_args(["--mode", "z"])  # Literal -> choices
+    help_text = p.format_help()
+    assert "optimisation steps (default 10)" in help_text and "--shuffle, --no-shuffle" in help_text
+    assert "--extra" not in help_text and "--augment" not in help_text.replace("--no-augment", "")
+
+
+def test_cli_defaults_prefix_and_errors():
+    p = argparse.ArgumentParser()
+    add_config_args(p, _Demo, prefix="demo_", only=["steps", "shuffle"], defaults={"steps": 7, "shuffle": False})
+    args = p.parse_args([])
+    assert config_from_args(args, _Demo, prefix="demo_") == _Demo(steps=7, shuffle=False)
+    assert p.parse_args(["--demo-shuffle"]).demo_shuffle is True
+    with pytest.raises(ValueError, match="no flags for _Demo"):
+        config_from_args(args, _Demo)  # no prefix: those flags were never added
+    with pytest.raises(ValueError, match="extra .* has no command-line form"):
+        add_config_args(argparse.ArgumentParser(), _Demo)
+    with pytest.raises(ValueError, match="has no fields \\['nope'\\]"):
+        add_config_args(argparse.ArgumentParser(), _Demo, skip={"extra"}, defaults={"nope": 1})
+
+
+def test_train_cli_defaults_are_the_documented_ones():
+    """``defwam train`` keeps its own defaults (README: wta head, 6 modes, step-scaled flow, relabelling)."""
+    from defwam.cli import build_parser
+    from defwam.data.dataset import PlayDatasetConfig
+    from defwam.model.config import DefWAMConfig
+
+    import defwam.train
+
+    args = build_parser().parse_args(["train", "--data", "d", "--out", "o"])
+    m = config_from_args(args, DefWAMConfig)
+    assert m == DefWAMConfig(head="wta", num_modes=6, step_scaled_flow=True, global_context=True,
+                             robot_relative_weight=4.0, mode_loss_weight=0.5)
+    t = config_from_args(args, defwam.train.TrainConfig, model=m)
+    assert t == defwam.train.TrainConfig(model=m) and (t.steps, t.batch_size, t.augment, t.amp) == (20000, 16, True, True)
+    d = config_from_args(args, PlayDatasetConfig)
+    assert (d.goal_final_prob, d.goal_release_prob, d.rest_start, d.history_dropout) == (0.5, 0.5, True, 0.2)
+    args = build_parser().parse_args(["train", "--data", "d", "--out", "o", "--workers", "2", "--no-augment",
+                                      "--no-global-context", "--head", "regression", "--no-rest-start"])
+    assert (args.workers, args.no_augment) == (2, True)  # the names the baselines' run_cli reads
+    t = config_from_args(args, defwam.train.TrainConfig, model=config_from_args(args, DefWAMConfig))
+    assert (t.num_workers, t.augment, t.model.global_context, t.model.head) == (2, False, False, "regression")
+    assert config_from_args(args, PlayDatasetConfig).rest_start is False
