@@ -102,13 +102,6 @@ def transform(
     return (q + piv + np.asarray(translation, dtype=np.float64)).astype(np.float32)
 
 
-def apply_pose(points: np.ndarray, R: np.ndarray, t: np.ndarray, pivot: np.ndarray, scale: float = 1.0) -> np.ndarray:
-    """``(points - pivot) * scale`` rotated by ``R (3, 3)`` then moved to ``pivot + t``: the gizmo's rigid edit."""
-    p = np.asarray(points, dtype=np.float64) - pivot
-    p[:, :2] *= scale
-    return (p @ np.asarray(R).T + pivot + t).astype(np.float32)
-
-
 def falloff(dist: np.ndarray, radius: float) -> np.ndarray:
     """Smooth brush weight in [0, 1]: ``(1 - (d/r)^2)^3`` inside ``radius``, 0 outside (C2 at the rim)."""
     if not (radius > 0):

@@ -23,6 +23,7 @@ from typing import Callable, Generator
 import numpy as np
 
 from defwam.config import Config
+from defwam.sim.types import Waypoint  # noqa: F401 - the play programs' waypoints (one class for sim and data)
 
 #: Primitive ids stored per action in each episode (``phase`` array) and their names (``phase_names``).
 PHASES: dict[str, int] = {
@@ -31,37 +32,6 @@ PHASES: dict[str, int] = {
     "push": 13, "sweep": 14, "press": 15, "flatten": 16, "reposition": 17, "drop": 18,
 }
 PHASE_NAMES = {v: k for k, v in PHASES.items()}
-
-
-@dataclass
-class Waypoint:
-    """One TCP target of a primitive.
-
-    Attributes:
-        pos: (3,) TCP position, metres (world frame, z up).
-        yaw: rotation of the hand about world z, radians (top-down grasp / paddle orientation).
-        grasp: gripper command while moving to and holding at this waypoint (closed = True).
-        phase: primitive id (see ``PHASES``).
-        speed: maximum TCP speed toward this waypoint, m/s.
-        hold: extra control steps to stay at the waypoint once reached.
-        settle: after reaching it, also wait (at most ``max_settle`` steps) until the robot's joints are
-            within ``settle_tol`` rad of the targets.
-    """
-
-    pos: np.ndarray
-    yaw: float
-    grasp: bool
-    phase: int
-    speed: float = 0.15
-    hold: int = 0
-    settle: bool = False
-
-    def __post_init__(self) -> None:
-        self.pos = np.asarray(self.pos, dtype=np.float64).reshape(3)
-        if not np.isfinite(self.pos).all() or not math.isfinite(self.yaw):
-            raise ValueError(f"waypoint pos/yaw must be finite, got {self.pos}, {self.yaw}")
-        if self.speed <= 0:
-            raise ValueError(f"waypoint speed must be positive, got {self.speed}")
 
 
 @dataclass
@@ -92,10 +62,6 @@ ProgramFactory = Callable[[np.random.Generator, EnvView], Program]
 def wrap_angle(a: float) -> float:
     """Angle wrapped to (-pi, pi]."""
     return float((a + math.pi) % (2 * math.pi) - math.pi)
-
-
-def clip_workspace(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    return np.minimum(np.maximum(np.asarray(p, dtype=np.float64), lo), hi)
 
 
 def solve_tcp_q(robot, pos: np.ndarray, yaw: np.ndarray, q_init: np.ndarray, opening: np.ndarray | None) -> np.ndarray:

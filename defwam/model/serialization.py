@@ -231,13 +231,6 @@ def z_order_decode(code: torch.Tensor, depth: int = 16) -> torch.Tensor:
     return out
 
 
-def auto_depth(grid_coord: torch.Tensor) -> int:
-    """The reference PTv3 adaptive depth: ``int(grid_coord.max()).bit_length()`` over the whole batch (min 1)."""
-    if grid_coord.numel() == 0:
-        return 1
-    return max(1, int(grid_coord.max()).bit_length())
-
-
 def sort_codes(code: torch.Tensor, tiebreak: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Order and inverse for each row of codes.
 

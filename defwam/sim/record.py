@@ -89,14 +89,6 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _accepts_verbose() -> bool:
-    import inspect
-
-    import viser
-
-    return "verbose" in inspect.signature(viser.ViserServer.__init__).parameters
-
-
 def _add_obstacle(scene, name: str, o) -> None:
     import trimesh
 

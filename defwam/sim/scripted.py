@@ -13,22 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from defwam.sim.types import Action
-
-FINGER_OPEN = 0.04
-
-
-@dataclass
-class Waypoint:
-    """TCP target: pos (E, 3) metres, yaw (E,) rad (tool pointing down), grasp (E,) bool, steps (frames to
-    reach it), opening: finger joint (one finger, m) while not grasping."""
-
-    pos: np.ndarray
-    yaw: np.ndarray
-    grasp: np.ndarray
-    steps: int
-    opening: float = FINGER_OPEN
-
+from defwam.sim.types import FINGER_OPEN, Action, Waypoint  # noqa: F401 - FINGER_OPEN, Waypoint: public here too
 
 def run_plan(env, plan: list[Waypoint], on_step=None) -> list:
     """Execute a plan on env (already reset); returns the list of Observations (one per frame, after
@@ -41,6 +26,8 @@ def run_plan(env, plan: list[Waypoint], on_step=None) -> list:
     observations = []
     for wp_ in plan:
         start = cur.copy()
+        if wp_.steps is None:
+            raise ValueError("run_plan needs Waypoint.steps (frames to reach each waypoint)")
         for k in range(1, wp_.steps + 1):
             a = k / wp_.steps
             pos = start * (1 - a) + np.asarray(wp_.pos) * a
@@ -82,14 +69,14 @@ def grasp_lift_drag_release(env, obs, bead: int | None = None, lift: float = 0.1
     no, yes = np.zeros(E, bool), np.ones(E, bool)
     d = np.array([drag[0], drag[1], 0.0])
     return [
-        Waypoint(p + 0.08 * up, yaw, no, 12),
-        Waypoint(np.c_[p[:, :2], np.full(E, z_grasp)], yaw, no, 6),
-        Waypoint(np.c_[p[:, :2], np.full(E, z_grasp)], yaw, yes, 6),
-        Waypoint(np.c_[p[:, :2], np.full(E, lift)], yaw, yes, 10),
-        Waypoint(np.c_[p[:, :2] + d[:2], np.full(E, lift)], yaw, yes, 12),
-        Waypoint(np.c_[p[:, :2] + d[:2], np.full(E, 0.04)], yaw, yes, 6),
-        Waypoint(np.c_[p[:, :2] + d[:2], np.full(E, 0.04)], yaw, no, 5),
-        Waypoint(np.c_[p[:, :2] + d[:2], np.full(E, 0.15)], yaw, no, 8),
+        Waypoint(p + 0.08 * up, yaw, no, steps=12),
+        Waypoint(np.c_[p[:, :2], np.full(E, z_grasp)], yaw, no, steps=6),
+        Waypoint(np.c_[p[:, :2], np.full(E, z_grasp)], yaw, yes, steps=6),
+        Waypoint(np.c_[p[:, :2], np.full(E, lift)], yaw, yes, steps=10),
+        Waypoint(np.c_[p[:, :2] + d[:2], np.full(E, lift)], yaw, yes, steps=12),
+        Waypoint(np.c_[p[:, :2] + d[:2], np.full(E, 0.04)], yaw, yes, steps=6),
+        Waypoint(np.c_[p[:, :2] + d[:2], np.full(E, 0.04)], yaw, no, steps=5),
+        Waypoint(np.c_[p[:, :2] + d[:2], np.full(E, 0.15)], yaw, no, steps=8),
     ]
 
 
@@ -118,16 +105,16 @@ def hang_on_peg(env, obs) -> list[Waypoint]:
     down = far - np.c_[np.zeros((E, 2)), np.full(E, 0.08)]
     no, yes = np.zeros(E, bool), np.ones(E, bool)
     return [
-        Waypoint(p + np.array([0, 0, 0.08]), yaw, no, 12),
-        Waypoint(np.c_[p[:, :2], np.full(E, z_grasp)], yaw, no, 6),
-        Waypoint(np.c_[p[:, :2], np.full(E, z_grasp)], yaw, yes, 6),
-        Waypoint(np.c_[p[:, :2], z_carry], yaw, yes, 10),
-        Waypoint(near, yaw_peg, yes, 12),
-        Waypoint(far, yaw_peg, yes, 16),
-        Waypoint(down, yaw_peg, yes, 8),
-        Waypoint(down, yaw_peg, no, 5),
-        Waypoint(down + np.array([0, 0, 0.15]), yaw_peg, no, 8),
-        Waypoint(down + np.array([0, 0, 0.15]), yaw_peg, no, 10),
+        Waypoint(p + np.array([0, 0, 0.08]), yaw, no, steps=12),
+        Waypoint(np.c_[p[:, :2], np.full(E, z_grasp)], yaw, no, steps=6),
+        Waypoint(np.c_[p[:, :2], np.full(E, z_grasp)], yaw, yes, steps=6),
+        Waypoint(np.c_[p[:, :2], z_carry], yaw, yes, steps=10),
+        Waypoint(near, yaw_peg, yes, steps=12),
+        Waypoint(far, yaw_peg, yes, steps=16),
+        Waypoint(down, yaw_peg, yes, steps=8),
+        Waypoint(down, yaw_peg, no, steps=5),
+        Waypoint(down + np.array([0, 0, 0.15]), yaw_peg, no, steps=8),
+        Waypoint(down + np.array([0, 0, 0.15]), yaw_peg, no, steps=10),
     ]
 
 
@@ -147,10 +134,10 @@ def push_stroke(env, obs, direction: float = math.pi / 2, depth: float = 0.012, 
     z0 = g.tray_floor + depth
     no = np.zeros(E, bool)
     return [
-        Waypoint(np.c_[start[:, :2], np.full(E, 0.12)], yaw, no, 10),
-        Waypoint(np.c_[start[:, :2], np.full(E, z0)], yaw, no, 8),
-        Waypoint(np.c_[end[:, :2], np.full(E, z0)], yaw, no, 16),
-        Waypoint(np.c_[end[:, :2], np.full(E, 0.12)], yaw, no, 6),
+        Waypoint(np.c_[start[:, :2], np.full(E, 0.12)], yaw, no, steps=10),
+        Waypoint(np.c_[start[:, :2], np.full(E, z0)], yaw, no, steps=8),
+        Waypoint(np.c_[end[:, :2], np.full(E, z0)], yaw, no, steps=16),
+        Waypoint(np.c_[end[:, :2], np.full(E, 0.12)], yaw, no, steps=6),
     ]
 
 

@@ -1,10 +1,13 @@
-"""Action and Observation containers (numpy, leading E = number of batched environments)."""
+"""Action and Observation containers (numpy, leading E = number of batched environments) and the TCP
+``Waypoint`` of the scripted motions (``defwam.sim.scripted``) and the play programs (``defwam.data``)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
 import numpy as np
+
+FINGER_OPEN = 0.04  # finger joint of an open gripper (one finger), metres
 
 
 @dataclass
@@ -75,3 +78,43 @@ class Observation:
 
     def copy(self) -> "Observation":
         return Observation(**{f.name: (getattr(self, f.name) if f.name == "t" else np.array(getattr(self, f.name), copy=True)) for f in fields(self)})
+
+
+@dataclass
+class Waypoint:
+    """One TCP target (tool pointing down), for E environments at once or for one.
+
+    Attributes:
+        pos: (3,) or (E, 3) TCP position, metres (world frame, z up).
+        yaw: rotation of the hand about world z, radians: a float or (E,).
+        grasp: gripper command while moving to and holding at this waypoint (closed = True): a bool or (E,).
+        phase: primitive id (``defwam.data.play_common.PHASES``; 0 = idle).
+        speed: play follower: maximum TCP speed toward this waypoint, m/s.
+        hold: play follower: extra control steps to stay at the waypoint once reached.
+        settle: play follower: after reaching it, also wait (at most ``max_settle`` steps) until the robot's
+            joints are within ``settle_tol`` rad of the targets.
+        steps: ``run_plan``: frames to reach it by linear interpolation from the previous target.
+        opening: ``run_plan``: finger joint (one finger, m) while not grasping.
+    """
+
+    pos: np.ndarray
+    yaw: float | np.ndarray
+    grasp: bool | np.ndarray
+    phase: int = 0
+    speed: float = 0.15
+    hold: int = 0
+    settle: bool = False
+    steps: int | None = None
+    opening: float = FINGER_OPEN
+
+    def __post_init__(self) -> None:
+        pos = np.asarray(self.pos, dtype=np.float64)
+        self.pos = pos.reshape(3) if pos.ndim <= 1 else pos
+        if self.pos.shape[-1] != 3:
+            raise ValueError(f"waypoint pos must be (3,) or (E, 3), got shape {pos.shape}")
+        if not np.isfinite(self.pos).all() or not np.isfinite(np.asarray(self.yaw, dtype=np.float64)).all():
+            raise ValueError(f"waypoint pos/yaw must be finite, got {self.pos}, {self.yaw}")
+        if self.speed <= 0:
+            raise ValueError(f"waypoint speed must be positive, got {self.speed}")
+        if self.steps is not None and (int(self.steps) != self.steps or self.steps < 1):
+            raise ValueError(f"waypoint steps must be None or an int >= 1, got {self.steps}")
