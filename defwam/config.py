@@ -163,7 +163,7 @@ _ATTR_LINE = re.compile(r"^(\w+(?:\s*,\s*\w+)*)\s*:\s*(.*)$")
 def field_docs(cls) -> dict[str, str]:
     """Field name -> one-paragraph description, from the docstring's ``Attributes:`` section (``name: text``,
     ``a, b: text``, continuation lines indented deeper) and from string literals placed right after a field
-    (the latter win)."""
+    (the latter win; the source is read only when the docstring misses a field)."""
     docs: dict[str, str] = {}
     doc = inspect.cleandoc(cls.__doc__ or "")
     lines = doc.splitlines()
@@ -192,6 +192,8 @@ def field_docs(cls) -> dict[str, str]:
             elif cur is not None:
                 cur.append(ln.strip())
         docs = {k: " ".join(v).strip() for k, v in docs.items()}  # type: ignore[arg-type]
+    if all(f.name in docs for f in dataclasses.fields(cls)):
+        return docs  # no need to read the source (inspect.getsource parses the whole module: slow for --help)
     try:
         tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     except (OSError, TypeError, SyntaxError):
