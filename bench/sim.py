@@ -28,9 +28,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def _config(task: str, size: int) -> dict:
+    from defwam.tasks import get_task
+
     if size == 1:
         return {}
-    if task == "granular":
+    if get_task(task).material == "sand":
         s = size ** (1.0 / 3.0)
         from defwam.sim.config import GranularConfig
 
@@ -48,10 +50,11 @@ def bench_one(task: str, size: int, E: int, device: str, budget: float) -> dict:
     import numpy as np
     import torch
 
-    from defwam.sim import Action, make_env
+    from defwam.sim import Action
+    from defwam.tasks import get_task, make_env
 
     over = _config(task, size)
-    if task == "granular":
+    if get_task(task).material == "sand":
         over.setdefault("granular", {})
         over["granular"]["settle_frames"] = 1
     env = make_env(task, num_envs=E, device=device, **over)
@@ -87,7 +90,7 @@ def bench_one(task: str, size: int, E: int, device: str, budget: float) -> dict:
         pcpu.append(time.process_time() - c0)
         if time.perf_counter() > t_end or len(phys) >= 200:
             break
-    substeps = env.cfg.rope.substeps if task != "granular" else env.cfg.granular.substeps
+    substeps = get_task(task).material_config(env.cfg).substeps
     med, cmed = statistics.median(times), statistics.median(cpu)
     pmed, pcmed = statistics.median(phys), statistics.median(pcpu)
     return {

@@ -38,7 +38,7 @@ def test_every_config_round_trips_through_json():
     names = {c.__name__ for c in classes}
     assert {"EnvConfig", "RopeConfig", "RobotConfig", "IKConfig", "DefWAMConfig", "PTv3Config", "TrainConfig",
             "PolicyConfig", "SteeringConfig", "PlayDatasetConfig", "DatagenConfig", "DiffusionConfig",
-            "BaselineTrainConfig", "EvalConfig"} <= names
+            "BaselineTrainConfig", "EvalConfig", "RolloutConfig", "CompareConfig"} <= names
     for cls in classes:
         cfg = cls()  # every config has defaults for all fields
         back = _json_round_trip(cfg)
@@ -69,8 +69,17 @@ def test_round_trip_of_nested_tuples_and_numpy_values():
     back = _json_round_trip(tc)
     assert back == tc or back.to_dict() == tc.to_dict()
     assert isinstance(back.model, DefWAMConfig) and back.aug_center == (0.5, 0.0) and back.betas == (0.8, 0.9)
-    pc = PolicyConfig(steer=True, steering={"samples": 4})
+    pc = PolicyConfig(steer=True, steering={"samples": 4}, mode_switch_margin=0.01)
     assert _json_round_trip(pc) == pc and _json_round_trip(pc).steering.samples == 4
+    assert _json_round_trip(pc).mode_switch_margin == 0.01
+    from defwam.data.generate import DatagenConfig
+
+    dg = DatagenConfig(task="granular", noise_seed_offset=1000, env_overrides={"robot_num_points": 64})
+    assert _json_round_trip(dg) == dg
+    from defwam.rollout.loop import RolloutConfig
+
+    ro = RolloutConfig(max_steps=30, settle_steps=0)
+    assert _json_round_trip(ro) == ro
     ds = PlayDatasetConfig(horizon=np.int64(4), goal_final_prob=np.float32(0.5))  # numpy scalars -> plain JSON
     assert ds.to_dict()["horizon"] == 4 and type(ds.to_dict()["horizon"]) is int
     assert type(ds.to_dict()["goal_final_prob"]) is float

@@ -85,7 +85,8 @@ check)  # can Warp run both simulators on this device? (decides EVAL_DEVICE for 
   export DEFWAM_ROBOT_DATA_SHARE=${DEFWAM_ROBOT_DATA_SHARE:-/tmp/site/share}
   timeout 120 "$PY" - "$DEVICE" <<'PYEOF'
 import sys, time, numpy as np
-from defwam.sim import make_env, Action
+from defwam.sim import Action
+from defwam.tasks import make_env
 dev = sys.argv[1]
 for task in ("rope", "granular"):
     t0 = time.time()

@@ -12,7 +12,9 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, choices=["rope", "rope-hang", "granular"])
+    from defwam.tasks import task_names
+
+    p.add_argument("--task", required=True, choices=task_names())
     p.add_argument("--checkpoint", required=True, help="checkpoint directory of any method (config.json names it)")
     p.add_argument("--trials", type=int, default=30, help="number of closed-loop trials N")
     p.add_argument("--data", required=True, help="play dataset whose validation split gives held-out start/goal pairs")
@@ -50,9 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     import json
 
-    from defwam.eval.harness import EvalConfig, results_markdown, run_eval, trial_specs
-    from defwam.policy.cli import build
-    from defwam.policy.rollout import RolloutConfig
+    from defwam.eval.harness import EvalConfig, results_markdown, run_eval
+    from defwam.rollout import RolloutConfig, trial_specs
+    from defwam.rollout.cli import build
 
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")

@@ -1,32 +1,36 @@
 """Seeded closed-loop evaluation on held-out start/goal pairs (``defwam eval``).
 
 Protocol. The evaluation tasks are the validation-split episodes of a play dataset
-(``defwam.data.goals_from_dataset``, same split rule and seed as training, so no goal was seen in
+(:func:`defwam.rollout.trial_specs`, same split rule and seed as training, so no goal was seen in
 training): each gives a start (the env seed / scene config the episode was reset with, plus its first
 recorded frame's joints and particles) and a goal (its final scene state, hindsight relabelling). Trial i
 uses held-out pair ``i mod P``; when N > P the pairs repeat with a different policy seed (steering offsets,
-point subsampling), as the paper's Table II (10 starts x 3 trials). Each trial: reset the env to the start
-(:func:`prepare_start`), run :func:`defwam.policy.rollout.run_rollout`, measure the final full state.
+point subsampling), as the paper's Table II (10 starts x 3 trials). The harness is the env runner: it builds
+the env once and runs the trials on it, ``cfg.batch`` at a time (:func:`defwam.rollout.run_trial` /
+``run_trials``: reset the env exactly to the start, run the closed loop from there, measure the final full
+state); then it aggregates and writes the outputs.
 
 Outputs in ``out``: ``trials.csv`` (one row per trial, metres / fractions), ``results.md`` (mean +- std,
 granular metrics also x1e2 as the paper's Table I, success rate), ``summary.json``, ``box_l2.png``
 (Fig. 3-style: per-particle L2 at the start ("Init L2") and at the end) or ``box_chamfer.png``
 (granular), ``filmstrip.png`` (top-down views of the first few trials), and ``records/trial_XXX/``
-(each trial's :class:`~defwam.policy.rollout.RolloutRecord`, imagined futures stored as float16).
+(each trial's :class:`~defwam.rollout.RolloutRecord`, imagined futures stored as float16).
 """
 
 from __future__ import annotations
 
 import csv
-import json
+import io
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from defwam.config import Config
+from defwam.io import atomic_write_json, atomic_write_text
+from defwam.rollout.trial import TrialSpec, prepare_start, prepare_starts, run_trial, run_trials, trial_specs  # noqa: F401 (public here too)
 
 __all__ = ["EvalConfig", "TrialSpec", "trial_specs", "hung_goal_specs", "select_specs", "prepare_start", "prepare_starts", "run_eval", "summarize", "results_markdown",
            "COLUMNS"]
@@ -40,15 +44,15 @@ COLUMNS = ["trial", "episode_id", "env_seed", "policy_seed", "init_l2", "final_l
 class EvalConfig(Config):
     """Settings of one evaluation run.
 
-    task: "rope" | "rope-hang" | "granular".
+    task: a task name (``defwam.tasks.task_names()``).
     trials: N, number of closed-loop trials (>= 1).
     seed: base policy seed; trial i uses seed + i.
     data: play dataset root whose validation split supplies the held-out start/goal pairs.
     val_fraction, split_seed: the dataset split (must equal the training run's; None = read from the
         checkpoint info, else 0.1 / 0).
     pairs: use only the first ``pairs`` held-out pairs (None = all); e.g. 10 pairs x 3 trials as Table II.
-    hung_goals_only: rope-hang: keep only pairs whose goal is itself a hung rope (passes
-        ``rope_hang_success`` on the episode's stand); None = True for rope-hang, ignored otherwise.
+    hung_goals_only: tasks with a success check (rope-hang): keep only pairs whose goal itself succeeds
+        (``Task.success``: a hung rope on the episode's stand); None = True for such tasks, ignored otherwise.
     batch: E, trials run together on one batched env (one batched prediction per replan for all E;
         each trial stops on its own). Trials of one batch share the policy seed ``seed + first trial``.
     filmstrip_trials: trials drawn in ``filmstrip.png``.
@@ -71,10 +75,12 @@ class EvalConfig(Config):
     voxel_size: float = 0.01
 
     def __post_init__(self):
-        from defwam.policy.tasks import TASKS
+        from defwam.tasks import get_task, task_names
 
-        if self.task not in TASKS:
-            raise ValueError(f"EvalConfig.task must be one of {sorted(TASKS)}, got {self.task!r}")
+        try:
+            get_task(self.task)
+        except ValueError:
+            raise ValueError(f"EvalConfig.task must be one of {task_names()}, got {self.task!r}") from None
         if int(self.trials) != self.trials or self.trials < 1:
             raise ValueError(f"EvalConfig.trials must be an integer >= 1, got {self.trials}")
         if self.val_fraction is not None and not 0 < self.val_fraction < 1:
@@ -91,134 +97,42 @@ class EvalConfig(Config):
             raise ValueError(f"EvalConfig.voxel_size must be > 0, got {self.voxel_size}")
 
 
-@dataclass
-class TrialSpec:
-    """One held-out start/goal pair. goal: (N_g, 3) metres; start_joints (dof,) / start_scene (N_s, 3) or None."""
-
-    episode_id: int
-    env_seed: int
-    scene_config: dict | None
-    goal: np.ndarray
-    start_joints: np.ndarray | None = None
-    start_scene: np.ndarray | None = None
-
-
-def trial_specs(data: str | Path, val_fraction: float = 0.1, split_seed: int = 0, task: str | None = None) -> list[TrialSpec]:
-    """The validation episodes of a play dataset as :class:`TrialSpec` s (raises if none / wrong task)."""
-    from defwam.data import goals_from_dataset
-
-    root = Path(data)
-    if not root.exists():
-        raise FileNotFoundError(f"dataset not found: {root}")
-    specs = goals_from_dataset(root, split="val", val_fraction=val_fraction, split_seed=split_seed)
-    if not specs:
-        raise ValueError(f"{root}: the validation split has no episodes")
-    if task is not None and specs[0].task and specs[0].task != task:
-        raise ValueError(f"{root} holds {specs[0].task!r} episodes, not {task!r}")
-    return [TrialSpec(episode_id=s.episode_id, env_seed=int(s.seed), scene_config=s.scene_config,
-                      goal=np.asarray(s.goal_points, np.float32), start_joints=np.asarray(s.start_joints, np.float32),
-                      start_scene=np.asarray(s.start_scene_points, np.float32)) for s in specs]
-
-
 def hung_goal_specs(env, specs: list[TrialSpec]) -> list[TrialSpec]:
-    """The rope-hang pairs whose goal rope hangs on the episode's own peg (the stand is rebuilt from the
-    episode seed by ``env.reset``); goals that merely lie near the stand are dropped."""
-    from defwam.policy.tasks import find_peg, rope_hang_success
+    """The pairs whose goal itself passes the task's success check on the episode's own scene (rope-hang: the
+    goal rope hangs on the episode's peg; the stand is rebuilt from the episode seed by ``env.reset``);
+    goals that merely lie near the stand are dropped."""
+    from defwam.tasks import get_task
 
+    task = get_task(env.cfg.task)
     keep = []
     for s in specs:
         env.reset(int(s.env_seed), s.scene_config)
-        ok, _ = rope_hang_success(s.goal, find_peg(env.obstacles), float(env.cfg.rope.radius))
+        ok, _ = task.success(s.goal, env.obstacles[0], env.cfg)
         if ok:
             keep.append(s)
     return keep
 
 
 def select_specs(env, specs: list[TrialSpec], cfg: "EvalConfig") -> list[TrialSpec]:
-    """Apply ``cfg.hung_goals_only`` (rope-hang) and ``cfg.pairs`` to the held-out pairs."""
-    hung = cfg.hung_goals_only if cfg.hung_goals_only is not None else cfg.task == "rope-hang"
-    if hung and cfg.task == "rope-hang":
+    """Apply ``cfg.hung_goals_only`` (tasks with a success check: rope-hang) and ``cfg.pairs`` to the pairs."""
+    from defwam.tasks import get_task
+
+    task = get_task(cfg.task)
+    hung = cfg.hung_goals_only if cfg.hung_goals_only is not None else task.has_success
+    if hung and task.has_success:
         n = len(specs)
         specs = hung_goal_specs(env, specs)
         if not specs:
-            raise ValueError(f"none of the {n} held-out rope-hang goals is a hung rope; pass hung_goals_only=False")
+            raise ValueError(f"none of the {n} held-out {task.name} goals succeeds itself (a hung rope); pass hung_goals_only=False")
     if cfg.pairs is not None:
         specs = specs[: cfg.pairs]
     return specs
 
 
-def prepare_start(env, spec: TrialSpec, max_steps: int = 40):
-    """Reset ``env`` to the episode's start; returns ``(observation, scene mismatch in metres)``.
-
-    The play data's recorded frame 0 comes after an unrecorded prelude that moved the robot from home to a
-    random start pose, so ``reset(seed)`` alone does not reproduce it. The env is reset with the episode's
-    seed (which also rebuilds the same rope-hang stand) and ``scene_config`` extended by the recorded start
-    particles (``"particles"``) and joints (``"q"``), which ``Env.reset`` places exactly (velocities zero;
-    granular sand then settles for ``granular.settle_frames``). Envs without those keys (a ValueError on
-    them) are reset plainly and the arm is driven to the start joints for up to ``max_steps`` steps. The
-    mismatch is the mean per-particle distance between the resulting and the recorded start scene.
-    """
-    from defwam.sim.types import Action
-
-    sc = dict(spec.scene_config or {})
-    exact = dict(sc)
-    if spec.start_scene is not None:
-        exact["particles"] = np.asarray(spec.start_scene, np.float64)
-    if spec.start_joints is not None:
-        exact["q"] = np.asarray(spec.start_joints, np.float64)
-    try:
-        obs = env.reset(int(spec.env_seed), exact)
-    except ValueError:
-        obs = env.reset(int(spec.env_seed), sc or None)
-        if spec.start_joints is not None:
-            target = np.asarray(spec.start_joints, np.float32)[None]
-            for _ in range(max_steps):
-                if np.abs(obs.joints - target).max() < 1e-3:
-                    break
-                obs = env.step(Action(joint_targets=target, grasp=np.zeros(1, bool)))
-    mismatch = 0.0
-    if spec.start_scene is not None and spec.start_scene.shape == obs.scene_points[0].shape:
-        mismatch = float(np.linalg.norm(obs.scene_points[0] - spec.start_scene, axis=1).mean())
-    return obs, mismatch
-
-
-def prepare_starts(env, specs: list[TrialSpec]):
-    """Batched :func:`prepare_start` for an env with ``num_envs == len(specs)``: one reset with per-env
-    seeds, start particles (E, N_s, 3) and joints (E, dof). Returns ``(observation, mismatches (E,))``.
-    The specs' other scene_config keys must agree (they are shared by the batched reset)."""
-    shared = [{k: v for k, v in (s.scene_config or {}).items() if k not in ("particles", "q")} for s in specs]
-    if any(json.dumps(d, sort_keys=True, default=str) != json.dumps(shared[0], sort_keys=True, default=str) for d in shared):
-        raise ValueError("batched starts need identical scene_config keys other than particles / q; use batch=1")
-    sc = dict(shared[0])
-    if all(s.start_scene is not None for s in specs):
-        sc["particles"] = np.stack([np.asarray(s.start_scene, np.float64) for s in specs])
-    if all(s.start_joints is not None for s in specs):
-        sc["q"] = np.stack([np.asarray(s.start_joints, np.float64) for s in specs])
-    obs = env.reset([int(s.env_seed) for s in specs], sc)
-    mism = np.zeros(len(specs))
-    for e, s in enumerate(specs):
-        if s.start_scene is not None and s.start_scene.shape == obs.scene_points[e].shape:
-            mism[e] = float(np.linalg.norm(obs.scene_points[e] - s.start_scene, axis=1).mean())
-    return obs, mism
-
-
-class _StartedEnv:
-    """Wraps an env whose first ``reset`` returns a prepared observation (so run_rollout can reset it)."""
-
-    def __init__(self, env, obs):
-        self._env, self._obs = env, obs
-
-    def reset(self, *a, **k):
-        return self._obs
-
-    def __getattr__(self, name):
-        return getattr(self._env, name)
-
-
 def _row(trial: int, spec: TrialSpec, policy_seed: int, rec, mismatch: float, wall: float) -> dict:
     s = rec.summary
     fm = s["final_metrics"]
-    from defwam.eval.metrics import chamfer, per_particle_l2
+    from defwam.metrics import chamfer, per_particle_l2
 
     start = rec["scene_points"][0]
     goal = rec["goal"]
@@ -265,6 +179,8 @@ def summarize(rows: list[dict], task: str) -> dict:
 
 def results_markdown(summary: dict, title: str = "") -> str:
     """The results table (markdown): metres for rope, x1e2 and % for granular (paper's Table I units)."""
+    from defwam.tasks import get_task
+
     task = summary["task"]
     lines = [f"## {title or 'DefWAM evaluation'}", "", f"task `{task}`, {summary['trials']} trials", ""]
 
@@ -274,7 +190,7 @@ def results_markdown(summary: dict, title: str = "") -> str:
             return "n/a"
         return f"{d['mean'] * scale:.{digits}f} ± {d['std'] * scale:.{digits}f}"
 
-    if task in ("rope", "rope-hang"):
+    if get_task(task).correspondence:
         lines += ["| metric | mean ± std | median |", "|---|---|---|"]
         for col, name in (("init_l2", "Init L2 (m)"), ("final_l2", "final per-particle L2 (m)"),
                           ("chamfer", "Chamfer, mean conv. (m)"), ("emd", "EMD (m)"), ("hausdorff", "Hausdorff (m)")):
@@ -304,7 +220,7 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     """
     from tqdm import tqdm
 
-    from defwam.policy.rollout import RolloutConfig, run_rollout, run_rollouts
+    from defwam.rollout import RolloutConfig
 
     from . import plots
 
@@ -313,6 +229,9 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rollout_cfg = rollout_cfg or RolloutConfig()
+    from defwam.tasks import get_task
+
+    task = get_task(cfg.task)
     E = int(cfg.batch)
     env = make_env(E)
     n_all = len(specs)
@@ -331,7 +250,7 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
             rec.save(out / "records" / f"trial_{i:03d}", imagined_float16=True)
         if len(film) < cfg.filmstrip_trials:
             film.append(rec)
-        if cfg.task in ("rope", "rope-hang"):
+        if task.correspondence:
             bar.set_postfix(l2=f"{row['final_l2']:.3f}", init=f"{row['init_l2']:.3f}")
         else:
             bar.set_postfix(cd=f"{row['chamfer']:.4f}")
@@ -344,24 +263,17 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
         t0 = time.perf_counter()
         if E == 1:
             spec = chunk[0]
-            obs, mismatch = prepare_start(env, spec)
-            rec = run_rollout(_StartedEnv(env, obs), make_policy(pseed), spec.goal, task=cfg.task, cfg=rollout_cfg,
-                              seed=spec.env_seed, scene_config=spec.scene_config, config=trial_config(c0, spec, pseed))
+            rec, mismatch = run_trial(env, make_policy(pseed), spec, task=cfg.task, cfg=rollout_cfg,
+                                      config=trial_config(c0, spec, pseed))
             finish(c0, spec, pseed, rec, mismatch, time.perf_counter() - t0)
             continue
         padded = chunk + [chunk[-1]] * (E - len(chunk))          # the padding's results are discarded
-        obs, mism = prepare_starts(env, padded)
-        recs = run_rollouts(_StartedEnv(env, obs), make_policy(pseed), [s.goal for s in padded], task=cfg.task,
-                            cfg=rollout_cfg, seeds=[s.env_seed for s in padded], scene_config={},
-                            configs=[trial_config(c0 + j, s, pseed) for j, s in enumerate(padded)])
+        recs, mism = run_trials(env, make_policy(pseed), padded, task=cfg.task, cfg=rollout_cfg,
+                                configs=[trial_config(c0 + j, s, pseed) for j, s in enumerate(padded)])
         wall = time.perf_counter() - t0
         for j, i in enumerate(idx):
             finish(i, chunk[j], pseed, recs[j], float(mism[j]), wall)
     bar.close()
-
-    import io
-
-    from defwam.io import atomic_write_json, atomic_write_text
 
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=COLUMNS)
@@ -373,13 +285,13 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     summary["config"] = {"eval": cfg.to_dict(), "rollout": rollout_cfg.to_dict(), **(config or {})}
     summary["held_out_pairs"] = len(specs)
     summary["held_out_pairs_available"] = n_all
-    if cfg.task in ("rope", "rope-hang"):
+    if task.correspondence:
         plots.box_plot({"Init L2": [r["init_l2"] for r in rows], "DefWAM": [r["final_l2"] for r in rows]},
                        out / "box_l2.png", title=f"{cfg.task}: per-particle L2, {len(rows)} trials")
     else:
         plots.box_plot({"Init CD": [r["init_chamfer"] for r in rows], "DefWAM": [r["chamfer"] for r in rows]},
                        out / "box_chamfer.png", ylabel="Chamfer distance to goal (m, mean conv.)",
-                       title=f"granular: Chamfer, {len(rows)} trials")
+                       title=f"{cfg.task}: Chamfer, {len(rows)} trials")
     if film:
         plots.filmstrip(film, out / "filmstrip.png", labels=[f"trial {i}" for i in range(len(film))])
     md = results_markdown(summary, title=f"DefWAM on {cfg.task}")

@@ -39,11 +39,11 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from .steering import Predictor, SteeringConfig, steer
-
 from defwam.config import Config
 
-__all__ = ["Policy", "PolicyConfig", "DefWAMPolicy", "grasp_commands", "select_indices", "find_key"]
+from .steering import Predictor, SteeringConfig, steer
+
+__all__ = ["Policy", "PolicyConfig", "DefWAMPolicy", "grasp_commands", "select_indices"]
 
 
 @runtime_checkable
@@ -75,6 +75,9 @@ class PolicyConfig(Config):
     mode_select: multimodal predictors: "consistent" (continue the previous plan) or "likely" (always the
         most likely mode).
     mode_min_prob: modes less likely than this are never chosen by "consistent" (the most likely always can).
+    mode_switch_margin: the world model as critic of its own hypotheses (metres; None = off): after the
+        ``mode_select`` rule has chosen, an allowed mode (probability >= ``mode_min_prob``) whose predicted
+        scene at the plan's end is closer to the goal (Chamfer) by more than this replaces it.
     min_robot_z: table constraint of the action extraction: each plan step's IK targets are lifted as a
         whole so that no robot point lies below this height (metres; the table is z = 0). A predicted motion
         into the table cannot be executed by a real arm either; None = off.
@@ -91,6 +94,7 @@ class PolicyConfig(Config):
     grasp_change_eps: float = 0.005
     mode_select: str = "consistent"
     mode_min_prob: float = 0.3
+    mode_switch_margin: float | None = None
     min_robot_z: float | None = 0.0
 
     def __post_init__(self):
@@ -114,20 +118,8 @@ class PolicyConfig(Config):
             raise ValueError(f"PolicyConfig.min_robot_z must be None or in (-1, 1) m, got {self.min_robot_z!r}")
         if not (0.0 <= float(self.mode_min_prob) <= 1.0):
             raise ValueError(f"PolicyConfig.mode_min_prob must be in [0, 1], got {self.mode_min_prob!r}")
-
-
-def find_key(d, key: str, kind: type = int):
-    """First value of ``key`` in a nested dict (breadth-first) that is a ``kind`` (int or float), or None."""
-    todo = [d]
-    while todo:
-        cur = todo.pop(0)
-        if isinstance(cur, dict):
-            v = cur.get(key)
-            ok = isinstance(v, (int, float)) if kind is float else isinstance(v, int)
-            if ok and not isinstance(v, bool):
-                return kind(v)
-            todo.extend(v for v in cur.values() if isinstance(v, dict))
-    return None
+        if self.mode_switch_margin is not None and not (0.0 <= float(self.mode_switch_margin) < 1.0):
+            raise ValueError(f"PolicyConfig.mode_switch_margin must be None or in [0, 1) m, got {self.mode_switch_margin!r}")
 
 
 def broadcast_goal(goal, E: int) -> np.ndarray:
@@ -183,17 +175,21 @@ class DefWAMPolicy:
     @classmethod
     def from_checkpoint(cls, path, robot, cfg: PolicyConfig | None = None, device: str = "cpu", **kw) -> "DefWAMPolicy":
         """Load a DefWAM checkpoint; scene / goal point counts not set in ``cfg`` come from the checkpoint's
-        training data config (``num_scene_points`` / ``num_goal_points`` anywhere in its info)."""
+        training data config (:class:`~defwam.policy.factory.CheckpointInfo`). Any method's checkpoint:
+        :func:`defwam.policy.factory.from_checkpoint`."""
         from defwam.model import load_checkpoint
+        from defwam.policy.factory import CheckpointInfo
 
-        model, info = load_checkpoint(path, device=device)
+        ck = CheckpointInfo.load(path)
+        model, info = load_checkpoint(ck.path, device=device)
         d = (cfg or PolicyConfig()).to_dict()
         d["device"] = str(device)
         for key in ("num_scene_points", "num_goal_points"):
             if d.get(key) is None:
-                d[key] = find_key(info, key)
+                d[key] = getattr(ck, key)
         pol = cls(model, robot, PolicyConfig.from_dict(d), **kw)
         pol.checkpoint_info = info
+        pol.checkpoint = ck
         return pol
 
     def __init__(self, predictor: Predictor, robot, cfg: PolicyConfig | None = None, ik=None, *,
@@ -261,6 +257,39 @@ class DefWAMPolicy:
             out.append(select_indices(self._rng, cand, k))
         return np.stack(out)
 
+    def _history(self, obs):
+        """(scene_index (E, S), robot_hist (E, 2, N_r, 3), scene_hist (E, 2, S, 3)) the model sees at ``obs``:
+        frames [t-1, t] (the reset frame twice right after ``reset``), S model scene points."""
+        if self._goal_model is None:
+            raise RuntimeError("call reset(observation, goal) before act / plan / preview")
+        E = obs.robot_points.shape[0]
+        if E != self.num_envs:
+            raise ValueError(f"observation has {E} environments, reset had {self.num_envs}")
+        dev = self.device
+        sidx = self._scene_index(obs)
+        ar = np.arange(E)[:, None]
+        cur_r = torch.from_numpy(np.asarray(obs.robot_points, dtype=np.float32)).to(dev)
+        prev_r = torch.from_numpy(self._prev_robot).to(dev)
+        cur_s = torch.from_numpy(np.asarray(obs.scene_points, dtype=np.float32)[ar, sidx]).to(dev)
+        prev_s = torch.from_numpy(self._prev_scene[ar, sidx]).to(dev)
+        return sidx, torch.stack([prev_r, cur_r], 1), torch.stack([prev_s, cur_s], 1)
+
+    def preview(self, observation, steering: SteeringConfig | None = None) -> list[dict]:
+        """The K steering futures the policy would imagine at ``observation`` (its history and subsampled points,
+        as :meth:`plan` sees them), without acting: no IK, no state change (the offsets come from a generator
+        seeded with ``steering.seed``, so the same call gives the same futures). ``steering`` defaults to
+        ``cfg.steering``. Returns one dict per env: :meth:`SteeringResult.info` (``imagined_robot (K, D, H, N_r,
+        3)``, ``imagined_scene (K, D, H, S, 3)``, ``robot_collision``, ``scene_collision``, ``chosen``,
+        ``fallback``, ``collision_count``, ``deltas``) plus ``scene_index (S,)``. The app's live preview."""
+        cfg = steering or self.cfg.steering
+        sidx, robot_hist, scene_hist = self._history(observation)
+        E = robot_hist.shape[0]
+        obst = [np.asarray(observation.obstacle_points[e], dtype=np.float32).reshape(-1, 3) for e in range(E)]
+        with torch.no_grad():
+            res = steer(self.predictor, robot_hist, scene_hist, self._goal_model, obst, cfg,
+                        torch.Generator().manual_seed(int(cfg.seed)))
+        return [dict(res.info(e), scene_index=sidx[e]) for e in range(E)]
+
     def plan(self, observation) -> dict:
         """Predict and solve IK from ``observation`` (no state change except the steering generator).
 
@@ -269,21 +298,11 @@ class DefWAMPolicy:
         ``width`` (E, H) (NaN for the paddle), ``ik_error`` (E, H), ``predict_s``, ``ik_s`` floats, and with
         steering ``steering``: list of E :meth:`SteeringResult.info` dicts.
         """
-        if self._goal_model is None:
-            raise RuntimeError("call reset(observation, goal) before act / plan")
         obs = observation
         dev = self.device
-        E = obs.robot_points.shape[0]
-        if E != self.num_envs:
-            raise ValueError(f"observation has {E} environments, reset had {self.num_envs}")
-        sidx = self._scene_index(obs)
-        ar = np.arange(E)[:, None]
-        cur_r = torch.from_numpy(np.asarray(obs.robot_points, dtype=np.float32)).to(dev)
-        prev_r = torch.from_numpy(self._prev_robot).to(dev)
-        cur_s = torch.from_numpy(np.asarray(obs.scene_points, dtype=np.float32)[ar, sidx]).to(dev)
-        prev_s = torch.from_numpy(self._prev_scene[ar, sidx]).to(dev)
-        robot_hist = torch.stack([prev_r, cur_r], 1)
-        scene_hist = torch.stack([prev_s, cur_s], 1)
+        sidx, robot_hist, scene_hist = self._history(obs)
+        E = robot_hist.shape[0]
+        cur_r, cur_s = robot_hist[:, 1], scene_hist[:, 1]
         t0 = time.perf_counter()
         steer_info = None
         mode_info = None
@@ -356,9 +375,22 @@ class DefWAMPolicy:
                 cost = (new - old[:, None]).norm(dim=-1).mean(dim=(2, 3))  # (E, K) metres
                 allowed = (prob >= float(self.cfg.mode_min_prob)) | (torch.arange(K, device=rf.device)[None] == mode[:, None])
                 mode = cost.masked_fill(~allowed, float("inf")).argmin(dim=1)
+        info = {}
+        if self.cfg.mode_switch_margin is not None:
+            # predicted scene at the plan's end per mode -> symmetric Chamfer to the goal (E, K)
+            end = scene_hist[:, 1][:, None] + sf[:, :, -1]  # (E, K, S, 3)
+            g = self._goal_model[:, None].expand(-1, K, -1, -1)
+            dd = torch.cdist(end.reshape(E * K, *end.shape[2:]).float(), g.reshape(E * K, *g.shape[2:]).float())
+            pd = 0.5 * (dd.min(dim=2).values.mean(dim=1) + dd.min(dim=1).values.mean(dim=1)).view(E, K)
+            allowed = (prob >= float(self.cfg.mode_min_prob)) | (torch.arange(K, device=rf.device)[None] == mode[:, None])
+            best = pd.masked_fill(~allowed, float("inf")).argmin(dim=1)
+            ar = torch.arange(E, device=rf.device)
+            switch = pd[ar, best] < pd[ar, mode] - float(self.cfg.mode_switch_margin)
+            mode = torch.where(switch, best, mode)
+            info["mode_pred_distance"] = pd.cpu().numpy().astype(np.float32)
         self._mode = mode
         ar = torch.arange(E, device=rf.device)
-        info = {"mode": mode.cpu().numpy().astype(np.int64), "mode_prob": prob.cpu().numpy().astype(np.float32)}
+        info.update({"mode": mode.cpu().numpy().astype(np.int64), "mode_prob": prob.cpu().numpy().astype(np.float32)})
         return rf[ar, mode], sf[ar, mode], info
 
     def act(self, observation):

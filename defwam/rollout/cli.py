@@ -1,5 +1,7 @@
 """``defwam rollout``: one closed-loop rollout of any method's checkpoint (DefWAM with optional steering,
 DefWAM-grip / -partial, GC-DP3, SculptDiff; loaded through ``defwam.policy.factory``), saved as a RolloutRecord.
+With ``--data`` it is one trial of the evaluation (:func:`defwam.rollout.run_trial`: a held-out start and goal).
+``build`` (env and policy factories from these flags) is shared with ``defwam eval``.
 
 Prints a readable summary; the LAST line is one JSON object (final goal distance, success, steps, timings,
 record path).
@@ -11,11 +13,16 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, choices=["rope", "rope-hang", "granular"])
+    from defwam.tasks import task_names
+
+    p.add_argument("--task", required=True, choices=task_names())
     p.add_argument("--checkpoint", required=True,
                    help="checkpoint directory (config.json + model.safetensors) of any method; its config.json names it")
-    g = p.add_argument_group("goal (one of)")
+    g = p.add_argument_group("goal (one of; default: the task's first goal preset)")
     g.add_argument("--goal", default=None, help=".npy file with an (N, 3) goal point cloud, metres")
+    g.add_argument("--goal-preset", default=None, metavar="NAME",
+                   help="a goal preset of the task (defwam.tasks: Task.preset_names(), e.g. rope: line, U, S, circle, "
+                        "letter-C; rope-hang: hang; granular: mound, ring), fitted to the scene at --seed")
     g.add_argument("--data", default=None, help="play dataset: use a held-out (validation) episode's start and goal")
     g.add_argument("--episode", type=int, default=0, help="index into the dataset's validation episodes (with --data)")
     s = p.add_argument_group("steering")
@@ -50,8 +57,10 @@ def make_robot_for(env):
         return robot
     from defwam.robot import RobotConfig, RobotModel
 
+    from defwam.tasks import get_task
+
     cfg = env.cfg
-    kw = {"kind": cfg.robot_kind}
+    kw = {"kind": get_task(cfg.task).robot_kind}
     if getattr(cfg, "robot_num_points", None):
         kw["num_points"] = cfg.robot_num_points
     return RobotModel(RobotConfig(**kw))
@@ -66,16 +75,16 @@ def build(args, task: str):
 
     import torch
 
-    from defwam.policy.factory import load_policy_maker
+    from defwam.policy.factory import from_checkpoint
     from defwam.policy.steering import SteeringConfig
-    from defwam.sim import make_env
+    from defwam.tasks import make_env
 
     if args.threads:
         torch.set_num_threads(int(args.threads))
     if args.execute_steps is not None and args.execute_steps < 1:
         raise ValueError(f"--execute-steps must be >= 1, got {args.execute_steps}")
-    maker, info = load_policy_maker(args.checkpoint, device=args.device)
-    info.check_task(task)
+    loaded = from_checkpoint(args.checkpoint, task=task, device=args.device)  # another task's checkpoint: TaskMismatch
+    maker, info = loaded.policy, loaded.info
     if getattr(args, "steer", False) and info.is_diffusion:
         raise ValueError(f"--steer: {info.label} predicts no scene flow; steering needs a DefWAM checkpoint")
     env_kw = {"device": getattr(args, "sim_device", None) or args.device}
@@ -116,17 +125,17 @@ def run(args) -> int:
 
     import numpy as np
 
-    from defwam.eval.harness import _StartedEnv, prepare_start, trial_specs
-    from defwam.policy.rollout import RolloutConfig, run_rollout
-    from defwam.policy.tasks import load_goal
+    from defwam.rollout import RolloutConfig, run_rollout, run_trial, trial_specs
+    from defwam.tasks import get_task, load_goal
 
-    if args.goal and args.data:
-        raise ValueError("give either --goal or --data, not both")
+    preset = getattr(args, "goal_preset", None)
+    if sum(bool(x) for x in (args.goal, args.data, preset)) > 1:
+        raise ValueError("give one of --goal, --data and --goal-preset")
+    task = get_task(args.task)
     if not args.goal and not args.data:
-        default = Path("static/goals") / f"{args.task}.npy"
-        if not default.exists():
-            raise ValueError("no goal: pass --goal FILE.npy or --data DATASET (held-out episode)")
-        args.goal = str(default)
+        preset = preset or task.preset_names()[0]
+        if preset not in task.preset_names():
+            raise ValueError(f"--goal-preset {preset!r}: not a preset of {task.name}; choose one of {task.preset_names()}")
     if args.max_steps is not None and args.max_steps < 1:
         raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     t0 = time.perf_counter()
@@ -135,9 +144,14 @@ def run(args) -> int:
     policy = make_policy(args.seed)
     rcfg = RolloutConfig(max_steps=args.max_steps, patience=args.patience)
     extra = {"checkpoint": str(args.checkpoint), "method": info.method, "command": "defwam rollout"}
-    if args.goal:
-        goal = load_goal(args.goal)
-        extra["goal_file"] = str(args.goal)
+    if args.goal or preset:
+        if args.goal:
+            goal = load_goal(args.goal)
+            extra["goal_file"] = str(args.goal)
+        else:  # fitted to the scene the rollout starts from (the same seed: rope-hang's peg)
+            env.reset(args.seed)
+            goal = task.default_goal(env, preset)
+            extra["goal_preset"] = preset
         rec = run_rollout(env, policy, goal, task=args.task, cfg=rcfg, seed=args.seed, config=extra)
     else:
         vf = info.val_fraction
@@ -146,10 +160,9 @@ def run(args) -> int:
         if not 0 <= args.episode < len(specs):
             raise ValueError(f"--episode must be in [0, {len(specs)}), got {args.episode}")
         spec = specs[args.episode]
-        obs, mismatch = prepare_start(env, spec)
-        extra.update({"data": str(args.data), "episode_id": spec.episode_id, "start_mismatch": mismatch})
-        rec = run_rollout(_StartedEnv(env, obs), policy, spec.goal, task=args.task, cfg=rcfg, seed=spec.env_seed,
-                          scene_config=spec.scene_config, config=extra)
+        extra.update({"data": str(args.data), "episode_id": spec.episode_id})
+        rec, mismatch = run_trial(env, policy, spec, task=args.task, cfg=rcfg, config=extra)
+        rec.config["start_mismatch"] = mismatch
     out = Path(args.out) if args.out else Path("runs") / f"rollout-{args.task}-{args.seed}"
     rec.save(out)
     s = rec.summary
