@@ -27,7 +27,9 @@ top level), so ``defwam compare`` can be registered as ``compare -> defwam.basel
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
+
+from defwam.config import Config
 
 __all__ = ["MethodSpec", "CompareConfig", "compare", "parse_methods", "comparison_markdown", "METRICS"]
 
@@ -72,7 +74,7 @@ class MethodSpec:
 
 
 @dataclass
-class CompareConfig:
+class CompareConfig(Config):
     """Settings shared by every method of one comparison.
 
     task: a task name (``defwam.tasks``); data: play dataset whose validation split gives the pairs.
@@ -116,9 +118,6 @@ class CompareConfig:
             raise ValueError(f"CompareConfig.max_steps must be None or >= 1, got {self.max_steps}")
         if self.patience < 0:
             raise ValueError(f"CompareConfig.patience must be >= 0, got {self.patience}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def parse_methods(text: str) -> list[MethodSpec]:
@@ -202,8 +201,9 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
 
     from defwam.eval import plots
     from defwam.eval.harness import EvalConfig, run_eval
+    from defwam.io import atomic_write_json, atomic_write_text
     from defwam.policy.factory import from_checkpoint
-    from defwam.rollout import RolloutConfig, atomic_write_bytes, atomic_write_json, trial_specs
+    from defwam.rollout import RolloutConfig, trial_specs
     from defwam.policy.steering import SteeringConfig
     from defwam.tasks import get_task, make_env
 
@@ -283,7 +283,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     md = comparison_markdown(cfg.task, results)
     if warnings:
         md += "\n" + "\n".join(f"- note: {w}" for w in warnings) + "\n"
-    atomic_write_bytes(out / "compare.md", lambda f: f.write(md.encode()))
+    atomic_write_text(out / "compare.md", md)
     keys = ["init_l2", "final_l2", "init_chamfer", "chamfer", "chamfer_sum", "emd", "hausdorff", "hausdorff_sum", "iou",
             "steps", "policy_step_ms"]
     header = ["label", "method", "checkpoint", "trials", "held_out_pairs", "success_rate", "l2_ratio"] + \
@@ -300,7 +300,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
                 v = s.get(k, {}).get(st) if isinstance(s.get(k), dict) else None
                 row[f"{k}_{st}"] = "" if v is None else f"{v:.6g}"
         w.writerow(row)
-    atomic_write_bytes(out / "compare.csv", lambda f: f.write(buf.getvalue().encode()))
+    atomic_write_text(out / "compare.csv", buf.getvalue())
     first_rows = next(iter(rows_by.values()))
 
     def tick(label):  # long labels wrap at " (" so box-plot ticks do not overlap
@@ -317,7 +317,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
                        title=f"{cfg.task}: Chamfer, {cfg.trials} trials per method")
     report = {"config": cfg.to_dict(), "methods": results, "warnings": warnings, "same_pairs_and_seeds": same,
               "wall_s": time.perf_counter() - t_all}
-    atomic_write_json(out / "compare.json", report)
+    atomic_write_json(out / "compare.json", report, sort_keys=True, strict=True)
     return report
 
 

@@ -20,19 +20,20 @@ import signal
 import sys
 import time
 import traceback
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from defwam.config import Config
 from defwam.data import storage
 from defwam.data.play_common import PHASE_NAMES, PHASES, PlayPolicyConfig, ScriptedPlayPolicy, solve_tcp_q
 from defwam.tasks import get_task
 
 
 @dataclass
-class DatagenConfig:
+class DatagenConfig(Config):
     """Settings of one ``defwam datagen`` run (saved in ``meta.json``).
 
     Attributes:
@@ -105,13 +106,6 @@ class DatagenConfig:
             task.play_config(self.policy)
         except TypeError as exc:
             raise ValueError(f"policy={self.policy!r}: {exc}") from None
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DatagenConfig":
-        return cls(**d)
 
 
 #: Fields that must match between a dataset's meta.json and a run that resumes it.

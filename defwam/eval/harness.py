@@ -20,13 +20,16 @@ granular metrics also x1e2 as the paper's Table I, success rate), ``summary.json
 from __future__ import annotations
 
 import csv
+import io
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from defwam.config import Config
+from defwam.io import atomic_write_json, atomic_write_text
 from defwam.rollout.trial import TrialSpec, prepare_start, prepare_starts, run_trial, run_trials, trial_specs  # noqa: F401 (public here too)
 
 __all__ = ["EvalConfig", "TrialSpec", "trial_specs", "hung_goal_specs", "select_specs", "prepare_start", "prepare_starts", "run_eval", "summarize", "results_markdown",
@@ -38,7 +41,7 @@ COLUMNS = ["trial", "episode_id", "env_seed", "policy_seed", "init_l2", "final_l
 
 
 @dataclass
-class EvalConfig:
+class EvalConfig(Config):
     """Settings of one evaluation run.
 
     task: a task name (``defwam.tasks.task_names()``).
@@ -92,9 +95,6 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.emd_points must be >= 1, got {self.emd_points}")
         if not self.voxel_size > 0:
             raise ValueError(f"EvalConfig.voxel_size must be > 0, got {self.voxel_size}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def hung_goal_specs(env, specs: list[TrialSpec]) -> list[TrialSpec]:
@@ -220,7 +220,7 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     """
     from tqdm import tqdm
 
-    from defwam.rollout import RolloutConfig, atomic_write_bytes, atomic_write_json
+    from defwam.rollout import RolloutConfig
 
     from . import plots
 
@@ -275,17 +275,12 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
             finish(i, chunk[j], pseed, recs[j], float(mism[j]), wall)
     bar.close()
 
-    def write_csv(f):
-        import io
-
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-        f.write(buf.getvalue().encode())
-
-    atomic_write_bytes(out / "trials.csv", write_csv)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    atomic_write_text(out / "trials.csv", buf.getvalue())
     summary = summarize(rows, cfg.task)
     summary["config"] = {"eval": cfg.to_dict(), "rollout": rollout_cfg.to_dict(), **(config or {})}
     summary["held_out_pairs"] = len(specs)
@@ -300,6 +295,6 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     if film:
         plots.filmstrip(film, out / "filmstrip.png", labels=[f"trial {i}" for i in range(len(film))])
     md = results_markdown(summary, title=f"DefWAM on {cfg.task}")
-    atomic_write_bytes(out / "results.md", lambda f: f.write(md.encode()))
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "results.md", md)
+    atomic_write_json(out / "summary.json", summary, sort_keys=True, strict=True)
     return summary

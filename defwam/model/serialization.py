@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import torch
 
-ORDERS: tuple[str, ...] = ("z", "z-trans", "hilbert", "hilbert-trans")
+from .config import ORDERS
+
 MAX_DEPTH = 16
 
 
@@ -228,13 +229,6 @@ def z_order_decode(code: torch.Tensor, depth: int = 16) -> torch.Tensor:
         out[:, 1] |= ((code >> (3 * i + 1)) & 1) << i
         out[:, 2] |= ((code >> (3 * i)) & 1) << i
     return out
-
-
-def auto_depth(grid_coord: torch.Tensor) -> int:
-    """The reference PTv3 adaptive depth: ``int(grid_coord.max()).bit_length()`` over the whole batch (min 1)."""
-    if grid_coord.numel() == 0:
-        return 1
-    return max(1, int(grid_coord.max()).bit_length())
 
 
 def sort_codes(code: torch.Tensor, tiebreak: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -33,11 +33,13 @@ The goal is subsampled once at ``reset`` to ``num_goal_points`` (None = all).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
+
+from defwam.config import Config
 
 from .steering import Predictor, SteeringConfig, steer
 
@@ -56,7 +58,7 @@ class Policy(Protocol):
 
 
 @dataclass
-class PolicyConfig:
+class PolicyConfig(Config):
     """Settings of :class:`DefWAMPolicy`.
 
     execute_steps: k, plan steps executed before replanning (receding horizon), 1..H.
@@ -118,15 +120,6 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.mode_min_prob must be in [0, 1], got {self.mode_min_prob!r}")
         if self.mode_switch_margin is not None and not (0.0 <= float(self.mode_switch_margin) < 1.0):
             raise ValueError(f"PolicyConfig.mode_switch_margin must be None or in [0, 1) m, got {self.mode_switch_margin!r}")
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["steering"] = self.steering.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PolicyConfig":
-        return cls(**d)
 
 
 def broadcast_goal(goal, E: int) -> np.ndarray:

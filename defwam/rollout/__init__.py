@@ -3,7 +3,7 @@
 Public API (imports are lazy, so ``defwam --help`` stays fast)::
 
     RolloutConfig, EnvBuffer, run_rollout, run_rollouts, final_metrics   # loop.py: policy x env -> records
-    RolloutRecord, FORMAT, VERSION, atomic_write_bytes, atomic_write_json # record.py: npz + JSON, atomic
+    RolloutRecord, FORMAT, VERSION                                       # record.py: npz + JSON (atomic, defwam.io)
     TrialSpec, trial_specs, prepare_start, prepare_starts, run_trial, run_trials  # trial.py: held-out starts
 
 Imports: ``defwam.rollout`` -> ``defwam.tasks`` (goal distance, success, budgets), ``defwam.sim``, ``defwam.metrics``,
@@ -16,8 +16,7 @@ from __future__ import annotations
 _WHERE = {
     "RolloutConfig": "loop", "EnvBuffer": "loop", "run_rollout": "loop", "run_rollouts": "loop",
     "final_metrics": "loop",
-    "RolloutRecord": "record", "FORMAT": "record", "VERSION": "record", "atomic_write_bytes": "record",
-    "atomic_write_json": "record",
+    "RolloutRecord": "record", "FORMAT": "record", "VERSION": "record",
     "TrialSpec": "trial", "trial_specs": "trial", "prepare_start": "trial", "prepare_starts": "trial",
     "run_trial": "trial", "run_trials": "trial",
 }

@@ -17,9 +17,11 @@ observation as ``start`` and the env is not reset.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
+
+from defwam.config import Config
 
 from .record import RolloutRecord
 
@@ -29,7 +31,7 @@ FRAME_KEYS = ("robot_points", "scene_points", "visible", "joints", "grasp_state"
 
 
 @dataclass
-class RolloutConfig:
+class RolloutConfig(Config):
     """How a closed-loop rollout runs and ends.
 
     max_steps: env step budget for the policy (None = the task's default, ``Task.max_steps``).
@@ -57,9 +59,6 @@ class RolloutConfig:
             raise ValueError(f"RolloutConfig.min_improvement must be finite and >= 0, got {self.min_improvement}")
         if self.settle_steps is not None and (int(self.settle_steps) != self.settle_steps or self.settle_steps < 0):
             raise ValueError(f"RolloutConfig.settle_steps must be None or an integer >= 0, got {self.settle_steps}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The rollout record (``RolloutRecord``): its file format, save / load, and the atomic writes behind them.
+"""The rollout record (``RolloutRecord``): its file format, save and load.
 
 A record holds everything one closed-loop rollout (:mod:`defwam.rollout.loop`) saw, did and imagined:
 ``config`` (how it was made), ``summary`` (final metrics) and ``arrays`` (the layout below).
@@ -9,8 +9,9 @@ On disk a record is a directory with two files:
   "arrays": {name: {"shape": [...], "dtype": "..."}}}`` (the array index is informational).
 - ``record.npz``: the arrays below (``numpy.savez_compressed``, loaded with ``allow_pickle=False``).
 
-Each file is written to a temporary name in the same directory and moved into place with ``os.replace``
-(npz first, JSON last), so a reader never sees a half-written file.
+Each file is written atomically (:mod:`defwam.io`: a temporary name in the same directory, fsync,
+``os.replace``; npz first, JSON last), so a reader never sees a half-written file. The JSON is strict
+(NaN / inf stored as null, keys sorted).
 
 Array layout (T = executed env steps incl. settling, P = predictions (replans), H = horizon,
 N_r robot points, N_s all scene particles, S = scene points given to the model, N_g goal points,
@@ -58,58 +59,21 @@ N_o obstacle points, K steering samples, D steering depth; metres, world frame):
 
 from __future__ import annotations
 
+import io
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RolloutRecord", "FORMAT", "VERSION", "atomic_write_bytes", "atomic_write_json"]
+from defwam.io import atomic_write_bytes, atomic_write_json
+
+__all__ = ["RolloutRecord", "FORMAT", "VERSION"]
 
 FORMAT = "defwam-rollout"
 VERSION = 1
 _IMAGINED = ("imagined_robot", "imagined_scene")
-
-
-def atomic_write_bytes(path: str | os.PathLike, write_fn) -> None:
-    """Call ``write_fn(file_object)`` on a temp file beside ``path``, fsync, then ``os.replace`` it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write_fn(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def atomic_write_json(path: str | os.PathLike, obj) -> None:
-    data = json.dumps(_jsonable(obj), indent=2, sort_keys=True, allow_nan=False).encode()
-    atomic_write_bytes(path, lambda f: f.write(data))
-
-
-def _jsonable(x):
-    """Convert numpy scalars / arrays inside nested dicts to plain Python for strict JSON (NaN/inf -> None)."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None  # strict JSON (browsers reject NaN / Infinity)
-    return x
 
 
 @dataclass
@@ -147,15 +111,17 @@ class RolloutRecord:
             if imagined_float16 and k in _IMAGINED:
                 a = a.astype(np.float16)
             arrays[k] = a
-        atomic_write_bytes(out / "record.npz", lambda f: np.savez_compressed(f, **arrays))
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        atomic_write_bytes(out / "record.npz", buf.getvalue())
         meta = {
             "format": FORMAT,
             "version": VERSION,
-            "config": _jsonable(self.config),
-            "summary": _jsonable(self.summary),
+            "config": self.config,
+            "summary": self.summary,
             "arrays": {k: {"shape": list(a.shape), "dtype": str(a.dtype)} for k, a in arrays.items()},
         }
-        atomic_write_json(out / "record.json", meta)
+        atomic_write_json(out / "record.json", meta, sort_keys=True, strict=True)
         return out
 
     @classmethod
