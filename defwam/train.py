@@ -64,6 +64,8 @@ def _train_config_cls():
             aug_center: (x, y) rotation centre in metres (None = the model's workspace centre).
             tensorboard: write TensorBoard event files.
             progress: show a tqdm progress bar.
+            mode_finetune_steps: ``wta`` head: after the last step, this many classifier-only steps
+                (:func:`finetune_mode_head`; checkpoint_last is written again); 0 = none.
         """
 
         model: DefWAMConfig = field(default_factory=DefWAMConfig)
@@ -90,6 +92,7 @@ def _train_config_cls():
         aug_center: tuple | None = None
         tensorboard: bool = True
         progress: bool = True
+        mode_finetune_steps: int = 0
 
         def __post_init__(self):
             if isinstance(self.model, dict):
@@ -100,7 +103,7 @@ def _train_config_cls():
                 v = getattr(self, name)
                 if not isinstance(v, int) or v < 1:
                     raise ValueError(f"{name} must be an int >= 1, got {v!r}")
-            for name in ("warmup_steps", "val_every", "ckpt_every", "num_workers"):
+            for name in ("warmup_steps", "val_every", "ckpt_every", "num_workers", "mode_finetune_steps"):
                 v = getattr(self, name)
                 if not isinstance(v, int) or v < 0:
                     raise ValueError(f"{name} must be an int >= 0, got {v!r}")
@@ -648,6 +651,14 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
         bar.close()
     if writer is not None:
         writer.close()
+    if (config.mode_finetune_steps and is_main and step == config.steps
+            and getattr(getattr(model, "module", model), "mode_head", None) is not None):
+        core = getattr(model, "module", model)
+        ft = finetune_mode_head(core, dataset_train, config.mode_finetune_steps, batch_size=max(1, per_rank),
+                                seed=config.seed, device=str(device))
+        core.train()
+        extra_base["mode_finetune"] = {"steps": int(config.mode_finetune_steps), **ft}
+        checkpoint(step, last_dir, last_val)
     summary = {"step": step, "final_train_loss": last_loss, "val": last_val,
                "best_val": best_val if best_val < float("inf") else None, "out_dir": str(out),
                "world_size": world}
@@ -719,9 +730,9 @@ _MODEL_FLAGS = ("preset", "horizon", "grid_size", "flow_scale", "robot_only_loss
                 "num_modes", "huber_delta", "robot_loss_weight", "robot_relative_weight", "global_context",
                 "mode_loss_weight", "step_scaled_flow")
 _TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup_steps", "val_every", "val_batches", "ckpt_every", "log_every",
-                "seed", "device", "num_workers", "augment", "compile", "amp", "progress")
+                "seed", "device", "num_workers", "augment", "compile", "amp", "progress", "mode_finetune_steps")
 _DATA_FLAGS = ("num_scene_points", "num_goal_points", "visible_only", "goal_final_prob", "goal_release_prob",
-               "rest_start", "history_dropout")  # horizon and seed: the model's / the run's
+               "rest_start", "history_dropout", "pad_end")  # horizon and seed: the model's / the run's
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -777,7 +788,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, __getattr__("TrainConfig"), model=mcfg)
     dcfg = config_from_args(args, PlayDatasetConfig, horizon=mcfg.horizon, seed=cfg.seed)
     kw = {k: getattr(dcfg, k) for k in ("horizon", "num_scene_points", "num_goal_points", "seed", "visible_only")}
-    learn = {k: getattr(dcfg, k) for k in ("goal_final_prob", "goal_release_prob", "rest_start", "history_dropout")}
+    learn = {k: getattr(dcfg, k) for k in ("goal_final_prob", "goal_release_prob", "rest_start", "history_dropout", "pad_end")}
     ds_train = PlayDataset(root, "train", **kw, **learn)
     ds_val = PlayDataset(root, "val", **kw, rest_start=dcfg.rest_start)  # validation: the paper's final-frame goals
     data_config = {"root": str(root.resolve()), **ds_train.cfg.to_dict(), "meta": getattr(ds_train, "meta", None)}

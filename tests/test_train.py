@@ -243,3 +243,26 @@ def test_dataloader_workers_follow_the_subsampling_epoch():
     assert [e for e, _ in got] == [pos // n for pos in range(steps * b)]
     for epoch in range(4):  # each epoch is a permutation of all samples
         assert sorted(i for e, i in got if e == epoch) == list(range(n))
+
+
+def test_cli_mode_finetune_changes_only_the_classifier_and_pad_end_reaches_the_data(tmp_path):
+    """`defwam train --mode-finetune-steps N` runs the classifier-only stage after the last step: the same run
+    without it has the same weights except ``mode_head``'s; ``--pad-end`` reaches the dataset config."""
+    from safetensors.torch import load_file
+
+    from defwam.cli import main
+
+    root = _write_play_episodes(tmp_path / "ds", n_eps=3, T=12)
+    common = ["--data", str(root), "--preset", "tiny", "--steps", "4", "--batch-size", "2", "--horizon", "4",
+              "--val-every", "100", "--no-progress", "--num-scene-points", "32", "--head", "wta", "--num-modes", "2"]
+    assert main(["train", "--out", str(tmp_path / "a"), *common]) == 0
+    assert main(["train", "--out", str(tmp_path / "b"), *common, "--mode-finetune-steps", "3"]) == 0
+    assert main(["train", "--out", str(tmp_path / "c"), *common, "--pad-end"]) == 0
+    a = load_file(str(tmp_path / "a" / "checkpoint_last" / "model.safetensors"))
+    b = load_file(str(tmp_path / "b" / "checkpoint_last" / "model.safetensors"))
+    changed = {k for k in a if not torch.equal(a[k], b[k])}
+    assert changed and all(k.startswith("mode_head.") for k in changed), changed
+    info = json.loads((tmp_path / "b" / "checkpoint_last" / "config.json").read_text())
+    assert info["mode_finetune"]["steps"] == 3 and info["train_config"]["mode_finetune_steps"] == 3
+    pad = lambda run: json.loads((tmp_path / run / "checkpoint_last" / "config.json").read_text())["data_config"]["pad_end"]  # noqa: E731
+    assert pad("c") is True and pad("a") is False
