@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from defwam.policy.factory import from_checkpoint
 from defwam.policy.policy import DefWAMPolicy, PolicyConfig
 from defwam.rollout import RolloutConfig, RolloutRecord, run_rollout
 from defwam.policy.steering import SteeringConfig
@@ -35,7 +36,7 @@ def hang_env():
 def test_tiny_checkpoint_closed_loop_with_steering_writes_a_record_that_reloads(ckpt, hang_env, tmp_path):
     env = hang_env
     goal = env.reset(11).scene_points[0].copy()
-    pol = DefWAMPolicy.from_checkpoint(ckpt, env.robot, PolicyConfig(
+    pol = from_checkpoint(ckpt).policy(env.robot, PolicyConfig(
         execute_steps=2, steer=True, steering=SteeringConfig(samples=3, depth=2, sigma=0.02, seed=1)))
     assert pol.cfg.num_scene_points == 64 and pol.cfg.num_goal_points == 48   # from the checkpoint's data config
     rec = run_rollout(env, pol, goal, task="rope-hang", cfg=RolloutConfig(max_steps=4, settle_steps=2), seed=3)
@@ -122,7 +123,7 @@ def test_partial_views_run(ckpt):
 
     env = make_env("rope", partial=True)
     goal = env.reset(2).scene_points[0].copy()
-    pol = DefWAMPolicy.from_checkpoint(ckpt, env.robot, PolicyConfig(execute_steps=1, num_scene_points=32))
+    pol = from_checkpoint(ckpt).policy(env.robot, PolicyConfig(execute_steps=1, num_scene_points=32))
     rec = run_rollout(env, pol, goal, task="rope", cfg=RolloutConfig(max_steps=2), seed=0)  # seed 0: 2 beads hidden
     vis = rec["visible"]
     assert not vis.all()                                          # the camera hides some beads
@@ -162,7 +163,7 @@ def test_granular_paddle_subsampled_points(tmp_path):
     save_checkpoint(tmp_path / "g", DefWAM(DefWAMConfig(preset="tiny", horizon=3)))
     env = make_env("granular")
     goal = env.reset(1).scene_points[0][::3].copy()                # any point count is a valid sand goal
-    pol = DefWAMPolicy.from_checkpoint(tmp_path / "g", env.robot, PolicyConfig(execute_steps=2, num_scene_points=200,
+    pol = from_checkpoint(tmp_path / "g").policy(env.robot, PolicyConfig(execute_steps=2, num_scene_points=200,
                                                                                num_goal_points=150))
     rec = run_rollout(env, pol, goal, task="granular", cfg=RolloutConfig(max_steps=3), seed=2)
     a = rec.arrays

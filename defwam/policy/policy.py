@@ -172,26 +172,6 @@ class DefWAMPolicy:
     steering / device: shortcuts overriding ``cfg`` (``steering`` given -> ``cfg.steer = True``).
     """
 
-    @classmethod
-    def from_checkpoint(cls, path, robot, cfg: PolicyConfig | None = None, device: str = "cpu", **kw) -> "DefWAMPolicy":
-        """Load a DefWAM checkpoint; scene / goal point counts not set in ``cfg`` come from the checkpoint's
-        training data config (:class:`~defwam.policy.factory.CheckpointInfo`). Any method's checkpoint:
-        :func:`defwam.policy.factory.from_checkpoint`."""
-        from defwam.model import load_checkpoint
-        from defwam.policy.factory import CheckpointInfo
-
-        ck = CheckpointInfo.load(path)
-        model, info = load_checkpoint(ck.path, device=device)
-        d = (cfg or PolicyConfig()).to_dict()
-        d["device"] = str(device)
-        for key in ("num_scene_points", "num_goal_points"):
-            if d.get(key) is None:
-                d[key] = getattr(ck, key)
-        pol = cls(model, robot, PolicyConfig.from_dict(d), **kw)
-        pol.checkpoint_info = info
-        pol.checkpoint = ck
-        return pol
-
     def __init__(self, predictor: Predictor, robot, cfg: PolicyConfig | None = None, ik=None, *,
                  steering: SteeringConfig | None = None, device: str | None = None):
         self.predictor = predictor
