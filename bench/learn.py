@@ -90,7 +90,7 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
     model, summary = train(cfg, train_ds, None, str(out), data_config={"root": [str(r) for r in roots], **ds.cfg.to_dict()})
-    if args.mode_finetune_steps:
+    if args.mode_finetune_steps and head == "wta":  # the regression head has no classifier
         from defwam.model import read_info, save_checkpoint
         from defwam.train import finetune_mode_head
 
