@@ -162,36 +162,41 @@ _ATTR_LINE = re.compile(r"^(\w+(?:\s*,\s*\w+)*)\s*:\s*(.*)$")
 
 def field_docs(cls) -> dict[str, str]:
     """Field name -> one-paragraph description, from the docstring's ``Attributes:`` section (``name: text``,
-    ``a, b: text``, continuation lines indented deeper) and from string literals placed right after a field
-    (the latter win; the source is read only when the docstring misses a field)."""
+    ``a, b: text``, continuation lines indented deeper; without that heading, any docstring line that starts
+    with a field's name and a colon) and from string literals placed right after a field (the latter win; the
+    source is read only when the docstring misses a field)."""
     docs: dict[str, str] = {}
     doc = inspect.cleandoc(cls.__doc__ or "")
     lines = doc.splitlines()
+    fields = {f.name for f in dataclasses.fields(cls)}
     try:
-        start = next(i for i, ln in enumerate(lines) if ln.strip() == "Attributes:") + 1
-    except StopIteration:
-        start = None
-    if start is not None:
-        cur: list[str] | None = None
-        base = None
-        for ln in lines[start:]:
-            if not ln.strip():
-                if cur is not None:
-                    cur = None
-                continue
-            ind = len(ln) - len(ln.lstrip())
-            if base is None:
-                base = ind
-            if ind < base:
-                break
-            m = _ATTR_LINE.match(ln.strip()) if ind == base else None
-            if m:
-                cur = [m.group(2)]
-                for name in re.split(r"\s*,\s*", m.group(1)):
-                    docs[name] = cur  # type: ignore[assignment]
-            elif cur is not None:
-                cur.append(ln.strip())
-        docs = {k: " ".join(v).strip() for k, v in docs.items()}  # type: ignore[arg-type]
+        start, anywhere = next(i for i, ln in enumerate(lines) if ln.strip() == "Attributes:") + 1, False
+    except StopIteration:  # no section: any "field: text" line of the docstring (``a, b: text`` too)
+        start, anywhere = 0, True
+    cur: list[str] | None = None
+    base = None
+    for ln in lines[start:]:
+        if not ln.strip():
+            if cur is not None:
+                cur = None
+            continue
+        ind = len(ln) - len(ln.lstrip())
+        if base is None:
+            base = ind
+        if ind < base:
+            break
+        m = _ATTR_LINE.match(ln.strip()) if ind == base else None
+        if m and anywhere and not set(re.split(r"\s*,\s*", m.group(1))) <= fields:
+            m = None
+        if m:
+            cur = [m.group(2)]
+            for name in re.split(r"\s*,\s*", m.group(1)):
+                docs[name] = cur  # type: ignore[assignment]
+        elif anywhere and ind == base:
+            cur = None  # prose, not a field's description
+        elif cur is not None:
+            cur.append(ln.strip())
+    docs = {k: " ".join(v).strip() for k, v in docs.items()}  # type: ignore[arg-type]
     if all(f.name in docs for f in dataclasses.fields(cls)):
         return docs  # no need to read the source (inspect.getsource parses the whole module: slow for --help)
     try:

@@ -207,3 +207,72 @@ def test_train_cli_defaults_are_the_documented_ones():
     t = config_from_args(args, defwam.train.TrainConfig, model=config_from_args(args, DefWAMConfig))
     assert (t.num_workers, t.augment, t.model.global_context, t.model.head) == (2, False, False, "regression")
     assert config_from_args(args, PlayDatasetConfig).rest_start is False
+
+
+def _cli_flags(module: str) -> tuple[argparse.ArgumentParser, dict]:
+    """A subcommand's parser and its options: flag -> (default, type name or the action's kind, required)."""
+    p = argparse.ArgumentParser()
+    importlib.import_module(module).add_arguments(p)
+    flags = {}
+    for a in p._actions:
+        if a.option_strings and "-h" not in a.option_strings:
+            kind = "switch" if a.nargs == 0 else getattr(a.type, "__name__", "str")
+            flags["/".join(a.option_strings)] = (a.default, kind, a.required)
+    return p, flags
+
+
+# ``defwam rollout`` / ``defwam eval``: every flag with its name, type and default as scripts use them
+# (tools/gpu_pipeline.sh, bench/, README); the generated ones must not drift from these.
+_STEERING_FLAGS = {"--steer": (False, "switch", False), "--samples": (8, "int", False), "--sigma": (0.01, "float", False),
+                   "--depth": (2, "int", False), "--advance": (None, "int", False),
+                   "--robot-margin": (0.01, "float", False), "--scene-margin": (0.006, "float", False),
+                   "--ignore-current-contacts": (False, "switch", False)}
+_POLICY_FLAGS = {"--seed": (0, "int", False), "--max-steps": (None, "int", False), "--patience": (40, "int", False),
+                 "--execute-steps": (None, "int", False), "--num-scene-points": (None, "int", False),
+                 "--num-goal-points": (None, "int", False), "--partial": (False, "switch", False),
+                 "--device": ("cpu", "str", False), "--sim-device": (None, "str", False),
+                 "--threads": (None, "int", False)}
+ROLLOUT_FLAGS = {"--task": (None, "str", True), "--checkpoint": (None, "str", True), "--goal": (None, "str", False),
+                 "--goal-preset": (None, "str", False), "--data": (None, "str", False), "--episode": (0, "int", False),
+                 "--out": (None, "str", False), **_STEERING_FLAGS, **_POLICY_FLAGS}
+EVAL_FLAGS = {"--task": (None, "str", True), "--checkpoint": (None, "str", True), "--data": (None, "str", True),
+              "--out": (None, "str", True), "--trials": (30, "int", False), "--val-fraction": (None, "float", False),
+              "--split-seed": (None, "int", False), "--pairs": (None, "int", False), "--all-goals": (False, "switch", False),
+              "--batch": (1, "int", False), "--filmstrip-trials": (4, "int", False), "--no-records": (False, "switch", False),
+              "--no-progress": (False, "switch", False), **_STEERING_FLAGS, **_POLICY_FLAGS}
+
+
+def test_rollout_cli_flags_are_pinned_and_build_the_configs():
+    from defwam.policy.config import PolicyConfig, SteeringConfig
+    from defwam.rollout.loop import RolloutConfig
+
+    p, flags = _cli_flags("defwam.rollout.cli")
+    assert flags == ROLLOUT_FLAGS
+    args = p.parse_args(["--task", "rope", "--checkpoint", "c"])
+    assert config_from_args(args, SteeringConfig) == SteeringConfig()
+    assert config_from_args(args, RolloutConfig) == RolloutConfig()
+    assert args.execute_steps is None and (args.seed, args.device) == (PolicyConfig().seed, PolicyConfig().device)
+    args = p.parse_args(["--task", "rope", "--checkpoint", "c", "--steer", "--samples", "4", "--advance", "1",
+                         "--ignore-current-contacts", "--seed", "3", "--max-steps", "7", "--patience", "0",
+                         "--execute-steps", "5", "--device", "cuda"])
+    assert config_from_args(args, SteeringConfig, seed=args.seed) == SteeringConfig(
+        samples=4, advance=1, ignore_current_contacts=True, seed=3)
+    assert config_from_args(args, RolloutConfig) == RolloutConfig(max_steps=7, patience=0)
+    assert (args.steer, args.execute_steps, args.device) == (True, 5, "cuda")
+
+
+def test_eval_cli_flags_are_pinned_and_build_the_configs():
+    from defwam.eval.harness import EvalConfig
+    from defwam.policy.config import SteeringConfig
+
+    p, flags = _cli_flags("defwam.eval.cli")
+    assert flags == EVAL_FLAGS
+    base = ["--task", "rope", "--checkpoint", "c", "--data", "d", "--out", "o"]
+    args = p.parse_args(base)
+    assert config_from_args(args, EvalConfig, data="d") == EvalConfig(data="d")
+    assert config_from_args(args, SteeringConfig) == SteeringConfig()
+    args = p.parse_args(base + ["--trials", "3", "--no-records", "--pairs", "2", "--batch", "4", "--seed", "9",
+                                "--filmstrip-trials", "0", "--val-fraction", "0.2", "--sigma", "0.02"])
+    assert config_from_args(args, EvalConfig, data="d") == EvalConfig(
+        trials=3, save_records=False, pairs=2, batch=4, seed=9, filmstrip_trials=0, val_fraction=0.2, data="d")
+    assert (args.no_records, config_from_args(args, SteeringConfig).sigma) == (True, 0.02)

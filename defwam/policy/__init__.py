@@ -4,8 +4,9 @@ tasks: goal distance, success, budgets, goal loading: ``defwam.tasks``).
 
 Public API (imports are lazy, so ``defwam --help`` stays fast)::
 
-    Policy, PolicyConfig, DefWAMPolicy                    # policy.py: reset(obs, goal) / act(obs)
-    Predictor, SteeringConfig, SteeringResult, steer, imagine   # steering.py (paper Sec. III-B)
+    PolicyConfig, SteeringConfig                          # config.py: the settings (no torch: CLI flags)
+    Policy, DefWAMPolicy                                  # policy.py: reset(obs, goal) / act(obs)
+    Predictor, SteeringResult, steer, imagine             # steering.py (paper Sec. III-B)
     collision_flags, nearest_obstacle_distance            # collision.py (point space, margin in metres)
     CheckpointInfo, TaskMismatch, find_checkpoints, from_checkpoint   # factory.py: any method's checkpoint
 """
@@ -13,8 +14,8 @@ Public API (imports are lazy, so ``defwam --help`` stays fast)::
 from __future__ import annotations
 
 _WHERE = {
-    "Policy": "policy", "PolicyConfig": "policy", "DefWAMPolicy": "policy", "select_indices": "policy",
-    "Predictor": "steering", "SteeringConfig": "steering", "SteeringResult": "steering", "steer": "steering",
+    "Policy": "policy", "PolicyConfig": "config", "DefWAMPolicy": "policy", "select_indices": "policy",
+    "Predictor": "steering", "SteeringConfig": "config", "SteeringResult": "steering", "steer": "steering",
     "imagine": "steering",
     "collision_flags": "collision", "nearest_obstacle_distance": "collision",
     "CheckpointInfo": "factory", "TaskMismatch": "factory", "find_checkpoints": "factory", "from_checkpoint": "factory",

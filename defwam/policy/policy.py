@@ -33,15 +33,13 @@ The goal is subsampled once at ``reset`` to ``num_goal_points`` (None = all).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
-from defwam.config import Config
-
-from .steering import Predictor, SteeringConfig, steer
+from .config import PolicyConfig, SteeringConfig
+from .steering import Predictor, steer
 
 __all__ = ["Policy", "PolicyConfig", "DefWAMPolicy", "grasp_commands", "select_indices"]
 
@@ -55,71 +53,6 @@ class Policy(Protocol):
 
     def act(self, observation) -> tuple[Any, dict]:
         ...
-
-
-@dataclass
-class PolicyConfig(Config):
-    """Settings of :class:`DefWAMPolicy`.
-
-    execute_steps: k, plan steps executed before replanning (receding horizon), 1..H.
-    num_scene_points: scene points given to the model (None = every particle; typically the training
-        dataset's ``num_scene_points``).
-    num_goal_points: goal points given to the model (None = all goal points).
-    steer: use inference-time steering (``steering`` settings).
-    steering: :class:`SteeringConfig` (K samples, sigma, depth D, margins, seed).
-    seed: seed of the scene / goal point subsampling (the steering offsets use ``steering.seed``).
-    device: torch device for the model inputs and the IK ("cpu", "cuda", "cuda:0").
-    grasp_rule: "width-change" (default: a step's command from the predicted width change over it) or
-        "threshold" (predicted width at the step's end below the threshold; reads commands late).
-    grasp_change_eps: metres of predicted width change that count as closing / opening.
-    mode_select: multimodal predictors: "consistent" (continue the previous plan) or "likely" (always the
-        most likely mode).
-    mode_min_prob: modes less likely than this are never chosen by "consistent" (the most likely always can).
-    mode_switch_margin: the world model as critic of its own hypotheses (metres; None = off): after the
-        ``mode_select`` rule has chosen, an allowed mode (probability >= ``mode_min_prob``) whose predicted
-        scene at the plan's end is closer to the goal (Chamfer) by more than this replaces it.
-    min_robot_z: table constraint of the action extraction: each plan step's IK targets are lifted as a
-        whole so that no robot point lies below this height (metres; the table is z = 0). A predicted motion
-        into the table cannot be executed by a real arm either; None = off.
-    """
-
-    execute_steps: int = 2
-    num_scene_points: int | None = None
-    num_goal_points: int | None = None
-    steer: bool = False
-    steering: SteeringConfig = field(default_factory=SteeringConfig)
-    seed: int = 0
-    device: str = "cpu"
-    grasp_rule: str = "width-change"
-    grasp_change_eps: float = 0.005
-    mode_select: str = "consistent"
-    mode_min_prob: float = 0.3
-    mode_switch_margin: float | None = None
-    min_robot_z: float | None = 0.0
-
-    def __post_init__(self):
-        if isinstance(self.steering, dict):
-            self.steering = SteeringConfig.from_dict(self.steering)
-        if int(self.execute_steps) != self.execute_steps or self.execute_steps < 1:
-            raise ValueError(f"PolicyConfig.execute_steps must be an integer >= 1, got {self.execute_steps}")
-        for name in ("num_scene_points", "num_goal_points"):
-            v = getattr(self, name)
-            if v is not None and (int(v) != v or v < 1):
-                raise ValueError(f"PolicyConfig.{name} must be None or an integer >= 1, got {v}")
-        if not isinstance(self.device, str) or not (self.device == "cpu" or self.device.startswith("cuda")):
-            raise ValueError(f"PolicyConfig.device must be 'cpu' or 'cuda[:i]', got {self.device!r}")
-        if self.grasp_rule not in ("width-change", "threshold"):
-            raise ValueError(f"PolicyConfig.grasp_rule must be 'width-change' or 'threshold', got {self.grasp_rule!r}")
-        if self.mode_select not in ("consistent", "likely"):
-            raise ValueError(f"PolicyConfig.mode_select must be 'consistent' or 'likely', got {self.mode_select!r}")
-        if not (0.0 <= float(self.grasp_change_eps) < 0.1):
-            raise ValueError(f"PolicyConfig.grasp_change_eps must be in [0, 0.1) m, got {self.grasp_change_eps!r}")
-        if self.min_robot_z is not None and not (-1.0 < float(self.min_robot_z) < 1.0):
-            raise ValueError(f"PolicyConfig.min_robot_z must be None or in (-1, 1) m, got {self.min_robot_z!r}")
-        if not (0.0 <= float(self.mode_min_prob) <= 1.0):
-            raise ValueError(f"PolicyConfig.mode_min_prob must be in [0, 1], got {self.mode_min_prob!r}")
-        if self.mode_switch_margin is not None and not (0.0 <= float(self.mode_switch_margin) < 1.0):
-            raise ValueError(f"PolicyConfig.mode_switch_margin must be None or in [0, 1) m, got {self.mode_switch_margin!r}")
 
 
 def broadcast_goal(goal, E: int) -> np.ndarray:

@@ -36,8 +36,7 @@ import numpy as np
 import torch
 
 from .collision import collision_flags
-
-from defwam.config import Config
+from .config import SteeringConfig
 
 __all__ = ["Predictor", "SteeringConfig", "SteeringResult", "steer", "imagine"]
 
@@ -53,56 +52,6 @@ class Predictor(Protocol):
 
     def predict(self, robot_hist: torch.Tensor, scene_hist: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         ...
-
-
-@dataclass
-class SteeringConfig(Config):
-    """Steering parameters.
-
-    samples: K, number of perturbed histories (sample 0 unperturbed), >= 1.
-    sigma: standard deviation (metres) of the global offset added to the previous robot frame, >= 0. The
-        offset changes the velocity the model infers by -delta per step; the play data's robot moves a median
-        ~1 cm per step (up to ~3.5 cm), so the default 1 cm keeps perturbed histories in distribution.
-    depth: D, autoregressive prediction steps per steering step, >= 1.
-    advance: which predicted step s becomes the next "current" frame (next history = (X_{s-1}, X_s));
-        None means the model horizon H. Must be in 1..H.
-    robot_margin: metres; an imagined robot point closer than this to an obstacle point collides.
-    scene_margin: metres; the same for imagined scene points (keep it below the distance at which a
-        particle rests on the obstacle's surface sample points, or resting contact counts as collision).
-    check_robot: check imagined robot points.
-    check_scene: check imagined scene points.
-    ignore_current_contacts: do not count points (by index) that are already within their margin of an
-        obstacle in the CURRENT observed frame (e.g. rope beads resting on the peg, the state rope-hang
-        aims for); their flags are cleared in every imagined step. Off by default (the paper counts all).
-    seed: seed of the generator that draws the offsets (the policy advances it every steering step).
-    """
-
-    samples: int = 8
-    sigma: float = 0.01
-    depth: int = 2
-    advance: int | None = None
-    robot_margin: float = 0.01
-    scene_margin: float = 0.006
-    check_robot: bool = True
-    check_scene: bool = True
-    ignore_current_contacts: bool = False
-    seed: int = 0
-
-    def __post_init__(self):
-        if int(self.samples) != self.samples or self.samples < 1:
-            raise ValueError(f"SteeringConfig.samples must be an integer >= 1, got {self.samples}")
-        if not (np.isfinite(self.sigma) and self.sigma >= 0):
-            raise ValueError(f"SteeringConfig.sigma must be finite and >= 0, got {self.sigma}")
-        if int(self.depth) != self.depth or self.depth < 1:
-            raise ValueError(f"SteeringConfig.depth must be an integer >= 1, got {self.depth}")
-        if self.advance is not None and (int(self.advance) != self.advance or self.advance < 1):
-            raise ValueError(f"SteeringConfig.advance must be None or an integer >= 1, got {self.advance}")
-        for name in ("robot_margin", "scene_margin"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"SteeringConfig.{name} must be finite and >= 0, got {v}")
-        if not (self.check_robot or self.check_scene):
-            raise ValueError("SteeringConfig: at least one of check_robot / check_scene must be True")
 
 
 @dataclass

@@ -12,7 +12,48 @@ from __future__ import annotations
 import argparse
 
 
+#: the flags of ``defwam rollout`` and ``defwam eval`` generated from the configs (``defwam.config``), by group
+STEERING_FLAGS = ("samples", "sigma", "depth", "advance", "robot_margin", "scene_margin", "ignore_current_contacts")
+ROLLOUT_FLAGS = ("max_steps", "patience")
+POLICY_FLAGS = ("execute_steps", "num_scene_points", "num_goal_points", "device")
+#: the command line's own defaults where they differ from ``PolicyConfig``'s (None: the method's, see ``build``)
+POLICY_CLI_DEFAULTS = dict(execute_steps=None)
+_POLICY_HELP = {
+    "execute_steps": "k plan steps executed per prediction (none: the method's; DefWAM 2, diffusion baselines 8)",
+    "num_scene_points": "model scene points (none: the checkpoint's data config)",
+    "num_goal_points": "model goal points (none: the checkpoint's data config)",
+    "device": "cpu | cuda | cuda:N (model, IK and simulator)",
+}
+
+
+def add_steering_arguments(p: argparse.ArgumentParser) -> None:
+    """The "steering" group: ``--steer`` (``PolicyConfig.steer``) and the ``SteeringConfig`` fields (same names)."""
+    from defwam.config import add_config_args
+    from defwam.policy.config import PolicyConfig, SteeringConfig
+
+    s = p.add_argument_group("steering")
+    add_config_args(s, PolicyConfig, only=("steer",))
+    add_config_args(s, SteeringConfig, only=STEERING_FLAGS)
+
+
+def add_policy_arguments(p: argparse.ArgumentParser) -> None:
+    """The rollout budget (``RolloutConfig``), the policy's inputs and device (``PolicyConfig``) and the env's
+    options (``--partial``, ``--sim-device``, ``--threads``), shared by ``defwam rollout`` and ``defwam eval``."""
+    from defwam.config import add_config_args
+    from defwam.policy.config import PolicyConfig
+    from defwam.rollout.loop import RolloutConfig
+
+    add_config_args(p, RolloutConfig, only=ROLLOUT_FLAGS)
+    add_config_args(p, PolicyConfig, only=POLICY_FLAGS, defaults=POLICY_CLI_DEFAULTS, help=_POLICY_HELP)
+    p.add_argument("--partial", action="store_true", help="partial (camera-visible) observations")
+    p.add_argument("--sim-device", default=None,
+                   help="simulator device when it differs from --device (e.g. model on cuda, rope sim on cpu)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from defwam.config import add_config_args
+    from defwam.policy.config import PolicyConfig
     from defwam.tasks import task_names
 
     p.add_argument("--task", required=True, choices=task_names())
@@ -25,29 +66,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "letter-C; rope-hang: hang; granular: mound, ring), fitted to the scene at --seed")
     g.add_argument("--data", default=None, help="play dataset: use a held-out (validation) episode's start and goal")
     g.add_argument("--episode", type=int, default=0, help="index into the dataset's validation episodes (with --data)")
-    s = p.add_argument_group("steering")
-    s.add_argument("--steer", action="store_true", help="inference-time steering through imagined futures")
-    s.add_argument("--samples", type=int, default=8, help="K perturbed samples (sample 0 unperturbed)")
-    s.add_argument("--sigma", type=float, default=0.01, help="std of the previous-frame offset, metres (play data moves ~1 cm per step)")
-    s.add_argument("--depth", type=int, default=2, help="D autoregressive prediction steps")
-    s.add_argument("--advance", type=int, default=None, help="predicted step fed back as the next frame (default H)")
-    s.add_argument("--robot-margin", type=float, default=0.01, help="collision margin of robot points, metres")
-    s.add_argument("--scene-margin", type=float, default=0.006, help="collision margin of scene points, metres")
-    s.add_argument("--ignore-current-contacts", action="store_true",
-                   help="do not count points already in contact in the current frame (rope resting on the peg)")
-    p.add_argument("--seed", type=int, default=0, help="env seed (with --goal) and policy seed")
-    p.add_argument("--max-steps", type=int, default=None, help="env step budget (default: the task's)")
-    p.add_argument("--patience", type=int, default=40, help="stop after this many steps without improvement (0: never)")
-    p.add_argument("--execute-steps", type=int, default=None,
-                   help="k plan steps executed per prediction (default: the method's; DefWAM 2, diffusion baselines 8)")
-    p.add_argument("--num-scene-points", type=int, default=None, help="model scene points (default: checkpoint's data config)")
-    p.add_argument("--num-goal-points", type=int, default=None, help="model goal points (default: checkpoint's data config)")
-    p.add_argument("--partial", action="store_true", help="partial (camera-visible) observations")
+    add_steering_arguments(p)
+    add_config_args(p, PolicyConfig, only=("seed",), help={"seed": "env seed (with --goal) and policy seed"})
+    add_policy_arguments(p)
     p.add_argument("--out", default=None, help="record directory (default runs/rollout-<task>-<seed>)")
-    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (model, IK and simulator)")
-    p.add_argument("--sim-device", default=None,
-                   help="simulator device when it differs from --device (e.g. model on cuda, rope sim on cpu)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
 
 def make_robot_for(env):
@@ -75,8 +97,9 @@ def build(args, task: str):
 
     import torch
 
+    from defwam.config import config_from_args
+    from defwam.policy.config import SteeringConfig
     from defwam.policy.factory import from_checkpoint
-    from defwam.policy.steering import SteeringConfig
     from defwam.tasks import make_env
 
     if args.threads:
@@ -103,9 +126,7 @@ def build(args, task: str):
 
     env = env_for(1)
     robot = make_robot_for(env)
-    steering = SteeringConfig(samples=args.samples, sigma=args.sigma, depth=args.depth, advance=args.advance,
-                              robot_margin=args.robot_margin, scene_margin=args.scene_margin,
-                              ignore_current_contacts=bool(getattr(args, "ignore_current_contacts", False)), seed=args.seed)
+    steering = config_from_args(args, SteeringConfig, seed=args.seed)
 
     def make_policy(seed: int):
         common = {"num_scene_points": args.num_scene_points, "num_goal_points": args.num_goal_points, "seed": int(seed)}
@@ -125,6 +146,7 @@ def run(args) -> int:
 
     import numpy as np
 
+    from defwam.config import config_from_args
     from defwam.rollout import RolloutConfig, run_rollout, run_trial, trial_specs
     from defwam.tasks import get_task, load_goal
 
@@ -142,7 +164,7 @@ def run(args) -> int:
     env_for, make_policy, info = build(args, args.task)
     env = env_for(1)
     policy = make_policy(args.seed)
-    rcfg = RolloutConfig(max_steps=args.max_steps, patience=args.patience)
+    rcfg = config_from_args(args, RolloutConfig)
     extra = {"checkpoint": str(args.checkpoint), "method": info.method, "command": "defwam rollout"}
     if args.goal or preset:
         if args.goal:
