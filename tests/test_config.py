@@ -276,3 +276,37 @@ def test_eval_cli_flags_are_pinned_and_build_the_configs():
     assert config_from_args(args, EvalConfig, data="d") == EvalConfig(
         trials=3, save_records=False, pairs=2, batch=4, seed=9, filmstrip_trials=0, val_fraction=0.2, data="d")
     assert (args.no_records, config_from_args(args, SteeringConfig).sigma) == (True, 0.02)
+
+
+DATAGEN_FLAGS = {"--env": (None, "str", False), "--episodes": (None, "int", False), "--out": (None, "str", False),
+                 "--seed": (0, "int", False), "--workers": (1, "int", False), "--device": ("cpu", "str", False),
+                 "--steps": (100, "int", False), "--action-noise": (0.0, "float", False),
+                 "--action-noise-corr": (0.8, "float", False), "--batch": (1, "int", False),
+                 "--partial": (False, "switch", False), "--home-start": (False, "switch", False),
+                 "--hang-share": (0.7, "float", False), "--threads": (1, "int", False),
+                 "--no-progress": (False, "switch", False), "--stats": (None, "str", False),
+                 "--plot": (None, "str", False), "--json": (False, "switch", False)}
+
+
+def test_datagen_cli_flags_are_pinned_and_build_the_config():
+    from defwam.data.generate import DatagenConfig
+
+    p, flags = _cli_flags("defwam.data.cli")
+    assert flags == DATAGEN_FLAGS
+    args = p.parse_args([])
+    assert config_from_args(args, DatagenConfig) == DatagenConfig()
+    args = p.parse_args(["--env", "granular", "--episodes", "5", "--out", "o", "--seed", "2", "--workers", "3",
+                         "--steps", "20", "--action-noise", "0.01", "--batch", "2", "--partial", "--home-start",
+                         "--hang-share", "0.3", "--threads", "2"])
+    assert config_from_args(args, DatagenConfig, task=args.env, episodes=args.episodes, out=args.out,
+                            random_start=not args.home_start) == DatagenConfig(
+        task="granular", episodes=5, out="o", seed=2, workers=3, steps=20, action_noise=0.01, batch=2, partial=True,
+        random_start=False, hang_share=0.3, threads=2)
+
+
+def test_field_docs_reads_field_lines_without_an_attributes_heading():
+    from defwam.policy.config import SteeringConfig
+
+    docs = field_docs(SteeringConfig)  # "samples: K, ..." lines, continuation lines indented
+    assert set(docs) == {f for f in SteeringConfig.__dataclass_fields__}
+    assert docs["samples"].startswith("K, number of perturbed histories") and "(the paper counts all)" in docs["ignore_current_contacts"]

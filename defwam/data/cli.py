@@ -10,24 +10,22 @@ from __future__ import annotations
 import argparse
 
 
+#: ``DatagenConfig`` fields that are flags, under their own names (--env / --episodes / --out are checked in ``run``:
+#: generation needs them, --stats does not; --home-start turns ``random_start`` off)
+DATAGEN_FLAGS = ("seed", "workers", "device", "steps", "action_noise", "action_noise_corr", "batch", "partial",
+                 "hang_share", "threads")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from defwam.config import add_config_args
+    from defwam.data.generate import DatagenConfig
     from defwam.tasks import task_names
 
     parser.add_argument("--env", choices=task_names(), help="task / environment to play in")
     parser.add_argument("--episodes", type=int, help="total episodes in the dataset (ids 0..N-1; finished ones are skipped)")
     parser.add_argument("--out", help="dataset directory (zarr root + meta.json)")
-    parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
-    parser.add_argument("--workers", type=int, default=1, help="processes, each with a disjoint set of episode ids (default 1)")
-    parser.add_argument("--device", default="cpu", help="simulator / IK device: cpu or cuda[:i] (default cpu)")
-    parser.add_argument("--steps", type=int, default=100, help="recorded control steps per episode at 10 Hz (default 100)")
-    parser.add_argument("--action-noise", type=float, default=0.0,
-                        help="corrective data: std (m) of an AR(1) offset on the executed TCP targets (default 0)")
-    parser.add_argument("--action-noise-corr", type=float, default=0.8, help="AR(1) coefficient of that offset (default 0.8)")
-    parser.add_argument("--batch", type=int, default=1, help="environments stepped together per process (default 1)")
-    parser.add_argument("--partial", action="store_true", help="record partial (camera-visible) observation masks")
+    add_config_args(parser, DatagenConfig, only=DATAGEN_FLAGS, help={"seed": "base seed (every episode's seeds derive from it)"})
     parser.add_argument("--home-start", action="store_true", help="start every episode from the home pose (default: random start configuration)")
-    parser.add_argument("--hang-share", type=float, default=0.7, help="rope-hang: share of episodes running the peg program (default 0.7)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--stats", metavar="DIR", help="print statistics of the dataset in DIR and save the Init-L2 histogram")
     parser.add_argument("--plot", metavar="PNG", help="with --stats: where to save the histogram (default DIR/init_l2.png)")
@@ -58,12 +56,11 @@ def run(args: argparse.Namespace) -> int:
     missing = [n for n in ("env", "episodes", "out") if getattr(args, n) is None]
     if missing:
         raise ValueError(f"generation needs --{' --'.join(missing)} (or use --stats DIR)")
+    from defwam.config import config_from_args
     from defwam.data.generate import DatagenConfig, generate
 
-    cfg = DatagenConfig(task=args.env, episodes=args.episodes, out=args.out, seed=args.seed, workers=args.workers,
-                        device=args.device, steps=args.steps, batch=args.batch, partial=args.partial,
-                        action_noise=args.action_noise, action_noise_corr=args.action_noise_corr,
-                        random_start=not args.home_start, hang_share=args.hang_share, threads=args.threads)
+    cfg = config_from_args(args, DatagenConfig, task=args.env, episodes=args.episodes, out=args.out,
+                           random_start=not args.home_start)
     res = generate(cfg, progress=not args.no_progress)
     c = res["counts"]
     print(f"{cfg.task}: wrote {res['written']} episodes ({res['skipped']} already there, {res['failed']} failed) "
