@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 
 # name -> (module, one-line help)
@@ -26,13 +27,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
 ``defwam/`` holds no import of ``app/`` (without ``app/`` installed the subcommand is simply absent)."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The full parser; ``only``: add the flags of that one subcommand (the others are listed, without flags), so a
+    command line imports just its own stage's config classes (``main``: ``--help`` stays fast)."""
     parser = argparse.ArgumentParser(prog="defwam", description="DefWAM: goal-conditioned 3D world action model for deformable objects.")
     from defwam import __version__
 
     parser.add_argument("--version", action="version", version=f"defwam {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
+        if only is not None and name != only:
+            if importlib.util.find_spec(module.partition(".")[0]) is not None:  # app/ absent: no serve
+                sub.add_parser(name, help=help_text, description=help_text)
+            continue
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:  # a stage not built yet in this checkout
@@ -46,7 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), "")  # the top level has no options with values
+    parser = build_parser(only=command)
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()

@@ -310,3 +310,39 @@ def test_field_docs_reads_field_lines_without_an_attributes_heading():
     docs = field_docs(SteeringConfig)  # "samples: K, ..." lines, continuation lines indented
     assert set(docs) == {f for f in SteeringConfig.__dataclass_fields__}
     assert docs["samples"].startswith("K, number of perturbed histories") and "(the paper counts all)" in docs["ignore_current_contacts"]
+
+
+COMPARE_FLAGS = {"--task": (None, "str", True), "--methods": (None, "str", True), "--data": (None, "str", True),
+                 "--out": (None, "str", True), "--trials": (30, "int", False), "--seed": (0, "int", False),
+                 "--pairs": (None, "int", False), "--batch": (1, "int", False), "--val-fraction": (None, "float", False),
+                 "--split-seed": (None, "int", False), "--all-goals": (False, "switch", False),
+                 "--max-steps": (None, "int", False), "--patience": (40, "int", False), "--samples": (8, "int", False),
+                 "--sigma": (0.01, "float", False), "--depth": (2, "int", False),
+                 "--ignore-current-contacts": (False, "switch", False), "--device": ("cpu", "str", False),
+                 "--sim-device": (None, "str", False), "--threads": (None, "int", False),
+                 "--records": (False, "switch", False), "--no-progress": (False, "switch", False)}
+
+
+def test_compare_cli_flags_are_pinned_and_build_the_config():
+    from defwam.baselines.compare import CompareConfig
+
+    p, flags = _cli_flags("defwam.baselines.compare")
+    assert flags == COMPARE_FLAGS
+    base = ["--task", "rope", "--methods", "a=b", "--data", "d", "--out", "o"]
+    assert config_from_args(p.parse_args(base), CompareConfig, data="d") == CompareConfig(data="d")
+    args = p.parse_args(base + ["--trials", "2", "--records", "--sim-device", "cpu", "--max-steps", "7", "--sigma", "0.5"])
+    assert config_from_args(args, CompareConfig, data="d") == CompareConfig(
+        data="d", trials=2, save_records=True, sim_device="cpu", max_steps=7)
+    assert (args.records, args.sigma) == (True, 0.5)
+
+
+def test_a_command_line_builds_only_its_own_subcommand():
+    """``defwam X ...`` adds only X's flags (the other stages' configs are not imported: ``--help`` stays fast)."""
+    from defwam.cli import COMMANDS, build_parser
+
+    p = build_parser(only="datagen")
+    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(COMMANDS)
+    assert p.parse_args(["datagen", "--seed", "3"]).seed == 3
+    assert sub.choices["eval"]._actions[1:] == []  # listed, no flags
+    assert vars(build_parser().parse_args(["datagen"])) == vars(p.parse_args(["datagen"]))

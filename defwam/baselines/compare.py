@@ -77,14 +77,20 @@ class MethodSpec:
 class CompareConfig(Config):
     """Settings shared by every method of one comparison.
 
-    task: a task name (``defwam.tasks``); data: play dataset whose validation split gives the pairs.
-    trials: N trials per method; seed: base policy seed (trial i: seed + i); pairs: first P pairs (None = all).
+    task: a task name (``defwam.tasks``).
+    data: play dataset whose validation split gives the pairs.
+    trials: N trials per method.
+    seed: base policy seed (trial i: seed + i).
+    pairs: the first P held-out pairs (None = all).
     batch: trials per batched env (the same for every method, so the seeds match).
     val_fraction, split_seed: the dataset split (None = the first checkpoint's, else 0.1 / 0).
     hung_goals_only: rope-hang pair filter (None = EvalConfig's default).
-    max_steps, patience: rollout budget and stopping rule (``RolloutConfig``).
-    device: model device; sim_device: simulator device (None = device).
-    save_records: keep each trial's rollout record; filmstrip_trials: trials in each method's filmstrip.
+    max_steps: env step budget (``RolloutConfig``; None = the task's).
+    patience: stop after this many steps without improvement (``RolloutConfig``; 0: never).
+    device: model device (cpu | cuda | cuda:N).
+    sim_device: simulator device (None = device).
+    save_records: keep each trial's rollout record.
+    filmstrip_trials: trials in each method's filmstrip.
     """
 
     task: str = "rope"
@@ -322,7 +328,16 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
 
 
 # ---------------------------------------------------------------------- subcommand
+#: ``CompareConfig`` fields that are flags (--task, --data: required flags; --all-goals sets hung_goals_only) and the
+#: ``SteeringConfig`` fields that are flags (for the methods with ``:steer``)
+COMPARE_FLAGS = ("trials", "seed", "pairs", "batch", "val_fraction", "split_seed", "max_steps", "patience", "device",
+                 "sim_device", "save_records")
+STEERING_FLAGS = ("samples", "sigma", "depth", "ignore_current_contacts")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from defwam.config import add_config_args
+    from defwam.policy.config import SteeringConfig
     from defwam.tasks import task_names
 
     p.add_argument("--task", required=True, choices=task_names())
@@ -331,28 +346,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "DefWAM=runs/a/checkpoint_best,GC-DP3=runs/b/checkpoint_best,DefWAM+steer=runs/a/checkpoint_best:steer")
     p.add_argument("--data", required=True, help="play dataset whose validation split gives the held-out pairs")
     p.add_argument("--out", required=True)
-    p.add_argument("--trials", type=int, default=30)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--pairs", type=int, default=None)
-    p.add_argument("--batch", type=int, default=1)
-    p.add_argument("--val-fraction", type=float, default=None)
-    p.add_argument("--split-seed", type=int, default=None)
     p.add_argument("--all-goals", action="store_true", help="rope-hang: also goals that are not a hung rope")
-    p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--patience", type=int, default=40)
-    p.add_argument("--samples", type=int, default=8, help="steering samples K (methods with :steer)")
-    p.add_argument("--sigma", type=float, default=0.01)
-    p.add_argument("--depth", type=int, default=2)
-    p.add_argument("--ignore-current-contacts", action="store_true")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--sim-device", default=None)
+    add_config_args(p, CompareConfig, only=COMPARE_FLAGS, names={"save_records": "--records"},
+                    help={"save_records": "keep every trial's rollout record"})
+    add_config_args(p, SteeringConfig, only=STEERING_FLAGS, group="steering (methods with :steer)")
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--records", action="store_true", help="keep every trial's rollout record")
     p.add_argument("--no-progress", action="store_true")
 
 
 def run(args) -> int:
     import json
+
+    from defwam.config import config_from_args
 
     if args.threads:
         import torch
@@ -361,12 +366,9 @@ def run(args) -> int:
     methods = parse_methods(args.methods)
     for m in methods:
         if m.steer:
-            m.steering = {"samples": args.samples, "sigma": args.sigma, "depth": args.depth,
-                          "ignore_current_contacts": bool(args.ignore_current_contacts)}
-    cfg = CompareConfig(task=args.task, data=str(args.data), trials=args.trials, seed=args.seed, pairs=args.pairs,
-                        batch=args.batch, val_fraction=args.val_fraction, split_seed=args.split_seed,
-                        hung_goals_only=False if args.all_goals else None, max_steps=args.max_steps,
-                        patience=args.patience, device=args.device, sim_device=args.sim_device, save_records=args.records)
+            m.steering = {k: getattr(args, k) for k in STEERING_FLAGS}  # the rest: SteeringConfig's defaults
+    cfg = config_from_args(args, CompareConfig, task=args.task, data=str(args.data),
+                           hung_goals_only=False if args.all_goals else None)
     rep = compare(methods, cfg, args.out, progress=not args.no_progress)
     from pathlib import Path
 
