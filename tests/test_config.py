@@ -207,3 +207,142 @@ def test_train_cli_defaults_are_the_documented_ones():
     t = config_from_args(args, defwam.train.TrainConfig, model=config_from_args(args, DefWAMConfig))
     assert (t.num_workers, t.augment, t.model.global_context, t.model.head) == (2, False, False, "regression")
     assert config_from_args(args, PlayDatasetConfig).rest_start is False
+
+
+def _cli_flags(module: str) -> tuple[argparse.ArgumentParser, dict]:
+    """A subcommand's parser and its options: flag -> (default, type name or the action's kind, required)."""
+    p = argparse.ArgumentParser()
+    importlib.import_module(module).add_arguments(p)
+    flags = {}
+    for a in p._actions:
+        if a.option_strings and "-h" not in a.option_strings:
+            kind = "switch" if a.nargs == 0 else getattr(a.type, "__name__", "str")
+            flags["/".join(a.option_strings)] = (a.default, kind, a.required)
+    return p, flags
+
+
+# ``defwam rollout`` / ``defwam eval``: every flag with its name, type and default as scripts use them
+# (tools/gpu_pipeline.sh, bench/, README); the generated ones must not drift from these.
+_STEERING_FLAGS = {"--steer": (False, "switch", False), "--samples": (8, "int", False), "--sigma": (0.01, "float", False),
+                   "--depth": (2, "int", False), "--advance": (None, "int", False),
+                   "--robot-margin": (0.01, "float", False), "--scene-margin": (0.006, "float", False),
+                   "--ignore-current-contacts": (False, "switch", False)}
+_POLICY_FLAGS = {"--seed": (0, "int", False), "--max-steps": (None, "int", False), "--patience": (40, "int", False),
+                 "--execute-steps": (None, "int", False), "--num-scene-points": (None, "int", False),
+                 "--num-goal-points": (None, "int", False), "--partial": (False, "switch", False),
+                 "--device": ("cpu", "str", False), "--sim-device": (None, "str", False),
+                 "--threads": (None, "int", False)}
+ROLLOUT_FLAGS = {"--task": (None, "str", True), "--checkpoint": (None, "str", True), "--goal": (None, "str", False),
+                 "--goal-preset": (None, "str", False), "--data": (None, "str", False), "--episode": (0, "int", False),
+                 "--out": (None, "str", False), **_STEERING_FLAGS, **_POLICY_FLAGS}
+EVAL_FLAGS = {"--task": (None, "str", True), "--checkpoint": (None, "str", True), "--data": (None, "str", True),
+              "--out": (None, "str", True), "--trials": (30, "int", False), "--val-fraction": (None, "float", False),
+              "--split-seed": (None, "int", False), "--pairs": (None, "int", False), "--all-goals": (False, "switch", False),
+              "--batch": (1, "int", False), "--filmstrip-trials": (4, "int", False), "--no-records": (False, "switch", False),
+              "--no-progress": (False, "switch", False), **_STEERING_FLAGS, **_POLICY_FLAGS}
+
+
+def test_rollout_cli_flags_are_pinned_and_build_the_configs():
+    from defwam.policy.config import PolicyConfig, SteeringConfig
+    from defwam.rollout.loop import RolloutConfig
+
+    p, flags = _cli_flags("defwam.rollout.cli")
+    assert flags == ROLLOUT_FLAGS
+    args = p.parse_args(["--task", "rope", "--checkpoint", "c"])
+    assert config_from_args(args, SteeringConfig) == SteeringConfig()
+    assert config_from_args(args, RolloutConfig) == RolloutConfig()
+    assert args.execute_steps is None and (args.seed, args.device) == (PolicyConfig().seed, PolicyConfig().device)
+    args = p.parse_args(["--task", "rope", "--checkpoint", "c", "--steer", "--samples", "4", "--advance", "1",
+                         "--ignore-current-contacts", "--seed", "3", "--max-steps", "7", "--patience", "0",
+                         "--execute-steps", "5", "--device", "cuda"])
+    assert config_from_args(args, SteeringConfig, seed=args.seed) == SteeringConfig(
+        samples=4, advance=1, ignore_current_contacts=True, seed=3)
+    assert config_from_args(args, RolloutConfig) == RolloutConfig(max_steps=7, patience=0)
+    assert (args.steer, args.execute_steps, args.device) == (True, 5, "cuda")
+
+
+def test_eval_cli_flags_are_pinned_and_build_the_configs():
+    from defwam.eval.harness import EvalConfig
+    from defwam.policy.config import SteeringConfig
+
+    p, flags = _cli_flags("defwam.eval.cli")
+    assert flags == EVAL_FLAGS
+    base = ["--task", "rope", "--checkpoint", "c", "--data", "d", "--out", "o"]
+    args = p.parse_args(base)
+    assert config_from_args(args, EvalConfig, data="d") == EvalConfig(data="d")
+    assert config_from_args(args, SteeringConfig) == SteeringConfig()
+    args = p.parse_args(base + ["--trials", "3", "--no-records", "--pairs", "2", "--batch", "4", "--seed", "9",
+                                "--filmstrip-trials", "0", "--val-fraction", "0.2", "--sigma", "0.02"])
+    assert config_from_args(args, EvalConfig, data="d") == EvalConfig(
+        trials=3, save_records=False, pairs=2, batch=4, seed=9, filmstrip_trials=0, val_fraction=0.2, data="d")
+    assert (args.no_records, config_from_args(args, SteeringConfig).sigma) == (True, 0.02)
+
+
+DATAGEN_FLAGS = {"--env": (None, "str", False), "--episodes": (None, "int", False), "--out": (None, "str", False),
+                 "--seed": (0, "int", False), "--workers": (1, "int", False), "--device": ("cpu", "str", False),
+                 "--steps": (100, "int", False), "--action-noise": (0.0, "float", False),
+                 "--action-noise-corr": (0.8, "float", False), "--batch": (1, "int", False),
+                 "--partial": (False, "switch", False), "--home-start": (False, "switch", False),
+                 "--hang-share": (0.7, "float", False), "--threads": (1, "int", False),
+                 "--no-progress": (False, "switch", False), "--stats": (None, "str", False),
+                 "--plot": (None, "str", False), "--json": (False, "switch", False)}
+
+
+def test_datagen_cli_flags_are_pinned_and_build_the_config():
+    from defwam.data.generate import DatagenConfig
+
+    p, flags = _cli_flags("defwam.data.cli")
+    assert flags == DATAGEN_FLAGS
+    args = p.parse_args([])
+    assert config_from_args(args, DatagenConfig) == DatagenConfig()
+    args = p.parse_args(["--env", "granular", "--episodes", "5", "--out", "o", "--seed", "2", "--workers", "3",
+                         "--steps", "20", "--action-noise", "0.01", "--batch", "2", "--partial", "--home-start",
+                         "--hang-share", "0.3", "--threads", "2"])
+    assert config_from_args(args, DatagenConfig, task=args.env, episodes=args.episodes, out=args.out,
+                            random_start=not args.home_start) == DatagenConfig(
+        task="granular", episodes=5, out="o", seed=2, workers=3, steps=20, action_noise=0.01, batch=2, partial=True,
+        random_start=False, hang_share=0.3, threads=2)
+
+
+def test_field_docs_reads_field_lines_without_an_attributes_heading():
+    from defwam.policy.config import SteeringConfig
+
+    docs = field_docs(SteeringConfig)  # "samples: K, ..." lines, continuation lines indented
+    assert set(docs) == {f for f in SteeringConfig.__dataclass_fields__}
+    assert docs["samples"].startswith("K, number of perturbed histories") and "(the paper counts all)" in docs["ignore_current_contacts"]
+
+
+COMPARE_FLAGS = {"--task": (None, "str", True), "--methods": (None, "str", True), "--data": (None, "str", True),
+                 "--out": (None, "str", True), "--trials": (30, "int", False), "--seed": (0, "int", False),
+                 "--pairs": (None, "int", False), "--batch": (1, "int", False), "--val-fraction": (None, "float", False),
+                 "--split-seed": (None, "int", False), "--all-goals": (False, "switch", False),
+                 "--max-steps": (None, "int", False), "--patience": (40, "int", False), "--samples": (8, "int", False),
+                 "--sigma": (0.01, "float", False), "--depth": (2, "int", False),
+                 "--ignore-current-contacts": (False, "switch", False), "--device": ("cpu", "str", False),
+                 "--sim-device": (None, "str", False), "--threads": (None, "int", False),
+                 "--records": (False, "switch", False), "--no-progress": (False, "switch", False)}
+
+
+def test_compare_cli_flags_are_pinned_and_build_the_config():
+    from defwam.baselines.compare import CompareConfig
+
+    p, flags = _cli_flags("defwam.baselines.compare")
+    assert flags == COMPARE_FLAGS
+    base = ["--task", "rope", "--methods", "a=b", "--data", "d", "--out", "o"]
+    assert config_from_args(p.parse_args(base), CompareConfig, data="d") == CompareConfig(data="d")
+    args = p.parse_args(base + ["--trials", "2", "--records", "--sim-device", "cpu", "--max-steps", "7", "--sigma", "0.5"])
+    assert config_from_args(args, CompareConfig, data="d") == CompareConfig(
+        data="d", trials=2, save_records=True, sim_device="cpu", max_steps=7)
+    assert (args.records, args.sigma) == (True, 0.5)
+
+
+def test_a_command_line_builds_only_its_own_subcommand():
+    """``defwam X ...`` adds only X's flags (the other stages' configs are not imported: ``--help`` stays fast)."""
+    from defwam.cli import COMMANDS, build_parser
+
+    p = build_parser(only="datagen")
+    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(COMMANDS)
+    assert p.parse_args(["datagen", "--seed", "3"]).seed == 3
+    assert sub.choices["eval"]._actions[1:] == []  # listed, no flags
+    assert vars(build_parser().parse_args(["datagen"])) == vars(p.parse_args(["datagen"]))
