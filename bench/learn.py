@@ -77,10 +77,11 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
                         step_scaled_flow=args.step_scaled, robot_loss_weight=args.robot_loss_weight,
                         huber_delta=args.huber_delta, global_context=args.global_context,
                         mode_loss_weight=args.mode_loss_weight, robot_relative_weight=args.robot_relative_weight,
+                        coord_fourier=args.coord_fourier,
                         **({"backbone_overrides": json.loads(args.backbone)} if args.backbone else {}))
     cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch, lr=args.lr, warmup_steps=min(100, args.steps // 10),
                       val_every=0, ckpt_every=min(args.steps, 400), log_every=max(1, args.steps // 20), seed=args.seed,
-                      augment=args.augment, tensorboard=False, progress=False, device=args.device)
+                      augment=args.augment, tensorboard=False, progress=False, device=args.device, amp=args.amp)
     kw = dict(horizon=args.horizon, seed=args.seed, goal_final_prob=args.goal_final_prob,
               goal_release_prob=args.goal_release_prob, rest_start=args.rest_start,
               history_dropout=args.history_dropout, pad_end=args.pad_end)
@@ -191,6 +192,8 @@ def main() -> int:
     ap.add_argument("--huber-delta", type=float, default=1.0)
     ap.add_argument("--robot-loss-weight", type=float, default=1.0)
     ap.add_argument("--step-scaled", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--coord-fourier", type=int, default=0,
+                    help="octave bands of Fourier features of the input coordinates (DefWAMConfig.coord_fourier)")
     ap.add_argument("--global-context", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--backbone", default=None, help="JSON of PTv3Config overrides, e.g. '{\"enc_channels\": [32, 64, 128]}'")
     ap.add_argument("--preset", default="tiny")
@@ -218,6 +221,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--workdir", default=None, help="keep data and runs here (default: a temp dir); existing data is reused")
     ap.add_argument("--device", default="cpu", help="training device (closed loop and probes run on the CPU)")
+    ap.add_argument("--amp", action=argparse.BooleanOptionalAction, default=False,
+                    help="bf16 autocast when training on CUDA (off: the overfit check needs sub-millimetre fits)")
     ap.add_argument("--phase", default="all", choices=["all", "train", "eval"],
                     help="train: only train (checkpoints in WORKDIR/run_TAG); eval: only evaluate those checkpoints")
     ap.add_argument("--tag", default=None, help="run name (default: the head); one head per run when given")

@@ -82,9 +82,9 @@ def test_invalid_inputs_are_rejected():
         m(far)
 
 
-@pytest.mark.parametrize("velocity_feature", [False, True])
-def test_permuting_points_permutes_outputs(velocity_feature):
-    m = tiny_model(velocity_feature=velocity_feature)
+@pytest.mark.parametrize("velocity_feature,coord_fourier", [(False, 0), (True, 0), (False, 4)])
+def test_permuting_points_permutes_outputs(velocity_feature, coord_fourier):
+    m = tiny_model(velocity_feature=velocity_feature, coord_fourier=coord_fourier)
     b = collate(rope_samples(2, seed=3))
     pr, ps, pg = torch.randperm(24), torch.randperm(40), torch.randperm(40)
     bp = {"robot_hist": b["robot_hist"][:, :, pr], "scene_hist": b["scene_hist"][:, :, ps], "goal": b["goal"][:, pg]}
@@ -249,3 +249,24 @@ def test_every_parameter_gets_a_finite_gradient_and_eval_is_deterministic():
     r1, _ = m(b)
     r2, _ = m(b)
     assert torch.equal(r1, r2)
+
+
+def test_coord_fourier_features_values_resolution_and_checkpoint(tmp_path):
+    from defwam.model.defwam import fourier_features
+
+    x = torch.tensor([[0.16, 0.0, 0.04], [0.16, 0.0, 0.045]])
+    f = fourier_features(x, 3, 0.64)  # wavelengths 64, 32, 16 cm; layout [sin(3 axes x 3 bands), cos(...)]
+    assert f.shape == (2, 18)
+    ang = 2 * math.pi * torch.tensor([0.16, 0.0, 0.04])[:, None] / torch.tensor([0.64, 0.32, 0.16])
+    torch.testing.assert_close(f[0], torch.cat([torch.sin(ang).reshape(-1), torch.cos(ang).reshape(-1)]))
+    # 5 mm in z moves the finest band by 0.2 rad: 6x more than the raw normalised coordinate (0.005 / 0.3)
+    assert float((f[1] - f[0]).abs().max()) > 0.1
+    with pytest.raises(ValueError, match="coord_fourier"):
+        DefWAMConfig(preset="tiny", coord_fourier=-1)
+    m = tiny_model(coord_fourier=4)
+    assert m.cfg.backbone().in_channels == 3 + 24
+    b = collate(rope_samples(2, seed=4))
+    path = save_checkpoint(tmp_path / "ck", m)
+    m2, _ = load_checkpoint(path)
+    assert m2.cfg.coord_fourier == 4
+    torch.testing.assert_close(m2.eval()(b)[0], m(b)[0])

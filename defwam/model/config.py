@@ -156,6 +156,12 @@ class DefWAMConfig(Config):
             point's own feature: the mean and max of the backbone's output features over each token kind
             (robot, scene t-1, scene t, goal), through an MLP. A point then sees where the goal is relative to
             the gripper even where attention patches do not reach across the cloud (not in the paper).
+        coord_fourier: B, octave bands of Fourier features of each point's coordinates added to its input
+            features: sin and cos of 2 pi x / lambda_k per axis for lambda_k = ``coord_fourier_max_wavelength``
+            / 2^k, k = 0..B-1 (6 B channels). A plain MLP on raw coordinates is smooth in them (spectral bias):
+            the gripper's stop height, which must be right to ~5 mm, is a sharp function of its z. 0 = off
+            (the paper's raw coordinates).
+        coord_fourier_max_wavelength: lambda_0 in metres (the finest band is lambda_0 / 2^(B-1)).
         step_scaled_flow: measure the flow at step h in units of ``flow_scale * h / H`` instead of
             ``flow_scale`` (output and loss), so the first steps' centimetres count as much as the last
             steps' decimetres (the Huber delta then scales with h too).
@@ -185,13 +191,17 @@ class DefWAMConfig(Config):
     step_scaled_flow: bool = False
     global_context: bool = False
     robot_relative_weight: float = 0.0
+    coord_fourier: int = 0
+    coord_fourier_max_wavelength: float = 0.64
 
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
         if not isinstance(self.horizon, int) or self.horizon < 1:
             raise ValueError(f"horizon must be an int >= 1, got {self.horizon!r}")
-        for name in ("grid_size", "coord_scale", "flow_scale", "huber_delta"):
+        if not isinstance(self.coord_fourier, int) or not 0 <= self.coord_fourier <= 16:
+            raise ValueError(f"coord_fourier must be an int in [0, 16], got {self.coord_fourier!r}")
+        for name in ("grid_size", "coord_scale", "flow_scale", "huber_delta", "coord_fourier_max_wavelength"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -221,7 +231,7 @@ class DefWAMConfig(Config):
 
     def backbone(self) -> PTv3Config:
         """The PTv3 configuration this model uses."""
-        over = dict(in_channels=3 + 3 * int(self.use_color) + 3 * int(self.velocity_feature),
+        over = dict(in_channels=3 + 3 * int(self.use_color) + 3 * int(self.velocity_feature) + 6 * self.coord_fourier,
                     serialization_depth=self.serialization_depth,
                     shuffle_orders=self.shuffle_orders)
         if self.drop_path is not None:

@@ -48,6 +48,13 @@ def _check_points(name: str, x, ndim: int, last: int = 3) -> torch.Tensor:
     return x
 
 
+def fourier_features(coord: torch.Tensor, bands: int, max_wavelength: float) -> torch.Tensor:
+    """(N, 6 * bands): sin and cos of 2 pi coord / (max_wavelength / 2^k), k = 0..bands-1, per axis."""
+    freq = (2.0 ** torch.arange(bands, device=coord.device, dtype=torch.float32)) * (2.0 * torch.pi / max_wavelength)
+    ang = (coord.float()[:, :, None] * freq).reshape(coord.shape[0], -1)  # (N, 3 * bands)
+    return torch.cat([torch.sin(ang), torch.cos(ang)], dim=1).to(coord.dtype)
+
+
 def _check_finite(named: dict) -> None:
     flags = torch.stack([torch.isfinite(x).all().to(named[next(iter(named))].device) for x in named.values()])
     if not bool(flags.all()):
@@ -172,6 +179,8 @@ class DefWAM(nn.Module):
             vs = (sh[:, 1] - sh[:, 0]) / self.cfg.flow_scale
             vel = torch.cat([vr, vr, vs, vs, torch.zeros_like(goal)], dim=1).reshape(-1, 3)[flat]
             feat = torch.cat([feat, vel], dim=1)
+        if self.cfg.coord_fourier:
+            feat = torch.cat([feat, fourier_features(coord, self.cfg.coord_fourier, self.cfg.coord_fourier_max_wavelength)], dim=1)
         extra = self.type_embedding(tok_type) + self.frame_embedding(tok_frame)
         # Points sharing a voxel are ordered by (token kind, x, y, z): a permutation-invariant tie-break.
         tie = torch.argsort(coord[:, 2], stable=True)
