@@ -131,13 +131,15 @@ def test_type_and_frame_embeddings_matter():
     assert float((rf2 - rf).abs().max()) > 1e-4
 
 
-def test_loss_is_eq2_huber_over_robot_and_scene_points():
-    m = tiny_model(flow_scale=0.05, huber_delta=1.0)
+@pytest.mark.parametrize("delta", [1.0, 0.2])
+def test_loss_is_eq2_huber_over_robot_and_scene_points(delta):
+    m = tiny_model(flow_scale=0.05, huber_delta=delta)
     b = collate(rope_samples(2, seed=4))
     b["scene_valid"] = torch.rand(2, 40, generator=torch.Generator().manual_seed(0)) > 0.3
     loss, parts = m.loss(b)
     rf, sf = m(b)
-    hub = lambda p, g: torch.nn.functional.huber_loss(p / 0.05, g / 0.05, reduction="none", delta=1.0).sum(dim=(1, 3))  # noqa: E731
+    # Huber / delta = smooth L1 with beta = delta (identical to the plain Huber loss at delta 1)
+    hub = lambda p, g: torch.nn.functional.smooth_l1_loss(p / 0.05, g / 0.05, reduction="none", beta=delta).sum(dim=(1, 3))  # noqa: E731
     er = hub(rf, b["robot_flow"])
     es = hub(sf, b["scene_flow"])[b["scene_valid"]]
     expected = (er.sum() + es.sum()) / (er.numel() + es.numel())

@@ -10,7 +10,9 @@ type embedding (robot / scene / goal) and a learned frame embedding (t-1 / t / g
 projection. A shared head maps each frame-t robot and scene feature to H x 3 displacements in units of
 ``flow_scale`` metres; ``forward`` returns metres.
 
-Loss (Eq. 2): per point, the elementwise Huber loss (delta ``huber_delta`` in flow units) between predicted and
+Loss (Eq. 2): per point, the elementwise Huber loss (delta ``huber_delta`` in flow units) divided by delta (=
+smooth L1 with beta = delta: the same loss for delta 1; a smaller delta moves it toward L1, which fits the
+per-coordinate median instead of the mean, without shrinking its gradients) between predicted and
 ground-truth displacements P_{t+h} - P_t, summed over x, y, z and h = 1..H, averaged over the union of robot
 and valid scene points; ``robot_only_loss`` (the DefWAM-grip ablation) averages over robot points only.
 
@@ -247,15 +249,15 @@ class DefWAM(nn.Module):
         sv = torch.ones(b, ns, dtype=torch.bool, device=pred_r.device) if sv is None else sv.to(pred_r.device).bool()
         d = self.cfg.huber_delta
         fs = self.step_scale(pred_r.device)[None, None, :, None, None]  # (1, 1, H, 1, 1)
-        per_r = F.huber_loss(pred_r / fs, (gt_r[:, None] / fs).expand_as(pred_r), reduction="none", delta=d).sum(dim=(2, 4))  # (B, K, N_r)
-        per_s = F.huber_loss(pred_s / fs, (gt_s[:, None] / fs).expand_as(pred_s), reduction="none", delta=d).sum(dim=(2, 4))
+        per_r = F.huber_loss(pred_r / fs, (gt_r[:, None] / fs).expand_as(pred_r), reduction="none", delta=d).sum(dim=(2, 4)) / d  # (B, K, N_r)
+        per_s = F.huber_loss(pred_s / fs, (gt_s[:, None] / fs).expand_as(pred_s), reduction="none", delta=d).sum(dim=(2, 4)) / d
         per_s = per_s * sv[:, None]  # (B, K, N_s)
         rel = None
         if self.cfg.robot_relative_weight > 0:
             # flow relative to the robot's mean flow: turn + finger opening / closing
             pr_rel = pred_r - pred_r.mean(dim=3, keepdim=True)
             gt_rel = gt_r - gt_r.mean(dim=2, keepdim=True)
-            rel = F.huber_loss(pr_rel / fs, (gt_rel[:, None] / fs).expand_as(pr_rel), reduction="none", delta=d)
+            rel = F.huber_loss(pr_rel / fs, (gt_rel[:, None] / fs).expand_as(pr_rel), reduction="none", delta=d) / d
             rel = rel.sum(dim=(2, 4)).mean(dim=2)  # (B, K) mean over robot points
         wr = float(self.cfg.robot_loss_weight)
         nr = per_r.shape[2]
