@@ -317,3 +317,41 @@ def test_granular_stats_report_init_chamfer(tmp_path):
     want = chamfer(np.asarray(g["scene_points"][0], np.float64), np.asarray(g["goal"][:], np.float64))
     assert st["init_chamfer"] == pytest.approx([want]) and want > 0
     assert "Init Chamfer quantiles" in format_stats(st)
+
+
+def _stop_height_batch(b, g):
+    """A gripper (16 points) at height z in [3, 9] cm over a rope lying on the table; its z flow descends at
+    1.5 cm per step and stops at 3.3 cm (the play data's grasp height): a kink in z."""
+    z = torch.rand(b, generator=g) * 0.06 + 0.03
+    box = (torch.rand(1, 16, 3, generator=torch.Generator().manual_seed(0)) - 0.5) * torch.tensor([0.02, 0.04, 0.02])
+    rob = torch.tensor([0.45, 0.0, 0.0]) + box + torch.stack([torch.zeros(b), torch.zeros(b), z], 1)[:, None]
+    rope = torch.stack([torch.full((12,), 0.45), torch.linspace(-0.1, 0.1, 12), torch.full((12,), 0.005)], 1)
+    rope = rope[None].expand(b, -1, -1)
+    dz = torch.maximum(-0.015 * torch.arange(1, 5).float()[None], (0.033 - z)[:, None])  # (b, 4)
+    rf = torch.zeros(b, 4, 16, 3)
+    rf[..., 2] = dz[:, :, None]
+    return {"robot_hist": torch.stack([rob, rob], 1), "scene_hist": torch.stack([rope, rope], 1), "goal": rope.clone(),
+            "robot_flow": rf, "scene_flow": torch.zeros(b, 4, 12, 3)}, dz
+
+
+def test_coord_fourier_features_sharpen_the_stop_height():
+    """The same tiny model and 100 training steps, with and without Fourier features of the coordinates: the
+    stop height (the 4-step z flow) comes out at least 1.6x more precise with them (measured ~2.3x, 2.4 vs
+    6.0 mm over seeds), the precision a grasp needs (pads +-9 mm)."""
+    errs = {}
+    for bands in (0, 6):
+        torch.manual_seed(0)
+        m = DefWAM(DefWAMConfig(preset="tiny", horizon=4, coord_fourier=bands, drop_path=0.0, shuffle_orders=False,
+                                step_scaled_flow=True))
+        opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+        g = torch.Generator().manual_seed(1)
+        for _ in range(100):
+            loss, _ = m.loss(_stop_height_batch(16, g)[0])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        b, dz = _stop_height_batch(128, torch.Generator().manual_seed(7))
+        with torch.no_grad():
+            r, _ = m.eval()(b)
+        errs[bands] = float((r[..., 2].mean(2) - dz)[:, -1].abs().mean())
+    assert errs[6] < 0.004 and errs[6] < errs[0] / 1.6, errs
