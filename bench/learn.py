@@ -192,7 +192,7 @@ def main() -> int:
     ap.add_argument("--huber-delta", type=float, default=1.0)
     ap.add_argument("--robot-loss-weight", type=float, default=1.0)
     ap.add_argument("--step-scaled", action=argparse.BooleanOptionalAction, default=True)
-    ap.add_argument("--coord-fourier", type=int, default=0,
+    ap.add_argument("--coord-fourier", type=int, default=6,
                     help="octave bands of Fourier features of the input coordinates (DefWAMConfig.coord_fourier)")
     ap.add_argument("--global-context", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--backbone", default=None, help="JSON of PTv3Config overrides, e.g. '{\"enc_channels\": [32, 64, 128]}'")
