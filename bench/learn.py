@@ -103,6 +103,43 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
     return model.cpu().eval(), time.perf_counter() - t0, {"samples": len(ds), **{k: summary.get(k) for k in ("final_loss", "samples_per_s") if k in summary}}
 
 
+def _drop_options(argv: list[str], names: set[str]) -> list[str]:
+    """argv without the options in ``names`` (and their values; both ``--opt v`` and ``--opt=v``)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        name = a.split("=", 1)[0]
+        if name in names:
+            skip = "=" not in a
+            continue
+        out.append(a)
+    return out
+
+
+def train_parallel(heads: list[str], work: Path, jobs: int) -> dict:
+    """Train each head in its own process (this script with ``--phase train``, one thread each), ``jobs`` at a
+    time; returns {head: its JSON line}. The data is already in ``work``."""
+    import subprocess
+
+    base = _drop_options(sys.argv[1:], {"--phase", "--heads", "--workdir", "--tag", "--jobs"})
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    out, pending = {}, list(heads)
+    running: list[tuple[str, subprocess.Popen]] = []
+    while pending or running:
+        while pending and len(running) < jobs:
+            h = pending.pop(0)
+            cmd = [sys.executable, str(Path(__file__).resolve()), *base, "--phase", "train", "--heads", h, "--workdir", str(work)]
+            running.append((h, subprocess.Popen(cmd, stdout=subprocess.PIPE, env=env, text=True)))
+        h, p = running.pop(0)
+        stdout, _ = p.communicate()
+        if p.returncode != 0:
+            raise RuntimeError(f"training the {h} head failed (exit {p.returncode})")
+        out[h] = json.loads([ln for ln in stdout.splitlines() if ln.startswith('{"tag"')][-1])
+    return out
+
+
 def closed_loop(model, data: Path, args) -> dict:
     """Closed loop on the dataset's own start/goal pairs, all episodes batched in one env."""
     import torch
@@ -219,6 +256,7 @@ def main() -> int:
     ap.add_argument("--probe-samples", type=int, default=96)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--jobs", type=int, default=2, help="heads trained in parallel, one process (and thread) each")
     ap.add_argument("--workdir", default=None, help="keep data and runs here (default: a temp dir); existing data is reused")
     ap.add_argument("--device", default="cpu", help="training device (closed loop and probes run on the CPU)")
     ap.add_argument("--amp", action=argparse.BooleanOptionalAction, default=False,
@@ -251,9 +289,18 @@ def main() -> int:
         gen_s += make_data(ho, args.heldout_episodes, args.episode_steps, args.seed + 10_000, 0.0, min(8, args.heldout_episodes),
                            args.robot_points)
     results = {}
-    for head in [h for h in args.heads.split(",") if h]:
+    heads = [h for h in args.heads.split(",") if h]
+    trained = {}
+    if args.phase == "all" and args.jobs > 1 and len(heads) > 1 and not args.tag:
+        trained = train_parallel(heads, work, args.jobs)  # one process per head, then evaluate here
+    for head in heads:
         tag = args.tag or head
-        if args.phase == "eval":
+        if head in trained:
+            from defwam.model import load_checkpoint
+
+            model, _ = load_checkpoint(work / f"run_{tag}" / "checkpoint_last", device="cpu")
+            train_s, tinfo = trained[head]["train_s"], {k: v for k, v in trained[head].items() if k not in ("tag", "train_s")}
+        elif args.phase == "eval":
             from defwam.model import load_checkpoint
 
             model, info = load_checkpoint(work / f"run_{tag}" / "checkpoint_last", device="cpu")
