@@ -118,25 +118,26 @@ def _drop_options(argv: list[str], names: set[str]) -> list[str]:
     return out
 
 
-def train_parallel(heads: list[str], work: Path, jobs: int) -> dict:
-    """Train each head in its own process (this script with ``--phase train``, one thread each), ``jobs`` at a
-    time; returns {head: its JSON line}. The data is already in ``work``."""
+def train_parallel(runs: list[tuple[str, int, str]], work: Path, jobs: int) -> dict:
+    """Train each (head, training seed, tag) in its own process (this script with ``--phase train``, one thread
+    each), ``jobs`` at a time; returns {tag: its JSON line}. The data is already in ``work``."""
     import subprocess
 
-    base = _drop_options(sys.argv[1:], {"--phase", "--heads", "--workdir", "--tag", "--jobs"})
+    base = _drop_options(sys.argv[1:], {"--phase", "--heads", "--workdir", "--tag", "--jobs", "--seed", "--seeds"})
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    out, pending = {}, list(heads)
+    out, pending = {}, list(runs)
     running: list[tuple[str, subprocess.Popen]] = []
     while pending or running:
         while pending and len(running) < jobs:
-            h = pending.pop(0)
-            cmd = [sys.executable, str(Path(__file__).resolve()), *base, "--phase", "train", "--heads", h, "--workdir", str(work)]
-            running.append((h, subprocess.Popen(cmd, stdout=subprocess.PIPE, env=env, text=True)))
-        h, p = running.pop(0)
+            h, sd, tag = pending.pop(0)
+            cmd = [sys.executable, str(Path(__file__).resolve()), *base, "--phase", "train", "--heads", h,
+                   "--seed", str(sd), "--seeds", str(sd), "--tag", tag, "--workdir", str(work)]
+            running.append((tag, subprocess.Popen(cmd, stdout=subprocess.PIPE, env=env, text=True)))
+        tag, p = running.pop(0)
         stdout, _ = p.communicate()
         if p.returncode != 0:
-            raise RuntimeError(f"training the {h} head failed (exit {p.returncode})")
-        out[h] = json.loads([ln for ln in stdout.splitlines() if ln.startswith('{"tag"')][-1])
+            raise RuntimeError(f"training {tag} failed (exit {p.returncode})")
+        out[tag] = json.loads([ln for ln in stdout.splitlines() if ln.startswith('{"tag"')][-1])
     return out
 
 
@@ -254,7 +255,11 @@ def main() -> int:
                     help="policy: switch to an allowed mode predicted closer to the goal by this many metres")
     ap.add_argument("--patience", type=int, default=40)
     ap.add_argument("--probe-samples", type=int, default=96)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the data (and of training without --seeds)")
+    ap.add_argument("--seeds", default="0,1",
+                    help="training seeds, comma-separated: one model per head and seed; the headline figures pool "
+                         "each head's seeds (median over all their pairs), since single runs vary by more than "
+                         "settings differ")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=2, help="heads trained in parallel, one process (and thread) each")
     ap.add_argument("--workdir", default=None, help="keep data and runs here (default: a temp dir); existing data is reused")
@@ -290,16 +295,19 @@ def main() -> int:
                            args.robot_points)
     results = {}
     heads = [h for h in args.heads.split(",") if h]
+    seeds = [int(x) for x in str(args.seeds).split(",") if x != ""] if args.seeds and not args.tag else [args.seed]
+    runs = [(h, sd, args.tag or (h if len(seeds) == 1 else f"{h}_s{sd}")) for h in heads for sd in seeds]
     trained = {}
-    if args.phase == "all" and args.jobs > 1 and len(heads) > 1 and not args.tag:
-        trained = train_parallel(heads, work, args.jobs)  # one process per head, then evaluate here
-    for head in heads:
-        tag = args.tag or head
-        if head in trained:
+    if args.phase == "all" and args.jobs > 1 and len(runs) > 1 and not args.tag:
+        trained = train_parallel(runs, work, args.jobs)  # one process per run, then evaluate here
+    per_run = {}
+    for head, sd, tag in runs:
+        args.seed = sd  # the training seed (the data was made with the first --seed)
+        if tag in trained:
             from defwam.model import load_checkpoint
 
             model, _ = load_checkpoint(work / f"run_{tag}" / "checkpoint_last", device="cpu")
-            train_s, tinfo = trained[head]["train_s"], {k: v for k, v in trained[head].items() if k not in ("tag", "train_s")}
+            train_s, tinfo = trained[tag]["train_s"], {k: v for k, v in trained[tag].items() if k not in ("tag", "train_s")}
         elif args.phase == "eval":
             from defwam.model import load_checkpoint
 
@@ -312,27 +320,38 @@ def main() -> int:
                 continue
         cl = closed_loop(model, tr, args)
         pr = probes(model, ho, args)
-        head = tag
-        results[head] = {"overfit_final_over_init_median": cl["final_over_init_median"],
-                         "grasp_success_rate": cl["grasp_success_rate"], **pr,
-                         "final_over_init": [round(v, 3) for v in cl["final_over_init"]],
-                         "init_l2_cm": [round(100 * v, 2) for v in cl["init_l2"]],
-                         "final_l2_cm": [round(100 * v, 2) for v in cl["final_l2"]],
-                         "train_s": round(train_s, 1), "rollout_s": round(cl["rollout_s"], 1), **tinfo}
-        r = results[head]
-        print(f"[{head}] final/init median {r['overfit_final_over_init_median']:.3f}  grasp {r['grasp_success_rate']:.2f}  "
+        per_run[tag] = (head, cl)
+        results[tag] = {"overfit_final_over_init_median": cl["final_over_init_median"],
+                        "grasp_success_rate": cl["grasp_success_rate"], **pr, "seed": sd,
+                        "final_over_init": [round(v, 3) for v in cl["final_over_init"]],
+                        "init_l2_cm": [round(100 * v, 2) for v in cl["init_l2"]],
+                        "final_l2_cm": [round(100 * v, 2) for v in cl["final_l2"]],
+                        "train_s": round(train_s, 1), "rollout_s": round(cl["rollout_s"], 1), **tinfo}
+        r = results[tag]
+        print(f"[{tag}] final/init median {r['overfit_final_over_init_median']:.3f}  grasp {r['grasp_success_rate']:.2f}  "
               f"goal-swap {r['goal_swap_sensitivity']:.3f}  velocity-dep {r['velocity_dependence']:.3f}  "
               f"motion {r['motion_cm']:.2f} cm (gt {r['motion_gt_cm']:.2f}, err {r['motion_err_cm']:.2f})  "
               f"train {train_s:.0f} s  rollout {cl['rollout_s']:.0f} s", flush=True)
+    pooled = {}  # per head over its seeds: pairs pooled (median over all seeds' pairs), probes averaged
+    for head in heads:
+        tags = [t for t, (h, _) in per_run.items() if h == head]
+        if len(tags) > 1:
+            ratios = [v for t in tags for v in per_run[t][1]["final_over_init"]]
+            pooled[head] = {"overfit_final_over_init_median": float(np.median(ratios)),
+                            "grasp_success_rate": float(np.mean([g for t in tags for g in per_run[t][1]["grasped"]])),
+                            **{k: float(np.mean([results[t][k] for t in tags]))
+                               for k in ("goal_swap_sensitivity", "velocity_dependence", "motion_err_cm")},
+                            "runs": tags}
     print()
-    print(f"{'head':<12}{'final/init med':>16}{'grasp':>8}{'goal-swap':>11}{'vel-dep':>9}{'motion err cm':>15}")
-    for head, r in results.items():
-        print(f"{head:<12}{r['overfit_final_over_init_median']:>16.3f}{r['grasp_success_rate']:>8.2f}"
+    print(f"{'run':<20}{'final/init med':>16}{'grasp':>8}{'goal-swap':>11}{'vel-dep':>9}{'motion err cm':>15}")
+    for head, r in list(results.items()) + [(f"{h} (pooled)", r) for h, r in pooled.items()]:
+        print(f"{head:<20}{r['overfit_final_over_init_median']:>16.3f}{r['grasp_success_rate']:>8.2f}"
               f"{r['goal_swap_sensitivity']:>11.3f}{r['velocity_dependence']:>9.3f}{r['motion_err_cm']:>15.2f}")
     out = {"bench": "learn", "device": "cpu", "threads": args.threads, "datagen_s": round(gen_s, 1),
            "total_s": round(time.perf_counter() - t_all, 1),
-           "settings": {k: v for k, v in vars(args).items() if k not in ("workdir",)}, "heads": results}
-    for head, r in results.items():  # flat headline figures
+           "settings": {k: v for k, v in vars(args).items() if k not in ("workdir", "seed")}, "heads": results,
+           "pooled": pooled}
+    for head, r in list(results.items()) + list(pooled.items()):  # flat headline figures (pooled per head)
         for k in ("overfit_final_over_init_median", "goal_swap_sensitivity", "grasp_success_rate"):
             out[f"{k}_{head}"] = r[k]
     print(json.dumps(out))
