@@ -4,7 +4,8 @@
     python bench/learn.py --heads wta --steps 600 --quick
 
 Builds its own data (rope play, ``--train-episodes`` episodes for training + ``--heldout-episodes`` for the
-goal-swap probe), trains a ``tiny`` DefWAM per head, then measures for each head:
+goal-swap probe), trains a ``tiny`` DefWAM per head and training seed (``--seeds``, default 0,1; two processes at
+a time), then measures for each model, and pooled over each head's seeds (median over all their pairs):
 
 - ``overfit_final_over_init_median``: closed loop (the real rope simulator, IK, grasp extraction) on the
   training episodes' own start/goal pairs (exact starts); median over pairs of final / initial per-particle
@@ -255,11 +256,12 @@ def main() -> int:
                     help="policy: switch to an allowed mode predicted closer to the goal by this many metres")
     ap.add_argument("--patience", type=int, default=40)
     ap.add_argument("--probe-samples", type=int, default=96)
-    ap.add_argument("--seed", type=int, default=0, help="seed of the data (and of training without --seeds)")
-    ap.add_argument("--seeds", default="0,1",
-                    help="training seeds, comma-separated: one model per head and seed; the headline figures pool "
-                         "each head's seeds (median over all their pairs), since single runs vary by more than "
-                         "settings differ")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="seed of the data and, without --seeds, the one training seed (default: data 0, --seeds 0,1)")
+    ap.add_argument("--seeds", default=None,
+                    help="training seeds, comma-separated (default 0,1, or --seed when given): one model per head and "
+                         "seed; the headline figures pool each head's seeds (median over all their pairs), since "
+                         "single runs vary by more than settings differ")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=2, help="heads trained in parallel, one process (and thread) each")
     ap.add_argument("--workdir", default=None, help="keep data and runs here (default: a temp dir); existing data is reused")
@@ -271,6 +273,8 @@ def main() -> int:
     ap.add_argument("--tag", default=None, help="run name (default: the head); one head per run when given")
     ap.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     args = ap.parse_args()
+    explicit_seed = args.seed is not None
+    args.seed = 0 if args.seed is None else args.seed
     if args.quick:
         args.steps, args.train_episodes, args.heldout_episodes, args.probe_samples = 60, 2, 2, 16
         args.rollout_steps, args.patience = 10, 0
@@ -295,7 +299,10 @@ def main() -> int:
                            args.robot_points)
     results = {}
     heads = [h for h in args.heads.split(",") if h]
-    seeds = [int(x) for x in str(args.seeds).split(",") if x != ""] if args.seeds and not args.tag else [args.seed]
+    if args.tag or (args.seeds is None and explicit_seed):
+        seeds = [args.seed]
+    else:
+        seeds = [int(x) for x in str(args.seeds or "0,1").split(",") if x != ""]
     runs = [(h, sd, args.tag or (h if len(seeds) == 1 else f"{h}_s{sd}")) for h in heads for sd in seeds]
     trained = {}
     if args.phase == "all" and args.jobs > 1 and len(runs) > 1 and not args.tag:
