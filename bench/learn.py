@@ -310,16 +310,14 @@ def main() -> int:
     per_run = {}
     for head, sd, tag in runs:
         args.seed = sd  # the training seed (the data was made with the first --seed)
-        if tag in trained:
-            from defwam.model import load_checkpoint
-
-            model, _ = load_checkpoint(work / f"run_{tag}" / "checkpoint_last", device="cpu")
-            train_s, tinfo = trained[tag]["train_s"], {k: v for k, v in trained[tag].items() if k not in ("tag", "train_s")}
-        elif args.phase == "eval":
+        if tag in trained or args.phase == "eval":  # trained by a child process, or earlier
             from defwam.model import load_checkpoint
 
             model, info = load_checkpoint(work / f"run_{tag}" / "checkpoint_last", device="cpu")
-            train_s, tinfo = float("nan"), {"trained_on": info.get("train_config", {}).get("device")}
+            if tag in trained:
+                train_s, tinfo = trained[tag]["train_s"], {k: v for k, v in trained[tag].items() if k not in ("tag", "train_s")}
+            else:
+                train_s, tinfo = float("nan"), {"trained_on": info.get("train_config", {}).get("device")}
         else:
             model, train_s, tinfo = train_head(head, tr, work / f"run_{tag}", args)
             if args.phase == "train":
