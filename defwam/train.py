@@ -729,7 +729,7 @@ MODEL_CLI_DEFAULTS = dict(head="wta", robot_relative_weight=4.0, global_context=
 DATA_CLI_DEFAULTS = dict(goal_final_prob=0.5, goal_release_prob=0.5, rest_start=True, history_dropout=0.2)
 _MODEL_FLAGS = ("preset", "horizon", "grid_size", "flow_scale", "robot_only_loss", "velocity_feature", "head",
                 "num_modes", "huber_delta", "robot_loss_weight", "robot_relative_weight", "global_context",
-                "mode_loss_weight", "step_scaled_flow", "coord_fourier")
+                "mode_loss_weight", "step_scaled_flow", "coord_fourier", "contact_features")
 _TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup_steps", "val_every", "val_batches", "ckpt_every", "log_every",
                 "seed", "device", "num_workers", "augment", "compile", "amp", "progress", "mode_finetune_steps")
 _DATA_FLAGS = ("num_scene_points", "num_goal_points", "visible_only", "goal_final_prob", "goal_release_prob",

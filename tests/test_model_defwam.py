@@ -82,9 +82,10 @@ def test_invalid_inputs_are_rejected():
         m(far)
 
 
-@pytest.mark.parametrize("velocity_feature,coord_fourier", [(False, 0), (True, 0), (False, 4)])
-def test_permuting_points_permutes_outputs(velocity_feature, coord_fourier):
-    m = tiny_model(velocity_feature=velocity_feature, coord_fourier=coord_fourier)
+@pytest.mark.parametrize("velocity_feature,coord_fourier,contact", [(False, 0, False), (True, 0, False), (False, 4, False),
+                                                                   (False, 4, True)])
+def test_permuting_points_permutes_outputs(velocity_feature, coord_fourier, contact):
+    m = tiny_model(velocity_feature=velocity_feature, coord_fourier=coord_fourier, contact_features=contact)
     b = collate(rope_samples(2, seed=3))
     pr, ps, pg = torch.randperm(24), torch.randperm(40), torch.randperm(40)
     bp = {"robot_hist": b["robot_hist"][:, :, pr], "scene_hist": b["scene_hist"][:, :, ps], "goal": b["goal"][:, pg]}
@@ -272,3 +273,44 @@ def test_coord_fourier_features_values_resolution_and_checkpoint(tmp_path):
     m2, _ = load_checkpoint(path)
     assert m2.cfg.coord_fourier == 4
     torch.testing.assert_close(m2.eval()(b)[0], m(b)[0])
+
+
+def test_contact_features_are_nearest_offsets_of_valid_points_and_checkpoint(tmp_path):
+    from defwam.model.defwam import nearest_offsets, squash_offsets
+
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.rand(3, 7, 3, generator=g), torch.rand(3, 11, 3, generator=g)
+    valid = torch.rand(3, 11, generator=g) > 0.4
+    valid[2] = False  # a cloud without valid partners gets zeros
+    for chunk in (1 << 24, 20):  # one distance matrix, and one sample at a time
+        off = nearest_offsets(a, b, valid, max_elems=chunk)
+        for i in range(2):
+            cand = b[i][valid[i]]
+            j = torch.cdist(a[i], cand).argmin(dim=1)
+            torch.testing.assert_close(off[i], cand[j] - a[i])
+        assert float(off[2].abs().max()) == 0.0
+    o = torch.tensor([[0.0, 0.0, -0.005], [0.0, 0.0, -0.01], [3.0, 0.0, 0.0]])
+    sq = squash_offsets(o, 0.05)
+    # near contact ~linear: 5 mm and 10 mm stay 2x apart (20x the raw normalised coordinate's 0.005 / 0.3)
+    assert 1.9 < float(sq[1, 2] / sq[0, 2]) < 2.0 and abs(float(sq[0, 2]) + 0.0995) < 1e-3
+    assert abs(float(sq[2].norm()) - 1.0) < 1e-3  # far away: unit length
+    m = tiny_model(contact_features=True, coord_fourier=2)
+    assert m.cfg.backbone().in_channels == 3 + 6 + 12
+    bt = collate(rope_samples(2, seed=4))
+    feats = m._contact(bt["robot_hist"], bt["scene_hist"], bt["goal"], torch.ones(2, 40, dtype=torch.bool),
+                       torch.ones(2, 40, dtype=torch.bool))
+    assert feats.shape == (2, 2 * 24 + 2 * 40 + 40, 6)
+    # robot at t: offset to the nearest scene point at t; goal tokens: offset to the scene at t, no goal part
+    torch.testing.assert_close(feats[:, 24:48, :3], squash_offsets(nearest_offsets(bt["robot_hist"][:, 1], bt["scene_hist"][:, 1]), 0.05))
+    torch.testing.assert_close(feats[:, -40:, :3], squash_offsets(nearest_offsets(bt["goal"], bt["scene_hist"][:, 1]), 0.05))
+    assert float(feats[:, -40:, 3:].abs().max()) == 0.0
+    # lowering the gripper by 5 mm toward the rope changes the model's output (the feature reaches it)
+    low = dict(bt, robot_hist=bt["robot_hist"] - torch.tensor([0.0, 0.0, 0.005]))
+    m.eval()
+    assert float((m(low)[0] - m(bt)[0]).abs().max()) > 0
+    path = save_checkpoint(tmp_path / "ck", m)
+    m2, _ = load_checkpoint(path)
+    assert m2.cfg.contact_features and m2.cfg.contact_scale == 0.05
+    torch.testing.assert_close(m2.eval()(bt)[0], m(bt)[0])
+    with pytest.raises(ValueError, match="contact_scale"):
+        DefWAMConfig(preset="tiny", contact_scale=0.0)

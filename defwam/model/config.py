@@ -162,6 +162,15 @@ class DefWAMConfig(Config):
             the gripper's stop height, which must be right to ~5 mm, is a sharp function of its z. 0 = off
             (the paper's raw coordinates).
         coord_fourier_max_wavelength: lambda_0 in metres (the finest band is lambda_0 / 2^(B-1)).
+        contact_features: add 6 input channels per token: the offset to the nearest point of its partner kind
+            (robot -> valid scene point of the same frame, scene -> robot point of the same frame, goal ->
+            valid scene point at t) and, for robot and scene tokens, the offset to the nearest valid goal point
+            (goal tokens: zeros). Each offset o is squashed to o / sqrt(s^2 + |o|^2) with s =
+            ``contact_scale``: linear (slope 1/s) below s, unit length far away. Contact is a millimetre
+            quantity (a grasp holds only if the fingers close within ~5 mm of the right height) that a point
+            backbone on a 1 cm grid otherwise has to infer from two absolute coordinates. Permutation
+            invariant; not in the paper. Off by default.
+        contact_scale: s of ``contact_features``, metres.
         step_scaled_flow: measure the flow at step h in units of ``flow_scale * h / H`` instead of
             ``flow_scale`` (output and loss), so the first steps' centimetres count as much as the last
             steps' decimetres (the Huber delta then scales with h too).
@@ -193,6 +202,8 @@ class DefWAMConfig(Config):
     robot_relative_weight: float = 0.0
     coord_fourier: int = 0
     coord_fourier_max_wavelength: float = 0.64
+    contact_features: bool = False
+    contact_scale: float = 0.05
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -201,7 +212,8 @@ class DefWAMConfig(Config):
             raise ValueError(f"horizon must be an int >= 1, got {self.horizon!r}")
         if not isinstance(self.coord_fourier, int) or not 0 <= self.coord_fourier <= 16:
             raise ValueError(f"coord_fourier must be an int in [0, 16], got {self.coord_fourier!r}")
-        for name in ("grid_size", "coord_scale", "flow_scale", "huber_delta", "coord_fourier_max_wavelength"):
+        for name in ("grid_size", "coord_scale", "flow_scale", "huber_delta", "coord_fourier_max_wavelength",
+                     "contact_scale"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -231,7 +243,8 @@ class DefWAMConfig(Config):
 
     def backbone(self) -> PTv3Config:
         """The PTv3 configuration this model uses."""
-        over = dict(in_channels=3 + 3 * int(self.use_color) + 3 * int(self.velocity_feature) + 6 * self.coord_fourier,
+        over = dict(in_channels=3 + 3 * int(self.use_color) + 3 * int(self.velocity_feature) + 6 * self.coord_fourier
+                    + 6 * int(self.contact_features),
                     serialization_depth=self.serialization_depth,
                     shuffle_orders=self.shuffle_orders)
         if self.drop_path is not None:

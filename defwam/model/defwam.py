@@ -57,6 +57,35 @@ def fourier_features(coord: torch.Tensor, bands: int, max_wavelength: float) -> 
     return torch.cat([torch.sin(ang), torch.cos(ang)], dim=1).to(coord.dtype)
 
 
+def nearest_offsets(a: torch.Tensor, b: torch.Tensor, b_valid: torch.Tensor | None = None,
+                    max_elems: int = 1 << 24) -> torch.Tensor:
+    """(B, N_a, 3): for each point of ``a`` (B, N_a, 3), the offset to its nearest point of ``b`` (B, N_b, 3)
+    among those marked in ``b_valid`` (B, N_b) bool (all if None); zeros where a cloud has no valid point.
+    Chunked over the batch so that no distance matrix exceeds ``max_elems`` entries."""
+    bsz, na, nb = a.shape[0], a.shape[1], b.shape[1]
+    if na == 0 or nb == 0:
+        return a.new_zeros(a.shape)
+    step = max(1, max_elems // max(1, na * nb))
+    outs = []
+    for lo in range(0, bsz, step):
+        aa, bb = a[lo:lo + step], b[lo:lo + step]
+        d = torch.cdist(aa, bb, compute_mode="donot_use_mm_for_euclid_dist")  # exact: near-ties resolve alike
+        if b_valid is not None:
+            d = d.masked_fill(~b_valid[lo:lo + step, None, :], float("inf"))
+        idx = d.argmin(dim=2)  # (b, N_a)
+        near = torch.gather(bb, 1, idx[..., None].expand(-1, -1, 3))
+        off = near - aa
+        if b_valid is not None:
+            off = off * b_valid[lo:lo + step].any(dim=1)[:, None, None]
+        outs.append(off)
+    return torch.cat(outs, dim=0)
+
+
+def squash_offsets(o: torch.Tensor, scale: float) -> torch.Tensor:
+    """o / sqrt(scale^2 + |o|^2): linear with slope 1 / scale near 0, unit length far away."""
+    return o / torch.sqrt(scale * scale + (o * o).sum(dim=-1, keepdim=True))
+
+
 def _check_finite(named: dict) -> None:
     flags = torch.stack([torch.isfinite(x).all().to(named[next(iter(named))].device) for x in named.values()])
     if not bool(flags.all()):
@@ -147,6 +176,17 @@ class DefWAM(nn.Module):
             return self.cfg.flow_scale * torch.arange(1, h + 1, device=device, dtype=torch.float32) / h
         return torch.full((h,), float(self.cfg.flow_scale), device=device)
 
+    def _contact(self, rh, sh, goal, sv, gv) -> torch.Tensor:
+        """(B, T, 6) ``contact_features`` of every token in the cloud layout (see the config)."""
+        near = []
+        for f in (0, 1):
+            near.append((nearest_offsets(rh[:, f], sh[:, f], sv), nearest_offsets(rh[:, f], goal, gv)))
+        for f in (0, 1):
+            near.append((nearest_offsets(sh[:, f], rh[:, f]), nearest_offsets(sh[:, f], goal, gv)))
+        near.append((nearest_offsets(goal, sh[:, 1], sv), torch.zeros_like(goal)))
+        s = float(self.cfg.contact_scale)
+        return torch.cat([torch.cat([squash_offsets(p, s), squash_offsets(q, s)], dim=2) for p, q in near], dim=1)
+
     def forward_modes(self, batch: dict) -> dict:
         """Every hypothesis: ``robot_flow`` (B, K, H, N_r, 3), ``scene_flow`` (B, K, H, N_s, 3) metres and
         ``mode_logits`` (B, K) (None for the ``regression`` head, K = 1). Inputs as :meth:`forward`."""
@@ -181,6 +221,8 @@ class DefWAM(nn.Module):
             vs = (sh[:, 1] - sh[:, 0]) / self.cfg.flow_scale
             vel = torch.cat([vr, vr, vs, vs, torch.zeros_like(goal)], dim=1).reshape(-1, 3)[flat]
             feat = torch.cat([feat, vel], dim=1)
+        if self.cfg.contact_features:
+            feat = torch.cat([feat, self._contact(rh, sh, goal, sv, gv).reshape(-1, 6)[flat]], dim=1)
         if self.cfg.coord_fourier:
             feat = torch.cat([feat, fourier_features(coord, self.cfg.coord_fourier, self.cfg.coord_fourier_max_wavelength)], dim=1)
         extra = self.type_embedding(tok_type) + self.frame_embedding(tok_frame)
