@@ -1,11 +1,13 @@
 """Does DefWAM learn from play data? Small-data, closed-loop proof (issue 11), CPU, one thread.
 
     python bench/learn.py                       # both heads, the default (<= 20 min on the 2-core sandbox)
+    python bench/learn.py --seeds 0,1,2,3 --steps 3500   # seeds pooled (4 models per head, ~35 min)
     python bench/learn.py --heads wta --steps 600 --quick
 
 Builds its own data (rope play, ``--train-episodes`` episodes for training + ``--heldout-episodes`` for the
-goal-swap probe), trains a ``tiny`` DefWAM per head and training seed (``--seeds``, default 0,1; two processes at
-a time), then measures for each model, and pooled over each head's seeds (median over all their pairs):
+goal-swap probe), trains a ``tiny`` DefWAM per head and training seed (``--seeds``, default 0: one model per head,
+7,000 steps, the two heads in parallel processes), then measures for each model, and pooled over each head's seeds
+when there are several (median over all their pairs):
 
 - ``overfit_final_over_init_median``: closed loop (the real rope simulator, IK, grasp extraction) on the
   training episodes' own start/goal pairs (exact starts); median over pairs of final / initial per-particle
@@ -221,7 +223,8 @@ def main() -> int:
     ap.add_argument("--robot-points", type=int, default=96,
                     help="robot surface points of the env (the minimum: 32 per link on hand + fingers; 256 by default elsewhere)")
     ap.add_argument("--action-noise", type=float, default=0.0, help="corrective-data noise of the training data (m)")
-    ap.add_argument("--steps", type=int, default=3500, help="training steps per head")
+    ap.add_argument("--steps", type=int, default=7000,
+                    help="training steps per model (7000: half the loss of 3500 and a lower closed-loop median, RESULTS.md)")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--horizon", type=int, default=8)
@@ -233,7 +236,7 @@ def main() -> int:
     ap.add_argument("--step-scaled", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--coord-fourier", type=int, default=6,
                     help="octave bands of Fourier features of the input coordinates (DefWAMConfig.coord_fourier)")
-    ap.add_argument("--contact-features", action=argparse.BooleanOptionalAction, default=False,
+    ap.add_argument("--contact-features", action=argparse.BooleanOptionalAction, default=True,
                     help="nearest-point offsets robot<->scene and to the goal as input features (DefWAMConfig.contact_features)")
     ap.add_argument("--global-context", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--backbone", default=None, help="JSON of PTv3Config overrides, e.g. '{\"enc_channels\": [32, 64, 128]}'")
@@ -259,11 +262,11 @@ def main() -> int:
     ap.add_argument("--patience", type=int, default=40)
     ap.add_argument("--probe-samples", type=int, default=96)
     ap.add_argument("--seed", type=int, default=None,
-                    help="seed of the data and, without --seeds, the one training seed (default: data 0, --seeds 0,1)")
+                    help="seed of the data and, without --seeds, the one training seed (default: data 0, --seeds 0)")
     ap.add_argument("--seeds", default=None,
-                    help="training seeds, comma-separated (default 0,1, or --seed when given): one model per head and "
-                         "seed; the headline figures pool each head's seeds (median over all their pairs), since "
-                         "single runs vary by more than settings differ")
+                    help="training seeds, comma-separated (default 0, or --seed when given): one model per head and "
+                         "seed; with several, the headline figures pool each head's seeds (median over all their "
+                         "pairs): single runs vary by more than some settings differ (RESULTS.md)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=2, help="heads trained in parallel, one process (and thread) each")
     ap.add_argument("--workdir", default=None, help="keep data and runs here (default: a temp dir); existing data is reused")
@@ -304,7 +307,7 @@ def main() -> int:
     if args.tag or (args.seeds is None and explicit_seed):
         seeds = [args.seed]
     else:
-        seeds = [int(x) for x in str(args.seeds or "0,1").split(",") if x != ""]
+        seeds = [int(x) for x in str(args.seeds or "0").split(",") if x != ""]
     runs = [(h, sd, args.tag or (h if len(seeds) == 1 else f"{h}_s{sd}")) for h in heads for sd in seeds]
     trained = {}
     if args.phase == "all" and args.jobs > 1 and len(runs) > 1 and not args.tag:

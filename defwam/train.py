@@ -723,9 +723,9 @@ def finetune_mode_head(model, dataset, steps: int, batch_size: int = 16, lr: flo
 # ---------------------------------------------------------------------- CLI
 #: ``defwam train``'s own defaults where they differ from the dataclasses' (the paper's settings): what
 #: measured best (issue 11, RESULTS.md): the wta head, its loss terms, step-scaled flow, Fourier features of the
-#: coordinates and the relabelling.
+#: coordinates, nearest-point contact features and the relabelling.
 MODEL_CLI_DEFAULTS = dict(head="wta", robot_relative_weight=4.0, global_context=True, mode_loss_weight=0.5,
-                          step_scaled_flow=True, coord_fourier=6)
+                          step_scaled_flow=True, coord_fourier=6, contact_features=True)
 DATA_CLI_DEFAULTS = dict(goal_final_prob=0.5, goal_release_prob=0.5, rest_start=True, history_dropout=0.2)
 _MODEL_FLAGS = ("preset", "horizon", "grid_size", "flow_scale", "robot_only_loss", "velocity_feature", "head",
                 "num_modes", "huber_delta", "robot_loss_weight", "robot_relative_weight", "global_context",

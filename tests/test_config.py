@@ -196,9 +196,11 @@ def test_train_cli_defaults_are_the_documented_ones():
     args = build_parser().parse_args(["train", "--data", "d", "--out", "o"])
     m = config_from_args(args, DefWAMConfig)
     assert m == DefWAMConfig(head="wta", num_modes=6, step_scaled_flow=True, global_context=True,
-                             robot_relative_weight=4.0, mode_loss_weight=0.5, coord_fourier=6)
+                             robot_relative_weight=4.0, mode_loss_weight=0.5, coord_fourier=6, contact_features=True)
     assert config_from_args(build_parser().parse_args(["train", "--data", "d", "--out", "o", "--coord-fourier", "0"]),
                             DefWAMConfig).coord_fourier == 0
+    assert not config_from_args(build_parser().parse_args(["train", "--data", "d", "--out", "o", "--no-contact-features"]),
+                                DefWAMConfig).contact_features
     t = config_from_args(args, defwam.train.TrainConfig, model=m)
     assert t == defwam.train.TrainConfig(model=m) and (t.steps, t.batch_size, t.augment, t.amp) == (20000, 16, True, True)
     d = config_from_args(args, PlayDatasetConfig)

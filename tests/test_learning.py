@@ -276,7 +276,8 @@ def test_overfit_one_episode_then_grasp_in_closed_loop(tmp_path):
                            env_overrides={"robot_num_points": 96}), progress=False)
     ds = PlayDataset(root, "all", horizon=8, goal_final_prob=0.5, rest_start=True, history_dropout=0.2)
     cfg = TrainConfig(model=DefWAMConfig(preset="tiny", head="wta", global_context=True, step_scaled_flow=True,
-                                         robot_relative_weight=4.0, mode_loss_weight=0.5),
+                                         robot_relative_weight=4.0, mode_loss_weight=0.5, coord_fourier=6,
+                                         contact_features=True),  # the `defwam train` defaults
                       steps=300, batch_size=8, lr=2e-3, warmup_steps=20, val_every=0, ckpt_every=300, log_every=50,
                       augment=False, tensorboard=False, progress=False)
     model, _ = train(cfg, ds, None, str(tmp_path / "run"))
