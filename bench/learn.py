@@ -268,7 +268,7 @@ def main() -> int:
                          "seed; with several, the headline figures pool each head's seeds (median over all their "
                          "pairs): single runs vary by more than some settings differ (RESULTS.md)")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--jobs", type=int, default=2, help="heads trained in parallel, one process (and thread) each")
+    ap.add_argument("--jobs", type=int, default=2, help="models (head x training seed) trained in parallel, one process (and thread) each")
     ap.add_argument("--workdir", default=None, help="keep data and runs here (default: a temp dir); existing data is reused")
     ap.add_argument("--device", default="cpu", help="training device (closed loop and probes run on the CPU)")
     ap.add_argument("--amp", action=argparse.BooleanOptionalAction, default=False,
