@@ -10,8 +10,8 @@ goal-swap probe), trains a ``tiny`` DefWAM per head and training seed (``--seeds
 when there are several (median over all their pairs):
 
 - ``overfit_final_over_init_median``: closed loop (the real rope simulator, IK, grasp extraction) on the
-  training episodes' own start/goal pairs (exact starts); median over pairs of final / initial per-particle
-  L2 to the goal. Target <= 0.4.
+  training episodes' own start/goal pairs (exact starts; 3 plan steps executed per prediction); median over
+  pairs of final / initial per-particle L2 to the goal. Target <= 0.4.
 - ``goal_swap_sensitivity``: on held-out samples, mean |predicted 8-step robot motion (own goal) -
   motion (another episode's goal)| / mean |motion (own goal)|; motion = the mean robot-point displacement
   at step H. Target >= 0.5.
@@ -252,7 +252,8 @@ def main() -> int:
     ap.add_argument("--pad-end", action=argparse.BooleanOptionalAction, default=False,
                     help="also train on the last H frames with the future held at the final frame (\"stop at the goal\")")
     ap.add_argument("--augment", action=argparse.BooleanOptionalAction, default=False)
-    ap.add_argument("--execute-steps", type=int, default=2)
+    ap.add_argument("--execute-steps", type=int, default=3,
+                    help="plan steps executed per prediction (3: a lower closed-loop median than 2 over 16 models, RESULTS.md)")
     ap.add_argument("--rollout-steps", type=int, default=60)
     ap.add_argument("--min-robot-z", type=float, default=0.0, help="policy table constraint (m)")
     ap.add_argument("--mode-select", default="consistent", choices=["consistent", "likely"])

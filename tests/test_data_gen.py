@@ -55,6 +55,42 @@ def test_rope_episodes_have_grasp_and_release(rope_ds):
     assert meta["code_version"]
 
 
+def _descents_into_closes(root) -> list[np.ndarray]:
+    """Per close onset of every episode: the lowest robot point's drop (m) over each of the 3 frame steps
+    before the gripper starts closing."""
+    from defwam.data.play_common import PHASES
+
+    out = []
+    for e in storage.list_episodes(root):
+        ep = storage.read_episode(root, e)
+        z = ep.robot_points[..., 2].min(axis=1)
+        close = ep.phase == PHASES["close"]
+        for t0 in np.flatnonzero(close[1:] & ~close[:-1]) + 1:
+            if t0 >= 3:
+                out.append(-np.diff(z[t0 - 3:t0 + 1]))
+    return out
+
+
+def test_rope_descent_slows_down_before_the_close(rope_ds, tmp_path):
+    """The rope play program's final approach (RopePlayConfig.final_approach): the hand comes down onto the
+    bead at 0.5 cm per step for the last 2 cm instead of stopping dead from 1.5 cm per step; with
+    final_approach=0 the old one-speed descent comes back (same seeds)."""
+    cfg, _ = rope_ds
+    slow = _descents_into_closes(cfg.out)
+    assert len(slow) >= 4
+    tol = 0.001  # the arm tracks its joint targets within ~1 mm per step
+    assert max(float(d.max()) for d in slow) <= 0.005 + tol, [np.round(d * 100, 2) for d in slow]
+    one = DatagenConfig(task="rope", episodes=4, out=str(tmp_path / "one"), seed=11, steps=ROPE_STEPS, batch=4,
+                        policy={"final_approach": 0.0})
+    generate(one, progress=False)
+    fast = _descents_into_closes(one.out)
+    assert len(fast) >= 4
+    # without the final approach most closes follow a step of more than 0.8 cm down onto the bead
+    assert np.mean([float(d.max()) > 0.008 for d in fast]) >= 0.5, [np.round(d * 100, 2) for d in fast]
+    with pytest.raises(ValueError, match="final_approach"):
+        DatagenConfig(task="rope", episodes=1, out=str(tmp_path / "bad"), policy={"final_approach": -0.01})
+
+
 def test_start_goal_distances_diverse(rope_ds):
     cfg, _ = rope_ds
     l2 = np.array([storage.episode_attrs(cfg.out, e)["init_l2"] for e in storage.list_episodes(cfg.out)])

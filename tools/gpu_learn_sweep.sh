@@ -10,6 +10,7 @@
 #                          `pip download --only-binary :all: --python-version 3.12 --no-deps ...`)
 # Run there (device tool, carry [".gpu_learn"]):
 #   RUNS="c_s2|--heads wta --seed 2;cr_s0|--heads regression --seed 0" WAIT=60 bash tools/gpu_learn_sweep.sh
+# A run may name its data folder as a third field ("tag|args|.gpu_learn/wd"; default .gpu_learn/w).
 # then keep the machine busy with calls that wait and tar /tmp/L into $OUT (checkpoints, logs).
 set -u
 R=$PWD
@@ -21,7 +22,8 @@ export PYTHONPATH=/tmp/site0:/tmp/repo OMP_NUM_THREADS=1 PYTHONUNBUFFERED=1
 L=/tmp/L; mkdir -p $L
 IFS=';' read -ra SPECS <<< "$RUNS"
 for spec in "${SPECS[@]}"; do
-  tag=${spec%%|*}; a=${spec#*|}; mkdir -p "$L/$tag"; cp -r .gpu_learn/w/* "$L/$tag/"
+  IFS='|' read -r tag a data <<< "$spec"
+  mkdir -p "$L/$tag"; cp -r "${data:-.gpu_learn/w}"/* "$L/$tag/"
   # shellcheck disable=SC2086
   setsid nohup python3 bench/learn.py --phase train --tag "$tag" --workdir "$L/$tag" --device cuda $a > "$L/$tag.log" 2>&1 < /dev/null &
 done

@@ -40,6 +40,11 @@ class RopePlayConfig(Config):
         move_range: (lo, hi) length of one drag / carry leg.
         speed_range: (lo, hi) TCP speed while moving the rope.
         approach_speed: TCP speed of free-space moves.
+        descend_speed: TCP speed of the descent from the hover height onto a bead.
+        final_approach: the last this many metres of that descent are done at ``final_approach_speed`` (the
+            hand slows down before it closes, so the stop is not an abrupt 1.5 cm-per-step -> 0 at the bead;
+            0 = one speed all the way down).
+        final_approach_speed: TCP speed of the final approach, m/s.
         close_steps: steps held with the gripper closing (finger: 0.04 m at 0.1 m/s = 4 steps).
         release_steps: steps held while opening.
         p_displace: probability of a random-displacement primitive instead of a grasp cycle.
@@ -60,6 +65,9 @@ class RopePlayConfig(Config):
     move_range: tuple[float, float] = (0.05, 0.20)
     speed_range: tuple[float, float] = (0.08, 0.16)
     approach_speed: float = 0.35
+    descend_speed: float = 0.15
+    final_approach: float = 0.02
+    final_approach_speed: float = 0.05
     close_steps: int = 4
     release_steps: int = 2
     p_displace: float = 0.15
@@ -79,6 +87,11 @@ class RopePlayConfig(Config):
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
         if any(lo >= hi for lo, hi in zip(self.xy_low, self.xy_high)):
             raise ValueError(f"xy_low {self.xy_low} must be below xy_high {self.xy_high}")
+        for name in ("approach_speed", "descend_speed", "final_approach_speed"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.final_approach < 0:
+            raise ValueError(f"final_approach must be >= 0, got {self.final_approach}")
         if self.close_steps < 1 or self.release_steps < 1:
             raise ValueError(f"close_steps / release_steps must be >= 1, got {self.close_steps}, {self.release_steps}")
 
@@ -193,16 +206,19 @@ def _pick_bead(rng: np.random.Generator, n: int, cfg: RopePlayConfig, view: EnvV
 
 
 def _grasp(b: _Builder, cfg: RopePlayConfig, rng, view: EnvView, i: int):
-    """Waypoints approach -> descend -> close at bead i (returns list, yaw)."""
+    """Waypoints approach -> descend (the last ``final_approach`` slower) -> close at bead i (returns list, yaw)."""
     p = view.scene_points[i].astype(np.float64)
     yaw = grasp_yaw(view.scene_points, i, view.tcp_yaw, rng)
     hover = rng.uniform(*cfg.hover_range)
     gz = max(cfg.grasp_z, float(p[2]) + 0.002)
-    return [
-        b.wp((p[0], p[1], gz + hover), yaw, False, "approach"),
-        b.wp((p[0], p[1], gz), yaw, False, "descend", speed=0.15, settle=True),
-        b.wp((p[0], p[1], gz), yaw, True, "close", hold=cfg.close_steps),
-    ], yaw
+    fa = min(cfg.final_approach, hover)
+    wps = [b.wp((p[0], p[1], gz + hover), yaw, False, "approach")]
+    if fa < hover:
+        wps.append(b.wp((p[0], p[1], gz + fa), yaw, False, "descend", speed=cfg.descend_speed))
+    wps += [b.wp((p[0], p[1], gz), yaw, False, "descend", speed=cfg.final_approach_speed if fa > 0 else cfg.descend_speed,
+                 settle=True),
+            b.wp((p[0], p[1], gz), yaw, True, "close", hold=cfg.close_steps)]
+    return wps, yaw
 
 
 def _random_xy_from(rng, start_xy, lo, hi, length_range) -> np.ndarray:
