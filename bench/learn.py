@@ -18,6 +18,9 @@ when there are several (median over all their pairs):
 - ``grasp_success_rate``: share of those closed-loop runs in which the gripper held a bead at some step.
 - ``velocity_dependence``: mean |motion(history [P_{t-1}, P_t]) - motion(history [P_t, P_t])| / mean |motion|
   on held-out samples (how much the prediction rests on the velocity it sees).
+- ``close_height_abs_err_cm`` (diagnostic): mean over the closed-loop pairs of |height of the lowest robot point
+  when the gripper is first commanded closed - the same in the recorded episode| (per pair: ``close_z_cm``,
+  ``data_close_z_cm``); a closed gripper holds a bead on the table only within ~0.5 cm of the data's height.
 
 Prints a table and, as the last line, one JSON object with every figure per head.
 """
@@ -144,6 +147,20 @@ def train_parallel(runs: list[tuple[str, int, str]], work: Path, jobs: int) -> d
     return out
 
 
+def first_close_height(robot_points, action_grasp) -> float | None:
+    """Height (m) of the lowest robot point at the frame from which the gripper was first commanded closed
+    (``robot_points`` (T, N, 3) frames, ``action_grasp`` (T-1,) commands); None if it never closes. The grasp
+    of a bead on the table needs this within ~0.5 cm of the data's (RESULTS.md)."""
+    g = np.asarray(action_grasp, bool).reshape(-1)
+    if not g.any():
+        return None
+    return float(np.asarray(robot_points)[int(np.argmax(g))][..., 2].min())
+
+
+def _fmt(v, spec: str = ".2f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
 def closed_loop(model, data: Path, args) -> dict:
     """Closed loop on the dataset's own start/goal pairs, all episodes batched in one env."""
     import torch
@@ -166,15 +183,24 @@ def closed_loop(model, data: Path, args) -> dict:
         recs = run_rollouts(env, pol, np.stack([s.goal_points for s in specs]), task="rope",
                             cfg=RolloutConfig(max_steps=args.rollout_steps, patience=args.patience),
                             seeds=[s.seed for s in specs], scene_config=sc)
-    ratio, init, final, grasped = [], [], [], []
-    for r in recs:
+    from defwam.data import storage
+
+    ratio, init, final, grasped, close_z, data_close_z = [], [], [], [], [], []
+    for r, spec in zip(recs, specs):
         s = r.summary
         init.append(float(s["initial_distance"]))
         final.append(float(s["final_distance"]))
         ratio.append(final[-1] / max(init[-1], 1e-9))
         grasped.append(bool(np.asarray(r["held"]).any()))
+        close_z.append(first_close_height(r["robot_points"], r["action_grasp"]))
+        ep = storage.open_episode(data, spec.episode_id)
+        data_close_z.append(first_close_height(ep["robot_points"][:], ep["action_grasp"][:]))
+    errs = [a - b for a, b in zip(close_z, data_close_z) if a is not None and b is not None]
     return {"final_over_init": ratio, "init_l2": init, "final_l2": final, "grasped": grasped,
             "final_over_init_median": float(np.median(ratio)), "grasp_success_rate": float(np.mean(grasped)),
+            "close_z": close_z, "data_close_z": data_close_z,
+            "close_height_err_cm": float(100 * np.mean(errs)) if errs else None,
+            "close_height_abs_err_cm": float(100 * np.mean(np.abs(errs))) if errs else None,
             "rollout_s": time.perf_counter() - t0}
 
 
@@ -337,11 +363,16 @@ def main() -> int:
                         "final_over_init": [round(v, 3) for v in cl["final_over_init"]],
                         "init_l2_cm": [round(100 * v, 2) for v in cl["init_l2"]],
                         "final_l2_cm": [round(100 * v, 2) for v in cl["final_l2"]],
+                        "close_z_cm": [None if v is None else round(100 * v, 2) for v in cl["close_z"]],
+                        "data_close_z_cm": [None if v is None else round(100 * v, 2) for v in cl["data_close_z"]],
+                        "close_height_err_cm": cl["close_height_err_cm"],
+                        "close_height_abs_err_cm": cl["close_height_abs_err_cm"],
                         "train_s": round(train_s, 1), "rollout_s": round(cl["rollout_s"], 1), **tinfo}
         r = results[tag]
         print(f"[{tag}] final/init median {r['overfit_final_over_init_median']:.3f}  grasp {r['grasp_success_rate']:.2f}  "
               f"goal-swap {r['goal_swap_sensitivity']:.3f}  velocity-dep {r['velocity_dependence']:.3f}  "
               f"motion {r['motion_cm']:.2f} cm (gt {r['motion_gt_cm']:.2f}, err {r['motion_err_cm']:.2f})  "
+              f"first-close height err {_fmt(r['close_height_abs_err_cm'])} cm  "
               f"train {train_s:.0f} s  rollout {cl['rollout_s']:.0f} s", flush=True)
     pooled = {}  # per head over its seeds: pairs pooled (median over all seeds' pairs), probes averaged
     for head in heads:

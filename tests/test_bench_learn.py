@@ -26,8 +26,29 @@ def test_learn_bench_trains_seeds_in_parallel_and_pools_them(tmp_path):
     for t in runs:  # each seed trained in its own process into its own run directory
         assert (tmp_path / f"run_{t}" / "checkpoint_last" / "model.safetensors").exists()
         assert len(runs[t]["final_over_init"]) == 2 and runs[t]["train_s"] > 0
+        # the recorded episodes close on a bead lying on the table: fingertips ~0.5 cm above it
+        assert all(0.0 < z < 2.0 for z in runs[t]["data_close_z_cm"]), runs[t]["data_close_z_cm"]
+        loop = [z for z in runs[t]["close_z_cm"] if z is not None]
+        err = runs[t]["close_height_abs_err_cm"]
+        assert (err is None) == (not loop)
+        if loop:
+            want = np.mean([abs(a - b) for a, b in zip(runs[t]["close_z_cm"], runs[t]["data_close_z_cm"]) if a is not None])
+            assert abs(err - want) < 0.01  # per-pair lists are rounded to 0.01 cm
     pooled = out["pooled"]["wta"]
     both = runs["wta_s0"]["final_over_init"] + runs["wta_s1"]["final_over_init"]
     assert abs(out["overfit_final_over_init_median_wta"] - float(np.median(both))) < 2e-3  # lists are rounded
     assert pooled["runs"] == ["wta_s0", "wta_s1"]
     assert abs(pooled["goal_swap_sensitivity"] - np.mean([runs[t]["goal_swap_sensitivity"] for t in runs])) < 1e-9
+
+
+def test_first_close_height():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_learn", ROOT / "bench" / "learn.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    pts = np.zeros((5, 4, 3))
+    pts[..., 2] = np.array([0.09, 0.05, 0.02, 0.01, 0.01])[:, None] + np.arange(4) * 0.01  # lowest point first
+    assert mod.first_close_height(pts, [False, False, True, True]) == 0.02  # the frame the close is issued from
+    assert mod.first_close_height(pts, [True, False, False, False]) == 0.09
+    assert mod.first_close_height(pts, np.zeros(4, bool)) is None

@@ -51,6 +51,7 @@ def test_rope_episodes_have_grasp_and_release(rope_ds):
     assert total_grasps >= 6  # re-grasps happen (on average more than one grasp per episode)
     meta = storage.read_meta(root)
     assert meta["task"] == "rope" and meta["counts"]["episodes"] == 4
+    assert meta["play_config"]["final_approach"] == 0.02  # the effective play-program config is recorded
     assert meta["counts"]["grasp_events"] == total_grasps
     assert meta["code_version"]
 
@@ -206,6 +207,18 @@ def test_cli_workers_stats_and_bad_input(tmp_path):
     assert bad.returncode == 2 and "episodes" in bad.stderr
     bad = _cli("--stats", str(tmp_path / "missing"))
     assert bad.returncode == 2 and "not found" in bad.stderr
+    # play-program overrides: an unknown field or a bad value is refused before anything is written
+    for pol, msg in (('{"final_aproach": 0}', "final_aproach"), ('{"final_approach": -1}', "final_approach"),
+                     ("[1]", "JSON object")):
+        bad = _cli("--env", "rope", "--episodes", "1", "--out", str(tmp_path / "p"), "--steps", "10", "--policy", pol)
+        assert bad.returncode == 2 and msg in bad.stderr, bad.stderr
+        assert not (tmp_path / "p").exists()
+    r = _cli("--env", "rope", "--episodes", "1", "--out", str(tmp_path / "p"), "--steps", "10", "--no-progress",
+             "--policy", '{"final_approach": 0}')
+    assert r.returncode == 0, r.stderr
+    meta = storage.read_meta(tmp_path / "p")
+    assert meta["datagen"]["policy"] == {"final_approach": 0}
+    assert meta["play_config"]["final_approach"] == 0 and meta["play_config"]["descend_speed"] == 0.15
 
 
 def test_killed_run_leaves_only_complete_episodes(tmp_path):

@@ -16,6 +16,18 @@ DATAGEN_FLAGS = ("seed", "workers", "device", "steps", "action_noise", "action_n
                  "hang_share", "threads")
 
 
+def _json_object(text: str) -> dict:
+    import json
+
+    try:
+        v = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
+    if not isinstance(v, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object, got {text!r}")
+    return v
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from defwam.config import add_config_args
     from defwam.data.generate import DatagenConfig
@@ -25,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, help="total episodes in the dataset (ids 0..N-1; finished ones are skipped)")
     parser.add_argument("--out", help="dataset directory (zarr root + meta.json)")
     add_config_args(parser, DatagenConfig, only=DATAGEN_FLAGS, help={"seed": "base seed (every episode's seeds derive from it)"})
+    parser.add_argument("--policy", type=_json_object, default=None, metavar="JSON",
+                        help="overrides of the task's play-program config, e.g. '{\"final_approach\": 0}' "
+                             "(rope: RopePlayConfig, granular: GranularPlayConfig fields)")
     parser.add_argument("--home-start", action="store_true", help="start every episode from the home pose (default: random start configuration)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--stats", metavar="DIR", help="print statistics of the dataset in DIR and save the Init-L2 histogram")
@@ -60,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from defwam.data.generate import DatagenConfig, generate
 
     cfg = config_from_args(args, DatagenConfig, task=args.env, episodes=args.episodes, out=args.out,
-                           random_start=not args.home_start)
+                           random_start=not args.home_start, policy=args.policy or {})
     res = generate(cfg, progress=not args.no_progress)
     c = res["counts"]
     print(f"{cfg.task}: wrote {res['written']} episodes ({res['skipped']} already there, {res['failed']} failed) "

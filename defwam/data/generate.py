@@ -348,6 +348,18 @@ def _env_config_dict(cfg: DatagenConfig) -> dict | None:
         return {"error": repr(exc)}
 
 
+def _play_config_dict(cfg: DatagenConfig) -> dict | None:
+    """The play-program config in effect (defaults + ``cfg.policy``), so a dataset says how it was played even
+    after a default changes (e.g. RopePlayConfig.final_approach, 2026-12-21)."""
+    try:
+        from defwam.sim.config import EnvConfig
+
+        env = EnvConfig(task=cfg.task, num_envs=1, device=cfg.device, partial=cfg.partial, **cfg.env_overrides)
+        return get_task(cfg.task).play_config(cfg.policy, env_config=env).to_dict()
+    except Exception as exc:  # informational, like env_config
+        return {"error": repr(exc)}
+
+
 def write_run_meta(cfg: DatagenConfig, extra: dict | None = None) -> dict:
     """Create / update ``meta.json`` with the run settings and the current counts."""
     from defwam import code_version
@@ -361,6 +373,7 @@ def write_run_meta(cfg: DatagenConfig, extra: dict | None = None) -> dict:
         "task": cfg.task,
         "datagen": cfg.to_dict(),
         "env_config": _env_config_dict(cfg),
+        "play_config": _play_config_dict(cfg),
         "episodes_requested": max(int(meta.get("episodes_requested", 0)), cfg.episodes),
         "steps": cfg.steps,
         "horizon": cfg.steps,
