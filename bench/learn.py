@@ -267,7 +267,9 @@ def main() -> int:
     ap.add_argument("--global-context", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--backbone", default=None, help="JSON of PTv3Config overrides, e.g. '{\"enc_channels\": [32, 64, 128]}'")
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--goal-final-prob", type=float, default=0.5)
+    ap.add_argument("--goal-final-prob", type=float, default=1.0,
+                    help="share of samples whose goal is the episode's final frame (the paper's relabelling; 1.0 "
+                         "measured best here: goal-swap 0.73-0.96 against 0.41-0.51 at 0.5, RESULTS.md)")
     ap.add_argument("--goal-release-prob", type=float, default=0.5)
     ap.add_argument("--rest-start", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--history-dropout", type=float, default=0.2)

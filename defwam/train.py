@@ -726,7 +726,9 @@ def finetune_mode_head(model, dataset, steps: int, batch_size: int = 16, lr: flo
 #: coordinates, nearest-point contact features and the relabelling.
 MODEL_CLI_DEFAULTS = dict(head="wta", robot_relative_weight=4.0, global_context=True, mode_loss_weight=0.5,
                           step_scaled_flow=True, coord_fourier=6, contact_features=True)
-DATA_CLI_DEFAULTS = dict(goal_final_prob=0.5, goal_release_prob=0.5, rest_start=True, history_dropout=0.2)
+# goal_final_prob 1.0 (the paper's final-frame relabelling; the evaluations' goals are final states too): on
+# bench/learn.py it beat the 0.5 mixture on both the closed loop and goal-swap (RESULTS.md, 2026-12-21)
+DATA_CLI_DEFAULTS = dict(goal_final_prob=1.0, goal_release_prob=0.5, rest_start=True, history_dropout=0.2)
 _MODEL_FLAGS = ("preset", "horizon", "grid_size", "flow_scale", "robot_only_loss", "velocity_feature", "head",
                 "num_modes", "huber_delta", "robot_loss_weight", "robot_relative_weight", "global_context",
                 "mode_loss_weight", "step_scaled_flow", "coord_fourier", "contact_features")

@@ -204,7 +204,10 @@ def test_train_cli_defaults_are_the_documented_ones():
     t = config_from_args(args, defwam.train.TrainConfig, model=m)
     assert t == defwam.train.TrainConfig(model=m) and (t.steps, t.batch_size, t.augment, t.amp) == (20000, 16, True, True)
     d = config_from_args(args, PlayDatasetConfig)
-    assert (d.goal_final_prob, d.goal_release_prob, d.rest_start, d.history_dropout) == (0.5, 0.5, True, 0.2)
+    assert (d.goal_final_prob, d.goal_release_prob, d.rest_start, d.history_dropout) == (1.0, 0.5, True, 0.2)
+    d = config_from_args(build_parser().parse_args(["train", "--data", "d", "--out", "o", "--goal-final-prob", "0.5"]),
+                         PlayDatasetConfig)
+    assert d.goal_final_prob == 0.5  # the sub-goal mixture stays one flag away
     args = build_parser().parse_args(["train", "--data", "d", "--out", "o", "--workers", "2", "--no-augment",
                                       "--no-global-context", "--head", "regression", "--no-rest-start"])
     assert (args.workers, args.no_augment) == (2, True)  # the names the baselines' run_cli reads

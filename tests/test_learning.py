@@ -274,7 +274,7 @@ def test_overfit_one_episode_then_grasp_in_closed_loop(tmp_path):
     root = tmp_path / "data"
     generate(DatagenConfig(task="rope", episodes=1, steps=30, out=str(root), seed=0,
                            env_overrides={"robot_num_points": 96}), progress=False)
-    ds = PlayDataset(root, "all", horizon=8, goal_final_prob=0.5, rest_start=True, history_dropout=0.2)
+    ds = PlayDataset(root, "all", horizon=8, goal_final_prob=1.0, rest_start=True, history_dropout=0.2)
     cfg = TrainConfig(model=DefWAMConfig(preset="tiny", head="wta", global_context=True, step_scaled_flow=True,
                                          robot_relative_weight=4.0, mode_loss_weight=0.5, coord_fourier=6,
                                          contact_features=True),  # the `defwam train` defaults
