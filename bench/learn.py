@@ -269,7 +269,7 @@ def main() -> int:
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--goal-final-prob", type=float, default=1.0,
                     help="share of samples whose goal is the episode's final frame (the paper's relabelling; 1.0 "
-                         "measured best here: goal-swap 0.73-0.96 against 0.41-0.51 at 0.5, RESULTS.md)")
+                         "measured best here: goal-swap 0.60-0.96 against 0.41-0.51 at 0.5, RESULTS.md)")
     ap.add_argument("--goal-release-prob", type=float, default=0.5)
     ap.add_argument("--rest-start", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--history-dropout", type=float, default=0.2)
