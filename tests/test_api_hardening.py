@@ -300,8 +300,10 @@ def test_job_history_is_bounded_on_disk_too(dirs, backend):
             sid = _session(c)
             ids = c.post("/api/rollouts", json={"session_id": sid, "seeds": [0, 1, 2, 3, 4], "max_steps": 1}).json()["job_ids"]
             t0 = time.time()
-            while c.get("/api/health").json()["jobs"]["done"] + c.get("/api/health").json()["jobs"]["running"] + \
-                    c.get("/api/health").json()["jobs"]["queued"] > 2 or c.get("/api/health").json()["jobs"]["done"] < 2:
+            while True:  # one snapshot per poll: four separate reads raced with the workers on a loaded machine
+                h = c.get("/api/health").json()["jobs"]
+                if h["done"] + h["running"] + h["queued"] <= 2 and h["done"] >= 2:
+                    break
                 assert time.time() - t0 < 60
                 time.sleep(0.05)
             jobs = c.get("/api/jobs").json()

@@ -292,7 +292,8 @@ DATAGEN_FLAGS = {"--env": (None, "str", False), "--episodes": (None, "int", Fals
                  "--partial": (False, "switch", False), "--home-start": (False, "switch", False),
                  "--hang-share": (0.7, "float", False), "--threads": (1, "int", False),
                  "--no-progress": (False, "switch", False), "--stats": (None, "str", False),
-                 "--plot": (None, "str", False), "--json": (False, "switch", False)}
+                 "--plot": (None, "str", False), "--json": (False, "switch", False),
+                 "--policy": (None, "_json_object", False)}
 
 
 def test_datagen_cli_flags_are_pinned_and_build_the_config():
