@@ -339,11 +339,15 @@ def _check_resume(meta: dict, cfg: DatagenConfig) -> None:
                          "use a new --out directory or the same settings to resume")
 
 
+def _env_config(cfg: DatagenConfig):
+    from defwam.sim.config import EnvConfig
+
+    return EnvConfig(task=cfg.task, num_envs=1, device=cfg.device, partial=cfg.partial, **cfg.env_overrides)
+
+
 def _env_config_dict(cfg: DatagenConfig) -> dict | None:
     try:
-        from defwam.sim.config import EnvConfig
-
-        return EnvConfig(task=cfg.task, num_envs=1, device=cfg.device, partial=cfg.partial, **cfg.env_overrides).to_dict()
+        return _env_config(cfg).to_dict()
     except Exception as exc:  # the config is informational; never block generation on it
         return {"error": repr(exc)}
 
@@ -352,10 +356,7 @@ def _play_config_dict(cfg: DatagenConfig) -> dict | None:
     """The play-program config in effect (defaults + ``cfg.policy``), so a dataset says how it was played even
     after a default changes (e.g. RopePlayConfig.final_approach, 2026-12-21)."""
     try:
-        from defwam.sim.config import EnvConfig
-
-        env = EnvConfig(task=cfg.task, num_envs=1, device=cfg.device, partial=cfg.partial, **cfg.env_overrides)
-        return get_task(cfg.task).play_config(cfg.policy, env_config=env).to_dict()
+        return get_task(cfg.task).play_config(cfg.policy, env_config=_env_config(cfg)).to_dict()
     except Exception as exc:  # informational, like env_config
         return {"error": repr(exc)}
 
