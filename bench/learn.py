@@ -96,7 +96,8 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
     train_ds = ds if len(roots) == 1 else _Concat([PlayDataset(r, "all", **kw) for r in roots])
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
-    model, summary = train(cfg, train_ds, None, str(out), data_config={"root": [str(r) for r in roots], **ds.cfg.to_dict()})
+    model, summary = train(cfg, train_ds, None, str(out), data_config={"root": [str(r) for r in roots], **ds.cfg.to_dict()},
+                           stop_check=getattr(args, "stop_check", None))
     if args.mode_finetune_steps and head == "wta":  # the regression head has no classifier
         from defwam.model import read_info, save_checkpoint
         from defwam.train import finetune_mode_head
@@ -106,7 +107,7 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
         info = read_info(out / "checkpoint_last")
         info = {k: v for k, v in info.items() if k not in ("format", "format_version", "model_config", "code_version")}
         save_checkpoint(out / "checkpoint_last", model, extra={**info, "mode_finetune": {"steps": args.mode_finetune_steps, **ft}})
-    return model.cpu().eval(), time.perf_counter() - t0, {"samples": len(ds), **{k: summary.get(k) for k in ("final_loss", "samples_per_s") if k in summary}}
+    return model.cpu().eval(), time.perf_counter() - t0, {"dataset_samples": len(train_ds), **{k: summary.get(k) for k in ("final_loss", "samples_per_s") if k in summary}}
 
 
 def _drop_options(argv: list[str], names: set[str]) -> list[str]:
@@ -161,8 +162,12 @@ def _fmt(v, spec: str = ".2f") -> str:
     return "-" if v is None else format(v, spec)
 
 
-def closed_loop(model, data: Path, args) -> dict:
-    """Closed loop on the dataset's own start/goal pairs, all episodes batched in one env."""
+def closed_loop(model, data: Path, args, limit: int | None = None) -> dict:
+    """Closed loop on the dataset's own start/goal pairs (the first ``limit`` episodes, default all), batched in one env.
+
+    Per pair also the failure class: ``no_grasp`` (never held a bead), ``held`` (still holding at the end),
+    ``released`` (held, then let go).
+    """
     import torch
 
     from defwam.data import goals_from_dataset
@@ -170,7 +175,7 @@ def closed_loop(model, data: Path, args) -> dict:
     from defwam.rollout import RolloutConfig, run_rollouts
     from defwam.tasks import make_env
 
-    specs = goals_from_dataset(data, split="all")
+    specs = goals_from_dataset(data, split="all", limit=limit)
     E = len(specs)
     env = make_env("rope", num_envs=E, robot_num_points=args.robot_points)
     pol = DefWAMPolicy(model, env.robot, PolicyConfig(execute_steps=args.execute_steps, seed=args.seed, min_robot_z=args.min_robot_z,
@@ -185,20 +190,22 @@ def closed_loop(model, data: Path, args) -> dict:
                             seeds=[s.seed for s in specs], scene_config=sc)
     from defwam.data import storage
 
-    ratio, init, final, grasped, close_z, data_close_z = [], [], [], [], [], []
+    ratio, init, final, grasped, close_z, data_close_z, classes = [], [], [], [], [], [], []
     for r, spec in zip(recs, specs):
         s = r.summary
         init.append(float(s["initial_distance"]))
         final.append(float(s["final_distance"]))
         ratio.append(final[-1] / max(init[-1], 1e-9))
-        grasped.append(bool(np.asarray(r["held"]).any()))
+        held = np.asarray(r["held"]).reshape(len(r["held"]), -1).any(axis=1)
+        grasped.append(bool(held.any()))
+        classes.append("no_grasp" if not held.any() else ("held" if held[-1] else "released"))
         close_z.append(first_close_height(r["robot_points"], r["action_grasp"]))
         ep = storage.open_episode(data, spec.episode_id)
         data_close_z.append(first_close_height(ep["robot_points"][:], ep["action_grasp"][:]))
     errs = [a - b for a, b in zip(close_z, data_close_z) if a is not None and b is not None]
     return {"final_over_init": ratio, "init_l2": init, "final_l2": final, "grasped": grasped,
             "final_over_init_median": float(np.median(ratio)), "grasp_success_rate": float(np.mean(grasped)),
-            "close_z": close_z, "data_close_z": data_close_z,
+            "close_z": close_z, "data_close_z": data_close_z, "failure_class": classes,
             "close_height_err_cm": float(100 * np.mean(errs)) if errs else None,
             "close_height_abs_err_cm": float(100 * np.mean(np.abs(errs))) if errs else None,
             "rollout_s": time.perf_counter() - t0}
@@ -240,8 +247,9 @@ def probes(model, heldout: Path, args) -> dict:
             "motion_err_cm": float((own - gt).norm(dim=1).mean()) * 100}
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser(description: str | None = None) -> argparse.ArgumentParser:
+    """The recipe's options (model, training samples, training, policy), shared with ``bench/scale.py``."""
+    ap = argparse.ArgumentParser(description=description or __doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--heads", default="wta,regression")
     ap.add_argument("--train-episodes", type=int, default=8)
     ap.add_argument("--heldout-episodes", type=int, default=16)
@@ -306,7 +314,11 @@ def main() -> int:
                     help="train: only train (checkpoints in WORKDIR/run_TAG); eval: only evaluate those checkpoints")
     ap.add_argument("--tag", default=None, help="run name (default: the head); one head per run when given")
     ap.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
-    args = ap.parse_args()
+    return ap
+
+
+def main() -> int:
+    args = build_parser().parse_args()
     explicit_seed = args.seed is not None
     args.seed = 0 if args.seed is None else args.seed
     if args.quick:

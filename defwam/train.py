@@ -443,7 +443,7 @@ def _rank_step_seed(seed: int, rank: int, step: int) -> int:
 
 # ---------------------------------------------------------------------- train
 def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume: bool = False,
-          data_config: dict | None = None, stop_after: int | None = None):
+          data_config: dict | None = None, stop_after: int | None = None, stop_check=None):
     """Train DefWAM.
 
     Args:
@@ -456,6 +456,8 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
         data_config: JSON-able description of the data, saved in checkpoints.
         stop_after: stop after this many steps of this call (writing ``checkpoint_last``), as if interrupted;
             the schedule still spans ``config.steps`` and ``resume=True`` continues (time-limited jobs).
+        stop_check: optional callable ``(steps_done) -> bool`` asked after every step (single process only); True
+            writes ``checkpoint_last`` at that step and returns, as ``stop_after`` does (a time budget, a signal).
 
     Data parallel: launched by ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1), every process runs this
     function; DistributedDataParallel averages gradients (NCCL on CUDA, each process on ``cuda:LOCAL_RANK``; gloo
@@ -639,7 +641,8 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
             log(row)
         if do_val:
             plot_curves(csv_path, out / "curves.png")
-        if (config.ckpt_every and step % config.ckpt_every == 0) or step == end_step:
+        stopping = stop_check is not None and world == 1 and step < end_step and bool(stop_check(step))
+        if (config.ckpt_every and step % config.ckpt_every == 0) or step == end_step or stopping:
             checkpoint(step, last_dir, last_val)
         if bar is not None:
             bar.update(1)
@@ -647,6 +650,8 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
             if last_val:
                 post["val"] = f"{last_val['loss']:.4f}"
             bar.set_postfix(post, refresh=False)
+        if stopping:
+            break
     if bar is not None:
         bar.close()
     if writer is not None:

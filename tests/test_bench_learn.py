@@ -52,3 +52,25 @@ def test_first_close_height():
     assert mod.first_close_height(pts, [False, False, True, True]) == 0.02  # the frame the close is issued from
     assert mod.first_close_height(pts, [True, False, False, False]) == 0.09
     assert mod.first_close_height(pts, np.zeros(4, bool)) is None
+
+
+def test_scale_bench_reports_heldout_and_training_pairs(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, str(ROOT / "bench" / "scale.py"), "--quick", "--workdir", str(tmp_path)]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    run = out["runs"]["wta"]
+    assert out["samples_seen"] == run["steps_done"] * out["settings"]["batch"] > 0
+    assert len(run["heldout_pairs"]) == 2 and len(run["train_pairs"]) == 2
+    ratios = [q["final_over_init"] for q in run["heldout_pairs"]]
+    assert abs(out["heldout_final_over_init_median"] - float(np.median(ratios))) < 2e-3
+    assert sum(run["heldout_failure_classes"].values()) == 2
+    assert all(q["failure_class"] in ("no_grasp", "held", "released") for q in run["heldout_pairs"])
+    # re-evaluating the saved checkpoint gives the same closed loop (deterministic policy and simulator)
+    ck = tmp_path / "run_wta" / "checkpoint_last"
+    p2 = subprocess.run(cmd + ["--phase", "eval", "--checkpoint", str(ck)], capture_output=True, text=True, env=env,
+                        timeout=600)
+    assert p2.returncode == 0, p2.stderr[-2000:]
+    again = json.loads(p2.stdout.strip().splitlines()[-1])
+    assert again["runs"]["run_wta"]["heldout_pairs"] == run["heldout_pairs"]

@@ -254,3 +254,32 @@ def test_dataset_config_rejects_bad_values(dataset_dir):
             PlayDataset(root, **kw)
     with pytest.raises(FileNotFoundError):
         PlayDataset(root / "nope")
+
+
+def test_pack_reads_like_the_directory_and_never_unpickles(dataset_dir, tmp_path):
+    root, eps = dataset_dir
+    info = storage.pack_dataset(root, tmp_path / "ds.npz")
+    assert info["episodes"] == 6 and (tmp_path / "ds.npz").stat().st_size == info["bytes"]
+    pack = tmp_path / "ds.npz"
+    assert storage.is_pack(pack) and not storage.is_pack(root)
+    assert storage.list_episodes(pack) == storage.list_episodes(root)
+    assert storage.read_meta(pack) == storage.read_meta(root)
+    assert storage.episode_attrs(pack, 3) == storage.episode_attrs(root, 3)
+    a, b = PlayDataset(root, "all", horizon=4, seed=1), PlayDataset(pack, "all", horizon=4, seed=1)
+    assert len(a) == len(b) > 0
+    for i in (0, len(a) // 2, len(a) - 1):
+        x, y = a[i], b[i]
+        assert x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x), i
+    ga, gb = goals_from_dataset(root, "all"), goals_from_dataset(pack, "all")
+    assert [g.episode_id for g in ga] == [g.episode_id for g in gb]
+    assert all(np.array_equal(p.goal_points, q.goal_points) and np.array_equal(p.start_joints, q.start_joints)
+               for p, q in zip(ga, gb))
+    with pytest.raises(FileNotFoundError):
+        storage.open_episode(pack, 99)
+    with pytest.raises(ValueError, match="npz"):
+        storage.pack_dataset(root, tmp_path / "ds.zip")
+    # an .npz holding a pickled object array is refused, not unpickled
+    evil = tmp_path / "evil.npz"
+    np.savez(evil, __meta__=np.frombuffer(b"{}", np.uint8), __attrs__=np.array([{"x": 1}], dtype=object))
+    with pytest.raises(ValueError):
+        storage.list_episodes(evil)

@@ -266,3 +266,18 @@ def test_cli_mode_finetune_changes_only_the_classifier_and_pad_end_reaches_the_d
     assert info["mode_finetune"]["steps"] == 3 and info["train_config"]["mode_finetune_steps"] == 3
     pad = lambda run: json.loads((tmp_path / run / "checkpoint_last" / "config.json").read_text())["data_config"]["pad_end"]  # noqa: E731
     assert pad("c") is True and pad("a") is False
+
+
+def test_stop_check_checkpoints_where_it_stops_and_resume_matches(tmp_path):
+    ds = ListDataset(rope_samples(5, seed=3))
+    cfg = tiny_cfg(steps=6, batch_size=3, val_every=0, log_every=1, ckpt_every=0)
+    train(cfg, ds, None, tmp_path / "full")
+    asked = []
+    _, s = train(cfg, ds, None, tmp_path / "cut", stop_check=lambda step: asked.append(step) or step >= 2)
+    assert s["step"] == 2 and asked == [1, 2]  # asked after every step, stopped at the first True
+    assert json.loads((tmp_path / "cut" / "checkpoint_last" / "config.json").read_text())["step"] == 2
+    _, s = train(cfg, ds, None, tmp_path / "cut", resume=True)
+    assert s["step"] == 6
+    wa = load_file(str(tmp_path / "full" / "checkpoint_last" / "model.safetensors"))
+    wb = load_file(str(tmp_path / "cut" / "checkpoint_last" / "model.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)

@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from defwam.io import atomic_write_json
+from defwam.io import atomic_write_bytes, atomic_write_json
 
 EPISODE_RE = re.compile(r"^ep_(\d{6})$")
 TMP_RE = re.compile(r"^ep_\d{6}\.tmp-\d+$")
@@ -272,6 +272,8 @@ def is_complete(path: str | os.PathLike) -> bool:
 def list_episodes(root: str | os.PathLike) -> list[int]:
     """Sorted ids of the complete episodes under ``root`` (tmp and unfinished groups are skipped)."""
     root = Path(root)
+    if is_pack(root):
+        return sorted(_open_pack(root).attrs)
     if not root.is_dir():
         raise FileNotFoundError(f"dataset directory not found: {root}")
     ids = []
@@ -284,6 +286,8 @@ def list_episodes(root: str | os.PathLike) -> list[int]:
 
 def open_episode(root: str | os.PathLike, episode_id: int):
     """The zarr group of a complete episode (read-only); raises FileNotFoundError otherwise."""
+    if is_pack(root):
+        return _open_pack(root).group(int(episode_id))
     import zarr
 
     path = Path(root) / episode_name(episode_id)
@@ -314,6 +318,8 @@ def read_episode(root: str | os.PathLike, episode_id: int) -> EpisodeData:
 
 def episode_attrs(root: str | os.PathLike, episode_id: int) -> dict[str, Any]:
     """The attributes of a complete episode (cheap: reads only its zarr.json)."""
+    if is_pack(root):
+        return dict(_open_pack(root).group(int(episode_id)).attrs)
     path = Path(root) / episode_name(episode_id)
     if not is_complete(path):
         raise FileNotFoundError(f"no complete episode {path.name} in {root}")
@@ -330,6 +336,8 @@ def write_meta(root: str | os.PathLike, meta: dict[str, Any]) -> Path:
 
 def read_meta(root: str | os.PathLike) -> dict[str, Any]:
     """Read ``meta.json`` ({} when absent)."""
+    if is_pack(root):
+        return dict(_open_pack(root).meta)
     path = Path(root) / META_NAME
     if not path.exists():
         return {}
@@ -353,3 +361,88 @@ def summarize(root: str | os.PathLike) -> dict[str, Any]:
         "release_events": releases,
         "updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+
+
+# ---------------------------------------------------------------------- packs
+# A pack is a whole dataset in ONE compressed ``.npz`` file (arrays ``ep_NNNNNN/<key>`` + the meta and every
+# episode's attributes as JSON bytes), read-only, loaded without pickle. It exists so a dataset travels as one
+# file (a GPU machine without zarr, a 64 MiB transfer); every reader of this module accepts a pack path where it
+# accepts a dataset directory. ``pack_dataset`` writes one; ``defwam datagen --pack`` is its command line.
+PACK_SUFFIX = ".npz"
+_PACKS: dict[str, "_Pack"] = {}
+
+
+def is_pack(root: str | os.PathLike) -> bool:
+    p = Path(root)
+    return p.suffix == PACK_SUFFIX and p.is_file()
+
+
+class _PackGroup:
+    """One episode of a pack: ``attrs``, ``g[key]`` (numpy arrays; ``[:]`` and slices as with zarr), ``array_keys()``."""
+
+    def __init__(self, arrays: dict, attrs: dict):
+        self._arrays, self.attrs = arrays, attrs
+
+    def __getitem__(self, key: str):
+        return self._arrays[key]
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._arrays
+
+    def array_keys(self):
+        return list(self._arrays)
+
+
+class _Pack:
+    def __init__(self, path: Path):
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        self.meta = json.loads(bytes(data.pop("__meta__")).decode())
+        self.attrs = {int(k): v for k, v in json.loads(bytes(data.pop("__attrs__")).decode()).items()}
+        self.groups: dict[int, _PackGroup] = {}
+        arrays: dict[int, dict] = {}
+        for k, v in data.items():
+            m = EPISODE_RE.match(k.split("/", 1)[0])
+            if m is None or "/" not in k:
+                raise ValueError(f"{path}: not a dataset pack (unexpected entry {k!r})")
+            arrays.setdefault(int(m.group(1)), {})[k.split("/", 1)[1]] = v
+        for e, a in self.attrs.items():
+            self.groups[e] = _PackGroup(arrays.get(e, {}), a)
+
+    def group(self, e: int) -> _PackGroup:
+        if e not in self.groups:
+            raise FileNotFoundError(f"no episode {episode_name(e)} in this pack")
+        return self.groups[e]
+
+
+def _open_pack(root) -> _Pack:
+    path = Path(root).resolve()
+    key = f"{path}:{path.stat().st_mtime_ns}"
+    if key not in _PACKS:
+        _PACKS.clear()
+        _PACKS[key] = _Pack(path)
+    return _PACKS[key]
+
+
+def pack_dataset(root: str | os.PathLike, out: str | os.PathLike, episodes: list[int] | None = None) -> dict[str, Any]:
+    """Write the complete episodes of dataset ``root`` (or the ids in ``episodes``) as one pack ``out`` (.npz,
+    atomic). Returns {"episodes", "bytes", "path"}."""
+    import io as _io
+
+    out = Path(out)
+    if out.suffix != PACK_SUFFIX:
+        raise ValueError(f"a pack's file name must end in {PACK_SUFFIX}, got {out.name!r}")
+    ids = list_episodes(root) if episodes is None else [int(e) for e in episodes]
+    arrays: dict[str, np.ndarray] = {}
+    attrs = {}
+    for e in ids:
+        g = open_episode(root, e)
+        attrs[str(e)] = dict(g.attrs)
+        for k in g.array_keys():
+            arrays[f"{episode_name(e)}/{k}"] = np.asarray(g[k][:])
+    arrays["__meta__"] = np.frombuffer(json.dumps(read_meta(root)).encode(), dtype=np.uint8)
+    arrays["__attrs__"] = np.frombuffer(json.dumps(attrs, default=str).encode(), dtype=np.uint8)
+    buf = _io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(out, buf.getvalue())
+    return {"episodes": len(ids), "bytes": out.stat().st_size, "path": str(out)}
