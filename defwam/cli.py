@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("defwam.sim.cli", "step a simulator with a scripted motion; record a .viser file"),
     "datagen": ("defwam.data.cli", "generate play data with hindsight relabelling; dataset stats"),
     "train": ("defwam.train", "train DefWAM on a play dataset"),
+    "campaign": ("defwam.campaign", "a named training job whose compute adds up across sessions, machines and GPUs"),
     "rollout": ("defwam.rollout.cli", "closed-loop DefWAM rollout (optionally with steering)"),
     "eval": ("defwam.eval.cli", "seeded closed-loop evaluation with metrics, CSV and plots"),
     "compare": ("defwam.baselines.compare", "every method on the same held-out pairs and seeds, side by side"),

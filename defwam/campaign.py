@@ -1,0 +1,727 @@
+"""Training campaigns (``defwam campaign``): one named training job whose compute adds up across shells,
+sessions, machines and devices.
+
+    defwam campaign start rope-scale --task rope --train-episodes 160 --target-samples 1000000
+    defwam campaign status rope-scale          # samples seen, rate, compute per device, ETA, loss trend, evaluations
+    defwam campaign stop rope-scale            # checkpoint now and exit (SIGTERM to the worker)
+    defwam campaign resume rope-scale          # on this or a fresh machine (data regenerated from its seeds)
+    defwam campaign resume rope-scale --device cuda --batch 256 --minutes 25 --foreground --no-eval   # a GPU lease
+    defwam campaign eval rope-scale            # evaluate the current state now (closed loop, held-out pairs)
+
+Layout. ``campaigns/NAME/`` is the part committed to the repository (size-capped, ``MAX_COMMIT_BYTES``):
+``campaign.json`` (the :class:`CampaignConfig`: task, data seeds, recipe, target), ``state/`` (the latest
+training state: ``checkpoint_last/`` with model, optimizer, RNG and step, and ``log.csv``), ``progress.json``
+(samples seen, compute seconds per device, segments, the worker's pid and heartbeat) and ``evals.jsonl`` (one
+closed-loop evaluation per line). Old states are not kept. ``data/campaigns/NAME/`` (ignored) holds the play
+data, regenerated deterministically from the seeds when missing, each split also as a one-file pack (``.npz``)
+that travels to a GPU machine, and the live training directory.
+
+The worker (``start`` / ``resume``) runs detached from the shell (its own process session, one torch thread,
+``nice``), trains in slices of ``slice_minutes`` (each ends with an atomic checkpoint, copied to ``state/``) and
+stops exactly at every ``eval_every_samples`` mark, where it starts a closed-loop evaluation in a separate
+``nice 19`` process that training never waits for. A resumed campaign continues bit for bit on the same device
+and batch size (``defwam.train.train`` resumes exactly); a different batch size (a GPU lease) starts a new
+segment: the step counter is re-expressed in samples and the learning rate scaled by sqrt(batch ratio), so the
+cosine schedule, which spans ``target_samples``, carries on where it was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from defwam.config import Config
+from defwam.io import atomic_write_json, read_json
+
+CAMPAIGNS_DIR = Path("campaigns")
+DATA_DIR = Path("data") / "campaigns"
+#: What a campaign may add to the repository (everything under campaigns/NAME/).
+MAX_COMMIT_BYTES = 10 * 2**20
+COMMITTED = ("campaign.json", "progress.json", "evals.jsonl", "state")
+
+
+@dataclass
+class CampaignConfig(Config):
+    """A campaign: task, data, recipe and budget (``campaigns/NAME/campaign.json``).
+
+    Attributes:
+        name: the campaign's name (a folder name: letters, digits, ``-``, ``_``, ``.``).
+        task: the task whose play data trains the model (rope).
+        train_episodes: play episodes for training (seed ``data_seed``).
+        heldout_episodes: play episodes for evaluation, from other seeds (``data_seed + 10000``).
+        episode_steps: control steps per play episode.
+        data_seed: seed of the training episodes.
+        robot_points: robot surface points of the observation (also recorded in the checkpoint).
+        target_samples: training samples the campaign runs to; the cosine schedule spans them.
+        batch_size: samples per step on the CPU (a GPU segment may use another, see ``resume --batch``).
+        lr: peak learning rate at ``batch_size``.
+        warmup_steps: linear warm-up steps.
+        min_lr_ratio: final learning rate as a fraction of ``lr``.
+        augment: rotation / translation augmentation of whole samples.
+        model: DefWAMConfig fields (the recipe; defaults: ``bench/learn.py``'s).
+        samples: PlayDataset fields for the training samples (goal relabelling, rest starts, history dropout).
+        seed: training seed.
+        slice_minutes: minutes between checkpoints (each slice ends with one).
+        eval_every_samples: evaluate at every multiple of this many samples.
+        eval_train_pairs: training pairs in each evaluation (the first N episodes; all held-out pairs always).
+        eval_presets: also roll out toward the task's goal presets (two starts each).
+        execute_steps: plan steps executed per prediction in evaluation (recorded in the checkpoint).
+        rollout_steps: control steps per evaluation rollout.
+    """
+
+    name: str = "campaign"
+    task: str = "rope"
+    train_episodes: int = 160
+    heldout_episodes: int = 30
+    episode_steps: int = 40
+    data_seed: int = 0
+    robot_points: int = 96
+    target_samples: int = 1_000_000
+    batch_size: int = 16
+    lr: float = 2e-3
+    warmup_steps: int = 500
+    min_lr_ratio: float = 0.01
+    augment: bool = False
+    model: dict = field(default_factory=dict)
+    samples: dict = field(default_factory=dict)
+    seed: int = 0
+    slice_minutes: float = 3.0
+    eval_every_samples: int = 100_000
+    eval_train_pairs: int = 16
+    eval_presets: bool = True
+    execute_steps: int = 3
+    rollout_steps: int = 60
+
+    def __post_init__(self):
+        import re
+
+        if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", self.name):
+            raise ValueError(f"name must be 1-64 letters, digits, '.', '_' or '-', got {self.name!r}")
+        for k in ("train_episodes", "heldout_episodes", "episode_steps", "robot_points", "target_samples", "batch_size",
+                  "eval_every_samples", "rollout_steps", "execute_steps"):
+            v = getattr(self, k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{k} must be an int >= 1, got {v!r}")
+        for k in ("warmup_steps", "eval_train_pairs", "data_seed", "seed"):
+            v = getattr(self, k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"{k} must be an int >= 0, got {v!r}")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
+            raise ValueError(f"lr must be > 0, got {self.lr!r}")
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+        if not self.slice_minutes > 0:
+            raise ValueError(f"slice_minutes must be > 0, got {self.slice_minutes!r}")
+        if not isinstance(self.model, dict) or not isinstance(self.samples, dict):
+            raise ValueError("model and samples must be JSON objects")
+        from defwam.tasks import task_names
+
+        if self.task not in task_names():
+            raise ValueError(f"task must be one of {task_names()}, got {self.task!r}")
+        self.model_config()  # validates the recipe's fields now, not an hour into a run
+        self.dataset_kwargs()
+
+    # ------------------------------------------------------------------ recipe
+    def model_config(self):
+        from defwam.model.config import DefWAMConfig
+
+        base = dict(preset="tiny", horizon=8, head="wta", num_modes=6, step_scaled_flow=True, global_context=True,
+                    robot_relative_weight=4.0, coord_fourier=6, contact_features=True)
+        return DefWAMConfig.from_dict({**base, **self.model})
+
+    def dataset_kwargs(self) -> dict:
+        from defwam.data.dataset import PlayDatasetConfig
+
+        base = dict(goal_final_prob=1.0, goal_release_prob=0.5, rest_start=True, history_dropout=0.2, pad_end=False)
+        kw = {**base, **self.samples}
+        bad = sorted(set(kw) - set(PlayDatasetConfig.__dataclass_fields__) | ({"split", "horizon", "seed"} & set(kw)))
+        if bad:
+            raise ValueError(f"samples: unknown or reserved fields {bad}")
+        return kw
+
+    def train_config(self, batch_size: int | None = None, device: str = "cpu"):
+        """The TrainConfig of a segment at ``batch_size`` (lr scaled by sqrt(batch / batch_size))."""
+        from defwam.train import TrainConfig
+
+        b = int(batch_size or self.batch_size)
+        return TrainConfig(model=self.model_config(), steps=max(1, math.ceil(self.target_samples / b)), batch_size=b,
+                           lr=float(self.lr) * math.sqrt(b / self.batch_size),
+                           warmup_steps=max(1, round(self.warmup_steps * self.batch_size / b)),
+                           min_lr_ratio=self.min_lr_ratio, val_every=0, ckpt_every=0, log_every=50, seed=self.seed,
+                           augment=self.augment, tensorboard=False, progress=False, device=device,
+                           amp=device.startswith("cuda"))
+
+
+# ---------------------------------------------------------------------- paths
+class Campaign:
+    """Paths and state of one campaign (``root``: the folder holding ``campaigns/`` and ``data/``)."""
+
+    def __init__(self, name: str, root: str | os.PathLike = "."):
+        CampaignConfig(name=name)  # validates the name
+        self.name = name
+        self.root = Path(root)
+        self.dir = self.root / CAMPAIGNS_DIR / name
+        self.data = self.root / DATA_DIR / name
+
+    spec_path = property(lambda self: self.dir / "campaign.json")
+    progress_path = property(lambda self: self.dir / "progress.json")
+    evals_path = property(lambda self: self.dir / "evals.jsonl")
+    state = property(lambda self: self.dir / "state")
+    run_dir = property(lambda self: self.data / "run")
+    train_pack = property(lambda self: self.data / "train.npz")
+    heldout_pack = property(lambda self: self.data / "heldout.npz")
+    stop_path = property(lambda self: self.data / "STOP")
+    log_path = property(lambda self: self.data / "worker.log")
+
+    def exists(self) -> bool:
+        return self.spec_path.is_file()
+
+    def config(self) -> CampaignConfig:
+        if not self.exists():
+            raise FileNotFoundError(f"no campaign {self.name!r} (no {self.spec_path})")
+        return CampaignConfig.from_dict(read_json(self.spec_path))
+
+    def progress(self) -> dict:
+        return read_json(self.progress_path, default=None) or {
+            "samples_seen": 0, "step": 0, "batch_size": None, "compute_s": {}, "segments": [], "status": "new",
+            "evaluated_marks": []}
+
+    def write_progress(self, p: dict) -> None:
+        atomic_write_json(self.progress_path, p)
+
+    def evals(self) -> list[dict]:
+        if not self.evals_path.is_file():
+            return []
+        out = []
+        for line in self.evals_path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except ValueError:  # a line cut by a crash: skip it, keep the rest
+                continue
+        return out
+
+    def commit_bytes(self) -> int:
+        """Bytes the campaign adds to the repository (the files under campaigns/NAME/ that are committed)."""
+        total = 0
+        for name in COMMITTED:
+            p = self.dir / name
+            if p.is_file():
+                total += p.stat().st_size
+            elif p.is_dir():
+                total += sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+        return total
+
+
+# ---------------------------------------------------------------------- data
+def ensure_data(c: Campaign, cfg: CampaignConfig, progress=print) -> dict:
+    """Play data for training and evaluation, made when missing (resumable: finished episodes are kept) and
+    packed into one file per split. Where only the packs exist (a GPU machine without the simulator), they are
+    used as they are."""
+    out = {}
+    for split, n, seed, pack in (("train", cfg.train_episodes, cfg.data_seed, c.train_pack),
+                                 ("heldout", cfg.heldout_episodes, cfg.data_seed + 10_000, c.heldout_pack)):
+        d = c.data / split
+        if pack.is_file() and not d.is_dir():
+            from defwam.data import storage
+
+            have = len(storage.list_episodes(pack))
+            if have != n:
+                raise ValueError(f"{pack}: {have} episodes, the campaign needs {n}")
+            out[split] = pack
+            continue
+        from defwam.data import storage
+        from defwam.data.generate import DatagenConfig, generate
+
+        done = len(storage.list_episodes(d)) if (d / "meta.json").is_file() else 0
+        if done < n:
+            progress(f"campaign {c.name}: play data {split}: {done}/{n} episodes, generating")
+            generate(DatagenConfig(task=cfg.task, episodes=n, steps=cfg.episode_steps, out=str(d), seed=seed, batch=8,
+                                   env_overrides={"robot_num_points": cfg.robot_points}), progress=False)
+        if not pack.is_file() or pack.stat().st_mtime < (d / "meta.json").stat().st_mtime:
+            storage.pack_dataset(d, pack)
+        out[split] = pack
+    return out
+
+
+# ---------------------------------------------------------------------- worker
+def _alive(pid) -> bool:
+    if not pid:
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except (OSError, ValueError):
+        return False
+    try:  # a zombie (exited, not reaped) counts as dead
+        with open(f"/proc/{int(pid)}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+def _sync_state(c: Campaign) -> None:
+    """Copy the live training state (checkpoint_last + log.csv) to ``campaigns/NAME/state`` atomically."""
+    from defwam.io import publish_dir
+
+    src = c.run_dir / "checkpoint_last"
+    if not (src / "config.json").is_file():
+        return
+    tmp = c.dir / f".state.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    shutil.copytree(src, tmp / "checkpoint_last")
+    if (c.run_dir / "log.csv").is_file():
+        shutil.copy2(c.run_dir / "log.csv", tmp / "log.csv")
+    publish_dir(tmp, c.state)
+
+
+def _restore_state(c: Campaign) -> None:
+    """Before resuming: take the committed state when the live one is missing or behind it (a fresh machine)."""
+    from defwam.model.checkpoint import read_info
+
+    committed = c.state / "checkpoint_last"
+    if not (committed / "config.json").is_file():
+        return
+    live = c.run_dir / "checkpoint_last"
+    live_step = int(read_info(live)["step"]) if (live / "config.json").is_file() else -1
+    if live_step < int(read_info(committed)["step"]):
+        if c.run_dir.exists():
+            shutil.rmtree(c.run_dir)
+        c.run_dir.mkdir(parents=True)
+        shutil.copytree(committed, live)
+        if (c.state / "log.csv").is_file():
+            shutil.copy2(c.state / "log.csv", c.run_dir / "log.csv")
+
+
+def _samples_at(segments: list[dict], step: int) -> int:
+    """Samples seen at ``step`` of the current (last) segment."""
+    if not segments:
+        return 0
+    g = segments[-1]
+    return int(g["start_samples"]) + (int(step) - int(g["start_step"])) * int(g["batch_size"])
+
+
+def _rebatch(c: Campaign, samples: int, batch: int) -> int:
+    """Re-express the live checkpoint's step at a new batch size (a new segment); returns the new step."""
+    path = c.run_dir / "checkpoint_last" / "config.json"
+    info = json.loads(path.read_text())
+    step = samples // batch
+    info["step"] = step
+    info.setdefault("train_config", {})["batch_size"] = batch
+    from defwam.io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(info, indent=2))
+    return step
+
+
+def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, minutes: float | None = None,
+         evaluate: bool = True, max_slices: int | None = None, log=print) -> dict:
+    """Train campaign ``c`` until its target, a STOP file, SIGTERM/SIGINT, ``minutes`` or ``max_slices`` training
+    slices (a slice ends at ``slice_minutes`` or at an evaluation mark); returns the progress dict."""
+    import torch
+
+    from defwam.data import PlayDataset
+    from defwam.model.checkpoint import read_info
+    from defwam.train import train
+
+    cfg = c.config()
+    if device == "cpu":
+        torch.set_num_threads(1)
+    packs = ensure_data(c, cfg, progress=log)
+    ds = PlayDataset(packs["train"], "all", horizon=cfg.model_config().horizon, seed=cfg.seed, **cfg.dataset_kwargs())
+    stop = {"flag": False}
+
+    def _on_signal(signum, frame):  # checkpoint at the next step and exit
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    deadline = None if minutes is None else time.monotonic() + 60.0 * minutes
+    batch = int(batch_size or cfg.batch_size)
+    c.stop_path.unlink(missing_ok=True)
+    _restore_state(c)
+    p = c.progress()
+    import socket
+
+    p.update(status="running", pid=os.getpid(), host=socket.gethostname(), device=device, batch_size=batch,
+             heartbeat=time.time())
+    c.write_progress(p)
+    slices = 0
+    try:
+        while True:
+            p = c.progress()
+            live = c.run_dir / "checkpoint_last"
+            resume = (live / "config.json").is_file()
+            info = read_info(live) if resume else {}
+            step0 = int(info.get("step", 0))
+            segs = p.setdefault("segments", [])
+            samples = _samples_at(segs, step0)
+            if resume and int((info.get("train_config") or {}).get("batch_size") or batch) != batch:
+                step0 = _rebatch(c, samples, batch)
+                log(f"campaign {c.name}: new segment at {samples} samples, batch {batch}")
+            if not segs or segs[-1]["device"] != device or segs[-1]["batch_size"] != batch:
+                segs.append({"device": device, "batch_size": batch, "start_samples": samples, "start_step": step0,
+                             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+            p.update(samples_seen=samples, step=step0, segments=segs)
+            c.write_progress(p)
+            if samples >= cfg.target_samples:
+                p["status"] = "finished"
+                break
+            if (stop["flag"] or c.stop_path.exists() or (deadline is not None and time.monotonic() > deadline)
+                    or (max_slices is not None and slices >= max_slices)):
+                p["status"] = "stopped"
+                break
+            slices += 1
+            tcfg = cfg.train_config(batch, device)
+            mark = (samples // cfg.eval_every_samples + 1) * cfg.eval_every_samples
+            slice_end = time.monotonic() + 60.0 * cfg.slice_minutes
+
+            def stop_check(step, step0=step0, samples=samples, mark=mark, slice_end=slice_end):
+                now = time.monotonic()
+                return (stop["flag"] or now > slice_end or samples + (step - step0) * batch >= mark
+                        or (deadline is not None and now > deadline))
+
+            t0 = time.monotonic()
+            train(tcfg, ds, None, str(c.run_dir), resume=resume, stop_check=stop_check,
+                  data_config={"campaign": c.name, "root": str(packs["train"]), "robot_num_points": cfg.robot_points})
+            dt = time.monotonic() - t0
+            step1 = int(read_info(live)["step"])
+            samples = _samples_at(segs, step1)
+            _sync_state(c)
+            p = c.progress()
+            last_rate = (step1 - step0) * batch / max(dt, 1e-9)
+            p.update(samples_seen=samples, step=step1, heartbeat=time.time(), samples_per_s=round(last_rate, 2),
+                     segments=segs)
+            p["compute_s"][device] = round(float(p["compute_s"].get(device, 0.0)) + dt, 1)
+            c.write_progress(p)
+            log(f"campaign {c.name}: {samples} samples ({last_rate:.1f}/s on {device})")
+            if evaluate and samples % cfg.eval_every_samples == 0 and samples not in p.get("evaluated_marks", []):
+                spawn_eval(c, samples)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        p = {**c.progress(), **{k: p[k] for k in ("status",) if k in p}}
+        if p.get("status") == "running":
+            p["status"] = "failed"  # an exception is on its way out
+        p["pid"] = None
+        p["heartbeat"] = time.time()
+        c.write_progress(p)
+    return p
+
+
+def spawn_eval(c: Campaign, samples: int) -> subprocess.Popen:
+    """Evaluate the state at ``samples`` in a detached ``nice 19`` process on a copy of the checkpoint."""
+    snap = c.data / "evals" / f"ckpt_{samples}"
+    if snap.exists():
+        shutil.rmtree(snap)
+    shutil.copytree(c.run_dir / "checkpoint_last", snap, ignore=shutil.ignore_patterns("optimizer*", "rng*"))
+    p = c.progress()
+    p.setdefault("evaluated_marks", []).append(samples)
+    c.write_progress(p)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    cmd = ["nice", "-n", "19", sys.executable, "-m", "defwam.campaign", "_eval", c.name, str(snap), str(samples),
+           "--root", str(c.root)]
+    with open(c.data / "eval.log", "a") as f:
+        return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                start_new_session=True)
+
+
+# ---------------------------------------------------------------------- evaluation
+def closed_loop_pairs(model, data, cfg: CampaignConfig, limit: int | None = None) -> dict:
+    """Closed loop from each episode's exact start toward its final state (all batched in one env): per pair
+    final / initial per-particle L2 and the failure class (``no_grasp``, ``held`` to the end, ``released``)."""
+    import numpy as np
+    import torch
+
+    from defwam.data import goals_from_dataset
+    from defwam.policy import DefWAMPolicy, PolicyConfig
+    from defwam.rollout import RolloutConfig, run_rollouts
+    from defwam.tasks import make_env
+
+    specs = goals_from_dataset(data, split="all", limit=limit)
+    env = make_env(cfg.task, num_envs=len(specs), robot_num_points=cfg.robot_points)
+    pol = DefWAMPolicy(model, env.robot, PolicyConfig(execute_steps=cfg.execute_steps, seed=cfg.seed))
+    sc = {"particles": np.stack([s.start_scene_points for s in specs]).astype(np.float64),
+          "q": np.stack([s.start_joints for s in specs]).astype(np.float64)}
+    with torch.no_grad():
+        recs = run_rollouts(env, pol, np.stack([s.goal_points for s in specs]), task=cfg.task,
+                            cfg=RolloutConfig(max_steps=cfg.rollout_steps, patience=40), seeds=[s.seed for s in specs],
+                            scene_config=sc)
+    return _pair_summary(recs)
+
+
+def _pair_summary(recs) -> dict:
+    import numpy as np
+
+    rows = []
+    for r in recs:
+        s = r.summary
+        held = np.asarray(r["held"]).reshape(len(r["held"]), -1).any(axis=1)
+        cls = "no_grasp" if not held.any() else ("held" if held[-1] else "released")
+        init, final = float(s["initial_distance"]), float(s["final_distance"])
+        rows.append({"ratio": round(final / max(init, 1e-9), 4), "init_cm": round(100 * init, 2),
+                     "final_cm": round(100 * final, 2), "class": cls})
+    ratios = [q["ratio"] for q in rows]
+    return {"median": float(np.median(ratios)), "grasp_rate": float(np.mean([q["class"] != "no_grasp" for q in rows])),
+            "share_le_0_5": float(np.mean(np.asarray(ratios) <= 0.5)),
+            "mean_init_cm": float(np.mean([q["init_cm"] for q in rows])),
+            "mean_final_cm": float(np.mean([q["final_cm"] for q in rows])), "pairs": rows}
+
+
+def preset_rollouts(model, cfg: CampaignConfig, starts: int = 2) -> dict:
+    """Closed loop toward each goal preset of the task from ``starts`` random starts (env seeds 0..starts-1)."""
+    import numpy as np
+    import torch
+
+    from defwam.policy import DefWAMPolicy, PolicyConfig
+    from defwam.rollout import RolloutConfig, run_rollouts
+    from defwam.tasks import get_task, make_env
+
+    task = get_task(cfg.task)
+    names = task.preset_names()
+    env = make_env(cfg.task, num_envs=len(names) * starts, robot_num_points=cfg.robot_points)
+    seeds = [k for _ in names for k in range(starts)]
+    obs = env.reset(seeds)
+    goals = np.stack([task.default_goal(env, n, i) for i, n in enumerate(x for x in names for _ in range(starts))])
+    pol = DefWAMPolicy(model, env.robot, PolicyConfig(execute_steps=cfg.execute_steps, seed=cfg.seed))
+    with torch.no_grad():
+        recs = run_rollouts(env, pol, goals, task=cfg.task, cfg=RolloutConfig(max_steps=cfg.rollout_steps, patience=40),
+                            seeds=seeds, start=obs)
+    out = _pair_summary(recs)
+    out["per_preset"] = {n: float(np.median([q["ratio"] for q in out["pairs"][i * starts:(i + 1) * starts]]))
+                         for i, n in enumerate(names)}
+    return out
+
+
+def evaluate_checkpoint(c: Campaign, ckpt, samples: int) -> dict:
+    """Held-out pairs, training pairs and goal presets for the checkpoint ``ckpt``; appended to evals.jsonl."""
+    import torch
+
+    from defwam.model import load_checkpoint
+
+    torch.set_num_threads(1)
+    cfg = c.config()
+    packs = {"train": c.train_pack, "heldout": c.heldout_pack}
+    if not all(p.is_file() for p in packs.values()):
+        packs = ensure_data(c, cfg)
+    model, info = load_checkpoint(ckpt, device="cpu")
+    model.eval()
+    t0 = time.perf_counter()
+    row = {"samples": int(samples), "step": int(info.get("step", 0)), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    held = closed_loop_pairs(model, packs["heldout"], cfg)
+    row["heldout"] = held
+    if cfg.eval_train_pairs:
+        row["train"] = closed_loop_pairs(model, packs["train"], cfg, limit=cfg.eval_train_pairs)
+    if cfg.eval_presets:
+        row["presets"] = preset_rollouts(model, cfg)
+    row["eval_s"] = round(time.perf_counter() - t0, 1)
+    with open(c.evals_path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+    return row
+
+
+# ---------------------------------------------------------------------- status
+def _loss_trend(log_csv: Path, windows: int = 4) -> list[float]:
+    import csv
+
+    if not log_csv.is_file():
+        return []
+    with open(log_csv, newline="") as f:
+        losses = [float(r["loss"]) for r in csv.DictReader(f) if r.get("loss")]
+    if not losses:
+        return []
+    k = max(1, len(losses) // windows)
+    return [round(sum(losses[i:i + k]) / len(losses[i:i + k]), 3) for i in range(0, len(losses), k)][-windows:]
+
+
+def status(c: Campaign) -> dict:
+    cfg = c.config()
+    p = c.progress()
+    alive = _alive(p.get("pid"))
+    rate = p.get("samples_per_s") or 0
+    left = max(0, cfg.target_samples - int(p["samples_seen"]))
+    state = p.get("status", "new")
+    if state == "running" and not alive:
+        state = "dead (worker gone; resume it)"
+    return {"name": c.name, "task": cfg.task, "status": state, "alive": alive, "pid": p.get("pid") if alive else None,
+            "samples_seen": int(p["samples_seen"]), "target_samples": cfg.target_samples, "step": p.get("step", 0),
+            "samples_per_s": rate, "compute_s": p.get("compute_s", {}),
+            "core_hours_cpu": round(float(p.get("compute_s", {}).get("cpu", 0.0)) / 3600, 3),
+            "eta_s": round(left / rate) if rate else None, "loss_trend": _loss_trend(c.state / "log.csv"),
+            "segments": p.get("segments", []), "evals": [
+                {"samples": e["samples"], "heldout_median": round(e["heldout"]["median"], 3),
+                 "heldout_grasp_rate": round(e["heldout"]["grasp_rate"], 3),
+                 "heldout_l2_cm": [round(e["heldout"]["mean_init_cm"], 2), round(e["heldout"]["mean_final_cm"], 2)],
+                 **({"train_median": round(e["train"]["median"], 3)} if "train" in e else {}),
+                 **({"presets_median": round(e["presets"]["median"], 3)} if "presets" in e else {})}
+                for e in c.evals()][-8:],
+            "commit_bytes": c.commit_bytes()}
+
+
+def _print_status(s: dict) -> None:
+    def dur(x):
+        return "-" if x is None else f"{x / 3600:.1f} h" if x >= 3600 else f"{x / 60:.0f} min"
+
+    print(f"campaign {s['name']} ({s['task']}): {s['status']}" + (f", pid {s['pid']}" if s["pid"] else ""))
+    print(f"  samples {s['samples_seen']:,} / {s['target_samples']:,} ({100 * s['samples_seen'] / s['target_samples']:.1f} %), "
+          f"step {s['step']}, {s['samples_per_s']} samples/s, ETA {dur(s['eta_s'])}")
+    print("  compute: " + (", ".join(f"{k} {dur(v)}" for k, v in s["compute_s"].items()) or "none yet"))
+    print(f"  loss trend (means of the log's last quarters): {s['loss_trend']}")
+    print(f"  committed state: {s['commit_bytes'] / 2**20:.1f} MB (cap {MAX_COMMIT_BYTES / 2**20:.0f} MB)")
+    if s["evals"]:
+        print(f"  {'samples':>9} {'held-out med':>13} {'grasp':>6} {'L2 cm (start -> end)':>21} {'train med':>10} {'presets':>8}")
+        for e in s["evals"]:
+            print(f"  {e['samples']:>9} {e['heldout_median']:>13.3f} {e['heldout_grasp_rate']:>6.2f} "
+                  f"{e['heldout_l2_cm'][0]:>10.2f} -> {e['heldout_l2_cm'][1]:<7.2f} {e.get('train_median', float('nan')):>10.3f} "
+                  f"{e.get('presets_median', float('nan')):>8.3f}")
+    else:
+        print("  no evaluations yet")
+
+
+# ---------------------------------------------------------------------- commands
+def _launch_worker(c: Campaign, extra: list[str]) -> int:
+    c.data.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    cmd = ["nice", "-n", "5", sys.executable, "-m", "defwam.campaign", "_work", c.name, "--root", str(c.root), *extra]
+    with open(c.log_path, "a") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                start_new_session=True, cwd=str(Path.cwd()))
+    return proc.pid
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="campaign_cmd", metavar="ACTION", required=True)
+    st = sub.add_parser("start", help="create a campaign and start its worker (detached)")
+    st.add_argument("name")
+    for f, kw in (("task", {}), ("train_episodes", {"type": int}), ("heldout_episodes", {"type": int}),
+                  ("target_samples", {"type": int}), ("batch_size", {"type": int}), ("lr", {"type": float}),
+                  ("eval_every_samples", {"type": int}), ("slice_minutes", {"type": float}), ("seed", {"type": int}),
+                  ("data_seed", {"type": int})):
+        st.add_argument("--" + f.replace("_", "-"), dest=f, default=None, **kw,
+                        help=f"CampaignConfig.{f} (default {getattr(CampaignConfig, f, None) if f != 'model' else ''})")
+    st.add_argument("--augment", action="store_true", help="rotation / translation augmentation")
+    st.add_argument("--model", default=None, metavar="JSON", help="DefWAMConfig fields of the recipe")
+    st.add_argument("--samples", default=None, metavar="JSON", help="PlayDataset fields (goal relabelling, ...)")
+    for name, helptext in (("status", "samples, rate, compute, ETA, loss trend, evaluations"),
+                           ("stop", "checkpoint now and stop the worker"), ("eval", "evaluate the current state now")):
+        q = sub.add_parser(name, help=helptext)
+        q.add_argument("name")
+        if name == "status":
+            q.add_argument("--json", action="store_true")
+    rs = sub.add_parser("resume", help="continue a campaign (this machine or a fresh one)")
+    rs.add_argument("name")
+    rs.add_argument("--device", default="cpu")
+    rs.add_argument("--batch", type=int, default=None, help="batch size of this segment (a GPU: e.g. 256)")
+    rs.add_argument("--minutes", type=float, default=None, help="stop after this many minutes")
+    rs.add_argument("--foreground", action="store_true", help="run in this process (a GPU lease, a test)")
+    rs.add_argument("--no-eval", action="store_true", help="no evaluation processes (a machine without the simulator)")
+    sub.add_parser("list", help="every campaign and its status")
+    for name in ("_work", "_eval"):  # internal: the detached worker and evaluation processes
+        q = sub.add_parser(name)
+        q.add_argument("name")
+        if name == "_eval":
+            q.add_argument("ckpt")
+            q.add_argument("samples", type=int)
+        q.add_argument("--root", default=".")
+        q.add_argument("--device", default="cpu")
+        q.add_argument("--batch", type=int, default=None)
+        q.add_argument("--minutes", type=float, default=None)
+        q.add_argument("--no-eval", action="store_true")
+
+
+def _json_arg(s, what):
+    if s is None:
+        return {}
+    try:
+        v = json.loads(s)
+    except ValueError as exc:
+        raise ValueError(f"--{what}: not JSON ({exc})") from None
+    if not isinstance(v, dict):
+        raise ValueError(f"--{what} must be a JSON object")
+    return v
+
+
+def run(args: argparse.Namespace) -> int:
+    act = args.campaign_cmd
+    if act == "list":
+        base = CAMPAIGNS_DIR
+        names = sorted(p.name for p in base.iterdir() if (p / "campaign.json").is_file()) if base.is_dir() else []
+        for n in names:
+            s = status(Campaign(n))
+            print(f"{n}: {s['status']}, {s['samples_seen']:,} / {s['target_samples']:,} samples")
+        return 0
+    c = Campaign(args.name, getattr(args, "root", "."))
+    if act == "start":
+        if c.exists():
+            raise ValueError(f"campaign {c.name!r} exists ({c.spec_path}); use `defwam campaign resume {c.name}`")
+        kw = {k: getattr(args, k) for k in ("task", "train_episodes", "heldout_episodes", "target_samples", "batch_size",
+                                            "lr", "eval_every_samples", "slice_minutes", "seed", "data_seed")
+              if getattr(args, k) is not None}
+        cfg = CampaignConfig(name=c.name, augment=bool(args.augment), model=_json_arg(args.model, "model"),
+                             samples=_json_arg(args.samples, "samples"), **kw)
+        c.dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(c.spec_path, cfg.to_dict())
+        c.write_progress(c.progress())
+        pid = _launch_worker(c, [])
+        print(f"campaign {c.name}: worker {pid} started (log {c.log_path}); `defwam campaign status {c.name}`")
+        return 0
+    if not c.exists():
+        raise FileNotFoundError(f"no campaign {c.name!r} (no {c.spec_path})")
+    if act == "status":
+        s = status(c)
+        print(json.dumps(s)) if args.json else _print_status(s)
+        return 0
+    if act == "stop":
+        p = c.progress()
+        c.data.mkdir(parents=True, exist_ok=True)
+        c.stop_path.touch()
+        if _alive(p.get("pid")):
+            os.kill(int(p["pid"]), signal.SIGTERM)
+            for _ in range(600):
+                if not _alive(p["pid"]):
+                    break
+                time.sleep(0.1)
+        print(f"campaign {c.name}: {c.progress().get('status')} at {c.progress()['samples_seen']:,} samples")
+        return 0
+    if act == "eval":
+        ck = c.state / "checkpoint_last"
+        if not (ck / "config.json").is_file():
+            raise FileNotFoundError(f"campaign {c.name}: no state to evaluate yet")
+        row = evaluate_checkpoint(c, ck, c.progress()["samples_seen"])
+        print(json.dumps({k: (v["median"] if isinstance(v, dict) and "median" in v else v) for k, v in row.items()}))
+        return 0
+    if act == "resume":
+        if _alive(c.progress().get("pid")):
+            raise ValueError(f"campaign {c.name} is running (pid {c.progress()['pid']})")
+        if args.foreground:
+            work(c, device=args.device, batch_size=args.batch, minutes=args.minutes, evaluate=not args.no_eval)
+            _print_status(status(c))
+            return 0
+        extra = ["--device", args.device] + (["--batch", str(args.batch)] if args.batch else []) + (
+            ["--minutes", str(args.minutes)] if args.minutes else []) + (["--no-eval"] if args.no_eval else [])
+        pid = _launch_worker(c, extra)
+        print(f"campaign {c.name}: worker {pid} resumed (log {c.log_path})")
+        return 0
+    if act == "_work":
+        work(c, device=args.device, batch_size=args.batch, minutes=args.minutes, evaluate=not args.no_eval)
+        return 0
+    if act == "_eval":
+        try:
+            evaluate_checkpoint(c, args.ckpt, args.samples)
+        finally:
+            shutil.rmtree(args.ckpt, ignore_errors=True)
+        return 0
+    raise ValueError(f"unknown action {act!r}")
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(prog="defwam campaign")
+    add_arguments(p)
+    raise SystemExit(run(p.parse_args()))

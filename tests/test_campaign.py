@@ -1,0 +1,115 @@
+"""`defwam campaign`: detached, resumable training campaigns (real play data, real training, real closed loop)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from defwam.campaign import MAX_COMMIT_BYTES, Campaign, CampaignConfig, status, work
+from defwam.io import atomic_write_json
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(task="rope", train_episodes=2, heldout_episodes=1, episode_steps=12, target_samples=48, batch_size=4,
+             eval_every_samples=24, slice_minutes=10.0, eval_train_pairs=1, eval_presets=False, rollout_steps=4,
+             warmup_steps=2, model={"horizon": 4})
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+def make(root: Path, name: str, **kw) -> Campaign:
+    c = Campaign(name, root)
+    c.dir.mkdir(parents=True)
+    atomic_write_json(c.spec_path, CampaignConfig(name=name, **{**SMALL, **kw}).to_dict())
+    return c
+
+
+def weights(c: Campaign) -> dict:
+    return load_file(str(c.state / "checkpoint_last" / "model.safetensors"))
+
+
+def test_resumed_campaign_equals_uninterrupted_and_a_new_batch_starts_a_segment(tmp_path):
+    a, b = make(tmp_path, "a"), make(tmp_path, "b")
+    pa = work(a, evaluate=False, log=lambda *_: None)
+    assert pa["status"] == "finished" and pa["samples_seen"] == 48 and pa["step"] == 12
+    pb = work(b, evaluate=False, max_slices=1, log=lambda *_: None)  # a slice ends at the 24-sample mark
+    assert pb["status"] == "stopped" and pb["samples_seen"] == 24
+    pb = work(b, evaluate=False, log=lambda *_: None)
+    assert pb["samples_seen"] == 48 and len(pb["segments"]) == 1
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    # negative control: a campaign that is not the same run (another seed) ends elsewhere
+    d = make(tmp_path, "d", seed=1)
+    work(d, evaluate=False, log=lambda *_: None)
+    assert any(not torch.equal(wa[k], weights(d)[k]) for k in wa)
+    # "GPU continuation" dry run on the CPU: another batch size is a new segment that carries the sample count on
+    e = make(tmp_path, "e", target_samples=96)
+    work(e, evaluate=False, max_slices=1, log=lambda *_: None)
+    pe = work(e, batch_size=8, evaluate=False, log=lambda *_: None)
+    segs = pe["segments"]
+    assert [g["batch_size"] for g in segs] == [4, 8] and segs[1]["start_samples"] == 24 and segs[1]["start_step"] == 3
+    assert pe["samples_seen"] == 96 and pe["status"] == "finished"
+    info = json.loads((e.state / "checkpoint_last" / "config.json").read_text())
+    assert info["train_config"]["batch_size"] == 8 and abs(info["train_config"]["lr"] - 2e-3 * 2 ** 0.5) < 1e-12
+    assert 0 < e.commit_bytes() <= MAX_COMMIT_BYTES
+
+
+def test_detached_campaign_outlives_its_shell_evaluates_and_stops(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    cli = [sys.executable, "-m", "defwam.cli", "campaign"]
+    spec = {k: v for k, v in SMALL.items()}
+    c = make(tmp_path, "live", **{**spec, "target_samples": 400, "eval_every_samples": 40})
+    # the shell that starts the worker exits at once; the worker (its own session) goes on
+    sh = subprocess.run(["bash", "-c", " ".join(cli + ["resume", "live"]) + " && exit 0"], cwd=tmp_path, env=env,
+                        capture_output=True, text=True, timeout=120)
+    assert sh.returncode == 0, sh.stderr
+    deadline = time.time() + 400
+    while time.time() < deadline and not c.evals():
+        time.sleep(1)
+    s = status(c)
+    assert s["alive"] and s["status"] == "running" and s["samples_seen"] >= 40, s
+    ev = c.evals()[0]
+    assert ev["samples"] == 40 and len(ev["heldout"]["pairs"]) == 1 and ev["heldout"]["pairs"][0]["class"] in (
+        "no_grasp", "held", "released")
+    out = subprocess.run(cli + ["status", "live", "--json"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=60)
+    js = json.loads(out.stdout)
+    assert js["alive"] and js["evals"][0]["samples"] == 40 and js["target_samples"] == 400
+    stop = subprocess.run(cli + ["stop", "live"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert stop.returncode == 0 and "stopped" in stop.stdout, stop.stdout + stop.stderr
+    s = status(c)
+    assert not s["alive"] and s["status"] == "stopped" and (c.state / "checkpoint_last" / "optimizer.safetensors").is_file()
+    step = json.loads((c.state / "checkpoint_last" / "config.json").read_text())["step"]
+    assert s["samples_seen"] == step * 4
+    text = subprocess.run(cli + ["status", "live"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    assert "stopped" in text.stdout and "held-out med" in text.stdout
+
+
+def test_bad_campaign_input_is_refused_with_the_field():
+    with pytest.raises(ValueError, match="name"):
+        CampaignConfig(name="../x")
+    with pytest.raises(ValueError, match="target_samples"):
+        CampaignConfig(name="x", target_samples=0)
+    with pytest.raises(ValueError, match="samples: unknown"):
+        CampaignConfig(name="x", samples={"nope": 1})
+    with pytest.raises(ValueError):
+        CampaignConfig(name="x", model={"head": "nope"})
+
+
+def test_committed_campaigns_fit_the_size_cap():
+    base = ROOT / "campaigns"
+    for d in (base.iterdir() if base.is_dir() else []):
+        if (d / "campaign.json").is_file():
+            c = Campaign(d.name, ROOT)
+            assert c.commit_bytes() <= MAX_COMMIT_BYTES, (d.name, c.commit_bytes())
+            assert not (d / "state" / "checkpoint_best").exists()  # old / extra states are not kept
