@@ -87,7 +87,8 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
                         **({"backbone_overrides": json.loads(args.backbone)} if args.backbone else {}))
     cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch, lr=args.lr, warmup_steps=min(100, args.steps // 10),
                       val_every=0, ckpt_every=min(args.steps, 400), log_every=max(1, args.steps // 20), seed=args.seed,
-                      augment=args.augment, tensorboard=False, progress=False, device=args.device, amp=args.amp)
+                      augment=args.augment, tensorboard=False, progress=False, device=args.device, amp=args.amp,
+                      ema_decay=args.ema_decay)
     kw = dict(horizon=args.horizon, seed=args.seed, goal_final_prob=args.goal_final_prob,
               goal_release_prob=args.goal_release_prob, rest_start=args.rest_start,
               history_dropout=args.history_dropout, pad_end=args.pad_end)
@@ -288,6 +289,8 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--pad-end", action=argparse.BooleanOptionalAction, default=False,
                     help="also train on the last H frames with the future held at the final frame (\"stop at the goal\")")
     ap.add_argument("--augment", action=argparse.BooleanOptionalAction, default=False)
+    ap.add_argument("--ema-decay", type=float, default=0.0,
+                    help="EMA of the weights (TrainConfig.ema_decay; 0 = none); saved as RUN/checkpoint_ema")
     ap.add_argument("--execute-steps", type=int, default=3,
                     help="plan steps executed per prediction (3: a lower closed-loop median than 2 over 16 models, RESULTS.md)")
     ap.add_argument("--rollout-steps", type=int, default=60)

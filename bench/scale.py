@@ -115,16 +115,22 @@ def main() -> int:
         args.stop_check = lambda step: time.perf_counter() > deadline
         model, train_s, tinfo = learn.train_head(head, tr, work / f"run_{tag}", args)
         step = int(read_info(work / f"run_{tag}" / "checkpoint_last")["step"])
-        ckpts = {tag: (model, {"train_s": round(train_s, 1), "steps_done": step, "samples_seen": step * args.batch,
-                               **tinfo})}
+        meta = {"train_s": round(train_s, 1), "steps_done": step, "samples_seen": step * args.batch, **tinfo}
+        ckpts = {tag: (model, meta)}
+        ema = work / f"run_{tag}" / "checkpoint_ema"
+        if (ema / "config.json").is_file():  # the weight average is evaluated beside the last weights
+            ckpts[f"{tag}_ema"] = (load_checkpoint(ema, device="cpu")[0].eval(), dict(meta))
     else:
         dirs = args.checkpoint.split(",") if args.checkpoint else [str(work / f"run_{tag}" / "checkpoint_last")]
+        dirs += [str(Path(d).parent / "checkpoint_ema") for d in dirs
+                 if Path(d).name == "checkpoint_last" and (Path(d).parent / "checkpoint_ema" / "config.json").is_file()]
         ckpts = {}
         for d in dirs:
             model, info = load_checkpoint(d, device="cpu")
             tc = info.get("train_config") or {}
             step = int(info.get("step") or 0)
-            ckpts[Path(d).parent.name if Path(d).name.startswith("checkpoint") else Path(d).name] = (
+            name = Path(d).parent.name if Path(d).name.startswith("checkpoint") else Path(d).name
+            ckpts[name + ("_ema" if Path(d).name == "checkpoint_ema" else "")] = (
                 model.eval(), {"steps_done": step, "samples_seen": step * int(tc.get("batch_size") or 0),
                                "trained_on": tc.get("device"), "checkpoint": str(d)})
     if args.phase == "train":

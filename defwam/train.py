@@ -64,6 +64,10 @@ def _train_config_cls():
             aug_center: (x, y) rotation centre in metres (None = the model's workspace centre).
             tensorboard: write TensorBoard event files.
             progress: show a tqdm progress bar.
+            ema_decay: keep an exponential moving average of the weights with this decay per step (0 = none);
+                written beside ``checkpoint_last`` as ``checkpoint_ema`` (a complete model checkpoint, loadable
+                like any other) and resumed exactly. The average starts at step 0 with bias correction
+                (decay_t = min(ema_decay, (1 + t) / (10 + t))), as timm's ModelEmaV2 with warm-up.
             mode_finetune_steps: ``wta`` head: after the last step, this many classifier-only steps
                 (:func:`finetune_mode_head`; checkpoint_last is written again); 0 = none.
         """
@@ -93,6 +97,7 @@ def _train_config_cls():
         tensorboard: bool = True
         progress: bool = True
         mode_finetune_steps: int = 0
+        ema_decay: float = 0.0
 
         def __post_init__(self):
             if isinstance(self.model, dict):
@@ -120,6 +125,8 @@ def _train_config_cls():
                 raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
             if not 0 <= self.min_lr_ratio <= 1:
                 raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+            if not 0 <= self.ema_decay < 1:
+                raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
             if self.grad_clip < 0:
                 raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip!r}")
             if not 0 <= self.rot_max_deg <= 180:
@@ -524,6 +531,15 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
     opt = make_optimizer(model, config.lr, config.weight_decay, config.betas)
     if resume:
         load_optimizer_state(last_dir, opt)
+    ema = None
+    if config.ema_decay > 0:
+        ema = {k: v.detach().clone().float() for k, v in model.state_dict().items()}
+        if resume and (out / "checkpoint_ema" / "model.safetensors").is_file():
+            saved = load_file(str(out / "checkpoint_ema" / "model.safetensors"), device="cpu")
+            ema = {k: saved[k].to(device).float() for k in ema}
+        live_sd = model.state_dict()
+        keys = [k for k, v in live_sd.items() if v.is_floating_point() and v.dtype == torch.float32]
+        ema_dst, ema_src = [ema[k] for k in keys], [live_sd[k] for k in keys]
     loss_fn = model.loss
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
@@ -577,9 +593,17 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
     def checkpoint(step: int, target: Path, val: dict | None) -> None:
         if not is_main:
             return
-        save_checkpoint(target, model, extra={**extra_base, "step": step, "best_val": best_val,
-                                              "val": val, "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-                        optimizer=opt, rng=_rng_state(device))
+        extra = {**extra_base, "step": step, "best_val": best_val, "val": val,
+                 "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        if ema is not None and target == last_dir:  # the average first: a crash between the two leaves it ahead
+            core = getattr(model, "module", model)
+            live = {k: v.detach().clone() for k, v in core.state_dict().items()}
+            core.load_state_dict({k: v.to(live[k].dtype) for k, v in ema.items()})
+            try:
+                save_checkpoint(out / "checkpoint_ema", core, extra={**extra, "ema_decay": config.ema_decay})
+            finally:
+                core.load_state_dict(live)
+        save_checkpoint(target, model, extra=extra, optimizer=opt, rng=_rng_state(device))
 
     def log(row: dict) -> None:
         if not is_main:
@@ -612,6 +636,9 @@ def train(config, dataset_train, dataset_val=None, out_dir="runs/defwam", resume
             batch = augment_batch(batch, config.seed, step, config.rot_max_deg, config.translate_max, center_xy,
                                   sample_slice=aug_slice)
         loss, parts, gn = step_fn(batch)  # autocast, forward, backward, clip, AdamW (DDP: gradients averaged)
+        if ema is not None:  # one fused lerp over every float tensor (the optimizer updates them in place)
+            with torch.no_grad():
+                torch._foreach_lerp_(ema_dst, ema_src, 1.0 - min(config.ema_decay, (1.0 + step) / (10.0 + step)))
         last_loss = float(loss)
         if last_loss != last_loss or abs(last_loss) == float("inf"):
             raise FloatingPointError(f"non-finite loss {last_loss} at step {step}")
@@ -738,7 +765,8 @@ _MODEL_FLAGS = ("preset", "horizon", "grid_size", "flow_scale", "robot_only_loss
                 "num_modes", "huber_delta", "robot_loss_weight", "robot_relative_weight", "global_context",
                 "mode_loss_weight", "step_scaled_flow", "coord_fourier", "contact_features")
 _TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup_steps", "val_every", "val_batches", "ckpt_every", "log_every",
-                "seed", "device", "num_workers", "augment", "compile", "amp", "progress", "mode_finetune_steps")
+                "seed", "device", "num_workers", "augment", "compile", "amp", "progress", "mode_finetune_steps",
+                "ema_decay")
 _DATA_FLAGS = ("num_scene_points", "num_goal_points", "visible_only", "goal_final_prob", "goal_release_prob",
                "rest_start", "history_dropout", "pad_end")  # horizon and seed: the model's / the run's
 

@@ -281,3 +281,30 @@ def test_stop_check_checkpoints_where_it_stops_and_resume_matches(tmp_path):
     wa = load_file(str(tmp_path / "full" / "checkpoint_last" / "model.safetensors"))
     wb = load_file(str(tmp_path / "cut" / "checkpoint_last" / "model.safetensors"))
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_ema_weights_are_the_average_saved_beside_the_model_and_resume_exactly(tmp_path):
+    ds = ListDataset(rope_samples(5, seed=4))
+    cfg = tiny_cfg(steps=6, batch_size=3, val_every=0, log_every=1, ckpt_every=0, ema_decay=0.9)
+    train(cfg, ds, None, tmp_path / "full")
+    train(cfg, ds, None, tmp_path / "cut", stop_after=3)
+    train(cfg, ds, None, tmp_path / "cut", resume=True)
+    ea = load_file(str(tmp_path / "full" / "checkpoint_ema" / "model.safetensors"))
+    eb = load_file(str(tmp_path / "cut" / "checkpoint_ema" / "model.safetensors"))
+    wa = load_file(str(tmp_path / "full" / "checkpoint_last" / "model.safetensors"))
+    assert all(torch.equal(ea[k], eb[k]) for k in ea)  # resumed average == uninterrupted average
+    assert any(not torch.equal(ea[k], wa[k]) for k in ea)  # and it is not the last weights
+    model, info = load_checkpoint(tmp_path / "full" / "checkpoint_ema")  # a complete, loadable checkpoint
+    assert info["ema_decay"] == 0.9 and info["step"] == 6
+    # one step: decay_0 = min(0.9, 1/10) = 0.1, so the average is 0.1 * initial + 0.9 * weights after the step
+    one = tiny_cfg(steps=1, batch_size=3, val_every=0, ckpt_every=0, ema_decay=0.9)
+    train(one, ds, None, tmp_path / "one")
+    torch.manual_seed(one.seed)
+    from defwam.model import DefWAM
+
+    init = DefWAM(one.model).state_dict()
+    e1 = load_file(str(tmp_path / "one" / "checkpoint_ema" / "model.safetensors"))
+    w1 = load_file(str(tmp_path / "one" / "checkpoint_last" / "model.safetensors"))
+    assert all(torch.allclose(e1[k], 0.1 * init[k] + 0.9 * w1[k], atol=1e-6) for k in e1)
+    with pytest.raises(ValueError, match="ema_decay"):
+        tiny_cfg(ema_decay=1.0)

@@ -13,6 +13,7 @@
 #            python bench/scale.py --phase eval --checkpoint runs/gpu/run_v1/checkpoint_last,... \
 #                   --train-data data/scale/train160.npz --heldout-data data/scale/heldout30.npz
 #
+# Every variant keeps an EMA of its weights (EMA, default 0.999; checkpoint_ema beside checkpoint_last).
 # Env: PY (default python3), MINUTES (training wall-time cap per variant, default 19), BATCH (default 64), LR
 # (default 3e-3: 2e-3 at batch 16 scaled by sqrt(4) and rounded down), STEPS (cosine schedule length, default
 # 5000 tiny / 3000 small), QUICK=1 (CPU smoke test: 2 tiny variants, 6 steps, device cpu).
@@ -38,7 +39,7 @@ launch() {
   date -u +%FT%TZ > "$SW/run_$tag/started"
   setsid nohup "$PY" bench/scale.py --phase train --workdir "$SW" --tag "$tag" --device "$DEV" \
     --train-data "$SW/$(basename "$data")" --heldout-data "$HO" --steps "$steps" --batch "$BATCH" --lr "$LR" \
-    --train-minutes "$MIN" "$@" > "$SW/run_$tag/stdout.txt" 2>&1 < /dev/null &
+    --train-minutes "$MIN" --ema-decay "${EMA:-0.999}" "$@" > "$SW/run_$tag/stdout.txt" 2>&1 < /dev/null &
   echo "launched $tag: $* (steps $steps, batch $BATCH, lr $LR, $MIN min)"
 }
 
@@ -56,6 +57,7 @@ collect() {
     [ -f "$d/checkpoint_last/model.safetensors" ] || continue
     local t; t=$(basename "$d")
     tar -C "$SW" -czf "$OUT/$t.tgz" "$t/checkpoint_last/model.safetensors" "$t/checkpoint_last/config.json" \
+      $( [ -f "$d/checkpoint_ema/config.json" ] && echo "$t/checkpoint_ema/model.safetensors $t/checkpoint_ema/config.json" ) \
       $( [ -f "$d/log.csv" ] && echo "$t/log.csv" ) "$t/stdout.txt"
   done
   ls -la "$OUT"
