@@ -90,24 +90,29 @@ class Backend:
                 "stand": {"height": (0.05, 0.35), "peg_length": (0.03, 0.2)}}  # as checked by defwam.sim.scenes.make_stand
 
     # --- environments and robots -----------------------------------------------------------------------
-    def _env(self, task: str):
-        """A per-thread cached single environment for ``task`` (environments are not thread-safe)."""
+    def _env(self, task: str, robot_num_points: int | None = None):
+        """A per-thread cached single environment for ``task`` observing ``robot_num_points`` robot points (None:
+        the env default; a checkpoint says what it observes) (environments are not thread-safe)."""
         envs = getattr(self._local, "envs", None)
         if envs is None:
             envs = self._local.envs = {}
-        if task not in envs:
+        key = (task, robot_num_points)
+        if key not in envs:
             from defwam.tasks import make_env
 
-            envs[task] = make_env(task, num_envs=1, device=self.device)
-        return envs[task]
+            kw = {} if robot_num_points is None else {"robot_num_points": int(robot_num_points)}
+            envs[key] = make_env(task, num_envs=1, device=self.device, **kw)
+        return envs[key]
 
-    def robot(self, kind: str):
+    def robot(self, kind: str, num_points: int | None = None):
+        key = (kind, num_points)
         with self._lock:
-            if kind not in self._robots:
+            if key not in self._robots:
                 from defwam.robot import RobotConfig, RobotModel
 
-                self._robots[kind] = RobotModel(RobotConfig(kind=kind))
-            return self._robots[kind]
+                kw = {} if num_points is None else {"num_points": int(num_points)}
+                self._robots[key] = RobotModel(RobotConfig(kind=kind, **kw))
+            return self._robots[key]
 
     def initial_state(self, task: str, seed: int, scene_config: dict | None) -> dict:
         """Reset the simulator: ``{"arrays": {...}, "obstacles": [dict], "robot": {kind, joint_names}}``.
@@ -205,7 +210,7 @@ class Backend:
         st = Steering.parse(steering)
         ck = self.loaded(checkpoint)
         ck.info.check_task(task)
-        robot = self.robot(self.task_info(task)["robot"])
+        robot = self.robot(self.task_info(task)["robot"], ck.info.robot_num_points)
         scfg = SteeringConfig(**st.config_kwargs(), seed=int(seed))
         return ck.policy(robot, {"steer": st.enabled, "steering": scfg.to_dict(), "seed": int(seed)})
 
@@ -219,7 +224,7 @@ class Backend:
         from defwam.rollout import RolloutConfig, run_rollout
 
         self._threads()
-        env = self._env(task)
+        env = self._env(task, self.loaded(checkpoint).info.robot_num_points)
         policy = self.make_policy(task, checkpoint, steering, seed)
         rec = run_rollout(env, policy, np.asarray(goal, dtype=np.float32), task=task,
                           cfg=RolloutConfig(max_steps=int(max_steps), patience=0), seed=int(seed),
@@ -249,6 +254,12 @@ class Backend:
         scene = np.asarray(state["scene_points"], dtype=np.float32)[None]
         robot = np.asarray(state["robot_points"], dtype=np.float32)[None]
         joints = np.asarray(state.get("joints", np.zeros(0)), dtype=np.float32)[None]
+        n_r = info.robot_num_points
+        if n_r is not None and robot.shape[1] != n_r and joints.shape[1]:  # the checkpoint observes other robot points
+            import torch
+
+            rm = self.robot(self.task_info(task)["robot"], n_r)
+            robot = rm.fk_points(torch.as_tensor(joints, dtype=torch.float32)).numpy().astype(np.float32)
         n = scene.shape[1]
         obs = Observation(robot_points=robot, scene_points=scene, visible=np.ones((1, n), bool),
                           obstacle_points=np.asarray(state.get("obstacle_points", np.zeros((0, 3))), np.float32).reshape(1, -1, 3),

@@ -244,12 +244,14 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     for m, maker, info in loaded:
         partial = m.partial if m.partial is not None else info.method == "defwam-partial"
 
-        def env_for(num_envs: int = 1, _p=partial):
-            key = (_p, int(num_envs))
+        def env_for(num_envs: int = 1, _p=partial, _n=info.robot_num_points):
+            key = (_p, int(num_envs), _n)
             if key not in envs:
                 kw = {"device": cfg.sim_device or cfg.device}
                 if _p:
                     kw["partial"] = True
+                if _n is not None:  # the robot points this checkpoint observes
+                    kw["robot_num_points"] = _n
                 envs[key] = make_env(cfg.task, num_envs=int(num_envs), **kw)
             return envs[key]
 
@@ -260,7 +262,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
             if _info.is_diffusion:
                 return _maker(robot, {**common, "execute_steps": _m.execute_steps or 8})
             st = SteeringConfig.from_dict({**SteeringConfig().to_dict(), **_m.steering, "seed": int(seed)})
-            return _maker(robot, {**common, "execute_steps": _m.execute_steps or 2, "steer": bool(_m.steer),
+            return _maker(robot, {**common, "execute_steps": _m.execute_steps or _info.execute_steps or 2, "steer": bool(_m.steer),
                                   "steering": st.to_dict()})
 
         ecfg = EvalConfig(task=cfg.task, trials=cfg.trials, seed=cfg.seed, data=str(cfg.data), val_fraction=vf,

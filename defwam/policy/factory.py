@@ -71,6 +71,11 @@ class CheckpointInfo:
     visible_only: trained on camera-visible points (partial views).
     num_scene_points, num_goal_points: the training data's point counts (None = all).
     val_fraction, split_seed: the training data's episode split (None when unknown).
+    robot_num_points: robot surface points the model observed in training (``observation.robot_num_points``,
+        else the training data's env config; None = unknown, the env default 256): envs and robots built for
+        this checkpoint use it.
+    execute_steps: plan steps executed per prediction it was tuned for (``policy.execute_steps``; None = the
+        method's default): a policy built without an explicit value uses it.
     raw: the whole config.json.
     """
 
@@ -91,6 +96,8 @@ class CheckpointInfo:
     num_goal_points: int | None = None
     val_fraction: float | None = None
     split_seed: int | None = None
+    robot_num_points: int | None = None
+    execute_steps: int | None = None
     raw: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
@@ -145,7 +152,11 @@ class CheckpointInfo:
             raise ValueError(f"{path}: unknown method {method!r} (known: {', '.join(METHODS)})")
         task = next((t for t in (raw.get("task"), dc.get("task"), _dict(dc.get("meta")).get("task")) if isinstance(t, str)), None)
         cv = raw.get("code_version")
-        return cls(path=Path(path), method=method, task=task, format=str(raw.get("format", "defwam-checkpoint")),
+        obs, pol = _dict(raw.get("observation")), _dict(raw.get("policy"))
+        env_cfg = _dict(_dict(dc.get("meta")).get("env_config"))
+        rnp = next((v for v in (_num(obs, "robot_num_points"), _num(dc, "robot_num_points"),
+                                _num(env_cfg, "robot_num_points")) if v is not None), None)
+        return cls(robot_num_points=rnp, execute_steps=_num(pol, "execute_steps"),path=Path(path), method=method, task=task, format=str(raw.get("format", "defwam-checkpoint")),
                    model_config=mc, train_config=tc, data_config=dc, step=_num(raw, "step"), best_val=_num(raw, "best_val", float),
                    val=_dict(raw.get("val")), eval=_dict(raw.get("eval")), code_version=cv if isinstance(cv, str) else None,
                    visible_only=visible, num_scene_points=_num(dc, "num_scene_points"), num_goal_points=_num(dc, "num_goal_points"),
@@ -286,6 +297,10 @@ class LoadedCheckpoint:
 
     def policy(self, robot, cfg=None, **overrides):
         info = self.info
+        n = getattr(robot, "num_points", None)
+        if info.robot_num_points is not None and n is not None and int(n) != info.robot_num_points:
+            raise ValueError(f"{info.label} checkpoint observes {info.robot_num_points} robot points, the robot given "
+                             f"has {n}: build the env / robot with robot_num_points={info.robot_num_points}")
         if info.is_diffusion:
             from defwam.baselines.policy import DiffusionPolicy, DiffusionPolicyConfig
 
@@ -301,6 +316,8 @@ class LoadedCheckpoint:
 
             keys = set(PolicyConfig.__dataclass_fields__)
             d = {k: v for k, v in {**_as_dict(cfg, "defwam"), **overrides}.items() if k in keys}
+            if d.get("execute_steps") is None and info.execute_steps is not None:
+                d["execute_steps"] = info.execute_steps
             d["device"] = str(self.device)
             for key in ("num_scene_points", "num_goal_points"):
                 if d.get(key) is None:

@@ -19,7 +19,7 @@ POLICY_FLAGS = ("execute_steps", "num_scene_points", "num_goal_points", "device"
 #: the command line's own defaults where they differ from ``PolicyConfig``'s (None: the method's, see ``build``)
 POLICY_CLI_DEFAULTS = dict(execute_steps=None)
 _POLICY_HELP = {
-    "execute_steps": "k plan steps executed per prediction (none: the method's; DefWAM 2, diffusion baselines 8)",
+    "execute_steps": "k plan steps executed per prediction (none: the checkpoint's, else the method's; DefWAM 2, diffusion baselines 8)",
     "num_scene_points": "model scene points (none: the checkpoint's data config)",
     "num_goal_points": "model goal points (none: the checkpoint's data config)",
     "device": "cpu | cuda | cuda:N (model, IK and simulator)",
@@ -117,6 +117,8 @@ def build(args, task: str):
         partial = True
     if partial:
         env_kw["partial"] = True
+    if info.robot_num_points is not None:  # the checkpoint says how many robot points it observes
+        env_kw["robot_num_points"] = info.robot_num_points
     envs: dict[int, object] = {}
 
     def env_for(num_envs: int = 1):
@@ -133,7 +135,7 @@ def build(args, task: str):
         if info.is_diffusion:
             return maker(robot, {**common, "execute_steps": args.execute_steps or 8})
         st = SteeringConfig.from_dict({**steering.to_dict(), "seed": int(seed)})
-        return maker(robot, {**common, "execute_steps": args.execute_steps or 2, "steer": bool(args.steer),
+        return maker(robot, {**common, "execute_steps": args.execute_steps or info.execute_steps or 2, "steer": bool(args.steer),
                              "steering": st.to_dict()})
 
     return env_for, make_policy, info
