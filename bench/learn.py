@@ -84,6 +84,7 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
                         huber_delta=args.huber_delta, global_context=args.global_context,
                         mode_loss_weight=args.mode_loss_weight, robot_relative_weight=args.robot_relative_weight,
                         coord_fourier=args.coord_fourier, contact_features=args.contact_features,
+                        change_features=args.change_features,
                         **({"backbone_overrides": json.loads(args.backbone)} if args.backbone else {}))
     cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch, lr=args.lr, warmup_steps=min(100, args.steps // 10),
                       val_every=0, ckpt_every=min(args.steps, 400), log_every=max(1, args.steps // 20), seed=args.seed,
@@ -273,6 +274,8 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
                     help="octave bands of Fourier features of the input coordinates (DefWAMConfig.coord_fourier)")
     ap.add_argument("--contact-features", action=argparse.BooleanOptionalAction, default=True,
                     help="nearest-point offsets robot<->scene and to the goal as input features (DefWAMConfig.contact_features)")
+    ap.add_argument("--change-features", action=argparse.BooleanOptionalAction, default=False,
+                    help="offsets to where the scene differs from the goal and where the goal lacks scene (DefWAMConfig.change_features)")
     ap.add_argument("--global-context", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--backbone", default=None, help="JSON of PTv3Config overrides, e.g. '{\"enc_channels\": [32, 64, 128]}'")
     ap.add_argument("--preset", default="tiny")

@@ -537,8 +537,10 @@ def _loss_trend(log_csv: Path, windows: int = 4) -> list[float]:
         losses = [float(r["loss"]) for r in csv.DictReader(f) if r.get("loss")]
     if not losses:
         return []
-    k = max(1, len(losses) // windows)
-    return [round(sum(losses[i:i + k]) / len(losses[i:i + k]), 3) for i in range(0, len(losses), k)][-windows:]
+    import statistics
+
+    k = max(1, len(losses) // windows)  # medians: single batches of play data differ by 3x
+    return [round(statistics.median(losses[i:i + k]), 3) for i in range(0, len(losses), k)][-windows:]
 
 
 def status(c: Campaign) -> dict:
@@ -573,7 +575,7 @@ def _print_status(s: dict) -> None:
     print(f"  samples {s['samples_seen']:,} / {s['target_samples']:,} ({100 * s['samples_seen'] / s['target_samples']:.1f} %), "
           f"step {s['step']}, {s['samples_per_s']} samples/s, ETA {dur(s['eta_s'])}")
     print("  compute: " + (", ".join(f"{k} {dur(v)}" for k, v in s["compute_s"].items()) or "none yet"))
-    print(f"  loss trend (means of the log's last quarters): {s['loss_trend']}")
+    print(f"  loss trend (medians of the log's quarters): {s['loss_trend']}")
     print(f"  committed state: {s['commit_bytes'] / 2**20:.1f} MB (cap {MAX_COMMIT_BYTES / 2**20:.0f} MB)")
     if s["evals"]:
         print(f"  {'samples':>9} {'held-out med':>13} {'grasp':>6} {'L2 cm (start -> end)':>21} {'train med':>10} {'presets':>8}")

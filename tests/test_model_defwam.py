@@ -82,10 +82,12 @@ def test_invalid_inputs_are_rejected():
         m(far)
 
 
-@pytest.mark.parametrize("velocity_feature,coord_fourier,contact", [(False, 0, False), (True, 0, False), (False, 4, False),
-                                                                   (False, 4, True)])
-def test_permuting_points_permutes_outputs(velocity_feature, coord_fourier, contact):
-    m = tiny_model(velocity_feature=velocity_feature, coord_fourier=coord_fourier, contact_features=contact)
+@pytest.mark.parametrize("velocity_feature,coord_fourier,contact,change", [(False, 0, False, False), (True, 0, False, False),
+                                                                          (False, 4, False, False), (False, 4, True, False),
+                                                                          (False, 4, True, True)])
+def test_permuting_points_permutes_outputs(velocity_feature, coord_fourier, contact, change):
+    m = tiny_model(velocity_feature=velocity_feature, coord_fourier=coord_fourier, contact_features=contact,
+                   change_features=change)
     b = collate(rope_samples(2, seed=3))
     pr, ps, pg = torch.randperm(24), torch.randperm(40), torch.randperm(40)
     bp = {"robot_hist": b["robot_hist"][:, :, pr], "scene_hist": b["scene_hist"][:, :, ps], "goal": b["goal"][:, pg]}
@@ -314,3 +316,33 @@ def test_contact_features_are_nearest_offsets_of_valid_points_and_checkpoint(tmp
     torch.testing.assert_close(m2.eval()(bt)[0], m(bt)[0])
     with pytest.raises(ValueError, match="contact_scale"):
         DefWAMConfig(preset="tiny", contact_scale=0.0)
+
+
+
+def test_change_features_point_at_what_differs_from_the_goal_and_where_it_must_go():
+    m = tiny_model(change_features=True)
+    n = 40
+    line = torch.stack([torch.linspace(0.3, 0.7, n), torch.zeros(n), torch.full((n,), 0.01)], dim=1)
+    goal = line.clone()
+    goal[:5, 1] += 0.12  # the first five beads are to be dragged 12 cm sideways
+    robot = torch.tensor([[0.5, 0.2, 0.25]]).expand(24, 3)
+    pts = torch.cat([robot, line, goal])[None]
+    feat = m._change(pts, torch.stack([line, line])[None], goal[None], torch.ones(1, n, dtype=torch.bool),
+                     torch.ones(1, n, dtype=torch.bool))
+    s = m.cfg.change_scale
+
+    def unsquash(o):  # o = v / sqrt(s^2 + |v|^2)  ->  v
+        return o * s / torch.sqrt((1 - (o * o).sum(-1, keepdim=True)).clamp(min=1e-12))
+
+    c_s = unsquash(feat[0, 0, :3]) + robot[0]
+    c_g = unsquash(feat[0, 0, 3:]) + robot[0]
+    # what has to move: inside the dragged segment (weighted toward its far end, whose nearest goal point is farthest)
+    assert 0.299 <= float(c_s[0]) <= float(line[4, 0]) + 1e-3 and abs(float(c_s[1])) < 1e-3, c_s
+    # where to: among the segment's goal positions, 12 cm to the side
+    assert 0.299 <= float(c_g[0]) <= float(goal[4, 0]) + 1e-3 and abs(float(c_g[1]) - 0.12) < 1e-3, c_g
+    # the robot's offsets point there (not at the rope's middle, which is what a plain centroid would say)
+    assert float(c_s[0]) < 0.35 and float(line[:, 0].mean()) == pytest.approx(0.5)
+    same = m._change(pts, torch.stack([goal, goal])[None], goal[None], torch.ones(1, n, dtype=torch.bool),
+                     torch.ones(1, n, dtype=torch.bool))
+    assert torch.isfinite(same).all()  # scene == goal: plain centroids, no division by zero
+    assert m.cfg.backbone().in_channels == tiny_model().cfg.backbone().in_channels + 6

@@ -171,6 +171,15 @@ class DefWAMConfig(Config):
             backbone on a 1 cm grid otherwise has to infer from two absolute coordinates. Permutation
             invariant; not in the paper. Off by default.
         contact_scale: s of ``contact_features``, metres.
+        change_features: add 6 input channels per token: the squashed offsets (scale ``change_scale``) from the
+            token to (a) the centroid of the current scene points weighted by their squared distance to the
+            goal cloud (where the scene differs from the goal: what has to be moved) and (b) the centroid of
+            the goal points weighted by their squared distance to the current scene (where it has to go).
+            Correspondence-free and permutation invariant. Without it the only path from "which bead differs
+            from the goal" to the gripper's tokens, ~20 cm away, is the backbone's local patches and the
+            pooled context; at 160 episodes the model did not learn where to go from rest (direction cosine
+            0.54 at t = 0 against 0.9 mid-episode, RESULTS.md). Not in the paper. Off by default.
+        change_scale: s of ``change_features``, metres.
         step_scaled_flow: measure the flow at step h in units of ``flow_scale * h / H`` instead of
             ``flow_scale`` (output and loss), so the first steps' centimetres count as much as the last
             steps' decimetres (the Huber delta then scales with h too).
@@ -204,6 +213,8 @@ class DefWAMConfig(Config):
     coord_fourier_max_wavelength: float = 0.64
     contact_features: bool = False
     contact_scale: float = 0.05
+    change_features: bool = False
+    change_scale: float = 0.1
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -213,7 +224,7 @@ class DefWAMConfig(Config):
         if not isinstance(self.coord_fourier, int) or not 0 <= self.coord_fourier <= 16:
             raise ValueError(f"coord_fourier must be an int in [0, 16], got {self.coord_fourier!r}")
         for name in ("grid_size", "coord_scale", "flow_scale", "huber_delta", "coord_fourier_max_wavelength",
-                     "contact_scale"):
+                     "contact_scale", "change_scale"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -244,7 +255,7 @@ class DefWAMConfig(Config):
     def backbone(self) -> PTv3Config:
         """The PTv3 configuration this model uses."""
         over = dict(in_channels=3 + 3 * int(self.use_color) + 3 * int(self.velocity_feature) + 6 * self.coord_fourier
-                    + 6 * int(self.contact_features),
+                    + 6 * int(self.contact_features) + 6 * int(self.change_features),
                     serialization_depth=self.serialization_depth,
                     shuffle_orders=self.shuffle_orders)
         if self.drop_path is not None:

@@ -187,6 +187,21 @@ class DefWAM(nn.Module):
         s = float(self.cfg.contact_scale)
         return torch.cat([torch.cat([squash_offsets(p, s), squash_offsets(q, s)], dim=2) for p, q in near], dim=1)
 
+    def _change(self, pts, sh, goal, sv, gv) -> torch.Tensor:
+        """(B, T, 6) ``change_features`` of every token ``pts`` (B, T, 3) (see the config)."""
+        cur = sh[:, 1]
+        d_s = nearest_offsets(cur, goal, gv).square().sum(dim=2) * sv  # (B, N_s) squared distance to the goal cloud
+        d_g = nearest_offsets(goal, cur, sv).square().sum(dim=2) * gv  # (B, N_g) squared distance to the scene
+        eps = 1e-8
+
+        def centroid(p, w, valid):
+            w = w + eps * valid  # scene == goal: the plain centroid
+            return (p * w[..., None]).sum(dim=1) / w.sum(dim=1, keepdim=True).clamp(min=eps)
+
+        c_s, c_g = centroid(cur, d_s, sv.float()), centroid(goal, d_g, gv.float())  # (B, 3)
+        s = float(self.cfg.change_scale)
+        return torch.cat([squash_offsets(c_s[:, None] - pts, s), squash_offsets(c_g[:, None] - pts, s)], dim=2)
+
     def forward_modes(self, batch: dict) -> dict:
         """Every hypothesis: ``robot_flow`` (B, K, H, N_r, 3), ``scene_flow`` (B, K, H, N_s, 3) metres and
         ``mode_logits`` (B, K) (None for the ``regression`` head, K = 1). Inputs as :meth:`forward`."""
@@ -223,6 +238,8 @@ class DefWAM(nn.Module):
             feat = torch.cat([feat, vel], dim=1)
         if self.cfg.contact_features:
             feat = torch.cat([feat, self._contact(rh, sh, goal, sv, gv).reshape(-1, 6)[flat]], dim=1)
+        if self.cfg.change_features:
+            feat = torch.cat([feat, self._change(pts, sh, goal, sv, gv).reshape(-1, 6)[flat]], dim=1)
         if self.cfg.coord_fourier:
             feat = torch.cat([feat, fourier_features(coord, self.cfg.coord_fourier, self.cfg.coord_fourier_max_wavelength)], dim=1)
         extra = self.type_embedding(tok_type) + self.frame_embedding(tok_frame)
