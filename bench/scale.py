@@ -16,6 +16,8 @@ of ``bench/learn.py`` (every recipe flag of that bench is accepted here too) for
 - ``train_final_over_init_median``: the same on the first ``--train-pairs`` training episodes. Target <= 0.5.
 - ``goal_swap_sensitivity``: on held-out samples, how much the predicted robot motion changes when the goal is
   swapped for another episode's (``bench/learn.py``). Target >= 0.5.
+- ``heldout_rest_direction_cos`` / ``train_rest_direction_cos``: open loop at each episode's start (history
+  [P_0, P_0]): cosine between the predicted and recorded robot motion at step H (does it know where to go?).
 - per pair: the ratio, initial / final L2 and the failure class (``no_grasp``, ``held`` to the end, ``released``).
 
 Prints a table and, as the last line, one JSON object (``samples_seen``, ``train_s``, per-pair values, settings).
@@ -69,6 +71,9 @@ def evaluate(model, tr: Path, ho: Path, args) -> dict:
     held = learn.closed_loop(model, ho, args)
     own = learn.closed_loop(model, tr, args, limit=args.train_pairs)
     pr = learn.probes(model, ho, args)
+    from defwam.campaign import rest_direction
+
+    rest_h, rest_t = rest_direction(model, ho, args.horizon), rest_direction(model, tr, args.horizon, limit=64)
     classes = {c: held["failure_class"].count(c) for c in ("no_grasp", "held", "released")}
     return {"heldout_final_over_init_median": held["final_over_init_median"],
             "heldout_grasp_rate": held["grasp_success_rate"],
@@ -79,6 +84,8 @@ def evaluate(model, tr: Path, ho: Path, args) -> dict:
             "train_final_over_init_median": own["final_over_init_median"],
             "train_grasp_rate": own["grasp_success_rate"],
             "train_share_le_0_5": float(np.mean(np.asarray(own["final_over_init"]) <= 0.5)),
+            "heldout_rest_direction_cos": rest_h["cos_median"], "train_rest_direction_cos": rest_t["cos_median"],
+            "heldout_rest_err_cm": rest_h["err_cm_median"],
             **pr, "heldout_pairs": _pairs(held), "train_pairs": _pairs(own),
             "rollout_s": round(held["rollout_s"] + own["rollout_s"], 1)}
 

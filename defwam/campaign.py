@@ -7,6 +7,7 @@ sessions, machines and devices.
     defwam campaign resume rope-scale          # on this or a fresh machine (data regenerated from its seeds)
     defwam campaign resume rope-scale --device cuda --batch 256 --minutes 25 --foreground --no-eval   # a GPU lease
     defwam campaign eval rope-scale            # evaluate the current state now (closed loop, held-out pairs)
+    defwam campaign ship rope-scale            # replace static/checkpoints/rope only if it beats it on held-out pairs
 
 Layout. ``campaigns/NAME/`` is the part committed to the repository (size-capped, ``MAX_COMMIT_BYTES``):
 ``campaign.json`` (the :class:`CampaignConfig`: task, data seeds, recipe, target), ``state/`` (the latest
@@ -475,6 +476,30 @@ def _pair_summary(recs) -> dict:
             "mean_final_cm": float(np.mean([q["final_cm"] for q in rows])), "pairs": rows}
 
 
+def rest_direction(model, data, horizon: int, limit: int | None = None) -> dict:
+    """Open-loop probe of the decision made at rest: on each episode's t = 0 sample (history [P_0, P_0], the
+    final frame as goal), the cosine between the predicted and the recorded mean robot displacement at step H
+    and the error of that displacement. Low cosine = the model does not know where to go from the goal alone
+    (mid-episode the velocity in the history gives the direction away)."""
+    import numpy as np
+    import torch
+
+    from defwam.data import PlayDataset
+
+    ds = PlayDataset(data, "all", horizon=horizon, seed=0, goal_final_prob=1.0, rest_start=True, history_dropout=0.0)
+    idx = [i for i, (_, t) in enumerate(ds.index) if t == 0][:limit]
+    cos, err = [], []
+    with torch.no_grad():
+        for a in range(0, len(idx), 16):
+            b = [ds[i] for i in idx[a:a + 16]]
+            f, _ = model.predict(torch.stack([x["robot_hist"] for x in b]), torch.stack([x["scene_hist"] for x in b]),
+                                 torch.stack([x["goal"] for x in b]))
+            pr, gt = f[:, -1].mean(dim=1).cpu(), torch.stack([x["robot_flow"][-1].mean(dim=0) for x in b])
+            cos += torch.nn.functional.cosine_similarity(pr, gt, dim=1).tolist()
+            err += (pr - gt).norm(dim=1).tolist()
+    return {"cos_median": float(np.median(cos)), "err_cm_median": float(100 * np.median(err)), "samples": len(idx)}
+
+
 def preset_rollouts(model, cfg: CampaignConfig, starts: int = 2) -> dict:
     """Closed loop toward each goal preset of the task from ``starts`` random starts (env seeds 0..starts-1)."""
     import numpy as np
@@ -517,6 +542,9 @@ def evaluate_checkpoint(c: Campaign, ckpt, samples: int) -> dict:
     row = {"samples": int(samples), "step": int(info.get("step", 0)), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     held = closed_loop_pairs(model, packs["heldout"], cfg)
     row["heldout"] = held
+    h = model.cfg.horizon
+    row["rest_direction"] = {"heldout": rest_direction(model, packs["heldout"], h),
+                             "train": rest_direction(model, packs["train"], h, limit=64)}
     if cfg.eval_train_pairs:
         row["train"] = closed_loop_pairs(model, packs["train"], cfg, limit=cfg.eval_train_pairs)
     if cfg.eval_presets:
@@ -525,6 +553,81 @@ def evaluate_checkpoint(c: Campaign, ckpt, samples: int) -> dict:
     with open(c.evals_path, "a") as f:
         f.write(json.dumps(row) + "\n")
     return row
+
+
+# ---------------------------------------------------------------------- shipping
+def _better(new: dict, old: dict) -> bool:
+    """Held-out closed loop: a lower median final / initial L2, or the same median and a lower mean final L2."""
+    if abs(new["median"] - old["median"]) > 1e-6:
+        return new["median"] < old["median"]
+    return new["mean_final_cm"] < old["mean_final_cm"] - 1e-6
+
+
+def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = False, log=print) -> dict:
+    """Replace the shipped checkpoint of the campaign's task (``static/checkpoints/TASK``) with the campaign's
+    current state, only when its held-out closed loop beats the shipped one's on the same pairs (``force``:
+    regardless). The shipped ``config.json`` carries what it observes (``observation``), how it acts
+    (``policy``), its evaluation (``eval``) and where it came from (``campaign``). Returns the comparison."""
+    from defwam.io import publish_dir, to_jsonable
+    from defwam.model import load_checkpoint
+    from defwam.policy.factory import CheckpointInfo
+
+    cfg = c.config()
+    target = Path(target) if target is not None else c.root / "static" / "checkpoints" / cfg.task
+    state = c.state / "checkpoint_last"
+    if not (state / "config.json").is_file():
+        raise FileNotFoundError(f"campaign {c.name}: no state to ship")
+    step = int(json.loads((state / "config.json").read_text())["step"])
+    samples = int(c.progress()["samples_seen"])
+    ev = next((e for e in reversed(c.evals()) if e.get("step") == step), None)
+    if ev is None:
+        log(f"campaign {c.name}: evaluating the current state ({samples} samples) first")
+        ev = evaluate_checkpoint(c, state, samples)
+    packs = ensure_data(c, cfg)
+    old = None
+    if (target / "config.json").is_file():
+        oi = CheckpointInfo.load(target)
+        om, _ = load_checkpoint(target, device="cpu")
+        ocfg = CampaignConfig.from_dict({**cfg.to_dict(), "robot_points": oi.robot_num_points or 256,
+                                         "execute_steps": oi.execute_steps or 2})
+        old = closed_loop_pairs(om.eval(), packs["heldout"], ocfg)
+    new = ev["heldout"]
+    better = old is None or _better(new, old)
+    out = {"campaign": c.name, "samples": samples, "new": {k: new[k] for k in ("median", "grasp_rate", "mean_init_cm", "mean_final_cm")},
+           "old": None if old is None else {k: old[k] for k in ("median", "grasp_rate", "mean_init_cm", "mean_final_cm")},
+           "better": bool(better), "shipped": False, "target": str(target)}
+    if not (better or force):
+        log(f"campaign {c.name}: not shipped: held-out median {new['median']:.3f} (mean final {new['mean_final_cm']:.2f} cm) "
+            f"does not beat the shipped {old['median']:.3f} ({old['mean_final_cm']:.2f} cm)")
+        return out
+    info = json.loads((state / "config.json").read_text())
+    p = c.progress()
+    info["observation"] = {"robot_num_points": cfg.robot_points}
+    info["policy"] = {"execute_steps": cfg.execute_steps}
+    info["task"] = cfg.task
+    info["eval"] = to_jsonable({
+        "protocol": f"closed loop on {len(new['pairs'])} held-out play pairs (seeds {cfg.data_seed + 10_000}+, "
+                    f"{cfg.episode_steps}-step episodes), exact starts, final frame as goal",
+        "heldout_final_over_init_median": new["median"], "heldout_grasp_rate": new["grasp_rate"],
+        "heldout_mean_init_l2_cm": new["mean_init_cm"], "heldout_mean_final_l2_cm": new["mean_final_cm"],
+        **({"train_final_over_init_median": ev["train"]["median"]} if "train" in ev else {}),
+        **({"presets_final_over_init_median": ev["presets"]["median"],
+            "presets": ev["presets"].get("per_preset")} if "presets" in ev else {}),
+        "previous_heldout_final_over_init_median": None if old is None else old["median"],
+        "samples_seen": samples, "compute_s": p.get("compute_s", {}), "evaluated_at": ev.get("at")})
+    info["campaign"] = {"name": c.name, "samples_seen": samples, "segments": p.get("segments", [])}
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    shutil.copy2(state / "model.safetensors", tmp / "model.safetensors")
+    (tmp / "config.json").write_text(json.dumps(info, indent=2))
+    load_checkpoint(tmp, device="cpu")  # it loads before it replaces anything
+    publish_dir(tmp, target)
+    out["shipped"] = True
+    log(f"campaign {c.name}: shipped to {target}: held-out median {new['median']:.3f} (was "
+        f"{'none' if old is None else format(old['median'], '.3f')}), mean final L2 {new['mean_final_cm']:.2f} cm")
+    return out
 
 
 # ---------------------------------------------------------------------- status
@@ -562,6 +665,7 @@ def status(c: Campaign) -> dict:
                  "heldout_grasp_rate": round(e["heldout"]["grasp_rate"], 3),
                  "heldout_l2_cm": [round(e["heldout"]["mean_init_cm"], 2), round(e["heldout"]["mean_final_cm"], 2)],
                  **({"train_median": round(e["train"]["median"], 3)} if "train" in e else {}),
+                 **({"rest_cos_heldout": round(e["rest_direction"]["heldout"]["cos_median"], 2)} if "rest_direction" in e else {}),
                  **({"presets_median": round(e["presets"]["median"], 3)} if "presets" in e else {})}
                 for e in c.evals()][-8:],
             "commit_bytes": c.commit_bytes()}
@@ -578,11 +682,12 @@ def _print_status(s: dict) -> None:
     print(f"  loss trend (medians of the log's quarters): {s['loss_trend']}")
     print(f"  committed state: {s['commit_bytes'] / 2**20:.1f} MB (cap {MAX_COMMIT_BYTES / 2**20:.0f} MB)")
     if s["evals"]:
-        print(f"  {'samples':>9} {'held-out med':>13} {'grasp':>6} {'L2 cm (start -> end)':>21} {'train med':>10} {'presets':>8}")
+        print(f"  {'samples':>9} {'held-out med':>13} {'grasp':>6} {'L2 cm (start -> end)':>21} {'train med':>10} {'presets':>8}"
+              f" {'rest cos':>9}")
         for e in s["evals"]:
             print(f"  {e['samples']:>9} {e['heldout_median']:>13.3f} {e['heldout_grasp_rate']:>6.2f} "
                   f"{e['heldout_l2_cm'][0]:>10.2f} -> {e['heldout_l2_cm'][1]:<7.2f} {e.get('train_median', float('nan')):>10.3f} "
-                  f"{e.get('presets_median', float('nan')):>8.3f}")
+                  f"{e.get('presets_median', float('nan')):>8.3f} {e.get('rest_cos_heldout', float('nan')):>9.2f}")
     else:
         print("  no evaluations yet")
 
@@ -624,6 +729,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rs.add_argument("--minutes", type=float, default=None, help="stop after this many minutes")
     rs.add_argument("--foreground", action="store_true", help="run in this process (a GPU lease, a test)")
     rs.add_argument("--no-eval", action="store_true", help="no evaluation processes (a machine without the simulator)")
+    sh = sub.add_parser("ship", help="replace static/checkpoints/TASK when the campaign's held-out closed loop beats it")
+    sh.add_argument("name")
+    sh.add_argument("--to", default=None, help="checkpoint directory to replace (default static/checkpoints/TASK)")
+    sh.add_argument("--force", action="store_true", help="ship even when it does not beat the shipped one")
     sub.add_parser("list", help="every campaign and its status")
     for name in ("_work", "_eval"):  # internal: the detached worker and evaluation processes
         q = sub.add_parser(name)
@@ -699,6 +808,10 @@ def run(args: argparse.Namespace) -> int:
         row = evaluate_checkpoint(c, ck, c.progress()["samples_seen"])
         print(json.dumps({k: (v["median"] if isinstance(v, dict) and "median" in v else v) for k, v in row.items()}))
         return 0
+    if act == "ship":
+        out = ship(c, args.to, force=args.force)
+        print(json.dumps(out))
+        return 0 if out["shipped"] else 1
     if act == "resume":
         if _alive(c.progress().get("pid")):
             raise ValueError(f"campaign {c.name} is running (pid {c.progress()['pid']})")

@@ -113,3 +113,29 @@ def test_committed_campaigns_fit_the_size_cap():
             c = Campaign(d.name, ROOT)
             assert c.commit_bytes() <= MAX_COMMIT_BYTES, (d.name, c.commit_bytes())
             assert not (d / "state" / "checkpoint_best").exists()  # old / extra states are not kept
+
+
+def test_ship_replaces_the_shipped_checkpoint_only_when_it_beats_it(tmp_path):
+    from defwam.campaign import ship
+    from defwam.model import DefWAM, DefWAMConfig, save_checkpoint
+    from defwam.policy.factory import CheckpointInfo
+
+    c = make(tmp_path, "s", target_samples=24, eval_every_samples=24)
+    work(c, evaluate=False, log=lambda *_: None)
+    target = tmp_path / "static" / "checkpoints" / "rope"
+    out = ship(c, log=lambda *_: None)  # nothing shipped yet: ships
+    assert out["shipped"] and out["old"] is None
+    info = CheckpointInfo.load(target)
+    assert info.robot_num_points == 96 and info.execute_steps == 3 and info.task == "rope"
+    assert info.eval["samples_seen"] == 24 and info.raw["campaign"]["name"] == "s"
+    assert not (target / "optimizer.safetensors").exists()
+    before = (target / "model.safetensors").read_bytes()
+    # the same state again does not beat itself: refused, the shipped checkpoint is untouched
+    out = ship(c, log=lambda *_: None)
+    assert not out["better"] and not out["shipped"] and (target / "model.safetensors").read_bytes() == before
+    assert ship(c, force=True, log=lambda *_: None)["shipped"]
+    # a shipped checkpoint observing the env default (256 robot points) is evaluated with its own points
+    torch.manual_seed(0)
+    save_checkpoint(target, DefWAM(DefWAMConfig(preset="tiny", horizon=4)), extra={"data_config": {"task": "rope"}})
+    out = ship(c, log=lambda *_: None)
+    assert out["old"] is not None and out["shipped"] == out["better"]
