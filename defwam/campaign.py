@@ -77,6 +77,9 @@ class CampaignConfig(Config):
         eval_presets: also roll out toward the task's goal presets (two starts each).
         execute_steps: plan steps executed per prediction in evaluation (recorded in the checkpoint).
         rollout_steps: control steps per evaluation rollout.
+        ema_decay: EMA of the weights (TrainConfig.ema_decay; 0 = none); evaluated and shipped when kept.
+        commit_cap_mb: the most the committed state may take (MB); above it the committed copy drops the
+            optimizer state (a resume from it restarts AdamW's moments) and then stores the weights as fp16.
     """
 
     name: str = "campaign"
@@ -101,6 +104,8 @@ class CampaignConfig(Config):
     eval_presets: bool = True
     execute_steps: int = 3
     rollout_steps: int = 60
+    ema_decay: float = 0.0
+    commit_cap_mb: float = MAX_COMMIT_BYTES / 2**20
 
     def __post_init__(self):
         import re
@@ -120,6 +125,8 @@ class CampaignConfig(Config):
             raise ValueError(f"lr must be > 0, got {self.lr!r}")
         if not 0 <= self.min_lr_ratio <= 1:
             raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+        if not 0 < self.commit_cap_mb <= MAX_COMMIT_BYTES / 2**20:
+            raise ValueError(f"commit_cap_mb must be in (0, {MAX_COMMIT_BYTES / 2**20:g}], got {self.commit_cap_mb!r}")
         if not self.slice_minutes > 0:
             raise ValueError(f"slice_minutes must be > 0, got {self.slice_minutes!r}")
         if not isinstance(self.model, dict) or not isinstance(self.samples, dict):
@@ -159,7 +166,7 @@ class CampaignConfig(Config):
                            warmup_steps=max(1, round(self.warmup_steps * self.batch_size / b)),
                            min_lr_ratio=self.min_lr_ratio, val_every=0, ckpt_every=0, log_every=50, seed=self.seed,
                            augment=self.augment, tensorboard=False, progress=False, device=device,
-                           amp=device.startswith("cuda"))
+                           amp=device.startswith("cuda"), ema_decay=self.ema_decay)
 
 
 # ---------------------------------------------------------------------- paths
@@ -268,20 +275,47 @@ def _alive(pid) -> bool:
         return True
 
 
-def _sync_state(c: Campaign) -> None:
-    """Copy the live training state (checkpoint_last + log.csv) to ``campaigns/NAME/state`` atomically."""
+def _dir_bytes(d: Path) -> int:
+    return sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+
+
+def _sync_state(c: Campaign, cap_bytes: int | None = None) -> dict:
+    """Copy the live training state (checkpoint_last, checkpoint_ema when kept, log.csv) to
+    ``campaigns/NAME/state`` atomically, within ``cap_bytes`` (the whole committed campaign): over it, the copy
+    drops the optimizer state, then stores weights as fp16. Returns {"optimizer": bool, "dtype": str}."""
     from defwam.io import publish_dir
 
     src = c.run_dir / "checkpoint_last"
+    kept = {"optimizer": True, "dtype": "float32"}
     if not (src / "config.json").is_file():
-        return
+        return kept
+    cap = MAX_COMMIT_BYTES if cap_bytes is None else int(cap_bytes)
     tmp = c.dir / f".state.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     shutil.copytree(src, tmp / "checkpoint_last")
+    if (c.run_dir / "checkpoint_ema" / "config.json").is_file():
+        shutil.copytree(c.run_dir / "checkpoint_ema", tmp / "checkpoint_ema")
     if (c.run_dir / "log.csv").is_file():
         shutil.copy2(c.run_dir / "log.csv", tmp / "log.csv")
+    others = sum((c.dir / n).stat().st_size for n in COMMITTED[:-1] if (c.dir / n).is_file())
+    if others + _dir_bytes(tmp) > cap:  # 1. no optimizer state
+        for f in (tmp / "checkpoint_last").glob("optimizer*"):
+            f.unlink()
+        kept["optimizer"] = False
+    if others + _dir_bytes(tmp) > cap:  # 2. fp16 weights (loading casts them back to the model's fp32)
+        from safetensors.torch import load_file, save_file
+
+        for d in (tmp / "checkpoint_last", tmp / "checkpoint_ema"):
+            if (d / "model.safetensors").is_file():
+                w = load_file(str(d / "model.safetensors"))
+                save_file({k: v.half() if v.is_floating_point() else v for k, v in w.items()}, str(d / "model.safetensors"))
+        kept["dtype"] = "float16"
+    if others + _dir_bytes(tmp) > cap:
+        shutil.rmtree(tmp)
+        raise ValueError(f"campaign {c.name}: the state does not fit {cap} bytes even without optimizer state in fp16")
     publish_dir(tmp, c.state)
+    return kept
 
 
 def _restore_state(c: Campaign) -> None:
@@ -298,6 +332,8 @@ def _restore_state(c: Campaign) -> None:
             shutil.rmtree(c.run_dir)
         c.run_dir.mkdir(parents=True)
         shutil.copytree(committed, live)
+        if (c.state / "checkpoint_ema" / "config.json").is_file():
+            shutil.copytree(c.state / "checkpoint_ema", c.run_dir / "checkpoint_ema")
         if (c.state / "log.csv").is_file():
             shutil.copy2(c.state / "log.csv", c.run_dir / "log.csv")
 
@@ -395,8 +431,9 @@ def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, min
             dt = time.monotonic() - t0
             step1 = int(read_info(live)["step"])
             samples = _samples_at(segs, step1)
-            _sync_state(c)
+            kept = _sync_state(c, int(cfg.commit_cap_mb * 2**20))
             p = c.progress()
+            p["committed_state"] = kept
             last_rate = (step1 - step0) * batch / max(dt, 1e-9)
             p.update(samples_seen=samples, step=step1, heartbeat=time.time(), samples_per_s=round(last_rate, 2),
                      segments=segs)
@@ -417,12 +454,19 @@ def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, min
     return p
 
 
+def deployed(d: Path) -> Path:
+    """The weights a training directory ``d`` deploys: ``checkpoint_ema`` when it keeps an EMA, else
+    ``checkpoint_last`` (what campaigns evaluate and ship)."""
+    ema = d / "checkpoint_ema"
+    return ema if (ema / "config.json").is_file() else d / "checkpoint_last"
+
+
 def spawn_eval(c: Campaign, samples: int) -> subprocess.Popen:
     """Evaluate the state at ``samples`` in a detached ``nice 19`` process on a copy of the checkpoint."""
     snap = c.data / "evals" / f"ckpt_{samples}"
     if snap.exists():
         shutil.rmtree(snap)
-    shutil.copytree(c.run_dir / "checkpoint_last", snap, ignore=shutil.ignore_patterns("optimizer*", "rng*"))
+    shutil.copytree(deployed(c.run_dir), snap, ignore=shutil.ignore_patterns("optimizer*", "rng*"))
     p = c.progress()
     p.setdefault("evaluated_marks", []).append(samples)
     c.write_progress(p)
@@ -574,7 +618,7 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
 
     cfg = c.config()
     target = Path(target) if target is not None else c.root / "static" / "checkpoints" / cfg.task
-    state = c.state / "checkpoint_last"
+    state = deployed(c.state)
     if not (state / "config.json").is_file():
         raise FileNotFoundError(f"campaign {c.name}: no state to ship")
     step = int(json.loads((state / "config.json").read_text())["step"])
@@ -802,7 +846,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"campaign {c.name}: {c.progress().get('status')} at {c.progress()['samples_seen']:,} samples")
         return 0
     if act == "eval":
-        ck = c.state / "checkpoint_last"
+        ck = deployed(c.state)
         if not (ck / "config.json").is_file():
             raise FileNotFoundError(f"campaign {c.name}: no state to evaluate yet")
         row = evaluate_checkpoint(c, ck, c.progress()["samples_seen"])

@@ -139,3 +139,20 @@ def test_ship_replaces_the_shipped_checkpoint_only_when_it_beats_it(tmp_path):
     save_checkpoint(target, DefWAM(DefWAMConfig(preset="tiny", horizon=4)), extra={"data_config": {"task": "rope"}})
     out = ship(c, log=lambda *_: None)
     assert out["old"] is not None and out["shipped"] == out["better"]
+
+
+def test_state_over_the_cap_drops_optimizer_then_fp16_and_a_fresh_machine_resumes_it(tmp_path):
+    import shutil
+
+    c = make(tmp_path, "cap", commit_cap_mb=1.5, ema_decay=0.9)
+    p = work(c, evaluate=False, max_slices=1, log=lambda *_: None)
+    assert p["committed_state"] == {"optimizer": False, "dtype": "float16"}
+    assert c.commit_bytes() <= 1.5 * 2**20 and not list((c.state / "checkpoint_last").glob("optimizer*"))
+    w = load_file(str(c.state / "checkpoint_ema" / "model.safetensors"))
+    assert all(v.dtype == torch.float16 for v in w.values() if v.is_floating_point())
+    shutil.rmtree(c.data / "run")  # a fresh machine: only the committed campaign (and the play data) is there
+    p = work(c, evaluate=False, log=lambda *_: None)
+    assert p["status"] == "finished" and p["samples_seen"] == 48
+    from defwam.campaign import deployed
+
+    assert deployed(c.state).name == "checkpoint_ema"
