@@ -230,13 +230,15 @@ class Campaign:
 
 
 # ---------------------------------------------------------------------- data
-def ensure_data(c: Campaign, cfg: CampaignConfig, progress=print) -> dict:
+def ensure_data(c: Campaign, cfg: CampaignConfig, progress=print, splits=("train", "heldout")) -> dict:
     """Play data for training and evaluation, made when missing (resumable: finished episodes are kept) and
     packed into one file per split. Where only the packs exist (a GPU machine without the simulator), they are
     used as they are."""
     out = {}
     for split, n, seed, pack in (("train", cfg.train_episodes, cfg.data_seed, c.train_pack),
                                  ("heldout", cfg.heldout_episodes, cfg.data_seed + 10_000, c.heldout_pack)):
+        if split not in splits:
+            continue
         d = c.data / split
         if pack.is_file() and not d.is_dir():
             from defwam.data import storage
@@ -261,8 +263,11 @@ def ensure_data(c: Campaign, cfg: CampaignConfig, progress=print) -> dict:
 
 
 # ---------------------------------------------------------------------- worker
-def _alive(pid) -> bool:
-    if not pid:
+def _alive(pid, host: str | None = None) -> bool:
+    """The worker ``pid`` runs (on this machine: a pid recorded on another ``host`` is not ours to judge)."""
+    import socket
+
+    if not pid or (host is not None and host != socket.gethostname()):
         return False
     try:
         os.kill(int(pid), 0)
@@ -372,7 +377,7 @@ def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, min
     cfg = c.config()
     if device == "cpu":
         torch.set_num_threads(1)
-    packs = ensure_data(c, cfg, progress=log)
+    packs = ensure_data(c, cfg, progress=log, splits=("train", "heldout") if evaluate else ("train",))
     ds = PlayDataset(packs["train"], "all", horizon=cfg.model_config().horizon, seed=cfg.seed, **cfg.dataset_kwargs())
     stop = {"flag": False}
 
@@ -693,7 +698,7 @@ def _loss_trend(log_csv: Path, windows: int = 4) -> list[float]:
 def status(c: Campaign) -> dict:
     cfg = c.config()
     p = c.progress()
-    alive = _alive(p.get("pid"))
+    alive = _alive(p.get("pid"), p.get("host"))
     rate = p.get("samples_per_s") or 0
     left = max(0, cfg.target_samples - int(p["samples_seen"]))
     state = p.get("status", "new")
@@ -837,7 +842,7 @@ def run(args: argparse.Namespace) -> int:
         p = c.progress()
         c.data.mkdir(parents=True, exist_ok=True)
         c.stop_path.touch()
-        if _alive(p.get("pid")):
+        if _alive(p.get("pid"), p.get("host")):
             os.kill(int(p["pid"]), signal.SIGTERM)
             for _ in range(600):
                 if not _alive(p["pid"]):
@@ -857,7 +862,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(out))
         return 0 if out["shipped"] else 1
     if act == "resume":
-        if _alive(c.progress().get("pid")):
+        if _alive(c.progress().get("pid"), c.progress().get("host")):
             raise ValueError(f"campaign {c.name} is running (pid {c.progress()['pid']})")
         if args.foreground:
             work(c, device=args.device, batch_size=args.batch, minutes=args.minutes, evaluate=not args.no_eval)
