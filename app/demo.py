@@ -30,16 +30,40 @@ DEMOS = [
     {
         "id": "demo-rope", "task": "rope", "seed": 3, "goal_preset": "U",
         "name": "Rope: drag the rope into a U",
-        "notes": "Goal-conditioned rope manipulation: grasp, drag, release toward a U-shaped goal.",
+        "notes": "Goal: the rope in a U. The task needs grasp, drag and release, chosen from the goal alone.",
         "rollouts": [{"steering": {"enabled": False}}],
     },
     {
         "id": "demo-granular", "task": "granular", "seed": 0, "goal_preset": "ring",
         "name": "Sand: push the sand into a ring",
-        "notes": "Granular shaping with the paddle toward a ring-shaped goal.",
+        "notes": "Goal: the sand pushed into a ring with the paddle.",
         "rollouts": [{"steering": {"enabled": False}}],
     },
 ]
+
+
+def model_statement(info) -> str:
+    """What the checkpoint behind a demo does and does not do, from its shipped evaluation numbers
+    (``config.json``'s ``eval``, written by ``defwam campaign ship``); plain about an unevaluated model."""
+    ev = getattr(info, "eval", None) or {}
+    preset = (getattr(info, "model_config", None) or {}).get("preset", "?")
+    med = ev.get("heldout_final_over_init_median")
+    if med is None:
+        return (f"Model: {preset} DefWAM without a closed-loop evaluation on held-out pairs; expect it not to do the "
+                f"task yet (RESULTS.md).")
+    samples = ev.get("samples_seen")
+    cpu_h = float((ev.get("compute_s") or {}).get("cpu", 0.0)) / 3600
+    gpu_min = sum(float(v) for k, v in (ev.get("compute_s") or {}).items() if k.startswith("cuda")) / 60
+    cost = f"{cpu_h:.1f} CPU core-hours" + (f" + {gpu_min:.0f} GPU minutes" if gpu_min else "")
+    text = (f"Model: {preset} DefWAM, {samples:,} training samples ({cost}). On held-out play pairs it ends at a median "
+            f"{med:.2f} of the starting distance to the goal (mean {ev.get('heldout_mean_init_l2_cm', float('nan')):.1f} -> "
+            f"{ev.get('heldout_mean_final_l2_cm', float('nan')):.1f} cm) and holds a bead in "
+            f"{100 * float(ev.get('heldout_grasp_rate', 0.0)):.0f} % of runs.")
+    pm = ev.get("presets_final_over_init_median")
+    if pm is not None:
+        text += (f" Toward the goal presets it ends at a median {pm:.2f}" + (": it does not shape the rope into them yet."
+                                                                        if pm > 0.7 else "."))
+    return text
 
 
 def generate(service, *, tasks=None, max_steps: int = 60, rollouts: bool = True, checkpoint: str | None = None,
@@ -54,8 +78,16 @@ def generate(service, *, tasks=None, max_steps: int = 60, rollouts: bool = True,
         tmp_id = f"tmp-{spec['id']}"
         if service.store.exists(tmp_id):
             service.delete_session(tmp_id)
+        notes = spec["notes"]
+        from app.service import ServiceError
+        from defwam.policy.factory import CheckpointInfo
+
+        try:
+            notes = f"{notes} {model_statement(CheckpointInfo.load(service.resolve_checkpoint(spec['task'], checkpoint)))}"
+        except (FileNotFoundError, ValueError, KeyError, ServiceError):
+            pass  # no checkpoint for the task: the demo says only what its goal is
         service.create_session(spec["task"], seed=spec["seed"], goal_preset=spec["goal_preset"], name=spec["name"],
-                               notes=spec["notes"], session_id=tmp_id)
+                               notes=notes, session_id=tmp_id)
         if rollouts:
             for r in spec["rollouts"]:
                 (job,) = service.submit_rollouts(tmp_id, max_steps=max_steps, steering=r["steering"], checkpoint=checkpoint,

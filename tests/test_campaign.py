@@ -129,6 +129,13 @@ def test_ship_replaces_the_shipped_checkpoint_only_when_it_beats_it(tmp_path):
     assert info.robot_num_points == 96 and info.execute_steps == 3 and info.task == "rope"
     assert info.eval["samples_seen"] == 24 and info.raw["campaign"]["name"] == "s"
     assert not (target / "optimizer.safetensors").exists()
+    from app.demo import model_statement  # the demo texts say what the shipped model does, from these numbers
+
+    text = model_statement(info)
+    assert "24 training samples" in text and f"median {info.eval['heldout_final_over_init_median']:.2f}" in text
+    bare = tmp_path / "bare"
+    save_checkpoint(bare, DefWAM(DefWAMConfig(preset="tiny", horizon=4)), extra={"data_config": {"task": "rope"}})
+    assert "without a closed-loop evaluation" in model_statement(CheckpointInfo.load(bare))
     before = (target / "model.safetensors").read_bytes()
     # the same state again does not beat itself: refused, the shipped checkpoint is untouched
     out = ship(c, log=lambda *_: None)
