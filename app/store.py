@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import re
 import shutil
@@ -83,6 +84,57 @@ def read_npz(path: Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
+def _no_constant(name: str):
+    """json.loads hook: NaN / Infinity / -Infinity are not JSON (Python's json accepts them by default)."""
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _vec3(v) -> bool:
+    return isinstance(v, list) and len(v) == 3 and all(_finite(x) and abs(x) <= 1e3 for x in v)
+
+
+def meta_problem(meta: dict) -> str | None:
+    """What is wrong with a parsed session.json whose fields the service relies on (None: nothing). A hand-edited
+    file that parses but holds another type (a string seed, an unknown task, a camera that is a string, ...)
+    must give the session's routes a clear 409, never a 500 deep in a handler."""
+    from defwam.tasks import task_names
+
+    if meta["task"] not in task_names():
+        return f"names an unknown task {meta['task']!r} (known: {', '.join(task_names())})"
+    if "seed" in meta and not (isinstance(meta["seed"], int) and not isinstance(meta["seed"], bool) and 0 <= meta["seed"] < 2**32):
+        return f"'seed' must be an integer in [0, 2**32), got {meta['seed']!r}"[:200]
+    for k in ("name", "notes", "goal_name"):
+        if meta.get(k) is not None and not isinstance(meta[k], str):
+            return f"'{k}' must be a string"
+    for k in ("created", "updated"):
+        if k in meta and not _finite(meta[k]):
+            return f"'{k}' must be a finite number"
+    for k in ("scene_config", "robot"):
+        if meta.get(k) is not None and not isinstance(meta[k], dict):
+            return f"'{k}' must be an object"
+    obs = meta.get("obstacles", [])
+    if not isinstance(obs, list) or not all(isinstance(o, dict) for o in obs):
+        return "'obstacles' must be a list of objects"
+    cam = meta.get("camera")
+    if cam is not None:
+        if not isinstance(cam, dict) or not _vec3(cam.get("position")) or not _vec3(cam.get("look_at")) or not (
+                _finite(cam.get("fov", 50.0)) and 1.0 <= cam.get("fov", 50.0) <= 170.0):
+            return "'camera' must be {position: [x, y, z], look_at: [x, y, z], fov: 1..170} with finite numbers"
+    for k, key in (("rollouts", "id"), ("screenshots", None)):
+        for i, e in enumerate(meta.get(k, [])):
+            if not isinstance(e, dict) or (key and not isinstance(e.get(key), str)):
+                return f"'{k}'[{i}] must be an object" + (f" with a string '{key}'" if key else "")
+    if "demo" in meta and not isinstance(meta["demo"], bool):
+        return "'demo' must be true or false"
+    if "demo_order" in meta and not (isinstance(meta["demo_order"], int) and not isinstance(meta["demo_order"], bool)):
+        return "'demo_order' must be an integer"
+    return None
+
+
 def copy_meta(meta: dict) -> dict:
     """A private deep copy of a JSON-like meta dict (callers may edit what :meth:`SessionStore.meta` returns)."""
     return json.loads(json.dumps(meta))
@@ -139,7 +191,7 @@ class SessionStore:
                 meta.setdefault("screenshots", [])
                 atomic_write_npz(tmp / "state.npz", state)
                 atomic_write_npz(tmp / "goal.npz", {"points": np.asarray(goal, dtype=np.float32)})
-                atomic_write_json(tmp / "session.json", meta)
+                atomic_write_json(tmp / "session.json", meta, strict=True)
                 _open_up(tmp)
                 os.rename(tmp, final)
             except BaseException:
@@ -187,7 +239,7 @@ class SessionStore:
             hit = self._meta_cache.get(d.name)
             if hit is not None and hit[0] == key:
                 return copy_meta(hit[1]) if copy else hit[1]
-            meta = json.loads(p.read_bytes())
+            meta = json.loads(p.read_bytes(), parse_constant=_no_constant)
         except FileNotFoundError:
             raise NotFound(f"session {d.name!r} not found") from None
         except (OSError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
@@ -196,6 +248,9 @@ class SessionStore:
             raise Damaged(f"session {d.name!r} is damaged: session.json holds no session (an object with 'task')")
         if not isinstance(meta.get("rollouts", []), list) or not isinstance(meta.get("screenshots", []), list):
             raise Damaged(f"session {d.name!r} is damaged: 'rollouts' / 'screenshots' in session.json are not lists")
+        bad = meta_problem(meta)
+        if bad:
+            raise Damaged(f"session {d.name!r} is damaged: session.json {bad}"[:400])
         meta["id"] = d.name
         if len(self._meta_cache) > 4096:
             self._meta_cache.clear()
@@ -214,7 +269,7 @@ class SessionStore:
             fn(meta)
             meta["id"] = sid
             self._meta_cache.pop(sid, None)
-            atomic_write_json(d / "session.json", meta)
+            atomic_write_json(d / "session.json", meta, strict=True)  # NaN / inf refused, never written
             self._meta_cache.pop(sid, None)  # the next read refills it from the new file
             return meta
 

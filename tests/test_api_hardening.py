@@ -718,3 +718,52 @@ def test_viser_websocket_checks_origin_and_host(dirs):
             assert ws.recv(timeout=10)
     finally:
         server.stop()
+
+
+def test_session_files_that_parse_but_hold_wrong_data_are_409_not_500(client, svc):
+    import json as _json
+
+    sid = _session(client, goal_preset="U")
+    jid = client.post("/api/rollouts", json={"session_id": sid, "max_steps": 1}).json()["job_ids"][0]
+    rid = _wait(client, jid)["rollout_id"]
+    sj = svc.store.root / sid / "session.json"
+    good = sj.read_text()
+    meta = _json.loads(good)
+    variants = {
+        "unknown task": ({**meta, "task": "cloth"}, "unknown task"),
+        "string seed": ({**meta, "seed": "3"}, "'seed'"),
+        "string camera": ({**meta, "camera": "top"}, "'camera'"),
+        "camera far away": ({**meta, "camera": {"position": [1e308, 0, 0], "look_at": [0, 0, 0], "fov": 50}}, "'camera'"),
+        "bad obstacles": ({**meta, "obstacles": [1, 2]}, "'obstacles'"),
+        "non-object rollout entry": ({**meta, "rollouts": ["r1"]}, "'rollouts'[0]"),
+        "notes not a string": ({**meta, "notes": {"a": 1}}, "'notes'"),
+    }
+    routes = [("GET", f"/api/sessions/{sid}", None), ("GET", f"/api/sessions/{sid}/goal", None),
+              ("PATCH", f"/api/sessions/{sid}", {"name": "x"}), ("POST", "/api/rollouts", {"session_id": sid}),
+              ("GET", f"/api/sessions/{sid}/rollouts/{rid}", None), ("POST", "/api/screenshots", {"session_id": sid})]
+    texts = {k: (_json.dumps(v), w) for k, (v, w) in variants.items()}
+    texts["NaN"] = (good.replace('"seed": ', '"seed": NaN, "x": ', 1), "NaN")
+    texts["Infinity"] = (good.replace('"created": ', '"created": Infinity, "y": ', 1), "Infinity")
+    for label, (text, word) in texts.items():
+        sj.write_text(text)
+        for method, path, body in routes:
+            r = client.request(method, path, json=body)
+            assert r.status_code == 409 and "damaged" in r.json()["detail"] and word in r.json()["detail"], (
+                label, method, path, r.status_code, r.text)
+        listed = {s["id"]: s for s in client.get("/api/sessions").json()}
+        assert listed[sid]["broken"] is True, label
+    sj.write_text(good)  # repaired by hand: the session works again, nothing was lost
+    assert client.get(f"/api/sessions/{sid}").status_code == 200
+    assert client.get(f"/api/sessions/{sid}/rollouts/{rid}").status_code == 200
+
+
+def test_the_store_never_writes_nan_into_session_json(svc):
+    import json as _json
+
+    from app.store import _no_constant
+
+    sid = next(s["id"] for s in svc.store.list() if not s.get("broken"))
+    svc.store.update_meta(sid, lambda m: m.update(probe=float("nan"), probe2=[1.0, float("inf")]))
+    raw = (svc.store.root / sid / "session.json").read_text()
+    back = _json.loads(raw, parse_constant=_no_constant)  # standard JSON: parses without NaN / Infinity
+    assert back["probe"] is None and back["probe2"] == [1.0, None]
