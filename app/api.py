@@ -34,6 +34,7 @@ from app.schemas import (  # noqa: F401 - re-exported for callers of the old nam
     RolloutRequest,
     ScreenshotRequest,
     SessionCreate,
+    SessionFork,
     SessionPatch,
     SketchGoal,
     Steering,
@@ -264,6 +265,12 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
     @app.patch("/api/sessions/{sid}", openapi_extra=_body_doc(SessionPatch))
     def patch_session(sid: str = SID, body: SessionPatch = json_body(SessionPatch)):
         return service.update_session(sid, name=body.name, notes=body.notes, camera=_cam(body.camera))
+
+    @app.post("/api/sessions/{sid}/fork", status_code=201, openapi_extra=_body_doc(SessionFork))
+    def fork_session(sid: str = SID, body: SessionFork = json_body(SessionFork)):
+        """A working copy of a session, body ``{}`` or ``{"name": ...}`` (demos are read-only: fork one to edit
+        it or launch rollouts)."""
+        return service.fork_session(sid, name=body.name)
 
     @app.delete("/api/sessions/{sid}", status_code=204)
     def delete_session(sid: str = SID):

@@ -201,6 +201,10 @@ class SessionPatch(Strict):
     camera: CameraIn | None = None
 
 
+class SessionFork(Strict):
+    name: str | None = Field(None, max_length=200)
+
+
 class GoalPut(Strict):
     points: list[Vec3] = Field(..., json_schema_extra=_CLOUD)
     name: str = Field("custom", max_length=64)
@@ -319,7 +323,7 @@ class ScreenshotRequest(Strict):
     save: Bool = True
 
 
-BODY_MODELS = (SessionCreate, SessionPatch, GoalPut, SketchGoal, RolloutRequest, ScreenshotRequest)
+BODY_MODELS = (SessionCreate, SessionPatch, SessionFork, GoalPut, SketchGoal, RolloutRequest, ScreenshotRequest)
 
 
 def parse_json_body(model_name: str, raw: bytes):

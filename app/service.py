@@ -168,6 +168,10 @@ class Conflict(ServiceError):
     """The request clashes with the stored state: an existing id, a quota reached (HTTP 409)."""
 
 
+class ReadOnly(Conflict):
+    """A write to a demo session: demos stay as shipped for every user; fork one and edit the copy (HTTP 409)."""
+
+
 class JobPool:
     """Background worker threads running jobs; each job's exception is caught and stored on the job.
 
@@ -663,14 +667,40 @@ class Service:
         arr["goal"] = self.store.goal(sid)
         return arr
 
-    def set_goal(self, sid: str, points, goal_name: str = "custom") -> dict:
+    def _writable(self, sid: str) -> dict:
+        """The meta of ``sid``, which may be changed; :class:`ReadOnly` for a demo session."""
         meta = self.store.meta(sid)
+        if meta.get("demo"):
+            raise ReadOnly(f"session {sid!r} is a demo and stays as shipped: fork it (POST /api/sessions/{sid}/fork, "
+                           f"or edit it in the inspector, which forks it) and change the copy")
+        return meta
+
+    def fork_session(self, sid: str, name: str | None = None) -> dict:
+        """A working copy of session ``sid`` (a demo, typically): everything it holds, not a demo, ``forked_from``
+        set. Counts toward the session quota."""
+        src = self.store.meta(sid)
+
+        def edit(m):
+            for k in ("demo", "demo_order"):
+                m.pop(k, None)
+            m["forked_from"] = sid
+            m["name"] = (name or f"{src.get('name') or sid} (copy)")[:200]
+            m["created"] = m["updated"] = time.time()
+
+        with self._create_lock:
+            if self.store.count() >= self.max_sessions:
+                raise Conflict(f"session quota reached ({self.max_sessions} sessions); delete some first")
+            new = self.store.copy(sid, edit)
+        return self.get_session(new)
+
+    def set_goal(self, sid: str, points, goal_name: str = "custom") -> dict:
+        meta = self._writable(sid)
         pts = self.validate_goal(meta["task"], points)
         self.store.set_goal(sid, pts)
         return self.store.update_meta(sid, lambda m: m.update(goal_name=goal_name, updated=time.time()))
 
     def update_session(self, sid: str, *, name: str | None = None, notes: str | None = None, camera: dict | None = None) -> dict:
-        meta = self.store.meta(sid)
+        meta = self._writable(sid)
         cam = validate_camera(camera, meta["task"]) if camera is not None else None
 
         def fn(m):
@@ -685,6 +715,12 @@ class Service:
         return self.store.update_meta(sid, fn)
 
     def delete_session(self, sid: str) -> None:
+        try:
+            demo = bool(self.store.meta(sid).get("demo"))
+        except Damaged:
+            demo = False  # a damaged session can still be deleted
+        if demo:
+            raise ReadOnly(f"session {sid!r} is a demo and stays as shipped (regenerate demos with python -m app.demo)")
         self.store.delete(sid)
 
     def rollout(self, sid: str, rid: str):
@@ -728,8 +764,9 @@ class Service:
         """Queue one job per (goal, seed). A goal is ``{"session": true}``, ``{"preset": name}`` or
         ``{"points": [[x,y,z],...]}``; default: the session's goal. Seeds default to the session's seed.
         ``steering``: :class:`~app.schemas.Steering` (or its dict); steering needs a checkpoint that predicts
-        the scene (DefWAM methods). All inputs are validated before any job is queued (all or nothing)."""
-        meta = self.store.meta(sid)
+        the scene (DefWAM methods). All inputs are validated before any job is queued (all or nothing).
+        A demo session takes no rollouts (:class:`ReadOnly`): fork it first."""
+        meta = self._writable(sid)
         task = meta["task"]
         if goals is not None and len(goals) == 0:
             raise ServiceError("goals must not be empty (omit it for the session's goal)")
@@ -891,6 +928,7 @@ class Service:
 
     def save_screenshot(self, sid: str, name: str, png: bytes, info: dict) -> None:
         """Keep ``png`` as screenshot ``name`` of session ``sid`` (listed in session.json with ``info``)."""
+        self._writable(sid)
         self.store.save_screenshot(sid, name, png, info)
 
     def health(self) -> dict:
@@ -991,6 +1029,6 @@ def _safe_name(name: str) -> bool:
     return bool(re.match(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}(/[A-Za-z0-9][A-Za-z0-9._-]{0,127})?$", name)) and ".." not in name
 
 
-__all__ = ["Service", "ServiceError", "RendererUnavailable", "StoreError", "NotFound", "Damaged", "QueueFull", "Conflict",
+__all__ = ["Service", "ServiceError", "RendererUnavailable", "StoreError", "NotFound", "Damaged", "QueueFull", "Conflict", "ReadOnly",
            "RolloutSpec", "Steering", "Job", "JobPool",
            "validate_camera", "camera_default", "Cancelled"]

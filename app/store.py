@@ -200,6 +200,34 @@ class SessionStore:
             fsync_dir(self.root)
         return sid
 
+    def copy(self, sid: str, edit_meta=None, new_sid: str | None = None) -> str:
+        """A new session holding everything of ``sid`` (state, goal, rollouts, screenshots), written as
+        :meth:`create` does (temp dir renamed into place); ``edit_meta(meta)`` edits the copy's session.json."""
+        src = self._existing(sid)
+        meta = self._read_meta(src)
+        new = check_id(new_sid, "session id") if new_sid else new_id("s")
+        final = self.session_dir(new)
+        with self._lock:
+            if final.exists():
+                raise StoreError(f"session {new!r} already exists")
+            tmp = Path(tempfile.mkdtemp(prefix=f".{new}.", suffix=".tmp", dir=self.root))
+            try:
+                for item in src.iterdir():
+                    if item.name == "session.json" or item.name.startswith("."):
+                        continue
+                    (shutil.copytree if item.is_dir() else shutil.copy2)(item, tmp / item.name)
+                meta = dict(meta, id=new)
+                if edit_meta is not None:
+                    edit_meta(meta)
+                atomic_write_json(tmp / "session.json", meta, strict=True)
+                _open_up(tmp)
+                os.rename(tmp, final)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            fsync_dir(self.root)
+        return new
+
     def _session_dirs(self) -> list[Path]:
         return [d for d in sorted(self.root.iterdir())
                 if not d.name.startswith(".") and ID_RE.match(d.name) and (d / "session.json").is_file()]

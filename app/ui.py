@@ -411,9 +411,21 @@ class ClientUI:
         self.dd_session.options = self._session_options()
         self.load_session(meta["id"])
 
+    def _ensure_writable(self) -> None:
+        """Before the first change to a demo session: fork it (demos stay as shipped for every user) and carry
+        on in the copy, with the view, the edited goal and the rollout list as they are."""
+        if not self.sid or not (self.meta or {}).get("demo"):
+            return
+        fork = self.service.fork_session(self.sid)
+        self.sid, self.meta = fork["id"], fork
+        self.dd_session.options = self._session_options()
+        self.dd_session.value = _label(fork)
+        self.status(f"demo copied to your session **{fork['name']}** (`{fork['id']}`): demos stay as shipped")
+
     def _on_save(self) -> None:
         if not self.sid:
             return
+        self._ensure_writable()
         self.service.set_goal(self.sid, self.history.current, goal_name=self.goal_name())
         cam = self.client.camera
         camera = {"position": np.asarray(cam.position).tolist(), "look_at": np.asarray(cam.look_at).tolist(),
@@ -761,6 +773,7 @@ class ClientUI:
         if not self.sid:
             raise ServiceError("open or create a session first")
         gname = self.goal_name()
+        self._ensure_writable()
         self.service.set_goal(self.sid, self.history.current, goal_name=gname)
         ck = None if self.dd_ckpt.value == "newest" else self.dd_ckpt.value
         steering = Steering(enabled=bool(self.cb_steer.value), samples=int(self.sl_k.value),
@@ -1381,6 +1394,7 @@ class ClientUI:
         Image.fromarray(img).save(buf, format="PNG")
         png = buf.getvalue()
         name = f"ui-{time.strftime('%Y%m%d-%H%M%S')}"
+        self._ensure_writable()
         self.service.save_screenshot(self.sid, name, png, {"rollout_id": self.rollout_id, "step": int(self.sl_step.value),
                                                                  "depth": int(self.sl_imag.value), "render_s": time.perf_counter() - t0})
         self.client.send_file_download(f"{self.sid}-{name}.png", png, save_immediately=True)

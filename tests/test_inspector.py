@@ -445,3 +445,46 @@ def test_sand_footprint_sketch_becomes_a_goal(ui):
     assert (g[:, 1] >= -0.08 - 1e-4).all() and (g[:, 1] <= 0.08 + 1e-4).all()
     assert g[:, 2].max() <= 0.035 + 0.01 and np.ptp(g[:, 2]) > 0.02  # filled up to the sketch height
     cu.cb_sketch.value = False
+
+
+def test_demo_sessions_stay_as_shipped_after_edits_and_rollouts_through_the_ui_and_rest(ui):
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+
+    cu, svc, page = ui
+    demo = DEMO.name
+    d = svc.store.root / demo
+    before = {f.name: f.read_bytes() for f in (d / "session.json", d / "goal.npz", d / "state.npz")}
+    n_roll = len(svc.get_session(demo)["rollouts"])
+    cu._safe(cu.load_session, demo)
+    assert cu.sid == demo
+    # the UI: edit the goal and launch; the first change forks the demo and everything goes to the copy
+    cu.dd_preset.value = next(p for p in cu.dd_preset.options if p != svc.get_session(demo)["goal_name"])
+    cu._safe(cu._on_preset)
+    cu.sl_steps.value = 2
+    cu.cb_steer.value = False
+    cu._safe(cu._on_launch)
+    fork = cu.sid
+    assert fork != demo and cu.meta["forked_from"] == demo and not cu.meta.get("demo")
+    assert "demos stay as shipped" in cu.md_status.content
+    _until(lambda: svc.job(cu.job_id)["status"] in ("done", "failed", "cancelled"), timeout=120, what="fork job")
+    assert svc.job(cu.job_id)["status"] == "done"
+    assert len(svc.get_session(fork)["rollouts"]) == n_roll + 1  # the demo's rollouts came along, plus the new one
+    assert svc.get_session(fork)["goal_name"] == cu.dd_preset.value
+    # REST: every write to the demo is 409 with the way out; a fork is 201 and writable
+    with TestClient(create_app(svc), base_url="http://127.0.0.1") as c:
+        for method, path, body in [("PATCH", f"/api/sessions/{demo}", {"name": "mine"}),
+                                   ("PUT", f"/api/sessions/{demo}/goal", {"points": svc.session_arrays(demo)["goal"].tolist()}),
+                                   ("POST", "/api/rollouts", {"session_id": demo, "max_steps": 1}),
+                                   ("DELETE", f"/api/sessions/{demo}", None)]:
+            r = c.request(method, path, json=body)
+            assert r.status_code == 409 and "demo" in r.json()["detail"], (method, path, r.status_code, r.text)
+        r = c.post(f"/api/sessions/{demo}/fork", json={"name": "my copy"})
+        assert r.status_code == 201 and r.json()["name"] == "my copy" and r.json()["forked_from"] == demo, r.text
+        assert c.patch(f"/api/sessions/{r.json()['id']}", json={"notes": "edited"}).status_code == 200
+        assert c.post("/api/sessions/nosuch/fork", json={}).status_code == 404
+    after = {f.name: f.read_bytes() for f in (d / "session.json", d / "goal.npz", d / "state.npz")}
+    assert after == before  # byte for byte
+    cu._safe(cu.load_session, demo)  # reopening the demo shows the shipped goal
+    assert cu.meta["goal_name"] == svc.get_session(demo)["goal_name"] and np.allclose(cu.history.current, svc.session_arrays(demo)["goal"])
