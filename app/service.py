@@ -913,7 +913,7 @@ class Service:
             dt = time.time() - t0
         info = {"rollout_id": rollout_id, "step": step, "depth": depth, "camera": cam, "width": width, "height": height,
                 "render_s": round(dt, 3), "created": time.time()}
-        if save:
+        if save and not meta.get("demo"):  # a demo is rendered, never changed: no copy is kept in it
             name = f"shot-{time.strftime('%Y%m%d-%H%M%S')}-{new_id()[:4]}"
             self.store.save_screenshot(sid, name, png, info)
             info["name"] = name

@@ -120,6 +120,14 @@ def test_ui_end_to_end(served):
             page.get_by_role("button", name="Launch rollout").click()
             txt = _wait_text(page, r"done → rollout r[0-9a-f]+", timeout=120)
             rid = re.search(r"done → rollout (r[0-9a-f]+)", txt).group(1)
+            # the demo stays as shipped: the first change went to a working copy, and everything after it too
+            import json as _json
+
+            forks = [p.parent.name for p in (root / "sessions").glob("*/session.json")
+                     if _json.loads(p.read_text()).get("forked_from") == "demo-rope-hang"]
+            assert len(forks) == 1, forks
+            sid = forks[0]
+            assert rid not in [r["id"] for r in server.api.get("/api/sessions/demo-rope-hang").json()["rollouts"]]
 
             # scrub the timeline and the imagination depth
             page.get_by_role("tab", name="Inspect").click()
@@ -142,10 +150,10 @@ def test_ui_end_to_end(served):
             txt = _wait_text(page, r"saved ui-[0-9-]+\.png into the session")
             assert page.get_by_role("img", name="last screenshot").count() + page.locator("img").count() >= 1
             name = re.search(r"saved (ui-[0-9-]+)\.png", txt).group(1)
-            meta = server.api.get("/api/sessions/demo-rope-hang").json()
+            meta = server.api.get(f"/api/sessions/{sid}").json()
             info = next(s for s in meta["screenshots"] if s["name"] == name)
             assert info["rollout_id"] == rid and info["step"] == 2 and info["depth"] == 3
-            shot = server.api.get(f"/api/sessions/demo-rope-hang/screenshots/{name}")
+            shot = server.api.get(f"/api/sessions/{sid}/screenshots/{name}")
             assert shot.status_code == 200 and shot.headers["content-type"] == "image/png"
             _assert_scene_png(_png(shot.content))
             assert rid in [r["id"] for r in meta["rollouts"]]
@@ -159,18 +167,23 @@ def test_ui_end_to_end(served):
             ctx.close()
 
     # the REST screenshot of the same rollout, step and imagination frame through the headless renderer
-    r = server.api.post("/api/screenshots", json={"session_id": "demo-rope-hang", "rollout_id": rid, "step": 2, "depth": 3,
+    r = server.api.post("/api/screenshots", json={"session_id": sid, "rollout_id": rid, "step": 2, "depth": 3,
                                                   "width": 960, "height": 540})
     assert r.status_code == 200, r.text
     img = _png(r.content)
     assert img.shape == (540, 960, 3)
     _assert_scene_png(img)
     # a different camera gives a different picture; out-of-range steps are refused before rendering
-    r2 = server.api.post("/api/screenshots", json={"session_id": "demo-rope-hang", "rollout_id": rid, "step": 2,
+    r2 = server.api.post("/api/screenshots", json={"session_id": sid, "rollout_id": rid, "step": 2,
                                                    "camera": {"position": [0.5, -0.01, 1.2], "look_at": [0.5, 0.0, 0.0]},
                                                    "width": 960, "height": 540})
     assert r2.status_code == 200 and np.abs(_png(r2.content).astype(int) - img).mean() > 3
-    bad = server.api.post("/api/screenshots", json={"session_id": "demo-rope-hang", "rollout_id": rid, "step": 999})
+    bad = server.api.post("/api/screenshots", json={"session_id": sid, "rollout_id": rid, "step": 999})
     assert bad.status_code == 422 and "step" in bad.json()["detail"]
     saved = server.api.get(r.headers["x-screenshot"])
     assert saved.status_code == 200 and saved.content == r.content
+    # a demo is rendered but never changed: no copy is kept in it
+    shots = len(server.api.get("/api/sessions/demo-rope-hang").json()["screenshots"])
+    r3 = server.api.post("/api/screenshots", json={"session_id": "demo-rope-hang", "width": 320, "height": 180})
+    assert r3.status_code == 200 and "x-screenshot" not in r3.headers
+    assert len(server.api.get("/api/sessions/demo-rope-hang").json()["screenshots"]) == shots
