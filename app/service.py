@@ -416,6 +416,10 @@ def camera_default(task: str) -> dict:
     return {"position": [0.9, -0.45, 0.38], "look_at": [0.5, 0.02, 0.1], "fov": 50.0}
 
 
+CAMERA_MAX_M = 100.0
+"""A camera farther than this from the world origin (metres, per axis) is refused: the scene spans ~1 m."""
+
+
 def validate_camera(cam: dict | None, task: str) -> dict:
     """Fill defaults and check a camera dict (finite 3-vectors, position != look_at, fov in (5, 120) deg)."""
     out = camera_default(task)
@@ -423,8 +427,9 @@ def validate_camera(cam: dict | None, task: str) -> dict:
         for k in ("position", "look_at"):
             if cam.get(k) is not None:
                 v = np.asarray(cam[k], dtype=np.float64)
-                if v.shape != (3,) or not np.isfinite(v).all():
-                    raise ServiceError(f"camera.{k} must be 3 finite numbers, got {cam[k]!r}")
+                if v.shape != (3,) or not np.isfinite(v).all() or np.abs(v).max() > CAMERA_MAX_M:
+                    raise ServiceError(f"camera.{k} must be 3 finite numbers within {CAMERA_MAX_M:g} m of the origin, "
+                                       f"got {cam[k]!r}"[:300])
                 out[k] = v.tolist()
         if cam.get("fov") is not None:
             f = float(cam["fov"])

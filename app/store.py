@@ -59,7 +59,7 @@ class Damaged(StoreError):
 
 def check_id(value: str, what: str = "id") -> str:
     """Return ``value`` if it is a valid id (see :data:`ID_RE`), else raise :class:`StoreError`."""
-    if not isinstance(value, str) or not ID_RE.match(value):
+    if not isinstance(value, str) or not ID_RE.fullmatch(value):
         raise StoreError(f"invalid {what} {value!r}: use 1-64 of [a-z0-9_-], starting with a letter or digit")
     return value
 
@@ -230,7 +230,7 @@ class SessionStore:
 
     def _session_dirs(self) -> list[Path]:
         return [d for d in sorted(self.root.iterdir())
-                if not d.name.startswith(".") and ID_RE.match(d.name) and (d / "session.json").is_file()]
+                if not d.name.startswith(".") and ID_RE.fullmatch(d.name) and (d / "session.json").is_file()]
 
     def list(self) -> list[dict]:
         """Metas of all readable sessions (sorted by id), skipping damaged ones and temp dirs."""
@@ -444,7 +444,7 @@ class JobStore:
         """(records sorted by creation time, names of unreadable record files)."""
         out, bad = [], []
         for p in sorted(self.root.glob("*.json")):
-            if p.name.startswith(".") or not ID_RE.match(p.stem):
+            if p.name.startswith(".") or not ID_RE.fullmatch(p.stem):
                 continue
             try:
                 rec = json.loads(p.read_bytes())

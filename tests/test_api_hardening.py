@@ -767,3 +767,17 @@ def test_the_store_never_writes_nan_into_session_json(svc):
     raw = (svc.store.root / sid / "session.json").read_text()
     back = _json.loads(raw, parse_constant=_no_constant)  # standard JSON: parses without NaN / Infinity
     assert back["probe"] is None and back["probe2"] == [1.0, None]
+
+
+def test_ids_with_a_trailing_newline_and_far_cameras_are_refused(client, svc):
+    from app.store import StoreError, check_id
+
+    with pytest.raises(StoreError):
+        check_id("abc\n")
+    assert check_id("abc") == "abc"
+    assert client.get("/api/sessions/abc%0A").status_code in (400, 404, 422)
+    sid = _session(client)
+    r = client.patch(f"/api/sessions/{sid}", json={"camera": {"position": [1e308, 0, 0], "look_at": [0.5, 0, 0]}})
+    assert r.status_code in (400, 422) and "camera" in r.text, r.text
+    r = client.patch(f"/api/sessions/{sid}", json={"camera": {"position": [1.0, -0.5, 0.5], "look_at": [0.5, 0, 0]}})
+    assert r.status_code == 200
