@@ -120,7 +120,8 @@ def legend_html() -> str:
         f"<div style='display:flex;align-items:center;gap:6px;margin:1px 0'><span style='display:inline-block;width:12px;"
         f"height:12px;border-radius:6px;background:{_hex(rgb)}'></span><span>{name}</span></div>" for name, rgb in LEGEND)
     return (f"<div class='defwam-legend' style='font-size:12px;line-height:1.3'>{rows}"
-            "<div style='margin-top:4px;color:#666'>keys: space play · ←/→ step · ↑/↓ imagination frame</div></div>")
+            "<div style='margin-top:4px;color:#666'>keys: space or K play · J / L step back / on · U / I imagination "
+            "frame · arrows, mouse: camera</div></div>")
 
 
 class ClientUI:
@@ -350,13 +351,16 @@ class ClientUI:
             self.html_legend = gui.add_html(legend_html())
         self.legend_panel.float(x=12, y=-12, width=230)
 
-        # keyboard playback through viser's command palette hotkeys (ignored while typing in inputs)
+        # keyboard playback through viser's command palette hotkeys (ignored while typing in inputs). One key map:
+        # the arrow keys belong to the camera (viser orbits with them), so playback takes the video players' J K L
+        # (and U / I for the imagination frame); nothing does two things at once. The legend lists them.
         self.commands = {}
         self._slider_key_t = 0.0
-        for label, key, fn in (("Play / pause", "space", self._toggle_play), ("Next step", "arrowright", lambda: self._step_by(1)),
-                               ("Previous step", "arrowleft", lambda: self._step_by(-1)),
-                               ("Next imagination frame", "arrowup", lambda: self._imag_by(1)),
-                               ("Previous imagination frame", "arrowdown", lambda: self._imag_by(-1))):
+        for label, key, fn in (("Play / pause", "space", self._toggle_play), ("Play / pause (K)", "K", self._toggle_play),
+                               ("Next step", "L", lambda: self._step_by(1)),
+                               ("Previous step", "J", lambda: self._step_by(-1)),
+                               ("Next imagination frame", "I", lambda: self._imag_by(1)),
+                               ("Previous imagination frame", "U", lambda: self._imag_by(-1))):
             cmd = gui.add_command(label, hotkey=key)
             cmd.on_trigger(lambda _e, fn=fn, key=key: self._on_hotkey(key, fn))
             self.commands[key] = cmd

@@ -704,8 +704,21 @@ def status(c: Campaign) -> dict:
     state = p.get("status", "new")
     if state == "running" and not alive:
         state = "dead (worker gone; resume it)"
+    samples_seen, step = int(p["samples_seen"]), p.get("step", 0)
+    if alive and p.get("segments"):  # between checkpoints: the live log's last row
+        import csv
+
+        try:
+            with open(c.run_dir / "log.csv", newline="") as f:
+                last = list(csv.DictReader(f))[-1]
+            step = max(int(step), int(last["step"]))
+            samples_seen = max(samples_seen, _samples_at(p["segments"], step))
+            rate = float(last.get("samples_per_s") or rate)
+        except (OSError, IndexError, KeyError, ValueError):
+            pass
+        left = max(0, cfg.target_samples - samples_seen)
     return {"name": c.name, "task": cfg.task, "status": state, "alive": alive, "pid": p.get("pid") if alive else None,
-            "samples_seen": int(p["samples_seen"]), "target_samples": cfg.target_samples, "step": p.get("step", 0),
+            "samples_seen": samples_seen, "target_samples": cfg.target_samples, "step": step,
             "samples_per_s": rate, "compute_s": p.get("compute_s", {}),
             "core_hours_cpu": round(float(p.get("compute_s", {}).get("cpu", 0.0)) / 3600, 3),
             "eta_s": round(left / rate) if rate else None, "loss_trend": _loss_trend(c.state / "log.csv"),

@@ -245,18 +245,23 @@ def test_layers_camera_legend_and_keyboard(ui):
     cu.cb_layers["robot"].value = True
     cu.cb_layers["ghost"].value = True
     assert all(v for k, v in cu.view.visible_nodes().items() if k.startswith(("robot/", "ghost/")))
-    # keyboard: arrows step, space plays / pauses (focus on the canvas, not an input)
+    # keyboard: one key map (J / L step, U / I imagination frame, space or K plays); the arrow keys are the
+    # camera's and step nothing (focus on the canvas, not an input)
     cu.cb_play.value = False
     cu.sl_step.value = 3
     page.mouse.click(700, 400)
+    page.keyboard.press("l")
+    _until(lambda: int(cu.sl_step.value) == 4, what="L steps")
+    page.keyboard.press("j")
+    page.keyboard.press("j")
+    _until(lambda: int(cu.sl_step.value) == 2, what="J steps back")
     page.keyboard.press("ArrowRight")
-    _until(lambda: int(cu.sl_step.value) == 4, what="ArrowRight steps")
-    page.keyboard.press("ArrowLeft")
-    page.keyboard.press("ArrowLeft")
-    _until(lambda: int(cu.sl_step.value) == 2, what="ArrowLeft steps back")
+    page.wait_for_timeout(700)
+    assert int(cu.sl_step.value) == 2  # the arrow went to the camera only
     i0 = int(cu.sl_imag.value)
-    page.keyboard.press("ArrowUp")
-    _until(lambda: int(cu.sl_imag.value) == min(i0 + 1, cu.sl_imag.max), what="ArrowUp imagination frame")
+    page.keyboard.press("i")
+    _until(lambda: int(cu.sl_imag.value) == min(i0 + 1, cu.sl_imag.max), what="I imagination frame")
+    assert "J / L step" in cu.html_legend.content
     page.keyboard.press("Space")
     _until(lambda: cu.cb_play.value, what="space plays")
     _until(lambda: int(cu.sl_step.value) not in (2,), what="playback advances")
