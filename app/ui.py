@@ -34,7 +34,7 @@ from defwam.tasks import get_task, task_names
 from app.scene import (CHOSEN_RGB, COLLIDE_RGB, COMPARE_RGB, FINAL_RGB, FUTURE_RGB, GOAL_RGB, LAYERS, LEGEND, START_RGB,
                        SceneView, camera_preset)
 from app.schemas import Steering
-from app.service import Service, ServiceError
+from app.service import NotFound, Service, ServiceError
 
 _HEX_GOAL = "#%02x%02x%02x" % GOAL_RGB
 INITIAL = "(initial state)"
@@ -265,7 +265,7 @@ class ClientUI:
             self.sl_depth = gui.add_slider("Depth D", min=1, max=6, step=1, initial_value=2)
             self.btn_launch = gui.add_button("Launch rollout", color="green")
             self.btn_launch.on_click(lambda _e: self._safe(self._on_launch))
-            self.btn_cancel = gui.add_button("Cancel rollout", color="red", disabled=True)
+            self.btn_cancel = gui.add_button("Cancel running rollout", color="red", disabled=True)
             self.btn_cancel.on_click(lambda _e: self._safe(self._on_cancel))
             self.progress = gui.add_progress_bar(0.0)
             self.md_job = gui.add_markdown("")
@@ -794,9 +794,23 @@ class ClientUI:
         threading.Thread(target=self._watch_job, args=(self.job_id, self.sid), daemon=True).start()
 
     def _on_cancel(self) -> None:
-        if self.job_id:
-            self.service.cancel_job(self.job_id)
-            self._refresh_jobs(force=True)
+        """Cancel this client's running rollout (the one the progress bar shows moving), else its newest queued
+        one; "Cancel selected job" cancels any other."""
+        jobs = []
+        for jid in self.session_jobs:
+            try:
+                jobs.append(self.service.job(jid))
+            except NotFound:  # dropped from the bounded job history: long finished
+                continue
+        running = [j for j in jobs if j["status"] == "running"]
+        queued = [j for j in jobs if j["status"] == "queued"]
+        target = (running or queued[-1:] or [None])[0]
+        if target is None:
+            self.status("no running or queued rollout to cancel")
+            return
+        j = self.service.cancel_job(target["id"])
+        self.status(f"job `{target['id']}` ({target['status']}): cancel requested ({j['status']})")
+        self._refresh_jobs(force=True)
 
     def _on_cancel_selected(self) -> None:
         jid = self.dd_job.value.split(" ", 1)[0]

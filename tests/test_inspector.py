@@ -493,3 +493,21 @@ def test_demo_sessions_stay_as_shipped_after_edits_and_rollouts_through_the_ui_a
     assert after == before  # byte for byte
     cu._safe(cu.load_session, demo)  # reopening the demo shows the shipped goal
     assert cu.meta["goal_name"] == svc.get_session(demo)["goal_name"] and np.allclose(cu.history.current, svc.session_arrays(demo)["goal"])
+
+
+def test_cancel_running_rollout_cancels_the_running_job_not_the_last_launched(ui):
+    cu, svc, page = ui
+    cu._safe(cu._on_new)  # a fresh session of the task in the form (rope)
+    cu.cb_steer.value = False
+    cu.sl_steps.value = int(cu.sl_steps.max)
+    cu._safe(cu._on_launch)
+    first = cu.job_id
+    _until(lambda: svc.job(first)["status"] == "running", timeout=60, what="first job running")
+    cu.sl_steps.value = 2
+    cu._safe(cu._on_launch)  # queued behind it (one worker)
+    second = cu.job_id
+    cu._safe(cu._on_cancel)
+    _until(lambda: svc.job(first)["status"] in ("cancelled", "done", "failed"), timeout=120, what="first job ends")
+    assert svc.job(first)["status"] == "cancelled", svc.job(first)
+    _until(lambda: svc.job(second)["status"] in ("done", "failed", "cancelled"), timeout=120, what="second job")
+    assert svc.job(second)["status"] == "done"  # the last launched one was not the one cancelled
