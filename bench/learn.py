@@ -92,7 +92,8 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
                       ema_decay=args.ema_decay)
     kw = dict(horizon=args.horizon, seed=args.seed, goal_final_prob=args.goal_final_prob,
               goal_release_prob=args.goal_release_prob, rest_start=args.rest_start,
-              history_dropout=args.history_dropout, pad_end=args.pad_end)
+              history_dropout=args.history_dropout, pad_end=args.pad_end,
+              approach_history_dropout=args.approach_history_dropout)
     ds = PlayDataset(data, "all", **kw)
     roots = [data] + [data.parent / f"{data.name}_noise{k}" for k in range(1, args.noise_variants + 1)]
     train_ds = ds if len(roots) == 1 else _Concat([PlayDataset(r, "all", **kw) for r in roots])
@@ -285,6 +286,8 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--goal-release-prob", type=float, default=0.5)
     ap.add_argument("--rest-start", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--history-dropout", type=float, default=0.2)
+    ap.add_argument("--approach-history-dropout", type=float, default=None,
+                    help="history dropout before the first gripper close (PlayDatasetConfig.approach_history_dropout)")
     ap.add_argument("--mode-finetune-steps", type=int, default=0,
                     help="after training, this many classifier-only steps (defwam.train.finetune_mode_head)")
     ap.add_argument("--noise-variants", type=int, default=0,

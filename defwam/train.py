@@ -768,7 +768,7 @@ _TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup_steps", "val_every", "val_b
                 "seed", "device", "num_workers", "augment", "compile", "amp", "progress", "mode_finetune_steps",
                 "ema_decay")
 _DATA_FLAGS = ("num_scene_points", "num_goal_points", "visible_only", "goal_final_prob", "goal_release_prob",
-               "rest_start", "history_dropout", "pad_end")  # horizon and seed: the model's / the run's
+               "rest_start", "history_dropout", "approach_history_dropout", "pad_end")  # horizon and seed: the model's / the run's
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -824,7 +824,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, __getattr__("TrainConfig"), model=mcfg)
     dcfg = config_from_args(args, PlayDatasetConfig, horizon=mcfg.horizon, seed=cfg.seed)
     kw = {k: getattr(dcfg, k) for k in ("horizon", "num_scene_points", "num_goal_points", "seed", "visible_only")}
-    learn = {k: getattr(dcfg, k) for k in ("goal_final_prob", "goal_release_prob", "rest_start", "history_dropout", "pad_end")}
+    learn = {k: getattr(dcfg, k) for k in ("goal_final_prob", "goal_release_prob", "rest_start", "history_dropout", "approach_history_dropout", "pad_end")}
     ds_train = PlayDataset(root, "train", **kw, **learn)
     ds_val = PlayDataset(root, "val", **kw, rest_start=dcfg.rest_start)  # validation: the paper's final-frame goals
     data_config = {"root": str(root.resolve()), **ds_train.cfg.to_dict(), "meta": getattr(ds_train, "meta", None)}

@@ -283,3 +283,25 @@ def test_pack_reads_like_the_directory_and_never_unpickles(dataset_dir, tmp_path
     np.savez(evil, __meta__=np.frombuffer(b"{}", np.uint8), __attrs__=np.array([{"x": 1}], dtype=object))
     with pytest.raises(ValueError):
         storage.list_episodes(evil)
+
+
+def test_approach_history_dropout_applies_before_the_first_close_only(dataset_dir):
+    root, eps = dataset_dir
+    kw = dict(horizon=4, seed=3, rest_start=True)
+    base = PlayDataset(root, "all", history_dropout=0.0, **kw)
+    ds = PlayDataset(root, "all", history_dropout=0.0, approach_history_dropout=1.0, **kw)
+    n_before = n_after = 0
+    for i in range(len(ds)):
+        e, t = (int(x) for x in ds.index[i])
+        first_close = int(np.argmax(eps[e].grasp))
+        s, b = ds[i], base[i]
+        zero_vel = torch.equal(s["robot_hist"][0], s["robot_hist"][1])
+        if t < first_close:
+            assert zero_vel, (e, t)  # the approach: always [P_t, P_t]
+            n_before += 1
+        else:
+            assert torch.equal(s["robot_hist"], b["robot_hist"]), (e, t)  # afterwards: as without it
+            n_after += 1
+    assert n_before > 0 and n_after > 0
+    with pytest.raises(ValueError, match="approach_history_dropout"):
+        PlayDataset(root, "all", approach_history_dropout=1.5, **kw)

@@ -64,6 +64,10 @@ class PlayDatasetConfig(Config):
             robot at rest).
         history_dropout: probability of replacing the previous frame P_{t-1} (robot and scene) by P_t (a
             zero-velocity history), so the model does not rely on the velocity it sees.
+        approach_history_dropout: the same probability for the samples before the episode's first gripper
+            close (the approach), when set (None: ``history_dropout`` everywhere). During the approach the
+            velocity in the history gives the direction away, so the goal -> "which bead" decision is learned
+            from few samples; at 160 episodes that decision is what failed (RESULTS.md, "Learning at data scale").
     """
 
     split: str = "train"
@@ -84,6 +88,7 @@ class PlayDatasetConfig(Config):
     release_settle: int = 3
     rest_start: bool = False
     history_dropout: float = 0.0
+    approach_history_dropout: float | None = None
 
     def __post_init__(self) -> None:
         if self.split not in ("train", "val", "all"):
@@ -105,6 +110,8 @@ class PlayDatasetConfig(Config):
             v = float(getattr(self, name))
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if self.approach_history_dropout is not None and not 0.0 <= float(self.approach_history_dropout) <= 1.0:
+            raise ValueError(f"approach_history_dropout must be None or in [0, 1], got {self.approach_history_dropout!r}")
         if not isinstance(self.release_settle, (int, np.integer)) or self.release_settle < 0:
             raise ValueError(f"release_settle must be an int >= 0, got {self.release_settle!r}")
 
@@ -305,7 +312,12 @@ class PlayDataset:
         a = self._episode_arrays(e)
         rng = self.rng_for(e, t)
         # history frame t-1 (t = 0: the rest start [P_0, P_0]); history dropout also repeats P_t
-        drop = self.cfg.history_dropout > 0 and rng.random() < self.cfg.history_dropout
+        p_drop = self.cfg.history_dropout
+        if self.cfg.approach_history_dropout is not None:
+            g = np.asarray(a["grasp"], dtype=bool)
+            if t < (int(np.argmax(g)) if g.any() else T):  # before the first close: the approach
+                p_drop = self.cfg.approach_history_dropout
+        drop = p_drop > 0 and rng.random() < p_drop
         prev = t if (t == 0 or drop) else t - 1
         lo, hi = prev, min(t + H, T - 1)  # frames lo..hi inclusive are read
         frames = np.concatenate([[prev], np.arange(t, t + H + 1)])
