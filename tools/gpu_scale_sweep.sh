@@ -83,15 +83,15 @@ case "$cmd" in
     else
       launch v0_base "$D" "$STEPS_T"
       launch v1_hd05 "$D" "$STEPS_T" --history-dropout 0.5
-      launch v2_small_hd05 "$D" "$STEPS_S" --preset small --history-dropout 0.5
+      launch v2_change "$D" "$STEPS_T" --change-features
       launch v3_hd05_change "$D" "$STEPS_T" --history-dropout 0.5 --change-features
       launch v6_regression "$D" "$STEPS_T" --heads regression
     fi
     sleep 20; collect ;;
   add640)
     D=data/scale/train640.npz
-    launch v4_640_hd05 "$D" "$STEPS_T" --history-dropout 0.5
-    launch v5_640_hd05_change "$D" "$STEPS_T" --history-dropout 0.5 --change-features
+    launch v4_640_hd05_change "$D" "$STEPS_T" --history-dropout 0.5 --change-features
+    launch v5_640_small_hd05_change "$D" "$STEPS_S" --preset small --history-dropout 0.5 --change-features
     sleep 20; collect ;;
   wait)
     end=$(( $(date +%s) + ${WAIT_S:-540} ))
