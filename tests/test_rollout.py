@@ -122,5 +122,7 @@ def test_rollout_numbers_are_those_of_the_loop_before_issue_15():
     for r, (steps, dist, qsum) in zip(recs, pinned):
         assert r.summary["steps"] == steps and r.summary["stop_reason"] == "patience"
         assert r["goal_distance"].tolist() == pytest.approx(dist, abs=1e-6)
-        assert float(r["action_joints"].astype(np.float64).sum()) == pytest.approx(qsum, abs=1e-4)
+        # 1e-3: the lifted rope's joint sum differs by 5e-4 between CPUs (4.60451 where it was pinned, 4.60504 on the
+        # 2026-12-22 sandbox, at the pinned commit too): float rounding in 5 steps of XPBD + IK, not the loop
+        assert float(r["action_joints"].astype(np.float64).sum()) == pytest.approx(qsum, abs=1e-3)
     json.dumps(recs[0].summary, allow_nan=True)  # summaries stay plain JSON
