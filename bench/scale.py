@@ -42,7 +42,7 @@ sys.path.insert(1, str(_HERE))
 import learn  # noqa: E402  (bench/learn.py: the recipe's flags, data, training, closed loop, probes)
 
 #: Scale-bench defaults that differ from bench/learn.py's small-data ones.
-SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=30, steps=20000, batch=16, heads="wta")
+SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=30, steps=17000, batch=16, heads="wta")  # 272k samples: ~57 min at 80 samples/s
 
 
 def build_parser():
