@@ -113,7 +113,7 @@ def test_rollout_numbers_are_those_of_the_loop_before_issue_15():
     one = make_env("rope")
     rope0, rope1 = one.reset(0).scene_points[0].copy(), one.reset(1).scene_points[0].copy()
     env2 = make_env("rope", num_envs=2)
-    pol = from_checkpoint("static/checkpoints/rope").policy(env2.robot, {"seed": 5})
+    pol = from_checkpoint("tests/data/pinned/rope-2026-12-13").policy(env2.robot, {"seed": 5})  # the pinned model
     recs = run_rollouts(env2, pol, [rope0, rope1], task="rope", cfg=RolloutConfig(max_steps=12, patience=3), seeds=[0, 1],
                         scene_config={"particles": np.stack([rope0, rope1 + np.float32([0, 0, 0.08])])})
     pinned = [(3, [0.0, 1.128235635405872e-05, 1.1337017895129975e-05, 1.140317090175813e-05], 2.532294933393132),

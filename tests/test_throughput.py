@@ -100,7 +100,9 @@ def backbone_case(preset: str, inputs: dict, prefix: str, seed: int):
 def checkpoint_case(name: str, inputs: dict, prefix: str, masks: bool):
     from defwam.model import load_checkpoint
 
-    model, _ = load_checkpoint(ROOT / "static" / "checkpoints" / name)
+    # the rope model these numbers were frozen from, kept as it was when static/checkpoints/rope moved on
+    path = ROOT / "tests" / "data" / "pinned" / "rope-2026-12-13" if name == "rope" else ROOT / "static" / "checkpoints" / name
+    model, _ = load_checkpoint(path)
     kw = {}
     if masks:
         kw = dict(scene_valid=inputs[f"{prefix}_scene_valid"], goal_valid=inputs[f"{prefix}_goal_valid"])
