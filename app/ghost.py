@@ -27,17 +27,21 @@ class GhostSolver:
 
     Args:
         kind: robot kind, ``"gripper"`` or ``"paddle"``.
+        num_points: robot surface points of the imagined clouds (None: the env default; a checkpoint may observe
+            fewer, e.g. 96, and its futures carry that many).
         cache_size: number of solved (key -> joints) entries kept.
     """
 
     _lock = threading.Lock()
 
-    def __init__(self, kind: str, *, cache_size: int = 256) -> None:
+    def __init__(self, kind: str, *, num_points: int | None = None, cache_size: int = 256) -> None:
         from app.scene import RobotPoser
-        from defwam.robot import DLSIK, IKConfig
+        from defwam.robot import DLSIK, IKConfig, RobotConfig, RobotModel
 
         self.kind = kind
         self.model = RobotPoser.model(kind)
+        if num_points is not None and int(num_points) != self.model.num_points:
+            self.model = RobotModel(RobotConfig(kind=kind, num_points=int(num_points)))
         self.ik = DLSIK(self.model, IKConfig(max_iterations=30))
         self.cache_size = int(cache_size)
         self._cache: OrderedDict = OrderedDict()
@@ -85,16 +89,17 @@ class GhostSolver:
             return self.model.fk_points(torch.as_tensor(np.asarray(q, np.float32)).reshape(-1, self.model.dof)).cpu().numpy()
 
 
-_solvers: dict[str, GhostSolver] = {}
+_solvers: dict[tuple, GhostSolver] = {}
 _solvers_lock = threading.Lock()
 
 
-def solver(kind: str) -> GhostSolver:
-    """The shared :class:`GhostSolver` for ``kind``."""
+def solver(kind: str, num_points: int | None = None) -> GhostSolver:
+    """The shared :class:`GhostSolver` for ``kind`` and clouds of ``num_points`` robot points."""
+    key = (kind, None if num_points is None else int(num_points))
     with _solvers_lock:
-        if kind not in _solvers:
-            _solvers[kind] = GhostSolver(kind)
-        return _solvers[kind]
+        if key not in _solvers:
+            _solvers[key] = GhostSolver(kind, num_points=num_points)
+        return _solvers[key]
 
 
 def ghost_instances(kind: str, fut, q_init: np.ndarray, *, key=None, shown: list[int] | None = None,
@@ -110,7 +115,7 @@ def ghost_instances(kind: str, fut, q_init: np.ndarray, *, key=None, shown: list
     """
     from app.scene import CHOSEN_RGB, COLLIDE_RGB, FUTURE_RGB, robot_link_meshes
 
-    gs = solver(kind)
+    gs = solver(kind, np.asarray(fut.robot).shape[1])  # the checkpoint's robot point count, not the env default
     K = len(fut.robot)
     shown = list(range(K)) if shown is None else [int(k) for k in shown]
     main = fut.chosen if main is None else int(main)

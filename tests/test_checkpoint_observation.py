@@ -62,3 +62,16 @@ def test_rollout_cli_and_inspector_backend_observe_what_the_checkpoint_says(ck96
     assert rec2["robot_points"].shape[1] == 96
     fut = be.imagine(task="rope", checkpoint=ck96, state=st["arrays"], goal=st["arrays"]["scene_points"], steering=None)
     assert fut["imagined_robot"].shape[-2] == 96 and np.isfinite(fut["imagined_robot"]).all()
+
+
+def test_inspector_ghosts_fit_futures_with_the_checkpoints_robot_points():
+    from app.ghost import solver
+
+    gs = solver("gripper", 96)
+    assert gs.model.num_points == 96 and solver("gripper", 96) is gs and solver("gripper").model.num_points == 256
+    rm = RobotModel(RobotConfig(kind="gripper", num_points=96))
+    q = (rm.lower + rm.upper) / 2
+    pts = rm.fk_points(q[None]).numpy()  # (1, 96, 3): an imagined cloud of a 96-point checkpoint
+    sol = gs.solve(np.repeat(pts, 2, axis=0), q.numpy() + 0.05)
+    assert sol.shape == (2, rm.dof)
+    assert np.linalg.norm(gs.fk_points(sol) - pts, axis=-1).mean() < 0.01
