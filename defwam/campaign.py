@@ -623,11 +623,18 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
 
     cfg = c.config()
     target = Path(target) if target is not None else c.root / "static" / "checkpoints" / cfg.task
-    state = deployed(c.state)
-    if not (state / "config.json").is_file():
+    live = deployed(c.state)
+    if not (live / "config.json").is_file():
         raise FileNotFoundError(f"campaign {c.name}: no state to ship")
+    # a snapshot first: a running worker swaps the state every slice, and what is shipped must be what was evaluated
+    snap = c.data / "ship_snapshot"
+    if snap.exists():
+        shutil.rmtree(snap)
+    shutil.copytree(live, snap, ignore=shutil.ignore_patterns("optimizer*", "rng*"))
+    state = snap
     step = int(json.loads((state / "config.json").read_text())["step"])
-    samples = int(c.progress()["samples_seen"])
+    segs = c.progress().get("segments") or []
+    samples = _samples_at(segs, step) if segs else int(c.progress()["samples_seen"])
     ev = next((e for e in reversed(c.evals()) if e.get("step") == step), None)
     if ev is None:
         log(f"campaign {c.name}: evaluating the current state ({samples} samples) first")
