@@ -173,12 +173,9 @@ class SessionStore:
             return False
 
     # --- sessions ------------------------------------------------------------------------------------
-    def create(self, meta: dict, state: dict[str, np.ndarray], goal: np.ndarray, sid: str | None = None) -> str:
-        """Write a new session atomically (temp dir renamed into place); returns its id.
-
-        ``meta`` is the session.json content (``id`` is filled in), ``state`` the initial observation arrays,
-        ``goal`` ``(N, 3)``. Fails with :class:`StoreError` if ``sid`` exists.
-        """
+    def _write_new(self, sid: str | None, fill) -> str:
+        """Write a new session atomically: ``fill(tmp, sid)`` writes its files (session.json last) into a temp dir,
+        which is then renamed into place. Fails with :class:`StoreError` if ``sid`` exists."""
         sid = check_id(sid, "session id") if sid else new_id("s")
         final = self.session_dir(sid)
         with self._lock:
@@ -186,12 +183,7 @@ class SessionStore:
                 raise StoreError(f"session {sid!r} already exists")
             tmp = Path(tempfile.mkdtemp(prefix=f".{sid}.", suffix=".tmp", dir=self.root))
             try:
-                meta = dict(meta, id=sid)
-                meta.setdefault("rollouts", [])
-                meta.setdefault("screenshots", [])
-                atomic_write_npz(tmp / "state.npz", state)
-                atomic_write_npz(tmp / "goal.npz", {"points": np.asarray(goal, dtype=np.float32)})
-                atomic_write_json(tmp / "session.json", meta, strict=True)
+                fill(tmp, sid)
                 _open_up(tmp)
                 os.rename(tmp, final)
             except BaseException:
@@ -200,33 +192,39 @@ class SessionStore:
             fsync_dir(self.root)
         return sid
 
+    def create(self, meta: dict, state: dict[str, np.ndarray], goal: np.ndarray, sid: str | None = None) -> str:
+        """Write a new session atomically (temp dir renamed into place); returns its id.
+
+        ``meta`` is the session.json content (``id`` is filled in), ``state`` the initial observation arrays,
+        ``goal`` ``(N, 3)``. Fails with :class:`StoreError` if ``sid`` exists.
+        """
+        def fill(tmp: Path, new: str) -> None:
+            m = dict(meta, id=new)
+            m.setdefault("rollouts", [])
+            m.setdefault("screenshots", [])
+            atomic_write_npz(tmp / "state.npz", state)
+            atomic_write_npz(tmp / "goal.npz", {"points": np.asarray(goal, dtype=np.float32)})
+            atomic_write_json(tmp / "session.json", m, strict=True)
+
+        return self._write_new(sid, fill)
+
     def copy(self, sid: str, edit_meta=None, new_sid: str | None = None) -> str:
         """A new session holding everything of ``sid`` (state, goal, rollouts, screenshots), written as
         :meth:`create` does (temp dir renamed into place); ``edit_meta(meta)`` edits the copy's session.json."""
         src = self._existing(sid)
         meta = self._read_meta(src)
-        new = check_id(new_sid, "session id") if new_sid else new_id("s")
-        final = self.session_dir(new)
-        with self._lock:
-            if final.exists():
-                raise StoreError(f"session {new!r} already exists")
-            tmp = Path(tempfile.mkdtemp(prefix=f".{new}.", suffix=".tmp", dir=self.root))
-            try:
-                for item in src.iterdir():
-                    if item.name == "session.json" or item.name.startswith("."):
-                        continue
-                    (shutil.copytree if item.is_dir() else shutil.copy2)(item, tmp / item.name)
-                meta = dict(meta, id=new)
-                if edit_meta is not None:
-                    edit_meta(meta)
-                atomic_write_json(tmp / "session.json", meta, strict=True)
-                _open_up(tmp)
-                os.rename(tmp, final)
-            except BaseException:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
-            fsync_dir(self.root)
-        return new
+
+        def fill(tmp: Path, new: str) -> None:
+            for item in src.iterdir():
+                if item.name == "session.json" or item.name.startswith("."):
+                    continue
+                (shutil.copytree if item.is_dir() else shutil.copy2)(item, tmp / item.name)
+            m = dict(meta, id=new)
+            if edit_meta is not None:
+                edit_meta(m)
+            atomic_write_json(tmp / "session.json", m, strict=True)
+
+        return self._write_new(new_sid, fill)
 
     def _session_dirs(self) -> list[Path]:
         return [d for d in sorted(self.root.iterdir())
