@@ -50,6 +50,12 @@ def build_parser():
     ap.set_defaults(**SCALE_DEFAULTS)
     ap.add_argument("--train-minutes", type=float, default=60.0,
                     help="training wall-time cap in minutes (the run stops there, checkpointed, even before --steps)")
+    ap.add_argument("--auto-steps", action="store_true",
+                    help="set --steps from the measured speed so the cosine schedule ends at --train-minutes: a "
+                         "--probe-seconds run measures steps/s on this machine (beside whatever else runs on it), then "
+                         "training starts afresh with steps = speed x remaining time x 0.95 (for a GPU lease or a "
+                         "shared machine whose speed is not known in advance; the chosen steps are in the JSON line)")
+    ap.add_argument("--probe-seconds", type=float, default=45.0, help="--auto-steps: length of the speed probe")
     ap.add_argument("--train-pairs", type=int, default=32, help="training pairs evaluated in closed loop (the first N)")
     ap.add_argument("--checkpoint", default=None,
                     help="--phase eval: comma-separated checkpoint dirs to evaluate (default WORKDIR/run_TAG)")
@@ -90,6 +96,34 @@ def evaluate(model, tr: Path, ho: Path, args) -> dict:
             "rollout_s": round(held["rollout_s"] + own["rollout_s"], 1)}
 
 
+def choose_steps(head: str, tr: Path, probe_dir: Path, args, deadline: float) -> int:
+    """--auto-steps: train a throwaway copy for ``--probe-seconds`` and return the step count whose schedule ends
+    at ``deadline`` at the measured speed (x 0.95 for the slower start of a fresh process)."""
+    import copy
+    import shutil
+
+    p = copy.copy(args)
+    p.steps, p.mode_finetune_steps, p.ema_decay = 1_000_000, 0, 0.0
+    t0 = time.perf_counter()
+    stop = t0 + args.probe_seconds
+    ticks: list[tuple[int, float]] = []  # (steps done, time) after every probe step
+
+    def probe_check(step: int) -> bool:
+        ticks.append((step, time.perf_counter()))
+        return ticks[-1][1] > stop
+
+    p.stop_check = probe_check
+    learn.train_head(head, tr, probe_dir, p)
+    late = [t for t in ticks if t[1] >= t0 + 0.5 * (ticks[-1][1] - t0)] if ticks else []
+    done = ticks[-1][0] if ticks else 0
+    # the speed of the probe's second half (start-up, first allocations and warm-up kernels left out)
+    rate = (late[-1][0] - late[0][0]) / max(late[-1][1] - late[0][1], 1e-6) if len(late) >= 2 else 1.0
+    shutil.rmtree(probe_dir, ignore_errors=True)
+    steps = max(10, int(rate * max(0.0, deadline - time.perf_counter()) * 0.95))
+    print(f"auto-steps: {done} probe steps at {rate:.2f} steps/s -> --steps {steps}", flush=True)
+    return steps
+
+
 def main() -> int:
     args = build_parser().parse_args()
     if args.quick:
@@ -118,7 +152,10 @@ def main() -> int:
 
     results = {}
     if args.phase in ("all", "train"):
-        deadline = time.perf_counter() + 60.0 * args.train_minutes
+        t_start = time.perf_counter()
+        deadline = t_start + 60.0 * args.train_minutes
+        if args.auto_steps:
+            args.steps = choose_steps(head, tr, work / f"probe_{tag}", args, deadline)
         args.stop_check = lambda step: time.perf_counter() > deadline
         model, train_s, tinfo = learn.train_head(head, tr, work / f"run_{tag}", args)
         step = int(read_info(work / f"run_{tag}" / "checkpoint_last")["step"])

@@ -3,9 +3,12 @@
 # Evaluation (closed loop, the real simulator) happens back on the CPU with `bench/scale.py --phase eval`.
 #
 #   carry: data/scale/train160.npz data/scale/heldout30.npz    (packs: `defwam datagen --pack DIR OUT.npz`)
-#   call 1:  bash tools/gpu_scale_sweep.sh start     env + a <= 100 s throughput bench, then launches the 160-episode
+#   call 1:  bash tools/gpu_scale_sweep.sh start     env + a <= 60 s throughput bench, then launches the 160-episode
 #                                                    variants detached (setsid) under /tmp/sweep
-#   call 2:  bash tools/gpu_scale_sweep.sh add640    (carry data/scale/train640.npz) launches the 640-episode variants
+#   call 2:  bash tools/gpu_scale_sweep.sh add640    (carry data/scale/rest480.npz: episodes 160-639 of the same seed,
+#                                                    which the tree + one pack of 640 would exceed the 64 MiB transfer;
+#                                                    merged there with call 1's train160 by storage.merge_packs)
+#                                                    launches the 640-episode variants
 #   call k:  WAIT_S=540 bash tools/gpu_scale_sweep.sh wait   sleeps while they train, then collects
 #   every call ends by collecting: one $OUT/run_<tag>.tgz per variant (model + config + log, no optimizer state)
 #   and $OUT/sweep.txt (env, bench, progress); at most 8 files, as the device tool brings back.
@@ -13,10 +16,11 @@
 #            python bench/scale.py --phase eval --checkpoint runs/gpu/run_v1/checkpoint_last,... \
 #                   --train-data data/scale/train160.npz --heldout-data data/scale/heldout30.npz
 #
-# Every variant keeps an EMA of its weights (EMA, default 0.999; checkpoint_ema beside checkpoint_last).
-# Env: PY (default python3), MINUTES (training wall-time cap per variant, default 19), BATCH (default 64), LR
-# (default 3e-3: 2e-3 at batch 16 scaled by sqrt(4) and rounded down), STEPS (cosine schedule length, default
-# 5000 tiny / 3000 small), QUICK=1 (CPU smoke test: 2 tiny variants, 6 steps, device cpu).
+# Every variant keeps an EMA of its weights (EMA, default 0.999; checkpoint_ema beside checkpoint_last) and sets its
+# schedule length from its own measured speed (bench/scale.py --auto-steps: the cosine ends at MINUTES).
+# Env: PY (default python3), MINUTES (training wall-time cap per variant, default 20), BATCH (default 64), LR
+# (default 3e-3: 2e-3 at batch 16 scaled by sqrt(4) and rounded down), QUICK=1 (CPU smoke test: 2 tiny variants,
+# 0.4 min, device cpu). At most 7 variants: $OUT brings back 8 files (7 runs + sweep.txt).
 set -u
 cmd="${1:-start}"
 PY="${PY:-python3}"
@@ -26,21 +30,22 @@ SW="${SWEEP_DIR:-/tmp/sweep}"
 cd "$(dirname "$0")/.."
 mkdir -p "$SW" "$OUT"
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
-if [ "$QUICK" = "1" ]; then DEV=cpu; MIN=1; STEPS_T=6; STEPS_S=6; BATCH="${BATCH:-4}"; else
-  DEV=cuda; MIN="${MINUTES:-19}"; STEPS_T="${STEPS:-5000}"; STEPS_S="${STEPS:-3000}"; BATCH="${BATCH:-64}"; fi
+if [ "$QUICK" = "1" ]; then DEV=cpu; MIN=0.4; PROBE=5; BATCH="${BATCH:-4}"; else
+  DEV=cuda; MIN="${MINUTES:-20}"; PROBE=40; BATCH="${BATCH:-64}"; fi
 LR="${LR:-3e-3}"
-HO=data/scale/heldout30.npz
+HO="$SW/heldout30.npz"
+[ -f "$HO" ] || cp data/scale/heldout30.npz "$HO" 2>/dev/null || true
 
-# launch TAG DATA STEPS FLAGS...: one detached training process (bench/scale.py --phase train)
+# launch TAG DATA FLAGS...: one detached training process (bench/scale.py --phase train --auto-steps)
 launch() {
-  local tag="$1" data="$2" steps="$3"; shift 3
+  local tag="$1" data="$2"; shift 2
   if [ -e "$SW/run_$tag/started" ]; then echo "$tag already running"; return; fi
   mkdir -p "$SW/run_$tag"; cp "$data" "$SW/$(basename "$data")" 2>/dev/null || true
   date -u +%FT%TZ > "$SW/run_$tag/started"
   setsid nohup "$PY" bench/scale.py --phase train --workdir "$SW" --tag "$tag" --device "$DEV" \
-    --train-data "$SW/$(basename "$data")" --heldout-data "$HO" --steps "$steps" --batch "$BATCH" --lr "$LR" \
+    --train-data "$SW/$(basename "$data")" --heldout-data "$HO" --auto-steps --probe-seconds "$PROBE" --batch "$BATCH" --lr "$LR" \
     --train-minutes "$MIN" --ema-decay "${EMA:-0.999}" "$@" > "$SW/run_$tag/stdout.txt" 2>&1 < /dev/null &
-  echo "launched $tag: $* (steps $steps, batch $BATCH, lr $LR, $MIN min)"
+  echo "launched $tag: $* (batch $BATCH, lr $LR, $MIN min)"
 }
 
 collect() {
@@ -56,9 +61,20 @@ collect() {
   for d in "$SW"/run_*; do
     [ -f "$d/checkpoint_last/model.safetensors" ] || continue
     local t; t=$(basename "$d")
-    tar -C "$SW" -czf "$OUT/$t.tgz" "$t/checkpoint_last/model.safetensors" "$t/checkpoint_last/config.json" \
-      $( [ -f "$d/checkpoint_ema/config.json" ] && echo "$t/checkpoint_ema/model.safetensors $t/checkpoint_ema/config.json" ) \
-      $( [ -f "$d/log.csv" ] && echo "$t/log.csv" ) "$t/stdout.txt"
+    local ema; ema=$( [ -f "$d/checkpoint_ema/config.json" ] && echo "$t/checkpoint_ema/model.safetensors $t/checkpoint_ema/config.json" )
+    local rest; rest="$( [ -f "$d/log.csv" ] && echo "$t/log.csv" ) $t/stdout.txt"
+    tar -C "$SW" -czf "$OUT/$t.tgz" "$t/checkpoint_last/model.safetensors" "$t/checkpoint_last/config.json" $ema $rest
+    # a file comes back only under 16 MiB: a large preset brings its weights as fp16 (loading casts them back)
+    if [ "$(stat -c %s "$OUT/$t.tgz")" -gt 16000000 ]; then
+      "$PY" -c "import sys; from safetensors.torch import load_file, save_file
+for f in sys.argv[1:]:
+    w = load_file(f); save_file({k: v.half() if v.is_floating_point() else v for k, v in w.items()}, f.replace('.safetensors', '.fp16'))" \
+        "$SW/$t/checkpoint_last/model.safetensors" $( [ -n "$ema" ] && echo "$SW/$t/checkpoint_ema/model.safetensors" )
+      tar -C "$SW" -czf "$OUT/$t.tgz" --transform 's/model\.fp16$/model.safetensors/' "$t/checkpoint_last/model.fp16" \
+        "$t/checkpoint_last/config.json" $( [ -n "$ema" ] && echo "$t/checkpoint_ema/model.fp16 $t/checkpoint_ema/config.json" ) $rest
+      [ "$(stat -c %s "$OUT/$t.tgz")" -gt 16000000 ] && tar -C "$SW" -czf "$OUT/$t.tgz" \
+        --transform 's/model\.fp16$/model.safetensors/' $( [ -n "$ema" ] && echo "$t/checkpoint_ema/model.fp16 $t/checkpoint_ema/config.json" ) "$t/checkpoint_last/config.json" $rest
+    fi
   done
   ls -la "$OUT"
 }
@@ -70,28 +86,34 @@ case "$cmd" in
       nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>&1
       "$PY" -c "import sys, torch; print('python', sys.version.split()[0], 'torch', torch.__version__, torch.cuda.is_available())"
       echo "## throughput (bench/train.py, synthetic rope batches, one process)"
-      for cfg in "tiny 64" "tiny 256" "small 128"; do
+      for cfg in "tiny 64" "small 64"; do
         set -- $cfg
-        timeout -k 5 40 "$PY" bench/train.py --device "$DEV" --preset "$1" --batch "$2" --steps 8 --warmup 3 \
+        timeout -k 5 30 "$PY" bench/train.py --device "$DEV" --preset "$1" --batch "$2" --steps 8 --warmup 3 \
           --forward-runs 0 2>&1 | grep '^{' | tail -n 1
       done
     } > "$SW/sweep.txt" 2>&1
     D=data/scale/train160.npz
     if [ "$QUICK" = "1" ]; then
-      launch q0 "$D" "$STEPS_T"
-      launch q1 "$D" "$STEPS_T" --augment
+      launch q0 "$D" --change-features
+      launch q1 "$D" --change-features --augment
     else
-      launch v0_base "$D" "$STEPS_T"
-      launch v1_hd05 "$D" "$STEPS_T" --history-dropout 0.5
-      launch v2_change "$D" "$STEPS_T" --change-features
-      launch v3_hd05_change "$D" "$STEPS_T" --history-dropout 0.5 --change-features
-      launch v6_regression "$D" "$STEPS_T" --heads regression
+      # what 2026-12-22's CPU runs left open (RESULTS.md, "Learning at data scale"): change features are the one
+      # change that moved held-out; does compute (x5 the CPU's samples) finish the job, and do approach-only
+      # history dropout or whole-sample augmentation help it generalise? Plus the paper's configuration.
+      launch v2_change "$D" --change-features
+      launch v7_change_ahd08 "$D" --change-features --approach-history-dropout 0.8
+      launch v8_change_aug "$D" --change-features --augment
+      launch v6_paper "$D" --heads regression --coord-fourier 0 --no-contact-features --no-global-context \
+        --robot-relative-weight 0 --no-step-scaled --history-dropout 0
     fi
     sleep 20; collect ;;
   add640)
-    D=data/scale/train640.npz
-    launch v4_640_hd05_change "$D" "$STEPS_T" --history-dropout 0.5 --change-features
-    launch v5_640_small_hd05_change "$D" "$STEPS_S" --preset small --history-dropout 0.5 --change-features
+    D="$SW/train640.npz"
+    [ -f "$D" ] || "$PY" -c "import sys; from defwam.data.storage import merge_packs; print(merge_packs(sys.argv[2:], sys.argv[1]))" \
+      "$D" "$SW/train160.npz" data/scale/rest480.npz || exit 1
+    launch v4_640_change "$D" --change-features
+    launch v5_640_change_aug "$D" --change-features --augment
+    launch v9_640_small_change "$D" --preset small --change-features
     sleep 20; collect ;;
   wait)
     end=$(( $(date +%s) + ${WAIT_S:-540} ))

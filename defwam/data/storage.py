@@ -446,3 +446,48 @@ def pack_dataset(root: str | os.PathLike, out: str | os.PathLike, episodes: list
     np.savez_compressed(buf, **arrays)
     atomic_write_bytes(out, buf.getvalue())
     return {"episodes": len(ids), "bytes": out.stat().st_size, "path": str(out)}
+
+
+def merge_packs(inputs: list[str | os.PathLike], out: str | os.PathLike) -> dict[str, Any]:
+    """Write the episodes of several packs of ONE dataset (the same meta but for counts, e.g. episodes 0-159 and
+    160-639 packed apart to travel under a transfer limit) as one pack ``out``. Numpy only (no zarr), so it runs on
+    a machine that has only the training stack. Refuses overlapping episode ids or packs of different datasets
+    (task, env config or play config differ). Returns {"episodes", "bytes", "path"}."""
+    import io as _io
+
+    out = Path(out)
+    if out.suffix != PACK_SUFFIX or len(inputs) < 1:
+        raise ValueError(f"merge_packs needs input packs and an output ending in {PACK_SUFFIX}")
+    arrays: dict[str, np.ndarray] = {}
+    attrs: dict[str, Any] = {}
+    meta: dict[str, Any] | None = None
+    totals: dict[str, int] = {}
+    same = ("task", "env_config", "play_config", "steps", "format_version")
+    for p in inputs:
+        with np.load(p, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        m = json.loads(bytes(data.pop("__meta__")).decode())
+        a = json.loads(bytes(data.pop("__attrs__")).decode())
+        if meta is None:
+            meta = m
+        else:
+            diff = [k for k in same if m.get(k) != meta.get(k)]
+            if diff:
+                raise ValueError(f"{p}: not a part of the same dataset ({', '.join(diff)} differ)")
+            meta.setdefault("episode_seeds", {}).update(m.get("episode_seeds") or {})
+        overlap = sorted(set(a) & set(attrs), key=int)
+        if overlap:
+            raise ValueError(f"{p}: episodes {overlap[:5]} are already in an earlier pack")
+        attrs.update(a)
+        arrays.update(data)
+        for k, v in (m.get("counts") or {}).items():
+            if isinstance(v, int):
+                totals[k] = totals.get(k, 0) + v
+    assert meta is not None
+    meta["counts"] = {**totals, "episodes": len(attrs)}
+    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    arrays["__attrs__"] = np.frombuffer(json.dumps(attrs, default=str).encode(), dtype=np.uint8)
+    buf = _io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(out, buf.getvalue())
+    return {"episodes": len(attrs), "bytes": out.stat().st_size, "path": str(out)}
