@@ -61,7 +61,8 @@ LARGE_BODY_BYTES = 1 << 20
 class BodyParser:
     """Parses JSON bodies off the event loop: small ones in a worker thread, large ones (>= ``large_bytes``) in
     one lazily started parser process (``spawn``), whose json.loads / validation cannot hold this process's
-    GIL. If the parser process cannot start or dies, bodies are parsed in threads from then on."""
+    GIL; it is tied to this process's life (:mod:`app.lifeline`), so a killed server leaves none behind. If the
+    parser process cannot start or dies, bodies are parsed in threads from then on."""
 
     def __init__(self, large_bytes: int | None = LARGE_BODY_BYTES) -> None:
         self.large_bytes = large_bytes
@@ -71,10 +72,9 @@ class BodyParser:
     def _executor(self):
         with self._lock:
             if self._pool is None:
-                import multiprocessing
-                from concurrent.futures import ProcessPoolExecutor
+                from app.lifeline import tied_process_pool
 
-                self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+                self._pool = tied_process_pool(1)  # dies with this process, even on kill -9
             return self._pool
 
     async def parse(self, model, raw: bytes):
