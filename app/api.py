@@ -5,9 +5,10 @@ size and the workspace (by the service), and any refusal is a 4xx with a ``detai
 wrong. Nothing is written before all inputs of a request are valid.
 
 Bounded work: request bodies are capped before they are parsed (:class:`app.guard.BodyLimitMiddleware`, 413),
-JSON bodies are parsed and validated in a worker thread (not on the event loop), uploads are parsed in a
-worker thread, the job queue is bounded (429 with ``Retry-After``). Every request passes
-:class:`app.guard.Guard` (Host / Origin allow-list; the access token when one is set).
+JSON bodies must be sent as ``application/json`` (415 otherwise) and are parsed and validated off the event
+loop, a stalled body is a 408 (read timeout), uploads are parsed in a worker thread, the job queue is bounded
+(429 with ``Retry-After``). Every request passes :class:`app.guard.Guard` (Host / own-Origin allow-list; the
+access token when one is set).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pydantic.json_schema import models_json_schema
 from starlette.concurrency import run_in_threadpool
 
 from app import goal_edit
-from app.guard import BodyLimitMiddleware, Guard, GuardMiddleware
+from app.guard import READ_TIMEOUT_S, BodyLimitMiddleware, Guard, GuardMiddleware
 from app.schemas import (  # noqa: F401 - re-exported for callers of the old names
     BODY_MODELS,
     ERROR_RESPONSES,
@@ -102,10 +103,24 @@ class BodyParser:
                 self._pool = None
 
 
+def check_json_content_type(content_type: str | None) -> None:
+    """415 unless ``content_type`` is ``application/json`` (parameters such as ``charset`` allowed). Bodies sent
+    as ``text/plain`` (which a page of another site may send without a CORS preflight) are never parsed."""
+    mt = (content_type or "").split(";", 1)[0].strip().lower()
+    if mt != "application/json":
+        from starlette.exceptions import HTTPException
+
+        got = f"got {content_type[:80]!r}" if content_type else "none was given"
+        raise HTTPException(415, f"unsupported media type: the body must be JSON sent with 'Content-Type: "
+                                 f"application/json' ({got})")
+
+
 def json_body(model):
-    """A dependency giving the request body as ``model``, parsed and validated off the event loop."""
+    """A dependency giving the request body as ``model``, parsed and validated off the event loop (415 before
+    anything is read unless it is sent as ``application/json``)."""
 
     async def dep(request: Request):
+        check_json_content_type(request.headers.get("content-type"))
         raw = await request.body()
         parser = getattr(request.app.state, "body_parser", None) or BodyParser(None)
         return await parser.parse(model, raw)
@@ -115,7 +130,9 @@ def json_body(model):
 
 def _body_doc(model) -> dict:
     return {"requestBody": {"required": True, "content": {"application/json": {
-        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}
+        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}},
+        "responses": {"415": {"description": "Body not sent as application/json", "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/ErrorOut"}}}}}}
 
 
 def _id(what: str):
@@ -131,7 +148,8 @@ def _cam(c: CameraIn | None) -> dict | None:
 
 
 def create_app(service: Service, *, guard: Guard | None | Literal[False] = None, max_body_bytes: int = MAX_BODY_BYTES,
-               max_upload_bytes: int = MAX_UPLOAD_BYTES, large_body_bytes: int | None = LARGE_BODY_BYTES) -> FastAPI:
+               max_upload_bytes: int = MAX_UPLOAD_BYTES, large_body_bytes: int | None = LARGE_BODY_BYTES,
+               read_timeout: float | None = READ_TIMEOUT_S) -> FastAPI:
     """The FastAPI application over ``service``.
 
     Args:
@@ -140,6 +158,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
         max_body_bytes: cap on JSON bodies (413 beyond), checked before parsing.
         max_upload_bytes: cap on goal uploads (413 beyond).
         large_body_bytes: JSON bodies from this size on are parsed in a parser process (None: always a thread).
+        read_timeout: a request body pausing longer than this (seconds) is answered 408 (None: no limit).
     """
     if guard is None:
         guard = Guard("127.0.0.1")
@@ -149,7 +168,8 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
                               "with a `detail` message; 422 answers add per-field `errors`.")
     app.state.body_parser = parser
     app.router.on_shutdown.append(parser.shutdown)
-    app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes, max_upload_bytes=max_upload_bytes)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes, max_upload_bytes=max_upload_bytes,
+                       read_timeout=read_timeout)
     if guard:
         app.add_middleware(GuardMiddleware, guard=guard)  # added last = outermost: checked before the body is read
 
@@ -210,7 +230,10 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
             status_code=422)
 
     @app.get("/api/health")
-    def health():
+    def health(request: Request):
+        """Status, counts and limits; with an access token set, a request without it gets only ``{"status": "ok"}``."""
+        if guard and guard.token and not guard.token_ok(request.headers, request.url.query)[0]:
+            return {"status": "ok"}
         return service.health()
 
     @app.get("/api/tasks")

@@ -1,8 +1,10 @@
 """``defwam serve``: the inspector (viser UI) beside the FastAPI service (uvicorn), loopback by default.
 
 Safe by default: both servers bind 127.0.0.1; every request's ``Host`` (and, for state-changing requests and
-websockets, ``Origin``) must name this server (:mod:`app.guard`); binding beyond loopback needs an access
-token (``--token`` or ``DEFWAM_TOKEN``; one is generated and printed when neither is given). Bounded: request
+websockets, ``Origin``: this server's own origins, plus ``--allow-origin``) must name this server
+(:mod:`app.guard`); JSON bodies must be ``application/json``; binding beyond loopback needs an access token
+(``--token`` or ``DEFWAM_TOKEN``, never printed; one is generated and printed once when neither is given); the
+private render server takes a token of its own; request heads and pauses in bodies have a read timeout. Bounded: request
 bodies are capped, the job queue and job history are bounded, sessions have a quota, rollouts use one torch
 thread per worker unless told otherwise. Jobs are kept on disk: SIGTERM / Ctrl-C stops cleanly (running jobs
 are re-queued, the headless browser and its profile folder are removed), and the next start resumes queued
@@ -30,6 +32,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "beyond loopback without one)")
     p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
                    help="extra host name accepted in Host / Origin headers (repeatable; '*' accepts any)")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="extra web origin (scheme://host[:port], e.g. https://inspector.lab behind a TLS proxy) whose "
+                        "pages may send state-changing requests and open the UI websocket (repeatable; by default "
+                        "only this server's own origins: its host names on its UI and API ports)")
+    p.add_argument("--read-timeout", type=float, default=20.0, metavar="S",
+                   help="seconds a client may take to send a request head, or pause inside a body (408 / closed "
+                        "beyond; default 20)")
     p.add_argument("--checkpoint-dir", default="static/checkpoints", help="directory of checkpoints (newest per task is the default)")
     p.add_argument("--sessions", default="sessions", help="session store directory (jobs are kept in its .jobs/)")
     p.add_argument("--workers", type=int, default=1, help="rollout worker threads")
@@ -69,6 +78,13 @@ def _check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be in (0, 4096] MiB, got {v}")
     if args.token is not None and len(args.token) < 8:
         raise ValueError("--token must be at least 8 characters")
+    if not (0 < args.read_timeout <= 3600):
+        raise ValueError(f"--read-timeout must be in (0, 3600] seconds, got {args.read_timeout}")
+    from app.guard import normalize_origin
+
+    for o in args.allow_origin:
+        if normalize_origin(o) is None:
+            raise ValueError(f"--allow-origin {o!r} is not an origin (expected scheme://host[:port], e.g. https://inspector.lab)")
 
 
 def bind_socket(host: str, port: int):
@@ -90,13 +106,25 @@ def bind_socket(host: str, port: int):
     return s
 
 
-def _url(host: str, port: int, path: str = "/", token: str | None = None) -> str:
+def _url(host: str, port: int, path: str = "/") -> str:
     if host in ("0.0.0.0", "::", ""):  # a wildcard bind: name this machine (an allowed Host)
         import socket
 
         host = socket.gethostname()
     h = f"[{host}]" if ":" in host else host
-    return f"http://{h}:{port}{path}" + (f"?token={token}" if token else "")
+    return f"http://{h}:{port}{path}"
+
+
+def banner(host: str, ui_port: int, api_port: int, token: str | None, generated: bool) -> list[str]:
+    """The start-up lines naming both servers and the token: a generated token appears exactly once, a token the
+    user gave (``--token`` / ``$DEFWAM_TOKEN``) never (it is theirs already, and logs are shared)."""
+    out = [f"defwam inspector UI:  {_url(host, ui_port, '/')}", f"defwam REST API:      {_url(host, api_port, '/docs')}"]
+    use = "REST: 'Authorization: Bearer <token>'; browser: open a URL above once with ?token=<token>"
+    if token and generated:
+        out.append(f"access token (generated; set --token or DEFWAM_TOKEN to choose it): {token}  ({use})")
+    elif token:
+        out.append(f"access token: the one given with --token / DEFWAM_TOKEN (not shown)  ({use})")
+    return out
 
 
 def private_tmpdir():
@@ -135,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     _check_args(args)
-    from app.guard import Guard, guard_viser, is_loopback
+    from app.guard import Guard, guard_viser, is_loopback, timed_h11_protocol
 
     try:
         api_sock = bind_socket(args.host, args.api_port)
@@ -160,7 +188,8 @@ def run(args: argparse.Namespace) -> int:
     generated = False
     if token is None and not is_loopback(args.host):
         token, generated = Guard.new_token(), True
-    guard = Guard(args.host, token=token, allow_hosts=args.allow_host)
+    guard = Guard(args.host, token=token, allow_hosts=args.allow_host, allow_origins=args.allow_origin,
+                  ports=[args.api_port])  # + the UI's port once it is bound
 
     import uvicorn
     import viser
@@ -179,11 +208,17 @@ def run(args: argparse.Namespace) -> int:
             server = viser.ViserServer(host=args.host, port=args.port, label="defwam inspector", verbose=False)
         InspectorUI(server, service, default_session=args.open_session)
         ui_port = server.get_port()
+        guard.add_port(ui_port)
         if not args.no_screenshots:
             from app.screenshot import HeadlessRenderer
 
-            with guard_viser(Guard("127.0.0.1")):  # private, loopback: only the headless browser talks to it
-                renderer = HeadlessRenderer(service, host="127.0.0.1", port=args.render_port or ui_port + 10)
+            # private, loopback: only the headless browser talks to it, with a token of its own (any local
+            # process can reach 127.0.0.1, so it is never open, token mode or not)
+            rguard = Guard("127.0.0.1", token=Guard.new_token())
+            with guard_viser(rguard):
+                renderer = HeadlessRenderer(service, host="127.0.0.1", port=args.render_port or ui_port + 10,
+                                            token=rguard.token)
+            rguard.add_port(renderer.port)
             service.set_renderer(renderer)
 
             def warm():
@@ -195,12 +230,8 @@ def run(args: argparse.Namespace) -> int:
 
             threading.Thread(target=warm, daemon=True).start()
         cks = service.checkpoints()
-        print(f"defwam inspector UI:  {_url(args.host, ui_port, '/', token if not is_loopback(args.host) else None)}", flush=True)
-        print(f"defwam REST API:      {_url(args.host, args.api_port, '/docs', token if not is_loopback(args.host) else None)}",
-              flush=True)
-        if token:
-            how = "generated; set --token or DEFWAM_TOKEN to choose it" if generated else "given"
-            print(f"access token ({how}): {token}  (REST: 'Authorization: Bearer <token>'; browser: ?token=<token>)", flush=True)
+        for line in banner(args.host, ui_port, args.api_port, token, generated):
+            print(line, flush=True)
         r = service.restored
         print(f"sessions: {Path(args.sessions).resolve()} ({service.health()['sessions']}) · checkpoints: {args.checkpoint_dir} ({len(cks)})"
               + (f" · jobs from the last run: {r['resumed']} resumed, {r['failed']} failed (interrupted)"
@@ -210,8 +241,10 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
         logging.getLogger("uvicorn.access").setLevel(logging.WARNING)
         app = create_app(service, guard=guard, max_body_bytes=int(args.max_body_mb * 2**20),
-                         max_upload_bytes=int(args.max_upload_mb * 2**20))
+                         max_upload_bytes=int(args.max_upload_mb * 2**20), read_timeout=args.read_timeout)
+        # read timeouts: the request head (timed_h11_protocol), pauses in a body (the app's 408), idle keep-alive
         userver = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.api_port, log_level="warning",
+                                                http=timed_h11_protocol(args.read_timeout), timeout_keep_alive=5,
                                                 timeout_graceful_shutdown=5))
         if not stop:
             userver.run(sockets=[api_sock])

@@ -61,8 +61,9 @@ class SceneConfigError(ValueError):
 
 # ---------------------------------------------------------------------------------------------- errors
 class ErrorOut(BaseModel):
-    """Any refused request (400 bad id, 401 no token, 403 origin/host, 404 unknown, 409 conflict / damaged
-    data / quota, 413 body too large, 429 queue full, 503 renderer missing)."""
+    """Any refused request (400 bad id, 401 no token, 403 origin/host, 404 unknown, 408 stalled body, 409
+    conflict / damaged data / quota, 413 body too large, 415 body not sent as application/json, 429 queue full,
+    503 renderer missing)."""
 
     detail: str = Field(..., description="What is wrong, in words")
 
@@ -84,6 +85,7 @@ ERROR_RESPONSES = {
     401: {"model": ErrorOut, "description": "Missing or wrong token (non-loopback binds)"},
     403: {"model": ErrorOut, "description": "Foreign Origin or Host header"},
     404: {"model": ErrorOut, "description": "Unknown session / rollout / job / screenshot"},
+    408: {"model": ErrorOut, "description": "Request body stalled longer than the read timeout"},
     409: {"model": ErrorOut, "description": "Damaged session data, an existing id, or a quota reached"},
     413: {"model": ErrorOut, "description": "Request body larger than the server's cap"},
     422: {"model": ValidationErrorOut, "description": "Invalid input (the message says which field and why)"},

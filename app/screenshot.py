@@ -71,9 +71,12 @@ class HeadlessRenderer:
         host: bind address of the private viser server (loopback by default).
         port: first port to try (a busy port moves to the next; see ``self.port``).
         start_timeout: seconds to wait for the browser to connect.
+        token: access token of the private server (its guard's, see ``defwam serve``): the browser opens the
+            page with ``?token=``, which sets the guard's cookie for the page's websocket. Never in ``self.url``.
     """
 
-    def __init__(self, service, host: str = "127.0.0.1", port: int = 8090, start_timeout: float = 60.0) -> None:
+    def __init__(self, service, host: str = "127.0.0.1", port: int = 8090, start_timeout: float = 60.0,
+                 token: str | None = None) -> None:
         import viser
 
         self.service = service
@@ -82,6 +85,7 @@ class HeadlessRenderer:
         self.server.gui.configure_theme(control_layout="collapsible", show_logo=False)
         self.port = self.server.get_port()
         self.url = f"http://{host}:{self.port}/"
+        self._token = token
         self.view = SceneView(self.server.scene, root="/render")
         self.start_timeout = start_timeout
         self._thread: threading.Thread | None = None
@@ -118,7 +122,7 @@ class HeadlessRenderer:
                 ctx, self._udd = launch_chromium(pw)
                 try:
                     page = ctx.pages[0] if ctx.pages else ctx.new_page()
-                    page.goto(self.url)
+                    page.goto(self.url + (f"?token={self._token}" if self._token else ""))
                     t0 = time.time()
                     while not self.server.get_clients():
                         if time.time() - t0 > self.start_timeout:

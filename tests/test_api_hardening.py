@@ -423,11 +423,18 @@ def test_host_origin_and_token_checks(svc):
         r = c.get("/api/sessions", headers={"Host": "evil.example:8000"})
         assert r.status_code == 403 and "Host" in r.json()["detail"]
         r = c.post(f"/api/sessions/{sid}/goal/upload", files={"file": ("g.npy", buf.getvalue())},
-                   headers={"Origin": "http://127.0.0.1:8080"})  # the UI / docs page on this machine
+                   headers={"Origin": "http://127.0.0.1:8080"})  # another local app's page (issue 29: was accepted)
+        assert r.status_code == 403 and "cross-origin" in r.json()["detail"]
+        r = c.post(f"/api/sessions/{sid}/goal/upload", files={"file": ("g.npy", buf.getvalue())},
+                   headers={"Origin": BASE})  # this server's own page (/docs)
+        assert r.status_code == 200, r.text
+    with TestClient(create_app(svc, guard=Guard("127.0.0.1", ports=[8000, 8080])), base_url=f"{BASE}:8000") as c:
+        r = c.post(f"/api/sessions/{sid}/goal/upload", files={"file": ("g.npy", buf.getvalue())},
+                   headers={"Origin": "http://localhost:8080"})  # the UI page of this server (its other port)
         assert r.status_code == 200, r.text
     guard = Guard("0.0.0.0", token="s3cret-token", allow_hosts=["inspector.lab"])
     with TestClient(create_app(svc, guard=guard), base_url="http://inspector.lab") as c:
-        assert c.get("/api/health").status_code == 200  # public
+        assert c.get("/api/health").json() == {"status": "ok"}  # public, but no details without the token
         assert c.get("/docs").status_code == 200 and "set-cookie" not in c.get("/docs").headers
         assert "defwam_token=s3cret-token" in c.get("/docs", params={"token": "s3cret-token"}).headers["set-cookie"]
         c.cookies.clear()
@@ -638,7 +645,7 @@ def _survive(sessions, ck, tmpdir):
     # 2. restart beyond loopback (a token is generated): the interrupted job was re-queued and resumes
     s2 = Serve(sessions, ck, "--host", "0.0.0.0", "--no-screenshots", "--torch-threads", "1")
     try:
-        assert s2.token and "?token=" in s2.log()
+        assert s2.token and s2.log().count(s2.token) == 1  # a generated token is printed once
         assert httpx.get(f"http://127.0.0.1:{s2.api_port}/api/sessions").status_code == 401
         assert httpx.get(f"http://127.0.0.1:{s2.api_port}/api/health").status_code == 200
         j = s2.wait(long_job, states=("running",))
