@@ -432,7 +432,8 @@ def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, min
 
             t0 = time.monotonic()
             train(tcfg, ds, None, str(c.run_dir), resume=resume, stop_check=stop_check,
-                  data_config={"campaign": c.name, "root": str(packs["train"]), "robot_num_points": cfg.robot_points})
+                  data_config={**ds.cfg.to_dict(), "campaign": c.name, "root": str(packs["train"]),
+                               "robot_num_points": cfg.robot_points})
             dt = time.monotonic() - t0
             step1 = int(read_info(live)["step"])
             samples = _samples_at(segs, step1)
@@ -686,6 +687,71 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
     return out
 
 
+def adopt(c: Campaign, run_dir: str | os.PathLike, overrides: dict | None = None, log=print) -> dict:
+    """Create campaign ``c`` from a training run made elsewhere (a GPU lease's ``bench/scale.py`` run, brought back
+    as ``RUN/checkpoint_last`` [+ ``checkpoint_ema``, ``log.csv``]): the recipe (model, sample settings,
+    augmentation, EMA) is read from the run's checkpoint, so the campaign trains and evaluates the same thing; the
+    run becomes the campaign's first segment (the run's device and batch size; samples = step x batch; compute =
+    the run's training seconds from its log). ``overrides``: CampaignConfig fields the run does not fix (data
+    episodes and seed, target samples, the CPU batch size and lr of later segments, evaluation settings). Then
+    ``campaign eval`` / ``ship`` / ``resume`` work as for any campaign. The run's optimizer state, when absent,
+    restarts (AdamW's moments) at the first resumed step. Returns the progress dict."""
+    import csv
+
+    from defwam.data.dataset import PlayDatasetConfig
+    from defwam.model.checkpoint import read_info
+    from defwam.model.config import DefWAMConfig
+
+    run = Path(run_dir)
+    last = run / "checkpoint_last"
+    if c.exists():
+        raise ValueError(f"campaign {c.name!r} exists ({c.spec_path}); adopt creates a new one")
+    if not (last / "config.json").is_file() or not (last / "model.safetensors").is_file():
+        raise FileNotFoundError(f"{run}: no checkpoint_last/model.safetensors + config.json to adopt")
+    info = read_info(last)
+    tc, mc, dc = info.get("train_config") or {}, info.get("model_config") or {}, info.get("data_config") or {}
+    batch, step = int(tc.get("batch_size") or 0), int(info.get("step") or 0)
+    if batch < 1 or step < 1 or not mc:
+        raise ValueError(f"{run}: the checkpoint records no train_config.batch_size / step / model_config")
+    reserved = {"split", "horizon", "seed"}
+    samples_kw = {k: v for k, v in dc.items() if k in PlayDatasetConfig.__dataclass_fields__ and k not in reserved}
+    kw = dict(overrides or {})
+    cfg = CampaignConfig(name=c.name, augment=bool(tc.get("augment", False)), ema_decay=float(tc.get("ema_decay") or 0.0),
+                         model=dict(mc), samples=samples_kw, **kw)
+    if cfg.model_config().to_dict() != DefWAMConfig.from_dict(mc).to_dict():
+        raise ValueError(f"{run}: the campaign's recipe would not be the run's model")
+    samples = step * batch
+    if samples >= cfg.target_samples:
+        raise ValueError(f"{run}: the run saw {samples} samples, not fewer than target_samples {cfg.target_samples}")
+    device = str(tc.get("device") or "cpu").split(":")[0]
+    secs = 0.0
+    if (run / "log.csv").is_file():
+        with open(run / "log.csv", newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r.get("elapsed_s")]
+        secs = float(rows[-1]["elapsed_s"]) if rows else 0.0
+    c.dir.mkdir(parents=True, exist_ok=True)
+    if c.run_dir.exists():
+        shutil.rmtree(c.run_dir)
+    c.run_dir.mkdir(parents=True)
+    shutil.copytree(last, c.run_dir / "checkpoint_last")
+    if ((run / "checkpoint_ema") / "model.safetensors").is_file():
+        shutil.copytree(run / "checkpoint_ema", c.run_dir / "checkpoint_ema")
+    if (run / "log.csv").is_file():
+        shutil.copy2(run / "log.csv", c.run_dir / "log.csv")
+    atomic_write_json(c.spec_path, cfg.to_dict())
+    p = c.progress()
+    p.update(samples_seen=samples, step=step, batch_size=batch, status="stopped", device=device,
+             compute_s={device: round(secs, 1)},
+             segments=[{"device": device, "batch_size": batch, "start_samples": 0, "start_step": 0,
+                        "started": info.get("saved_at") or time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                        "adopted_from": str(run), "data_root": dc.get("root")}])
+    c.write_progress(p)
+    p["committed_state"] = _sync_state(c, int(cfg.commit_cap_mb * 2**20))
+    c.write_progress(p)
+    log(f"campaign {c.name}: adopted {run} ({samples:,} samples at batch {batch} on {device}, {secs / 60:.1f} min)")
+    return p
+
+
 # ---------------------------------------------------------------------- status
 def _loss_trend(log_csv: Path, windows: int = 4) -> list[float]:
     import csv
@@ -802,6 +868,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sh.add_argument("name")
     sh.add_argument("--to", default=None, help="checkpoint directory to replace (default static/checkpoints/TASK)")
     sh.add_argument("--force", action="store_true", help="ship even when it does not beat the shipped one")
+    ad = sub.add_parser("adopt", help="create a campaign from a run trained elsewhere (a GPU lease): its recipe and "
+                                      "state become the campaign's first segment")
+    ad.add_argument("name")
+    ad.add_argument("run_dir", help="the run's folder (checkpoint_last [+ checkpoint_ema, log.csv])")
+    for f in ("task", "train_episodes", "heldout_episodes", "target_samples", "batch_size", "lr", "eval_every_samples",
+              "data_seed", "episode_steps", "robot_points", "execute_steps"):
+        ad.add_argument("--" + f.replace("_", "-"), dest=f, default=None, type=str if f == "task" else (float if f == "lr" else int),
+                        help=f"CampaignConfig.{f} (default {getattr(CampaignConfig, f, None)})")
     sub.add_parser("list", help="every campaign and its status")
     for name in ("_work", "_eval"):  # internal: the detached worker and evaluation processes
         q = sub.add_parser(name)
@@ -838,6 +912,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"{n}: {s['status']}, {s['samples_seen']:,} / {s['target_samples']:,} samples")
         return 0
     c = Campaign(args.name, getattr(args, "root", "."))
+    if act == "adopt":
+        kw = {k: getattr(args, k) for k in ("task", "train_episodes", "heldout_episodes", "target_samples", "batch_size",
+                                            "lr", "eval_every_samples", "data_seed", "episode_steps", "robot_points",
+                                            "execute_steps") if getattr(args, k) is not None}
+        p = adopt(c, args.run_dir, kw)
+        print(f"campaign {c.name}: {p['samples_seen']:,} samples adopted; `defwam campaign eval {c.name}`, then "
+              f"`ship` or `resume`")
+        return 0
     if act == "start":
         if c.exists():
             raise ValueError(f"campaign {c.name!r} exists ({c.spec_path}); use `defwam campaign resume {c.name}`")

@@ -163,3 +163,36 @@ def test_state_over_the_cap_drops_optimizer_then_fp16_and_a_fresh_machine_resume
     from defwam.campaign import deployed
 
     assert deployed(c.state).name == "checkpoint_ema"
+
+
+def test_adopt_makes_a_run_trained_elsewhere_the_first_segment_and_resume_continues_it(tmp_path):
+    from defwam.campaign import adopt
+
+    src = make(tmp_path, "src", augment=True, ema_decay=0.9, samples={"history_dropout": 0.3})
+    work(src, evaluate=False, max_slices=1, log=lambda *_: None)  # 24 samples at batch 4: "the GPU run"
+    run = src.run_dir
+    over = {k: v for k, v in SMALL.items() if k not in ("model",)}
+    c = Campaign("adopted", tmp_path)
+    p = adopt(c, run, over, log=lambda *_: None)
+    assert p["samples_seen"] == 24 and p["step"] == 6 and p["status"] == "stopped"
+    seg = p["segments"][0]
+    assert seg["batch_size"] == 4 and seg["device"] == "cpu" and seg["adopted_from"] == str(run)
+    cfg = c.config()  # the recipe is the run's: augmentation, EMA, sample settings, model
+    assert cfg.augment and cfg.ema_decay == 0.9 and cfg.dataset_kwargs()["history_dropout"] == 0.3
+    assert cfg.model_config().to_dict() == src.config().model_config().to_dict()
+    w_run = load_file(str(run / "checkpoint_last" / "model.safetensors"))
+    assert all(torch.equal(w_run[k], weights(c)[k]) for k in w_run)
+    assert (c.state / "checkpoint_ema" / "config.json").is_file()
+    # resumed at another batch size: a second segment that carries the sample count on
+    q = work(c, batch_size=8, evaluate=False, log=lambda *_: None)
+    assert q["status"] == "finished" and q["samples_seen"] == 48
+    assert [g["batch_size"] for g in q["segments"]] == [4, 8] and q["segments"][1]["start_samples"] == 24
+    assert any(not torch.equal(w_run[k], weights(c)[k]) for k in w_run)
+    # refusals: an existing campaign, a folder without a checkpoint, a run past the target
+    with pytest.raises(ValueError, match="exists"):
+        adopt(c, run, over, log=lambda *_: None)
+    with pytest.raises(FileNotFoundError, match="checkpoint_last"):
+        adopt(Campaign("nothing", tmp_path), tmp_path / "nope", over, log=lambda *_: None)
+    with pytest.raises(ValueError, match="target_samples"):
+        adopt(Campaign("small", tmp_path), run, {**over, "target_samples": 24}, log=lambda *_: None)
+    assert not Campaign("small", tmp_path).exists()
