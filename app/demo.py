@@ -4,7 +4,7 @@
                        [--max-steps N] [--tasks rope rope-hang granular] [--no-rollouts] [--device cpu]
                        [--seed TASK=N ...] [--readme-image docs/img/inspector.png] [--only-image]
 
-One session per demo (fixed ids ``demo-rope``, ``demo-rope-hang``, ``demo-granular``), marked
+One session per demo (fixed ids ``demo-rope-hang``, ``demo-rope-play``, ``demo-rope``, ``demo-granular``), marked
 ``"demo": true`` so the UI lists them first with a one-click "Open demo" button. Each demo's rollouts run
 through the same service as the UI and API (the newest checkpoint for the task unless ``--checkpoint``).
 The rope-hang demo holds two rollouts from the same start: with steering (K perturbed futures, the chosen
@@ -26,6 +26,17 @@ DEMOS = [
                  "future green); rollout 2 is the same start without steering.",
         "rollouts": [{"steering": {"enabled": True, "samples": 8, "sigma": 0.015, "depth": 2}},
                      {"steering": {"enabled": False}}],
+    },
+    {
+        # a held-out play pair: the start of episode 19 of the held-out play data (data seed 10000, never trained
+        # on; its env seed below reproduces that start exactly, the arm from home) and, as the goal, where that
+        # episode's one grasp-drag-release left the rope (static/goals/). What the shipped model is trained to do.
+        "id": "demo-rope-play", "task": "rope", "seed": 1264590302, "goal_preset": None,
+        "goal_file": "static/goals/rope-heldout-seed10000-ep19.npy", "goal_name": "held-out play goal",
+        "name": "Rope: reproduce a held-out play goal",
+        "notes": "Goal: where one grasp-drag-release left the rope in a held-out play episode (start and goal never "
+                 "seen in training). This is one pair of 30; RESULTS.md has all of them.",
+        "rollouts": [{"steering": {"enabled": False}}],
     },
     {
         "id": "demo-rope", "task": "rope", "seed": 3, "goal_preset": "U",
@@ -54,7 +65,8 @@ def model_statement(info) -> str:
     samples = ev.get("samples_seen")
     cpu_h = float((ev.get("compute_s") or {}).get("cpu", 0.0)) / 3600
     gpu_min = sum(float(v) for k, v in (ev.get("compute_s") or {}).items() if k.startswith("cuda")) / 60
-    cost = f"{cpu_h:.1f} CPU core-hours" + (f" + {gpu_min:.0f} GPU minutes" if gpu_min else "")
+    cost = " + ".join([f"{cpu_h:.1f} CPU core-hours"] * (cpu_h >= 0.05 or not gpu_min) +
+                      [f"{gpu_min:.0f} GPU minutes"] * bool(gpu_min))
     text = (f"Model: {preset} DefWAM, {samples:,} training samples ({cost}). On held-out play pairs it ends at a median "
             f"{med:.2f} of the starting distance to the goal (mean {ev.get('heldout_mean_init_l2_cm', float('nan')):.1f} -> "
             f"{ev.get('heldout_mean_final_l2_cm', float('nan')):.1f} cm) and holds a bead in "
@@ -86,8 +98,16 @@ def generate(service, *, tasks=None, max_steps: int = 60, rollouts: bool = True,
             notes = f"{notes} {model_statement(CheckpointInfo.load(service.resolve_checkpoint(spec['task'], checkpoint)))}"
         except (FileNotFoundError, ValueError, KeyError, ServiceError):
             pass  # no checkpoint for the task: the demo says only what its goal is
-        service.create_session(spec["task"], seed=spec["seed"], goal_preset=spec["goal_preset"], name=spec["name"],
-                               notes=notes, session_id=tmp_id)
+        goal = None
+        if spec.get("goal_file"):
+            import numpy as np
+            from pathlib import Path
+
+            goal = np.load(Path(__file__).resolve().parents[1] / spec["goal_file"], allow_pickle=False)
+        service.create_session(spec["task"], seed=spec["seed"], goal=goal, goal_preset=spec["goal_preset"],
+                               name=spec["name"], notes=notes, session_id=tmp_id)
+        if goal is not None and spec.get("goal_name"):
+            service.store.update_meta(tmp_id, lambda m: m.update(goal_name=spec["goal_name"]))
         if rollouts:
             for r in spec["rollouts"]:
                 (job,) = service.submit_rollouts(tmp_id, max_steps=max_steps, steering=r["steering"], checkpoint=checkpoint,
