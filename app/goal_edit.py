@@ -158,23 +158,81 @@ def ray_plane_z(origin, direction, z: float) -> np.ndarray | None:
     return o + s * d
 
 
-def load_points_file(name: str, data: bytes) -> np.ndarray:
+MAX_PLY_LINE = 1024
+"""Longest ASCII PLY vertex line accepted (bytes, newline included): 16 properties at full float precision fit."""
+
+PLY_MAX_PROPS = 32
+"""Most properties per PLY vertex (x, y, z, normals, colours, ... fit): bounds the values parsed per vertex."""
+
+NPY_NUMBER_KINDS = "fiu"
+"""dtype kinds an uploaded ``.npy`` may hold: floats, signed and unsigned integers (no bool, complex, object,
+strings or structured records)."""
+
+
+def read_npy_header(name: str, data: bytes, max_points: int = MAX_POINTS) -> tuple[np.dtype, tuple, bool, int]:
+    """Check an ``.npy``'s header before any of its data is touched: ``(dtype, shape, fortran_order, offset)``.
+
+    Reads only the magic and the header (``numpy.lib.format.read_magic`` / ``read_array_header_1_0`` /
+    ``_2_0``) and refuses (:class:`GoalError`, naming what is wrong) an unknown format version, a dtype that is
+    not a plain number (object dtypes, which would need a pickle, structured records, bool, complex, strings),
+    a shape that is not ``(N, 3)`` with ``1 <= N <= max_points``, and a file shorter than its header says.
+    """
+    from numpy.lib import format as npf
+
+    f = io.BytesIO(data)
+    try:
+        version = npf.read_magic(f)
+    except ValueError as exc:
+        raise GoalError(f"{name}: not a .npy file ({exc})"[:300]) from None
+    try:
+        if version == (1, 0):
+            shape, fortran, dtype = npf.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, fortran, dtype = npf.read_array_header_2_0(f)
+        else:
+            raise GoalError(f"{name}: .npy format version {version[0]}.{version[1]} is not supported (use 1.0 or 2.0)")
+    except GoalError:
+        raise
+    except Exception as exc:  # a header that is not a valid dict literal, too long, ...
+        raise GoalError(f"{name}: the .npy header cannot be read ({type(exc).__name__}: {exc})"[:300]) from None
+    if dtype.hasobject or dtype.names is not None or dtype.subdtype is not None or dtype.kind not in NPY_NUMBER_KINDS:
+        raise GoalError(f"{name}: .npy must hold plain numbers (float or int), got dtype {dtype.str!r}"
+                        + (" (object arrays are never loaded)" if dtype.hasobject else ""))
+    if len(shape) != 2 or shape[1] != 3:
+        raise GoalError(f"{name}: .npy must have shape (N, 3), got {tuple(shape)}")
+    if shape[0] == 0:
+        raise GoalError(f"{name}: .npy holds no points")
+    if shape[0] > max_points:
+        raise GoalError(f"{name}: too many points ({shape[0]} > {max_points})")
+    offset = f.tell()
+    need = shape[0] * 3 * dtype.itemsize
+    if len(data) - offset < need:
+        raise GoalError(f"{name}: .npy is truncated: its header says {shape[0]} x 3 {dtype.str} ({need} bytes), "
+                        f"the file holds {len(data) - offset} bytes of data")
+    return dtype, tuple(shape), bool(fortran), offset
+
+
+def load_npy(name: str, data: bytes, max_points: int = MAX_POINTS) -> np.ndarray:
+    """The ``(N, 3)`` points of an ``.npy`` whose header passed :func:`read_npy_header`: a read-only view of
+    ``data`` (no copy, no conversion; :func:`validate_points` converts the at most ``max_points`` rows)."""
+    dtype, shape, fortran, offset = read_npy_header(name, data, max_points)
+    flat = np.frombuffer(data, dtype=dtype, count=shape[0] * 3, offset=offset)
+    return flat.reshape(shape, order="F" if fortran else "C")
+
+
+def load_points_file(name: str, data: bytes, max_points: int = MAX_POINTS) -> np.ndarray:
     """Parse an uploaded ``.npy`` (float array (N, 3), no pickles) or ASCII/binary ``.ply`` into ``(N, 3)``.
 
-    Raises :class:`GoalError` on an unknown extension or an unreadable file. Shape/finiteness are checked
-    by :func:`validate_points` afterwards.
+    Bounded work: an ``.npy`` is checked on its header (:func:`read_npy_header`) before its data is read; a
+    PLY's vertex count is checked against ``max_points`` and against the body's size, and ASCII lines against
+    :data:`MAX_PLY_LINE`, before any vertex is parsed. Raises :class:`GoalError` on an unknown extension or an
+    unreadable file. Finiteness and the workspace are checked by :func:`validate_points` afterwards.
     """
     low = name.lower()
     if low.endswith(".npy"):
-        try:
-            arr = np.load(io.BytesIO(data), allow_pickle=False)
-        except Exception as exc:
-            raise GoalError(f"{name}: not a readable .npy file ({exc})") from None
-        if arr.dtype.kind not in "fiu":
-            raise GoalError(f"{name}: .npy must hold numbers, got dtype {arr.dtype}")
-        return np.asarray(arr, dtype=np.float64)
+        return load_npy(name, data, max_points)
     if low.endswith(".ply"):
-        return _read_ply(name, data)
+        return _read_ply(name, data, max_points)
     raise GoalError(f"{name}: unsupported file type; upload .npy or .ply")
 
 
@@ -184,53 +242,102 @@ _PLY_TYPES = {
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }
 
+_SCAN_CHUNK = 1 << 20  # bytes of an ASCII PLY body scanned for newlines at a time (bounded scratch memory)
 
-def _read_ply(name: str, data: bytes) -> np.ndarray:
+
+def ply_vertex_lines_end(name: str, data: bytes, start: int, n_vert: int, n_props: int,
+                         max_line: int = MAX_PLY_LINE) -> int:
+    """Where the ``n_vert`` vertex lines of an ASCII PLY body starting at ``start`` end (one past the last
+    newline; the end of the data when the last line has none), found by a chunked newline scan that stops at
+    the first line longer than ``max_line`` bytes. Refuses (:class:`GoalError`) a body too short for the
+    header's count (each line needs at least ``2 * n_props`` bytes), a line too long, and fewer lines than
+    the header says; nothing is parsed."""
+    body = len(data) - start
+    if body < n_vert * 2 * n_props - 1:
+        raise GoalError(f"{name}: the PLY header says {n_vert} vertices of {n_props} values, which need at least "
+                        f"{n_vert * 2 * n_props - 1} bytes; the body holds {body}")
+    found, prev, pos = 0, start - 1, start  # prev: offset of the last newline seen
+    while found < n_vert and pos < len(data):
+        chunk = np.frombuffer(data, dtype=np.uint8, count=min(_SCAN_CHUNK, len(data) - pos), offset=pos)
+        nl = np.flatnonzero(chunk == 10) + pos
+        nl = nl[: n_vert - found]
+        if len(nl):
+            gaps = np.diff(nl, prepend=prev)
+            if gaps.max() > max_line:
+                i = int(np.argmax(gaps > max_line))
+                raise GoalError(f"{name}: PLY vertex line {found + i + 1} is longer than {max_line} bytes")
+            found, prev = found + len(nl), int(nl[-1])
+        if found < n_vert and pos + len(chunk) - prev - 1 > max_line:
+            raise GoalError(f"{name}: PLY vertex line {found + 1} is longer than {max_line} bytes")
+        pos += len(chunk)
+    if found == n_vert:
+        return prev + 1
+    if found == n_vert - 1 and len(data) - prev - 1 > 0:  # a last line without a newline
+        return len(data)
+    raise GoalError(f"{name}: the PLY header says {n_vert} vertices, the body has only {found} lines")
+
+
+def _read_ply(name: str, data: bytes, max_points: int = MAX_POINTS) -> np.ndarray:
     """Vertices x, y, z of a PLY file (ascii or binary little/big endian; vertex element first)."""
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise GoalError(f"{name}: not a PLY file (missing 'ply' magic or 'end_header')")
+    nl = data.find(b"\n", end)
+    if nl < 0:
+        raise GoalError(f"{name}: PLY header: no newline after 'end_header'")
     header = data[:end].decode("ascii", "replace").splitlines()
-    body_start = data.index(b"\n", end) + 1
+    body_start = nl + 1
     fmt, n_vert, props, in_vertex, first = None, None, [], False, None
     for line in header:
         tok = line.split()
         if not tok:
             continue
-        if tok[0] == "format":
+        if tok[0] == "format" and len(tok) > 1:
             fmt = tok[1]
-        elif tok[0] == "element":
+        elif tok[0] == "element" and len(tok) > 1:
             in_vertex = tok[1] == "vertex"
             if first is None:
                 first = tok[1]
             if in_vertex:
+                if len(tok) != 3 or not tok[2].isdigit():
+                    raise GoalError(f"{name}: PLY vertex count must be a whole number, got {line.strip()[:60]!r}")
                 n_vert = int(tok[2])
         elif tok[0] == "property" and in_vertex:
-            if tok[1] == "list":
+            if len(tok) > 1 and tok[1] == "list":
                 raise GoalError(f"{name}: list properties on vertices are not supported")
-            if tok[1] not in _PLY_TYPES:
-                raise GoalError(f"{name}: unknown PLY type {tok[1]!r}")
+            if len(tok) != 3 or tok[1] not in _PLY_TYPES:
+                raise GoalError(f"{name}: unknown PLY type {tok[1] if len(tok) > 1 else ''!r}")
             props.append((tok[2], _PLY_TYPES[tok[1]]))
+            if len(props) > PLY_MAX_PROPS:
+                raise GoalError(f"{name}: more than {PLY_MAX_PROPS} properties per PLY vertex")
     names = [p[0] for p in props]
     if n_vert is None or not all(a in names for a in "xyz"):
         raise GoalError(f"{name}: PLY needs a vertex element with x, y, z properties")
     if first != "vertex":
         raise GoalError(f"{name}: the vertex element must come first in the PLY")
-    try:
-        if fmt == "ascii":
-            rows = data[body_start:].decode("ascii").split("\n")
-            vals = np.array([r.split() for r in rows[:n_vert]], dtype=np.float64)
-            if vals.shape != (n_vert, len(props)):
-                raise ValueError(f"expected {n_vert} rows of {len(props)} values")
-            cols = vals
-            return np.stack([cols[:, names.index(a)] for a in "xyz"], axis=1)
-        if fmt in ("binary_little_endian", "binary_big_endian"):
-            e = "<" if fmt == "binary_little_endian" else ">"
-            dt = np.dtype([(p, e + t) for p, t in props])
-            rec = np.frombuffer(data, dtype=dt, count=n_vert, offset=body_start)
-            return np.stack([rec[a].astype(np.float64) for a in "xyz"], axis=1)
-    except Exception as exc:
-        raise GoalError(f"{name}: could not read PLY vertices ({exc})") from None
+    if n_vert == 0:
+        raise GoalError(f"{name}: the PLY holds no vertices")
+    if n_vert > max_points:
+        raise GoalError(f"{name}: too many vertices ({n_vert} > {max_points})")
+    if fmt == "ascii":
+        stop = ply_vertex_lines_end(name, data, body_start, n_vert, len(props))
+        try:  # numpy's C reader: no Python object per value
+            vals = np.loadtxt(io.BytesIO(data[body_start:stop]), dtype=np.float64, ndmin=2, comments=None,
+                              max_rows=n_vert)
+        except ValueError as exc:
+            raise GoalError(f"{name}: could not read PLY vertices ({exc})"[:400]) from None
+        if vals.shape != (n_vert, len(props)):
+            raise GoalError(f"{name}: could not read PLY vertices (expected {n_vert} rows of {len(props)} values, "
+                            f"got {vals.shape[0]} x {vals.shape[1] if vals.ndim == 2 else 0})")
+        return np.stack([vals[:, names.index(a)] for a in "xyz"], axis=1)
+    if fmt in ("binary_little_endian", "binary_big_endian"):
+        e = "<" if fmt == "binary_little_endian" else ">"
+        dt = np.dtype([(p, e + t) for p, t in props])
+        if len(data) - body_start < n_vert * dt.itemsize:
+            raise GoalError(f"{name}: the PLY header says {n_vert} vertices of {dt.itemsize} bytes "
+                            f"({n_vert * dt.itemsize} bytes), the body holds {len(data) - body_start}")
+        rec = np.frombuffer(data, dtype=dt, count=n_vert, offset=body_start)
+        return np.stack([rec[a].astype(np.float64) for a in "xyz"], axis=1)
     raise GoalError(f"{name}: unknown PLY format {fmt!r}")
 
 

@@ -108,6 +108,9 @@ def _finite_cloud(v):
 
 
 _CLOUD = {"minItems": 1, "maxItems": goal_edit.MAX_POINTS}  # in the schema; checked (with clearer words) by _finite_cloud
+_LIST = {"fail_fast": True}
+"""Every list of a body model stops at its first bad item: a body of 500,000 bad items costs one error, not
+500,000 (pydantic collects them all otherwise: seconds of CPU)."""
 
 
 class Strict(BaseModel):
@@ -139,7 +142,7 @@ class GoalIn(Strict):
 
     session: Bool | None = None
     preset: str | None = Field(None, min_length=1, max_length=64)
-    points: list[Vec3] | None = Field(None, json_schema_extra=_CLOUD)
+    points: list[Vec3] | None = Field(None, max_length=goal_edit.MAX_POINTS, json_schema_extra=_CLOUD, **_LIST)
     name: str | None = Field(None, max_length=64)
 
     _check_points = field_validator("points")(classmethod(lambda cls, v: _finite_cloud(v)))
@@ -187,7 +190,7 @@ class SessionCreate(Strict):
     name: str = Field("", max_length=200)
     notes: str = Field("", max_length=10000)
     goal_preset: str | None = Field(None, min_length=1, max_length=64)
-    goal: list[Vec3] | None = Field(None, json_schema_extra=_CLOUD)
+    goal: list[Vec3] | None = Field(None, max_length=goal_edit.MAX_POINTS, json_schema_extra=_CLOUD, **_LIST)
     scene_config: dict | None = Field(
         None, json_schema_extra={"additionalProperties": False, "properties": _SCENE_PROPS}, description="Scene settings (keys by task): shape, center [x, y] (m), yaw (rad) for rope / rope-hang; "
         "stand {position [x, y], height, peg_yaw, peg_length} for rope-hang; pile for granular; particles (N_s, 3) "
@@ -208,7 +211,7 @@ class SessionFork(Strict):
 
 
 class GoalPut(Strict):
-    points: list[Vec3] = Field(..., json_schema_extra=_CLOUD)
+    points: list[Vec3] = Field(..., max_length=goal_edit.MAX_POINTS, json_schema_extra=_CLOUD, **_LIST)
     name: str = Field("custom", max_length=64)
 
     _check_points = field_validator("points")(classmethod(lambda cls, v: _finite_cloud(v)))
@@ -268,8 +271,8 @@ class RolloutRequest(Strict):
     ``seeds`` for the session's seed; an empty list is refused for both."""
 
     session_id: SessionId
-    goals: list[GoalIn] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1})
-    seeds: list[Seed] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1})
+    goals: list[GoalIn] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1}, **_LIST)
+    seeds: list[Seed] | None = Field(None, max_length=64, json_schema_extra={"minItems": 1}, **_LIST)
     max_steps: Int = Field(40, ge=1, le=2000)
     steering: Steering = Field(default_factory=Steering)
     checkpoint: str | None = Field(None, max_length=128)
@@ -299,7 +302,8 @@ class SketchGoal(Strict):
     a footprint polygon (M >= 3) filled with sand up to ``height``. Points are [x, y] or [x, y, z] (z ignored),
     metres, inside the workspace in x / y."""
 
-    points: list[Annotated[list[Num], Field(min_length=2, max_length=3)]] = Field(..., min_length=2, max_length=4096)
+    points: list[Annotated[list[Num], Field(min_length=2, max_length=3, **_LIST)]] = Field(
+        ..., min_length=2, max_length=4096, **_LIST)
     height: Num = Field(0.02, gt=0.0, le=0.2, description="granular: sand height over the footprint, m")
     seed: Seed = 0
     save: Bool = Field(False, description="also make it the session's goal (goal name `sketch`)")
@@ -328,14 +332,29 @@ class ScreenshotRequest(Strict):
 BODY_MODELS = (SessionCreate, SessionPatch, SessionFork, GoalPut, SketchGoal, RolloutRequest, ScreenshotRequest)
 
 
-def parse_json_body(model_name: str, raw: bytes):
+MAX_JSON_ITEMS = 1_000_000
+"""Most JSON values (counted as commas + 1) a request body may hold; a 200,000-point goal holds 600,000. The API
+counts them while the body arrives and refuses more (413) before anything is parsed."""
+
+
+def json_items(raw: bytes) -> int:
+    """An upper bound on the number of values in the arrays and objects of a JSON text: its commas + 1 (a C
+    scan, ~1 ms per MiB; commas inside strings are counted too, which only makes it larger)."""
+    return raw.count(b",") + 1
+
+
+def parse_json_body(model_name: str, raw: bytes, max_items: int = MAX_JSON_ITEMS):
     """JSON bytes -> ``("ok", model instance)`` or ``("err", [{"type", "loc", "msg"}])`` for the body model named
     ``model_name`` (one of :data:`BODY_MODELS`). Pure and picklable both ways, so the API can run it in a
     parser process (big bodies) or a worker thread; error entries carry no input (a refused 16 MB body is not
-    sent back)."""
+    sent back). Bounded work: more than ``max_items`` values (:func:`json_items`) are refused before
+    ``json.loads``, and every list stops validating at its first bad item (:data:`_LIST`)."""
     import json
 
     model = {m.__name__: m for m in BODY_MODELS}[model_name]
+    if json_items(raw) > max_items:
+        return "err", [{"type": "too_long", "loc": ("body",),
+                        "msg": f"the body holds more than {max_items} JSON values (the limit per request)"}]
     try:
         obj = json.loads(raw) if raw else None
     except (ValueError, RecursionError) as exc:
@@ -345,8 +364,19 @@ def parse_json_body(model_name: str, raw: bytes):
     try:
         return "ok", model.model_validate(obj)
     except ValidationError as exc:
-        return "err", [{"type": e["type"], "loc": ("body", *e.get("loc", ())), "msg": e["msg"]}
-                       for e in exc.errors(include_url=False, include_input=False, include_context=False)[:50]]
+        return "err", [_clearer(e) for e in exc.errors(include_url=False, include_input=False, include_context=True)[:50]]
+
+
+def _clearer(e: dict) -> dict:
+    """A pydantic error as the API reports it; a short point (``[x, y]`` for a ``Vec3``: pydantic says "Field
+    required" at its index 2) is reported on the point with the count it needs."""
+    loc = ("body", *e.get("loc", ()))
+    if e["type"] == "missing" and len(loc) > 2 and isinstance(loc[-1], int):  # only Vec3 tuples have int positions
+        return {"type": "too_short", "loc": loc[:-1], "msg": f"must have 3 numbers [x, y, z], got {loc[-1]}"}
+    ctx = e.get("ctx") or {}
+    if e["type"] == "too_long" and ctx.get("field_type") == "List" and loc[-1] in ("points", "goal"):
+        return {"type": "too_long", "loc": loc, "msg": f"too many points ({ctx.get('actual_length')} > {ctx.get('max_length')})"}
+    return {"type": e["type"], "loc": loc, "msg": e["msg"]}
 
 
 # ---------------------------------------------------------------------------------------------- scene_config
@@ -464,6 +494,21 @@ def _stand(v, facts: dict, ws: np.ndarray) -> dict:
 PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
 
 
+def parse_upload(filename: str, data: bytes, max_points: int = goal_edit.MAX_POINTS):
+    """An uploaded goal file -> ``("ok", points (N, 3) float64)`` or ``("err", message)``: the PLY header checked
+    (:func:`check_ply_header`), then :func:`app.goal_edit.load_points_file` (``.npy`` checked on its header,
+    PLY counts and line lengths checked before any vertex is parsed). Pure and picklable, for a parser process."""
+    try:
+        if filename.lower().endswith(".ply"):
+            check_ply_header(filename, data, max_points)
+        pts = goal_edit.load_points_file(filename, data, max_points)
+        return "ok", np.array(pts, dtype=np.float64)
+    except goal_edit.GoalError as exc:
+        return "err", str(exc)[:500]
+    except Exception as exc:  # any other reader failure is still the file's fault
+        return "err", f"{filename}: could not read the file ({type(exc).__name__}: {exc})"[:500]
+
+
 def check_ply_header(name: str, data: bytes, max_points: int = goal_edit.MAX_POINTS) -> None:
     """Refuse a malformed PLY header with a message saying which line is wrong (:class:`goal_edit.GoalError`).
 
@@ -524,4 +569,5 @@ def check_ply_header(name: str, data: bytes, max_points: int = goal_edit.MAX_POI
 
 __all__ = ["ErrorOut", "ValidationErrorOut", "FieldError", "ERROR_RESPONSES", "CameraIn", "GoalIn", "SessionCreate",
            "SessionPatch", "GoalPut", "Steering", "SketchGoal", "RolloutRequest", "ScreenshotRequest", "BODY_MODELS",
-           "SceneConfigError", "validate_scene_config", "check_ply_header", "parse_json_body", "Vec3"]
+           "SceneConfigError", "validate_scene_config", "check_ply_header", "parse_json_body", "parse_upload", "json_items",
+           "MAX_JSON_ITEMS", "Vec3"]
