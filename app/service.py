@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 
 from app import goal_edit
+from app.quota import DEFAULT_SESSION_BYTES, DEFAULT_TOTAL_BYTES, DiskQuota, QuotaExceeded
 from app.schemas import Steering
 from app.store import Damaged, JobStore, NotFound, SessionStore, StoreError, check_id, new_id
 from defwam.tasks import get_task, presets, task_names
@@ -458,6 +459,10 @@ class Service:
         persist_jobs: keep job records under ``<sessions_dir>/.jobs/`` so they survive a restart.
         resume_jobs: on start, re-queue jobs that were queued when the last server stopped (else mark them
             failed). Jobs that were running when it died are always marked failed with the reason.
+        session_quota_bytes / total_quota_bytes: disk quotas of rollout records + screenshots, per session and
+            in total (:class:`app.quota.DiskQuota`).
+        quota_evict: make room by evicting the oldest records of non-demo sessions (else, or when that cannot
+            make room, :class:`app.quota.QuotaExceeded`, HTTP 507).
     """
 
     def __init__(
@@ -475,11 +480,15 @@ class Service:
         max_rollouts_per_session: int = 1000,
         persist_jobs: bool = True,
         resume_jobs: bool = True,
+        session_quota_bytes: int = DEFAULT_SESSION_BYTES,
+        total_quota_bytes: int = DEFAULT_TOTAL_BYTES,
+        quota_evict: bool = True,
     ) -> None:
         for name, v in (("max_sessions", max_sessions), ("max_rollouts_per_session", max_rollouts_per_session)):
             if int(v) < 1:
                 raise ValueError(f"{name} must be >= 1, got {v}")
         self.store = SessionStore(sessions_dir)
+        self.quota = DiskQuota(self.store, session_quota_bytes, total_quota_bytes, evict=quota_evict)
         self.max_sessions, self.max_rollouts_per_session = int(max_sessions), int(max_rollouts_per_session)
         self.checkpoint_dir = Path(checkpoint_dir)
         if backend is None:
@@ -695,7 +704,8 @@ class Service:
         with self._create_lock:
             if self.store.count() >= self.max_sessions:
                 raise Conflict(f"session quota reached ({self.max_sessions} sessions); delete some first")
-            new = self.store.copy(sid, edit)
+            with self.quota.admit(None, self.quota.usage(sid), kind="copy", what=f"a copy of the records of session {sid!r}"):
+                new = self.store.copy(sid, edit)
         return self.get_session(new)
 
     def set_goal(self, sid: str, points, goal_name: str = "custom") -> dict:
@@ -788,6 +798,7 @@ class Service:
             raise Conflict(f"session {sid!r} would exceed {self.max_rollouts_per_session} rollouts ({stored} stored, "
                            f"{pending_here} pending, {n_jobs} requested); use a new session")
         steer = _steering(steering)
+        self.quota.check(sid, "rollout", "a new rollout record")  # 507 now when its record could not be kept
         ck_path = self.resolve_checkpoint(task, checkpoint)  # refused now, not in the worker
         if steer.enabled:
             self._check_predicts_scene(ck_path, "steering")
@@ -840,7 +851,8 @@ class Service:
                    "frames": int(rec.arrays["scene_points"].shape[0]), "steering": spec.steering.model_dump(),
                    "checkpoint": ck.name, "label": spec.label, "wall_s": round(time.time() - t0, 3), "metrics": metrics}
         rid = new_id("r")
-        self.store.save_rollout(spec.session_id, rid, lambda d: rec.save(d, imagined_float16=True), summary)
+        self.store.save_rollout(spec.session_id, rid, lambda d: rec.save(d, imagined_float16=True), summary,
+                                admit=lambda n: self.quota.admit(spec.session_id, n, "rollout", "the rollout record"))
         job.rollout_id = rid
         job.metrics = metrics
 
@@ -909,6 +921,8 @@ class Service:
             raise ServiceError("step needs a rollout_id")
         if self._renderer is None:
             raise RendererUnavailable("no screenshot renderer: start with `defwam serve` (viser + headless chromium)")
+        if save and not meta.get("demo"):
+            self.quota.check(sid, "screenshot", "a new screenshot")  # 507 before rendering when it could not be kept
         with self._render_lock:
             t0 = time.time()
             try:
@@ -920,7 +934,8 @@ class Service:
                 "render_s": round(dt, 3), "created": time.time()}
         if save and not meta.get("demo"):  # a demo is rendered, never changed: no copy is kept in it
             name = f"shot-{time.strftime('%Y%m%d-%H%M%S')}-{new_id()[:4]}"
-            self.store.save_screenshot(sid, name, png, info)
+            self.store.save_screenshot(sid, name, png, info,
+                                       admit=lambda n: self.quota.admit(sid, n, "screenshot", "the screenshot"))
             info["name"] = name
         return png, info
 
@@ -934,7 +949,8 @@ class Service:
     def save_screenshot(self, sid: str, name: str, png: bytes, info: dict) -> None:
         """Keep ``png`` as screenshot ``name`` of session ``sid`` (listed in session.json with ``info``)."""
         self._writable(sid)
-        self.store.save_screenshot(sid, name, png, info)
+        self.store.save_screenshot(sid, name, png, info,
+                                   admit=lambda n: self.quota.admit(sid, n, "screenshot", "the screenshot"))
 
     def health(self) -> dict:
         """Cheap status: uptime, session count (cached, no session.json read), job counts, renderer, limits."""
@@ -945,7 +961,9 @@ class Service:
             "jobs": self.jobs.counts(),
             "renderer": self.can_render,
             "limits": {"max_pending_jobs": self.jobs.max_pending, "job_history": self.jobs.max_history,
-                       "max_sessions": self.max_sessions, "max_rollouts_per_session": self.max_rollouts_per_session},
+                       "max_sessions": self.max_sessions, "max_rollouts_per_session": self.max_rollouts_per_session,
+                       "session_quota_bytes": self.quota.session_bytes, "total_quota_bytes": self.quota.total_bytes},
+            "disk": {"used_bytes": self.quota.last_total, "evicted": dict(self.quota.evicted)},
         }
 
     def shutdown(self, timeout: float = 10.0) -> None:
@@ -1035,5 +1053,6 @@ def _safe_name(name: str) -> bool:
 
 
 __all__ = ["Service", "ServiceError", "RendererUnavailable", "StoreError", "NotFound", "Damaged", "QueueFull", "Conflict", "ReadOnly",
+           "QuotaExceeded",
            "RolloutSpec", "Steering", "Job", "JobPool",
            "validate_camera", "camera_default", "Cancelled"]

@@ -17,6 +17,7 @@ can never reach outside ``sessions/``.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -35,6 +36,11 @@ from defwam.io import FILE_MODE, atomic_write_bytes, atomic_write_json, fsync_di
 #: Valid session / rollout / screenshot ids: lowercase letters, digits, ``-`` and ``_``, 1-64 chars,
 #: starting with a letter or digit.
 ID_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+META_CACHE_ENTRIES = 4096
+"""Most session metas cached in memory."""
+META_CACHE_BYTES = 16 << 20
+"""Most bytes of session.json cached (as parsed metas, a few times that in memory): a session with 1,000 rollouts
+has a session.json of ~1 MB."""
 DIR_MODE = 0o755  # mkdtemp makes 0700; FILE_MODE (0644, defwam.io) for the files in it
 
 
@@ -148,6 +154,7 @@ class SessionStore:
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
         self._meta_cache: dict[str, tuple[tuple, dict]] = {}  # sid -> ((ino, mtime_ns, ctime_ns, size), meta)
+        self._meta_cache_bytes = 0  # sum of the cached files' sizes (the bound: META_CACHE_BYTES)
         self._count_cache: tuple[int, int] | None = None  # (root mtime_ns, count)
 
     # --- paths ---------------------------------------------------------------------------------------
@@ -230,6 +237,10 @@ class SessionStore:
         return [d for d in sorted(self.root.iterdir())
                 if not d.name.startswith(".") and ID_RE.fullmatch(d.name) and (d / "session.json").is_file()]
 
+    def session_ids(self) -> list[str]:
+        """Ids of every session (readable or damaged; sorted; temp dirs left out)."""
+        return [d.name for d in self._session_dirs()]
+
     def list(self) -> list[dict]:
         """Metas of all readable sessions (sorted by id), skipping damaged ones and temp dirs."""
         return [m for m in self.list_entries() if not m.get("broken")]
@@ -278,14 +289,32 @@ class SessionStore:
         if bad:
             raise Damaged(f"session {d.name!r} is damaged: session.json {bad}"[:400])
         meta["id"] = d.name
-        if len(self._meta_cache) > 4096:
-            self._meta_cache.clear()
-        self._meta_cache[d.name] = (key, meta)
+        self._cache_meta(d.name, key, meta)
         return copy_meta(meta) if copy else meta
+
+    def _uncache(self, sid: str) -> None:
+        old = self._meta_cache.pop(sid, None)
+        if old is not None:
+            self._meta_cache_bytes -= old[0][3]
+
+    def _cache_meta(self, sid: str, key: tuple, meta: dict) -> None:
+        """Cache ``meta`` (read from a file of ``key[3]`` bytes); the oldest entries go first once the cache holds
+        more than :data:`META_CACHE_ENTRIES` metas or :data:`META_CACHE_BYTES` of session.json."""
+        with self._lock:
+            self._uncache(sid)
+            self._meta_cache[sid] = (key, meta)
+            self._meta_cache_bytes += key[3]
+            while self._meta_cache and (len(self._meta_cache) > META_CACHE_ENTRIES
+                                        or self._meta_cache_bytes > META_CACHE_BYTES):
+                self._uncache(next(iter(self._meta_cache)))
 
     def meta(self, sid: str) -> dict:
         """session.json of ``sid`` (:class:`NotFound` / :class:`Damaged` when missing / unreadable)."""
         return self._read_meta(self._existing(sid))
+
+    def meta_view(self, sid: str) -> dict:
+        """session.json of ``sid`` as cached, not copied: read-only for the caller (no copy of a big rollout list)."""
+        return self._read_meta(self._existing(sid), copy=False)
 
     def update_meta(self, sid: str, fn) -> dict:
         """Read-modify-write session.json under the lock: ``fn(meta) -> None`` edits ``meta`` in place."""
@@ -294,9 +323,9 @@ class SessionStore:
             meta = self._read_meta(d)
             fn(meta)
             meta["id"] = sid
-            self._meta_cache.pop(sid, None)
+            self._uncache(sid)
             atomic_write_json(d / "session.json", meta, strict=True)  # NaN / inf refused, never written
-            self._meta_cache.pop(sid, None)  # the next read refills it from the new file
+            self._uncache(sid)  # the next read refills it from the new file
             return meta
 
     def _npz(self, sid: str, name: str) -> dict[str, np.ndarray]:
@@ -324,7 +353,7 @@ class SessionStore:
     def delete(self, sid: str) -> None:
         with self._lock:
             d = self._existing(sid)
-            self._meta_cache.pop(sid, None)
+            self._uncache(sid)
             trash = self.root / f".{sid}.{uuid.uuid4().hex[:6]}.deleted"
             os.rename(d, trash)  # atomic disappearance, then cleanup
             shutil.rmtree(trash, ignore_errors=True)
@@ -335,28 +364,35 @@ class SessionStore:
         check_id(rid, "rollout id")
         return self._existing(sid) / "rollouts" / rid
 
-    def save_rollout(self, sid: str, rid: str, write_fn, summary: dict) -> Path:
+    def save_rollout(self, sid: str, rid: str, write_fn, summary: dict, admit=None) -> Path:
         """Write a rollout: ``write_fn(tmp_dir)`` fills a temp directory that is renamed to the rollout dir,
-        then the rollout is listed in session.json (so a listed rollout is always complete)."""
+        then the rollout is listed in session.json (so a listed rollout is always complete).
+
+        ``admit(nbytes)``, when given, is a context manager entered with the record's size once it is written
+        and before it is put in place (:meth:`app.quota.DiskQuota.admit`); it may refuse (the temp directory is
+        removed and its exception raised)."""
         final = self.rollout_dir(sid, rid)
         final.parent.mkdir(parents=True, exist_ok=True)
         if final.exists():
             raise StoreError(f"rollout {rid!r} already exists in session {sid!r}")
         tmp = Path(tempfile.mkdtemp(prefix=f".{rid}.", suffix=".tmp", dir=final.parent))
-        try:
-            write_fn(tmp)
-            _open_up(tmp)
-            os.rename(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        fsync_dir(final.parent)
         summary = dict(summary, id=rid)
 
         def add(m):
             m["rollouts"] = [r for r in m.get("rollouts", []) if r.get("id") != rid] + [summary]
 
-        self.update_meta(sid, add)
+        try:
+            write_fn(tmp)
+            _open_up(tmp)
+            from app.quota import tree_bytes
+
+            with (admit(tree_bytes(tmp)) if admit is not None else contextlib.nullcontext()):
+                os.rename(tmp, final)
+                fsync_dir(final.parent)
+                self.update_meta(sid, add)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         return final
 
     def rollout_summary(self, sid: str, rid: str) -> dict:
@@ -386,14 +422,16 @@ class SessionStore:
         check_id(name, "screenshot name")
         return self._existing(sid) / "screenshots" / f"{name}.png"
 
-    def save_screenshot(self, sid: str, name: str, png: bytes, info: dict) -> Path:
+    def save_screenshot(self, sid: str, name: str, png: bytes, info: dict, admit=None) -> Path:
+        """Write screenshot ``name`` and list it in session.json; ``admit(nbytes)`` as in :meth:`save_rollout`."""
         p = self.screenshot_path(sid, name)
-        atomic_write_bytes(p, png)
 
         def add(m):
             m["screenshots"] = [s for s in m.get("screenshots", []) if s.get("name") != name] + [dict(info, name=name)]
 
-        self.update_meta(sid, add)
+        with (admit(len(png)) if admit is not None else contextlib.nullcontext()):
+            atomic_write_bytes(p, png)
+            self.update_meta(sid, add)
         return p
 
 

@@ -59,7 +59,8 @@ def broken_checkpoint(ckpt_dir: Path, name: str = "broken") -> Path:
 class Server:
     """``defwam serve`` in a subprocess on free ports; ``.api`` is an httpx client of its REST API."""
 
-    def __init__(self, sessions: Path, ckpts: Path, screenshots: bool = False, workers: int = 1) -> None:
+    def __init__(self, sessions: Path, ckpts: Path, screenshots: bool = False, workers: int = 1,
+                 extra_args: tuple[str, ...] = ()) -> None:
         self.api_port, self.ui_port = free_port(), free_port()
         cmd = [sys.executable, "-m", "defwam.cli", "serve", "--port", str(self.ui_port), "--api-port", str(self.api_port),
                "--sessions", str(sessions), "--checkpoint-dir", str(ckpts), "--workers", str(workers), "--torch-threads", "1"]
@@ -67,6 +68,7 @@ class Server:
             cmd.append("--no-screenshots")
         else:
             cmd += ["--render-port", str(free_port())]
+        cmd += list(extra_args)
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
         self.log_path = sessions.parent / f"serve-{self.api_port}.log"
         self._log = open(self.log_path, "w")
