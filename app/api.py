@@ -5,9 +5,14 @@ size and the workspace (by the service), and any refusal is a 4xx with a ``detai
 wrong. Nothing is written before all inputs of a request are valid.
 
 Bounded work: request bodies are capped before they are parsed (:class:`app.guard.BodyLimitMiddleware`, 413),
-JSON bodies must be sent as ``application/json`` (415 otherwise) and are parsed and validated off the event
-loop, a stalled body is a 408 (read timeout), uploads are parsed in a worker thread, the job queue is bounded
-(429 with ``Retry-After``). Every request passes :class:`app.guard.Guard` (Host / own-Origin allow-list; the
+JSON bodies must be sent as ``application/json`` (415 otherwise), their values are counted as they arrive (413
+beyond :data:`app.schemas.MAX_JSON_ITEMS`) and they are parsed and validated off the event loop; ``.npy``
+uploads are checked on their header and PLY uploads on their counts and line lengths before any point is read;
+bodies and uploads from :data:`LARGE_BODY_BYTES` on go to a pool of parser processes with a deadline per
+request (:class:`app.parsepool.ParserPool`: the worker is killed and replaced, the request gets 503), so one
+costly body cannot hold the others up; a stalled body is a 408 (read timeout); the job queue is bounded (429
+with ``Retry-After``); rollout records and screenshots have disk quotas (:mod:`app.quota`: the oldest records of
+non-demo sessions are evicted, else 507). Every request passes :class:`app.guard.Guard` (Host / own-Origin allow-list; the
 access token when one is set).
 """
 
@@ -42,10 +47,16 @@ from app.schemas import (  # noqa: F401 - re-exported for callers of the old nam
     Strict,
     TaskName,
     Vec3,
+    MAX_JSON_ITEMS,
     check_ply_header,
     parse_json_body,
+    parse_upload,
 )
 from app.schemas import _ID_DOC
+from app.parsepool import DEFAULT_TIMEOUT_S as PARSE_TIMEOUT_S
+from app.parsepool import DEFAULT_WORKERS as DEFAULT_PARSERS
+from app.parsepool import ParserError, ParserPool, ParserUnavailable
+from app.quota import QuotaExceeded
 from app.service import Conflict, QueueFull, RendererUnavailable, Service, ServiceError
 from app.store import Damaged, NotFound, StoreError
 
@@ -55,51 +66,77 @@ MAX_UPLOAD_BYTES = 64 * 1024 * 1024
 """Default cap on goal file uploads (multipart)."""
 
 
-LARGE_BODY_BYTES = 1 << 20
-"""JSON bodies from this size on are parsed in a separate parser process (the GIL stays free for the event loop)."""
+LARGE_BODY_BYTES = 256 * 1024
+"""JSON bodies and uploads from this size on are parsed in a parser process (the GIL stays free for the event
+loop, the UI and every other request; a worker missing its deadline is killed and replaced)."""
 
 
 class BodyParser:
-    """Parses JSON bodies off the event loop: small ones in a worker thread, large ones (>= ``large_bytes``) in
-    one lazily started parser process (``spawn``), whose json.loads / validation cannot hold this process's
-    GIL; it is tied to this process's life (:mod:`app.lifeline`), so a killed server leaves none behind. If the
-    parser process cannot start or dies, bodies are parsed in threads from then on."""
+    """Parses JSON bodies and goal uploads off the event loop: small ones (< ``large_bytes``) in a worker thread,
+    larger ones in a :class:`app.parsepool.ParserPool` of ``workers`` lazily started ``spawn`` processes, each
+    tied to this process's life (:mod:`app.lifeline`), with a deadline of ``timeout`` seconds per request (the
+    worker is killed and replaced after it; the request gets 503). Work is bounded before it starts: JSON
+    bodies are counted while they arrive (:data:`app.schemas.MAX_JSON_ITEMS` values at most, 413 beyond),
+    ``.npy`` uploads are checked on their header, PLY uploads on their counts and line lengths. If parser
+    processes cannot start here, bodies are parsed in threads from then on."""
 
-    def __init__(self, large_bytes: int | None = LARGE_BODY_BYTES) -> None:
+    def __init__(self, large_bytes: int | None = LARGE_BODY_BYTES, *, workers: int = DEFAULT_PARSERS,
+                 timeout: float = PARSE_TIMEOUT_S, max_items: int = MAX_JSON_ITEMS) -> None:
         self.large_bytes = large_bytes
-        self._pool = None
+        self.workers, self.timeout, self.max_items = int(workers), float(timeout), int(max_items)
+        self._pool: ParserPool | None = None
         self._lock = threading.Lock()
 
-    def _executor(self):
+    def _executor(self) -> ParserPool:
         with self._lock:
             if self._pool is None:
-                from app.lifeline import tied_process_pool
-
-                self._pool = tied_process_pool(1)  # dies with this process, even on kill -9
+                self._pool = ParserPool(self.workers, self.timeout)  # its workers die with this process
             return self._pool
 
-    async def parse(self, model, raw: bytes):
-        out = None
-        if self.large_bytes is not None and len(raw) >= self.large_bytes:
-            import asyncio
-            from concurrent.futures.process import BrokenProcessPool
-
+    async def run(self, fn, *args, size: int):
+        """``fn(*args)`` in a parser process when ``size >= large_bytes`` (else, or when no process can start
+        here, in a worker thread). :class:`app.parsepool.ParseTimeout` / ``ParserBusy`` pass through (503)."""
+        if self.large_bytes is not None and size >= self.large_bytes:
             try:
-                out = await asyncio.get_running_loop().run_in_executor(self._executor(), parse_json_body, model.__name__, raw)
-            except (BrokenProcessPool, OSError):  # no parser process here (e.g. a __main__ that cannot be re-imported)
+                return await self._executor().run(fn, *args)
+            except ParserUnavailable:  # no parser process here (e.g. a __main__ that cannot be re-imported)
                 with self._lock:
-                    self._pool, self.large_bytes = None, None  # threads from now on
-        if out is None:
-            out = await run_in_threadpool(parse_json_body, model.__name__, raw)
-        status, value = out
+                    if self._pool is not None and not self._pool.available:
+                        self._pool.shutdown()
+                        self._pool, self.large_bytes = None, None  # threads from now on
+        return await run_in_threadpool(fn, *args)
+
+    async def parse(self, model, raw: bytes):
+        status, value = await self.run(parse_json_body, model.__name__, raw, self.max_items, size=len(raw))
         if status == "err":
             raise RequestValidationError(value)
+        return value
+
+    async def read(self, request: Request) -> bytes:
+        """The request body, its values counted per chunk as it arrives (:func:`app.schemas.json_items`): 413
+        as soon as there are more than ``max_items``, before the rest is read or anything is parsed."""
+        from starlette.exceptions import HTTPException
+
+        chunks, items = [], 1
+        async for chunk in request.stream():
+            items += chunk.count(b",")
+            if items > self.max_items:
+                raise HTTPException(413, f"request body holds more than {self.max_items} JSON values (the limit "
+                                         "per request); refused before parsing")
+            chunks.append(chunk)
+        return b"".join(chunks)
+
+    async def upload(self, filename: str, data: bytes, max_points: int = goal_edit.MAX_POINTS):
+        """Points ``(N, 3)`` of an uploaded goal file (:func:`app.schemas.parse_upload`); GoalError when unusable."""
+        status, value = await self.run(parse_upload, filename, data, max_points, size=len(data))
+        if status == "err":
+            raise goal_edit.GoalError(value)
         return value
 
     def shutdown(self) -> None:
         with self._lock:
             if self._pool is not None:
-                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool.shutdown()
                 self._pool = None
 
 
@@ -121,18 +158,27 @@ def json_body(model):
 
     async def dep(request: Request):
         check_json_content_type(request.headers.get("content-type"))
-        raw = await request.body()
         parser = getattr(request.app.state, "body_parser", None) or BodyParser(None)
+        raw = await parser.read(request)
         return await parser.parse(model, raw)
 
     return Depends(dep)
 
 
-def _body_doc(model) -> dict:
-    return {"requestBody": {"required": True, "content": {"application/json": {
+_ERR = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorOut"}}}
+
+
+def _body_doc(model, quota: bool = False, also_503: str = "") -> dict:
+    out = {"requestBody": {"required": True, "content": {"application/json": {
         "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}},
-        "responses": {"415": {"description": "Body not sent as application/json", "content": {
-            "application/json": {"schema": {"$ref": "#/components/schemas/ErrorOut"}}}}}}
+        "responses": {"415": {"description": "Body not sent as application/json", "content": _ERR},
+                      "503": {"description": also_503 + "Parsing the body missed its deadline (the parser process was "
+                                             "stopped), or every parser process stayed busy; see Retry-After",
+                              "content": _ERR}}}
+    if quota:
+        out["responses"]["507"] = {"description": "Disk quota of rollout records / screenshots reached and eviction "
+                                                  "cannot make room (or is off)", "content": _ERR}
+    return out
 
 
 def _id(what: str):
@@ -149,7 +195,8 @@ def _cam(c: CameraIn | None) -> dict | None:
 
 def create_app(service: Service, *, guard: Guard | None | Literal[False] = None, max_body_bytes: int = MAX_BODY_BYTES,
                max_upload_bytes: int = MAX_UPLOAD_BYTES, large_body_bytes: int | None = LARGE_BODY_BYTES,
-               read_timeout: float | None = READ_TIMEOUT_S) -> FastAPI:
+               read_timeout: float | None = READ_TIMEOUT_S, parsers: int = DEFAULT_PARSERS,
+               parse_timeout: float = PARSE_TIMEOUT_S, max_json_items: int = MAX_JSON_ITEMS) -> FastAPI:
     """The FastAPI application over ``service``.
 
     Args:
@@ -157,12 +204,16 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
             use behind another guard).
         max_body_bytes: cap on JSON bodies (413 beyond), checked before parsing.
         max_upload_bytes: cap on goal uploads (413 beyond).
-        large_body_bytes: JSON bodies from this size on are parsed in a parser process (None: always a thread).
+        large_body_bytes: JSON bodies and uploads from this size on are parsed in a parser process (None:
+            always a thread).
         read_timeout: a request body pausing longer than this (seconds) is answered 408 (None: no limit).
+        parsers: parser processes (started lazily).
+        parse_timeout: deadline of one body in a parser process, seconds (then the process is killed, 503).
+        max_json_items: most JSON values in one body (413 beyond, counted as it arrives).
     """
     if guard is None:
         guard = Guard("127.0.0.1")
-    parser = BodyParser(large_body_bytes)
+    parser = BodyParser(large_body_bytes, workers=parsers, timeout=parse_timeout, max_items=max_json_items)
     app = FastAPI(title="defwam inspector API", version="0.2.0", responses=ERROR_RESPONSES,
                   description="Sessions, batch rollouts and screenshots of the DefWAM inspector. Every refusal is a 4xx "
                               "with a `detail` message; 422 answers add per-field `errors`.")
@@ -179,6 +230,14 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
     @app.exception_handler(ServiceError)
     async def _svc(_: Request, exc: ServiceError):
         return err(503 if isinstance(exc, RendererUnavailable) else 422, exc)
+
+    @app.exception_handler(ParserError)
+    async def _parser(_: Request, exc: ParserError):
+        return err(503, exc, {"Retry-After": str(int(math.ceil(exc.retry_after)))})
+
+    @app.exception_handler(QuotaExceeded)
+    async def _quota(_: Request, exc: QuotaExceeded):
+        return err(507, exc)
 
     @app.exception_handler(QueueFull)
     async def _full(_: Request, exc: QueueFull):
@@ -289,7 +348,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
     def patch_session(sid: str = SID, body: SessionPatch = json_body(SessionPatch)):
         return service.update_session(sid, name=body.name, notes=body.notes, camera=_cam(body.camera))
 
-    @app.post("/api/sessions/{sid}/fork", status_code=201, openapi_extra=_body_doc(SessionFork))
+    @app.post("/api/sessions/{sid}/fork", status_code=201, openapi_extra=_body_doc(SessionFork, quota=True))
     def fork_session(sid: str = SID, body: SessionFork = json_body(SessionFork)):
         """A working copy of a session, body ``{}`` or ``{"name": ...}`` (demos are read-only: fork one to edit
         it or launch rollouts)."""
@@ -324,24 +383,22 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
             service.set_goal(sid, pts, goal_name="sketch")
         return {"points": pts.tolist(), "num_points": len(pts), "saved": body.save}
 
-    def _load_upload(sid: str, filename: str, data: bytes) -> dict:
-        service.get_session(sid)  # 404 / 409 before parsing
-        try:
-            if filename.lower().endswith(".ply"):
-                check_ply_header(filename, data)
-            pts = goal_edit.load_points_file(filename, data)
-        except goal_edit.GoalError as exc:
-            raise ServiceError(str(exc)) from None
-        except Exception as exc:  # any other parser failure is still the file's fault
-            raise ServiceError(f"{filename}: could not read the file ({type(exc).__name__}: {exc})"[:500]) from None
-        return service.set_goal(sid, pts, goal_name=f"upload:{filename[:40]}")
-
-    @app.post("/api/sessions/{sid}/goal/upload")
+    @app.post("/api/sessions/{sid}/goal/upload", responses={503: {"model": ERROR_RESPONSES[404]["model"],
+              "description": "Parsing the file missed its deadline, or every parser process stayed busy"}})
     async def upload_goal(sid: str = SID, file: UploadFile = File(...)):
+        """A goal from an ``.npy`` ((N, 3) numbers; checked on its header first) or a PLY file (ASCII or binary;
+        vertex count and line lengths checked before any vertex is read); large files are parsed in a parser
+        process with a deadline (503 after it)."""
+        await run_in_threadpool(service.get_session, sid)  # 404 / 409 before parsing
+        filename = (file.filename or "upload")[:200]
         data = await file.read(max_upload_bytes + 1)
         if len(data) > max_upload_bytes:
             raise ServiceError(f"file too large (> {max_upload_bytes} bytes)")
-        return await run_in_threadpool(_load_upload, sid, (file.filename or "upload")[:200], data)
+        try:
+            pts = await parser.upload(filename, data)
+        except goal_edit.GoalError as exc:
+            raise ServiceError(str(exc)) from None
+        return await run_in_threadpool(service.set_goal, sid, pts, f"upload:{filename[:40]}")
 
     @app.get("/api/sessions/{sid}/rollouts/{rid}")
     def get_rollout(sid: str = SID, rid: str = RID, arrays: bool = False):
@@ -365,7 +422,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
     def get_screenshot(sid: str = SID, name: str = SHOT):
         return Response(service.screenshot_png(sid, name), media_type="image/png")
 
-    @app.post("/api/rollouts", status_code=202, openapi_extra=_body_doc(RolloutRequest))
+    @app.post("/api/rollouts", status_code=202, openapi_extra=_body_doc(RolloutRequest, quota=True))
     def post_rollouts(body: RolloutRequest = json_body(RolloutRequest)):
         jobs = service.submit_rollouts(
             body.session_id,
@@ -393,7 +450,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
         return service.cancel_job(job_id)
 
     @app.post("/api/screenshots", responses={200: {"content": {"image/png": {}}}, 503: {"model": ERROR_RESPONSES[404]["model"],
-              "description": "No screenshot renderer"}}, openapi_extra=_body_doc(ScreenshotRequest))
+              "description": "No screenshot renderer"}}, openapi_extra=_body_doc(ScreenshotRequest, quota=True, also_503="No screenshot renderer. "))
     def post_screenshot(body: ScreenshotRequest = json_body(ScreenshotRequest)):
         png, info = service.screenshot(
             body.session_id, rollout_id=body.rollout_id, step=body.step, depth=body.depth, camera=_cam(body.camera),

@@ -51,6 +51,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--job-history", type=int, default=500, help="finished jobs kept (older ones are dropped)")
     p.add_argument("--max-sessions", type=int, default=1000, help="session quota (409 beyond)")
     p.add_argument("--max-rollouts-per-session", type=int, default=1000, help="rollouts per session (409 beyond)")
+    p.add_argument("--session-quota-mb", type=float, default=500.0, metavar="MB",
+                   help="disk quota of one session's rollout records + screenshots, MiB (default 500)")
+    p.add_argument("--total-quota-mb", type=float, default=5120.0, metavar="MB",
+                   help="disk quota of all sessions' rollout records + screenshots, MiB (default 5120)")
+    p.add_argument("--quota-full", choices=("evict", "refuse"), default="evict",
+                   help="over a quota: evict the oldest records of non-demo sessions (default), or refuse (507); "
+                        "507 too when eviction cannot make room")
+    p.add_argument("--parsers", type=int, default=2, help="parser processes for large bodies and uploads (default 2)")
+    p.add_argument("--parse-timeout", type=float, default=10.0, metavar="S",
+                   help="deadline of one body in a parser process, seconds; the process is then killed and "
+                        "replaced and the request answered 503 (default 10)")
     p.add_argument("--no-resume-jobs", action="store_true",
                    help="mark jobs still queued from the last run as failed instead of running them")
     p.add_argument("--render-port", type=int, default=None,
@@ -65,7 +76,7 @@ def _check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"{name} must be in 1..65535, got {v}")
     if args.render_port is not None and not (1 <= args.render_port <= 65535):
         raise ValueError(f"--render-port must be in 1..65535, got {args.render_port}")
-    for name in ("workers", "max_queued_jobs", "max_sessions", "max_rollouts_per_session"):
+    for name in ("workers", "max_queued_jobs", "max_sessions", "max_rollouts_per_session", "parsers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.job_history < 0:
@@ -76,6 +87,12 @@ def _check_args(args: argparse.Namespace) -> None:
         v = getattr(args, name)
         if not (v > 0 and v <= 4096):
             raise ValueError(f"--{name.replace('_', '-')} must be in (0, 4096] MiB, got {v}")
+    for name in ("session_quota_mb", "total_quota_mb"):
+        v = getattr(args, name)
+        if not (v > 0 and v <= 2**24):
+            raise ValueError(f"--{name.replace('_', '-')} must be in (0, {2**24}] MiB, got {v}")
+    if not (0 < args.parse_timeout <= 600):
+        raise ValueError(f"--parse-timeout must be in (0, 600] seconds, got {args.parse_timeout}")
     if args.token is not None and len(args.token) < 8:
         raise ValueError("--token must be at least 8 characters")
     if not (0 < args.read_timeout <= 3600):
@@ -203,7 +220,10 @@ def run(args: argparse.Namespace) -> int:
         service = Service(args.sessions, args.checkpoint_dir, workers=args.workers, device=args.device,
                           torch_threads=args.torch_threads or None, max_pending_jobs=args.max_queued_jobs,
                           job_history=args.job_history, max_sessions=args.max_sessions,
-                          max_rollouts_per_session=args.max_rollouts_per_session, resume_jobs=not args.no_resume_jobs)
+                          max_rollouts_per_session=args.max_rollouts_per_session, resume_jobs=not args.no_resume_jobs,
+                          session_quota_bytes=max(1, int(args.session_quota_mb * 2**20)),
+                          total_quota_bytes=max(1, int(args.total_quota_mb * 2**20)),
+                          quota_evict=args.quota_full == "evict")
         with guard_viser(guard):
             server = viser.ViserServer(host=args.host, port=args.port, label="defwam inspector", verbose=False)
         InspectorUI(server, service, default_session=args.open_session)
@@ -241,7 +261,8 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
         logging.getLogger("uvicorn.access").setLevel(logging.WARNING)
         app = create_app(service, guard=guard, max_body_bytes=int(args.max_body_mb * 2**20),
-                         max_upload_bytes=int(args.max_upload_mb * 2**20), read_timeout=args.read_timeout)
+                         max_upload_bytes=int(args.max_upload_mb * 2**20), read_timeout=args.read_timeout,
+                         parsers=args.parsers, parse_timeout=args.parse_timeout)
         # read timeouts: the request head (timed_h11_protocol), pauses in a body (the app's 408), idle keep-alive
         userver = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.api_port, log_level="warning",
                                                 http=timed_h11_protocol(args.read_timeout), timeout_keep_alive=5,
