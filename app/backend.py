@@ -21,7 +21,9 @@ from typing import Callable
 
 import numpy as np
 
-
+MAX_LOADED_CHECKPOINTS = 4
+"""Loaded checkpoints kept in memory (least recently used go first; a checkpoint rewritten in place replaces
+its older load at once): before, every retrained checkpoint (a new mtime) stayed loaded for the server's life."""
 
 
 class SceneRejected(ValueError):
@@ -45,7 +47,9 @@ class Backend:
         self.torch_threads = torch_threads
         self._lock = threading.RLock()
         self._local = threading.local()
-        self._models: dict[str, object] = {}
+        from collections import OrderedDict
+
+        self._models: OrderedDict[str, object] = OrderedDict()  # "path@mtime" -> loaded, LRU order
         self._robots: dict[str, object] = {}
         self._reset_envs: dict[str, object] = {}
         self._reset_lock = threading.Lock()
@@ -185,12 +189,18 @@ class Backend:
 
     def loaded(self, path: Path):
         """The checkpoint at ``path`` loaded by ``defwam.policy.from_checkpoint`` (weights cached by path + mtime)."""
-        key = f"{Path(path).resolve()}@{Path(path).stat().st_mtime}"
+        where = str(Path(path).resolve())
+        key = f"{where}@{Path(path).stat().st_mtime}"
         with self._lock:
             if key not in self._models:
                 from defwam.policy.factory import from_checkpoint
 
+                for old in [k for k in self._models if k.rsplit("@", 1)[0] == where]:
+                    del self._models[old]  # the same checkpoint, rewritten since
                 self._models[key] = from_checkpoint(Path(path), device=self.device)
+                while len(self._models) > MAX_LOADED_CHECKPOINTS:
+                    self._models.popitem(last=False)
+            self._models.move_to_end(key)
             return self._models[key]
 
     # --- rollouts --------------------------------------------------------------------------------------
