@@ -74,3 +74,22 @@ def test_scale_bench_reports_heldout_and_training_pairs(tmp_path):
     assert p2.returncode == 0, p2.stderr[-2000:]
     again = json.loads(p2.stdout.strip().splitlines()[-1])
     assert again["runs"]["run_wta"]["heldout_pairs"] == run["heldout_pairs"]
+
+
+def test_scale_bench_auto_steps_sizes_the_schedule_from_a_speed_probe(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, str(ROOT / "bench" / "scale.py"), "--quick", "--workdir", str(tmp_path), "--phase", "train",
+           "--auto-steps", "--probe-seconds", "2", "--train-minutes", "0.12"]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    import re
+
+    m = re.search(r"auto-steps: (\d+) probe steps at ([0-9.]+) steps/s -> --steps (\d+)", p.stdout)
+    assert m and int(m.group(1)) > 0 and float(m.group(2)) > 0, p.stdout[-1000:]
+    n = int(m.group(3))
+    assert n != 40  # not --quick's fixed 40 steps: the probe chose it
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert 0 < out["steps_done"] <= n
+    info = json.loads((tmp_path / "run_wta" / "checkpoint_last" / "config.json").read_text())
+    assert info["train_config"]["steps"] == n  # the cosine spans the chosen steps
+    assert not (tmp_path / "probe_wta").exists()  # the probe's throwaway run is gone

@@ -285,6 +285,30 @@ def test_pack_reads_like_the_directory_and_never_unpickles(dataset_dir, tmp_path
         storage.list_episodes(evil)
 
 
+def test_packs_of_one_dataset_merge_into_the_whole_and_others_are_refused(dataset_dir, tmp_path):
+    root, eps = dataset_dir
+    ids = storage.list_episodes(root)
+    storage.pack_dataset(root, tmp_path / "a.npz", episodes=ids[:2])
+    storage.pack_dataset(root, tmp_path / "b.npz", episodes=ids[2:])
+    storage.pack_dataset(root, tmp_path / "all.npz")
+    info = storage.merge_packs([tmp_path / "a.npz", tmp_path / "b.npz"], tmp_path / "m.npz")
+    assert info["episodes"] == len(ids)
+    m, whole = np.load(tmp_path / "m.npz"), np.load(tmp_path / "all.npz")
+    assert sorted(m.files) == sorted(whole.files)
+    assert all(np.array_equal(m[k], whole[k]) for k in whole.files if not k.startswith("__"))
+    assert storage.list_episodes(tmp_path / "m.npz") == ids
+    assert storage.read_meta(tmp_path / "m.npz")["counts"]["episodes"] == len(ids)
+    with pytest.raises(ValueError, match="already in"):  # the same episodes twice
+        storage.merge_packs([tmp_path / "a.npz", tmp_path / "a.npz"], tmp_path / "x.npz")
+    other = dict(storage.read_meta(root), task="granular")  # a pack of another dataset
+    z = {k: np.load(tmp_path / "b.npz")[k] for k in np.load(tmp_path / "b.npz").files}
+    z["__meta__"] = np.frombuffer(__import__("json").dumps(other).encode(), np.uint8)
+    np.savez(tmp_path / "o.npz", **z)
+    with pytest.raises(ValueError, match="task"):
+        storage.merge_packs([tmp_path / "a.npz", tmp_path / "o.npz"], tmp_path / "x.npz")
+    assert not (tmp_path / "x.npz").exists()
+
+
 def test_approach_history_dropout_applies_before_the_first_close_only(dataset_dir):
     root, eps = dataset_dir
     kw = dict(horizon=4, seed=3, rest_start=True)
