@@ -285,7 +285,7 @@ def test_eval_cli_flags_are_pinned_and_build_the_configs():
     assert (args.no_records, config_from_args(args, SteeringConfig).sigma) == (True, 0.02)
 
 
-DATAGEN_FLAGS = {"--env": (None, "str", False), "--episodes": (None, "int", False), "--out": (None, "str", False),
+DATAGEN_FLAGS = {"--task/--env": (None, "str", False), "--episodes": (None, "int", False), "--out": (None, "str", False),
                  "--seed": (0, "int", False), "--workers": (1, "int", False), "--device": ("cpu", "str", False),
                  "--steps": (100, "int", False), "--action-noise": (0.0, "float", False),
                  "--action-noise-corr": (0.8, "float", False), "--batch": (1, "int", False),
@@ -303,10 +303,11 @@ def test_datagen_cli_flags_are_pinned_and_build_the_config():
     assert flags == DATAGEN_FLAGS
     args = p.parse_args([])
     assert config_from_args(args, DatagenConfig) == DatagenConfig()
-    args = p.parse_args(["--env", "granular", "--episodes", "5", "--out", "o", "--seed", "2", "--workers", "3",
+    assert p.parse_args(["--env", "rope-hang"]).task == p.parse_args(["--task", "rope-hang"]).task == "rope-hang"
+    args = p.parse_args(["--task", "granular", "--episodes", "5", "--out", "o", "--seed", "2", "--workers", "3",
                          "--steps", "20", "--action-noise", "0.01", "--batch", "2", "--partial", "--home-start",
                          "--hang-share", "0.3", "--threads", "2"])
-    assert config_from_args(args, DatagenConfig, task=args.env, episodes=args.episodes, out=args.out,
+    assert config_from_args(args, DatagenConfig, task=args.task, episodes=args.episodes, out=args.out,
                             random_start=not args.home_start) == DatagenConfig(
         task="granular", episodes=5, out="o", seed=2, workers=3, steps=20, action_noise=0.01, batch=2, partial=True,
         random_start=False, hang_share=0.3, threads=2)

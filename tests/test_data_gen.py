@@ -185,7 +185,7 @@ def _cli(*args, timeout=300):
 
 def test_cli_workers_stats_and_bad_input(tmp_path):
     out = tmp_path / "cli"
-    r = _cli("--env", "rope", "--episodes", "3", "--out", str(out), "--workers", "2", "--steps", "40", "--seed", "4", "--no-progress")
+    r = _cli("--task", "rope", "--episodes", "3", "--out", str(out), "--workers", "2", "--steps", "40", "--seed", "4", "--no-progress")
     assert r.returncode == 0, r.stderr
     assert storage.list_episodes(out) == [0, 1, 2]
     # workers produce the same episodes as a single in-process run (seeds depend on the id only)
@@ -193,7 +193,7 @@ def test_cli_workers_stats_and_bad_input(tmp_path):
     generate(single, progress=False)
     for e in range(3):
         np.testing.assert_allclose(storage.read_episode(out, e).scene_points, storage.read_episode(single.out, e).scene_points, atol=1e-4)
-    r = _cli("--env", "rope", "--episodes", "3", "--out", str(out), "--workers", "2", "--steps", "40", "--seed", "4", "--no-progress")
+    r = _cli("--task", "rope", "--episodes", "3", "--out", str(out), "--workers", "2", "--steps", "40", "--seed", "4", "--no-progress")
     assert r.returncode == 0 and "wrote 0 episodes (3 already there" in r.stdout
     r = _cli("--stats", str(out), "--json")
     assert r.returncode == 0, r.stderr
@@ -203,17 +203,17 @@ def test_cli_workers_stats_and_bad_input(tmp_path):
 
     st = json.loads(r.stdout.strip().splitlines()[-1])
     assert st["episodes"] == 3 and st["grasp_events"] >= 3
-    bad = _cli("--env", "rope", "--episodes", "0", "--out", str(tmp_path / "b"))
+    bad = _cli("--task", "rope", "--episodes", "0", "--out", str(tmp_path / "b"))
     assert bad.returncode == 2 and "episodes" in bad.stderr
     bad = _cli("--stats", str(tmp_path / "missing"))
     assert bad.returncode == 2 and "not found" in bad.stderr
     # play-program overrides: an unknown field or a bad value is refused before anything is written
     for pol, msg in (('{"final_aproach": 0}', "final_aproach"), ('{"final_approach": -1}', "final_approach"),
                      ("[1]", "JSON object")):
-        bad = _cli("--env", "rope", "--episodes", "1", "--out", str(tmp_path / "p"), "--steps", "10", "--policy", pol)
+        bad = _cli("--task", "rope", "--episodes", "1", "--out", str(tmp_path / "p"), "--steps", "10", "--policy", pol)
         assert bad.returncode == 2 and msg in bad.stderr, bad.stderr
         assert not (tmp_path / "p").exists()
-    r = _cli("--env", "rope", "--episodes", "1", "--out", str(tmp_path / "p"), "--steps", "10", "--no-progress",
+    r = _cli("--task", "rope", "--episodes", "1", "--out", str(tmp_path / "p"), "--steps", "10", "--no-progress",
              "--policy", '{"final_approach": 0}')
     assert r.returncode == 0, r.stderr
     meta = storage.read_meta(tmp_path / "p")
@@ -228,7 +228,7 @@ def test_killed_run_leaves_only_complete_episodes(tmp_path):
     import time
 
     out = tmp_path / "kill"
-    args = [sys.executable, "-m", "defwam.cli", "datagen", "--env", "rope", "--episodes", "6", "--out", str(out),
+    args = [sys.executable, "-m", "defwam.cli", "datagen", "--task", "rope", "--episodes", "6", "--out", str(out),
             "--steps", "60", "--seed", "8", "--no-progress"]
     p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
@@ -244,7 +244,7 @@ def test_killed_run_leaves_only_complete_episodes(tmp_path):
         ep = storage.read_episode(out, e)
         assert ep.num_frames == 61 and ep.attrs["complete"] is True
     PlayDataset(out, split="all", horizon=8)[0]
-    r = _cli("--env", "rope", "--episodes", "6", "--out", str(out), "--steps", "60", "--seed", "8", "--no-progress")
+    r = _cli("--task", "rope", "--episodes", "6", "--out", str(out), "--steps", "60", "--seed", "8", "--no-progress")
     assert r.returncode == 0, r.stderr
     assert storage.list_episodes(out) == list(range(6))
     assert not any(storage.TMP_RE.match(n) for n in os.listdir(out))
@@ -309,7 +309,7 @@ def test_sigterm_stops_workers(tmp_path):
     import time
 
     out = tmp_path / "term"
-    p = subprocess.Popen([sys.executable, "-m", "defwam.cli", "datagen", "--env", "rope", "--episodes", "200", "--out", str(out),
+    p = subprocess.Popen([sys.executable, "-m", "defwam.cli", "datagen", "--task", "rope", "--episodes", "200", "--out", str(out),
                           "--steps", "40", "--workers", "2", "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.time() + 120

@@ -223,7 +223,7 @@ def test_cli_records_a_viser_file(tmp_path):
     cli.add_arguments(p)
     out = tmp_path / "rope.viser"
     png = tmp_path / "rope.png"
-    args = p.parse_args(["--env", "rope", "--seed", "0", "--steps", "30", "--record", str(out), "--snapshot", str(png)])
+    args = p.parse_args(["--task", "rope", "--seed", "0", "--steps", "30", "--record", str(out), "--snapshot", str(png)])
     assert cli.run(args) == 0
     assert out.stat().st_size > 10_000 and png.stat().st_size > 5_000
     with pytest.raises(ValueError, match="viser"):

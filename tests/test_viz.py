@@ -74,7 +74,7 @@ def test_a_recording_and_the_inspector_draw_the_same_kinds_in_the_same_colours(t
     p = argparse.ArgumentParser()
     cli.add_arguments(p)
     out = tmp_path / "hang.viser"
-    assert cli.run(p.parse_args(["--env", "rope-hang", "--seed", "0", "--steps", "2", "--record", str(out)])) == 0
+    assert cli.run(p.parse_args(["--task", "rope-hang", "--seed", "0", "--steps", "2", "--record", str(out)])) == 0
     rec = read_viser(out)
 
     # the same episode start, drawn by the inspector's SceneView (robot as points, as in a recording)

@@ -42,7 +42,7 @@ defwam() { "$PY" -m defwam.cli "$@"; }
 datagen() {  # task episodes workers seconds [extra...]
   local task=$1 n=$2 w=$3 s=$4; shift 4
   log "datagen $task: $n episodes, $w workers, <= ${s}s $*"
-  timeout "$s" "$PY" -m defwam.cli datagen --env "$task" --episodes "$n" --out "$W/data/$task" --workers "$w" \
+  timeout "$s" "$PY" -m defwam.cli datagen --task "$task" --episodes "$n" --out "$W/data/$task" --workers "$w" \
     --steps "$EP_STEPS" --seed 0 --no-progress "$@" > "$W/datagen-$task.log" 2>&1
   log "datagen $task ended rc=$? ($(ls -d "$W/data/$task"/ep_[0-9][0-9][0-9][0-9][0-9][0-9] 2>/dev/null | wc -l) episodes on disk)"
 }

@@ -1,6 +1,6 @@
 """``defwam datagen``: generate play data (hindsight-relabelled, resumable) or print dataset statistics.
 
-    defwam datagen --env rope --episodes 200 --out data/rope [--seed 0] [--workers 2] [--device cpu]
+    defwam datagen --task rope --episodes 200 --out data/rope [--seed 0] [--workers 2] [--device cpu]
                    [--steps 100] [--batch 4] [--partial]
     defwam datagen --stats data/rope [--plot data/rope/init_l2.png]
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 
 
-#: ``DatagenConfig`` fields that are flags, under their own names (--env / --episodes / --out are checked in ``run``:
+#: ``DatagenConfig`` fields that are flags, under their own names (--task / --episodes / --out are checked in ``run``:
 #: generation needs them, --stats does not; --home-start turns ``random_start`` off)
 DATAGEN_FLAGS = ("seed", "workers", "device", "steps", "action_noise", "action_noise_corr", "batch", "partial",
                  "hang_share", "threads")
@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from defwam.data.generate import DatagenConfig
     from defwam.tasks import task_names
 
-    parser.add_argument("--env", choices=task_names(), help="task / environment to play in")
+    parser.add_argument("--task", "--env", dest="task", choices=task_names(),
+                        help="task to play in (--env: the old name, still accepted)")
     parser.add_argument("--episodes", type=int, help="total episodes in the dataset (ids 0..N-1; finished ones are skipped)")
     parser.add_argument("--out", help="dataset directory (zarr root + meta.json)")
     add_config_args(parser, DatagenConfig, only=DATAGEN_FLAGS, help={"seed": "base seed (every episode's seeds derive from it)"})
@@ -68,13 +69,13 @@ def run(args: argparse.Namespace) -> int:
             print(json.dumps(st))
         return 0
 
-    missing = [n for n in ("env", "episodes", "out") if getattr(args, n) is None]
+    missing = [n for n in ("task", "episodes", "out") if getattr(args, n) is None]
     if missing:
         raise ValueError(f"generation needs --{' --'.join(missing)} (or use --stats DIR)")
     from defwam.config import config_from_args
     from defwam.data.generate import DatagenConfig, generate
 
-    cfg = config_from_args(args, DatagenConfig, task=args.env, episodes=args.episodes, out=args.out,
+    cfg = config_from_args(args, DatagenConfig, task=args.task, episodes=args.episodes, out=args.out,
                            random_start=not args.home_start, policy=args.policy or {})
     res = generate(cfg, progress=not args.no_progress)
     c = res["counts"]

@@ -1,6 +1,6 @@
 """``defwam sim``: step a simulator with a scripted motion; optionally record a .viser file / PNG snapshot.
 
-    defwam sim --env rope --seed 0 --record out.viser [--steps N] [--snapshot out.png] [--partial]
+    defwam sim --task rope --seed 0 --record out.viser [--steps N] [--snapshot out.png] [--partial]
 
 rope: grasp a third along the rope, lift, drag, lower, release. rope-hang: grasp the middle, carry it
 across the peg, release (draped). granular: one paddle push stroke through the sand.
@@ -14,7 +14,8 @@ import argparse
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from defwam.tasks import task_names
 
-    p.add_argument("--env", choices=task_names(), default="rope", help="task")
+    p.add_argument("--task", "--env", dest="task", choices=task_names(), default="rope",
+                   help="task (--env: the old name, still accepted)")
     p.add_argument("--seed", type=int, default=0, help="reset seed")
     p.add_argument("--steps", type=int, default=None, help="control steps (default: the whole scripted motion; more steps hold the last target)")
     p.add_argument("--record", type=str, default=None, help="write a viser recording (.viser) here")
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     if args.record is not None and not args.record.endswith(".viser"):
         raise ValueError(f"--record={args.record!r}: the file name must end in .viser")
     torch.set_num_threads(1)
-    task = get_task(args.env)
+    task = get_task(args.task)
     over = task.num_particles_override(args.num_particles) if args.num_particles is not None else {}
     env = task.make_env(device=args.device, partial=args.partial, **over)
     obs0 = env.reset(args.seed)
@@ -64,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     observations = [obs0] + run_plan(env, plan)
     dt = time.perf_counter() - t0
     x = np.stack([o.scene_points[0] for o in observations])
-    print(f"env={args.env} seed={args.seed} scene={env.scene_info[0]} steps={len(observations) - 1} wall={dt:.2f}s (incl. IK)")
+    print(f"task={args.task} seed={args.seed} scene={env.scene_info[0]} steps={len(observations) - 1} wall={dt:.2f}s (incl. IK)")
     print(f"finite={bool(np.isfinite(x).all())} scene points N_s={x.shape[1]} robot points N_r={env.num_robot_points} obstacle points N_o={env.num_obstacle_points}")
     if task.material == "rope":
         seg = np.linalg.norm(np.diff(x, axis=1), axis=2) / env.cfg.rope.segment_length
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         from defwam.sim.record import snapshot_png
 
         n = len(observations)
-        path = snapshot_png(args.snapshot, env, observations, sorted({0, n // 4, n // 2, (3 * n) // 4, n - 1}), title=f"{args.env} seed {args.seed}",
+        path = snapshot_png(args.snapshot, env, observations, sorted({0, n // 4, n // 2, (3 * n) // 4, n - 1}), title=f"{args.task} seed {args.seed}",
                             elev=20.0)
         print(f"wrote {path}")
     return 0
