@@ -42,7 +42,11 @@ sys.path.insert(1, str(_HERE))
 import learn  # noqa: E402  (bench/learn.py: the recipe's flags, data, training, closed loop, probes)
 
 #: Scale-bench defaults that differ from bench/learn.py's small-data ones.
-SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=30, steps=17000, batch=16, heads="wta")  # 272k samples: ~57 min at 80 samples/s
+#: The recipe that generalises at 160 episodes (RESULTS.md, "Learning at data scale", 2026-12-22 second session):
+#: change features + whole-sample augmentation, EMA evaluated beside the last weights. On 8 episodes
+#: (bench/learn.py) augmentation hurts, so that bench keeps its own defaults.
+SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=30, steps=17000, batch=16, heads="wta",  # 272k samples
+                      change_features=True, augment=True, ema_decay=0.999)
 
 
 def build_parser():

@@ -8,7 +8,12 @@
 #   call 2:  bash tools/gpu_scale_sweep.sh add640    (carry data/scale/rest480.npz: episodes 160-639 of the same seed,
 #                                                    which the tree + one pack of 640 would exceed the 64 MiB transfer;
 #                                                    merged there with call 1's train160 by storage.merge_packs)
-#                                                    launches the 640-episode variants
+#                                                    launches the 640-episode variants. Make the packs once:
+#     python -c "import sys; sys.path.insert(0, 'bench'); import learn; from defwam.data import storage as s
+#     from pathlib import Path as P; learn.make_data(P('data/scale/train640'), 640, 40, 0, 0.0, 8, 96); learn.make_data(P('data/scale/heldout30'), 30, 40, 10000, 0.0, 8, 96)
+#     s.pack_dataset('data/scale/train640', 'data/scale/train160.npz', episodes=range(160))
+#     s.pack_dataset('data/scale/train640', 'data/scale/rest480.npz', episodes=range(160, 640))
+#     s.pack_dataset('data/scale/heldout30', 'data/scale/heldout30.npz')"
 #   call k:  WAIT_S=540 bash tools/gpu_scale_sweep.sh wait   sleeps while they train, then collects
 #   every call ends by collecting: one $OUT/run_<tag>.tgz per variant (model + config + log, no optimizer state)
 #   and $OUT/sweep.txt (env, bench, progress); at most 8 files, as the device tool brings back.
@@ -97,23 +102,23 @@ case "$cmd" in
       launch q0 "$D" --change-features
       launch q1 "$D" --change-features --augment
     else
-      # what 2026-12-22's CPU runs left open (RESULTS.md, "Learning at data scale"): change features are the one
-      # change that moved held-out; does compute (x5 the CPU's samples) finish the job, and do approach-only
-      # history dropout or whole-sample augmentation help it generalise? Plus the paper's configuration.
-      launch v2_change "$D" --change-features
-      launch v7_change_ahd08 "$D" --change-features --approach-history-dropout 0.8
-      launch v8_change_aug "$D" --change-features --augment
+      # bench/scale.py's defaults are now the recipe that generalised on the 2026-12-22 H200 lease (change features
+      # + augmentation + EMA; held-out 0.535 at 411k samples). Next questions: seed noise, capacity (small), whether
+      # history dropout still matters, and the paper's configuration on the same lease.
+      launch v10_seed1 "$D" --seed 1
+      launch v11_small "$D" --preset small
+      launch v15_hd0 "$D" --history-dropout 0
       launch v6_paper "$D" --heads regression --coord-fourier 0 --no-contact-features --no-global-context \
-        --robot-relative-weight 0 --no-step-scaled --history-dropout 0
+        --robot-relative-weight 0 --no-step-scaled --history-dropout 0 --no-change-features --no-augment
     fi
     sleep 20; collect ;;
   add640)
     D="$SW/train640.npz"
     [ -f "$D" ] || "$PY" -c "import sys; from defwam.data.storage import merge_packs; print(merge_packs(sys.argv[2:], sys.argv[1]))" \
       "$D" "$SW/train160.npz" data/scale/rest480.npz || exit 1
-    launch v4_640_change "$D" --change-features
-    launch v5_640_change_aug "$D" --change-features --augment
-    launch v9_640_small_change "$D" --preset small --change-features
+    launch v12_640 "$D"
+    launch v13_640_small "$D" --preset small
+    launch v14_640_seed1 "$D" --seed 1
     sleep 20; collect ;;
   wait)
     end=$(( $(date +%s) + ${WAIT_S:-540} ))
