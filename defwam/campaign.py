@@ -845,7 +845,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for f, kw in (("task", {}), ("train_episodes", {"type": int}), ("heldout_episodes", {"type": int}),
                   ("target_samples", {"type": int}), ("batch_size", {"type": int}), ("lr", {"type": float}),
                   ("eval_every_samples", {"type": int}), ("slice_minutes", {"type": float}), ("seed", {"type": int}),
-                  ("data_seed", {"type": int})):
+                  ("data_seed", {"type": int}), ("ema_decay", {"type": float})):
         st.add_argument("--" + f.replace("_", "-"), dest=f, default=None, **kw,
                         help=f"CampaignConfig.{f} (default {getattr(CampaignConfig, f, None) if f != 'model' else ''})")
     st.add_argument("--augment", action="store_true", help="rotation / translation augmentation")
@@ -924,7 +924,7 @@ def run(args: argparse.Namespace) -> int:
         if c.exists():
             raise ValueError(f"campaign {c.name!r} exists ({c.spec_path}); use `defwam campaign resume {c.name}`")
         kw = {k: getattr(args, k) for k in ("task", "train_episodes", "heldout_episodes", "target_samples", "batch_size",
-                                            "lr", "eval_every_samples", "slice_minutes", "seed", "data_seed")
+                                            "lr", "eval_every_samples", "slice_minutes", "seed", "data_seed", "ema_decay")
               if getattr(args, k) is not None}
         cfg = CampaignConfig(name=c.name, augment=bool(args.augment), model=_json_arg(args.model, "model"),
                              samples=_json_arg(args.samples, "samples"), **kw)
