@@ -3,9 +3,10 @@
 :class:`Backend` answers what the service needs: per-task facts (particle count, robot kind, preset
 settings), initial states, the checkpoint list and identity (``defwam.policy.find_checkpoints`` /
 ``CheckpointInfo``: DefWAM and baselines), closed-loop rollouts (with progress callbacks and cancellation between
-steps) of any method's policy (``defwam.policy.from_checkpoint``), and one-shot "imagine" previews (the K steering
-futures from a state, the policy's own ``preview``, used by the UI right after a goal edit). Environments, robot
-models and loaded checkpoints are cached.
+steps) of any method's policy (``defwam.rollout.rig.open_rig``, the builder ``defwam rollout`` / ``eval`` /
+``compare`` use, over ``defwam.policy.from_checkpoint``), and one-shot "imagine" previews (the K steering futures
+from a state, the policy's own ``preview``, used by the UI right after a goal edit). Environments, robot models
+and loaded checkpoints are cached.
 
 Rollouts are ``defwam.rollout.RolloutRecord`` objects (run by ``defwam.rollout.run_rollout``); their array
 layout is documented in ``defwam/rollout/record.py`` and read for display by :mod:`app.timeline`.
@@ -94,20 +95,6 @@ class Backend:
                 "stand": {"height": (0.05, 0.35), "peg_length": (0.03, 0.2)}}  # as checked by defwam.sim.scenes.make_stand
 
     # --- environments and robots -----------------------------------------------------------------------
-    def _env(self, task: str, robot_num_points: int | None = None):
-        """A per-thread cached single environment for ``task`` observing ``robot_num_points`` robot points (None:
-        the env default; a checkpoint says what it observes) (environments are not thread-safe)."""
-        envs = getattr(self._local, "envs", None)
-        if envs is None:
-            envs = self._local.envs = {}
-        key = (task, robot_num_points)
-        if key not in envs:
-            from defwam.tasks import make_env
-
-            kw = {} if robot_num_points is None else {"robot_num_points": int(robot_num_points)}
-            envs[key] = make_env(task, num_envs=1, device=self.device, **kw)
-        return envs[key]
-
     def robot(self, kind: str, num_points: int | None = None):
         key = (kind, num_points)
         with self._lock:
@@ -210,19 +197,28 @@ class Backend:
 
             torch.set_num_threads(self.torch_threads)
 
-    def make_policy(self, task: str, checkpoint: Path, steering, seed: int):
-        """A policy for ``task`` from the (cached) checkpoint, any method, with ``steering``
-        (:class:`app.schemas.Steering`; mapped 1:1 onto ``SteeringConfig`` with ``seed``). A checkpoint of
-        another task raises ``defwam.policy.TaskMismatch``; steering a baseline raises ValueError."""
+    def rig(self, task: str, checkpoint: Path, steering):
+        """The (cached) checkpoint set up to drive ``task`` (``defwam.rollout.rig.Rig``) with ``steering``
+        (:class:`app.schemas.Steering`; mapped 1:1 onto ``SteeringConfig``, seeded by each policy): envs cached
+        per thread (environments are not thread-safe) observing the robot points the checkpoint observes, the
+        shared robot model of those points, full views (the app shows every particle, DefWAM-partial
+        checkpoints included). A checkpoint of another task raises ``defwam.policy.TaskMismatch``; steering a
+        method that predicts no scene raises ValueError (``Method.require_scene``)."""
         from app.schemas import Steering
-        from defwam.policy.steering import SteeringConfig
+        from defwam.rollout.rig import open_rig
 
         st = Steering.parse(steering)
         ck = self.loaded(checkpoint)
-        ck.info.check_task(task)
+        envs = getattr(self._local, "envs", None)
+        if envs is None:
+            envs = self._local.envs = {}
         robot = self.robot(self.task_info(task)["robot"], ck.info.robot_num_points)
-        scfg = SteeringConfig(**st.config_kwargs(), seed=int(seed))
-        return ck.policy(robot, {"steer": st.enabled, "steering": scfg.to_dict(), "seed": int(seed)})
+        return open_rig(ck, task, sim_device=self.device, partial=False, steer=st.enabled, steering=st.config_kwargs(),
+                        envs=envs, robot=robot)
+
+    def make_policy(self, task: str, checkpoint: Path, steering, seed: int):
+        """A policy for ``task`` from the (cached) checkpoint, any method, seeded with ``seed`` (see :meth:`rig`)."""
+        return self.rig(task, checkpoint, steering).policy(seed)
 
     def rollout(self, *, task: str, seed: int, scene_config: dict | None, goal: np.ndarray, max_steps: int,
                 steering, checkpoint: Path, on_step: Callable[[int], None]):
@@ -234,8 +230,8 @@ class Backend:
         from defwam.rollout import RolloutConfig, run_rollout
 
         self._threads()
-        env = self._env(task, self.loaded(checkpoint).info.robot_num_points)
-        policy = self.make_policy(task, checkpoint, steering, seed)
+        rig = self.rig(task, checkpoint, steering)
+        env, policy = rig.env(1), rig.policy(seed)
         rec = run_rollout(env, policy, np.asarray(goal, dtype=np.float32), task=task,
                           cfg=RolloutConfig(max_steps=int(max_steps), patience=0), seed=int(seed),
                           scene_config=scene_config or None,
@@ -258,8 +254,7 @@ class Backend:
 
         self._threads()
         info = self.loaded(checkpoint).info
-        if not info.predicts_scene:
-            raise ValueError(f"{info.label} predicts no scene flow: no imagined futures to preview (DefWAM methods only)")
+        info.spec.require_scene("a preview of imagined futures")
         policy = self.make_policy(task, checkpoint, Steering.parse(steering, enabled=True), seed)
         scene = np.asarray(state["scene_points"], dtype=np.float32)[None]
         robot = np.asarray(state["robot_points"], dtype=np.float32)[None]

@@ -550,10 +550,11 @@ class Service:
         return Path(cks[0]["path"])
 
     def _check_predicts_scene(self, path: Path, what: str) -> None:
-        info = self.backend.checkpoint_info(path)
-        if not info.predicts_scene:
-            raise ServiceError(f"checkpoint {path.name!r} is {info.label}, which predicts no scene flow: no {what} "
-                               "(DefWAM checkpoints only)")
+        method = self.backend.checkpoint_info(path).spec
+        try:
+            method.require_scene(what, prefix=f"checkpoint {path.name!r}: ")
+        except ValueError as exc:  # the method predicts no scene (the refusal is worded by the method registry)
+            raise ServiceError(str(exc)) from None
 
     def preset(self, task: str, name: str, obstacles: list[dict] | None = None, **kw) -> np.ndarray:
         """Preset goal ``name`` for ``task`` with the task's particle count ``(N_s, 3)`` (``obstacles``: the
@@ -866,7 +867,7 @@ class Service:
         pts = self.validate_goal(task, goal)
         steer = _steering(steering, enabled=True)
         ck = self.resolve_checkpoint(task, checkpoint)
-        self._check_predicts_scene(ck, "previews of imagined futures")
+        self._check_predicts_scene(ck, "a preview of imagined futures")
         return self.backend.imagine(task=task, checkpoint=ck, state=state, goal=pts, steering=steer)
 
     def job(self, job_id: str) -> dict:

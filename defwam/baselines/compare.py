@@ -51,8 +51,9 @@ class MethodSpec:
     checkpoint: checkpoint directory of any method.
     steer: inference-time steering (DefWAM methods only).
     steering: ``SteeringConfig`` fields overriding its defaults (samples, sigma, depth, ...).
-    execute_steps: plan steps executed per prediction (None = the method's default: DefWAM 2, baselines 8).
-    partial: evaluate on partial views (None = only DefWAM-partial checkpoints).
+    execute_steps: plan steps executed per prediction (None = the checkpoint's, else the method's default:
+        DefWAM 2, baselines 8).
+    partial: evaluate on partial views (None = the method's: only DefWAM-partial checkpoints).
     num_scene_points, num_goal_points: model point counts (None = the checkpoint's training data).
     """
 
@@ -208,10 +209,9 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
     from defwam.eval import plots
     from defwam.eval.harness import EvalConfig, run_eval
     from defwam.io import atomic_write_json, atomic_write_text
-    from defwam.policy.factory import from_checkpoint
     from defwam.rollout import RolloutConfig, trial_specs
-    from defwam.policy.steering import SteeringConfig
-    from defwam.tasks import get_task, make_env
+    from defwam.rollout.rig import open_rig
+    from defwam.tasks import get_task
 
     if not methods:
         raise ValueError("compare: no methods")
@@ -220,13 +220,14 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
         raise ValueError(f"compare: method labels must be unique (also as folder names), got {labels}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    envs: dict = {}  # shared by the methods' rigs (keyed by partial views, size and robot points)
     loaded = []
     for m in methods:  # load everything first: a bad checkpoint fails before any trial runs
-        ck = from_checkpoint(m.checkpoint, task=cfg.task, device=cfg.device)
-        maker, info = ck.policy, ck.info
-        if m.steer and info.is_diffusion:
-            raise ValueError(f"{m.label}: steering needs a DefWAM checkpoint, {info.label} predicts no scene flow")
-        loaded.append((m, maker, info))
+        rig = open_rig(m.checkpoint, cfg.task, device=cfg.device, sim_device=cfg.sim_device, partial=m.partial,
+                       steer=m.steer, steering=m.steering, execute_steps=m.execute_steps,
+                       num_scene_points=m.num_scene_points, num_goal_points=m.num_goal_points, envs=envs,
+                       context=f"{m.label}: ")
+        loaded.append((m, rig, rig.info))
     i0 = loaded[0][2]
     vf = cfg.val_fraction if cfg.val_fraction is not None else (i0.val_fraction if i0.val_fraction is not None else 0.1)
     ss = cfg.split_seed if cfg.split_seed is not None else (i0.split_seed if i0.split_seed is not None else 0)
@@ -236,35 +237,12 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
             warnings.append(f"{m.label}: trained with split val_fraction={info.val_fraction}, split_seed={info.split_seed}; "
                             f"evaluated on the comparison's split ({vf}, {ss}): its held-out pairs may include its training episodes")
     specs = trial_specs(cfg.data, vf, ss, task=cfg.task)
-    envs: dict[tuple, object] = {}
     rcfg = RolloutConfig(max_steps=cfg.max_steps, patience=cfg.patience)
     results: dict[str, dict] = {}
     rows_by: dict[str, list[dict]] = {}
     t_all = time.perf_counter()
-    for m, maker, info in loaded:
-        partial = m.partial if m.partial is not None else info.method == "defwam-partial"
-
-        def env_for(num_envs: int = 1, _p=partial, _n=info.robot_num_points):
-            key = (_p, int(num_envs), _n)
-            if key not in envs:
-                kw = {"device": cfg.sim_device or cfg.device}
-                if _p:
-                    kw["partial"] = True
-                if _n is not None:  # the robot points this checkpoint observes
-                    kw["robot_num_points"] = _n
-                envs[key] = make_env(cfg.task, num_envs=int(num_envs), **kw)
-            return envs[key]
-
-        robot = env_for(1).robot
-
-        def make_policy(seed: int, _m=m, _maker=maker, _info=info):
-            common = {"num_scene_points": _m.num_scene_points, "num_goal_points": _m.num_goal_points, "seed": int(seed)}
-            if _info.is_diffusion:
-                return _maker(robot, {**common, "execute_steps": _m.execute_steps or 8})
-            st = SteeringConfig.from_dict({**SteeringConfig().to_dict(), **_m.steering, "seed": int(seed)})
-            return _maker(robot, {**common, "execute_steps": _m.execute_steps or _info.execute_steps or 2, "steer": bool(_m.steer),
-                                  "steering": st.to_dict()})
-
+    for m, rig, info in loaded:
+        partial = rig.partial
         ecfg = EvalConfig(task=cfg.task, trials=cfg.trials, seed=cfg.seed, data=str(cfg.data), val_fraction=vf,
                           split_seed=ss, pairs=cfg.pairs, hung_goals_only=cfg.hung_goals_only, batch=cfg.batch,
                           filmstrip_trials=cfg.filmstrip_trials, save_records=cfg.save_records)
@@ -273,7 +251,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
                  "partial": partial, "command": "defwam.baselines.compare"}
         if progress:
             print(f"== {m.label} ({info.method}, {m.checkpoint})", flush=True)
-        s = run_eval(ecfg, specs, env_for, make_policy, sub, rollout_cfg=rcfg, progress=progress, config=extra)
+        s = run_eval(ecfg, specs, rig.env, rig.policy, sub, rollout_cfg=rcfg, progress=progress, config=extra)
         rows = _read_rows(sub / "trials.csv")
         ratios = [float(r["final_l2"]) / float(r["init_l2"]) for r in rows
                   if r.get("final_l2") not in ("", "nan") and r.get("init_l2") not in ("", "nan") and float(r["init_l2"]) > 0]

@@ -34,6 +34,7 @@ import argparse
 from dataclasses import dataclass, field
 
 from defwam.config import Config
+from defwam.policy.methods import get_method, method_names
 
 __all__ = ["BaselineTrainConfig", "train_baseline", "pretrain_point_mae", "action_ranges", "run_cli", "LOG_FIELDS",
            "METHOD_CHOICES", "add_method_arguments", "dispatch_method", "stamp_checkpoints"]
@@ -575,7 +576,8 @@ def add_baseline_arguments(parser: argparse.ArgumentParser) -> None:
                    help="absolute joint targets (DP3) or targets relative to the current joints")
 
 
-METHOD_CHOICES = ("defwam", "defwam-grip", "defwam-partial", "gc-dp3", "sculptdiff")
+METHOD_CHOICES = method_names()
+"""The ``--method`` choices: every method in the registry (``defwam.policy.methods``)."""
 
 
 def add_method_arguments(parser: argparse.ArgumentParser) -> None:
@@ -587,19 +589,18 @@ def add_method_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def dispatch_method(args):
-    """For ``defwam train``'s ``run``: trains a diffusion baseline and returns its exit code, or (DefWAM
-    methods) sets the ablation's flags on ``args`` and returns None so DefWAM training goes on."""
-    method = getattr(args, "method", "defwam") or "defwam"
-    if method not in METHOD_CHOICES:
-        raise ValueError(f"--method must be one of {METHOD_CHOICES}, got {method!r}")
-    if method in ("gc-dp3", "sculptdiff"):
-        return run_cli(args)
-    if method == "defwam-grip":
-        args.robot_only_loss = True
-    if method == "defwam-partial":
-        args.visible_only = True
+    """For ``defwam train``'s ``run``: hands ``args`` to the method's trainer (``Method.trainer``: the diffusion
+    baselines' :func:`run_cli`) and returns its exit code, or (DefWAM methods) sets the method's
+    ``train_flags`` on ``args`` (checking that a partial-view method has play data with visibility) and returns
+    None so DefWAM training goes on."""
+    name = getattr(args, "method", "defwam") or "defwam"
+    if name not in METHOD_CHOICES:
+        raise ValueError(f"--method must be one of {METHOD_CHOICES}, got {name!r}")
+    method = get_method(name)
+    rc = method.train(args)
+    if rc is None and method.partial:
         _require_partial_data(getattr(args, "data", None))
-    return None
+    return rc
 
 
 def _require_partial_data(root) -> None:

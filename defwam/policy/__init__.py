@@ -9,6 +9,7 @@ Public API (imports are lazy, so ``defwam --help`` stays fast)::
     Predictor, SteeringResult, steer, imagine             # steering.py (paper Sec. III-B)
     collision_flags, nearest_obstacle_distance            # collision.py (point space, margin in metres)
     CheckpointInfo, TaskMismatch, find_checkpoints, from_checkpoint   # factory.py: any method's checkpoint
+    Method, get_method, all_methods, method_names, UnknownMethod      # methods.py: the method registry
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ _WHERE = {
     "imagine": "steering",
     "collision_flags": "collision", "nearest_obstacle_distance": "collision",
     "CheckpointInfo": "factory", "TaskMismatch": "factory", "find_checkpoints": "factory", "from_checkpoint": "factory",
+    "Method": "methods", "get_method": "methods", "all_methods": "methods", "method_names": "methods",
+    "UnknownMethod": "methods",
 }
 __all__ = sorted(_WHERE)
 

@@ -7,20 +7,12 @@
 that it fits the task. The CLI (``rollout`` / ``eval`` / ``compare``), the eval harness and the app all load
 through it; nobody else reads config.json.
 
-``from_checkpoint`` dispatches on the checkpoint's ``method``:
-
-====================  =====================================================  ===========================
-method                what it is                                             policy class
-====================  =====================================================  ===========================
-``defwam``            DefWAM (absent ``method`` means this)                  ``DefWAMPolicy``
-``defwam-grip``       DefWAM trained with ``robot_only_loss``                ``DefWAMPolicy``
-``defwam-partial``    DefWAM trained / evaluated on camera-visible points    ``DefWAMPolicy``
-``gc-dp3``            goal-conditioned 3D Diffusion Policy                   ``DiffusionPolicy``
-``sculptdiff``        PointBERT-encoder goal-conditioned diffusion policy    ``DiffusionPolicy``
-====================  =====================================================  ===========================
-
-DefWAM checkpoints written before ``method`` existed are identified from their configs (``robot_only_loss``
--> defwam-grip, ``data_config.visible_only`` -> defwam-partial).
+``from_checkpoint`` looks the checkpoint's ``method`` up in the method registry (:mod:`defwam.policy.methods`:
+defwam, defwam-grip, defwam-partial, gc-dp3, sculptdiff; an absent ``method`` means defwam) and uses what the
+:class:`~defwam.policy.methods.Method` names: its loader, its policy and config classes, its default
+``execute_steps``; steering a method that predicts no scene is refused by ``Method.require_scene``. This module
+names no method beyond DefWAM checkpoints written before ``method`` existed, which are identified from their
+configs (``robot_only_loss`` -> defwam-grip, ``data_config.visible_only`` -> defwam-partial).
 
 Which tasks a checkpoint drives is the task registry's answer (:meth:`CheckpointInfo.accepts_task` asks
 ``defwam.tasks``: its own task plus every task whose ``Task.accepts_checkpoint`` takes it, e.g. a rope checkpoint
@@ -32,19 +24,15 @@ REST API answers 422, the UI shows a notification).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["METHODS", "DEFWAM_METHODS", "DIFFUSION_METHODS", "CheckpointInfo", "TaskMismatch",
-           "LoadedCheckpoint", "find_checkpoints", "from_checkpoint", "stamp_method"]
+from defwam.policy.methods import Method, get_method
 
-DEFWAM_METHODS = ("defwam", "defwam-grip", "defwam-partial")
-DIFFUSION_METHODS = ("gc-dp3", "sculptdiff")
-METHODS = DEFWAM_METHODS + DIFFUSION_METHODS
-LABELS = {"defwam": "DefWAM", "defwam-grip": "DefWAM-grip", "defwam-partial": "DefWAM-partial",
-          "gc-dp3": "GC-DP3", "sculptdiff": "SculptDiff"}
+__all__ = ["CheckpointInfo", "TaskMismatch", "LoadedCheckpoint", "find_checkpoints", "from_checkpoint", "stamp_method"]
 
 EVAL_JSON_MAX_BYTES = 4_000_000
 """An ``eval.json`` beside a checkpoint larger than this is ignored (it is display material, not data)."""
@@ -59,7 +47,7 @@ class CheckpointInfo:
     """The typed identity of a checkpoint directory (from its ``config.json`` and an optional ``eval.json``).
 
     path: the checkpoint directory.
-    method: one of ``METHODS``.
+    method: a registered method name (``defwam.policy.methods``).
     task: a task name (``defwam.tasks``: the task it was trained on), or None when the checkpoint does not say.
     format: the ``format`` field ("defwam-checkpoint" | "defwam-baseline-checkpoint").
     model_config, train_config, data_config: the saved config dicts ({} when absent).
@@ -102,8 +90,7 @@ class CheckpointInfo:
 
     def __post_init__(self):
         self.path = Path(self.path)
-        if self.method not in METHODS:
-            raise ValueError(f"CheckpointInfo.method must be one of {METHODS}, got {self.method!r}")
+        get_method(self.method)  # UnknownMethod (a ValueError) naming the registered methods
 
     # ------------------------------------------------------------------ reading
     @classmethod
@@ -148,8 +135,10 @@ class CheckpointInfo:
         method = raw.get("method")
         if method is None:  # DefWAM checkpoints from before the field existed
             method = "defwam-grip" if mc.get("robot_only_loss") else "defwam-partial" if visible else "defwam"
-        if method not in METHODS:
-            raise ValueError(f"{path}: unknown method {method!r} (known: {', '.join(METHODS)})")
+        try:
+            get_method(method)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
         task = next((t for t in (raw.get("task"), dc.get("task"), _dict(dc.get("meta")).get("task")) if isinstance(t, str)), None)
         cv = raw.get("code_version")
         obs, pol = _dict(raw.get("observation")), _dict(raw.get("policy"))
@@ -164,19 +153,19 @@ class CheckpointInfo:
 
     # ------------------------------------------------------------------ questions
     @property
-    def is_diffusion(self) -> bool:
-        """A diffusion baseline (no scene prediction: no steering, no imagined futures)."""
-        return self.method in DIFFUSION_METHODS
+    def spec(self) -> Method:
+        """The registered :class:`~defwam.policy.methods.Method` this checkpoint names."""
+        return get_method(self.method)
 
     @property
     def predicts_scene(self) -> bool:
         """The method predicts scene flow (DefWAM methods): steering and previews of imagined futures work."""
-        return not self.is_diffusion
+        return self.spec.predicts_scene
 
     @property
     def label(self) -> str:
         """Display name as in the paper: DefWAM, DefWAM-grip, DefWAM-partial, GC-DP3, SculptDiff."""
-        return LABELS[self.method]
+        return self.spec.label
 
     @property
     def preset(self) -> str | None:
@@ -260,19 +249,19 @@ def find_checkpoints(root, task: str | None = None) -> list[CheckpointInfo]:
 COMMON_KEYS = ("seed", "device", "num_scene_points", "num_goal_points")
 
 
-def _as_dict(cfg, target: str) -> dict:
-    """``cfg`` as a dict for the ``target`` policy kind ("defwam" | "diffusion"). A config object of the OTHER
-    kind contributes only the fields both share (``COMMON_KEYS``): its ``execute_steps`` default (DefWAM 2,
-    DP3 8) is not the target's. Dicts are taken as given."""
+def _as_dict(cfg, config_class) -> dict:
+    """``cfg`` as a dict for a policy configured by ``config_class`` (the method's). A config object of
+    another class contributes only the fields all share (``COMMON_KEYS``): its ``execute_steps`` default
+    (DefWAM 2, DP3 8) is not the target's. Dicts are taken as given."""
     if cfg is None:
         return {}
     if isinstance(cfg, dict):
         return dict(cfg)
     if not hasattr(cfg, "to_dict"):
-        raise TypeError(f"policy config must be a dict, a PolicyConfig or a DiffusionPolicyConfig, got {type(cfg).__name__}")
+        raise TypeError(f"policy config must be a dict or a policy config object (PolicyConfig, "
+                        f"DiffusionPolicyConfig), got {type(cfg).__name__}")
     d = cfg.to_dict()
-    is_diffusion_cfg = type(cfg).__name__ == "DiffusionPolicyConfig"
-    if is_diffusion_cfg != (target == "diffusion"):
+    if not isinstance(cfg, config_class):
         d = {k: d[k] for k in COMMON_KEYS if k in d}
     return d
 
@@ -282,11 +271,13 @@ class LoadedCheckpoint:
     """A checkpoint whose weights are loaded (once): its :class:`CheckpointInfo` and a maker of policies.
 
     ``policy(robot, cfg=None, **overrides)`` (also ``loaded(robot, ...)``) builds a seeded policy sharing the
-    loaded model; ``cfg`` is a ``PolicyConfig`` (DefWAM methods), a ``DiffusionPolicyConfig`` (diffusion
-    methods) or a dict. A config object of the other kind gives only the shared fields (seed, device, point
-    counts); dict keys the target config does not have are dropped; ``steer=True`` for a diffusion policy
-    raises (baselines have no scene prediction to steer with). Point counts left None come from the
-    checkpoint's data config. The policy's ``checkpoint`` attribute is the info.
+    loaded model; ``cfg`` is the method's policy config (``Method.config_class()``: ``PolicyConfig`` for the
+    DefWAM methods, ``DiffusionPolicyConfig`` for the baselines) or a dict. A config object of another kind
+    gives only the shared fields (seed, device, point counts); dict keys the target config does not have are
+    dropped; ``steer=True`` for a method that predicts no scene raises (``Method.require_scene``). Point counts
+    left None come from the checkpoint's data config, ``execute_steps`` left None from the checkpoint's
+    ``policy.execute_steps``, else the method's default. The policy's ``checkpoint`` attribute is the info,
+    its ``checkpoint_info`` the saved config.json.
     """
 
     info: CheckpointInfo
@@ -301,29 +292,21 @@ class LoadedCheckpoint:
         if info.robot_num_points is not None and n is not None and int(n) != info.robot_num_points:
             raise ValueError(f"{info.label} checkpoint observes {info.robot_num_points} robot points, the robot given "
                              f"has {n}: build the env / robot with robot_num_points={info.robot_num_points}")
-        if info.is_diffusion:
-            from defwam.baselines.policy import DiffusionPolicy, DiffusionPolicyConfig
-
-            d = {**_as_dict(cfg, "diffusion"), **overrides}
-            if d.pop("steer", False):
-                raise ValueError(f"{info.label} has no scene prediction: steering works only with DefWAM methods")
-            keys = set(DiffusionPolicyConfig.__dataclass_fields__)
-            d = {k: v for k, v in d.items() if k in keys}
-            pol = DiffusionPolicy.from_loaded(self.model, self.saved, robot,
-                                              DiffusionPolicyConfig.from_dict({**d, "device": str(self.device)}), device=self.device)
-        else:
-            from defwam.policy.policy import DefWAMPolicy, PolicyConfig
-
-            keys = set(PolicyConfig.__dataclass_fields__)
-            d = {k: v for k, v in {**_as_dict(cfg, "defwam"), **overrides}.items() if k in keys}
-            if d.get("execute_steps") is None and info.execute_steps is not None:
-                d["execute_steps"] = info.execute_steps
-            d["device"] = str(self.device)
-            for key in ("num_scene_points", "num_goal_points"):
-                if d.get(key) is None:
-                    d[key] = getattr(info, key)
-            pol = DefWAMPolicy(self.model, robot, PolicyConfig.from_dict(d))
-            pol.checkpoint_info = self.saved
+        method = info.spec
+        config_class = method.config_class()
+        d = {**_as_dict(cfg, config_class), **overrides}
+        if d.get("steer"):
+            method.require_scene("steering")
+        keys = {f.name for f in dataclasses.fields(config_class)}
+        d = {k: v for k, v in d.items() if k in keys}
+        if d.get("execute_steps") is None:
+            d["execute_steps"] = method.default_execute_steps(info.execute_steps)
+        d["device"] = str(self.device)
+        for key in ("num_scene_points", "num_goal_points"):
+            if d.get(key) is None:
+                d[key] = getattr(info, key)
+        pol = method.policy_class()(self.model, robot, config_class.from_dict(d))
+        pol.checkpoint_info = self.saved
         pol.checkpoint = info
         return pol
 
@@ -331,21 +314,15 @@ class LoadedCheckpoint:
 
 
 def from_checkpoint(path, *, task: str | None = None, device: str = "cpu") -> LoadedCheckpoint:
-    """Load any method's checkpoint (a directory or a file in it): read its :class:`CheckpointInfo`, refuse it
-    with :class:`TaskMismatch` when ``task`` is given and the checkpoint cannot drive it (before any weights are
-    read), then load the weights on ``device`` (DefWAM: ``defwam.model.load_checkpoint``; baselines:
-    ``defwam.baselines.checkpoint.load_baseline_checkpoint``). ``.policy(robot, cfg)`` makes policies."""
-    info = CheckpointInfo.load(path)
+    """Load any method's checkpoint (a directory or a file in it, or its already read :class:`CheckpointInfo`):
+    read its info, refuse it with :class:`TaskMismatch` when ``task`` is given and the checkpoint cannot drive
+    it (before any weights are read), then load the weights on ``device`` with the loader its method names
+    (DefWAM: ``defwam.model.load_checkpoint``; baselines: ``defwam.baselines.checkpoint.load_baseline_checkpoint``).
+    ``.policy(robot, cfg)`` makes policies."""
+    info = path if isinstance(path, CheckpointInfo) else CheckpointInfo.load(path)
     if task is not None:
         info.check_task(task)
-    if info.is_diffusion:
-        from defwam.baselines.checkpoint import load_baseline_checkpoint
-
-        model, saved = load_baseline_checkpoint(info.path, device=device)
-    else:
-        from defwam.model import load_checkpoint
-
-        model, saved = load_checkpoint(info.path, device=device)
+    model, saved = info.spec.load(info.path, device=device)
     return LoadedCheckpoint(info, model, str(device), saved)
 
 
@@ -353,8 +330,7 @@ def stamp_method(checkpoint_dir, method: str) -> bool:
     """Write ``method`` into a DefWAM checkpoint's config.json (atomic replace); False when no checkpoint."""
     from defwam.io import atomic_write_json, read_json
 
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    get_method(method)  # UnknownMethod naming the registered ones
     p = Path(checkpoint_dir) / "config.json"
     if not p.is_file():
         return False

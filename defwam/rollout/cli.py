@@ -72,73 +72,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="record directory (default runs/rollout-<task>-<seed>)")
 
 
-def make_robot_for(env):
-    """The RobotModel whose points the env observes (the env's own, else one built from its config)."""
-    robot = getattr(env, "robot", None)
-    if robot is not None and hasattr(robot, "fk_points"):
-        return robot
-    from defwam.robot import RobotConfig, RobotModel
-
-    from defwam.tasks import get_task
-
-    cfg = env.cfg
-    kw = {"kind": get_task(cfg.task).robot_kind}
-    if getattr(cfg, "robot_num_points", None):
-        kw["num_points"] = cfg.robot_num_points
-    return RobotModel(RobotConfig(**kw))
-
-
 def build(args, task: str):
     """(env factory(num_envs=1), policy factory(seed), :class:`~defwam.policy.factory.CheckpointInfo`) from parsed
-    CLI args (shared with ``defwam eval``); the checkpoint is loaded once through the factory (any method), envs
-    are built once per size and reused. A DefWAM-partial checkpoint turns on partial views; steering needs a
-    DefWAM method; a checkpoint of another task is refused."""
+    CLI args (shared with ``defwam eval``): a :class:`~defwam.rollout.rig.Rig` (the checkpoint loaded once through
+    the factory, any method; envs built once per size and reused). A DefWAM-partial checkpoint turns on partial
+    views; steering a method that predicts no scene is refused; a checkpoint of another task is refused."""
     import sys
 
     import torch
 
     from defwam.config import config_from_args
     from defwam.policy.config import SteeringConfig
-    from defwam.policy.factory import from_checkpoint
-    from defwam.tasks import make_env
+    from defwam.rollout.rig import open_rig
 
     if args.threads:
         torch.set_num_threads(int(args.threads))
     if args.execute_steps is not None and args.execute_steps < 1:
         raise ValueError(f"--execute-steps must be >= 1, got {args.execute_steps}")
-    loaded = from_checkpoint(args.checkpoint, task=task, device=args.device)  # another task's checkpoint: TaskMismatch
-    maker, info = loaded.policy, loaded.info
-    if getattr(args, "steer", False) and info.is_diffusion:
-        raise ValueError(f"--steer: {info.label} predicts no scene flow; steering needs a DefWAM checkpoint")
-    env_kw = {"device": getattr(args, "sim_device", None) or args.device}
-    partial = bool(getattr(args, "partial", False))
-    if info.method == "defwam-partial" and not partial:
-        print(f"{info.label} checkpoint: evaluating on partial (camera-visible) views", file=sys.stderr)
-        partial = True
-    if partial:
-        env_kw["partial"] = True
-    if info.robot_num_points is not None:  # the checkpoint says how many robot points it observes
-        env_kw["robot_num_points"] = info.robot_num_points
-    envs: dict[int, object] = {}
-
-    def env_for(num_envs: int = 1):
-        if num_envs not in envs:
-            envs[num_envs] = make_env(task, num_envs=int(num_envs), **env_kw)
-        return envs[num_envs]
-
-    env = env_for(1)
-    robot = make_robot_for(env)
-    steering = config_from_args(args, SteeringConfig, seed=args.seed)
-
-    def make_policy(seed: int):
-        common = {"num_scene_points": args.num_scene_points, "num_goal_points": args.num_goal_points, "seed": int(seed)}
-        if info.is_diffusion:
-            return maker(robot, {**common, "execute_steps": args.execute_steps or 8})
-        st = SteeringConfig.from_dict({**steering.to_dict(), "seed": int(seed)})
-        return maker(robot, {**common, "execute_steps": args.execute_steps or info.execute_steps or 2, "steer": bool(args.steer),
-                             "steering": st.to_dict()})
-
-    return env_for, make_policy, info
+    steer = bool(getattr(args, "steer", False))
+    rig = open_rig(args.checkpoint, task, device=args.device, sim_device=getattr(args, "sim_device", None),
+                   partial=True if getattr(args, "partial", False) else None, steer=steer,
+                   steering=config_from_args(args, SteeringConfig, seed=args.seed).to_dict(),
+                   execute_steps=args.execute_steps, num_scene_points=args.num_scene_points,
+                   num_goal_points=args.num_goal_points, context="--steer: ")  # another task's checkpoint: TaskMismatch
+    if rig.partial and not getattr(args, "partial", False):
+        print(f"{rig.info.label} checkpoint: evaluating on partial (camera-visible) views", file=sys.stderr)
+    rig.env(1)
+    return rig.env, rig.policy, rig.info
 
 
 def run(args) -> int:
