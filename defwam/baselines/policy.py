@@ -123,6 +123,32 @@ class DiffusionPolicy:
         """(E, G, 3) the subsampled goal the model sees."""
         return self._goal_np
 
+    def loop_state(self) -> dict:
+        """The episode state a resumed rollout needs (``defwam.rollout.resume``): random generators, subsampled
+        goal and scene indices, the previous frame, the current plan and its step."""
+        from defwam.policy.policy import rng_state
+
+        if self._goal_t is None:
+            raise RuntimeError("call reset(observation, goal) first")
+        return {"rng": rng_state(self._rng), "gen": self._gen.get_state().numpy().copy(), "goal": self._goal_np,
+                "full_index": self._full_index, "prev": self._prev, "plan": self._plan,
+                "plan_step": int(getattr(self, "_plan_step", 0)), "num_envs": int(self.num_envs)}
+
+    def load_loop_state(self, state: dict) -> None:
+        """Continue the episode saved by :meth:`loop_state` (after :meth:`reset` with the same goal)."""
+        from defwam.policy.policy import rng_from_state
+
+        self._rng = rng_from_state(state["rng"])
+        self._gen = torch.Generator()
+        self._gen.set_state(torch.from_numpy(np.asarray(state["gen"], np.uint8).copy()))
+        self._goal_np = np.ascontiguousarray(state["goal"], np.float32)
+        self._goal_t = torch.from_numpy(self._goal_np).to(self.device)
+        self._full_index = np.asarray(state["full_index"], np.int64)
+        self._prev = {k: np.array(v, np.float32, copy=True) for k, v in dict(state["prev"]).items()}
+        self._plan = state["plan"]
+        self._plan_step = int(state["plan_step"])
+        self.num_envs = int(state["num_envs"])
+
     @staticmethod
     def _snapshot(obs) -> dict:
         return {"robot": np.array(obs.robot_points, np.float32, copy=True),

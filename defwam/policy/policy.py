@@ -83,6 +83,21 @@ def grasp_commands(width, width_now, threshold: float, rule: str = "width-change
     return torch.where(d < -eps, torch.ones_like(closed), torch.where(d > eps, torch.zeros_like(closed), closed))
 
 
+def rng_state(rng: np.random.Generator) -> dict:
+    """A numpy Generator's bit-generator state (plain ints and strings), for :func:`rng_from_state`."""
+    return rng.bit_generator.state
+
+
+def rng_from_state(state: dict) -> np.random.Generator:
+    """The Generator whose state :func:`rng_state` gave (PCG64 / PCG64DXSM / Philox / SFC64 / MT19937 only)."""
+    name = state.get("bit_generator") if isinstance(state, dict) else None
+    if name not in ("PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937"):
+        raise ValueError(f"unknown bit generator {name!r}")
+    bg = getattr(np.random, name)()
+    bg.state = state
+    return np.random.Generator(bg)
+
+
 def select_indices(rng: np.random.Generator, candidates: np.ndarray, k: int | None) -> np.ndarray:
     """k particle indices among ``candidates``: sorted subset without replacement, or all plus repeats."""
     n = len(candidates)
@@ -156,6 +171,31 @@ class DefWAMPolicy:
     def goal_model(self) -> np.ndarray:
         """(E, G, 3) the subsampled goal the model sees."""
         return self._goal_np
+
+    def loop_state(self) -> dict:
+        """The episode state a resumed rollout needs (``defwam.rollout.resume``): random generators, subsampled
+        goal and scene indices, the previous frame, the current plan and its step, the chosen mode."""
+        if self._goal_model is None:
+            raise RuntimeError("call reset(observation, goal) first")
+        return {"rng": rng_state(self._rng), "gen": self._gen.get_state().numpy().copy(), "goal": self._goal_np,
+                "full_index": self._full_index, "prev_robot": self._prev_robot, "prev_scene": self._prev_scene,
+                "plan": self._plan, "plan_step": int(getattr(self, "_plan_step", 0)),
+                "mode": None if self._mode is None else self._mode.cpu().numpy(), "num_envs": int(self.num_envs)}
+
+    def load_loop_state(self, state: dict) -> None:
+        """Continue the episode saved by :meth:`loop_state` (after :meth:`reset` with the same goal)."""
+        self._rng = rng_from_state(state["rng"])
+        self._gen = torch.Generator()
+        self._gen.set_state(torch.from_numpy(np.asarray(state["gen"], np.uint8).copy()))
+        self._goal_np = np.ascontiguousarray(state["goal"], np.float32)
+        self._goal_model = torch.from_numpy(self._goal_np).to(self.device)
+        self._full_index = np.asarray(state["full_index"], np.int64)
+        self._prev_robot = np.array(state["prev_robot"], np.float32, copy=True)
+        self._prev_scene = np.array(state["prev_scene"], np.float32, copy=True)
+        self._plan = state["plan"]
+        self._plan_step = int(state["plan_step"])
+        self._mode = None if state["mode"] is None else torch.as_tensor(np.asarray(state["mode"])).to(self.device)
+        self.num_envs = int(state["num_envs"])
 
     def _scene_index(self, obs) -> np.ndarray:
         vis = np.asarray(obs.visible, dtype=bool)

@@ -12,12 +12,17 @@ final full state is measured (:func:`final_metrics`, the task's success check: r
 The loop starts from an observation: by default it resets the env with ``seed`` / ``scene_config``; a caller
 that has already started the env (an exact held-out start, :mod:`defwam.rollout.trial`) passes that
 observation as ``start`` and the env is not reset.
+
+Resumable (:mod:`defwam.rollout.resume`): with ``checkpointer=`` the loop hands its state (the buffers so far,
+the env's and the policy's state, step and clocks) to the checkpointer every few steps; ``resume=`` such a
+state continues from its step after the usual reset (same seed / scene / goal) instead of from step 0.
 """
 
 from __future__ import annotations
 
+import hashlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -25,7 +30,8 @@ from defwam.config import Config
 
 from .record import RolloutRecord
 
-__all__ = ["RolloutConfig", "EnvBuffer", "run_rollout", "run_rollouts", "final_metrics", "env_obstacle_points"]
+__all__ = ["RolloutConfig", "EnvBuffer", "run_rollout", "run_rollouts", "final_metrics", "env_obstacle_points",
+           "loop_state_of"]
 
 FRAME_KEYS = ("robot_points", "scene_points", "visible", "joints", "grasp_state", "held")
 
@@ -177,7 +183,7 @@ def final_metrics(task, scene_points: np.ndarray, goal: np.ndarray, seed: int = 
 
 def run_rollout(env, policy, goal, *, task=None, cfg: RolloutConfig | None = None, seed: int = 0,
                 scene_config: dict | None = None, config: dict | None = None, callback=None,
-                start=None) -> RolloutRecord:
+                start=None, checkpointer=None, resume: dict | None = None) -> RolloutRecord:
     """Run one closed-loop episode on environment ``env`` (``num_envs == 1``) and record it.
 
     env: a ``defwam.sim`` Env; policy: any :class:`~defwam.policy.policy.Policy`; goal: (N_g, 3) metres
@@ -185,7 +191,8 @@ def run_rollout(env, policy, goal, *, task=None, cfg: RolloutConfig | None = Non
     passed to ``env.reset`` (and recorded); config: extra provenance merged into ``record.config``; callback:
     called as ``callback(step, observation, info)`` after every env step (progress bars, live views);
     start: an observation of the already started env (then it is not reset; seed / scene_config are only
-    recorded).
+    recorded). checkpointer: a :class:`~defwam.rollout.resume.Checkpointer` (save the loop state every few
+    steps); resume: a loop state it saved, to continue from (the env is reset as usual first).
 
     Ends when the goal distance stopped improving (``cfg.patience``) or the budget ran out; then, for
     tasks with ``release_at_end``, opens the gripper and holds the arm for ``settle_steps`` env steps.
@@ -194,18 +201,19 @@ def run_rollout(env, policy, goal, *, task=None, cfg: RolloutConfig | None = Non
     if obs.robot_points.shape[0] != 1:
         raise ValueError(f"run_rollout drives one environment, got {obs.robot_points.shape[0]}; use run_rollouts")
     return _run(env, policy, obs, [goal], task=task, cfg=cfg, seeds=[int(seed)], scene_configs=[scene_config],
-                configs=[config or {}], callback=callback)[0]
+                configs=[config or {}], callback=callback, checkpointer=checkpointer, resume=resume)[0]
 
 
 def run_rollouts(env, policy, goals, *, task=None, cfg: RolloutConfig | None = None, seeds=None,
                  scene_config: dict | None = None, configs: list[dict] | None = None, callback=None,
-                 start=None) -> list[RolloutRecord]:
+                 start=None, checkpointer=None, resume: dict | None = None) -> list[RolloutRecord]:
     """E closed-loop episodes at once on a batched env (``num_envs == E == len(goals)``): one record each.
 
     The policy acts for all E environments together (one batched prediction per replan); each environment
     stops and settles on its own. seeds: list of E ints for ``env.reset`` (default 0..E-1); scene_config: one
     dict for ``env.reset`` (per-env arrays such as ``particles`` (E, N_s, 3) / ``q`` (E, dof) allowed);
-    configs: per-env provenance dicts; start: an observation of the already started env (not reset then).
+    configs: per-env provenance dicts; start: an observation of the already started env (not reset then);
+    checkpointer / resume: as for :func:`run_rollout`.
     """
     E = len(goals)
     seeds = list(range(E)) if seeds is None else [int(x) for x in seeds]
@@ -215,14 +223,15 @@ def run_rollouts(env, policy, goals, *, task=None, cfg: RolloutConfig | None = N
     if obs.robot_points.shape[0] != E:
         raise ValueError(f"run_rollouts: env has {obs.robot_points.shape[0]} environments, got {E} goals")
     return _run(env, policy, obs, goals, task=task, cfg=cfg, seeds=seeds, scene_configs=[None] * E,
-                configs=configs or [{} for _ in range(E)], callback=callback)
+                configs=configs or [{} for _ in range(E)], callback=callback, checkpointer=checkpointer, resume=resume)
 
 
 def _reset(env, seed, scene_config):
     return env.reset(seed, scene_config) if scene_config is not None else env.reset(seed)
 
 
-def _run(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, configs, callback) -> list[RolloutRecord]:
+def _run(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, configs, callback, checkpointer=None,
+         resume=None) -> list[RolloutRecord]:
     """The loop proper, from the start observation ``obs`` (E environments) to one record per environment."""
     from defwam.sim.types import Action
     from defwam.tasks import get_task
@@ -240,12 +249,22 @@ def _run(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, configs, c
     if not task.release_at_end and cfg.settle_steps is None:
         settle = 0
     is_gripper = bool(getattr(env, "is_gripper", obs.joints.shape[1] == 8))
-    bufs = [EnvBuffer(goal=goals[e], seed=seeds[e], settle_left=settle) for e in range(E)]
-    for e, b in enumerate(bufs):
-        b.start(obs, e, task.goal_distance(obs.scene_points[e], b.goal))
     policy_s = env_s = 0.0
     n_policy_calls = 0
     step = 0
+    ident = {"task": task.name, "num_envs": E, "seeds": [int(s) for s in seeds], "max_steps": max_steps,
+             "settle": settle, "patience": int(cfg.patience), "min_improvement": float(cfg.min_improvement),
+             "goals": [hashlib.sha1(np.ascontiguousarray(g, np.float32).tobytes()).hexdigest() for g in goals]}
+    if resume is not None:
+        bufs, obs, clocks = _restore(resume, ident, env, policy)
+        step, policy_s, env_s, n_policy_calls = clocks["step"], clocks["policy_s"], clocks["env_s"], clocks["n_policy_calls"]
+        t_start -= clocks["elapsed_s"]
+    else:
+        bufs = [EnvBuffer(goal=goals[e], seed=seeds[e], settle_left=settle) for e in range(E)]
+        for e, b in enumerate(bufs):
+            b.start(obs, e, task.goal_distance(obs.scene_points[e], b.goal))
+    if checkpointer is not None:
+        checkpointer.start(step)
     while not all(b.done for b in bufs):
         active = [e for e, b in enumerate(bufs) if not b.done]
         info: dict = {}
@@ -271,6 +290,10 @@ def _run(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, configs, c
         if callback is not None:
             callback(step, obs, info)
         step += 1
+        if checkpointer is not None and not all(b.done for b in bufs):
+            clocks = {"step": step, "policy_s": policy_s, "env_s": env_s, "n_policy_calls": n_policy_calls,
+                      "elapsed_s": time.perf_counter() - t_start}
+            checkpointer.after_step(step, lambda: loop_state_of(ident, clocks, bufs, env, policy))
 
     clock = {"total_s": time.perf_counter() - t_start, "policy_s": policy_s, "env_s": env_s, "num_envs": E,
              "policy_step_ms": 1e3 * policy_s / max(n_policy_calls, 1)}
@@ -278,6 +301,52 @@ def _run(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, configs, c
     obstacles = getattr(env, "obstacles", None)
     return [_record(b, env, policy, task, cfg, settle, clock, gm[e] if gm is not None else b.goal,
                     _per_env(obstacles, e), scene_configs[e], configs[e]) for e, b in enumerate(bufs)]
+
+
+def loop_state_of(ident: dict, clocks: dict, bufs: list[EnvBuffer], env, policy) -> dict:
+    """The loop's state (see :mod:`defwam.rollout.resume`): which rollout it is (``ident``), step and clocks,
+    the buffers so far, the env's and the policy's state. NotResumable when env or policy cannot give theirs."""
+    from .resume import NotResumable
+
+    for what, obj in (("env", env), ("policy", policy)):
+        if not callable(getattr(obj, "loop_state", None)) or not callable(getattr(obj, "load_loop_state", None)):
+            raise NotResumable(f"the {what} ({type(obj).__name__}) has no loop_state(): its rollouts cannot be resumed")
+    return {"ident": ident, "clocks": dict(clocks),
+            "bufs": [{f.name: getattr(b, f.name) for f in fields(b)} for b in bufs],
+            "env": env.loop_state(), "policy": policy.loop_state()}
+
+
+def _restore(state: dict, ident: dict, env, policy):
+    """(buffers, observation, clocks) of the saved loop ``state`` after restoring env and policy into it;
+    NotResumable when it is the state of another rollout or cannot be restored."""
+    from .resume import NotResumable
+
+    if not isinstance(state, dict) or state.get("ident") != ident:
+        got = state.get("ident") if isinstance(state, dict) else None
+        diff = sorted(k for k in ident if not isinstance(got, dict) or got.get(k) != ident[k])
+        raise NotResumable(f"the loop state is of another rollout (differs in {diff})")
+    for what, obj in (("env", env), ("policy", policy)):
+        if not callable(getattr(obj, "load_loop_state", None)):
+            raise NotResumable(f"the {what} ({type(obj).__name__}) cannot load a loop state")
+    try:
+        clocks = state["clocks"]
+        clocks = {"step": int(clocks["step"]), "policy_s": float(clocks["policy_s"]), "env_s": float(clocks["env_s"]),
+                  "n_policy_calls": int(clocks["n_policy_calls"]), "elapsed_s": float(clocks["elapsed_s"])}
+        names = {f.name for f in fields(EnvBuffer)}
+        bufs = []
+        for d in state["bufs"]:
+            if set(d) != names:
+                raise NotResumable(f"loop state: buffer fields {sorted(set(d) ^ names)} differ")
+            bufs.append(EnvBuffer(**d))
+        if len(bufs) != ident["num_envs"]:
+            raise NotResumable("loop state: wrong number of buffers")
+        env.load_loop_state(state["env"])
+        policy.load_loop_state(state["policy"])
+    except NotResumable:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+        raise NotResumable(f"loop state cannot be restored: {type(exc).__name__}: {exc}"[:300]) from None
+    return bufs, env.observe(), clocks
 
 
 def _record(b: EnvBuffer, env, policy, task, cfg: RolloutConfig, settle: int, clock: dict, goal_model,

@@ -228,6 +228,51 @@ class Env:
         self.t += 1
         return self.observe()
 
+    # ------------------------------------------------------------------ loop state (resumable rollouts)
+    def loop_state(self) -> dict:
+        """The dynamic state a resumed rollout needs (``defwam.rollout.resume``): step count, joints, grasp
+        command, robot points, collider poses and every array of the simulator (Warp arrays as numpy copies).
+        The static parts (obstacles, their points, scene info) are rebuilt by ``reset`` with the same seed /
+        scene, so :meth:`load_loop_state` expects a reset env."""
+        if not self._ready:
+            raise RuntimeError("call reset() first")
+        return {"t": int(self.t), "q": self.q.copy(), "grasp_cmd": self.grasp_cmd.copy(),
+                "robot_points": self.robot_points.copy(), "boxes": tuple(np.array(b, copy=True) for b in self.boxes),
+                "pad": None if self.pad is None else tuple(np.array(p, copy=True) for p in self.pad),
+                "sim": _sim_arrays(self.sim)}
+
+    def load_loop_state(self, state: dict) -> None:
+        """Put the env (after ``reset`` with the seed / scene of the saved rollout) into ``state`` from
+        :meth:`loop_state`; ValueError when it does not fit this env."""
+        import warp as wp
+
+        if not self._ready:
+            raise RuntimeError("call reset() before load_loop_state()")
+        E = self.num_envs
+        q = np.asarray(state["q"], np.float64)
+        if q.shape != (E, self.dof):
+            raise ValueError(f"loop state: q has shape {q.shape}, this env ({E}, {self.dof})")
+        sim_state = state["sim"]
+        mine = _sim_arrays(self.sim)
+        if set(sim_state) != set(mine):
+            raise ValueError(f"loop state: simulator arrays differ ({sorted(set(sim_state) ^ set(mine))})")
+        for k, cur in mine.items():
+            new = np.asarray(sim_state[k])
+            if new.shape != cur.shape or new.dtype != cur.dtype:
+                raise ValueError(f"loop state: simulator array {k} is {new.shape} {new.dtype}, expected {cur.shape} {cur.dtype}")
+        for k, new in sim_state.items():
+            cur = getattr(self.sim, k)
+            if isinstance(cur, wp.array):
+                cur.assign(np.ascontiguousarray(new))
+            else:
+                setattr(self.sim, k, np.array(new, copy=True))
+        self.t = int(state["t"])
+        self.q = q.copy()
+        self.grasp_cmd = np.asarray(state["grasp_cmd"], bool).copy()
+        self.robot_points = np.asarray(state["robot_points"], np.float32).copy()
+        self.boxes = tuple(np.array(b, copy=True) for b in state["boxes"])
+        self.pad = None if state["pad"] is None else tuple(np.array(p, copy=True) for p in state["pad"])
+
     # ------------------------------------------------------------------ observe
     def observe(self) -> Observation:
         """The current Observation (no physics)."""
@@ -276,3 +321,16 @@ class Env:
             tgt[:, -1] = rng.uniform(0.0, 0.04, size=E)
         return Action(np.clip(tgt, self.lower, self.upper).astype(np.float32), rng.uniform(size=E) < 0.5)
 
+
+
+def _sim_arrays(sim) -> dict[str, np.ndarray]:
+    """Every Warp / numpy array attribute of a simulator (RopeSim, GranularSim) as a numpy copy: its state."""
+    import warp as wp
+
+    out = {}
+    for k, v in vars(sim).items():
+        if isinstance(v, wp.array):
+            out[k] = v.numpy().copy()
+        elif isinstance(v, np.ndarray):
+            out[k] = v.copy()
+    return out
