@@ -472,13 +472,14 @@ def spawn_eval(c: Campaign, samples: int) -> subprocess.Popen:
     snap = c.data / "evals" / f"ckpt_{samples}"
     if snap.exists():
         shutil.rmtree(snap)
-    shutil.copytree(deployed(c.run_dir), snap, ignore=shutil.ignore_patterns("optimizer*", "rng*"))
+    src = deployed(c.run_dir)
+    shutil.copytree(src, snap, ignore=shutil.ignore_patterns("optimizer*", "rng*"))
     p = c.progress()
     p.setdefault("evaluated_marks", []).append(samples)
     c.write_progress(p)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     cmd = ["nice", "-n", "19", sys.executable, "-m", "defwam.campaign", "_eval", c.name, str(snap), str(samples),
-           "--root", str(c.root)]
+           "--root", str(c.root), "--weights", _weights_of(src)]
     with open(c.data / "eval.log", "a") as f:
         return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
                                 start_new_session=True)
@@ -575,8 +576,32 @@ def preset_rollouts(model, cfg: CampaignConfig, starts: int = 2) -> dict:
     return out
 
 
-def evaluate_checkpoint(c: Campaign, ckpt, samples: int) -> dict:
-    """Held-out pairs, training pairs and goal presets for the checkpoint ``ckpt``; appended to evals.jsonl."""
+def _weights_of(d: Path) -> str:
+    """Which weights a checkpoint directory holds: "ema" (an EMA checkpoint: its config says so, or its name) or "last"."""
+    d = Path(d)
+    if d.name == "checkpoint_ema":
+        return "ema"
+    try:
+        return "ema" if json.loads((d / "config.json").read_text()).get("ema_decay") is not None else "last"
+    except (OSError, ValueError):
+        return "last"
+
+
+def weights_dir(d: Path, weights: str = "deployed") -> Path:
+    """``d``'s checkpoint of the chosen weights: "deployed" (:func:`deployed`), "last" or "ema"."""
+    if weights == "deployed":
+        return deployed(d)
+    if weights not in ("last", "ema"):
+        raise ValueError(f"weights must be 'deployed', 'last' or 'ema', got {weights!r}")
+    out = d / f"checkpoint_{weights}"
+    if not (out / "config.json").is_file():
+        raise FileNotFoundError(f"{d}: no checkpoint_{weights}")
+    return out
+
+
+def evaluate_checkpoint(c: Campaign, ckpt, samples: int, weights: str | None = None) -> dict:
+    """Held-out pairs, training pairs and goal presets for the checkpoint ``ckpt``; appended to evals.jsonl with
+    ``weights`` ("last" / "ema": which of the campaign's weights ``ckpt`` holds; default from the directory)."""
     import torch
 
     from defwam.model import load_checkpoint
@@ -589,7 +614,8 @@ def evaluate_checkpoint(c: Campaign, ckpt, samples: int) -> dict:
     model, info = load_checkpoint(ckpt, device="cpu")
     model.eval()
     t0 = time.perf_counter()
-    row = {"samples": int(samples), "step": int(info.get("step", 0)), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    row = {"samples": int(samples), "step": int(info.get("step", 0)), "weights": weights or _weights_of(Path(ckpt)),
+           "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     held = closed_loop_pairs(model, packs["heldout"], cfg)
     row["heldout"] = held
     h = model.cfg.horizon
@@ -613,7 +639,8 @@ def _better(new: dict, old: dict) -> bool:
     return new["mean_final_cm"] < old["mean_final_cm"] - 1e-6
 
 
-def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = False, log=print) -> dict:
+def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = False, log=print,
+         weights: str = "deployed") -> dict:
     """Replace the shipped checkpoint of the campaign's task (``static/checkpoints/TASK``) with the campaign's
     current state, only when its held-out closed loop beats the shipped one's on the same pairs (``force``:
     regardless). The shipped ``config.json`` carries what it observes (``observation``), how it acts
@@ -624,9 +651,10 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
 
     cfg = c.config()
     target = Path(target) if target is not None else c.root / "static" / "checkpoints" / cfg.task
-    live = deployed(c.state)
+    live = weights_dir(c.state, weights) if weights != "deployed" else deployed(c.state)
     if not (live / "config.json").is_file():
         raise FileNotFoundError(f"campaign {c.name}: no state to ship")
+    wname = _weights_of(live)
     # a snapshot first: a running worker swaps the state every slice, and what is shipped must be what was evaluated
     snap = c.data / "ship_snapshot"
     if snap.exists():
@@ -636,10 +664,12 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
     step = int(json.loads((state / "config.json").read_text())["step"])
     segs = c.progress().get("segments") or []
     samples = _samples_at(segs, step) if segs else int(c.progress()["samples_seen"])
-    ev = next((e for e in reversed(c.evals()) if e.get("step") == step), None)
+    # an evaluation of these weights at this step (rows written before "weights" was recorded were of the deployed ones)
+    ev = next((e for e in reversed(c.evals()) if e.get("step") == step
+               and e.get("weights", _weights_of(deployed(c.state))) == wname), None)
     if ev is None:
-        log(f"campaign {c.name}: evaluating the current state ({samples} samples) first")
-        ev = evaluate_checkpoint(c, state, samples)
+        log(f"campaign {c.name}: evaluating the current state ({samples} samples, {wname} weights) first")
+        ev = evaluate_checkpoint(c, state, samples, weights=wname)
     packs = ensure_data(c, cfg)
     old = None
     if (target / "config.json").is_file():
@@ -672,7 +702,7 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
             "presets": ev["presets"].get("per_preset")} if "presets" in ev else {}),
         "previous_heldout_final_over_init_median": None if old is None else old["median"],
         "samples_seen": samples, "compute_s": p.get("compute_s", {}), "evaluated_at": ev.get("at")})
-    info["campaign"] = {"name": c.name, "samples_seen": samples, "segments": p.get("segments", [])}
+    info["campaign"] = {"name": c.name, "samples_seen": samples, "segments": p.get("segments", []), "weights": wname}
     tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -857,6 +887,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         q.add_argument("name")
         if name == "status":
             q.add_argument("--json", action="store_true")
+        if name == "eval":
+            q.add_argument("--weights", choices=("deployed", "last", "ema"), default="deployed",
+                           help="which weights: the deployed ones (EMA when kept), the last or the EMA")
     rs = sub.add_parser("resume", help="continue a campaign (this machine or a fresh one)")
     rs.add_argument("name")
     rs.add_argument("--device", default="cpu")
@@ -868,6 +901,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sh.add_argument("name")
     sh.add_argument("--to", default=None, help="checkpoint directory to replace (default static/checkpoints/TASK)")
     sh.add_argument("--force", action="store_true", help="ship even when it does not beat the shipped one")
+    sh.add_argument("--weights", choices=("deployed", "last", "ema"), default="deployed",
+                    help="which of the campaign's weights to ship (default: the EMA when kept, else the last)")
     ad = sub.add_parser("adopt", help="create a campaign from a run trained elsewhere (a GPU lease): its recipe and "
                                       "state become the campaign's first segment")
     ad.add_argument("name")
@@ -883,6 +918,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         if name == "_eval":
             q.add_argument("ckpt")
             q.add_argument("samples", type=int)
+            q.add_argument("--weights", default=None)
         q.add_argument("--root", default=".")
         q.add_argument("--device", default="cpu")
         q.add_argument("--batch", type=int, default=None)
@@ -953,14 +989,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"campaign {c.name}: {c.progress().get('status')} at {c.progress()['samples_seen']:,} samples")
         return 0
     if act == "eval":
-        ck = deployed(c.state)
+        ck = weights_dir(c.state, args.weights) if args.weights != "deployed" else deployed(c.state)
         if not (ck / "config.json").is_file():
             raise FileNotFoundError(f"campaign {c.name}: no state to evaluate yet")
-        row = evaluate_checkpoint(c, ck, c.progress()["samples_seen"])
+        row = evaluate_checkpoint(c, ck, c.progress()["samples_seen"], weights=_weights_of(ck))
         print(json.dumps({k: (v["median"] if isinstance(v, dict) and "median" in v else v) for k, v in row.items()}))
         return 0
     if act == "ship":
-        out = ship(c, args.to, force=args.force)
+        out = ship(c, args.to, force=args.force, weights=args.weights)
         print(json.dumps(out))
         return 0 if out["shipped"] else 1
     if act == "resume":
@@ -980,7 +1016,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if act == "_eval":
         try:
-            evaluate_checkpoint(c, args.ckpt, args.samples)
+            evaluate_checkpoint(c, args.ckpt, args.samples, weights=args.weights)
         finally:
             shutil.rmtree(args.ckpt, ignore_errors=True)
         return 0

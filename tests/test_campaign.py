@@ -196,3 +196,25 @@ def test_adopt_makes_a_run_trained_elsewhere_the_first_segment_and_resume_contin
     with pytest.raises(ValueError, match="target_samples"):
         adopt(Campaign("small", tmp_path), run, {**over, "target_samples": 24}, log=lambda *_: None)
     assert not Campaign("small", tmp_path).exists()
+
+
+def test_eval_and_ship_can_choose_the_last_weights_over_the_ema(tmp_path):
+    from defwam.campaign import _weights_of, evaluate_checkpoint, ship, weights_dir
+
+    c = make(tmp_path, "w", target_samples=24, eval_every_samples=24, ema_decay=0.9)
+    work(c, evaluate=False, log=lambda *_: None)
+    assert _weights_of(c.state / "checkpoint_ema") == "ema" and _weights_of(c.state / "checkpoint_last") == "last"
+    ev = evaluate_checkpoint(c, weights_dir(c.state, "last"), 24)
+    assert ev["weights"] == "last" and c.evals()[-1]["weights"] == "last"
+    target = tmp_path / "static" / "checkpoints" / "rope"
+    out = ship(c, log=lambda *_: None, weights="last")  # the "last" row above is reused, not re-evaluated
+    assert out["shipped"] and len(c.evals()) == 1
+    shipped = load_file(str(target / "model.safetensors"))
+    last = load_file(str(c.state / "checkpoint_last" / "model.safetensors"))
+    ema = load_file(str(c.state / "checkpoint_ema" / "model.safetensors"))
+    assert all(torch.equal(shipped[k], last[k]) for k in last) and any(not torch.equal(last[k], ema[k]) for k in last)
+    assert json.loads((target / "config.json").read_text())["campaign"]["weights"] == "last"
+    ship(c, log=lambda *_: None, force=True)  # the deployed (EMA) weights have no row at this step: evaluated first
+    assert [e["weights"] for e in c.evals()] == ["last", "ema"]
+    with pytest.raises(ValueError, match="weights"):
+        weights_dir(c.state, "best")

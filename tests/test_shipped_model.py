@@ -30,7 +30,7 @@ def test_shipped_rope_model_reproduces_the_held_out_demo_pair(tmp_path):
         assert np.allclose(goal, np.load(ROOT / spec["goal_file"]), atol=1e-6) and m["goal_name"] == "held-out play goal"
         (r,) = m["rollouts"]
         met = r["metrics"]
-        # the shipped model (RESULTS.md: median 0.61 over 30 held-out pairs) ends this pair at ~0.13 of its start
+        # the shipped model (RESULTS.md: median 0.51 over 30 held-out pairs) ends this pair at ~0.37 of its start
         assert met["final_distance"] < 0.5 * met["initial_distance"], met
         assert "held-out play pairs" in m["notes"]
     finally:
