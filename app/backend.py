@@ -221,11 +221,14 @@ class Backend:
         return self.rig(task, checkpoint, steering).policy(seed)
 
     def rollout(self, *, task: str, seed: int, scene_config: dict | None, goal: np.ndarray, max_steps: int,
-                steering, checkpoint: Path, on_step: Callable[[int], None]):
+                steering, checkpoint: Path, on_step: Callable[[int], None], checkpointer=None,
+                resume: dict | None = None):
         """Run one closed-loop rollout with ``defwam.rollout.run_rollout``; returns its ``RolloutRecord``.
 
         ``on_step(t)`` is called after every env step (it may raise to cancel the rollout). The run uses the
-        full step budget (no early stop) so timelines of one batch line up.
+        full step budget (no early stop) so timelines of one batch line up. ``checkpointer`` /
+        ``resume``: save the loop state every few steps / continue from a saved one
+        (:mod:`defwam.rollout.resume`; ``NotResumable`` when ``resume`` does not fit this rollout).
         """
         from defwam.rollout import RolloutConfig, run_rollout
 
@@ -236,7 +239,8 @@ class Backend:
                           cfg=RolloutConfig(max_steps=int(max_steps), patience=0), seed=int(seed),
                           scene_config=scene_config or None,
                           config={"checkpoint": str(checkpoint)},
-                          callback=lambda step, obs, info: on_step(step + 1))
+                          callback=lambda step, obs, info: on_step(step + 1), checkpointer=checkpointer,
+                          resume=resume)
         return rec
 
     def imagine(self, *, task: str, checkpoint: Path, state: dict[str, np.ndarray], goal: np.ndarray,

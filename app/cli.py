@@ -7,8 +7,10 @@ websockets, ``Origin``: this server's own origins, plus ``--allow-origin``) must
 private render server takes a token of its own; request heads and pauses in bodies have a read timeout. Bounded: request
 bodies are capped, the job queue and job history are bounded, sessions have a quota, rollouts use one torch
 thread per worker unless told otherwise. Jobs are kept on disk: SIGTERM / Ctrl-C stops cleanly (running jobs
-are re-queued, the headless browser and its profile folder are removed), and the next start resumes queued
-jobs; jobs that were running when a server died are marked failed with the reason.
+save their rollout loop state and are re-queued, the headless browser and its profile folder are removed), and
+the next start resumes queued jobs; a running rollout saves its loop state every few steps, so a job that was
+running when a server died (kill -9) is continued from there, or run again from step 0 with the same seed when
+that state is unusable (the job says which: ``resumed_from_step`` / ``rerun_after_restart``, ``restarts``).
 
 The entry point lives in the app (the only package that knows both servers); the ``defwam`` command
 reaches it by module name (``defwam.cli.COMMANDS["serve"] = "app.cli"``), so ``defwam serve`` and
@@ -63,7 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="deadline of one body in a parser process, seconds; the process is then killed and "
                         "replaced and the request answered 503 (default 10)")
     p.add_argument("--no-resume-jobs", action="store_true",
-                   help="mark jobs still queued from the last run as failed instead of running them")
+                   help="mark jobs still queued or running from the last run as failed instead of continuing them")
     p.add_argument("--render-port", type=int, default=None,
                    help="port of the private viser server the headless screenshot browser watches (default: --port + 10)")
     p.add_argument("--no-screenshots", action="store_true", help="do not start headless chromium (POST /api/screenshots -> 503)")

@@ -10,7 +10,9 @@
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import math
+import shutil
 import statistics
 import threading
 import time
@@ -26,6 +28,7 @@ from app import goal_edit
 from app.quota import DEFAULT_SESSION_BYTES, DEFAULT_TOTAL_BYTES, DiskQuota, QuotaExceeded
 from app.schemas import Steering
 from app.store import Damaged, JobStore, NotFound, SessionStore, StoreError, check_id, new_id
+from defwam.rollout.resume import Checkpointer, NotResumable, Suspended, load_state, save_state
 from defwam.tasks import get_task, presets, task_names
 
 
@@ -95,9 +98,21 @@ class Job:
     rollout_id: str | None = None
     metrics: dict | None = None
     resumed: bool = False
-    """True when the job was queued before a restart and re-queued by the new server."""
+    """True when the job was queued or running before a restart and re-queued by the new server."""
     note: str | None = None
     """What happened to the job besides its status (re-queued after a shutdown, ...)."""
+    attempts: int = 0
+    """Times a worker started the job (more than 1: it was interrupted by a server stop or crash)."""
+    resumed_from_step: int | None = None
+    """The step its rollout was last continued from after a restart (its saved loop state), else None."""
+    rerun_after_restart: bool = False
+    """True when, after a restart, its rollout had to run again from step 0 (no usable loop state)."""
+    restart_history: list = field(default_factory=list)
+    """What each restart did: ``{"how": "resumed" | "rerun" | "kept", "step", "reason", "at"}`` (last 20)."""
+    restarts: int = 0
+    """How many times the job was continued after a server stop or crash (resumed, re-run or kept)."""
+    planned_rollout_id: str | None = field(default=None, repr=False)
+    """The rollout id its record gets, chosen at its first start (so a restart never stores it twice)."""
     cancel_event: threading.Event = field(default_factory=threading.Event, repr=False)
     user_cancelled: bool = field(default=False, repr=False)
     requeue_on_cancel: bool = field(default=False, repr=False)
@@ -128,12 +143,18 @@ class Job:
             "metrics": self.metrics,
             "resumed": self.resumed,
             "note": self.note,
+            "attempts": self.attempts,
+            "resumed_from_step": self.resumed_from_step,
+            "rerun_after_restart": self.rerun_after_restart,
+            "restarts": self.restarts,
+            "restart_history": list(self.restart_history),
         }
 
     def record(self) -> dict:
         """What :class:`~app.store.JobStore` keeps on disk (the goal points are stored beside it)."""
         out = self.public()
         out["traceback"] = self.traceback
+        out["planned_rollout_id"] = self.planned_rollout_id
         s = self.spec
         out["spec"] = {"session_id": s.session_id, "seed": s.seed, "goal_name": s.goal_name, "max_steps": s.max_steps,
                        "steering": s.steering.model_dump(), "checkpoint": s.checkpoint, "label": s.label}
@@ -148,10 +169,20 @@ class Job:
                            label=str(sp.get("label", "")))
         job = cls(str(rec["id"]), spec)
         for k in ("status", "progress", "step", "created", "started", "finished", "error", "traceback", "rollout_id",
-                  "metrics", "resumed", "note"):
+                  "metrics", "resumed", "note", "resumed_from_step", "rerun_after_restart", "planned_rollout_id"):
             if k in rec:
                 setattr(job, k, rec[k])
+        job.attempts, job.restarts = int(rec.get("attempts") or 0), int(rec.get("restarts") or 0)
+        hist = rec.get("restart_history") or []
+        job.restart_history = [h for h in hist if isinstance(h, dict)][-20:] if isinstance(hist, list) else []
+        if job.planned_rollout_id is not None:
+            check_id(job.planned_rollout_id, "rollout id")
         return job
+
+    def restarted(self, how: str, **info) -> None:
+        """Book a restart of this job (``how``: resumed / rerun / kept) in its history and counters."""
+        self.restarts += 1
+        self.restart_history = (self.restart_history + [dict(how=how, at=round(time.time(), 3), **info)])[-20:]
 
 
 FINISHED = ("done", "failed", "cancelled")
@@ -181,6 +212,9 @@ class JobPool:
     (:class:`~app.store.JobStore`) every job is written to disk on each status change (and at most once a
     second while it runs), so :meth:`restore` can bring them back after a restart.
     """
+
+    MAX_ATTEMPTS = 5
+    """A job that was running at this many server stops / crashes is failed at the next start, not continued."""
 
     def __init__(self, workers: int = 1, *, max_pending: int = 256, max_history: int = 500, store=None) -> None:
         if workers < 1:
@@ -226,6 +260,14 @@ class JobPool:
             except Exception:  # a full disk must not kill the worker; the job still runs in memory
                 pass
 
+    def persist(self, job: Job) -> None:
+        """Write the job's record now (no-op without a store)."""
+        self._save(job)
+
+    def loop_path(self, job: Job) -> Path | None:
+        """Where the job's rollout loop state is saved (None without a store: then it is not saved)."""
+        return None if self._store is None else self._store.loop_path(job.id)
+
     def _changed(self, job: Job) -> None:
         """A status change: listeners, disk, and (for a finished job) history pruning."""
         for fn in list(self._listeners):
@@ -237,6 +279,7 @@ class JobPool:
         if job.finished_status:
             if self._store is not None:
                 self._store.drop_goal(job.id)
+                self._store.drop_loop(job.id)
             self._prune()
 
     def pending(self) -> int:
@@ -280,11 +323,19 @@ class JobPool:
                 self._changed(job)
                 return
             job.status, job.started = "running", time.time()
+            job.attempts += 1
             self._changed(job)
             try:
                 fn(job)
                 job.status = "done"
                 job.progress = 1.0
+            except Suspended as exc:  # a shutdown: the loop state was saved at exc.step (or before)
+                job.status, job.started = "queued", None
+                job.note = (f"interrupted by a server shutdown at step {exc.step}; "
+                            + ("its loop state was saved there and the next server continues from it" if exc.saved else
+                               "re-queued; the next server continues from its last saved loop state or re-runs it"))
+                self._changed(job)
+                return
             except Cancelled:
                 if job.requeue_on_cancel and not job.user_cancelled:
                     job.status, job.note = "queued", f"interrupted by a server shutdown at step {job.step}; re-queued"
@@ -351,8 +402,9 @@ class JobPool:
         return job
 
     def restore(self, fn: Callable[[Job], None], resume: bool = True) -> dict:
-        """Load the jobs on disk after a restart: queued ones are re-queued (``resume``; else failed), ones that
-        were running when the server died are marked failed with the reason, finished ones are kept as history.
+        """Load the jobs on disk after a restart: queued ones and ones that were running when the server stopped
+        or died are re-queued (``resume``; else failed; ``fn`` continues a running one from its saved loop state
+        or re-runs it), finished ones are kept as history, never run again.
         Returns counts ``{"resumed", "failed", "kept", "unreadable"}``."""
         out = {"resumed": 0, "failed": 0, "kept": 0, "unreadable": 0}
         if self._store is None:
@@ -369,11 +421,24 @@ class JobPool:
             with self._lock:
                 self._jobs[job.id] = job
             if job.status == "running":
-                job.status, job.finished = "failed", time.time()
-                job.error = (f"interrupted: the server stopped while this job was running (step {job.step}/"
-                             f"{job.spec.max_steps}); submit it again")
-                out["failed"] += 1
-                self._changed(job)
+                if resume and job.attempts >= self.MAX_ATTEMPTS:  # it may be what brings the server down
+                    job.status, job.finished = "failed", time.time()
+                    job.error = (f"interrupted: the server stopped while this job was running, {job.attempts} times "
+                                 f"(the limit is {self.MAX_ATTEMPTS}); not continued again, submit it again")
+                    out["failed"] += 1
+                    self._changed(job)
+                elif not resume or len(job.spec.goal) == 0:
+                    job.status, job.finished = "failed", time.time()
+                    job.error = (f"interrupted: the server stopped while this job was running (step {job.step}/"
+                                 f"{job.spec.max_steps}); " + ("submit it again" if not resume else
+                                                               "its goal file is missing, so it cannot resume"))
+                    out["failed"] += 1
+                    self._changed(job)
+                else:
+                    job.status, job.started, job.resumed = "queued", None, True
+                    job.note = (f"interrupted at step {job.step} while running (the server died); re-queued: it "
+                                "continues from its last saved loop state or runs again from the start")
+                    requeue.append(job)
             elif job.status == "queued":
                 if not resume or len(job.spec.goal) == 0:
                     job.status, job.finished = "failed", time.time()
@@ -457,8 +522,9 @@ class Service:
         max_sessions: session quota; creating one more answers :class:`Conflict` (HTTP 409).
         max_rollouts_per_session: rollouts stored per session (done + pending); more answer :class:`Conflict`.
         persist_jobs: keep job records under ``<sessions_dir>/.jobs/`` so they survive a restart.
-        resume_jobs: on start, re-queue jobs that were queued when the last server stopped (else mark them
-            failed). Jobs that were running when it died are always marked failed with the reason.
+        resume_jobs: on start, re-queue jobs that were queued or running when the last server stopped or died
+            (else mark them failed): a running one continues from its saved loop state, else runs again from
+            step 0 with the same seed (``_run_job``); one whose rollout record was already stored is just done.
         session_quota_bytes / total_quota_bytes: disk quotas of rollout records + screenshots, per session and
             in total (:class:`app.quota.DiskQuota`).
         quota_evict: make room by evicting the oldest records of non-demo sessions (else, or when that cannot
@@ -825,37 +891,114 @@ class Service:
         ]
         return self.jobs.submit_many([Job(new_id("j"), sp) for sp in specs], self._run_job)
 
+    CHECKPOINT_EVERY = 10
+    """A running rollout saves its loop state after at least this many steps (more when saving would cost over
+    10 % of its time); a restarted server continues it from there (:mod:`defwam.rollout.resume`)."""
+
     def _run_job(self, job: Job) -> None:
         spec = job.spec
         meta = self.store.meta(spec.session_id)
         task = meta["task"]
         ck = self.resolve_checkpoint(task, spec.checkpoint)
+        again = job.attempts > 1  # it ran before and was interrupted by a server stop or crash
+        if job.planned_rollout_id is None:
+            job.planned_rollout_id = new_id("r")
+            self.jobs.persist(job)
+        rid = job.planned_rollout_id
+        if again and self._adopt_record(job, rid):
+            return
+        fingerprint = {"job": job.id, "checkpoint": ck.name, "weights_mtime": _weights_mtime(ck),
+                       "steering": spec.steering.model_dump(), "scene_config": meta.get("scene_config") or {}}
+        loop_path = self.jobs.loop_path(job)
+        resume = None
+        if again:
+            resume, reason = self._saved_loop(loop_path, fingerprint)
+            cause = (job.note or "interrupted by a server restart").split(";")[0]
+            if resume is not None:
+                step = int(resume["clocks"]["step"])
+                job.resumed_from_step, job.step, job.progress = step, step, min(step / spec.max_steps, 1.0)
+                job.restarted("resumed", step=step)
+                job.note = f"{cause}; continued from step {step} (its saved loop state)"
+            else:
+                job.rerun_after_restart, job.step, job.progress = True, 0, 0.0
+                job.restarted("rerun", reason=reason)
+                job.note = f"{cause}; run again from step 0 with the same seed ({reason})"
+            self.jobs.persist(job)
+
+        checkpointer = None
+        if loop_path is not None:
+            checkpointer = Checkpointer(lambda st: save_state(loop_path, dict(st, app=fingerprint)),
+                                        every=self.CHECKPOINT_EVERY, stop=lambda: _shutting_down(job))
 
         def on_step(t: int) -> None:
             job.step = t
             job.progress = min(t / spec.max_steps, 1.0)
             self.jobs.notify(job)
-            if job.cancel_event.is_set():
+            # a shutdown stops the loop at the checkpointer (which saves its state there first)
+            if job.cancel_event.is_set() and (checkpointer is None or not _shutting_down(job)):
                 raise Cancelled()
-
         t0 = time.time()
-        rec = self.backend.rollout(
-            task=task, seed=spec.seed, scene_config=meta.get("scene_config") or None, goal=spec.goal,
-            max_steps=spec.max_steps, steering=spec.steering, checkpoint=ck, on_step=on_step)
+        run = functools.partial(
+            self.backend.rollout, task=task, seed=spec.seed, scene_config=meta.get("scene_config") or None,
+            goal=spec.goal, max_steps=spec.max_steps, steering=spec.steering, checkpoint=ck, on_step=on_step,
+            checkpointer=checkpointer)
+        try:
+            rec = run(resume=resume)
+        except NotResumable as exc:  # the saved state does not fit after all: run it from the start
+            job.resumed_from_step, job.rerun_after_restart, job.step = None, True, 0
+            job.restart_history[-1] = dict(job.restart_history[-1], how="rerun", step=None, reason=str(exc)[:300])
+            job.note = f"{cause}; run again from step 0 with the same seed (its saved loop state does not fit: {exc})"[:500]
+            self.jobs.persist(job)
+            rec = run(resume=None)
+        restart = None
+        if job.restarts:
+            restart = {"restarts": job.restarts, "resumed_from_step": job.resumed_from_step,
+                       "rerun_after_restart": job.rerun_after_restart, "history": list(job.restart_history)}
         rec.config["app"] = {"session_id": spec.session_id, "goal_name": spec.goal_name, "label": spec.label,
-                             "job_id": job.id}
+                             "job_id": job.id, **({"restart": restart} if restart else {})}
         fm = dict(rec.summary.get("final_metrics", {}))
         metrics = {"final_distance": rec.summary.get("final_distance"), "initial_distance": rec.summary.get("initial_distance"),
                    "best_distance": rec.summary.get("best_distance"), "success": rec.summary.get("success"),
                    "fallbacks": rec.summary.get("fallbacks"), **fm}
         summary = {"created": time.time(), "seed": spec.seed, "goal_name": spec.goal_name, "steps": rec.num_steps,
                    "frames": int(rec.arrays["scene_points"].shape[0]), "steering": spec.steering.model_dump(),
-                   "checkpoint": ck.name, "label": spec.label, "wall_s": round(time.time() - t0, 3), "metrics": metrics}
-        rid = new_id("r")
+                   "checkpoint": ck.name, "label": spec.label, "wall_s": round(time.time() - t0, 3), "metrics": metrics,
+                   "job_id": job.id, **({"restart": restart} if restart else {})}
+        orphan = self.store.rollout_dir(spec.session_id, rid)
+        if again and orphan.exists():  # put in place by an earlier run that died before listing it: not a record of its own
+            shutil.rmtree(orphan, ignore_errors=True)
         self.store.save_rollout(spec.session_id, rid, lambda d: rec.save(d, imagined_float16=True), summary,
                                 admit=lambda n: self.quota.admit(spec.session_id, n, "rollout", "the rollout record"))
         job.rollout_id = rid
         job.metrics = metrics
+
+    def _adopt_record(self, job: Job, rid: str) -> bool:
+        """True (and the job is complete) when its rollout record is already listed in its session: the earlier
+        run stored it and the server stopped before the job was marked done. Never stored twice."""
+        try:
+            summary = self.store.rollout_summary(job.spec.session_id, rid)
+        except NotFound:
+            return False
+        job.rollout_id, job.metrics = rid, summary.get("metrics")
+        job.step, job.progress = job.spec.max_steps, 1.0
+        job.restarted("kept", reason="its rollout record was stored before the server stopped")
+        job.note = f"{(job.note or 'interrupted by a server restart').split(';')[0]}; its rollout record was already stored"
+        return True
+
+    @staticmethod
+    def _saved_loop(path: Path | None, fingerprint: dict) -> tuple[dict | None, str]:
+        """(the saved loop state of the job, "") or (None, why it cannot be continued)."""
+        if path is None:
+            return None, "jobs are not persisted"
+        try:
+            state = load_state(path)
+        except FileNotFoundError:
+            return None, "no loop state was saved before the interruption"
+        except (NotResumable, OSError) as exc:
+            return None, f"its saved loop state is unusable ({exc})"[:300]
+        if state.pop("app", None) != fingerprint:
+            return None, "its saved loop state belongs to other settings (checkpoint, steering or scene changed)"
+        return state, ""
 
     def imagine(self, task: str, state: dict, goal, steering: Steering | dict | None = None,
                 checkpoint: str | None = None) -> dict:
@@ -1037,6 +1180,19 @@ class Service:
             raise ServiceError(f"sketch: {exc}") from None
         goal = goal_edit.keep_sensible(goal, self.workspace(), z_floor=0.5 * r)
         return self.validate_goal(task, goal)
+
+
+def _shutting_down(job: Job) -> bool:
+    """The server is stopping and wants ``job`` back in the queue (not a cancel by a user)."""
+    return job.cancel_event.is_set() and job.requeue_on_cancel and not job.user_cancelled
+
+
+def _weights_mtime(ck: Path) -> float | None:
+    """Modification time of a checkpoint's newest file (its weights rewritten -> another policy)."""
+    try:
+        return max(p.stat().st_mtime for p in Path(ck).iterdir() if p.is_file())
+    except (OSError, ValueError):
+        return None
 
 
 def _steering(value, **defaults) -> Steering:

@@ -437,8 +437,9 @@ class SessionStore:
 
 class JobStore:
     """Rollout job records on disk, so jobs survive a restart: ``<root>/<job id>.json`` (status, progress,
-    outcome, the rollout spec) and ``<root>/<job id>.goal.npy`` (the goal points ``(N_s, 3)`` float32, kept
-    only while the job may still run). Written atomically; unreadable records are skipped (and reported)."""
+    outcome, the rollout spec), ``<root>/<job id>.goal.npy`` (the goal points ``(N_s, 3)`` float32, kept
+    only while the job may still run) and ``<root>/<job id>.loop.npz`` (the running rollout's loop state,
+    saved every few steps, removed when the job finishes). Written atomically; unreadable records are skipped (and reported)."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root).resolve()
@@ -469,8 +470,19 @@ class JobStore:
         except OSError:
             pass
 
+    def loop_path(self, jid: str) -> Path:
+        """Where the job's rollout loop state is saved while it runs (``<job id>.loop.npz``,
+        :mod:`defwam.rollout.resume`), so a restarted server continues it."""
+        return self._path(jid, ".loop.npz")
+
+    def drop_loop(self, jid: str) -> None:
+        try:
+            os.unlink(self._path(jid, ".loop.npz"))
+        except OSError:
+            pass
+
     def delete(self, jid: str) -> None:
-        for suffix in (".json", ".goal.npy"):
+        for suffix in (".json", ".goal.npy", ".loop.npz"):
             try:
                 os.unlink(self._path(jid, suffix))
             except OSError:

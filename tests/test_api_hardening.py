@@ -658,17 +658,20 @@ def _survive(sessions, ck, tmpdir):
         assert [s2.api.get(f"/api/jobs/{q}").json()["status"] for q in queued] == ["queued", "queued"]
     finally:
         s2.stop(signal.SIGKILL)
-    # 3. after kill -9: the running job failed with the reason, the queued ones resume and finish
+    # 3. after kill -9: the running job is re-queued (continued from its loop state or re-run: issue 29 item 5,
+    # tests/test_job_resume.py) and cancelled here; the queued ones resume and finish
     s3 = Serve(sessions, ck, "--no-screenshots", "--torch-threads", "1")
     try:
         j = s3.api.get(f"/api/jobs/{long_job}").json()
-        assert j["status"] == "failed" and "interrupted" in j["error"] and "running" in j["error"], j
+        assert j["status"] in ("queued", "running") and j["resumed"] and "server died" in j["note"], j
+        assert s3.api.post(f"/api/jobs/{long_job}/cancel").status_code == 200
+        assert s3.wait(long_job)["status"] == "cancelled"
         done = [s3.wait(q, timeout=120) for q in queued]
         assert all(d["status"] == "done" and d["resumed"] for d in done), done
         assert sorted(x["seed"] for x in done) == [3, 4]
         rollouts = s3.api.get(f"/api/sessions/{sid}").json()["rollouts"]
         assert sorted(r["id"] for r in rollouts) == sorted(d["rollout_id"] for d in done)
-        assert "2 resumed, 1 failed" in s3.log()
+        assert "3 resumed, 0 failed" in s3.log()
     finally:
         assert s3.stop() == 0
 
