@@ -2,11 +2,9 @@
 
     .venv/bin/python bench/api_fuzz.py [--schemathesis PATH] [--max-examples 100] [--screenshots]
 
-schemathesis is not a project dependency (it pins its own hypothesis / jsonschema stack); install it in a
-separate environment and point ``--schemathesis`` at its CLI, e.g.::
-
-    python3 -m venv /tmp/st && /tmp/st/bin/pip install schemathesis
-    .venv/bin/python bench/api_fuzz.py --schemathesis /tmp/st/bin/schemathesis
+schemathesis is in the test extra (``pip install -e .[test] -c constraints.txt``; the suite runs a small
+in-process run, tests/test_api_schemathesis.py); this script drives its CLI against a live server, by default
+the one on PATH (``.venv/bin/schemathesis`` when the venv is active), or another with ``--schemathesis``.
 
 The server runs on free ports with a fresh session store and two random-init tiny checkpoints (rope and
 granular), a job queue of 8 and (with ``--screenshots``) the headless renderer. Prints schemathesis' summary
@@ -35,7 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--schemathesis", default=shutil.which("schemathesis") or "schemathesis")
+    venv_cli = Path(sys.executable).with_name("schemathesis")
+    p.add_argument("--schemathesis", default=str(venv_cli) if venv_cli.exists() else shutil.which("schemathesis") or "schemathesis")
     p.add_argument("--max-examples", type=int, default=100)
     p.add_argument("--screenshots", action="store_true", help="start the headless renderer (else screenshots answer 503)")
     args = p.parse_args()
