@@ -51,6 +51,15 @@ class GhostSolver:
         """Links that carry robot points (ghosted for every sample)."""
         return list(self.model.link_names)
 
+    def link_collisions(self, robot_collide: np.ndarray) -> dict[str, np.ndarray]:
+        """{point link: (K,) bool} whether any of the link's robot points collides, from per-point flags
+        ``robot_collide (K, N_r)`` (the imagined robot's points, in the model's point order)."""
+        rc = np.asarray(robot_collide, dtype=bool)
+        if rc.ndim != 2 or rc.shape[1] != self.model.num_points:
+            raise ValueError(f"robot_collide must be (K, {self.model.num_points}), got {rc.shape}")
+        owner = self.model.point_link.cpu().numpy()
+        return {name: rc[:, owner == i].any(axis=1) for i, name in enumerate(self.model.link_names)}
+
     def solve(self, points: np.ndarray, q_init: np.ndarray, key=None) -> np.ndarray:
         """Joints ``(K, dof) float32`` whose FK points best match ``points (K, N_r, 3)`` (metres), warm-started
         from ``q_init (dof,)``; cached under ``key`` when given."""
@@ -109,9 +118,11 @@ def ghost_instances(kind: str, fut, q_init: np.ndarray, *, key=None, shown: list
     Joints per sample by IK on its imagined robot points (warm-started from ``q_init (dof,)``, the joints the
     plan was made at), the record's own IK solution for the chosen sample where it has one (``fut.q``).
     ``shown`` samples get their point-carrying links (hand + fingers / paddle), ``main`` (default: the
-    chosen sample) the whole arm. Colours: red where the sample collides at this frame, green for the
-    chosen sample, lilac otherwise. Returns (poses {link: (M, 4, 4)}, colours {link: (M, 3) uint8}, mean
-    distance in metres between the ghosts' FK points and the imagined points of the shown samples).
+    chosen sample) the whole arm. Colours per link and sample: red where the link's imagined points collide with an
+    obstacle at this frame (``fut.robot_collide``, the flags steering counted), else green for the chosen sample
+    and lilac for the others; links without robot points (the arm) take their sample's colour. Returns (poses
+    {link: (M, 4, 4)}, colours {link: (M, 3) uint8}, mean distance in metres between the ghosts' FK points and the
+    imagined points of the shown samples).
     """
     from app.scene import CHOSEN_RGB, COLLIDE_RGB, FUTURE_RGB, robot_link_meshes
 
@@ -124,14 +135,16 @@ def ghost_instances(kind: str, fut, q_init: np.ndarray, *, key=None, shown: list
         q[fut.chosen] = fut.q
     err = float(np.linalg.norm(gs.fk_points(q[shown]) - fut.robot[shown], axis=-1).mean())
     poses = gs.link_poses(q)
-    cols = np.array([COLLIDE_RGB if fut.colliding[k] else (CHOSEN_RGB if k == fut.chosen else FUTURE_RGB) for k in range(K)],
-                    np.uint8)
-    point_links = set(gs.point_links)
+    base = np.array([CHOSEN_RGB if k == fut.chosen else FUTURE_RGB for k in range(K)], np.uint8)
+    hit = gs.link_collisions(fut.robot_collide)
     out_p, out_c = {}, {}
     for link in robot_link_meshes(kind):
         if link not in poses:
             continue
-        idx = shown if link in point_links else [main]
+        idx = shown if link in hit else [main]
+        cols = base.copy()
+        if link in hit:
+            cols[hit[link]] = COLLIDE_RGB
         out_p[link] = poses[link][idx]
         out_c[link] = cols[idx]
     return out_p, out_c, err

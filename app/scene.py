@@ -7,7 +7,8 @@ headless screenshot renderer, so both draw exactly the same picture. Colours (RG
 - goal: magenta :data:`GOAL_RGB`; current rope: blue; current sand: tan
 - imagined futures: pale lilac (translucent look: small, light points); colliding imagined points (robot or
   scene): red; the chosen (executed) future: green; obstacles: slate grey; robot: light grey meshes.
-- ghosted robot futures: the same colours as translucent meshes (a sample colliding at the shown frame red).
+- ghosted robot futures: the same colours as translucent meshes (a link whose imagined points collide at the
+  shown frame red and nearly opaque).
 - rollout comparison overlays: start state grey, final state orange, the compared rollout teal.
 
 Every node belongs to one *layer* (:data:`LAYERS`); ``SceneView.set_layer(name, visible)`` hides or shows a
@@ -28,6 +29,9 @@ from defwam.viz import (CHOSEN_RGB, COLLIDE_RGB, COMPARE_RGB, FINAL_RGB, FUTURE_
 
 NEAR_DEFAULT = 0.01
 """viser's default near clipping plane (metres)."""
+
+COLLIDE_GHOST_OPACITY = 0.85
+"""Opacity of a ghost link drawn red (colliding): at :data:`GHOST_OPACITY` its red reads as pale pink."""
 
 LAYERS = ("robot", "scene", "goal", "obstacles", "futures", "ghost", "table", "compare")
 """Layer names of :meth:`SceneView.set_layer`."""
@@ -350,7 +354,8 @@ class SceneView:
     def show_ghost(self, kind: str, poses: dict[str, np.ndarray] | None, colors: dict[str, np.ndarray] | None = None,
                    opacity: float = GHOST_OPACITY) -> None:
         """Ghosted robots: per link ``poses[link] (M, 4, 4)`` world poses of M translucent instances coloured
-        ``colors[link] (M, 3) uint8``; links missing from ``poses`` (or ``poses=None``) are removed."""
+        ``colors[link] (M, 3) uint8``; links missing from ``poses`` (or ``poses=None``) are removed. Instances
+        coloured :data:`COLLIDE_RGB` are drawn at :data:`COLLIDE_GHOST_OPACITY` (nearly opaque, so they read red)."""
         keys = [k for k in self._nodes if k.startswith("ghost/")]
         if not poses:
             for k in keys:
@@ -366,21 +371,25 @@ class SceneView:
             pos = T[:, :3, 3].astype(np.float32)
             wxyz = np.stack([_wxyz_from_matrix(R) for R in T[:, :3, :3]]).astype(np.float32)
             col = np.asarray((colors or {}).get(link, np.tile(FUTURE_RGB, (M, 1))), dtype=np.uint8).reshape(M, 3)
+            top = max(float(opacity), COLLIDE_GHOST_OPACITY)
+            ops = np.where((col == np.asarray(COLLIDE_RGB, np.uint8)).all(1), COLLIDE_GHOST_OPACITY, float(opacity)) / top
+            ops = ops.astype(np.float32)
             key = f"ghost/{link}"
             want.add(key)
             h = self._nodes.get(key)
-            if h is not None and getattr(h, "_m", None) == M:
+            if h is not None and getattr(h, "_m", None) == M and getattr(h, "_top", None) == top:
                 h.batched_positions = pos
                 h.batched_wxyzs = wxyz
                 h.batched_colors = col
+                h.batched_opacities = ops
                 continue
             if h is not None:
                 self._remove(key)
             v, f = meshes[link]
             h = self.scene.add_batched_meshes_simple(self._n(key), v, f, batched_wxyzs=wxyz, batched_positions=pos,
-                                                     batched_colors=col, opacity=float(opacity), lod="off",
+                                                     batched_colors=col, batched_opacities=ops, opacity=top, lod="off",
                                                      cast_shadow=False, receive_shadow=False)
-            h._m = M
+            h._m, h._vf, h._top = M, (v, f), top
             self._track(key, h)
         for k in keys:
             if k not in want:

@@ -70,6 +70,13 @@ class Futures:
         nz = np.flatnonzero(np.asarray(self.counts_per_frame[k]) > 0)
         return int(nz[0]) if len(nz) else None
 
+    def preselect_frame(self, k: int) -> int | None:
+        """The imagination frame to show when sample ``k`` is picked: its first colliding frame when steering
+        rejected it for collisions (so its red is on screen at once), else None (keep the frame)."""
+        if not 0 <= k < len(self.scene) or k == self.chosen or int(np.asarray(self.collision_count)[k]) <= 0:
+            return None
+        return self.first_collision_frame(k)
+
     def reason(self, k: int) -> str:
         """Why sample ``k`` was chosen or rejected (steering picks the first collision-free sample in index
         order, else the least colliding one)."""

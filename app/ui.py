@@ -162,6 +162,13 @@ class ClientUI:
         self._sculpt_anchor: np.ndarray | None = None
         self._gizmo_base: np.ndarray | None = None
         self._camera_ready = False
+        self.cameras: dict[str, dict] = {}  # session id -> the camera as this client left it (see camera_state)
+        self._preset: str | None = None  # the camera preset the view is in (its near plane belongs to it)
+        self._top_near: float | None = None  # the near plane of the Top view shown now
+        self._camera_pending = False  # a session's camera is being applied (follow waits for it)
+        self.sample_picked_t: float | None = None  # when a sample was last picked (for timings)
+        self.last_pick_redraw_s: float | None = None
+        self.last_camera_error: str | None = None
         self._jobs_text = ""
         self._building = True
         self._build_gui()
@@ -305,7 +312,7 @@ class ClientUI:
             self.sl_imag = gui.add_slider("Imagination depth", min=0, max=1, step=1, initial_value=0, disabled=True)
             self.sl_imag.on_update(lambda e: (self._note_slider_key(e), self._safe(self.redraw, False)))
             self.dd_sample = gui.add_dropdown("Isolate sample", (ALL_SAMPLES,))
-            self.dd_sample.on_update(lambda _e: self._safe(self.redraw, False))
+            self.dd_sample.on_update(lambda _e: self._safe(self._on_pick_sample))
             self.btn_samples = gui.add_button_group("Samples", ("all",))
             self.btn_samples.on_click(lambda e: self._safe(self.isolate, e.target.value))
             self.btn_first_collision = gui.add_button("Jump to the sample's first collision")
@@ -1012,6 +1019,26 @@ class ClientUI:
             f"K={K} · depth {d + 1}, horizon step {h + 1} · chosen **{fut.chosen}**{' (fallback: all collide)' if fut.fallback else ''} · "
             f"**{ncol} sample(s) colliding at this frame** · collisions per sample (all frames): {cc}")
         self.html_samples.content = self._samples_table(fut, iso)
+
+    def _on_pick_sample(self) -> None:
+        """A sample picked (dropdown or its button): a sample steering rejected for collisions opens at its first
+        colliding imagination frame, so its red (ghost links, scene points) is on screen at once."""
+        if self._building:
+            return
+        fut = self.current_futures()
+        k = self._isolated(len(fut.scene)) if fut is not None else None
+        f = fut.preselect_frame(k) if k is not None else None
+        self.sample_picked_t = time.perf_counter()
+        if f is not None and f != int(self.sl_imag.value) and not self.sl_imag.disabled:
+            self._building = True  # one redraw below, not one for the slider too
+            try:
+                self.sl_imag.value = f
+            finally:
+                self._building = False
+            self.status(f"sample #{k}: {fut.reason(k)}; showing its first colliding frame ({f + 1}/{fut.num_frames})")
+        self.redraw(False)
+        self.client.flush()
+        self.last_pick_redraw_s = time.perf_counter() - self.sample_picked_t  # pick -> scene updates sent
 
     def isolate(self, which: str | int | None) -> None:
         """Show only sample ``which`` (an index, or "all" / None for every sample)."""

@@ -189,14 +189,17 @@ def test_ghosted_robot_future(ui):
     assert np.allclose(hand.batched_positions[fut.chosen], T[:3, 3], atol=1e-4)
     # the ghosts' IK fits the imagined points (the model's imagined hands are nearly rigid)
     assert cu.ghost_error is not None and cu.ghost_error < 0.03, cu.ghost_error
-    # a colliding sample's ghost is red
+    # a ghost link is red where its own imagined points collide at this frame
     cu.sl_imag.value = f
     cu.camera_preset("frame")
     _shot(page, "inspector-ghost")
-    cols = np.asarray(cu.view._nodes["ghost/panda_hand"].batched_colors)
-    for k in range(K):
-        want = COLLIDE_RGB if cu.futures.frame_counts[k] > 0 else (CHOSEN_RGB if k == fut.chosen else FUTURE_RGB)
-        assert tuple(cols[k]) == tuple(want)
+    hit = ghost.solver("gripper", cu.futures.robot.shape[1]).link_collisions(cu.futures.robot_collide)
+    assert any(v.any() for v in hit.values())
+    for link in ("panda_hand", "panda_leftfinger", "panda_rightfinger"):
+        cols = np.asarray(cu.view._nodes[f"ghost/{link}"].batched_colors)
+        for k in range(K):
+            want = COLLIDE_RGB if hit[link][k] else (CHOSEN_RGB if k == fut.chosen else FUTURE_RGB)
+            assert tuple(cols[k]) == tuple(want), (link, k)
     # raw predicted points instead: no ghost nodes, robot points for every sample
     cu.dd_robot_future.value = "predicted points"
     assert not any(k.startswith("ghost/") for k in cu.view._nodes)

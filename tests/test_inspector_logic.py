@@ -192,6 +192,11 @@ def test_ghost_ik_recovers_known_joints_and_draws_batched_meshes(scene):
     h = v._nodes["ghost/panda_hand"]
     assert h.batched_positions.shape == (2, 3) and np.allclose(h.batched_positions, poses["panda_hand"][:, :3, 3], atol=1e-5)
     assert tuple(h.batched_colors[0]) == COLLIDE_RGB and h.opacity < 1
+    # the red instance nearly opaque (its red reads as red), the other as translucent as a ghost
+    from app.scene import COLLIDE_GHOST_OPACITY, GHOST_OPACITY
+
+    eff = h.opacity * np.asarray(h.batched_opacities)
+    assert eff[0] == pytest.approx(COLLIDE_GHOST_OPACITY) and eff[1] == pytest.approx(GHOST_OPACITY)
     v.show_ghost("gripper", {"panda_hand": poses["panda_hand"][:1]})
     assert "ghost/panda_link3" not in v._nodes and len(v._nodes["ghost/panda_hand"].batched_positions) == 1
     v.show_ghost("gripper", None)
@@ -302,3 +307,49 @@ def test_service_goal_from_sketch(tmp_path):
             svc.goal_from_sketch("demo-granular", [[0.4, 0.0], [0.5, 0.0], [0.6, 0.0]])
     finally:
         svc.shutdown()
+
+
+# --- issue 26, item 4: red where it is drawn, at the frame it happens -------------------------------------------
+def test_a_rejected_sample_opens_at_its_first_colliding_frame():
+    a = _steered_record()
+    fut = timeline.futures(a, t=0, f=0)  # the default frame: nothing collides here
+    assert fut.frame_counts.tolist() == [0, 0, 0]
+    assert fut.preselect_frame(1) == 1 and fut.preselect_frame(2) == 2
+    assert fut.preselect_frame(0) is None  # the chosen sample: the frame stays
+    assert fut.preselect_frame(7) is None
+    # at the preselected frame the sample is red (its counts here are non-zero)
+    assert timeline.futures(a, 0, fut.preselect_frame(1)).frame_counts[1] == 2
+    assert timeline.futures(a, 0, fut.preselect_frame(2)).collide[2].sum() == 3
+    fb = timeline.futures(a, t=2, f=1)  # plan 1: every sample collides, sample 1 the fallback choice
+    assert fb.preselect_frame(0) == 0 and fb.preselect_frame(2) == 0 and fb.preselect_frame(1) is None
+
+
+def test_ghost_links_are_red_where_their_own_points_collide():
+    import torch
+
+    from app import ghost
+
+    gs = ghost.solver("gripper")
+    m = gs.model
+    home = m.home_q.numpy()
+    q = np.stack([home, home + np.r_[0.05, 0, 0, 0, 0, 0, 0, 0]]).astype(np.float32)
+    with torch.no_grad():
+        pts = m.fk_points(torch.as_tensor(q)).numpy()
+    owner = m.point_link.numpy()
+    left = m.link_names.index("panda_leftfinger")
+    rc = np.zeros((2, m.num_points), bool)
+    rc[1, np.flatnonzero(owner == left)[:3]] = True  # three points of sample 1's left finger
+    fut = timeline.Futures(scene=np.zeros((2, 4, 3), np.float32), collide=np.zeros((2, 4), bool), robot=pts, chosen=0,
+                           fallback=False, num_frames=1, frame=0, plan=0, made_at=0, collision_count=np.array([0, 3]),
+                           robot_collide=rc)
+    hit = gs.link_collisions(rc)
+    assert hit["panda_leftfinger"].tolist() == [False, True] and not hit["panda_hand"].any()
+    with pytest.raises(ValueError, match="robot_collide"):
+        gs.link_collisions(rc[:, :10])
+    poses, cols, err = ghost.ghost_instances("gripper", fut, home, shown=[0, 1], main=1)
+    assert err < 0.01
+    assert [tuple(c) for c in cols["panda_leftfinger"]] == [CHOSEN_RGB, COLLIDE_RGB]
+    assert [tuple(c) for c in cols["panda_hand"]] == [CHOSEN_RGB, FUTURE_RGB]  # the hand's points do not collide
+    assert [tuple(c) for c in cols["panda_rightfinger"]] == [CHOSEN_RGB, FUTURE_RGB]
+    assert [tuple(c) for c in cols["panda_link3"]] == [FUTURE_RGB]  # the arm: only for the main sample, its colour
+    assert len(poses["panda_link3"]) == 1 and len(poses["panda_leftfinger"]) == 2
