@@ -17,6 +17,7 @@ layer, and nodes created later honour it.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import threading
 
@@ -52,15 +53,19 @@ def layer_of(key: str) -> str:
             "workspace": "table", "compare": "compare"}.get(head, "scene")
 
 
-def camera_preset(name: str, points: np.ndarray, *, fov_deg: float = 50.0, tcp=None, margin: float = 1.4) -> dict:
+def camera_preset(name: str, points: np.ndarray, *, fov_deg: float = 50.0, tcp=None, margin: float = 1.4,
+                  avoid: np.ndarray | None = None) -> dict:
     """Camera ``{position, look_at}`` (metres) for preset ``name`` framing ``points (N, 3)``.
 
     ``top``: straight down onto the points' centre, with ``near`` (the near clipping plane,
     metres from the camera) just above the points' highest z, so the arm over the workspace is cut away;
     ``side``: level, from -y; ``frame``: the default oblique
-    view direction, far enough that the points' bounding sphere fills the view; ``gripper``: looking at
+    view direction, far enough that the points' bounding sphere fills the view (with ``avoid``, points of the
+    arm, the direction of :func:`default_view` instead: the arm kept off the points); ``gripper``: looking at
     ``tcp (3,)`` from the oblique direction, close up.
     """
+    if name == "frame" and avoid is not None:
+        return default_view(points, avoid, fov_deg=fov_deg, margin=margin)
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     pts = pts[np.isfinite(pts).all(1)]
     if len(pts) == 0:
@@ -90,6 +95,131 @@ def camera_preset(name: str, points: np.ndarray, *, fov_deg: float = 50.0, tcp=N
     else:
         raise ValueError(f"unknown camera preset {name!r}; choose top, side, frame or gripper")
     return {"position": pos.tolist(), "look_at": c.tolist(), "near": float(near)}
+
+
+VIEW_ELEVATIONS_DEG = (55.0, 45.0, 35.0, 25.0)
+VIEW_AZIMUTHS_DEG = (-25.0, 25.0, 0.0, -50.0, 50.0)
+"""Candidate directions of :func:`default_view`, in order of preference: azimuth about z from +x (the side
+facing the robot's base, so the arm reaches away from the camera), elevation above the table."""
+
+
+def _frame_from(direction: np.ndarray, pts: np.ndarray, fov_deg: float, margin: float) -> dict:
+    lo, hi = pts.min(0), pts.max(0)
+    c = 0.5 * (lo + hi)
+    r = max(0.5 * float(np.linalg.norm(hi - lo)), 0.08)
+    dist = margin * r / np.tan(np.radians(fov_deg) / 2)
+    d = np.asarray(direction, np.float64)
+    return {"position": (c + d / np.linalg.norm(d) * dist).tolist(), "look_at": c.tolist(), "near": NEAR_DEFAULT}
+
+
+def view_obstruction(cam: dict, points: np.ndarray, occluders: np.ndarray, *, fov_deg: float = 50.0,
+                     aspect: float = 1.0, grid: tuple[int, int] = (64, 64)) -> tuple[float, float]:
+    """How much ``occluders (M, 3)`` (dense surface samples, e.g. of the arm) get in the way of camera ``cam``
+    ({position, look_at}): (fraction of ``points (N, 3)`` they hide, fraction of the image they cover). A coarse
+    depth buffer of the occluders (``grid`` cells over the image, each sample grown by one cell) in front of a
+    point's depth at its cell hides it; points outside the image count as hidden (the view must frame them).
+    ``fov_deg`` is vertical; the default square image (``aspect`` 1) is what fits any landscape canvas."""
+    p = np.asarray(cam["position"], np.float64)
+    f = np.asarray(cam["look_at"], np.float64) - p
+    f /= np.linalg.norm(f)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r = r / np.linalg.norm(r) if np.linalg.norm(r) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    u = np.cross(r, f)
+    ty = np.tan(np.radians(fov_deg) / 2)
+    W, H = grid
+
+    def project(x):
+        q = np.asarray(x, np.float64).reshape(-1, 3) - p
+        z = q @ f
+        zs = np.where(z > 1e-6, z, np.nan)
+        ix = np.floor(((q @ r) / (zs * ty * aspect) * 0.5 + 0.5) * W)
+        iy = np.floor(((q @ u) / (zs * ty) * 0.5 + 0.5) * H)
+        ok = np.isfinite(ix) & np.isfinite(iy) & (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+        return np.nan_to_num(ix).astype(int), np.nan_to_num(iy).astype(int), z, ok
+
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    depth = np.full((H + 2, W + 2), np.inf)
+    ox, oy, oz, ook = project(occluders)
+    for dx in (0, 1, 2):  # one cell of growth: surface samples leave gaps between them
+        for dy in (0, 1, 2):
+            np.minimum.at(depth, (oy[ook] + dy, ox[ook] + dx), oz[ook])
+    covered = float(np.isfinite(depth[1:-1, 1:-1]).mean())
+    if len(pts) == 0:
+        return 0.0, covered
+    px, py, pz, pok = project(pts)
+    hidden = ~pok
+    hidden[pok] |= depth[py[pok] + 1, px[pok] + 1] < pz[pok] - 0.01
+    return float(hidden.mean()), covered
+
+
+def default_view(points: np.ndarray, arm: np.ndarray, *, fov_deg: float = 50.0, margin: float = 1.4,
+                 max_hidden: float = 0.02, max_covered: float = 0.1) -> dict:
+    """A camera ``{position, look_at, near, hidden, covered}`` framing ``points (N, 3)`` (rope / sand and goal)
+    with the arm out of the way: the first direction of :data:`VIEW_ELEVATIONS_DEG` x :data:`VIEW_AZIMUTHS_DEG`
+    (highest elevation first) from which the ``arm (M, 3)`` surface samples hide at most ``max_hidden`` of the
+    points and cover at most ``max_covered`` of the image (:func:`view_obstruction`), else the direction where
+    hidden + covered is least."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) == 0:
+        pts = np.array([[0.5, 0.0, 0.05]])
+    best = None
+    for el in VIEW_ELEVATIONS_DEG:
+        for az in VIEW_AZIMUTHS_DEG:
+            e, a = np.radians(el), np.radians(az)
+            cam = _frame_from(np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]), pts, fov_deg, margin)
+            hid, cov = view_obstruction(cam, pts, arm, fov_deg=fov_deg)
+            if hid <= max_hidden and cov <= max_covered:
+                return {**cam, "hidden": hid, "covered": cov}
+            if best is None or hid + cov < best["hidden"] + best["covered"]:
+                best = {**cam, "hidden": hid, "covered": cov}
+    return best
+
+
+@functools.lru_cache(maxsize=4)
+def _link_surface_samples(kind: str, per_link: int = 600) -> dict[str, np.ndarray]:
+    """Per link: ``(per_link, 3)`` points on its collision mesh (link frame; fixed seed)."""
+    import trimesh
+
+    out = {}
+    for link, (v, f) in robot_link_meshes(kind).items():
+        m = trimesh.Trimesh(v, f, process=False)
+        out[link] = np.asarray(trimesh.sample.sample_surface(m, per_link, seed=0)[0], np.float64)
+    return out
+
+
+def arm_surface_points(kind: str, joints: np.ndarray) -> np.ndarray:
+    """Surface samples ``(M, 3)`` (world frame, metres) of every robot link posed at ``joints``."""
+    poses = RobotPoser.poses(kind, joints)
+    out = [pts @ poses[link][:3, :3].T + poses[link][:3, 3] for link, pts in _link_surface_samples(kind).items()
+           if link in poses]
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def clip_mesh(vertices: np.ndarray, faces: np.ndarray, origin, normal) -> tuple[np.ndarray, np.ndarray] | None:
+    """The part of a (world-frame) mesh on the side of the plane (``origin``, ``normal``) the normal points to,
+    or None when nothing is left: what a near clipping plane at ``origin`` facing ``normal`` lets through."""
+    import trimesh
+
+    v = np.asarray(vertices, np.float64)
+    n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+    side = (v - np.asarray(origin, np.float64)) @ n
+    if (side >= 0).all():
+        return np.asarray(vertices, np.float32), np.asarray(faces, np.int32)
+    if (side < 0).all():
+        return None
+    out = trimesh.intersections.slice_faces_plane(v, np.asarray(faces, np.int64), n, np.asarray(origin, np.float64))
+    nv, nf = out[0], out[1]
+    if nf is None or len(nf) == 0:
+        return None
+    return np.asarray(nv, np.float32), np.asarray(nf, np.int32)
+
+
+def _transform(v: np.ndarray, position, wxyz) -> np.ndarray:
+    import viser.transforms as vtf
+
+    R = vtf.SO3(np.asarray(wxyz, np.float64)).as_matrix()
+    return np.asarray(v, np.float64) @ R.T + np.asarray(position, np.float64)
 
 
 def _wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
@@ -167,7 +297,9 @@ class SceneView:
         self.robot_meshes = robot_meshes
         self._robot_kind: str | None = None
         self._link_frames: dict[str, object] = {}
+        self._link_meshes: dict[str, object] = {}
         self._nodes: dict[str, object] = {}
+        self.clip_nodes: list = []
         self.task = "rope"
         self.particle_size = 0.01
         self.layers: dict[str, bool] = {name: True for name in LAYERS}
@@ -241,6 +373,7 @@ class SceneView:
         for i, o in enumerate(obstacles or []):
             h = viz.add_obstacle(self.scene, self._n(f"obstacle/{i}"), o)
             if h is not None:
+                h._obstacle = dict(o)
                 self._track(f"obstacle/{i}", h)
 
     # --- dynamic parts ---------------------------------------------------------------------------------
@@ -251,11 +384,12 @@ class SceneView:
                 if kind != self._robot_kind:
                     for h in self._link_frames.values():
                         h.remove()
-                    self._link_frames = {}
+                    self._link_frames, self._link_meshes = {}, {}
                     for link, (v, f) in robot_link_meshes(kind).items():
                         fr = self.scene.add_frame(self._n(f"robot/{link}"), show_axes=False, visible=self.layers["robot"])
-                        self.scene.add_mesh_simple(self._n(f"robot/{link}/mesh"), v, f, color=ROBOT_RGB, flat_shading=False,
-                                                   cast_shadow=False, receive_shadow=False)
+                        self._link_meshes[link] = self.scene.add_mesh_simple(
+                            self._n(f"robot/{link}/mesh"), v, f, color=ROBOT_RGB, flat_shading=False, cast_shadow=False,
+                            receive_shadow=False)
                         self._link_frames[link] = fr
                     self._robot_kind = kind
                 poses = RobotPoser.poses(kind, joints)
@@ -427,4 +561,90 @@ class SceneView:
                 self._remove(k)
         for h in self._link_frames.values():
             h.remove()
-        self._link_frames, self._robot_kind = {}, None
+        self._link_frames, self._link_meshes, self._robot_kind = {}, {}, None
+
+    # --- a near clipping plane for captures ------------------------------------------------------------
+    def _world_meshes(self):
+        """(what to hide, [(vertices (V, 3) world, faces, colour, opacity)]) of every visible mesh node: robot
+        links, ghost instances, obstacles (box / cylinder)."""
+        import trimesh
+        import viser
+
+        out = []
+        if self.layers.get("robot", True):
+            for link, fr in self._link_frames.items():
+                mh = self._link_meshes.get(link)
+                if fr.visible and mh is not None:
+                    v, f = robot_link_meshes(self._robot_kind)[link]
+                    out.append((fr, [(_transform(v, fr.position, fr.wxyz), f, ROBOT_RGB, None)]))
+        for key, h in self._nodes.items():
+            if not h.visible:
+                continue
+            if isinstance(h, viser.BatchedMeshHandle) and getattr(h, "_vf", None) is not None:
+                v, f = h._vf
+                ops = h.batched_opacities if h.batched_opacities is not None else np.ones(len(h.batched_positions))
+                parts = [(_transform(v, p, q), f, tuple(int(c) for c in col), float(h.opacity or 1.0) * float(o))
+                         for p, q, col, o in zip(h.batched_positions, h.batched_wxyzs, h.batched_colors, ops)]
+                out.append((h, parts))
+            elif getattr(h, "_obstacle", None) is not None:
+                o = h._obstacle
+                kind = o.get("type") or o.get("kind")
+                if kind == "box":
+                    m = trimesh.creation.box(extents=2 * np.asarray(o["half_extents"], np.float64))
+                elif kind == "cylinder":
+                    m = trimesh.creation.cylinder(radius=float(o["radius"]), height=max(2 * float(o["half_length"]), 1e-4))
+                else:
+                    continue  # a capsule (with its caps as children) is drawn whole
+                out.append((h, [(_transform(m.vertices, h.position, h.wxyz), m.faces, OBSTACLE_RGB, None)]))
+        return out
+
+    @contextlib.contextmanager
+    def near_clipped(self, position, wxyz, near: float):
+        """While inside, the scene shows what a camera at ``position`` / ``wxyz`` (viser's OpenCV convention:
+        +z forward) with near clipping plane ``near`` (metres) sees: everything nearer than the plane is cut
+        off (points dropped by their centres, meshes sliced). viser's ``get_render`` always renders with a
+        near plane of 0.01 m; inside this context its capture matches the user's clipped view (the Top preset
+        cuts the arm away). Nodes swapped for their clipped copies look the same in the live view (what was
+        cut is behind that view's own near plane). Restored on exit."""
+        if near <= NEAR_DEFAULT * 1.01:
+            yield
+            return
+        import viser
+        import viser.transforms as vtf
+
+        fwd = vtf.SO3(np.asarray(wxyz, np.float64)).as_matrix()[:, 2]
+        origin = np.asarray(position, np.float64) + fwd * float(near)
+        hidden, temps = [], []
+        self.clip_nodes = temps  # the clipped copies drawn while inside (what a test reads)
+        try:
+            for key, h in list(self._nodes.items()):
+                if not h.visible or not isinstance(h, viser.PointCloudHandle):
+                    continue
+                pts = np.asarray(h.points, np.float32)
+                keep = (pts - origin) @ fwd >= 0
+                if keep.all():
+                    continue
+                h.visible = False
+                hidden.append(h)
+                if keep.any():
+                    col = np.asarray(h.colors, np.uint8)
+                    col = col[keep] if col.ndim == 2 else col
+                    temps.append(self.scene.add_point_cloud(self._n(f"clip/{key}"), pts[keep], col, point_size=h.point_size,
+                                                            point_shape=h.point_shape))
+            for i, (h, parts) in enumerate(self._world_meshes()):
+                if all((((np.asarray(v) - origin) @ fwd) >= 0).all() for v, *_rest in parts):
+                    continue  # wholly beyond the plane: drawn as it is
+                clipped = [(clip_mesh(v, f, origin, fwd), col, op) for v, f, col, op in parts]
+                h.visible = False
+                hidden.append(h)
+                for j, (c, col, op) in enumerate(clipped):
+                    if c is not None:
+                        temps.append(self.scene.add_mesh_simple(self._n(f"clip/mesh_{i}_{j}"), c[0], c[1], color=col, opacity=op,
+                                                                flat_shading=False, cast_shadow=False, receive_shadow=False))
+            yield
+        finally:
+            for t in temps:
+                t.remove()
+            for h in hidden:
+                h.visible = True
+            self.clip_nodes = []

@@ -11,9 +11,13 @@ What a researcher sees (issue 17):
   lilac, points colliding at that frame red, robot and scene alike) and the imagined robot as a ghosted
   robot (the IK solution's meshes, translucent; :mod:`app.ghost`), or as raw predicted points.
 - A per-sample list (collisions at this frame / in total, first colliding frame, why it was chosen or
-  rejected); a sample can be isolated.
-- Camera presets (top, side, frame scene + goal, gripper; follow gripper), per-layer visibility, a legend
-  floating in the view, keyboard playback (space: play/pause, left/right: step, up/down: imagination frame;
+  rejected); a sample can be isolated, and a sample steering rejected for collisions opens at its first colliding
+  frame. Ghost links are red where their own imagined points collide.
+- Camera presets (top, side, frame scene + goal, gripper; follow gripper), a camera per session (left and
+  restored on switching; a preset's near-plane cut stays with its view), a default view that frames the rope /
+  sand with the arm out of the way (:func:`app.scene.default_view`), PNG export of the view as the user has it
+  (hidden layers, the near-plane cut), per-layer visibility, a legend
+  floating in the view, keyboard playback (space or K: play/pause, J / L: step, U / I: imagination frame;
   viser's command palette hotkeys), a goal-distance plot with a current-step marker and a readable axis, a
   step slider under it marked at steps whose futures collide.
 - A second rollout overlaid for comparison (its state at the same step, the start and final states, success
@@ -31,8 +35,8 @@ import numpy as np
 
 from app import goal_edit, timeline
 from defwam.tasks import get_task, task_names
-from app.scene import (CHOSEN_RGB, COLLIDE_RGB, COMPARE_RGB, FINAL_RGB, FUTURE_RGB, GOAL_RGB, LAYERS, LEGEND, START_RGB,
-                       SceneView, camera_preset)
+from app.scene import (CHOSEN_RGB, COLLIDE_RGB, COMPARE_RGB, FINAL_RGB, FUTURE_RGB, GOAL_RGB, LAYERS, LEGEND, NEAR_DEFAULT,
+                       START_RGB, SceneView, arm_surface_points, camera_preset, default_view)
 from app.schemas import Steering
 from app.service import NotFound, Service, ServiceError
 
@@ -375,6 +379,7 @@ class ClientUI:
         self.gizmo = None
         self.sculpt_gizmo = None
         self.client.scene.on_click()(lambda ev: self._safe(self._on_scene_click, ev))
+        self.client.camera.on_update(self._on_camera_moved)
 
     def _session_options(self) -> tuple[str, ...]:
         opts = tuple(_label(m) for m in sorted(self.service.list_sessions(), key=lambda m: (not m.get("demo"), m["id"])))
@@ -454,6 +459,13 @@ class ClientUI:
             arrays = self.service.session_arrays(sid)
             task = meta["task"]
             info = self.service.task_info(task)
+            prev = self.sid
+            if prev is not None:
+                left = self.camera_state()
+                if left is not None:
+                    self.cameras[prev] = left
+            # switching back restores the view as it was left; opening the session shown now again resets it
+            camera = self.cameras.get(sid) if sid != prev else None
             self.sid, self.meta, self.state = sid, meta, arrays
             self.history = goal_edit.GoalHistory(arrays["goal"])
             self.initial_goal_name = meta.get("goal_name") or "session"
@@ -483,7 +495,7 @@ class ClientUI:
             self._show_checkpoint_info()
             self.preview_info = None
             self.compare_record, self.compare_summary, self.compare_id = None, None, None
-            self._set_camera(meta.get("camera"))
+            self._set_camera(camera or self.session_view(meta, arrays))
             rollouts = meta.get("rollouts", [])
             self._refresh_rollouts(rollout_id or default_rollout(rollouts))
             self._goal_changed(label=None)
@@ -521,11 +533,48 @@ class ClientUI:
             parts.append("no eval numbers shipped with it")
         self.md_ckpt.content = " · ".join(parts)
 
+    def session_view(self, meta: dict, arrays: dict) -> dict:
+        """The camera a session opens with: the one saved with it, or where it holds only the stock default
+        (every new session and demo), :func:`app.scene.default_view`: rope / sand and goal framed, the arm out
+        of the way. Near plane at viser's default, no preset, not following."""
+        from app.service import camera_default
+
+        task = meta["task"]
+        saved = meta.get("camera") or {}
+        stock = camera_default(task)
+        fov = float(saved.get("fov") or stock["fov"])
+        is_stock = not saved or all(np.allclose(saved.get(k, stock[k]), stock[k]) for k in ("position", "look_at"))
+        if not is_stock:
+            return {"position": list(saved["position"]), "look_at": list(saved["look_at"]), "fov": fov,
+                    "near": NEAR_DEFAULT, "preset": None, "follow": False}
+        kind = meta.get("robot", {}).get("kind", get_task(task).robot_kind)
+        pts = np.concatenate([np.asarray(arrays["scene_points"], np.float64), np.asarray(arrays["goal"], np.float64)])
+        v = default_view(pts, arm_surface_points(kind, arrays["joints"]), fov_deg=fov)
+        return {"position": v["position"], "look_at": v["look_at"], "fov": fov, "near": NEAR_DEFAULT, "preset": "default",
+                "follow": False}
+
+    def camera_state(self) -> dict | None:
+        """This client's camera as the browser last reported it: position, look_at, up, fov (deg), near (m), the
+        preset it is in and whether it follows the gripper; None before the browser reported one."""
+        c = self.client.camera
+        if c.update_timestamp == 0.0:
+            return None
+        return {"position": np.asarray(c.position, np.float64).tolist(), "look_at": np.asarray(c.look_at, np.float64).tolist(),
+                "up": np.asarray(c.up_direction, np.float64).tolist(), "fov": float(np.degrees(c.fov)), "near": float(c.near),
+                "preset": self._preset, "follow": bool(self.cb_follow.value)}
+
     def _set_camera(self, cam: dict | None) -> None:
-        """Point this client's camera as in ``cam`` (after the browser reported its first camera state,
-        otherwise the client's own default would override it)."""
+        """Point this client's camera as in ``cam`` (:meth:`camera_state`'s keys; near defaults to viser's 0.01 m,
+        so no preset's clipping carries over), after the browser reported its first camera state (otherwise the
+        client's own default would override it); "Follow gripper" as ``cam`` says."""
         if not cam:
             return
+        self._preset = cam.get("preset")
+        self._top_near = float(cam.get("near") or NEAR_DEFAULT) if self._preset == "top" else None
+        self._camera_pending = True
+        follow = bool(cam.get("follow"))
+        if bool(self.cb_follow.value) != follow:
+            self.cb_follow.value = follow  # (its callback waits for the camera below)
 
         def apply():
             c = self.client.camera
@@ -534,16 +583,39 @@ class ClientUI:
                 time.sleep(0.05)
             try:
                 with self.client.atomic():
-                    c.up_direction = (0.0, 0.0, 1.0)
+                    c.up_direction = tuple(cam.get("up") or (0.0, 0.0, 1.0))
                     c.position = tuple(cam["position"])
                     c.look_at = tuple(cam["look_at"])
                     if cam.get("fov"):
                         c.fov = float(np.radians(cam["fov"]))
+                    c.near = float(cam.get("near") or NEAR_DEFAULT)
                 self._camera_ready = True
             except Exception as exc:  # noqa: BLE001
+                self.last_camera_error = str(exc)
                 self.status(f"camera not set: {exc}")
+            finally:
+                self._camera_pending = False
+            if follow:
+                self._safe(self._follow)
 
         threading.Thread(target=apply, daemon=True).start()
+
+    def _on_camera_moved(self, cam) -> None:
+        """The Top preset's near-plane cut belongs to the top view: once the user orbits well away from
+        straight down (more than 30 degrees), the near plane goes back to viser's default. Only reports of a
+        browser that shows the cut count (one still in flight from before the preset is not the user orbiting)."""
+        if self._preset != "top" or self._camera_pending or self._top_near is None:
+            return
+        try:
+            if abs(float(cam.near) - self._top_near) > 1e-4:
+                return
+            f = np.asarray(cam.look_at, np.float64) - np.asarray(cam.position, np.float64)
+            n = np.linalg.norm(f)
+            if n > 1e-9 and -f[2] / n < np.cos(np.radians(30.0)):
+                self._preset, self._top_near = None, None
+                cam.near = NEAR_DEFAULT
+        except Exception:  # noqa: BLE001 - the client went away
+            pass
 
     # ------------------------------------------------------------------ camera / layers / legend
     def _tcp(self) -> np.ndarray | None:
@@ -566,7 +638,10 @@ class ClientUI:
         pts = np.concatenate([np.asarray(scene, np.float64), np.asarray(self.history.current, np.float64)])
         cam = self.client.camera
         fov = float(np.degrees(cam.fov)) if cam.fov else 50.0
-        out = camera_preset(name, pts, fov_deg=fov, tcp=self._tcp() if name == "gripper" else None)
+        out = camera_preset(name, pts, fov_deg=fov, tcp=self._tcp() if name == "gripper" else None,
+                            avoid=self._arm_points() if name == "frame" else None)
+        self._preset = name
+        self._top_near = out["near"] if name == "top" else None
         with self.client.atomic():
             cam.up_direction = (0.0, 0.0, 1.0)
             cam.position = tuple(out["position"])
@@ -577,18 +652,31 @@ class ClientUI:
         self.status(f"camera: {name}")
         return out
 
+    def _arm_points(self) -> np.ndarray:
+        """Surface samples of the whole robot at the shown frame (what a default view keeps off the scene)."""
+        joints = timeline.frame(self.record, int(self.sl_step.value))["joints"] if self.record is not None else self.state["joints"]
+        return arm_surface_points(self._kind(), joints)
+
     def _follow(self) -> None:
-        """With "Follow gripper" on, keep the camera's offset and look at the gripper at the shown frame."""
-        if not self.cb_follow.value or self.sid is None:
+        """With "Follow gripper" on, look at the gripper at the shown frame. Turned on, the camera starts from the
+        gripper preset's close-up offset; while following it keeps the offset the user orbits to. The near
+        plane is viser's default (a Top view's cut would slice the close-up away). The position is set before
+        the look-at: viser's position setter shifts look_at by the same offset, so the other order (as before)
+        aimed the camera past the gripper at empty table, the blank view of issue 26."""
+        if not self.cb_follow.value or self.sid is None or self._camera_pending:
             return
         cam = self.client.camera
         tcp = self._tcp()
         off = np.asarray(cam.position, np.float64) - np.asarray(cam.look_at, np.float64)
-        if not np.isfinite(off).all() or np.linalg.norm(off) < 1e-3 or np.linalg.norm(off) > 2.0:
+        n = float(np.linalg.norm(off))
+        if self._preset != "follow" or not np.isfinite(off).all() or not 0.05 < n < 1.5 or abs(off[2]) > 0.97 * n:
             off = np.asarray(camera_preset("gripper", tcp[None], tcp=tcp)["position"]) - tcp
-        with self.client.atomic():
-            cam.look_at = tuple(tcp)
+        self._preset = "follow"
+        with self.client.atomic():  # position first: viser moves look_at along with a new position
+            cam.up_direction = (0.0, 0.0, 1.0)
+            cam.near = NEAR_DEFAULT
             cam.position = tuple(tcp + off)
+            cam.look_at = tuple(tcp)
 
     def _on_layer(self, name: str) -> None:
         self.view.set_layer(name, bool(self.cb_layers[name].value))
@@ -1432,7 +1520,14 @@ class ClientUI:
         if not self.sid:
             return
         t0 = time.perf_counter()
-        img = self.client.get_render(720, 1280, transport_format="png", timeout=60.0)
+        cam = self.client.camera
+        view = {"position": np.asarray(cam.position, np.float64).tolist(), "look_at": np.asarray(cam.look_at, np.float64).tolist(),
+                "fov": float(np.degrees(cam.fov)), "near": float(cam.near)}
+        # the picture the user has: hidden layers stay hidden (they are hidden in the scene), and the near plane
+        # (viser's capture always renders at 0.01 m) is applied to the scene for the capture
+        W, H = export_size(getattr(cam, "image_width", 0), getattr(cam, "image_height", 0))
+        with self.view.near_clipped(cam.position, cam.wxyz, view["near"]):
+            img = self.client.get_render(H, W, transport_format="png", timeout=60.0)
         from PIL import Image
 
         buf = io.BytesIO()
@@ -1441,7 +1536,9 @@ class ClientUI:
         name = f"ui-{time.strftime('%Y%m%d-%H%M%S')}"
         self._ensure_writable()
         self.service.save_screenshot(self.sid, name, png, {"rollout_id": self.rollout_id, "step": int(self.sl_step.value),
-                                                                 "depth": int(self.sl_imag.value), "render_s": time.perf_counter() - t0})
+                                                           "depth": int(self.sl_imag.value), "render_s": time.perf_counter() - t0,
+                                                           "camera": view, "preset": self._preset,
+                                                           "hidden_layers": [k for k, v in self.view.layers.items() if not v]})
         self.client.send_file_download(f"{self.sid}-{name}.png", png, save_immediately=True)
         small = np.asarray(Image.fromarray(np.asarray(img)[..., :3]).resize((320, 180)))
         self.img_shot.image = small
@@ -1453,6 +1550,20 @@ class ClientUI:
 
     def close(self) -> None:
         self.closed = True
+
+
+def export_size(view_w: int, view_h: int, long_side: int = 1280) -> tuple[int, int]:
+    """(width, height) of an exported PNG: the browser's view aspect (so the picture shows what the user frames),
+    the longer side ``long_side`` pixels; 1280 x 720 when the view size is unknown."""
+    try:
+        w, h = float(view_w), float(view_h)
+    except (TypeError, ValueError):
+        w = h = 0.0
+    if not (w > 0 and h > 0 and np.isfinite(w) and np.isfinite(h)):
+        return long_side, round(long_side * 9 / 16)
+    if w >= h:
+        return long_side, max(int(round(long_side * h / w)), 1)
+    return max(int(round(long_side * w / h)), 1), long_side
 
 
 def _set_marks(slider, marks: tuple) -> None:
