@@ -451,7 +451,8 @@ def bench_soak(args, tmp: Path, ck: Path) -> dict:
             if p is not None and p.poll() is None:
                 main = _rss_mb(p.pid)
                 tot = main + sum(x for x in map(_rss_mb, _descendants(p.pid)) if x == x)
-                S.rss.append((time.time() - S.t0, S.instance, main, tot))
+                if main == main:  # NaN: the process went away between poll() and reading /proc (a kill)
+                    S.rss.append((time.time() - S.t0, S.instance, main, tot))
             stop.wait(5.0)
 
     threads = [threading.Thread(target=client, args=a, daemon=True) for a in (
