@@ -38,7 +38,7 @@ def _no_bool(v):
 
 Int = Annotated[int, BeforeValidator(_no_bool)]
 """A JSON integer (``true`` / ``false`` are refused; ``3.0`` is accepted as 3, as JSON Schema allows)."""
-Seed = Annotated[int, BeforeValidator(_no_bool), Field(ge=0, lt=2**31)]
+Seed = Annotated[int, Field(ge=0, lt=2**31), BeforeValidator(_no_bool)]  # Field first: OpenAPI gets minimum / exclusiveMaximum
 Bool = Annotated[bool, StrictMode()]
 """A JSON boolean (no 0 / 1 / "yes")."""
 TaskName = Literal[tuple(task_names())]  # type: ignore[valid-type]
@@ -233,7 +233,8 @@ class Steering(Strict):
                          description="K, perturbed histories (sample 0 unperturbed); `num_samples` is accepted too")
     sigma: Num = Field(0.01, ge=0.0, le=0.2, description="std of the global offset of the previous robot frame, m")
     depth: Int = Field(2, ge=1, le=16, description="D, autoregressive imagination steps")
-    advance: Int | None = Field(None, ge=1, le=64, description="predicted step that becomes the next frame (None: H)")
+    advance: Annotated[int, Field(ge=1, le=64), BeforeValidator(_no_bool)] | None = Field(
+        None, description="predicted step that becomes the next frame (None: H)")
     robot_margin: Num = Field(0.01, ge=0.0, le=0.1, description="imagined robot points closer than this collide, m")
     scene_margin: Num = Field(0.006, ge=0.0, le=0.1, description="imagined scene points closer than this collide, m")
     check_robot: Bool = True

@@ -791,3 +791,22 @@ def test_ids_with_a_trailing_newline_and_far_cameras_are_refused(client, svc):
     assert r.status_code in (400, 422) and "camera" in r.text, r.text
     r = client.patch(f"/api/sessions/{sid}", json={"camera": {"position": [1.0, -0.5, 0.5], "look_at": [0.5, 0, 0]}})
     assert r.status_code == 200
+
+
+def test_openapi_bounds_are_json_schema_keywords():
+    """Issue 29 item 8: field bounds appear as JSON Schema's minimum / maximum / exclusive*, never pydantic's
+    ge / le / lt / gt (which no client understands)."""
+    import json as _json
+    import re
+    import tempfile
+
+    from app.api import create_app
+    from app.service import Service
+
+    svc = Service(tempfile.mkdtemp(), ROOT / "static" / "checkpoints", device="cpu", torch_threads=1)
+    try:
+        spec = _json.dumps(create_app(svc).openapi())
+    finally:
+        svc.shutdown()
+    assert not re.findall(r'"(ge|le|lt|gt)":', spec)
+    assert '"exclusiveMaximum": 2147483648' in spec  # the seed's bound, now visible to clients
