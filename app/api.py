@@ -359,7 +359,10 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
         service.delete_session(sid)
         return Response(status_code=204)
 
-    @app.get("/api/sessions/{sid}/goal")
+    @app.get("/api/sessions/{sid}/goal", responses={200: {"content": {
+        "application/json": {}, "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        "text/plain": {"schema": {"type": "string"}}},
+        "description": "the goal cloud: JSON points, an .npy file (format=npy) or an ASCII PLY (format=ply)"}})
     def get_goal(sid: str = SID, format: Literal["json", "npy", "ply"] = "json"):
         pts = service.session_arrays(sid)["goal"]
         if format == "npy":
@@ -412,7 +415,9 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
                              if k in rec.arrays}
         return out
 
-    @app.get("/api/sessions/{sid}/rollouts/{rid}/{fname}")
+    @app.get("/api/sessions/{sid}/rollouts/{rid}/{fname}", responses={200: {"content": {
+        "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}, "application/json": {}},
+        "description": "the rollout record: record.npz (arrays) or record.json (summary and config)"}})
     def get_rollout_file(fname: Literal["record.npz", "record.json"], sid: str = SID, rid: str = RID):
         data = service.rollout_file(sid, rid, fname)
         return Response(data, media_type="application/octet-stream" if fname.endswith("npz") else "application/json",

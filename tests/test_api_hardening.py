@@ -810,3 +810,8 @@ def test_openapi_bounds_are_json_schema_keywords():
         svc.shutdown()
     assert not re.findall(r'"(ge|le|lt|gt)":', spec)
     assert '"exclusiveMaximum": 2147483648' in spec  # the seed's bound, now visible to clients
+    paths = _json.loads(spec)["paths"]  # binary downloads are declared with their content types
+    goal = paths["/api/sessions/{sid}/goal"]["get"]["responses"]["200"]["content"]
+    assert {"application/json", "application/octet-stream", "text/plain"} <= set(goal)
+    rec = paths["/api/sessions/{sid}/rollouts/{rid}/{fname}"]["get"]["responses"]["200"]["content"]
+    assert "application/octet-stream" in rec
