@@ -120,3 +120,14 @@ class Server:
                 self.proc.kill()
                 self.proc.wait()
         self._log.close()
+
+
+def wait_until(cond, timeout: float = 30.0, what: str = "condition"):
+    """Poll ``cond()`` every 50 ms until it returns something truthy (returned) or ``timeout`` s pass (AssertionError)."""
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")

@@ -33,14 +33,7 @@ pytestmark = [pytest.mark.browser,
 TIMINGS: dict = {}
 
 
-def _until(cond, timeout=30.0, what="condition"):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+from app.testing import wait_until as _until  # noqa: E402
 
 
 @pytest.fixture(scope="module")

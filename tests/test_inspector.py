@@ -7,7 +7,6 @@ presets, the legend, keyboard playback, stale-state fixes, comparisons, the job 
 from __future__ import annotations
 
 import shutil
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -24,14 +23,7 @@ pytestmark = [pytest.mark.browser,
               pytest.mark.skipif(not (DEMO / "session.json").exists(), reason="needs the shipped demo-rope-hang session")]
 
 
-def _until(cond, timeout=30.0, what="condition"):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+from app.testing import wait_until as _until  # noqa: E402
 
 
 @pytest.fixture(scope="module")
