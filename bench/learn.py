@@ -86,7 +86,10 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
                         coord_fourier=args.coord_fourier, contact_features=args.contact_features,
                         change_features=args.change_features,
                         **({"backbone_overrides": json.loads(args.backbone)} if args.backbone else {}))
-    cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch, lr=args.lr, warmup_steps=min(100, args.steps // 10),
+    cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch, lr=args.lr,
+                      warmup_steps=min(100, args.steps // 10) if getattr(args, "warmup", None) is None else args.warmup,
+                      weight_decay=getattr(args, "weight_decay", 0.05), min_lr_ratio=getattr(args, "min_lr_ratio", 0.01),
+                      rot_max_deg=getattr(args, "aug_rot_deg", 45.0), translate_max=getattr(args, "aug_shift", 0.05),
                       val_every=0, ckpt_every=min(args.steps, 400), log_every=max(1, args.steps // 20), seed=args.seed,
                       augment=args.augment, tensorboard=False, progress=False, device=args.device, amp=args.amp,
                       ema_decay=args.ema_decay)
@@ -295,6 +298,14 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--pad-end", action=argparse.BooleanOptionalAction, default=False,
                     help="also train on the last H frames with the future held at the final frame (\"stop at the goal\")")
     ap.add_argument("--augment", action=argparse.BooleanOptionalAction, default=False)
+    ap.add_argument("--aug-rot-deg", type=float, default=45.0,
+                    help="--augment: planar rotation drawn in [-deg, deg] about the table centre (TrainConfig.rot_max_deg)")
+    ap.add_argument("--aug-shift", type=float, default=0.05,
+                    help="--augment: xy shift drawn in [-m, m] per axis (TrainConfig.translate_max)")
+    ap.add_argument("--warmup", type=int, default=None,
+                    help="linear warm-up steps before the cosine (default min(100, steps / 10))")
+    ap.add_argument("--weight-decay", type=float, default=0.05, help="AdamW weight decay (TrainConfig.weight_decay)")
+    ap.add_argument("--min-lr-ratio", type=float, default=0.01, help="final lr of the cosine as a fraction of --lr")
     ap.add_argument("--ema-decay", type=float, default=0.0,
                     help="EMA of the weights (TrainConfig.ema_decay; 0 = none); saved as RUN/checkpoint_ema")
     ap.add_argument("--execute-steps", type=int, default=3,

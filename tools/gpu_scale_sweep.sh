@@ -5,6 +5,8 @@
 #   carry: data/scale/train160.npz data/scale/heldout30.npz    (packs: `defwam datagen --pack DIR OUT.npz`)
 #   call 1:  bash tools/gpu_scale_sweep.sh start     env + a <= 60 s throughput bench, then launches the 160-episode
 #                                                    variants detached (setsid) under /tmp/sweep
+#   or:      BSTEPS=15000 bash tools/gpu_scale_sweep.sh budget   recipe variants at the CPU's fixed sample budget
+#                                                    (batch 16 x BSTEPS steps, no --auto-steps): issue 30's 60-min target
 #   call 2:  bash tools/gpu_scale_sweep.sh add640    (carry data/scale/rest480.npz: episodes 160-639 of the same seed,
 #                                                    which the tree + one pack of 640 would exceed the 64 MiB transfer;
 #                                                    merged there with call 1's train160 by storage.merge_packs)
@@ -38,6 +40,7 @@ export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
 if [ "$QUICK" = "1" ]; then DEV=cpu; MIN=0.4; PROBE=5; BATCH="${BATCH:-4}"; else
   DEV=cuda; MIN="${MINUTES:-20}"; PROBE=40; BATCH="${BATCH:-64}"; fi
 LR="${LR:-3e-3}"
+if [ "$QUICK" = "1" ]; then BSTEPS=20; else BSTEPS="${BSTEPS:-15000}"; fi
 HO="$SW/heldout30.npz"
 [ -f "$HO" ] || cp data/scale/heldout30.npz "$HO" 2>/dev/null || true
 
@@ -51,6 +54,21 @@ launch() {
     --train-data "$SW/$(basename "$data")" --heldout-data "$HO" --auto-steps --probe-seconds "$PROBE" --batch "$BATCH" --lr "$LR" \
     --train-minutes "$MIN" --ema-decay "${EMA:-0.999}" "$@" > "$SW/run_$tag/stdout.txt" 2>&1 < /dev/null &
   echo "launched $tag: $* (batch $BATCH, lr $LR, $MIN min)"
+}
+
+# launchb TAG DATA FLAGS...: one detached training process at a FIXED sample budget (no --auto-steps): the CPU
+# recipe's batch and steps (default batch 16 x 15000 steps = 240k samples, what one quiet CPU core trains in
+# ~55 min), so a GPU lease can compare recipes at the CPU's budget (issue 30's 60-minute target). Pass --batch /
+# --steps / --lr in FLAGS to override (a later flag wins).
+launchb() {
+  local tag="$1" data="$2"; shift 2
+  if [ -e "$SW/run_$tag/started" ]; then echo "$tag already running"; return; fi
+  mkdir -p "$SW/run_$tag"; cp "$data" "$SW/$(basename "$data")" 2>/dev/null || true
+  date -u +%FT%TZ > "$SW/run_$tag/started"
+  setsid nohup "$PY" bench/scale.py --phase train --workdir "$SW" --tag "$tag" --device "$DEV" \
+    --train-data "$SW/$(basename "$data")" --heldout-data "$HO" --batch 16 --steps "$BSTEPS" --lr 2e-3 \
+    --train-minutes 600 --ema-decay "${EMA:-0.999}" "$@" > "$SW/run_$tag/stdout.txt" 2>&1 < /dev/null &
+  echo "launched $tag at a fixed budget: $* ($BSTEPS steps of batch 16 unless overridden)"
 }
 
 collect() {
@@ -112,6 +130,34 @@ case "$cmd" in
         --robot-relative-weight 0 --no-step-scaled --history-dropout 0 --no-change-features --no-augment
     fi
     sleep 20; collect ;;
+  budget)
+    # issue 30's CPU target on a GPU: which recipe learns most from the ~240k samples one CPU core trains in an
+    # hour? Same data, batch 16, fixed steps; evaluate back on the CPU with bench/scale.py --phase eval.
+    {
+      echo "## env $(date -u +%FT%TZ) git $(git rev-parse --short HEAD 2>/dev/null) budget $BSTEPS steps"
+      nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>&1
+      "$PY" -c "import sys, torch; print('python', sys.version.split()[0], 'torch', torch.__version__, torch.cuda.is_available())"
+      echo "## throughput (bench/train.py, synthetic rope batches, one process)"
+      for cfg in "tiny 16" "tiny 64" "small 64"; do
+        set -- $cfg
+        timeout -k 5 30 "$PY" bench/train.py --device "$DEV" --preset "$1" --batch "$2" --steps 8 --warmup 3 \
+          --forward-runs 0 2>&1 | grep '^{' | tail -n 1
+      done
+    } > "$SW/sweep.txt" 2>&1
+    D=data/scale/train160.npz
+    if [ "$QUICK" = "1" ]; then
+      launchb q0 "$D" --batch 4
+      launchb q1 "$D" --batch 4 --aug-rot-deg 20
+    else
+      launchb b0_base "$D"
+      launchb b1_lr4 "$D" --lr 4e-3
+      launchb b2_rot20 "$D" --aug-rot-deg 20 --aug-shift 0.03
+      launchb b3_b32 "$D" --batch 32 --steps $((BSTEPS / 2)) --lr 2.8e-3
+      launchb b4_hd0 "$D" --history-dropout 0
+      launchb b5_lr4_rot20 "$D" --lr 4e-3 --aug-rot-deg 20 --aug-shift 0.03
+      launchb b6_lr3_wd01 "$D" --lr 3e-3 --weight-decay 0.01
+    fi
+    sleep 20; collect ;;
   add640)
     D="$SW/train640.npz"
     [ -f "$D" ] || "$PY" -c "import sys; from defwam.data.storage import merge_packs; print(merge_packs(sys.argv[2:], sys.argv[1]))" \
@@ -128,5 +174,5 @@ case "$cmd" in
     done
     collect ;;
   collect) collect ;;
-  *) echo "usage: $0 start|add640|wait|collect"; exit 2 ;;
+  *) echo "usage: $0 start|budget|add640|wait|collect"; exit 2 ;;
 esac
