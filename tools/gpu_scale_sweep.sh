@@ -7,6 +7,7 @@
 #                                                    variants detached (setsid) under /tmp/sweep
 #   or:      BSTEPS=15000 bash tools/gpu_scale_sweep.sh budget   recipe variants at the CPU's fixed sample budget
 #                                                    (batch 16 x BSTEPS steps, no --auto-steps): issue 30's 60-min target
+#            bash tools/gpu_scale_sweep.sh budget64         the same budget at batch 64 / 32 (fits a lease; see below)
 #   call 2:  bash tools/gpu_scale_sweep.sh add640    (carry data/scale/rest480.npz: episodes 160-639 of the same seed,
 #                                                    which the tree + one pack of 640 would exceed the 64 MiB transfer;
 #                                                    merged there with call 1's train160 by storage.merge_packs)
@@ -158,6 +159,24 @@ case "$cmd" in
       launchb b6_lr3_wd01 "$D" --lr 3e-3 --weight-decay 0.01
     fi
     sleep 20; collect ;;
+  budget64)
+    # the same question at batch 64 (3750 steps = 240k samples): on the GPU a batch-16 process is launch-bound
+    # (7 of them share ~850 samples/s: 240k each takes ~38 min, more than a lease), while batch 64 runs ~1500
+    # samples/s alone; on one CPU core batch 64 is ~10 % faster per sample than 16 (bench/train.py).
+    D=data/scale/train160.npz
+    S64=$((BSTEPS / 4))
+    if [ "$QUICK" = "1" ]; then
+      launchb q64 "$D" --batch 4 --steps 10 --lr 3e-3
+    else
+      launchb c1_lr3 "$D" --batch 64 --steps $S64 --lr 3e-3
+      launchb c2_lr6 "$D" --batch 64 --steps $S64 --lr 6e-3
+      launchb c3_lr3_rot20 "$D" --batch 64 --steps $S64 --lr 3e-3 --aug-rot-deg 20 --aug-shift 0.03
+      launchb c4_lr6_rot20 "$D" --batch 64 --steps $S64 --lr 6e-3 --aug-rot-deg 20 --aug-shift 0.03
+      launchb c5_lr3_hd0 "$D" --batch 64 --steps $S64 --lr 3e-3 --history-dropout 0
+      launchb c6_lr4_b32 "$D" --batch 32 --steps $((BSTEPS / 2)) --lr 4e-3
+      launchb c7_lr9 "$D" --batch 64 --steps $S64 --lr 9e-3 --warmup 300
+    fi
+    sleep 20; collect ;;
   add640)
     D="$SW/train640.npz"
     [ -f "$D" ] || "$PY" -c "import sys; from defwam.data.storage import merge_packs; print(merge_packs(sys.argv[2:], sys.argv[1]))" \
@@ -174,5 +193,5 @@ case "$cmd" in
     done
     collect ;;
   collect) collect ;;
-  *) echo "usage: $0 start|budget|add640|wait|collect"; exit 2 ;;
+  *) echo "usage: $0 start|budget|budget64|add640|wait|collect"; exit 2 ;;
 esac
