@@ -63,6 +63,7 @@ launch() {
 # --steps / --lr in FLAGS to override (a later flag wins).
 launchb() {
   local tag="$1" data="$2"; shift 2
+  if [ -n "${ONLY:-}" ] && ! [[ " $ONLY " == *" $tag "* ]]; then return; fi  # ONLY="c2_lr6 c3_lr3_rot20": a subset
   if [ -e "$SW/run_$tag/started" ]; then echo "$tag already running"; return; fi
   mkdir -p "$SW/run_$tag"; cp "$data" "$SW/$(basename "$data")" 2>/dev/null || true
   date -u +%FT%TZ > "$SW/run_$tag/started"
