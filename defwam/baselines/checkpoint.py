@@ -9,6 +9,7 @@ A checkpoint is a directory (written under a temporary name and renamed):
     train_state.safetensors  (optional, for resuming) raw weights "model.<name>" and optimizer tensors
                              "opt.state.<param>.<name>"
     optimizer.json           (optional) optimizer param groups and scalars
+    rng.safetensors          (optional, for resuming) the global RNG state
 
 ``defwam.policy.factory`` dispatches on ``method``; the app's checkpoint list reads ``task``.
 """
@@ -16,12 +17,11 @@ A checkpoint is a directory (written under a temporary name and renamed):
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 
-import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+
+from defwam.model.checkpoint import optimizer_state_from_tensors, resolve_dir, save_checkpoint
 
 __all__ = ["FORMAT", "save_baseline_checkpoint", "load_baseline_checkpoint", "load_train_state"]
 
@@ -30,46 +30,19 @@ FORMAT_VERSION = 1
 
 
 def save_baseline_checkpoint(path_dir, model, extra: dict | None = None, raw_state: dict | None = None,
-                             optimizer=None) -> Path:
-    """Write a checkpoint directory atomically.
+                             optimizer=None, rng: dict | None = None) -> Path:
+    """Write a checkpoint directory atomically (through the one writer, ``defwam.model.checkpoint.save_checkpoint``).
 
     model: a :class:`~defwam.baselines.model.GoalDiffusionPolicy` (its state dict is ``model.safetensors``);
     extra: JSON-able metadata (``task``, ``train_config``, ``data_config``, ``step``, ...);
-    raw_state: training weights to resume from (when ``model`` holds EMA weights); optimizer: torch optimizer.
+    raw_state: training weights to resume from (when ``model`` holds EMA weights); optimizer: torch optimizer;
+    rng: global RNG state tensors (``rng.safetensors``, restored on resume).
     """
-    from defwam import code_version
-    from defwam.io import json_dumps, publish_dir
-    from defwam.model.checkpoint import optimizer_state_to_tensors
-
-    path = Path(path_dir)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
-    info = {"format": FORMAT, "format_version": FORMAT_VERSION, "method": model.cfg.method,
-            "model_config": model.cfg.to_dict(), "code_version": code_version()}
-    for k, v in (extra or {}).items():
-        if k in ("format", "format_version", "model_config", "method"):
-            raise ValueError(f"extra key {k!r} is reserved")
-        info[k] = v
-    if raw_state is not None or optimizer is not None:
-        tensors = {}
-        if raw_state is not None:
-            tensors.update({f"model.{k}": v.detach().cpu().contiguous() for k, v in raw_state.items()})
-        if optimizer is not None:
-            ot, meta = optimizer_state_to_tensors(optimizer.state_dict())
-            tensors.update({f"opt.{k}": v for k, v in ot.items()})
-            (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))
-        save_file(tensors, str(tmp / "train_state.safetensors"))
-    (tmp / "config.json").write_text(json_dumps(info))
-    return publish_dir(tmp, path)
+    return save_checkpoint(path_dir, model, extra=extra, optimizer=optimizer, rng=rng, raw_state=raw_state,
+                           format=FORMAT, header={"method": model.cfg.method})
 
 
 def _resolve(path) -> Path:
-    from defwam.model.checkpoint import resolve_dir
-
     return resolve_dir(path, "checkpoint")
 
 
@@ -95,8 +68,6 @@ def load_baseline_checkpoint(path, device="cpu"):
 
 def load_train_state(path) -> tuple[dict | None, dict | None]:
     """(raw model state dict or None, optimizer state dict or None) saved for resuming."""
-    from defwam.model.checkpoint import optimizer_state_from_tensors
-
     p = _resolve(path)
     f = p / "train_state.safetensors"
     if not f.is_file():

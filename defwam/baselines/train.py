@@ -1,16 +1,18 @@
-"""Training of the diffusion baselines (GC-DP3, SculptDiff) on the play dataset.
+"""The diffusion baselines' training recipe (GC-DP3, SculptDiff) on the play dataset, run by the one training loop
+(:func:`defwam.train.loop.fit`).
 
-``defwam train --method gc-dp3|sculptdiff ...`` lands in :func:`run_cli`; from Python:
-``train_baseline(BaselineTrainConfig(model=DiffusionConfig(...), ...), ds_train, ds_val, out_dir)`` with any
-map dataset of ``PlayDataset`` sample dicts (keys ``robot_hist``, ``scene_hist``, ``goal``, ``joints_hist``,
-``grasp_hist``, ``action_joints (H, dof)``, ``action_grasp (H,)``; the dataset's ``horizon`` = the model's H).
+``defwam train --method gc-dp3|sculptdiff ...`` lands in :func:`run_cli` (its flags: :mod:`defwam.baselines.cli`);
+from Python: ``train_baseline(BaselineTrainConfig(model=DiffusionConfig(...), ...), ds_train, ds_val, out_dir)``
+with any map dataset of ``PlayDataset`` sample dicts (keys ``robot_hist``, ``scene_hist``, ``goal``,
+``joints_hist``, ``grasp_hist``, ``action_joints (H, dof)``, ``action_grasp (H,)``; the dataset's ``horizon`` = the
+model's H).
 
 Recipe (DP3): AdamW (lr 1e-4 in DP3, weight decay 1e-6), linear warm-up + cosine decay, gradient clipping,
-an EMA of the weights (power schedule 0.75, max 0.9999) that is what checkpoints hold for inference;
-denoising loss with ``diffusers``' DDPM noise schedule. Batches, noise and timesteps are pure functions of
-(seed, step), so ``--resume`` continues the same stream (raw weights, EMA and optimizer are saved).
-The action normaliser (per-joint min / max over the training samples' joint targets and states) is
-computed once at the start (``normalizer_samples`` samples) and saved in the weights.
+an EMA of the weights (power schedule 0.75, max 0.9999, :class:`~defwam.train.ema.ModuleEMA`) that is what
+checkpoints hold for inference; denoising loss with ``diffusers``' DDPM noise schedule. Batches, noise and
+timesteps are pure functions of (seed, step), so ``--resume`` continues the same stream (raw weights, EMA,
+optimizer and RNG state are saved). The action normaliser (per-joint min / max over the training samples' joint
+targets and states) is computed once at the start (``normalizer_samples`` samples) and saved in the weights.
 
 SculptDiff: before the policy is trained, its PointBERT encoder is pretrained for ``pretrain_steps`` by
 masked point modelling (Point-MAE style, :class:`~defwam.baselines.nets.PointMAE`) on the training
@@ -22,7 +24,8 @@ Validation (every ``val_every`` steps, EMA weights, fixed noise): denoising loss
 batches, and closed-form action errors of DDIM samples for up to ``val_sample_count`` samples:
 ``val_joint_err`` (mean |q_pred - q_true| over joints and the first ``execute_steps`` steps, radians) and
 ``val_grasp_acc``, beside the same errors of holding the current joints and grasp state
-(``val_hold_joint_err``, ``val_hold_grasp_acc``: the figure to beat). ``checkpoint_best`` = lowest ``val_joint_err``.
+(``val_hold_joint_err``, ``val_hold_grasp_acc``: the figure to beat). ``checkpoint_best`` = lowest ``val_joint_err``
+(without validation data: the final weights).
 
 Outputs in ``out_dir``: ``log.csv``, ``curves.png``, ``summary.json``, ``checkpoint_last/``, ``checkpoint_best/``
 (see :mod:`defwam.baselines.checkpoint`).
@@ -30,23 +33,39 @@ Outputs in ``out_dir``: ``log.csv``, ``curves.png``, ``summary.json``, ``checkpo
 
 from __future__ import annotations
 
-import argparse
-from dataclasses import dataclass, field
+import csv
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch.utils.data import DataLoader
 
 from defwam.config import Config
-from defwam.policy.methods import get_method, method_names
+from defwam.data import PlayDataset
+from defwam.train.batches import EpochItems, StepBatchSampler, to_device
+from defwam.train.cli import add_method_arguments, dispatch_method, stamp_checkpoints
+from defwam.train.ema import ModuleEMA
+from defwam.train.loop import Recipe, RunState, fit, rng_state, train_step
+from defwam.policy.methods import method_names
 
-__all__ = ["BaselineTrainConfig", "train_baseline", "pretrain_point_mae", "action_ranges", "run_cli", "LOG_FIELDS",
-           "METHOD_CHOICES", "add_method_arguments", "dispatch_method", "stamp_checkpoints"]
+from .checkpoint import load_baseline_checkpoint, load_train_state, save_baseline_checkpoint
+from .cli import add_train_arguments as add_baseline_arguments
+from .model import DiffusionConfig, GoalDiffusionPolicy
+from .nets import PointMAE
+
+__all__ = ["BaselineTrainConfig", "DiffusionRecipe", "train_baseline", "pretrain_point_mae", "action_ranges",
+           "evaluate", "run_cli", "LOG_FIELDS", "METHOD_CHOICES", "add_method_arguments", "add_baseline_arguments",
+           "dispatch_method", "stamp_checkpoints"]
 
 LOG_FIELDS = ["step", "lr", "loss", "loss_joints", "loss_grasp", "grad_norm", "ema_decay", "val_loss", "val_joint_err",
               "val_grasp_acc", "val_hold_joint_err", "val_hold_grasp_acc", "elapsed_s", "samples_per_s"]
 
-
-def _model_cfg_cls():
-    from .model import DiffusionConfig
-
-    return DiffusionConfig
+METHOD_CHOICES = method_names()
+"""The ``--method`` choices: every method in the registry (``defwam.policy.methods``)."""
 
 
 @dataclass
@@ -104,7 +123,6 @@ class BaselineTrainConfig(Config):
     progress: bool = True
 
     def __post_init__(self):
-        DiffusionConfig = _model_cfg_cls()
         if self.model is None:
             self.model = DiffusionConfig()
         if isinstance(self.model, dict):
@@ -142,61 +160,6 @@ class BaselineTrainConfig(Config):
 
 
 # ---------------------------------------------------------------------- helpers
-def lr_at(step: int, cfg: BaselineTrainConfig) -> float:
-    """Linear warm-up over ``warmup_steps`` then cosine decay to ``min_lr_ratio * lr`` at ``steps``."""
-    import math
-
-    warm = min(cfg.warmup_steps, cfg.steps)
-    if warm and step < warm:
-        return cfg.lr * (step + 1) / warm
-    prog = min(1.0, (step - warm) / max(1, cfg.steps - warm))
-    lo = cfg.lr * cfg.min_lr_ratio
-    return lo + 0.5 * (cfg.lr - lo) * (1 + math.cos(math.pi * prog))
-
-
-def batch_indices(n: int, batch_size: int, seed: int, step: int) -> list[tuple[int, int]]:
-    """(sample index, epoch) of batch ``step``: consecutive slices of per-epoch seeded permutations."""
-    import torch
-
-    out, cache = [], {}
-    for pos in range(step * batch_size, (step + 1) * batch_size):
-        epoch, i = divmod(pos, n)
-        if epoch not in cache:
-            cache[epoch] = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
-        out.append((int(cache[epoch][i]), epoch))
-    return out
-
-
-class _Steps:
-    """Batch sampler over steps [start, end) yielding (index, epoch) lists (see :func:`batch_indices`)."""
-
-    def __init__(self, n, batch_size, seed, start, end):
-        self.n, self.b, self.seed, self.start, self.end = n, batch_size, seed, start, end
-
-    def __iter__(self):
-        for s in range(self.start, self.end):
-            yield batch_indices(self.n, self.b, self.seed, s)
-
-    def __len__(self):
-        return max(0, self.end - self.start)
-
-
-class _EpochView:
-    """Map-style view indexed by (index, epoch): sets the dataset's subsampling epoch (if it has one)."""
-
-    def __init__(self, dataset):
-        self.dataset = dataset
-
-    def __len__(self):
-        return len(self.dataset)
-
-    def __getitem__(self, key):
-        i, epoch = key
-        if callable(getattr(self.dataset, "set_epoch", None)):
-            self.dataset.set_epoch(int(epoch))
-        return self.dataset[int(i)]
-
-
 REQUIRED_KEYS = ("robot_hist", "scene_hist", "goal", "joints_hist", "grasp_hist", "action_joints", "action_grasp")
 
 
@@ -215,9 +178,6 @@ def action_ranges(dataset, max_samples: int = 2048):
     """Per-joint ``(lo, hi, delta_lo, delta_hi)`` (dof,) each: min / max over ``action_joints`` and
     ``joints_hist``, and over the offsets ``action_joints - joints_hist[-1]``, of up to ``max_samples`` evenly
     spaced samples."""
-    import numpy as np
-    import torch
-
     n = len(dataset)
     idx = np.unique(np.linspace(0, n - 1, min(n, max_samples)).round().astype(int))
     r = [None] * 4
@@ -234,68 +194,8 @@ def action_ranges(dataset, max_samples: int = 2048):
     return tuple(r)
 
 
-def _to(batch, device):
-    import torch
-
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
-
-
-def _plot(csv_path, png_path, columns=("loss", "val_loss")) -> None:
-    import csv
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with open(csv_path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    for c in columns:
-        pts = [(int(r["step"]), float(r[c])) for r in rows if r.get(c) not in (None, "")]
-        if pts:
-            ax[0].plot(*zip(*pts), label=c, marker="o" if c.startswith("val") else None, ms=3)
-    pts = [(int(r["step"]), float(r["val_joint_err"])) for r in rows if r.get("val_joint_err") not in (None, "")]
-    if pts:
-        ax[1].plot(*zip(*pts), marker="o", ms=3, label="val joint error (rad)")
-    for a in ax:
-        a.set_xlabel("step")
-        if a.get_legend_handles_labels()[0]:
-            a.legend()
-    ax[0].set_yscale("log")
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=90)
-    plt.close(fig)
-
-
-class EMA:
-    """Exponential moving average of a module's parameters and buffers (DP3's power schedule)."""
-
-    def __init__(self, model, power: float = 0.75, max_decay: float = 0.9999):
-        import copy
-
-        self.model = copy.deepcopy(model).eval()
-        for p in self.model.parameters():
-            p.requires_grad_(False)
-        self.power, self.max_decay, self.decay = power, max_decay, 0.0
-
-    def update(self, model, step: int) -> None:
-        import torch
-
-        self.decay = d = min(self.max_decay, max(0.0, 1 - (1 + step) ** -self.power))
-        with torch.no_grad():
-            for pe, p in zip(self.model.parameters(), model.parameters()):
-                pe.mul_(d).add_(p.detach(), alpha=1 - d)
-            for be, b in zip(self.model.buffers(), model.buffers()):
-                be.copy_(b)
-
-
 def evaluate(model, dataset, cfg: BaselineTrainConfig, device) -> dict:
     """Validation figures (module docstring) with fixed noise (generator seeded by ``cfg.seed``)."""
-    import numpy as np
-    import torch
-    from torch.utils.data import DataLoader
-
     was = model.training
     model.eval()
     g = torch.Generator().manual_seed(cfg.seed + 12345)
@@ -305,12 +205,12 @@ def evaluate(model, dataset, cfg: BaselineTrainConfig, device) -> dict:
         for i, b in enumerate(loader):
             if i >= cfg.val_batches:
                 break
-            loss, _ = model.loss(_to(b, device), generator=g)
+            loss, _ = model.loss(to_device(b, device), generator=g)
             losses.append(float(loss))
         n = len(dataset)
         idx = np.unique(np.linspace(0, n - 1, min(n, cfg.val_sample_count)).round().astype(int)).tolist()
         items = [dataset[i] for i in idx]
-        b = _to({k: torch.stack([torch.as_tensor(it[k]) for it in items]) for k in REQUIRED_KEYS}, device)
+        b = to_device({k: torch.stack([torch.as_tensor(it[k]) for it in items]) for k in REQUIRED_KEYS}, device)
         q, grasp = model.predict_actions(b, generator=torch.Generator().manual_seed(cfg.seed))
         k = cfg.execute_steps
         true_q, true_g = b["action_joints"][:, :k].float(), b["action_grasp"][:, :k] > 0.5
@@ -331,17 +231,6 @@ def pretrain_point_mae(encoder, dataset, cfg: BaselineTrainConfig, out_dir, devi
     Writes ``out_dir/pretrain_log.csv`` and ``out_dir/encoder.safetensors`` + ``pretrain.json``; when those
     exist already (a resumed run), loads the weights instead. Returns the pretraining summary dict.
     """
-    import csv
-    import json
-    import time
-    from pathlib import Path
-
-    import torch
-    from safetensors.torch import load_file, save_file
-    from torch.utils.data import DataLoader
-
-    from .nets import PointMAE
-
     out = Path(out_dir)
     done = out / "pretrain.json"
     if done.is_file() and (out / "encoder.safetensors").is_file():
@@ -352,8 +241,10 @@ def pretrain_point_mae(encoder, dataset, cfg: BaselineTrainConfig, out_dir, devi
     mae = PointMAE(encoder, mask_ratio=cfg.mask_ratio).to(device).train()
     opt = torch.optim.AdamW(mae.parameters(), lr=cfg.pretrain_lr, weight_decay=0.05)
     half = max(1, cfg.pretrain_batch_size // 2)  # each sample gives its scene (frame t) and its goal cloud
-    loader = DataLoader(_EpochView(dataset), batch_sampler=_Steps(len(dataset), half, cfg.seed + 7, 0, cfg.pretrain_steps),
-                        num_workers=cfg.num_workers)
+    sampler = StepBatchSampler(len(dataset), half, cfg.seed + 7, 0, cfg.pretrain_steps)
+    sampler.with_epoch = True
+    loader = DataLoader(EpochItems(dataset), batch_sampler=sampler, num_workers=cfg.num_workers)
+    step_fn = train_step(mae, opt, device, grad_clip=1.0, loss_fn=lambda clouds, g: (mae.loss(clouds, generator=g), {}))
     t0 = time.perf_counter()
     rows, first = [], None
     bar = None
@@ -370,12 +261,8 @@ def pretrain_point_mae(encoder, dataset, cfg: BaselineTrainConfig, out_dir, devi
         n = min(scene.shape[1], goal.shape[1])
         clouds = torch.cat([scene[:, :n], goal[:, :n]], 0).to(device)
         clouds = (clouds - torch.tensor((0.5, 0.0, 0.2), device=device)) / 0.3
-        loss = mae.loss(clouds, generator=torch.Generator().manual_seed(cfg.seed * 7919 + step))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(mae.parameters(), 1.0)
-        opt.step()
-        v = float(loss.detach())
+        loss, _, _ = step_fn(clouds, torch.Generator().manual_seed(cfg.seed * 7919 + step))
+        v = float(loss)
         first = v if first is None else first
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.pretrain_steps:
             rows.append({"step": step + 1, "lr": lr, "loss": v, "elapsed_s": round(time.perf_counter() - t0, 3)})
@@ -397,249 +284,121 @@ def pretrain_point_mae(encoder, dataset, cfg: BaselineTrainConfig, out_dir, devi
     return summary
 
 
-# ---------------------------------------------------------------------- train
+# ---------------------------------------------------------------------- the recipe
+class DiffusionRecipe(Recipe):
+    """A diffusion baseline through the loop: builds (or resumes, from ``out/checkpoint_last``) the policy network,
+    fits the action normaliser and (SculptDiff) pretrains the encoder, AdamW with an encoder group at
+    ``encoder_lr_scale``, the EMA. ``task``: recorded in every checkpoint (on resume default: the checkpoint's)."""
+
+    log_fields = LOG_FIELDS
+    best_key = "joint_err"
+    progress_val = ("val_err", "joint_err", ".3f")
+    curve_panels = (("loss", (("loss", "loss"), ("val_loss", "val_loss"))),
+                    ("val joint error (rad)", (("val_joint_err", "val joint error (rad)"),)))
+
+    def __init__(self, config: BaselineTrainConfig, dataset_train, out: Path, resume: bool = False,
+                 data_config: dict | None = None, task: str | None = None, validated: bool = True):
+        if not isinstance(config, BaselineTrainConfig):
+            raise ValueError(f"config must be a BaselineTrainConfig, got {type(config).__name__}")
+        if len(dataset_train) == 0:
+            raise ValueError("the training dataset is empty")
+        mcfg = config.model
+        check_sample(dataset_train[0], mcfg)
+        self.config, self.out, self.validated = config, out, validated
+        self.progress_desc = f"train {mcfg.method}"
+        device = self.device = torch.device(config.device)
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError("device 'cuda' requested but CUDA is not available")
+        last_dir = out / "checkpoint_last"
+
+        torch.manual_seed(config.seed)
+        model = GoalDiffusionPolicy(mcfg)
+        pre_summary = opt_state = ema_state = None
+        if resume:
+            if not (last_dir / "config.json").is_file():
+                raise FileNotFoundError(f"--resume: no checkpoint at {last_dir}")
+            ema_model, info = load_baseline_checkpoint(last_dir)
+            if ema_model.cfg.to_dict() != mcfg.to_dict():  # compared after defaults are filled in
+                raise ValueError(f"resume: {last_dir} has a different model config than the one passed")
+            raw, opt_state = load_train_state(last_dir)
+            ema_state = ema_model.state_dict()
+            if raw is not None:  # older runs lack the (unused) relative-frame range: take it from the EMA model
+                raw = {**{k: v for k, v in ema_state.items() if k in ("delta_lo", "delta_hi")}, **raw}
+            model.load_state_dict(raw if raw is not None else ema_state)
+            self.start_step = int(info["step"])
+            self.best_val = float(info.get("best_val") or float("inf"))
+            pre_summary = info.get("pretrain")
+            data_config = data_config if data_config is not None else info.get("data_config")
+            task = task or info.get("task")
+        else:
+            model.set_normalizer(*action_ranges(dataset_train, config.normalizer_samples))
+            if mcfg.method == "sculptdiff" and config.pretrain_steps > 0:
+                pre_summary = pretrain_point_mae(model.point_encoder, dataset_train, config, out / "pretrain", device)
+        model.to(device).train()
+        self.model, self.pretrain = model, pre_summary
+
+        enc_params = list(model.point_encoder.parameters()) if mcfg.method == "sculptdiff" else []
+        enc_ids = {id(p) for p in enc_params}
+        if config.freeze_encoder and enc_params:
+            for p in enc_params:
+                p.requires_grad_(False)
+        rest = [p for p in model.parameters() if id(p) not in enc_ids]
+        groups = [{"params": rest, "lr_scale": 1.0}]
+        if enc_params and not config.freeze_encoder:
+            scale = config.encoder_lr_scale if pre_summary else 1.0  # from scratch: full learning rate
+            groups.append({"params": enc_params, "lr_scale": scale})
+        self.optimizer = torch.optim.AdamW(groups, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
+        if opt_state is not None:
+            self.optimizer.load_state_dict(opt_state)
+        self.ema = ModuleEMA(model, config.ema_power, config.ema_max) if config.ema else None
+        if self.ema is not None and ema_state is not None:
+            self.ema.model.load_state_dict(ema_state)
+        self.extra = {"task": task, "train_config": config.to_dict(), "data_config": data_config, "pretrain": pre_summary}
+
+    def result(self):
+        """The inference model: the EMA copy when kept, else the trained one."""
+        return self.ema.model if self.ema is not None else self.model
+
+    def loss(self, batch, step):
+        g = torch.Generator().manual_seed(self.config.seed * 1_000_003 + 7 * step + 1)  # noise and timesteps
+        return self.model.loss(batch, generator=g)
+
+    def validate(self, dataset) -> dict:
+        return evaluate(self.result(), dataset, self.config, self.device)
+
+    def save(self, target, extra, last):
+        save_baseline_checkpoint(target, self.result(), extra=extra, raw_state=self.model.state_dict() if last else None,
+                                 optimizer=self.optimizer if last else None, rng=rng_state(self.device) if last else None)
+
+    def finish(self, state: RunState, dataset_train) -> None:
+        if not self.validated and not state.best_dir.exists() and state.step == self.config.steps:
+            state.checkpoint(state.best_dir, None)
+
+    def summary(self, state: RunState) -> dict:
+        return {"method": self.config.model.method, "step": state.step, "final_train_loss": state.last_loss,
+                "val": state.last_val, "best_val_joint_err": state.best_val if state.best_val < float("inf") else None,
+                "pretrain": self.pretrain, "out_dir": str(state.out)}
+
+
 def train_baseline(config: BaselineTrainConfig, dataset_train, dataset_val=None, out_dir="runs/gc-dp3",
                    resume: bool = False, data_config: dict | None = None, stop_after: int | None = None,
-                   task: str | None = None):
-    """Train a diffusion baseline (module docstring). Returns ``(model with EMA weights, summary)``;
-    summary: ``step``, ``final_train_loss``, ``val``, ``best_val`` (lowest val joint error), ``pretrain``, ``out_dir``."""
-    import csv
-    import json
-    import time
-    from pathlib import Path
-
-    import torch
-    from torch.utils.data import DataLoader
-
-    from .checkpoint import load_baseline_checkpoint, load_train_state, save_baseline_checkpoint
-    from .model import GoalDiffusionPolicy
-
-    if not isinstance(config, BaselineTrainConfig):
-        raise ValueError(f"config must be a BaselineTrainConfig, got {type(config).__name__}")
-    if len(dataset_train) == 0:
-        raise ValueError("the training dataset is empty")
-    mcfg = config.model
-    check_sample(dataset_train[0], mcfg)
+                   task: str | None = None, stop_check=None):
+    """Train a diffusion baseline (module docstring) through the one loop. Returns ``(model with EMA weights,
+    summary)``; summary: ``method``, ``step``, ``final_train_loss``, ``val``, ``best_val_joint_err`` (lowest val
+    joint error), ``pretrain``, ``out_dir``. ``stop_after`` / ``stop_check``: as for ``defwam.train.train`` (a
+    time-limited slice that ``resume=True`` continues exactly)."""
     if dataset_val is not None and len(dataset_val) == 0:
         dataset_val = None
     out = Path(out_dir)
+    recipe = DiffusionRecipe(config, dataset_train, out, resume=resume, data_config=data_config, task=task,
+                             validated=dataset_val is not None)
     out.mkdir(parents=True, exist_ok=True)
-    device = torch.device(config.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' requested but CUDA is not available")
-    last_dir, best_dir = out / "checkpoint_last", out / "checkpoint_best"
-
-    torch.manual_seed(config.seed)
-    model = GoalDiffusionPolicy(mcfg)
-    start_step, best_val, pre_summary = 0, float("inf"), None
-    opt_state = ema_state = None
-    if resume:
-        if not (last_dir / "config.json").is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint at {last_dir}")
-        ema_model, info = load_baseline_checkpoint(last_dir)
-        if ema_model.cfg.to_dict() != mcfg.to_dict():  # compared after defaults are filled in
-            raise ValueError(f"resume: {last_dir} has a different model config than the one passed")
-        raw, opt_state = load_train_state(last_dir)
-        ema_state = ema_model.state_dict()
-        if raw is not None:  # older runs lack the (unused) relative-frame range: take it from the EMA model
-            raw = {**{k: v for k, v in ema_state.items() if k in ("delta_lo", "delta_hi")}, **raw}
-        model.load_state_dict(raw if raw is not None else ema_state)
-        start_step = int(info["step"])
-        best_val = float(info.get("best_val") or float("inf"))
-        pre_summary = info.get("pretrain")
-        data_config = data_config if data_config is not None else info.get("data_config")
-        task = task or info.get("task")
-    else:
-        model.set_normalizer(*action_ranges(dataset_train, config.normalizer_samples))
-        if mcfg.method == "sculptdiff" and config.pretrain_steps > 0:
-            pre_summary = pretrain_point_mae(model.point_encoder, dataset_train, config, out / "pretrain", device)
-    model.to(device).train()
-
-    enc_params = list(model.point_encoder.parameters()) if mcfg.method == "sculptdiff" else []
-    enc_ids = {id(p) for p in enc_params}
-    if config.freeze_encoder and enc_params:
-        for p in enc_params:
-            p.requires_grad_(False)
-    rest = [p for p in model.parameters() if id(p) not in enc_ids]
-    groups = [{"params": rest, "lr_scale": 1.0}]
-    if enc_params and not config.freeze_encoder:
-        scale = config.encoder_lr_scale if pre_summary else 1.0  # from scratch: full learning rate
-        groups.append({"params": enc_params, "lr_scale": scale})
-    opt = torch.optim.AdamW(groups, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
-    if opt_state is not None:
-        opt.load_state_dict(opt_state)
-    ema = EMA(model, config.ema_power, config.ema_max) if config.ema else None
-    if ema is not None and ema_state is not None:
-        ema.model.load_state_dict(ema_state)
-
-    csv_path = out / "log.csv"
-    rows = []
-    if resume and csv_path.is_file():
-        with open(csv_path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start_step]
-    with open(csv_path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-        w.writeheader()
-        w.writerows({k: r.get(k, "") for k in LOG_FIELDS} for r in rows)
-
-    end_step = config.steps if stop_after is None else min(config.steps, start_step + max(0, int(stop_after)))
-    loader = DataLoader(_EpochView(dataset_train), batch_sampler=_Steps(len(dataset_train), config.batch_size, config.seed,
-                                                                       start_step, end_step),
-                        num_workers=config.num_workers, pin_memory=device.type == "cuda")
-    extra_base = {"task": task, "train_config": config.to_dict(), "data_config": data_config, "pretrain": pre_summary}
-
-    def infer_model():
-        return ema.model if ema is not None else model
-
-    def checkpoint(step, target, val):
-        save_baseline_checkpoint(target, infer_model(), extra={**extra_base, "step": step, "best_val": best_val,
-                                                               "val": val, "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-                                 raw_state=model.state_dict() if target == last_dir else None,
-                                 optimizer=opt if target == last_dir else None)
-
-    bar = None
-    if config.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.steps, initial=start_step, desc=f"train {mcfg.method}", dynamic_ncols=True, mininterval=1.0)
-    t0 = time.perf_counter()
-    step, last_loss, last_val = start_step, float("nan"), None
-    clip = config.grad_clip if config.grad_clip > 0 else float("inf")
-    for s, batch in zip(range(start_step, end_step), loader):
-        lr = lr_at(s, config)
-        for gr in opt.param_groups:
-            gr["lr"] = lr * gr.get("lr_scale", 1.0)
-        batch = _to(batch, device)
-        loss, parts = model.loss(batch, generator=torch.Generator().manual_seed(config.seed * 1_000_003 + 7 * s + 1))
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"non-finite loss {float(loss)} at step {s}")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gn = torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], clip)
-        opt.step()
-        step = s + 1
-        if ema is not None:
-            ema.update(model, s)
-        last_loss = float(loss.detach())
-        row = None
-        if step % config.log_every == 0 or step == config.steps:
-            el = time.perf_counter() - t0
-            row = {"step": step, "lr": lr, "loss": last_loss, **parts, "grad_norm": float(gn),
-                   "ema_decay": ema.decay if ema is not None else "", "elapsed_s": round(el, 3),
-                   "samples_per_s": round((step - start_step) * config.batch_size / max(el, 1e-9), 3)}
-        do_val = dataset_val is not None and ((config.val_every and step % config.val_every == 0) or step == config.steps)
-        if do_val:
-            last_val = evaluate(infer_model(), dataset_val, config, device)
-            row = row or {"step": step, "lr": lr, "loss": last_loss, **parts, "grad_norm": float(gn)}
-            row.update({f"val_{k}": v for k, v in last_val.items()})
-            if last_val["joint_err"] < best_val:
-                best_val = last_val["joint_err"]
-                checkpoint(step, best_dir, last_val)
-        if row is not None:
-            with open(csv_path, "a", newline="") as f:
-                csv.DictWriter(f, fieldnames=LOG_FIELDS).writerow({k: row.get(k, "") for k in LOG_FIELDS})
-        if (config.ckpt_every and step % config.ckpt_every == 0) or step == end_step:
-            checkpoint(step, last_dir, last_val)
-        if bar is not None:
-            bar.update(1)
-            post = {"loss": f"{last_loss:.4f}"}
-            if last_val:
-                post["val_err"] = f"{last_val['joint_err']:.3f}"
-            bar.set_postfix(post, refresh=False)
-    if bar is not None:
-        bar.close()
-    if dataset_val is None and not best_dir.exists() and step == config.steps:
-        checkpoint(step, best_dir, None)
-    try:
-        _plot(csv_path, out / "curves.png")
-    except Exception as e:  # pragma: no cover - plotting is a convenience
-        print(f"curves.png not written: {e}")
-    summary = {"method": mcfg.method, "step": step, "final_train_loss": last_loss, "val": last_val,
-               "best_val_joint_err": best_val if best_val < float("inf") else None, "pretrain": pre_summary,
-               "out_dir": str(out)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return infer_model(), summary
+    return fit(recipe, dataset_train, dataset_val, out, resume=resume, stop_after=stop_after, stop_check=stop_check)
 
 
 # ---------------------------------------------------------------------- CLI (through `defwam train --method`)
-def add_baseline_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of the diffusion baselines, added to ``defwam train`` (only argparse is imported here)."""
-    g = parser.add_argument_group("diffusion baselines (--method gc-dp3 | sculptdiff)")
-    g.add_argument("--action-horizon", type=int, default=16, help="predicted action steps H (DP3: 16)")
-    g.add_argument("--inference-steps", type=int, default=10, help="DDIM steps at inference (DP3: 10)")
-    g.add_argument("--train-timesteps", type=int, default=100, help="diffusion steps of the noise schedule (DP3: 100)")
-    g.add_argument("--baseline-lr", type=float, default=None, help="learning rate of the baselines (default: --lr)")
-    g.add_argument("--pretrain-steps", type=int, default=2000, help="SculptDiff masked-point pretraining steps (0: none)")
-    g.add_argument("--freeze-encoder", action="store_true", help="SculptDiff: keep the pretrained encoder fixed")
-    g.add_argument("--no-ema", action="store_true", help="no EMA of the weights")
-    g.add_argument("--action-frame", default="absolute", choices=["absolute", "relative"],
-                   help="absolute joint targets (DP3) or targets relative to the current joints")
-
-
-METHOD_CHOICES = method_names()
-"""The ``--method`` choices: every method in the registry (``defwam.policy.methods``)."""
-
-
-def add_method_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--method`` and the baselines' options for ``defwam train``."""
-    parser.add_argument("--method", default="defwam", choices=METHOD_CHOICES,
-                        help="defwam | defwam-grip (= --robot-only-loss) | defwam-partial (= --visible-only) | "
-                             "gc-dp3 | sculptdiff (diffusion baselines, defwam.baselines); recorded in the checkpoint")
-    add_baseline_arguments(parser)
-
-
-def dispatch_method(args):
-    """For ``defwam train``'s ``run``: hands ``args`` to the method's trainer (``Method.trainer``: the diffusion
-    baselines' :func:`run_cli`) and returns its exit code, or (DefWAM methods) sets the method's
-    ``train_flags`` on ``args`` (checking that a partial-view method has play data with visibility) and returns
-    None so DefWAM training goes on."""
-    name = getattr(args, "method", "defwam") or "defwam"
-    if name not in METHOD_CHOICES:
-        raise ValueError(f"--method must be one of {METHOD_CHOICES}, got {name!r}")
-    method = get_method(name)
-    rc = method.train(args)
-    if rc is None and method.partial:
-        _require_partial_data(getattr(args, "data", None))
-    return rc
-
-
-def _require_partial_data(root) -> None:
-    """DefWAM-partial needs play data recorded with camera visibility (``defwam datagen --partial``); on a
-    dataset without it ``--visible-only`` would silently train on full views."""
-    import json
-    from pathlib import Path
-
-    meta = Path(root or "") / "meta.json"
-    if not meta.is_file():
-        return  # a missing dataset is reported by the trainer
-    env = (json.loads(meta.read_text()).get("env_config") or {})
-    if not env.get("partial", False):
-        raise ValueError(f"--method defwam-partial: {root} has no partial-view visibility (generate it with "
-                         "`defwam datagen --partial`)")
-
-
-def stamp_checkpoints(out_dir, args) -> None:
-    """Record ``args.method`` in the DefWAM run's checkpoint_last / checkpoint_best config.json."""
-    from pathlib import Path
-
-    from defwam.policy.factory import stamp_method
-
-    method = getattr(args, "method", "defwam") or "defwam"
-    for d in ("checkpoint_last", "checkpoint_best"):
-        stamp_method(Path(out_dir) / d, method)
-
-
 def run_cli(args) -> int:
     """``defwam train --method gc-dp3|sculptdiff``: PlayDataset(horizon=--action-horizon) -> train_baseline."""
-    import json
-    from pathlib import Path
-
-    import torch
-
-    from defwam.data import PlayDataset
-
-    from .model import DiffusionConfig
-
     if getattr(args, "threads", None):
         torch.set_num_threads(args.threads)
     root = Path(args.data)

@@ -58,15 +58,24 @@ def optimizer_state_from_tensors(tensors: dict[str, torch.Tensor], meta: dict) -
 
 
 def save_checkpoint(path_dir, model, extra: dict | None = None, optimizer=None,
-                    rng: dict[str, torch.Tensor] | None = None) -> Path:
-    """Write a checkpoint directory (atomically replacing an existing one).
+                    rng: dict[str, torch.Tensor] | None = None, *, raw_state: dict | None = None,
+                    format: str = FORMAT, header: dict | None = None) -> Path:
+    """Write a checkpoint directory (atomically replacing an existing one): the one checkpoint writer, for
+    DefWAM (``format="defwam-checkpoint"``) and the diffusion baselines (``defwam.baselines.checkpoint``).
 
     Args:
         path_dir: target directory.
-        model: a ``DefWAM``.
+        model: a module with ``cfg`` (a config: ``model_config``) and ``state_dict()`` (``model.safetensors``:
+            the weights used for inference).
         extra: JSON-able metadata merged into config.json (train config, data config, step, ...).
-        optimizer: optional torch optimizer whose state is saved as safetensors + JSON.
-        rng: optional named uint8 RNG-state tensors.
+        optimizer: optional torch optimizer whose state is saved as safetensors + ``optimizer.json``.
+        rng: optional named uint8 RNG-state tensors (``rng.safetensors``).
+        raw_state: training weights to resume from when ``model`` holds others (an average): saved with the
+            optimizer tensors in ``train_state.safetensors`` (keys ``model.<name>`` and ``opt.<key>``; the
+            baselines' layout); without it the optimizer tensors go to ``optimizer.safetensors``.
+        format: config.json's ``format`` (what the loaders check).
+        header: fields written right after ``format_version`` (the baselines' ``method``); reserved like
+            ``format``, ``format_version`` and ``model_config``.
     Returns:
         the directory path.
     """
@@ -80,13 +89,22 @@ def save_checkpoint(path_dir, model, extra: dict | None = None, optimizer=None,
     tmp.mkdir()
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(tmp / "model.safetensors"))
-    info = {"format": FORMAT, "format_version": FORMAT_VERSION, "model_config": model.cfg.to_dict(),
+    header = dict(header or {})
+    info = {"format": format, "format_version": FORMAT_VERSION, **header, "model_config": model.cfg.to_dict(),
             "code_version": code_version()}
+    reserved = ("format", "format_version", "model_config", *header)
     for k, v in (extra or {}).items():
-        if k in ("format", "format_version", "model_config"):
+        if k in reserved:
             raise ValueError(f"extra key {k!r} is reserved")
         info[k] = v
-    if optimizer is not None:
+    if raw_state is not None:
+        tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in raw_state.items()}
+        if optimizer is not None:
+            ot, meta = optimizer_state_to_tensors(optimizer.state_dict())
+            tensors.update({f"opt.{k}": v for k, v in ot.items()})
+            (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))
+        save_file(tensors, str(tmp / "train_state.safetensors"))
+    elif optimizer is not None:
         tensors, meta = optimizer_state_to_tensors(optimizer.state_dict())
         save_file(tensors, str(tmp / "optimizer.safetensors"))
         (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))

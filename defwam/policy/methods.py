@@ -5,7 +5,7 @@ the paper), how its checkpoint loads and which policy it makes (``loader``, ``po
 ``"module:attribute"`` references resolved on use, so this module imports nothing heavy), whether it predicts
 the scene (``predicts_scene``: steering and previews of imagined futures work only then; :meth:`Method.require_scene`
 is the one refusal), its rollout defaults (``execute_steps``, ``partial``) and how ``defwam train --method`` trains
-it (``trainer``, ``train_flags``).
+it (``trainer``, ``train_flags``, ``train_arguments``: its own flags).
 
 ====================  ================  ==============================  ===================================
 name                  label             registered by                   policy
@@ -58,6 +58,8 @@ class Method:
         / evaluation of its checkpoints uses partial views unless told otherwise.
     trainer: ``"module:function"`` that ``defwam train --method NAME`` hands its args to (returns the exit
         code); None: ``defwam train``'s own DefWAM loop.
+    train_arguments: ``"module:function"`` adding the method's own ``defwam train`` flags to a parser (an
+        argparse-only module, so building the parser stays fast); methods sharing one are added once.
     train_flags: boolean ``defwam train`` options the method turns on (defwam-grip: ``robot_only_loss``).
     description: one line for tables and help.
     """
@@ -73,13 +75,15 @@ class Method:
     trainer: str | None = None
     train_flags: tuple[str, ...] = ()
     description: str = ""
+    train_arguments: str | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or self.name != self.name.strip().lower():
             raise ValueError(f"Method.name must be a non-empty lower-case string, got {self.name!r}")
         if not isinstance(self.label, str) or not self.label.strip():
             raise ValueError(f"Method.label must be a non-empty string, got {self.label!r}")
-        for key in ("config", "policy", "loader") + (("trainer",) if self.trainer is not None else ()):
+        optional = tuple(k for k in ("trainer", "train_arguments") if getattr(self, k) is not None)
+        for key in ("config", "policy", "loader") + optional:
             ref = getattr(self, key)
             if not isinstance(ref, str) or ref.count(":") != 1 or not all(ref.split(":")):
                 raise ValueError(f"Method.{key} must be a 'module:attribute' reference, got {ref!r}")
@@ -108,6 +112,11 @@ class Method:
         for flag in self.train_flags:
             setattr(args, flag, True)
         return None
+
+    def add_train_arguments(self, parser) -> None:
+        """Add the method's own ``defwam train`` flags (``train_arguments``; none: nothing)."""
+        if self.train_arguments is not None:
+            _resolve(self.train_arguments)(parser)
 
     # ------------------------------------------------------------------ questions
     def default_execute_steps(self, checkpoint_steps: int | None = None) -> int:
