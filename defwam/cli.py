@@ -17,7 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "robot": ("defwam.robot.cli", "inspect the robot model: points, FK, IK round trip"),
     "sim": ("defwam.sim.cli", "step a simulator with a scripted motion; record a .viser file"),
     "datagen": ("defwam.data.cli", "generate play data with hindsight relabelling; dataset stats"),
-    "train": ("defwam.train.cli", "train a method (DefWAM, its ablations, GC-DP3, SculptDiff) on a play dataset"),
+    "train": ("defwam.train", "train DefWAM on a play dataset"),
     "campaign": ("defwam.campaign", "a named training job whose compute adds up across sessions, machines and GPUs"),
     "rollout": ("defwam.rollout.cli", "closed-loop DefWAM rollout (optionally with steering)"),
     "eval": ("defwam.eval.cli", "seeded closed-loop evaluation with metrics, CSV and plots"),
