@@ -2,6 +2,7 @@
 sessions, machines and devices.
 
     defwam campaign start rope-scale --task rope --train-episodes 160 --target-samples 1000000
+    defwam campaign start rope-dp3 --task rope --method gc-dp3 --target-samples 1000000   # any registered method
     defwam campaign status rope-scale          # samples seen, rate, compute per device, ETA, loss trend, evaluations
     defwam campaign stop rope-scale            # checkpoint now and exit (SIGTERM to the worker)
     defwam campaign resume rope-scale          # on this or a fresh machine (data regenerated from its seeds)
@@ -24,6 +25,13 @@ stops exactly at every ``eval_every_samples`` mark, where it starts a closed-loo
 and batch size (``defwam.train.train`` resumes exactly); a different batch size (a GPU lease) starts a new
 segment: the step counter is re-expressed in samples and the learning rate scaled by sqrt(batch ratio), so the
 cosine schedule, which spans ``target_samples``, carries on where it was.
+
+Methods. ``--method`` names any method of the registry (``defwam.policy.methods``) with a training plan
+(``Method.training``, :mod:`defwam.train.plans`): the campaign's ``model`` / ``train`` fields become that method's
+model and train configs, its worker trains it through the one loop (``defwam.train.loop.fit``) and its
+evaluations roll out that method's policy (``Method.policy_class()``) on the same play data and pairs; a plan's
+``defaults`` fill the fields ``start`` is not given (the baselines: DP3's learning rate, 8 executed steps). ``ship``
+of a method other than DefWAM writes ``static/checkpoints/TASK-METHOD``.
 """
 
 from __future__ import annotations
@@ -48,6 +56,10 @@ DATA_DIR = Path("data") / "campaigns"
 #: What a campaign may add to the repository (everything under campaigns/NAME/).
 MAX_COMMIT_BYTES = 10 * 2**20
 COMMITTED = ("campaign.json", "progress.json", "evals.jsonl", "state")
+#: The method a campaign trains unless told (campaign.json files written before methods existed are DefWAM's).
+DEFAULT_METHOD = "defwam"
+#: What an evaluation or a shipped copy of a checkpoint leaves out: resume state (optimizer, RNG, raw weights).
+RESUME_FILES = ("optimizer*", "rng*", "train_state*")
 
 
 @dataclass
@@ -80,6 +92,10 @@ class CampaignConfig(Config):
         ema_decay: EMA of the weights (TrainConfig.ema_decay; 0 = none); evaluated and shipped when kept.
         commit_cap_mb: the most the committed state may take (MB); above it the committed copy drops the
             optimizer state (a resume from it restarts AdamW's moments) and then stores the weights as fp16.
+        method: the registry's method trained (``defwam``, ``defwam-grip``, ``gc-dp3``, ``sculptdiff``); ``model``
+            holds that method's model-config fields (DefWAMConfig or DiffusionConfig).
+        train: more fields of the method's train config (TrainConfig / BaselineTrainConfig, e.g. the baselines'
+            ``pretrain_steps`` or ``ema``).
     """
 
     name: str = "campaign"
@@ -106,6 +122,8 @@ class CampaignConfig(Config):
     rollout_steps: int = 60
     ema_decay: float = 0.0
     commit_cap_mb: float = MAX_COMMIT_BYTES / 2**20
+    method: str = DEFAULT_METHOD
+    train: dict = field(default_factory=dict)
 
     def __post_init__(self):
         import re
@@ -129,22 +147,40 @@ class CampaignConfig(Config):
             raise ValueError(f"commit_cap_mb must be in (0, {MAX_COMMIT_BYTES / 2**20:g}], got {self.commit_cap_mb!r}")
         if not self.slice_minutes > 0:
             raise ValueError(f"slice_minutes must be > 0, got {self.slice_minutes!r}")
-        if not isinstance(self.model, dict) or not isinstance(self.samples, dict):
-            raise ValueError("model and samples must be JSON objects")
+        if not isinstance(self.model, dict) or not isinstance(self.samples, dict) or not isinstance(self.train, dict):
+            raise ValueError("model, samples and train must be JSON objects")
         from defwam.tasks import task_names
 
         if self.task not in task_names():
             raise ValueError(f"task must be one of {task_names()}, got {self.task!r}")
+        m = self.method_spec()  # UnknownMethod (a ValueError) lists the registered names
+        if m.training is None:
+            raise ValueError(f"method {self.method!r} has no training plan (Method.training)")
+        if m.partial:
+            raise ValueError(f"method {self.method!r}: campaigns of partial-view methods need partial play data "
+                             "and partial evaluation views, which campaigns do not make yet")
         self.model_config()  # validates the recipe's fields now, not an hour into a run
         self.dataset_kwargs()
+        self.train_config()
 
     # ------------------------------------------------------------------ recipe
-    def model_config(self):
-        from defwam.model.config import DefWAMConfig
+    def method_spec(self):
+        """The registry's :class:`~defwam.policy.methods.Method` of ``method``."""
+        from defwam.policy.methods import get_method
 
-        base = dict(preset="tiny", horizon=8, head="wta", num_modes=6, step_scaled_flow=True, global_context=True,
-                    robot_relative_weight=4.0, coord_fourier=6, contact_features=True)
-        return DefWAMConfig.from_dict({**base, **self.model})
+        return get_method(self.method)
+
+    def plan(self):
+        """The method's training plan (:mod:`defwam.train.plans`)."""
+        return self.method_spec().training_plan()
+
+    def model_config(self):
+        """The method's model config: the plan's base recipe under ``model`` (DefWAM: ``bench/learn.py``'s)."""
+        return self.plan().model_config(self.method_spec(), self.model)
+
+    def horizon(self) -> int:
+        """H of the training samples (the model's)."""
+        return self.plan().horizon(self.model_config())
 
     def dataset_kwargs(self) -> dict:
         from defwam.data.dataset import PlayDatasetConfig
@@ -157,16 +193,14 @@ class CampaignConfig(Config):
         return kw
 
     def train_config(self, batch_size: int | None = None, device: str = "cpu"):
-        """The TrainConfig of a segment at ``batch_size`` (lr scaled by sqrt(batch / batch_size))."""
-        from defwam.train import TrainConfig
-
+        """The method's train config of a segment at ``batch_size`` (lr scaled by sqrt(batch / batch_size); the
+        cosine schedule spans ``target_samples``; no validation; checkpoints when the worker stops a slice)."""
         b = int(batch_size or self.batch_size)
-        return TrainConfig(model=self.model_config(), steps=max(1, math.ceil(self.target_samples / b)), batch_size=b,
-                           lr=float(self.lr) * math.sqrt(b / self.batch_size),
-                           warmup_steps=max(1, round(self.warmup_steps * self.batch_size / b)),
-                           min_lr_ratio=self.min_lr_ratio, val_every=0, ckpt_every=0, log_every=50, seed=self.seed,
-                           augment=self.augment, tensorboard=False, progress=False, device=device,
-                           amp=device.startswith("cuda"), ema_decay=self.ema_decay)
+        return self.plan().train_config(self.model_config(), steps=max(1, math.ceil(self.target_samples / b)),
+                                        batch_size=b, lr=float(self.lr) * math.sqrt(b / self.batch_size),
+                                        warmup_steps=max(1, round(self.warmup_steps * self.batch_size / b)),
+                                        min_lr_ratio=self.min_lr_ratio, seed=self.seed, device=device,
+                                        augment=self.augment, ema_decay=self.ema_decay, extra=self.train)
 
 
 # ---------------------------------------------------------------------- paths
@@ -280,6 +314,11 @@ def _alive(pid, host: str | None = None) -> bool:
         return True
 
 
+def _step_of(ckpt: Path) -> int:
+    """The step a checkpoint directory was written at (config.json's ``step``; any method's format)."""
+    return int(json.loads((Path(ckpt) / "config.json").read_text()).get("step", 0))
+
+
 def _dir_bytes(d: Path) -> int:
     return sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
 
@@ -305,16 +344,22 @@ def _sync_state(c: Campaign, cap_bytes: int | None = None) -> dict:
         shutil.copy2(c.run_dir / "log.csv", tmp / "log.csv")
     others = sum((c.dir / n).stat().st_size for n in COMMITTED[:-1] if (c.dir / n).is_file())
     if others + _dir_bytes(tmp) > cap:  # 1. no optimizer state
+        from safetensors.torch import load_file, save_file
+
         for f in (tmp / "checkpoint_last").glob("optimizer*"):
             f.unlink()
+        ts = tmp / "checkpoint_last" / "train_state.safetensors"  # the baselines keep it beside their raw weights
+        if ts.is_file():
+            save_file({k: v for k, v in load_file(str(ts)).items() if not k.startswith("opt.")}, str(ts))
         kept["optimizer"] = False
     if others + _dir_bytes(tmp) > cap:  # 2. fp16 weights (loading casts them back to the model's fp32)
         from safetensors.torch import load_file, save_file
 
         for d in (tmp / "checkpoint_last", tmp / "checkpoint_ema"):
-            if (d / "model.safetensors").is_file():
-                w = load_file(str(d / "model.safetensors"))
-                save_file({k: v.half() if v.is_floating_point() else v for k, v in w.items()}, str(d / "model.safetensors"))
+            for name in ("model.safetensors", "train_state.safetensors"):
+                if (d / name).is_file():
+                    w = load_file(str(d / name))
+                    save_file({k: v.half() if v.is_floating_point() else v for k, v in w.items()}, str(d / name))
         kept["dtype"] = "float16"
     if others + _dir_bytes(tmp) > cap:
         shutil.rmtree(tmp)
@@ -325,14 +370,12 @@ def _sync_state(c: Campaign, cap_bytes: int | None = None) -> dict:
 
 def _restore_state(c: Campaign) -> None:
     """Before resuming: take the committed state when the live one is missing or behind it (a fresh machine)."""
-    from defwam.model.checkpoint import read_info
-
     committed = c.state / "checkpoint_last"
     if not (committed / "config.json").is_file():
         return
     live = c.run_dir / "checkpoint_last"
-    live_step = int(read_info(live)["step"]) if (live / "config.json").is_file() else -1
-    if live_step < int(read_info(committed)["step"]):
+    live_step = _step_of(live) if (live / "config.json").is_file() else -1
+    if live_step < _step_of(committed):
         if c.run_dir.exists():
             shutil.rmtree(c.run_dir)
         c.run_dir.mkdir(parents=True)
@@ -371,14 +414,13 @@ def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, min
     import torch
 
     from defwam.data import PlayDataset
-    from defwam.model.checkpoint import read_info
-    from defwam.train import train
 
     cfg = c.config()
+    plan = cfg.plan()
     if device == "cpu":
         torch.set_num_threads(1)
     packs = ensure_data(c, cfg, progress=log, splits=("train", "heldout") if evaluate else ("train",))
-    ds = PlayDataset(packs["train"], "all", horizon=cfg.model_config().horizon, seed=cfg.seed, **cfg.dataset_kwargs())
+    ds = PlayDataset(packs["train"], "all", horizon=cfg.horizon(), seed=cfg.seed, **cfg.dataset_kwargs())
     stop = {"flag": False}
 
     def _on_signal(signum, frame):  # checkpoint at the next step and exit
@@ -401,7 +443,7 @@ def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, min
             p = c.progress()
             live = c.run_dir / "checkpoint_last"
             resume = (live / "config.json").is_file()
-            info = read_info(live) if resume else {}
+            info = json.loads((live / "config.json").read_text()) if resume else {}
             step0 = int(info.get("step", 0))
             segs = p.setdefault("segments", [])
             samples = _samples_at(segs, step0)
@@ -431,11 +473,11 @@ def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, min
                         or (deadline is not None and now > deadline))
 
             t0 = time.monotonic()
-            train(tcfg, ds, None, str(c.run_dir), resume=resume, stop_check=stop_check,
-                  data_config={**ds.cfg.to_dict(), "campaign": c.name, "root": str(packs["train"]),
-                               "robot_num_points": cfg.robot_points})
+            plan.fit(tcfg, ds, str(c.run_dir), resume=resume, stop_check=stop_check, task=cfg.task,
+                     data_config={**ds.cfg.to_dict(), "campaign": c.name, "root": str(packs["train"]),
+                                  "robot_num_points": cfg.robot_points})
             dt = time.monotonic() - t0
-            step1 = int(read_info(live)["step"])
+            step1 = _step_of(live)
             samples = _samples_at(segs, step1)
             kept = _sync_state(c, int(cfg.commit_cap_mb * 2**20))
             p = c.progress()
@@ -473,7 +515,7 @@ def spawn_eval(c: Campaign, samples: int) -> subprocess.Popen:
     if snap.exists():
         shutil.rmtree(snap)
     src = deployed(c.run_dir)
-    shutil.copytree(src, snap, ignore=shutil.ignore_patterns("optimizer*", "rng*"))
+    shutil.copytree(src, snap, ignore=shutil.ignore_patterns(*RESUME_FILES))
     p = c.progress()
     p.setdefault("evaluated_marks", []).append(samples)
     c.write_progress(p)
@@ -486,20 +528,29 @@ def spawn_eval(c: Campaign, samples: int) -> subprocess.Popen:
 
 
 # ---------------------------------------------------------------------- evaluation
-def closed_loop_pairs(model, data, cfg: CampaignConfig, limit: int | None = None) -> dict:
-    """Closed loop from each episode's exact start toward its final state (all batched in one env): per pair
-    final / initial per-particle L2 and the failure class (``no_grasp``, ``held`` to the end, ``released``)."""
+def make_policy(model, robot, cfg: CampaignConfig, method: str | None = None):
+    """The policy of ``method`` (default: the campaign's) over ``model``, as campaigns evaluate it:
+    ``cfg.execute_steps`` plan steps per prediction, seed ``cfg.seed``, everything else the policy's defaults."""
+    from defwam.policy.methods import get_method
+
+    m = get_method(method or cfg.method)
+    return m.policy_class()(model, robot, m.config_class()(execute_steps=cfg.execute_steps, seed=cfg.seed))
+
+
+def closed_loop_pairs(model, data, cfg: CampaignConfig, limit: int | None = None, method: str | None = None) -> dict:
+    """Closed loop of ``method``'s policy (default: the campaign's; :func:`make_policy`) from each episode's exact
+    start toward its final state (all batched in one env): per pair final / initial per-particle L2 and the
+    failure class (``no_grasp``, ``held`` to the end, ``released``)."""
     import numpy as np
     import torch
 
     from defwam.data import goals_from_dataset
-    from defwam.policy import DefWAMPolicy, PolicyConfig
     from defwam.rollout import RolloutConfig, run_rollouts
     from defwam.tasks import make_env
 
     specs = goals_from_dataset(data, split="all", limit=limit)
     env = make_env(cfg.task, num_envs=len(specs), robot_num_points=cfg.robot_points)
-    pol = DefWAMPolicy(model, env.robot, PolicyConfig(execute_steps=cfg.execute_steps, seed=cfg.seed))
+    pol = make_policy(model, env.robot, cfg, method)
     sc = {"particles": np.stack([s.start_scene_points for s in specs]).astype(np.float64),
           "q": np.stack([s.start_joints for s in specs]).astype(np.float64)}
     with torch.no_grad():
@@ -551,12 +602,12 @@ def rest_direction(model, data, horizon: int, limit: int | None = None) -> dict:
     return {"cos_median": float(np.median(cos)), "err_cm_median": float(100 * np.median(err)), "samples": len(idx)}
 
 
-def preset_rollouts(model, cfg: CampaignConfig, starts: int = 2) -> dict:
-    """Closed loop toward each goal preset of the task from ``starts`` random starts (env seeds 0..starts-1)."""
+def preset_rollouts(model, cfg: CampaignConfig, starts: int = 2, method: str | None = None) -> dict:
+    """Closed loop of ``method``'s policy toward each goal preset of the task from ``starts`` random starts (env
+    seeds 0..starts-1)."""
     import numpy as np
     import torch
 
-    from defwam.policy import DefWAMPolicy, PolicyConfig
     from defwam.rollout import RolloutConfig, run_rollouts
     from defwam.tasks import get_task, make_env
 
@@ -566,7 +617,7 @@ def preset_rollouts(model, cfg: CampaignConfig, starts: int = 2) -> dict:
     seeds = [k for _ in names for k in range(starts)]
     obs = env.reset(seeds)
     goals = np.stack([task.default_goal(env, n, i) for i, n in enumerate(x for x in names for _ in range(starts))])
-    pol = DefWAMPolicy(model, env.robot, PolicyConfig(execute_steps=cfg.execute_steps, seed=cfg.seed))
+    pol = make_policy(model, env.robot, cfg, method)
     with torch.no_grad():
         recs = run_rollouts(env, pol, goals, task=cfg.task, cfg=RolloutConfig(max_steps=cfg.rollout_steps, patience=40),
                             seeds=seeds, start=obs)
@@ -600,18 +651,18 @@ def weights_dir(d: Path, weights: str = "deployed") -> Path:
 
 
 def evaluate_checkpoint(c: Campaign, ckpt, samples: int, weights: str | None = None) -> dict:
-    """Held-out pairs, training pairs and goal presets for the checkpoint ``ckpt``; appended to evals.jsonl with
-    ``weights`` ("last" / "ema": which of the campaign's weights ``ckpt`` holds; default from the directory)."""
+    """Held-out pairs, training pairs and goal presets for the checkpoint ``ckpt`` (the campaign's method: its
+    loader and policy); appended to evals.jsonl with ``weights`` ("last" / "ema": which of the campaign's weights
+    ``ckpt`` holds; default from the directory). The rest-direction probe needs flow predictions
+    (``model.predict``): rows of methods without them have none."""
     import torch
-
-    from defwam.model import load_checkpoint
 
     torch.set_num_threads(1)
     cfg = c.config()
     packs = {"train": c.train_pack, "heldout": c.heldout_pack}
     if not all(p.is_file() for p in packs.values()):
         packs = ensure_data(c, cfg)
-    model, info = load_checkpoint(ckpt, device="cpu")
+    model, info = cfg.method_spec().load(ckpt, device="cpu")
     model.eval()
     t0 = time.perf_counter()
     row = {"samples": int(samples), "step": int(info.get("step", 0)), "weights": weights or _weights_of(Path(ckpt)),
@@ -619,8 +670,9 @@ def evaluate_checkpoint(c: Campaign, ckpt, samples: int, weights: str | None = N
     held = closed_loop_pairs(model, packs["heldout"], cfg)
     row["heldout"] = held
     h = model.cfg.horizon
-    row["rest_direction"] = {"heldout": rest_direction(model, packs["heldout"], h),
-                             "train": rest_direction(model, packs["train"], h, limit=64)}
+    if callable(getattr(model, "predict", None)):
+        row["rest_direction"] = {"heldout": rest_direction(model, packs["heldout"], h),
+                                 "train": rest_direction(model, packs["train"], h, limit=64)}
     if cfg.eval_train_pairs:
         row["train"] = closed_loop_pairs(model, packs["train"], cfg, limit=cfg.eval_train_pairs)
     if cfg.eval_presets:
@@ -641,16 +693,18 @@ def _better(new: dict, old: dict) -> bool:
 
 def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = False, log=print,
          weights: str = "deployed") -> dict:
-    """Replace the shipped checkpoint of the campaign's task (``static/checkpoints/TASK``) with the campaign's
-    current state, only when its held-out closed loop beats the shipped one's on the same pairs (``force``:
-    regardless). The shipped ``config.json`` carries what it observes (``observation``), how it acts
-    (``policy``), its evaluation (``eval``) and where it came from (``campaign``). Returns the comparison."""
+    """Replace the shipped checkpoint of the campaign's task and method (:func:`ship_dir`:
+    ``static/checkpoints/TASK``, ``TASK-METHOD`` for other methods than DefWAM) with the campaign's current state,
+    only when its held-out closed loop beats the shipped one's on the same pairs (``force``: regardless; the
+    shipped one rolls out its own method's policy). The shipped ``config.json`` carries what it observes
+    (``observation``), how it acts (``policy``), its evaluation (``eval``) and where it came from (``campaign``).
+    Returns the comparison."""
     from defwam.io import publish_dir, to_jsonable
-    from defwam.model import load_checkpoint
     from defwam.policy.factory import CheckpointInfo
+    from defwam.policy.methods import get_method
 
     cfg = c.config()
-    target = Path(target) if target is not None else c.root / "static" / "checkpoints" / cfg.task
+    target = Path(target) if target is not None else ship_dir(c, cfg)
     live = weights_dir(c.state, weights) if weights != "deployed" else deployed(c.state)
     if not (live / "config.json").is_file():
         raise FileNotFoundError(f"campaign {c.name}: no state to ship")
@@ -659,7 +713,7 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
     snap = c.data / "ship_snapshot"
     if snap.exists():
         shutil.rmtree(snap)
-    shutil.copytree(live, snap, ignore=shutil.ignore_patterns("optimizer*", "rng*"))
+    shutil.copytree(live, snap, ignore=shutil.ignore_patterns(*RESUME_FILES))
     state = snap
     step = int(json.loads((state / "config.json").read_text())["step"])
     segs = c.progress().get("segments") or []
@@ -674,10 +728,10 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
     old = None
     if (target / "config.json").is_file():
         oi = CheckpointInfo.load(target)
-        om, _ = load_checkpoint(target, device="cpu")
+        om, _ = get_method(oi.method).load(target, device="cpu")
         ocfg = CampaignConfig.from_dict({**cfg.to_dict(), "robot_points": oi.robot_num_points or 256,
-                                         "execute_steps": oi.execute_steps or 2})
-        old = closed_loop_pairs(om.eval(), packs["heldout"], ocfg)
+                                         "execute_steps": oi.execute_steps or get_method(oi.method).execute_steps})
+        old = closed_loop_pairs(om.eval(), packs["heldout"], ocfg, method=oi.method)
     new = ev["heldout"]
     better = old is None or _better(new, old)
     out = {"campaign": c.name, "samples": samples, "new": {k: new[k] for k in ("median", "grasp_rate", "mean_init_cm", "mean_final_cm")},
@@ -709,12 +763,20 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
     tmp.mkdir(parents=True)
     shutil.copy2(state / "model.safetensors", tmp / "model.safetensors")
     (tmp / "config.json").write_text(json.dumps(info, indent=2))
-    load_checkpoint(tmp, device="cpu")  # it loads before it replaces anything
+    cfg.method_spec().load(tmp, device="cpu")  # it loads before it replaces anything
     publish_dir(tmp, target)
     out["shipped"] = True
     log(f"campaign {c.name}: shipped to {target}: held-out median {new['median']:.3f} (was "
         f"{'none' if old is None else format(old['median'], '.3f')}), mean final L2 {new['mean_final_cm']:.2f} cm")
     return out
+
+
+def ship_dir(c: Campaign, cfg: CampaignConfig | None = None) -> Path:
+    """Where ``ship`` writes by default: ``static/checkpoints/TASK`` for DefWAM (the inspector's and the demos'
+    model), ``static/checkpoints/TASK-METHOD`` for every other method."""
+    cfg = cfg or c.config()
+    name = cfg.task if cfg.method == DEFAULT_METHOD else f"{cfg.task}-{cfg.method}"
+    return c.root / "static" / "checkpoints" / name
 
 
 def adopt(c: Campaign, run_dir: str | os.PathLike, overrides: dict | None = None, log=print) -> dict:
@@ -820,7 +882,7 @@ def status(c: Campaign) -> dict:
         except (OSError, IndexError, KeyError, ValueError):
             pass
         left = max(0, cfg.target_samples - samples_seen)
-    return {"name": c.name, "task": cfg.task, "status": state, "alive": alive, "pid": p.get("pid") if alive else None,
+    return {"name": c.name, "task": cfg.task, "method": cfg.method, "status": state, "alive": alive, "pid": p.get("pid") if alive else None,
             "samples_seen": samples_seen, "target_samples": cfg.target_samples, "step": step,
             "samples_per_s": rate, "compute_s": p.get("compute_s", {}),
             "core_hours_cpu": round(float(p.get("compute_s", {}).get("cpu", 0.0)) / 3600, 3),
@@ -840,7 +902,7 @@ def _print_status(s: dict) -> None:
     def dur(x):
         return "-" if x is None else f"{x / 3600:.1f} h" if x >= 3600 else f"{x / 60:.0f} min"
 
-    print(f"campaign {s['name']} ({s['task']}): {s['status']}" + (f", pid {s['pid']}" if s["pid"] else ""))
+    print(f"campaign {s['name']} ({s['task']}, {s['method']}): {s['status']}" + (f", pid {s['pid']}" if s["pid"] else ""))
     print(f"  samples {s['samples_seen']:,} / {s['target_samples']:,} ({100 * s['samples_seen'] / s['target_samples']:.1f} %), "
           f"step {s['step']}, {s['samples_per_s']} samples/s, ETA {dur(s['eta_s'])}")
     print("  compute: " + (", ".join(f"{k} {dur(v)}" for k, v in s["compute_s"].items()) or "none yet"))
@@ -879,7 +941,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         st.add_argument("--" + f.replace("_", "-"), dest=f, default=None, **kw,
                         help=f"CampaignConfig.{f} (default {getattr(CampaignConfig, f, None) if f != 'model' else ''})")
     st.add_argument("--augment", action="store_true", help="rotation / translation augmentation")
-    st.add_argument("--model", default=None, metavar="JSON", help="DefWAMConfig fields of the recipe")
+    st.add_argument("--method", default=None, help="the method trained (the registry's names; default "
+                    f"{DEFAULT_METHOD}); its plan's defaults fill lr / execute steps not given")
+    st.add_argument("--execute-steps", dest="execute_steps", type=int, default=None,
+                    help="CampaignConfig.execute_steps: plan steps executed per prediction in evaluation")
+    st.add_argument("--train", default=None, metavar="JSON", help="more fields of the method's train config "
+                    "(e.g. {\"pretrain_steps\": 2000} for sculptdiff)")
+    st.add_argument("--model", default=None, metavar="JSON", help="the method's model-config fields of the recipe "
+                    "(DefWAMConfig / DiffusionConfig)")
     st.add_argument("--samples", default=None, metavar="JSON", help="PlayDataset fields (goal relabelling, ...)")
     for name, helptext in (("status", "samples, rate, compute, ETA, loss trend, evaluations"),
                            ("stop", "checkpoint now and stop the worker"), ("eval", "evaluate the current state now")):
@@ -960,10 +1029,16 @@ def run(args: argparse.Namespace) -> int:
         if c.exists():
             raise ValueError(f"campaign {c.name!r} exists ({c.spec_path}); use `defwam campaign resume {c.name}`")
         kw = {k: getattr(args, k) for k in ("task", "train_episodes", "heldout_episodes", "target_samples", "batch_size",
-                                            "lr", "eval_every_samples", "slice_minutes", "seed", "data_seed", "ema_decay")
+                                            "lr", "eval_every_samples", "slice_minutes", "seed", "data_seed", "ema_decay",
+                                            "execute_steps")
               if getattr(args, k) is not None}
+        method = args.method or DEFAULT_METHOD
+        from defwam.policy.methods import get_method
+
+        kw = {**get_method(method).training_plan().defaults, **kw}  # the method's defaults where none was given
         cfg = CampaignConfig(name=c.name, augment=bool(args.augment), model=_json_arg(args.model, "model"),
-                             samples=_json_arg(args.samples, "samples"), **kw)
+                             samples=_json_arg(args.samples, "samples"), method=method,
+                             train=_json_arg(args.train, "train"), **kw)
         c.dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(c.spec_path, cfg.to_dict())
         c.write_progress(c.progress())

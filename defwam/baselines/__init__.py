@@ -20,7 +20,7 @@ from defwam.policy.methods import Method, register_method
 _DIFFUSION = dict(predicts_scene=False, config="defwam.baselines.policy:DiffusionPolicyConfig",
                   policy="defwam.baselines.policy:DiffusionPolicy", loader="defwam.baselines.checkpoint:load_baseline_checkpoint",
                   execute_steps=8, trainer="defwam.baselines.train:run_cli",
-                  train_arguments="defwam.baselines.cli:add_train_arguments")
+                  train_arguments="defwam.baselines.cli:add_train_arguments", training="defwam.baselines.train:TRAINING")
 
 register_method(Method("gc-dp3", "GC-DP3", **_DIFFUSION,
                        description="goal-conditioned 3D Diffusion Policy (DP3 point encoders)"))

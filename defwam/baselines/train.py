@@ -50,6 +50,7 @@ from defwam.train.batches import EpochItems, StepBatchSampler, to_device
 from defwam.train.cli import add_method_arguments, dispatch_method, stamp_checkpoints
 from defwam.train.ema import ModuleEMA
 from defwam.train.loop import Recipe, RunState, fit, rng_state, train_step
+from defwam.train.plans import check_extra
 from defwam.policy.methods import method_names
 
 from .checkpoint import load_baseline_checkpoint, load_train_state, save_baseline_checkpoint
@@ -57,7 +58,7 @@ from .cli import add_train_arguments as add_baseline_arguments
 from .model import DiffusionConfig, GoalDiffusionPolicy
 from .nets import PointMAE
 
-__all__ = ["BaselineTrainConfig", "DiffusionRecipe", "train_baseline", "pretrain_point_mae", "action_ranges",
+__all__ = ["BaselineTrainConfig", "DiffusionRecipe", "DiffusionTraining", "TRAINING", "train_baseline", "pretrain_point_mae", "action_ranges",
            "evaluate", "run_cli", "LOG_FIELDS", "METHOD_CHOICES", "add_method_arguments", "add_baseline_arguments",
            "dispatch_method", "stamp_checkpoints"]
 
@@ -394,6 +395,48 @@ def train_baseline(config: BaselineTrainConfig, dataset_train, dataset_val=None,
                              validated=dataset_val is not None)
     out.mkdir(parents=True, exist_ok=True)
     return fit(recipe, dataset_train, dataset_val, out, resume=resume, stop_after=stop_after, stop_check=stop_check)
+
+
+class DiffusionTraining:
+    """The baselines' training plan (``Method.training``; see :mod:`defwam.train.plans`): a campaign's ``model``
+    fields are :class:`~defwam.baselines.model.DiffusionConfig` fields over ``MODEL_BASE``, its ``train`` fields
+    :class:`BaselineTrainConfig` fields (``pretrain_steps``, ``ema``, ``encoder_lr_scale``, ...); ``defaults``: DP3's
+    learning rate and cosine floor, 8 executed steps per sampled plan. The joint dimension comes from the data."""
+
+    defaults = {"lr": 1e-4, "min_lr_ratio": 0.0, "execute_steps": 8}
+    MODEL_BASE = {"preset": "tiny"}
+
+    def model_config(self, method, fields: dict) -> DiffusionConfig:
+        if fields.get("method", method.name) != method.name:
+            raise ValueError(f"model.method is {fields['method']!r}, the campaign's method is {method.name!r}")
+        return DiffusionConfig.from_dict({**self.MODEL_BASE, **fields, "method": method.name})
+
+    def horizon(self, model_cfg: DiffusionConfig) -> int:
+        return int(model_cfg.horizon)
+
+    def train_config(self, model_cfg, *, steps, batch_size, lr, warmup_steps, min_lr_ratio, seed, device, augment,
+                     ema_decay, extra=None) -> BaselineTrainConfig:
+        if augment:
+            raise ValueError("augment: the rotation / translation augmentation is DefWAM's (joint-space actions do "
+                             "not rotate with the points)")
+        if ema_decay:
+            raise ValueError("ema_decay is DefWAM's weight average; the baselines keep DP3's (train fields ema, "
+                             "ema_power, ema_max)")
+        kw = {"execute_steps": min(8, model_cfg.horizon), **check_extra(BaselineTrainConfig, extra)}
+        return BaselineTrainConfig(model=model_cfg, steps=steps, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps,
+                                   min_lr_ratio=min_lr_ratio, val_every=0, ckpt_every=0, log_every=50, seed=seed,
+                                   device=device, progress=False, **kw)
+
+    def fit(self, train_cfg, dataset, out_dir, *, resume, stop_check=None, data_config=None, task=None):
+        dof = int(dataset[0]["action_joints"].shape[1])  # the task's robot: gripper 8, paddle 7
+        if train_cfg.model.dof != dof:
+            train_cfg = train_cfg.replace(model=train_cfg.model.replace(dof=dof))
+        return train_baseline(train_cfg, dataset, None, out_dir, resume=resume, data_config=data_config, task=task,
+                              stop_check=stop_check)
+
+
+TRAINING = DiffusionTraining()
+"""The plan of ``gc-dp3`` and ``sculptdiff`` (``Method.training``)."""
 
 
 # ---------------------------------------------------------------------- CLI (through `defwam train --method`)

@@ -5,7 +5,7 @@ the paper), how its checkpoint loads and which policy it makes (``loader``, ``po
 ``"module:attribute"`` references resolved on use, so this module imports nothing heavy), whether it predicts
 the scene (``predicts_scene``: steering and previews of imagined futures work only then; :meth:`Method.require_scene`
 is the one refusal), its rollout defaults (``execute_steps``, ``partial``) and how ``defwam train --method`` trains
-it (``trainer``, ``train_flags``, ``train_arguments``: its own flags).
+it (``trainer``, ``train_flags``, ``train_arguments``: its own flags; ``training``: its plan for campaigns).
 
 ====================  ================  ==============================  ===================================
 name                  label             registered by                   policy
@@ -60,6 +60,8 @@ class Method:
         code); None: ``defwam train``'s own DefWAM loop.
     train_arguments: ``"module:function"`` adding the method's own ``defwam train`` flags to a parser (an
         argparse-only module, so building the parser stays fast); methods sharing one are added once.
+    training: ``"module:attribute"`` of the method's training plan (``defwam.train.plans``: recipe dicts -> model
+        and train configs -> the one loop), what ``defwam campaign`` trains it with; None: no campaign.
     train_flags: boolean ``defwam train`` options the method turns on (defwam-grip: ``robot_only_loss``).
     description: one line for tables and help.
     """
@@ -76,13 +78,14 @@ class Method:
     train_flags: tuple[str, ...] = ()
     description: str = ""
     train_arguments: str | None = None
+    training: str | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or self.name != self.name.strip().lower():
             raise ValueError(f"Method.name must be a non-empty lower-case string, got {self.name!r}")
         if not isinstance(self.label, str) or not self.label.strip():
             raise ValueError(f"Method.label must be a non-empty string, got {self.label!r}")
-        optional = tuple(k for k in ("trainer", "train_arguments") if getattr(self, k) is not None)
+        optional = tuple(k for k in ("trainer", "train_arguments", "training") if getattr(self, k) is not None)
         for key in ("config", "policy", "loader") + optional:
             ref = getattr(self, key)
             if not isinstance(ref, str) or ref.count(":") != 1 or not all(ref.split(":")):
@@ -117,6 +120,12 @@ class Method:
         """Add the method's own ``defwam train`` flags (``train_arguments``; none: nothing)."""
         if self.train_arguments is not None:
             _resolve(self.train_arguments)(parser)
+
+    def training_plan(self):
+        """The method's training plan (``training``, imports its module); ValueError when it has none."""
+        if self.training is None:
+            raise ValueError(f"{self.label} has no training plan (Method.training)")
+        return _resolve(self.training)
 
     # ------------------------------------------------------------------ questions
     def default_execute_steps(self, checkpoint_steps: int | None = None) -> int:
@@ -189,7 +198,7 @@ def get_method(name: str) -> Method:
 
 # ---------------------------------------------------------------------- DefWAM and its ablations
 _DEFWAM = dict(predicts_scene=True, config="defwam.policy.config:PolicyConfig", policy="defwam.policy.policy:DefWAMPolicy",
-               loader="defwam.model:load_checkpoint", execute_steps=2)
+               loader="defwam.model:load_checkpoint", execute_steps=2, training="defwam.train.plans:DEFWAM")
 
 register_method(Method("defwam", "DefWAM", **_DEFWAM,
                        description="DefWAM: joint robot and scene flow, optional inference-time steering"))
