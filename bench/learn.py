@@ -92,7 +92,7 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
                       rot_max_deg=getattr(args, "aug_rot_deg", 45.0), translate_max=getattr(args, "aug_shift", 0.05),
                       val_every=0, ckpt_every=min(args.steps, 400), log_every=max(1, args.steps // 20), seed=args.seed,
                       augment=args.augment, tensorboard=False, progress=False, device=args.device, amp=args.amp,
-                      ema_decay=args.ema_decay)
+                      ema_decay=args.ema_decay, schedule_seconds=getattr(args, "schedule_seconds", 0.0))
     kw = dict(horizon=args.horizon, seed=args.seed, goal_final_prob=args.goal_final_prob,
               goal_release_prob=args.goal_release_prob, rest_start=args.rest_start,
               history_dropout=args.history_dropout, pad_end=args.pad_end,

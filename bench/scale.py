@@ -25,6 +25,7 @@ Prints a table and, as the last line, one JSON object (``samples_seen``, ``train
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -60,6 +61,10 @@ def build_parser():
                          "training starts afresh with steps = speed x remaining time x 0.95 (for a GPU lease or a "
                          "shared machine whose speed is not known in advance; the chosen steps are in the JSON line)")
     ap.add_argument("--probe-seconds", type=float, default=45.0, help="--auto-steps: length of the speed probe")
+    ap.add_argument("--time-schedule", action=argparse.BooleanOptionalAction, default=True,
+                    help="pace the cosine by wall time too (TrainConfig.schedule_seconds = the time left to the "
+                         "--train-minutes deadline): on a shared machine whose speed drops after the probe the "
+                         "learning rate still reaches its floor at the deadline instead of being cut mid-schedule")
     ap.add_argument("--train-pairs", type=int, default=32, help="training pairs evaluated in closed loop (the first N)")
     ap.add_argument("--checkpoint", default=None,
                     help="--phase eval: comma-separated checkpoint dirs to evaluate (default WORKDIR/run_TAG)")
@@ -161,6 +166,7 @@ def main() -> int:
         if args.auto_steps:
             args.steps = choose_steps(head, tr, work / f"probe_{tag}", args, deadline)
         args.stop_check = lambda step: time.perf_counter() > deadline
+        args.schedule_seconds = max(1.0, deadline - time.perf_counter()) if args.time_schedule else 0.0
         model, train_s, tinfo = learn.train_head(head, tr, work / f"run_{tag}", args)
         step = int(read_info(work / f"run_{tag}" / "checkpoint_last")["step"])
         meta = {"train_s": round(train_s, 1), "steps_done": step, "samples_seen": step * args.batch, **tinfo}

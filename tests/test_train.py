@@ -211,6 +211,21 @@ def test_lr_schedule_and_config_validation():
     assert back.to_dict() == cfg.to_dict()
 
 
+def test_time_paced_schedule():
+    """schedule_seconds: the cosine's progress is the larger of the step's and the wall time's, so a run that
+    gets slower than planned still ends at the floor by its deadline; without it time is ignored."""
+    cfg = tiny_cfg(steps=100, warmup_steps=10, lr=1.0, min_lr_ratio=0.1, schedule_seconds=60.0)
+    assert lr_at(5, cfg, elapsed=59.0) == pytest.approx(0.6)  # warm-up stays step-based
+    assert lr_at(20, cfg, elapsed=30.0) == pytest.approx(0.1 + 0.45 * (1 + math.cos(math.pi * 0.5)))  # time leads
+    assert lr_at(20, cfg, elapsed=60.0) == pytest.approx(0.1) and lr_at(20, cfg, elapsed=600.0) == pytest.approx(0.1)
+    assert lr_at(55, cfg, elapsed=1.0) == pytest.approx(lr_at(55, tiny_cfg(steps=100, warmup_steps=10, lr=1.0,
+                                                                              min_lr_ratio=0.1)))  # steps lead
+    off = tiny_cfg(steps=100, warmup_steps=10, lr=1.0, min_lr_ratio=0.1)
+    assert lr_at(20, off, elapsed=1e6) == pytest.approx(lr_at(20, off))
+    with pytest.raises(ValueError, match="schedule_seconds"):
+        tiny_cfg(schedule_seconds=-1.0)
+
+
 class _EpochEcho:
     """A dataset whose items report the subsampling epoch they were drawn under."""
 

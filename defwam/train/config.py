@@ -50,6 +50,10 @@ class TrainConfig(Config):
             (decay_t = min(ema_decay, (1 + t) / (10 + t))), as timm's ModelEmaV2 with warm-up.
         mode_finetune_steps: ``wta`` head: after the last step, this many classifier-only steps
             (:func:`finetune_mode_head`; checkpoint_last is written again); 0 = none.
+        schedule_seconds: > 0 paces the cosine by wall time too: its progress is the larger of
+            ``step / steps`` and ``elapsed / schedule_seconds`` (after warm-up), so a run with a time budget on a
+            machine whose speed changes still ends annealed at its deadline (the scale bench on a shared core;
+            not bit-reproducible, so campaigns leave it 0).
     """
 
     model: DefWAMConfig = field(default_factory=DefWAMConfig)
@@ -78,6 +82,7 @@ class TrainConfig(Config):
     progress: bool = True
     mode_finetune_steps: int = 0
     ema_decay: float = 0.0
+    schedule_seconds: float = 0.0
 
     def __post_init__(self):
         if isinstance(self.model, dict):
@@ -105,6 +110,8 @@ class TrainConfig(Config):
             raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
         if not 0 <= self.min_lr_ratio <= 1:
             raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+        if not self.schedule_seconds >= 0:
+            raise ValueError(f"schedule_seconds must be >= 0, got {self.schedule_seconds!r}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.grad_clip < 0:

@@ -35,14 +35,19 @@ from .plots import plot_curves
 __all__ = ["Recipe", "RunState", "fit", "lr_at", "make_optimizer", "train_step", "rng_state", "set_rng_state"]
 
 
-def lr_at(step: int, cfg) -> float:
+def lr_at(step: int, cfg, elapsed: float | None = None) -> float:
     """Learning rate for optimisation step ``step`` (0-based): linear warm-up over ``cfg.warmup_steps`` (capped at
-    ``cfg.steps``), then cosine decay to ``cfg.min_lr_ratio * cfg.lr`` at ``cfg.steps``."""
+    ``cfg.steps``), then cosine decay to ``cfg.min_lr_ratio * cfg.lr`` at ``cfg.steps``. With
+    ``cfg.schedule_seconds > 0`` and ``elapsed`` (seconds of training so far) the cosine's progress is the larger of
+    the step's and the time's: it reaches its floor by ``schedule_seconds`` even when steps come slower than planned."""
     warm = min(cfg.warmup_steps, cfg.steps)
     if warm > 0 and step < warm:
         return cfg.lr * (step + 1) / warm
     span = max(1, cfg.steps - warm)
     prog = min(1.0, (step - warm) / span)
+    budget = float(getattr(cfg, "schedule_seconds", 0.0) or 0.0)
+    if budget > 0 and elapsed is not None:
+        prog = max(prog, min(1.0, elapsed / budget))
     lo = cfg.lr * cfg.min_lr_ratio
     return lo + 0.5 * (cfg.lr - lo) * (1.0 + math.cos(math.pi * prog))
 
@@ -271,7 +276,7 @@ def fit(recipe: Recipe, dataset_train, dataset_val=None, out_dir="runs/defwam", 
         bar = tqdm(total=cfg.steps, initial=start_step, desc=recipe.progress_desc, dynamic_ncols=True, mininterval=1.0)
     t0 = time.perf_counter()
     for step, batch in zip(range(start_step, end_step), batches):
-        lr = lr_at(step, cfg)
+        lr = lr_at(step, cfg, time.perf_counter() - t0)
         for gr in opt.param_groups:
             gr["lr"] = lr * gr.get("lr_scale", 1.0)
         if world > 1:
