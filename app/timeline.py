@@ -244,3 +244,114 @@ def tick_labels(ticks: list[float]) -> list[str]:
     step = min(abs(b - a) for a, b in zip(ticks, ticks[1:]))
     dec = max(0, int(np.ceil(-np.log10(step) - 1e-9)))
     return [f"{t:.{dec}f}" for t in ticks]
+
+
+# ---------------------------------------------------------------------- signals on the step axis (issue 26)
+@dataclass
+class Signals:
+    """The rollout's signals on one step axis, frame ``t`` = 0..T (what the inspector's timeline plots).
+
+    steps: (T+1,) float64, 0..T.
+    distance: (T+1,) goal distance, metres (NaN where the record has none).
+    width: (T+1,) gripper width between the finger pads (2 x the finger joint), metres; None for the paddle.
+    grasp_command: (T+1,) 1.0 = the action at step t closes the gripper, 0.0 = opens it; NaN at the final
+        frame (no action follows it).
+    grasp_state: (T+1,) 1.0 where the gripper holds the rope after step t, else 0.0.
+    joints: (T+1, dof) joint positions (rad; the finger joint in metres).
+    joint_names: dof labels ("q1".."q7", "finger").
+    collisions: (T+1, K) colliding (point, depth, step) triples of each imagined sample of the plan behind
+        action t (the steering criterion, :attr:`Futures.collision_count`); None without steering.
+    chosen: (T+1,) executed sample of that plan (-1 without steering).
+    fallback: (T+1,) bool, every sample of that plan collided.
+    """
+
+    steps: np.ndarray
+    distance: np.ndarray
+    width: np.ndarray | None
+    grasp_command: np.ndarray
+    grasp_state: np.ndarray
+    joints: np.ndarray
+    joint_names: list
+    collisions: np.ndarray | None
+    chosen: np.ndarray
+    fallback: np.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        """T+1 frames."""
+        return len(self.steps)
+
+
+def signals(arrays: dict, kind: str = "gripper") -> Signals:
+    """The signals of a record (:class:`Signals`); ``kind`` is the robot ("gripper": its last joint is the
+    finger opening, so the width is twice it; "paddle": no width)."""
+    n = num_frames(arrays)
+    steps = np.arange(n, dtype=np.float64)
+
+    def per_frame(key, fill=np.nan):
+        out = np.full(n, fill, np.float64)
+        v = arrays.get(key)
+        if v is not None:
+            v = np.asarray(v, np.float64).reshape(len(v), -1)[:, 0]
+            out[: min(n, len(v))] = v[:n]
+        return out
+
+    joints = np.asarray(arrays["joints"], np.float64)[:n]
+    dof = joints.shape[1]
+    names = [f"q{i + 1}" for i in range(dof)]
+    width = None
+    if kind == "gripper" and dof >= 8:
+        names[-1] = "finger"
+        width = 2.0 * joints[:, -1]
+    cmd = per_frame("action_grasp")
+    state = per_frame("grasp_state", 0.0)
+    chosen = np.full(n, -1, np.int64)
+    fallback = np.zeros(n, bool)
+    collisions = None
+    if "steer_collision_count" in arrays and "pred_index" in arrays:
+        cc = np.asarray(arrays["steer_collision_count"], np.float64)  # (P, K)
+        collisions = np.full((n, cc.shape[1]), np.nan)
+        for t in range(n):
+            p = plan_at(arrays, t)
+            if p >= 0:
+                collisions[t] = cc[p]
+                chosen[t] = int(arrays["steer_chosen"][p])
+                fallback[t] = bool(arrays["steer_fallback"][p])
+    return Signals(steps, per_frame("goal_distance"), width, cmd, state, joints, names, collisions, chosen, fallback)
+
+
+def events(sig: Signals, max_per_kind: int = 6) -> list[tuple[int, str]]:
+    """Steps worth jumping to, ``[(step, label)]`` sorted by step: start and end, the closest approach to the
+    goal, every change of the grasp command (at most ``max_per_kind`` of each), the first step whose
+    imagined futures collide, the step with the most collisions, the first step where every sample collided."""
+    out: list[tuple[int, str]] = [(0, "start")]
+    d = sig.distance
+    if np.isfinite(d).any():
+        k = int(np.nanargmin(d))
+        out.append((k, f"closest to the goal ({d[k]:.4f} m)"))
+    cmd = sig.grasp_command
+    ok = np.isfinite(cmd)
+    if ok.any():
+        c = cmd[ok] > 0.5
+        idx = np.flatnonzero(ok)
+        changes = [int(idx[i]) for i in range(len(c)) if (i == 0 and c[0]) or (i > 0 and c[i] != c[i - 1])]
+        closes = [t for t in changes if cmd[t] > 0.5][:max_per_kind]
+        opens = [t for t in changes if cmd[t] <= 0.5][:max_per_kind]
+        out += [(t, "grasp closes") for t in closes] + [(t, "grasp opens") for t in opens]
+    if sig.collisions is not None:
+        m = np.nan_to_num(sig.collisions, nan=0.0).max(1)
+        if (m > 0).any():
+            first = int(np.flatnonzero(m > 0)[0])
+            out.append((first, "first imagined collision"))
+            top = int(np.argmax(m))
+            k = int(np.nanargmax(sig.collisions[top]))
+            out.append((top, f"most imagined collisions ({int(m[top])}, sample {k})"))
+        if sig.fallback.any():
+            out.append((int(np.flatnonzero(sig.fallback)[0]), "every sample collides (fallback)"))
+    out.append((sig.num_steps - 1, "end"))
+    seen, uniq = set(), []
+    for t, lab in sorted(out, key=lambda x: x[0]):
+        if (t, lab) not in seen:
+            seen.add((t, lab))
+            uniq.append((t, lab))
+    return uniq

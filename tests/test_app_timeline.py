@@ -74,3 +74,35 @@ def test_preview_futures_from_steering_info():
             "chosen": 1, "fallback": False, "collision_count": np.array([0, 0])}
     f = timeline.preview_futures(info, 5)  # depth 2, h 1
     assert f.num_frames == 6 and np.array_equal(f.scene, info["imagined_scene"][:, 2, 1]) and f.chosen == 1
+
+
+def test_signals_on_the_step_axis():
+    a = _record()
+    a["joints"][:, -1] = np.linspace(0.04, 0.01, 7)  # the finger joint closes
+    a["action_grasp"] = np.array([0, 0, 1, 1, 0, 0], bool)
+    a["grasp_state"] = np.array([0, 0, 0, 1, 1, 0, 0], bool)
+    s = timeline.signals(a, "gripper")
+    assert s.num_steps == 7 and s.steps.tolist() == list(range(7))
+    np.testing.assert_allclose(s.width, 2 * a["joints"][:, -1])
+    assert s.grasp_command[:6].tolist() == [0, 0, 1, 1, 0, 0] and np.isnan(s.grasp_command[6])
+    assert s.joint_names[-1] == "finger" and s.joints.shape == (7, 8)
+    # the plan behind each step: steps 2, 3 -> plan 1 (sample 2 collides twice), the settle step keeps plan 2
+    assert s.collisions.shape == (7, 3)
+    assert s.collisions[:, 2].tolist() == [0, 0, 2, 2, 0, 0, 0]
+    assert s.chosen.tolist() == [0, 0, 1, 1, 0, 0, 0] and s.fallback.tolist() == [False] * 4 + [True] * 3
+    assert timeline.signals(a, "paddle").width is None  # no fingers
+    plain = timeline.signals(_record(steered=False), "gripper")
+    assert plain.collisions is None and (plain.chosen == -1).all()
+
+
+def test_events_to_jump_to():
+    a = _record()
+    a["action_grasp"] = np.array([0, 0, 1, 1, 0, 0], bool)
+    ev = timeline.events(timeline.signals(a, "gripper"))
+    steps = dict((lab.split(" (")[0], t) for t, lab in ev)
+    assert steps["start"] == 0 and steps["end"] == 6
+    assert steps["grasp closes"] == 2 and steps["grasp opens"] == 4
+    assert steps["closest to the goal"] == 6  # the distance falls to the end
+    assert steps["first imagined collision"] == 2 and steps["most imagined collisions"] == 2
+    assert steps["every sample collides"] == 4
+    assert [t for t, _ in ev] == sorted(t for t, _ in ev)

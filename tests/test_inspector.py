@@ -212,7 +212,8 @@ def test_plot_marker_and_readable_axis(ui):
     # the y-axis labels uPlot actually drew are all distinct
     labels = _until(lambda: page.evaluate(
         "() => { const u = Object.values((window.__viserTestpoints||{}).uplots||{}).map(x => x.chart)"
-        ".filter(c => c.series.length >= 3 && c.axes[1]._values); return u.length ? u[0].axes[1]._values : null }"),
+        ".filter(c => c.series.length >= 3 && c.axes[1]._values && (c.root.querySelector('.u-title') || {}).textContent"
+        ".startsWith('Distance to goal')); return u.length ? u[0].axes[1]._values : null }"),
         what="uplot axis labels")
     assert len(labels) >= 3 and len(set(labels)) == len(labels), labels
 

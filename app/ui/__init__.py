@@ -18,15 +18,17 @@ What a researcher sees (issue 17):
   sand with the arm out of the way (:func:`app.scene.default_view`), PNG export of the view as the user has it
   (hidden layers, the near-plane cut), per-layer visibility, a legend
   floating in the view, keyboard playback (space or K: play/pause, J / L: step, U / I: imagination frame;
-  viser's command palette hotkeys), a goal-distance plot with a current-step marker and a readable axis, a
-  step slider under it marked at steps whose futures collide.
+  viser's command palette hotkeys), a multi-signal timeline (distance to goal, gripper width + grasp command,
+  joint positions, per-sample collision counts on one step axis, each marking the shown step; a "Jump to" list of
+  events), a step slider under it marked at steps whose futures collide.
 - A second rollout overlaid for comparison (its state at the same step, the start and final states, success
   or fail badges), a job queue with progress, cancel and errors.
 
 The inspector is one package: :mod:`app.ui.shell` (:class:`ClientUI`, the thin client shell, and
 :class:`InspectorUI`) over one module per panel: :mod:`~app.ui.session` (Session tab), :mod:`~app.ui.goal` (Goal
 tab: goal authoring), :mod:`~app.ui.rollout` (Rollout tab: launch, job queue), :mod:`~app.ui.inspect` (the
-timeline: rollout picker, plot, step slider, playback, drawing), :mod:`~app.ui.steering` (steering inspector,
+timeline: rollout picker, step slider, playback, drawing), :mod:`~app.ui.signals` (distance, gripper, joints and
+collision counts plotted on one step axis, the jump list), :mod:`~app.ui.steering` (steering inspector,
 live preview), :mod:`~app.ui.compare` (a second rollout overlaid), :mod:`~app.ui.view` (View tab: camera,
 layers, legend, PNG export); :mod:`~app.ui.text` (labels, badges, legend HTML) and :mod:`~app.ui.widgets` (slider
 marks, without viser's private modules) are pure helpers.

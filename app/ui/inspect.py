@@ -1,6 +1,7 @@
-"""The Inspect tab's timeline: the rollout picker, its outcome badge, the goal-distance plot with the shown step,
-the step slider (marked at steps whose futures collide), playback (buttons, the "Playing" ticker, J K L / U I
-hotkeys) and the drawing of the executed frame."""
+"""The Inspect tab's timeline: the rollout picker, its outcome badge, the signal plots (:mod:`app.ui.signals`:
+distance, gripper, joints, collisions on one step axis), the step slider (marked at steps whose futures collide)
+with the jump list, playback (buttons, the "Playing" ticker, J K L / U I hotkeys) and the drawing of the
+executed frame."""
 
 from __future__ import annotations
 
@@ -9,9 +10,8 @@ import time
 import numpy as np
 
 from app import timeline
-from app.scene import COMPARE_RGB
 from app.ui.compare import NO_COMPARE
-from app.ui.text import _HEX_GOAL, _hex, _steer_text, outcome_badge, rollout_label
+from app.ui.text import _steer_text, outcome_badge, rollout_label
 from app.ui.widgets import set_marks
 from defwam.tasks import get_task
 
@@ -24,20 +24,16 @@ class TimelinePanel:
     state)."""
 
     def _build_timeline_panel(self, gui) -> None:
-        """Rollout picker, badge, goal-distance plot, step slider, playback."""
+        """Rollout picker, badge, signal plots, step slider, jump list, playback."""
         with gui.add_folder('Timeline'):
             self.dd_rollout = gui.add_dropdown("Rollout", (INITIAL,))
             self.dd_rollout.on_update(lambda _e: self._safe(self._on_pick_rollout))
             self.md_badge = gui.add_html("")
-            self.plot = gui.add_uplot(
-                (np.arange(2, dtype=np.float64), np.zeros(2), np.full(2, np.nan)),
-                ({"label": "step"}, {"label": "goal distance (m)", "stroke": _HEX_GOAL, "width": 2},
-                 {"label": "now", "stroke": "#222", "width": 0, "points": {"show": True, "size": 11, "fill": "#222"}}),
-                title="Goal distance (m) per step · ● = shown step", aspect=2.0,
-                scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.0)}}, legend={"show": False})
+            self._build_signal_plots(gui)
             self.sl_step = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0, disabled=True,
                                           hint="click the track or a mark (steps whose imagined futures collide) to jump")
             self.sl_step.on_update(lambda e: (self._note_slider_key(e), self._safe(self._on_step)))
+            self._build_jump(gui)
             self.btn_transport = gui.add_button_group("Playback", TRANSPORT)
             self.btn_transport.on_click(lambda e: self._safe(self._on_transport, e.target.value))
             self.cb_play = gui.add_checkbox("Playing", False)
@@ -132,50 +128,6 @@ class TimelinePanel:
             self._building = False
         self._update_plot()
         self.redraw()
-
-    def _update_plot(self) -> None:
-        """Goal distance per step (this rollout, and the compared one), the shown step as a dot, a y axis
-        spanning at least 4 mm so its ticks read as distinct values."""
-        if self.record is None:
-            self.plot.data = (np.arange(2, dtype=np.float64), np.zeros(2), np.full(2, np.nan))
-            self.plot.scales = {"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.0)}}
-            return
-        gd = np.asarray(self.record.get("goal_distance", np.zeros(timeline.num_frames(self.record))), np.float64)
-        series = [gd]
-        if self.compare_record is not None and "goal_distance" in self.compare_record:
-            series.append(np.asarray(self.compare_record["goal_distance"], np.float64))
-        n = max(len(s) for s in series)
-        pad = [np.concatenate([s, np.full(n - len(s), np.nan)]) for s in series]
-        t = int(self.sl_step.value)
-        marker = np.full(n, np.nan)
-        if t < len(gd):
-            marker[t] = gd[t]
-        lo, hi = timeline.axis_range(np.concatenate(series))
-        specs = [{"label": "step"}, {"label": "goal distance (m)", "stroke": _HEX_GOAL, "width": 2},
-                 {"label": "now", "stroke": "#222", "width": 0, "points": {"show": True, "size": 11, "fill": "#222"}}]
-        data = [np.arange(n, dtype=np.float64), pad[0], marker]
-        if len(pad) > 1:
-            specs.append({"label": f"{self.compare_id}", "stroke": _hex(COMPARE_RGB), "width": 2, "dash": [6, 4]})
-            data.append(pad[1])
-        with self.client.atomic():
-            if len(self.plot.series) != len(specs):
-                self.plot.series = tuple(specs)
-            self.plot.scales = {"x": {"time": False, "auto": False, "range": (0.0, float(max(n - 1, 1)))},
-                                "y": {"auto": False, "range": (lo, hi)}}
-            self.plot.data = tuple(data)
-        self.plot_range = (lo, hi)
-
-    def _update_marker(self) -> None:
-        if self.record is None or len(self.plot.data) < 3:
-            return
-        data = list(self.plot.data)
-        gd = data[1]
-        marker = np.full(len(gd), np.nan)
-        t = int(self.sl_step.value)
-        if t < len(gd):
-            marker[t] = gd[t]
-        data[2] = marker
-        self.plot.data = tuple(data)
 
     def _on_step(self) -> None:
         if self._building:

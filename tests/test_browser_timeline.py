@@ -1,0 +1,177 @@
+"""The inspector's multi-signal timeline in a real browser (issue 26): a real viser server + InspectorUI, Debian
+Chromium through Playwright, copies of the shipped rope-hang demo (a steered K=8 rollout of the shipped model
+whose imagined futures collide with the peg) and the sand demo (no gripper, no steering).
+
+The charts are read back from the page (viser's uPlot testpoints: the data uPlot draws), not from the server:
+
+- distance to goal, gripper width + grasp command, joint positions and per-sample collision counts, all on the
+  x axis 0..T of the rollout, each equal to the record's arrays (the collision counts of the plan behind each step);
+- every plot marks the shown step (one dot per curve, at that step), and the marks move with the step;
+- jumps: an event picked in the "Jump to" list (real clicks) and the "event ▶" button move the step (scene and
+  marks), the collision count at a jump equals what the steering inspector shows for that step;
+- no plot on a fixed 0..1 axis without a rollout: the plots are hidden; the sand demo shows only its signals."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app import timeline
+from app.testing import ROOT, free_port, tiny_checkpoint
+from app.testing import wait_until as _until
+
+DEMOS = ROOT / "sessions"
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(not Path("/usr/bin/chromium").exists(), reason="needs Debian chromium"),
+              pytest.mark.skipif(not all((DEMOS / d / "session.json").exists() for d in ("demo-rope-hang", "demo-granular")),
+                                 reason="needs the shipped demo-rope-hang and demo-granular sessions")]
+
+CHARTS_JS = """() => Object.values((window.__viserTestpoints || {}).uplots || {}).map(x => ({
+  title: (x.chart.root.querySelector('.u-title') || {}).textContent || '',
+  labels: x.chart.series.map(s => s.label),
+  data: x.chart.data.map(a => Array.from(a, v => (v === null || v === undefined || Number.isNaN(v)) ? null : v)),
+  xmin: x.chart.scales.x.min, xmax: x.chart.scales.x.max,
+  visible: x.chart.root.offsetParent !== null}))"""
+
+
+@pytest.fixture(scope="module")
+def ui(tmp_path_factory):
+    import viser
+    from playwright.sync_api import sync_playwright
+
+    from app.screenshot import launch_chromium
+    from app.service import Service
+    from app.ui import InspectorUI
+
+    root = tmp_path_factory.mktemp("timeline")
+    for d in ("demo-rope-hang", "demo-granular"):
+        shutil.copytree(DEMOS / d, root / "sessions" / d)
+    tiny_checkpoint(root / "ck", name="tiny-rope", task="rope")
+    svc = Service(root / "sessions", root / "ck")
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    insp = InspectorUI(server, svc, default_session="demo-rope-hang")
+    with sync_playwright() as pw:
+        ctx, _ = launch_chromium(pw, user_data_dir=str(root / "profile"), viewport=(1000, 700))
+        page = ctx.pages[0] if ctx.pages else ctx.new_page()
+        page.goto(f"http://127.0.0.1:{server.get_port()}/")
+        cu = _until(lambda: next(iter(insp.clients.values()), None), what="client connect")
+        _until(lambda: cu.sid == "demo-rope-hang" and cu.rollout_id is not None, timeout=60, what="session load")
+        page.get_by_role("button", name="Apply preset").wait_for(timeout=60000)
+        page.add_style_tag(content=".mantine-Notifications-root, .mantine-Notification-root {display: none !important}")
+        page.get_by_role("tab", name="Inspect").click()
+        yield cu, svc, page
+        ctx.close()
+    server.stop()
+    svc.shutdown()
+
+
+def _charts(page) -> dict:
+    """The page's uPlot charts by title prefix (distance, gripper, joints, collisions), as uPlot holds them."""
+    keys = {"Distance to goal": "distance", "Gripper width": "gripper", "Joint positions": "joints",
+            "Imagined collisions": "collisions"}
+    out = {}
+    for c in page.evaluate(CHARTS_JS):
+        for prefix, key in keys.items():
+            if c["title"].startswith(prefix) and c["visible"]:
+                out[key] = c
+    return out
+
+
+def _col(chart, label) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in chart["data"][chart["labels"].index(label)]], np.float64)
+
+
+def _marks(chart) -> list[int]:
+    """The steps where the chart's "now" dots are (one per curve)."""
+    out = set()
+    for lab, col in zip(chart["labels"], chart["data"]):
+        if str(lab).startswith("now"):
+            out |= {i for i, v in enumerate(col) if v is not None}
+    return sorted(out)
+
+
+def _charts_at(page, t: int, n_charts: int = 4) -> dict:
+    def ok():
+        ch = _charts(page)
+        return ch if len(ch) == n_charts and all(_marks(c) == [t] for c in ch.values()) else None
+
+    try:
+        return _until(ok, timeout=20, what=f"{n_charts} charts marking step {t}")
+    except AssertionError:
+        raise AssertionError(f"charts: {[(k, _marks(c)) for k, c in _charts(page).items()]}") from None
+
+
+def test_signals_on_one_step_axis_equal_the_record(ui):
+    cu, svc, page = ui
+    a = cu.record
+    T1 = timeline.num_frames(a)
+    ch = _charts_at(page, int(cu.sl_step.value))
+    for key, c in ch.items():  # one step axis: x = 0..T everywhere, the same visible range
+        assert c["data"][0] == list(range(T1)), key
+        assert (c["xmin"], c["xmax"]) == (0, T1 - 1), key
+    np.testing.assert_allclose(_col(ch["distance"], "goal distance (m)"), a["goal_distance"], rtol=1e-6)
+    joints = np.asarray(a["joints"], np.float64)
+    np.testing.assert_allclose(_col(ch["gripper"], "width (m)"), 2 * joints[:, -1], rtol=1e-6)
+    cmd = _col(ch["gripper"], "grasp command")
+    np.testing.assert_array_equal(cmd[:-1], np.asarray(a["action_grasp"], np.float64))
+    assert np.isnan(cmd[-1])  # no action after the final frame
+    names = [f"q{i + 1}" for i in range(7)] + ["finger"]
+    for j, name in enumerate(names):
+        np.testing.assert_allclose(_col(ch["joints"], name), joints[:, j], rtol=1e-6, atol=1e-9)
+    K = a["steer_collision_count"].shape[1]
+    cc = np.array([a["steer_collision_count"][timeline.plan_at(a, t)] for t in range(T1)], np.float64)
+    for k in range(K):
+        np.testing.assert_array_equal(_col(ch["collisions"], f"sample {k}"), cc[:, k])
+    chosen = np.array([a["steer_chosen"][timeline.plan_at(a, t)] for t in range(T1)])
+    np.testing.assert_array_equal(_col(ch["collisions"], "executed sample"), cc[np.arange(T1), chosen])
+    assert cc.max() > 0  # the demo's futures collide: the plot is not a flat zero
+
+
+def test_jump_from_the_signals_moves_the_step_scene_and_marks(ui):
+    cu, svc, page = ui
+    a = cu.record
+    cu.cb_play.value = False
+    events = timeline.events(timeline.signals(a, cu._kind()))
+    step, label = next((s, lab) for s, lab in events if lab.startswith("most imagined collisions"))
+    if step == int(cu.sl_step.value):  # start elsewhere so the jump is seen
+        cu.sl_step.value = min(step + 3, int(cu.sl_step.max))
+        _charts_at(page, int(cu.sl_step.value))
+    page.get_by_label("Jump to", exact=True).click()
+    page.get_by_role("option", name=f"step {step} · {label}", exact=True).click()
+    _until(lambda: int(cu.sl_step.value) == step, what=f"jump to step {step}")
+    ch = _charts_at(page, step)
+    np.testing.assert_allclose(np.asarray(cu.view._nodes["particles"].points), a["scene_points"][step], atol=1e-3)  # (viser sends float16)
+    # the count the plot shows there is what the steering inspector shows for the step
+    counts = [_col(ch["collisions"], f"sample {k}")[step] for k in range(a["steer_collision_count"].shape[1])]
+    np.testing.assert_array_equal(counts, np.asarray(cu.futures.collision_count, np.float64))
+    assert max(counts) == int(label.split("(")[1].split(",")[0])
+    # next event: the first event step after this one
+    later = sorted({s for s, _ in events if s > step})
+    page.get_by_role("button", name="event ▶", exact=True).click()
+    _until(lambda: int(cu.sl_step.value) == later[0], what="next event")
+    _charts_at(page, later[0])
+    page.get_by_role("button", name="◀ event", exact=True).click()
+    _until(lambda: int(cu.sl_step.value) == step, what="previous event")
+    # a key step moves every mark by one
+    page.mouse.click(300, 400)  # focus the canvas (not an input)
+    page.keyboard.press("l")
+    _until(lambda: int(cu.sl_step.value) == step + 1, what="L steps")
+    _charts_at(page, step + 1)
+
+
+def test_no_rollout_no_empty_plot_and_the_sand_demo_shows_its_own_signals(ui):
+    cu, svc, page = ui
+    page.get_by_label("Rollout", exact=True).click()
+    page.get_by_role("option", name="(initial state)", exact=True).click()
+    _until(lambda: cu.record is None, what="no rollout selected")
+    _until(lambda: not _charts(page), what="the plots hidden (no 0..1 axis with nothing on it)")
+    assert "select a rollout" in page.inner_text("body")
+    page.get_by_role("button", name="Open demo: " + svc.get_session("demo-granular")["name"]).click()
+    _until(lambda: cu.sid == "demo-granular" and cu.record is not None, timeout=60, what="sand demo with its rollout")
+    ch = _charts_at(page, 0, n_charts=2)  # distance and joints: a paddle has no gripper, no steering in it
+    assert set(ch) == {"distance", "joints"}
+    np.testing.assert_allclose(_col(ch["distance"], "goal distance (m)"), cu.record["goal_distance"], rtol=1e-6)
+    assert "not recorded" in page.inner_text("body")
