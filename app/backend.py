@@ -22,13 +22,17 @@ from typing import Callable
 
 import numpy as np
 
+from defwam.sim.scene_spec import SceneConfigError
+from defwam.tasks import get_task
+
 MAX_LOADED_CHECKPOINTS = 4
 """Loaded checkpoints kept in memory (least recently used go first; a checkpoint rewritten in place replaces
 its older load at once): before, every retrained checkpoint (a new mtime) stayed loaded for the server's life."""
 
 
 class SceneRejected(ValueError):
-    """``Env.reset`` refused a scene_config (the service maps it to HTTP 422)."""
+    """``Env.reset`` refused a scene_config, or its start does not fit (``Task.check_start``); the service maps
+    it to HTTP 422."""
 
 
 class Backend:
@@ -66,34 +70,6 @@ class Backend:
         return {"num_particles": t.num_particles(cfg), "robot": t.robot_kind, "preset_kwargs": t.preset_kwargs(cfg),
                 "particle_radius": t.particle_radius(cfg)}
 
-    @functools.lru_cache(maxsize=8)
-    def scene_facts(self, task: str) -> dict:
-        """What ``scene_config`` may hold for ``task`` (see :func:`app.schemas.validate_scene_config`): allowed
-        keys, rope shapes / sand piles, particle count, robot dof and joint limits, the workspace box and where
-        explicit particles may lie (workspace for ropes, the sand tray for granular), stand ranges (m)."""
-        from defwam.sim.config import WORKSPACE
-        from defwam.sim.scenes import PILE_SHAPES, ROPE_SHAPES
-        from defwam.tasks import get_task
-
-        t = get_task(task)
-        cfg = t.env_config()
-        info = self.task_info(task)
-        rm = self.robot(info["robot"])
-        ws = np.array(WORKSPACE, dtype=np.float64).T  # (2, 3)
-        keys = list(t.scene_keys)
-        if t.material == "sand":  # explicit grains stay in the tray; rope beads near the workspace
-            (x0, x1), (y0, y1), (z0, z1) = cfg.granular.tray_bounds
-            pbox = [[x0, y0, z0], [x1, y1, z1]]
-        else:
-            from app.schemas import SCENE_MARGIN
-
-            pbox = (ws + np.array([[-SCENE_MARGIN, -SCENE_MARGIN, 0.0], [SCENE_MARGIN, SCENE_MARGIN, 0.0]])).tolist()
-        return {"keys": keys, "shapes": list(ROPE_SHAPES) + ["random"], "piles": list(PILE_SHAPES) + ["random"],
-                "num_particles": info["num_particles"], "dof": int(rm.dof),
-                "q_lower": rm.lower.numpy().astype(np.float64).tolist(), "q_upper": rm.upper.numpy().astype(np.float64).tolist(),
-                "workspace": ws.tolist(), "particle_box": pbox,
-                "stand": {"height": (0.05, 0.35), "peg_length": (0.03, 0.2)}}  # as checked by defwam.sim.scenes.make_stand
-
     # --- environments and robots -----------------------------------------------------------------------
     def robot(self, kind: str, num_points: int | None = None):
         key = (kind, num_points)
@@ -106,7 +82,9 @@ class Backend:
             return self._robots[key]
 
     def initial_state(self, task: str, seed: int, scene_config: dict | None) -> dict:
-        """Reset the simulator: ``{"arrays": {...}, "obstacles": [dict], "robot": {kind, joint_names}}``.
+        """Reset the simulator for a session's start (``scene_config`` checked by ``Task.validate_scene_config``;
+        the start then by ``Task.check_start``): ``{"arrays": {...}, "obstacles": [dict], "robot": {kind,
+        joint_names}}``.
 
         Uses one shared environment per task under a lock (UI callbacks run on many pool threads; rollouts
         keep their own per-worker environments)."""
@@ -120,6 +98,10 @@ class Backend:
                 obs = env.reset(int(seed), scene_config=scene_config)
             except (ValueError, TypeError, IndexError, KeyError) as exc:  # the simulator refuses this scene
                 raise SceneRejected(f"scene_config refused by the simulator: {exc}"[:500]) from None
+            try:
+                get_task(task).check_start(scene_config, obs.scene_points[0])
+            except SceneConfigError as exc:
+                raise SceneRejected(str(exc)[:500]) from None
             obstacles = self.obstacles(env)
         arrays = {
             "scene_points": obs.scene_points[0].astype(np.float32),

@@ -4,13 +4,12 @@
   fields refused), point clouds checked for shape, NaN/inf, emptiness and size.
 - Error bodies (:class:`ErrorOut`, :class:`ValidationErrorOut`): every 4xx answer is ``{"detail": str}``;
   422 answers add ``errors`` (one entry per field) when the problem is in the request's shape.
-- :func:`validate_scene_config`: a session's ``scene_config`` checked key by key against the task's facts
-  (``Backend.scene_facts``): allowed keys, types, finite numbers, points inside the workspace / sand tray,
-  joint positions inside the joint limits. Returns the normalised dict (plain lists / floats / strings).
+- ``SessionCreate.scene_config``: its JSON schema is the tasks' own (``Task.scene_schema()``, generated from
+  ``defwam.sim.scene_spec``); the service checks it with ``Task.validate_scene_config``.
 - :func:`check_ply_header`: the header of an uploaded ``.ply`` checked line by line with clear messages
   (before :func:`app.goal_edit.load_points_file` reads the vertices).
 
-Pure Python + numpy: no ``defwam`` import (the facts come from :mod:`app.backend`).
+Pure Python + numpy + pydantic; of ``defwam`` only the task registry (names, presets, scene schemas: cheap).
 """
 
 from __future__ import annotations
@@ -47,16 +46,6 @@ ID_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
 """Session / rollout / job / screenshot ids (as :data:`app.store.ID_RE`)."""
 _ID_DOC = {"pattern": ID_PATTERN}  # documented; checked by the store (400 "invalid ... id" with the rule in words)
 SessionId = Annotated[str, Field(max_length=64, description="a session id", json_schema_extra=_ID_DOC)]
-
-
-SCENE_MARGIN = 0.1
-"""How far (m, in x and y) rope particles set by ``scene_config`` (explicit ``particles``, or ``center`` / ``yaw``)
-may lie beyond the workspace: the rope (0.5 m) is longer than the workspace is deep (0.4 m), so even the
-simulator's own centred straight rope pokes out 0.05 m on both sides."""
-
-
-class SceneConfigError(ValueError):
-    """A ``scene_config`` the simulator cannot use; the message names the key and the value (HTTP 422)."""
 
 
 # ---------------------------------------------------------------------------------------------- errors
@@ -155,24 +144,18 @@ class GoalIn(Strict):
         return self
 
 
-_NUM = {"type": "number"}
-_SCENE_PROPS = {  # documentation of scene_config (validate_scene_config checks it per task, with words)
-    "shape": {"enum": ["straight", "bent", "coiled", "random"], "description": "rope / rope-hang"},
-    "center": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2, "description": "rope / rope-hang: [x, y] m"},
-    "yaw": {"type": "number", "minimum": -100, "maximum": 100, "description": "rope / rope-hang: rad"},
-    "pile": {"enum": ["mound", "ridge", "spread", "random"], "description": "granular"},
-    "stand": {"type": "object", "additionalProperties": False, "description": "rope-hang", "properties": {
-        "position": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2},
-        "height": {"type": "number", "minimum": 0.05, "maximum": 0.35},
-        "peg_yaw": {"type": "number", "minimum": -100, "maximum": 100},
-        "peg_length": {"type": "number", "minimum": 0.03, "maximum": 0.2}}},
-    "particles": {"type": "array", "items": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
-                  "description": "(N_s, 3) m, N_s the task's particle count"},
-    "q": {"type": "array", "items": _NUM, "description": "(dof,) joint positions inside the joint limits"},
-}
+_SCENE_SCHEMAS = {t: get_task(t).scene_schema() for t in task_names()}
+"""Each task's ``scene_config`` schema (``Task.scene_schema()``): the one source of its keys, enums and ranges."""
 
 
-_SCENE_KEYS_BY_TASK = {t: list(get_task(t).scene_keys) for t in task_names()}
+def _scene_props() -> dict:
+    """Every task's ``scene_config`` keys in one object schema, each described with the tasks that take it (the
+    per-task key sets are :class:`SessionCreate`'s ``allOf``)."""
+    props: dict = {}
+    for t, sch in _SCENE_SCHEMAS.items():
+        for k, v in sch["properties"].items():
+            props.setdefault(k, (v, []))[1].append(t)
+    return {k: {**v, "description": f"{' / '.join(ts)}: {v['description']}"} for k, (v, ts) in props.items()}
 
 
 class SessionCreate(Strict):
@@ -180,10 +163,10 @@ class SessionCreate(Strict):
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"allOf": [
         {"if": {"properties": {"task": {"const": t}}, "required": ["task"]},
-         "then": {"properties": {"scene_config": {"anyOf": [{"type": "object", "propertyNames": {"enum": keys}},
+         "then": {"properties": {"scene_config": {"anyOf": [{"type": "object", "propertyNames": {"enum": list(sch["properties"])}},
                                                              {"type": "null"}]},
                                  "goal_preset": {"anyOf": [{"enum": get_task(t).preset_names()}, {"type": "null"}]}}}}
-        for t, keys in _SCENE_KEYS_BY_TASK.items()]})
+        for t, sch in _SCENE_SCHEMAS.items()]})
 
     task: TaskName
     seed: Int = Field(0, ge=0, lt=2**31)
@@ -192,9 +175,9 @@ class SessionCreate(Strict):
     goal_preset: str | None = Field(None, min_length=1, max_length=64)
     goal: list[Vec3] | None = Field(None, max_length=goal_edit.MAX_POINTS, json_schema_extra=_CLOUD, **_LIST)
     scene_config: dict | None = Field(
-        None, json_schema_extra={"additionalProperties": False, "properties": _SCENE_PROPS}, description="Scene settings (keys by task): shape, center [x, y] (m), yaw (rad) for rope / rope-hang; "
-        "stand {position [x, y], height, peg_yaw, peg_length} for rope-hang; pile for granular; particles (N_s, 3) "
-        "and q (dof,) for all. Checked: known keys, types, finite numbers, inside the workspace / sand tray.")
+        None, json_schema_extra={"additionalProperties": False, "properties": _scene_props()},
+        description="Scene settings, keys by task (" + "; ".join(f"{t}: {', '.join(sch['properties'])}" for t, sch in _SCENE_SCHEMAS.items())
+        + "). Checked by the task: known keys, types, finite numbers, inside the workspace / sand tray, joints inside their limits.")
     camera: CameraIn | None = None
 
     _check_goal = field_validator("goal")(classmethod(lambda cls, v: _finite_cloud(v)))
@@ -380,117 +363,6 @@ def _clearer(e: dict) -> dict:
     return {"type": e["type"], "loc": loc, "msg": e["msg"]}
 
 
-# ---------------------------------------------------------------------------------------------- scene_config
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
-
-
-def _finite(key: str, v) -> float:
-    if not _is_number(v) or not math.isfinite(float(v)):
-        raise SceneConfigError(f"scene_config['{key}'] must be a finite number, got {v!r}"[:300])
-    return float(v)
-
-
-def _vec(key: str, v, n: int) -> list[float]:
-    if not isinstance(v, (list, tuple)) or len(v) != n:
-        raise SceneConfigError(f"scene_config['{key}'] must be a list of {n} numbers, got {v!r}"[:300])
-    return [_finite(f"{key}[{i}]", x) for i, x in enumerate(v)]
-
-
-def _inside(key: str, xy: list[float], box: np.ndarray) -> None:
-    lo, hi = box[0], box[1]
-    for i, axis in enumerate("xyz"[: len(xy)]):
-        if not (lo[i] <= xy[i] <= hi[i]):
-            raise SceneConfigError(f"scene_config['{key}']: {axis}={xy[i]:g} m is outside the workspace "
-                                   f"[{lo[i]:g}, {hi[i]:g}] m")
-
-
-def validate_scene_config(task: str, sc, facts: dict) -> dict:
-    """Check ``sc`` (a session's ``scene_config``) for ``task`` and return it normalised.
-
-    ``facts`` is :meth:`app.backend.Backend.scene_facts` for the task: ``keys`` (allowed keys), ``shapes`` /
-    ``piles`` (allowed names, ``random`` included), ``num_particles``, ``dof``, ``q_lower`` / ``q_upper`` (rad or
-    m), ``workspace`` ``(2, 3)``, ``particle_box`` ``(2, 3)`` (where explicit particles may lie: the workspace,
-    or the sand tray), ``stand`` (ranges ``height`` / ``peg_length`` in m). Raises :class:`SceneConfigError`.
-    """
-    if sc is None:
-        return {}
-    if not isinstance(sc, dict):
-        raise SceneConfigError(f"scene_config must be an object, got {type(sc).__name__}")
-    unknown = sorted(set(sc) - set(facts["keys"]))
-    if unknown:
-        raise SceneConfigError(f"scene_config: unknown key(s) {unknown[:10]} for task {task!r}; known: {sorted(facts['keys'])}")
-    ws = np.asarray(facts["workspace"], dtype=np.float64)
-    out: dict = {}
-    for key, v in sc.items():
-        if key in ("shape", "pile"):
-            allowed = facts["shapes"] if key == "shape" else facts["piles"]
-            if not isinstance(v, str) or v not in allowed:
-                raise SceneConfigError(f"scene_config['{key}'] must be one of {list(allowed)}, got {v!r}"[:300])
-            out[key] = v
-        elif key == "center":
-            xy = _vec("center", v, 2)
-            _inside("center", xy, ws)
-            out[key] = xy
-        elif key == "yaw":
-            y = _finite("yaw", v)
-            if abs(y) > 100.0:
-                raise SceneConfigError(f"scene_config['yaw'] must be within [-100, 100] rad, got {y:g}")
-            out[key] = y
-        elif key == "stand":
-            out[key] = _stand(v, facts, ws)
-        elif key == "particles":
-            if not isinstance(v, (list, tuple)):
-                raise SceneConfigError(f"scene_config['particles'] must be a list of [x, y, z] points, got {type(v).__name__}")
-            n = facts["num_particles"]
-            if len(v) != n:
-                raise SceneConfigError(f"scene_config['particles']: expected {n} points (the task's particle count), got {len(v)}")
-            box = np.asarray(facts["particle_box"], dtype=np.float64)
-            try:
-                pts = goal_edit.validate_points(v, expected_n=n, box=box, tolerance=0.0, name="scene_config['particles']")
-            except goal_edit.GoalError as exc:
-                raise SceneConfigError(str(exc).replace("workspace", "workspace / tray")) from None
-            out[key] = pts.astype(np.float64).tolist()
-        elif key == "q":
-            dof = int(facts["dof"])
-            q = _vec("q", v, dof)
-            lo, hi = facts["q_lower"], facts["q_upper"]
-            for i, x in enumerate(q):
-                if not (lo[i] - 1e-6 <= x <= hi[i] + 1e-6):
-                    raise SceneConfigError(f"scene_config['q'][{i}]={x:g} is outside the joint limits [{lo[i]:.4g}, {hi[i]:.4g}]")
-            out[key] = q
-        else:  # pragma: no cover - keys are checked above
-            raise SceneConfigError(f"scene_config: unsupported key {key!r}")
-    return out
-
-
-def _stand(v, facts: dict, ws: np.ndarray) -> dict:
-    if not isinstance(v, dict):
-        raise SceneConfigError(f"scene_config['stand'] must be an object with any of position, height, peg_yaw, "
-                               f"peg_length, got {v!r}"[:300])
-    allowed = ("position", "height", "peg_yaw", "peg_length")
-    unknown = sorted(set(v) - set(allowed))
-    if unknown:
-        raise SceneConfigError(f"scene_config['stand']: unknown key(s) {unknown[:10]}; known: {list(allowed)}")
-    out: dict = {}
-    rng = facts.get("stand", {})
-    for k, x in v.items():
-        if k == "position":
-            xy = _vec("stand.position", x, 2)
-            _inside("stand.position", xy, ws)
-            out[k] = xy
-        else:
-            f = _finite(f"stand.{k}", x)
-            if k in rng:
-                lo, hi = rng[k]
-                if not (lo <= f <= hi):
-                    raise SceneConfigError(f"scene_config['stand']['{k}']={f:g} must be in [{lo:g}, {hi:g}] m")
-            elif abs(f) > 100.0:
-                raise SceneConfigError(f"scene_config['stand']['{k}']={f:g} must be within [-100, 100]")
-            out[k] = f
-    return out
-
-
 # ---------------------------------------------------------------------------------------------- PLY header
 PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
 
@@ -570,5 +442,5 @@ def check_ply_header(name: str, data: bytes, max_points: int = goal_edit.MAX_POI
 
 __all__ = ["ErrorOut", "ValidationErrorOut", "FieldError", "ERROR_RESPONSES", "CameraIn", "GoalIn", "SessionCreate",
            "SessionPatch", "GoalPut", "Steering", "SketchGoal", "RolloutRequest", "ScreenshotRequest", "BODY_MODELS",
-           "SceneConfigError", "validate_scene_config", "check_ply_header", "parse_json_body", "parse_upload", "json_items",
+           "check_ply_header", "parse_json_body", "parse_upload", "json_items",
            "MAX_JSON_ITEMS", "Vec3"]

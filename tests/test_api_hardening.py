@@ -128,10 +128,21 @@ def test_malformed_scene_config_is_422_and_writes_nothing(client):
 
 
 def test_valid_scene_config_is_used_and_stored(client, backend):
-    from app.schemas import _SCENE_KEYS_BY_TASK
+    from defwam.tasks import get_task, task_names
 
-    for task, keys in _SCENE_KEYS_BY_TASK.items():  # the documented keys are the checked ones
-        assert sorted(keys) == sorted(backend.scene_facts(task)["keys"]), task
+    body = client.get("/openapi.json").json()["components"]["schemas"]["SessionCreate"]
+    documented = {b["if"]["properties"]["task"]["const"]: b["then"]["properties"]["scene_config"]["anyOf"][0]
+                  for b in body["allOf"]}
+    assert sorted(documented) == sorted(task_names())
+    props = body["properties"]["scene_config"]["properties"]
+    for task, doc in documented.items():  # the documented keys and enums are the task's, which it checks
+        t = get_task(task)
+        assert sorted(doc["propertyNames"]["enum"]) == sorted(t.scene_keys), task
+        for key, sch in t.scene_schema()["properties"].items():
+            assert {k: v for k, v in props[key].items() if k != "description"} == {k: v for k, v in sch.items() if k != "description"}
+            for value in sch.get("enum", []):
+                assert t.validate_scene_config({key: value}) == {key: value}
+    assert props["shape"]["enum"] == ["straight", "bent", "coiled", "random"] and props["pile"]["enum"][-1] == "random"
     sc = {"shape": "straight", "center": [0.5, 0.05], "yaw": 0.0}
     sid = _session(client, scene_config=sc)
     m = client.get(f"/api/sessions/{sid}", params={"arrays": True}).json()

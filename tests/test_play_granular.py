@@ -11,7 +11,7 @@ import torch
 
 from defwam.data.generate import DatagenConfig, make_env_and_robot, run_batch
 from defwam.data.play_common import PHASES, EnvView
-from defwam.data.play_granular import (LETTERS, SHAPES, GranularPlayConfig, _Shaper, blade_footprint,
+from defwam.data.play_granular import (PLAY_LETTERS, SHAPES, GranularPlayConfig, _Shaper, blade_footprint,
                                        granular_program, letter_polyline, yaw_sequence)
 from defwam.eval.metrics import chamfer
 
@@ -165,7 +165,10 @@ def test_strokes_mode_runs_the_original_program():
 
 
 def test_geometry_helpers():
-    for letter in LETTERS:
+    from defwam.tasks.presets import LETTERS
+
+    assert set(PLAY_LETTERS) < set(LETTERS)  # one alphabet: the goal presets' letters
+    for letter in PLAY_LETTERS:
         p = letter_polyline(letter)
         assert p.ndim == 2 and p.shape[1] == 2 and len(p) >= 3
         assert np.allclose(0.5 * (p.min(0) + p.max(0)), 0.0)

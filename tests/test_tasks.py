@@ -111,6 +111,51 @@ def test_goal_distance_and_success_checks():
         hang.success(draped, [], env.cfg)
 
 
+def test_scene_config_has_one_spec_the_task_and_the_env_share():
+    """``defwam.sim.scene_spec`` is the one source: the task's schema names its vocabularies and ranges, the task
+    (strict: outside input) and ``Env.reset`` (not strict: a library caller) refuse with the same words, and
+    strict adds only the edge's bounds (particle box, joint limits, a placed rope that does not fit)."""
+    from defwam.sim.scene_spec import STAND_RANGES, START_PILES, START_SHAPES, SceneConfigError
+
+    rope, hang, sand = get_task("rope"), get_task("rope-hang"), get_task("granular")
+    for t in (rope, hang, sand):
+        assert sorted(t.scene_schema()["properties"]) == sorted(t.scene_keys)
+    assert rope.scene_schema()["properties"]["shape"]["enum"] == [*START_SHAPES, "random"]
+    assert sand.scene_schema()["properties"]["pile"]["enum"] == [*START_PILES, "random"]
+    height = hang.scene_schema()["properties"]["stand"]["properties"]["height"]
+    assert (height["minimum"], height["maximum"]) == STAND_RANGES["height"]
+    env = make_env("rope")
+    drawn = set()
+    for seed in range(12):
+        env.reset(seed)
+        drawn.add(env.scene_info[0]["shape"])
+    assert drawn == set(START_SHAPES)  # the named start shapes are the ones the sampler draws
+    hang_env = make_env("rope-hang")
+    for bad, words in (({"stand": {"height": 10}}, r"\['stand'\]\['height'\]=10 must be in \[0.05, 0.35\] m"),
+                       ({"stand": {"wobble": 1}}, "unknown keys"), ({"shape": "zigzag"}, "must be one of"),
+                       ({"pile": "mound"}, "unknown keys"), ({"center": [2.0, 0.0]}, "outside the workspace")):
+        for check in (lambda: hang.validate_scene_config(bad), lambda: hang_env.reset(0, bad)):
+            with pytest.raises(SceneConfigError, match=words):
+                check()
+    start = env.reset(0).scene_points[0].astype(np.float64)
+    far = start + np.array([1.0, 0.0, 0.0])
+    assert np.allclose(env.reset(0, {"particles": far}).scene_points[0], far, atol=1e-6)  # a library caller's start
+    with pytest.raises(SceneConfigError, match="outside the workspace"):
+        rope.validate_scene_config({"particles": far.tolist()})
+    assert rope.validate_scene_config({"particles": start.tolist(), "yaw": 1})["yaw"] == 1.0
+    q = (env.upper + 1.0).tolist()
+    assert np.allclose(env.reset(0, {"q": q}).joints[0], env.upper, atol=1e-6)  # the Env clips ...
+    with pytest.raises(SceneConfigError, match="joint limits"):  # ... outside input is refused
+        rope.validate_scene_config({"q": q})
+    sc = rope.validate_scene_config({"shape": "straight", "center": [0.69, 0.0], "yaw": 0.0})
+    pokes = env.reset(0, sc).scene_points[0]
+    with pytest.raises(SceneConfigError, match="the rope does not fit"):
+        rope.check_start(sc, pokes)
+    sc_in = {**sc, "center": [0.5, 0.0]}
+    rope.check_start(sc_in, env.reset(0, sc_in).scene_points[0])
+    rope.check_start({}, pokes)  # a random start (no center / yaw) is the sampler's own business
+
+
 def test_checkpoint_compatibility():
     assert get_task("rope-hang").accepts_checkpoint("rope")
     assert not get_task("rope").accepts_checkpoint("rope-hang")

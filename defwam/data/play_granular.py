@@ -50,11 +50,14 @@ import numpy as np
 
 from defwam.config import Config
 from defwam.data.play_common import PHASES, EnvView, Program, Waypoint, wrap_angle
+from defwam.tasks.presets import LETTERS
 
 #: Shape programs of ``mode="shapes"``, in the order of ``GranularPlayConfig.shape_weights``.
 SHAPES = ("ridge", "mound", "trench", "ring", "letter")
-#: Letters drawn by the "letter" shape.
-LETTERS = ("L", "V", "Z", "S", "C", "U")
+#: Letters the "letter" shape ploughs: a subset of the one alphabet (``defwam.tasks.presets.LETTERS``, whose strokes
+#: are the goal presets ``letter-X``), in the order the seeded draw uses. Its plough paths (:func:`letter_polyline`)
+#: trace the same letters with arcs for S, C and U, which the blade follows better than corners.
+PLAY_LETTERS = ("L", "V", "Z", "S", "C", "U")
 #: Mechanical primitive used as the phase label of each shape where PHASES has no id of the shape's name.
 SHAPE_FALLBACK_PHASE = {"ridge": "push", "mound": "push", "trench": "push", "ring": "push", "arc": "sweep", "letter": "sweep"}
 MODES = ("shapes", "strokes")
@@ -702,7 +705,7 @@ def letter_polyline(letter: str) -> np.ndarray:
         bottom = _arc_points((0.0, 0.4), 0.4, math.pi, 2 * math.pi, step=0.12)
         p = np.concatenate([down, bottom[1:], [(0.4, 1.0)]])
     else:
-        raise ValueError(f"unknown letter {letter!r}; one of {LETTERS}")
+        raise ValueError(f"no plough path for letter {letter!r}; one of {PLAY_LETTERS} (of the alphabet {''.join(LETTERS)})")
     p = np.asarray(p, dtype=np.float64)
     return p - 0.5 * (p.min(axis=0) + p.max(axis=0))
 
@@ -710,7 +713,7 @@ def letter_polyline(letter: str) -> np.ndarray:
 def _letter(g: _Shaper, view: EnvView) -> Iterator[list[Waypoint]]:
     """A letter drawn as a ploughed furrow (the sand thrown to one side of the stroke)."""
     cfg, rng = g.cfg, g.rng
-    letter = str(rng.choice(LETTERS))
+    letter = str(rng.choice(PLAY_LETTERS))
     gamma = float(rng.uniform(*cfg.plow_angle_range))
     side = 1.0 if rng.random() < 0.5 else -1.0
     base = letter_polyline(letter)

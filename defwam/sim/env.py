@@ -20,14 +20,12 @@ touch (box contact with friction).
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import torch
 
 from defwam.sim.config import EnvConfig
 from defwam.sim.obstacles import Obstacle, matrix_to_quat_xyzw, sample_obstacle_points
-from defwam.sim.scenes import SCENE_KEYS
 from defwam.sim.types import Action, Observation
 from defwam.sim.worlds import World
 
@@ -129,25 +127,20 @@ class Env:
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | list[int] = 0, scene_config: dict | None = None) -> Observation:
         """Seeded reset of every environment. seed: int (env i gets seed + i) or a list of E ints.
-        scene_config: optional dict, keys in ``defwam.sim.scenes.SCENE_KEYS``. -> Observation."""
+        scene_config: optional dict of the world's keys (``World.scene_keys``, each described in
+        ``defwam.sim.scene_spec``; checked there, not strict: explicit ``particles`` (N_s, 3) or (E, N_s, 3)
+        anywhere finite, ``q`` (dof,) or (E, dof) clipped to the joint limits). -> Observation."""
         E = self.num_envs
         seeds = [int(seed) + i for i in range(E)] if np.isscalar(seed) else [int(s) for s in seed]
         if len(seeds) != E:
             raise ValueError(f"reset: got {len(seeds)} seeds for num_envs={E}")
-        sc = dict(scene_config or {})
-        unknown = set(sc) - set(SCENE_KEYS)
-        if unknown:
-            raise ValueError(f"scene_config: unknown keys {sorted(unknown)}; known: {sorted(SCENE_KEYS)}")
+        sc = self.world.validate_scene_config(self.cfg, scene_config, joint_limits=(self.lower, self.upper), num_envs=E)
         rngs = [np.random.default_rng(s) for s in seeds]
         Ns = self.num_scene_points
         parts = np.zeros((E, Ns, 3))
         explicit = None
         if "particles" in sc:
-            explicit = np.asarray(sc["particles"], np.float64)
-            if explicit.shape == (Ns, 3):
-                explicit = np.broadcast_to(explicit, (E, Ns, 3))
-            if explicit.shape != (E, Ns, 3) or not np.all(np.isfinite(explicit)):
-                raise ValueError(f"scene_config['particles']: expected finite ({Ns}, 3) or ({E}, {Ns}, 3), got {np.shape(sc['particles'])}")
+            explicit = np.broadcast_to(sc["particles"], (E, Ns, 3))
         self.obstacles = [[] for _ in range(E)]
         self.scene_info = [{"seed": seeds[e]} for e in range(E)]
         obst_pts = np.zeros((E, self.num_obstacle_points, 3), np.float32)
@@ -161,12 +154,7 @@ class Env:
         # robot
         q = self.home_q[None].repeat(E, 0)
         if "q" in sc:
-            qq = np.asarray(sc["q"], np.float64)
-            if qq.shape == (self.dof,):
-                qq = np.broadcast_to(qq, (E, self.dof))
-            if qq.shape != (E, self.dof) or not np.all(np.isfinite(qq)):
-                raise ValueError(f"scene_config['q']: expected finite ({self.dof},) or ({E}, {self.dof})")
-            q = np.clip(qq, self.lower, self.upper)
+            q = np.clip(np.broadcast_to(sc["q"], (E, self.dof)), self.lower, self.upper)
         self.q = q.copy()
         self.grasp_cmd = np.zeros(E, bool)
         self.robot_points, self.boxes = self._fk(self.q)

@@ -1,7 +1,9 @@
 """Random initial scenes (numpy, seeded): rope shapes on the table, the stand with a peg, sand piles.
 
 Every generator takes a ``numpy.random.Generator`` and returns plain arrays, so a seed fully determines
-the scene. ``scene_config`` keys understood by ``Env.reset`` are documented in ``SCENE_KEYS``.
+the scene. The settings they take come from a ``scene_config`` checked by ``defwam.sim.scene_spec.validate``
+(``Env.reset``), which also holds their vocabularies (``START_SHAPES``, ``START_PILES``) and ranges: the
+generators trust them.
 """
 
 from __future__ import annotations
@@ -12,19 +14,7 @@ import numpy as np
 
 from defwam.sim.config import WORKSPACE, GranularConfig, RopeConfig
 from defwam.sim.obstacles import Obstacle
-
-ROPE_SHAPES = ("straight", "bent", "coiled")
-PILE_SHAPES = ("mound", "ridge", "spread")
-
-SCENE_KEYS = {
-    "shape": 'rope / rope-hang: "straight" | "bent" | "coiled" | "random" (default random: 0.3 / 0.45 / 0.25)',
-    "center": "rope / rope-hang: (x, y) centre of the rope's bounding box, metres (default random in the workspace)",
-    "yaw": "rope / rope-hang: rotation of the rope shape about z, radians (default random)",
-    "pile": 'granular: "mound" | "ridge" | "spread" | "random" (default random)',
-    "stand": "rope-hang: dict with any of position (x, y), height (post top, m), peg_yaw (rad), peg_length (m)",
-    "particles": "all tasks: explicit initial particle positions (N_s, 3) or (E, N_s, 3), metres",
-    "q": "all tasks: initial joint positions (dof,) or (E, dof) (default the robot's home_q)",
-}
+from defwam.sim.scene_spec import RANDOM, START_PILES, START_SHAPES
 
 
 # ---------------------------------------------------------------------------------------------- rope
@@ -75,7 +65,7 @@ def rope_shape_2d(shape: str, cfg: RopeConfig, rng: np.random.Generator) -> np.n
         pts = _resample(poly, N, seg)
         return pts[::-1].copy() if rng.uniform() < 0.5 else pts
     else:
-        raise ValueError(f"scene_config['shape']={shape!r}: one of {ROPE_SHAPES} or 'random'")
+        raise ValueError(f"unknown rope start shape {shape!r}; one of {START_SHAPES}")
     return _resample(_curve_from_curvature(kappa, ds), N, seg)
 
 
@@ -104,10 +94,9 @@ def place_rope(pts2: np.ndarray, cfg: RopeConfig, rng: np.random.Generator, cent
 
 
 def pick_rope_shape(shape: str | None, rng: np.random.Generator) -> str:
-    if shape is None or shape == "random":
-        return str(rng.choice(ROPE_SHAPES, p=[0.3, 0.45, 0.25]))
-    if shape not in ROPE_SHAPES:
-        raise ValueError(f"scene_config['shape']={shape!r}: one of {ROPE_SHAPES} or 'random'")
+    """``shape`` (one of ``START_SHAPES``), or one drawn from ``rng`` for None / ``"random"``."""
+    if shape is None or shape == RANDOM:
+        return str(rng.choice(START_SHAPES, p=[0.3, 0.45, 0.25]))
     return shape
 
 
@@ -133,20 +122,13 @@ def _quat_z_to(d: np.ndarray) -> np.ndarray:
 def make_stand(rng: np.random.Generator, spec: dict | None = None) -> list[Obstacle]:
     """Stand = base box + vertical post (box) + horizontal peg (cylinder) sticking out of the post top.
 
-    spec keys (all optional): position (x, y) of the post, height (m, top of the post), peg_yaw (rad,
-    direction of the peg about z), peg_length (m)."""
+    spec keys (all optional, checked by ``defwam.sim.scene_spec``): position (x, y) of the post, height (m,
+    top of the post), peg_yaw (rad, direction of the peg about z), peg_length (m)."""
     spec = dict(spec or {})
-    unknown = set(spec) - {"position", "height", "peg_yaw", "peg_length"}
-    if unknown:
-        raise ValueError(f"scene_config['stand']: unknown keys {sorted(unknown)}")
     px, py = spec.get("position", (rng.uniform(0.52, 0.62), rng.uniform(-0.12, 0.12)))
     height = float(spec.get("height", rng.uniform(0.12, 0.17)))
     yaw = float(spec.get("peg_yaw", rng.uniform(-math.pi, math.pi)))
     peg_len = float(spec.get("peg_length", rng.uniform(0.08, 0.11)))
-    if not (0.05 <= height <= 0.35):
-        raise ValueError(f"scene_config['stand']['height']={height}: in [0.05, 0.35] m")
-    if not (0.03 <= peg_len <= 0.2):
-        raise ValueError(f"scene_config['stand']['peg_length']={peg_len}: in [0.03, 0.2] m")
     base_h, post_w, peg_r = 0.008, 0.012, 0.008
     base = Obstacle("box", [px, py, base_h], [1, 0, 0, 0], [0.05, 0.05, base_h], name="stand_base")
     post_half = 0.5 * (height - 2 * base_h)
@@ -164,10 +146,9 @@ def rope_clear_of(points: np.ndarray, obstacles: list[Obstacle], clearance: floa
 
 # ---------------------------------------------------------------------------------------------- sand
 def pick_pile(pile: str | None, rng: np.random.Generator) -> str:
-    if pile is None or pile == "random":
-        return str(rng.choice(PILE_SHAPES, p=[0.4, 0.35, 0.25]))
-    if pile not in PILE_SHAPES:
-        raise ValueError(f"scene_config['pile']={pile!r}: one of {PILE_SHAPES} or 'random'")
+    """``pile`` (one of ``START_PILES``), or one drawn from ``rng`` for None / ``"random"``."""
+    if pile is None or pile == RANDOM:
+        return str(rng.choice(START_PILES, p=[0.4, 0.35, 0.25]))
     return pile
 
 
@@ -200,7 +181,7 @@ def pile_heightfield(pile: str, cfg: GranularConfig, rng: np.random.Generator, x
             out += rng.uniform(-0.25, 0.25) * np.exp(-0.5 * np.sum((u - c) ** 2, axis=1) / 0.3**2)
         out = np.maximum(out, 0.3)
     else:
-        raise ValueError(pile)
+        raise ValueError(f"unknown sand start pile {pile!r}; one of {START_PILES}")
     return out
 
 

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from defwam.sim.config import EnvConfig
+from defwam.sim import scene_spec
+from defwam.sim.config import WORKSPACE, EnvConfig
+from defwam.sim.scene_spec import SCENE_MARGIN, SceneConfigError, SceneLimits
 
 __all__ = ["World", "RopeWorld", "SandWorld"]
 
@@ -31,7 +33,7 @@ class World:
     robot_kind: str = "gripper"
     """The tool the world is made for (``defwam.robot.RobotConfig.kind``)."""
     scene_keys: tuple[str, ...] = ("particles", "q")
-    """``scene_config`` keys ``Env.reset`` accepts for this world (see ``defwam.sim.scenes.SCENE_KEYS``)."""
+    """``scene_config`` keys ``Env.reset`` accepts for this world (``defwam.sim.scene_spec.KEYS`` says what each is)."""
 
     def num_scene_points(self, cfg: EnvConfig) -> int:
         """N_s: particles per environment."""
@@ -65,6 +67,34 @@ class World:
     def point_radius(self, cfg: EnvConfig) -> float:
         """Radius a scene particle is drawn / rasterized with, metres."""
         raise NotImplementedError
+
+    # ------------------------------------------------------------------ scene_config (defwam.sim.scene_spec)
+    def particle_box(self, cfg: EnvConfig) -> tuple[list, str]:
+        """Where explicit start particles from outside input may lie: ``((2, 3) [[lo], [hi]] m, in words)``."""
+        raise NotImplementedError
+
+    def scene_limits(self, cfg: EnvConfig) -> SceneLimits:
+        """What this world's ``scene_config`` is checked against under ``cfg``."""
+        box, region = self.particle_box(cfg)
+        return SceneLimits(keys=tuple(self.scene_keys), num_particles=self.num_scene_points(cfg),
+                           workspace=tuple(map(tuple, np.asarray(WORKSPACE, np.float64).T)), particle_box=box,
+                           particle_region=region)
+
+    def scene_schema(self) -> dict:
+        """JSON schema of this world's ``scene_config`` (its keys only)."""
+        return scene_spec.schema(self.scene_keys)
+
+    def validate_scene_config(self, cfg: EnvConfig, scene_config, *, joint_limits, num_envs: int = 1,
+                              strict: bool = False) -> dict:
+        """``defwam.sim.scene_spec.validate`` against this world under ``cfg`` (``Env.reset``: not strict;
+        ``Task.validate_scene_config``: strict). Raises ``SceneConfigError``."""
+        return scene_spec.validate(scene_config, self.scene_limits(cfg), joint_limits=joint_limits,
+                                   num_envs=num_envs, strict=strict, label=cfg.task)
+
+    def check_start(self, scene_config: dict, particles: np.ndarray) -> None:
+        """Check a start sampled from a strictly validated ``scene_config``: ``particles (N_s, 3)`` of one
+        environment right after ``Env.reset``. Raises ``SceneConfigError`` (outside input only: ``Env.reset``
+        itself does not call it, so rollouts from other seeds of the same settings never fail on it)."""
 
 
 class RopeWorld(World):
@@ -123,6 +153,24 @@ class RopeWorld(World):
     def point_radius(self, cfg):
         return cfg.rope.radius
 
+    def particle_box(self, cfg):
+        ws = np.asarray(WORKSPACE, np.float64).T + np.array([[-SCENE_MARGIN, -SCENE_MARGIN, 0.0], [SCENE_MARGIN, SCENE_MARGIN, 0.0]])
+        return ws.tolist(), f"the workspace grown by {SCENE_MARGIN:g} m in x and y"
+
+    def check_start(self, scene_config, particles):
+        """A rope placed by an explicit ``center`` / ``yaw`` may poke out of the workspace by at most
+        ``SCENE_MARGIN`` (a rope longer than the workspace is wide does so even when centred, as the sampler's
+        own random scenes do)."""
+        if "center" not in scene_config and "yaw" not in scene_config:
+            return
+        (x0, x1), (y0, y1), _ = WORKSPACE
+        xy = np.asarray(particles, np.float64)[:, :2]
+        m = SCENE_MARGIN
+        if ((xy < np.array([x0, y0]) - m) | (xy > np.array([x1, y1]) + m)).any():
+            raise SceneConfigError(f"scene_config: the rope does not fit: at center={scene_config.get('center')} it lies more "
+                                   f"than {m:g} m outside the workspace x[{x0:g}, {x1:g}] y[{y0:g}, {y1:g}] m; "
+                                   "move the centre inwards or turn the rope (yaw)")
+
 
 class SandWorld(World):
     """MLS-MPM sand in a tray, shaped by the paddle; the tray walls are grid boundaries (drawn as boxes)."""
@@ -164,6 +212,10 @@ class SandWorld(World):
     def point_radius(self, cfg):
         g = cfg.granular
         return 0.6 * g.dx / g.particles_per_cell ** (1 / 3)
+
+    def particle_box(self, cfg):
+        (x0, x1), (y0, y1), (z0, z1) = cfg.granular.tray_bounds
+        return [[x0, y0, z0], [x1, y1, z1]], "the sand tray"
 
 
 def tray_boxes(g) -> list:

@@ -22,6 +22,7 @@ Everything heavy (Warp, torch, the play programs) is imported inside the methods
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable
 
@@ -98,7 +99,7 @@ class Task:
 
     @property
     def scene_keys(self) -> tuple[str, ...]:
-        """The ``scene_config`` keys that mean something for this task."""
+        """The ``scene_config`` keys that mean something for this task (see :meth:`scene_schema`)."""
         return tuple(self.world.scene_keys)
 
     @property
@@ -132,6 +133,29 @@ class Task:
     def particle_radius(self, env_config: EnvConfig | None = None) -> float:
         """Radius of one particle, metres (rope: the bead; sand: half the grain spacing)."""
         raise NotImplementedError
+
+    # ------------------------------------------------------------------ scene_config
+    def scene_schema(self) -> dict:
+        """JSON schema of this task's ``scene_config`` (``defwam.sim.scene_spec``: its keys, their vocabularies
+        and ranges); the REST API's schema is made from it."""
+        return self.world.scene_schema()
+
+    def validate_scene_config(self, scene_config, env_config: EnvConfig | None = None) -> dict:
+        """Check a ``scene_config`` from outside input (REST, UI) for an env built from ``env_config`` (default:
+        the task's defaults) and return it normalised as plain JSON (str / float / lists): known keys, names
+        from the vocabularies, finite numbers, centres and stand positions inside the workspace, stand lengths in
+        their ranges, exactly N_s explicit particles inside the world's particle box, ``q`` (dof,) inside the joint
+        limits. ``Env.reset`` runs the same check, not strict. Raises ``SceneConfigError`` (a ValueError)."""
+        cfg = env_config or self.env_config()
+        sc = self.world.validate_scene_config(cfg, scene_config, joint_limits=lambda: joint_limits(self.robot_kind),
+                                              strict=True)
+        return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in sc.items()}
+
+    def check_start(self, scene_config: dict | None, scene_points: np.ndarray) -> None:
+        """Check the start ``Env.reset`` sampled from a validated outside ``scene_config``: ``scene_points (N_s, 3)``
+        of one environment (rope: a rope placed by ``center`` / ``yaw`` must fit the workspace). Raises
+        ``SceneConfigError``."""
+        self.world.check_start(scene_config or {}, scene_points)
 
     # ------------------------------------------------------------------ goals
     def preset_names(self) -> list[str]:
@@ -215,6 +239,15 @@ class Task:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "world"}
         d.update(world=repr(self.world), robot_kind=self.robot_kind, material=self.material)
         return d
+
+
+@functools.lru_cache(maxsize=None)
+def joint_limits(robot_kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower, upper)`` joint limits ``(dof,)`` float64 (rad, finger m) of the robot ``robot_kind``."""
+    from defwam.robot import RobotConfig, RobotModel  # lazy: torch + pytorch-kinematics (~1 s), only once a q is checked
+
+    rm = RobotModel(RobotConfig(kind=robot_kind))
+    return rm.lower.numpy().astype(np.float64), rm.upper.numpy().astype(np.float64)
 
 
 def register_task(cls: type[Task]) -> type[Task]:

@@ -38,7 +38,7 @@ class GranularTask(Task):
         return self._grain_spacing(self.material_config(env_config)) / 2
 
     def preset_names(self) -> list[str]:
-        return list(presets.SAND_SHAPES) + presets.letter_names()
+        return list(presets.SAND_GOAL_SHAPES) + presets.letter_names()
 
     def preset_kwargs(self, env_config=None) -> dict:
         g, m = self.material_config(env_config), self.preset_margin

@@ -4,11 +4,11 @@ Every preset returns exactly ``n`` points ``(n, 3) float32`` (metres, world fram
 table (``z >= z_floor``) and inside the workspace box, so a preset is always a physically sensible goal for a
 scene with ``n`` particles.
 
-- Rope shapes (rope tasks, ``ROPE_SHAPES`` + letters): a curve of the rope's length resampled by arc length into ``n``
+- Rope shapes (rope tasks, ``ROPE_GOAL_SHAPES`` + letters): a curve of the rope's length resampled by arc length into ``n``
   beads resting on the table: ``line``, ``U``, ``S``, ``circle`` and single-stroke letters
   (``letter-C``, ``letter-J``, ``letter-L``, ``letter-M``, ``letter-N``, ``letter-S``, ``letter-U``,
   ``letter-V``, ``letter-W``, ``letter-Z``).
-- Sand shapes (sand tasks, ``SAND_SHAPES`` + letters): a height field whose volume matches the sand's volume, filled with ``n``
+- Sand shapes (sand tasks, ``SAND_GOAL_SHAPES`` + letters): a height field whose volume matches the sand's volume, filled with ``n``
   jittered points: ``mound``, ``ring``, ``line`` (a ridge) and letters (ridges along the same strokes).
 - ``hang_preset``: the rope draped over a peg (rope-hang's ``hang``).
 """
@@ -34,8 +34,10 @@ LETTER_STROKES: dict[str, list[tuple[float, float]]] = {
 }
 LETTERS = tuple(sorted(LETTER_STROKES))
 
-ROPE_SHAPES = ("line", "U", "S", "circle")
-SAND_SHAPES = ("mound", "ring", "line")
+ROPE_GOAL_SHAPES = ("line", "U", "S", "circle")
+"""Rope goal shapes (presets; the start shapes are ``defwam.sim.scene_spec.START_SHAPES``)."""
+SAND_GOAL_SHAPES = ("mound", "ring", "line")
+"""Sand goal shapes (presets; the start piles are ``defwam.sim.scene_spec.START_PILES``)."""
 
 
 def workspace() -> np.ndarray:

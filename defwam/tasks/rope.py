@@ -41,7 +41,7 @@ class RopeTask(Task):
         return float(self.material_config(env_config).radius)
 
     def preset_names(self) -> list[str]:
-        return list(presets.ROPE_SHAPES) + presets.letter_names()
+        return list(presets.ROPE_GOAL_SHAPES) + presets.letter_names()
 
     def preset_kwargs(self, env_config=None) -> dict:
         r = self.material_config(env_config)
