@@ -45,11 +45,10 @@ class Sessions:
             if self.store.exists(session_id):
                 raise Conflict(f"session {session_id!r} already exists")
         from app.backend import SceneRejected
-        from app.schemas import SCENE_MARGIN, SceneConfigError, validate_scene_config
 
         try:
-            scene_config = validate_scene_config(task, scene_config, self.backend.scene_facts(task))
-        except SceneConfigError as exc:
+            scene_config = t.validate_scene_config(scene_config)
+        except ValueError as exc:  # defwam.sim.scene_spec.SceneConfigError
             raise ServiceError(str(exc)) from None
         cam = validate_camera(camera, task)
         if goal is not None:
@@ -60,17 +59,8 @@ class Sessions:
             raise Conflict(f"session quota reached ({self.max_sessions} sessions); delete some first")
         try:
             init = self.backend.initial_state(task, int(seed), scene_config or None)
-        except SceneRejected as exc:
+        except SceneRejected as exc:  # refused by the simulator, or the start does not fit (Task.check_start)
             raise ServiceError(str(exc)) from None
-        if "center" in scene_config or "yaw" in scene_config:
-            # a rope longer than the workspace is wide pokes out a little even when centred (as the simulator's
-            # own random scenes do); more than SCENE_MARGIN beyond it is refused
-            lo, hi = self.workspace()
-            sp = init["arrays"]["scene_points"]
-            if ((sp[:, :2] < lo[:2] - SCENE_MARGIN) | (sp[:, :2] > hi[:2] + SCENE_MARGIN)).any():
-                raise ServiceError(f"scene_config: the rope does not fit: at center={scene_config.get('center')} it lies more "
-                                   f"than {SCENE_MARGIN} m outside the workspace x[{lo[0]:g}, {hi[0]:g}] y[{lo[1]:g}, {hi[1]:g}] m; "
-                                   "move the centre inwards or turn the rope (yaw)")
         if goal is None:
             gname = goal_preset or t.preset_names()[0]
             goal_pts = self.preset(task, gname, obstacles=init["obstacles"])
