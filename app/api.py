@@ -29,7 +29,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic.json_schema import models_json_schema
 from starlette.concurrency import run_in_threadpool
 
-from app import goal_edit
+from app import goal_edit, recording
 from app.guard import READ_TIMEOUT_S, BodyLimitMiddleware, Guard, GuardMiddleware
 from app.schemas import (  # noqa: F401 - re-exported for callers of the old names
     BODY_MODELS,
@@ -57,7 +57,7 @@ from app.parsepool import DEFAULT_TIMEOUT_S as PARSE_TIMEOUT_S
 from app.parsepool import DEFAULT_WORKERS as DEFAULT_PARSERS
 from app.parsepool import ParserError, ParserPool, ParserUnavailable
 from app.quota import QuotaExceeded
-from app.service import Conflict, QueueFull, RendererUnavailable, Service, ServiceError
+from app.service import Conflict, NotInstalled, QueueFull, RendererUnavailable, Service, ServiceError
 from app.store import Damaged, NotFound, StoreError
 
 MAX_BODY_BYTES = 16 * 1024 * 1024
@@ -229,7 +229,7 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
 
     @app.exception_handler(ServiceError)
     async def _svc(_: Request, exc: ServiceError):
-        return err(503 if isinstance(exc, RendererUnavailable) else 422, exc)
+        return err(503 if isinstance(exc, RendererUnavailable) else 501 if isinstance(exc, NotInstalled) else 422, exc)
 
     @app.exception_handler(ParserError)
     async def _parser(_: Request, exc: ParserError):
@@ -414,6 +414,22 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
             out["arrays"] = {k: rec.arrays[k].tolist() for k in ("scene_points", "goal_distance", "steer_chosen")
                              if k in rec.arrays}
         return out
+
+    @app.get("/api/sessions/{sid}/rollouts/{rid}/recording.{fmt}", responses={
+        200: {"content": {recording.MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+              "description": "the rollout with its imagined futures as a recording file: `.viser` (viser's own player: "
+                             "the client's `?playbackPath=` page) or `.rrd` (the Rerun viewer)"},
+        501: {"model": ERROR_RESPONSES[404]["model"], "description": "`.rrd` without rerun-sdk on this server"}})
+    def get_rollout_recording(fmt: Literal["viser", "rrd"], sid: str = SID, rid: str = RID,
+                              frame: int | None = Query(None, ge=0, le=4096, description=(
+                                  "imagination frame of the futures drawn at every step (default: the last)")),
+                              futures: bool = Query(True, description="draw the imagined futures")):
+        """A rollout as a recording to share: one frame per executed step (rope / sand, robot, goal, obstacles) with
+        the imagined futures of the plan behind it (chosen green, others lilac, colliding points red); the `.rrd`
+        also holds the signals (distance, gripper width, grasp command, joints, collision counts per sample)."""
+        data, name = service.rollout_recording(sid, rid, fmt, frame=frame, futures=futures)
+        return Response(data, media_type=recording.MEDIA_TYPE,
+                        headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
     @app.get("/api/sessions/{sid}/rollouts/{rid}/{fname}", responses={200: {"content": {
         "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}, "application/json": {}},

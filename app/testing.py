@@ -131,3 +131,77 @@ def wait_until(cond, timeout: float = 30.0, what: str = "condition"):
             return v
         time.sleep(0.05)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+def read_viser(data: bytes) -> dict:
+    """A ``.viser`` recording read back (viser's serializer format: an 8-byte size, then zstd of an 8-byte msgpack
+    length, the msgpack payload and 8-byte aligned binary buffers): ``{"duration": s, "version": viser's,
+    "messages": [(time, message dict)], "buffers": [bytes]}``; a message's binary field is ``{"__binary_index": i,
+    "dtype": ...}`` into ``buffers``."""
+    import msgspec
+    import zstandard
+
+    size = int.from_bytes(data[:8], "little")
+    inner = zstandard.ZstdDecompressor().decompress(data[8:], max_output_size=size)
+    n = int.from_bytes(inner[:8], "little")
+    payload = msgspec.msgpack.decode(inner[8:8 + n])
+    buffers, off = [], 8 + n
+    for length in payload["binaryBufferLengths"]:
+        off += (8 - off % 8) % 8
+        buffers.append(inner[off:off + length])
+        off += length
+    return {"duration": payload["durationSeconds"], "version": payload["viserVersion"],
+            "messages": [(float(t), m) for t, m in payload["messages"]], "buffers": buffers}
+
+
+def viser_point_frames(rec: dict, name: str) -> list[tuple[float, "np.ndarray"]]:
+    """[(time, points (N, 3))] of point-cloud node ``name`` in a :func:`read_viser` recording: its creation and
+    every later points update, in order."""
+    import numpy as np
+
+    out = []
+    for t, m in rec["messages"]:
+        if m.get("name") != name:
+            continue
+        ref = (m.get("props") or {}).get("points") if m["type"] == "PointCloudMessage" else (
+            (m.get("updates") or {}).get("points") if m["type"] == "SceneNodeUpdateMessage" else None)
+        if isinstance(ref, dict) and "__binary_index" in ref:
+            out.append((t, np.frombuffer(rec["buffers"][ref["__binary_index"]], dtype=ref["dtype"]).reshape(-1, 3)))
+    return out
+
+
+def read_rrd(data: bytes) -> dict:
+    """A Rerun ``.rrd`` recording read back with Rerun's own reader (``rerun.chunk.RrdReader``):
+    ``{entity path: {component column: [(step, value)]}}`` for the rows on the ``step`` timeline (a point cloud's
+    value: its (N, 3) positions; a scalar's: a float), plus ``"static"``: {entity path: [component columns]}."""
+    import tempfile
+
+    import numpy as np
+    from rerun.chunk import RrdReader
+
+    with tempfile.NamedTemporaryFile(suffix=".rrd") as fh:
+        fh.write(data)
+        fh.flush()
+        chunks = list(RrdReader(fh.name).stream())
+    out: dict = {"static": {}}
+    for ch in chunks:
+        rb = ch.to_record_batch()
+        cols = [c for c in rb.schema.names if ":" in c and c not in ("log_time", "step")]
+        if ch.is_static:
+            out["static"].setdefault(ch.entity_path, []).extend(cols)
+            continue
+        if "step" not in rb.schema.names:
+            continue
+        steps = rb.column("step").to_pylist()
+        for c in cols:
+            vals = rb.column(c).to_pylist()
+            rows = out.setdefault(ch.entity_path, {}).setdefault(c, [])
+            for s, v in zip(steps, vals):
+                if v is None:
+                    continue
+                rows.append((int(s), np.asarray(v, np.float64) if c.endswith("positions") else float(v[0])))
+    for ent in out:
+        if ent != "static":
+            for c in out[ent]:
+                out[ent][c].sort(key=lambda x: x[0])
+    return out

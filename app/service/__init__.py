@@ -5,7 +5,7 @@
   and an optional screenshot renderer (set by ``defwam serve``; see :mod:`app.screenshot`). Its methods live in
   one module per part: :mod:`~app.service.catalog` (tasks, presets, goal validation, checkpoints),
   :mod:`~app.service.sessions`, :mod:`~app.service.rollouts` (rollout jobs, imagined futures),
-  :mod:`~app.service.screenshots`.
+  :mod:`~app.service.screenshots`, :mod:`~app.service.recordings` (a rollout as a ``.viser`` / ``.rrd`` file).
 - :mod:`~app.service.jobs`: :class:`RolloutSpec`, :class:`Job`, :class:`JobPool`; :mod:`~app.service.camera`:
   camera defaults and validation; :mod:`~app.service.errors`: the refusals (one per HTTP answer).
 - The simulator / policy / model are reached only through :mod:`app.backend`, so this package holds no
@@ -18,12 +18,12 @@ benchmarks and the tests import from ``app.service``.
 from app.quota import QuotaExceeded
 from app.schemas import Steering
 from app.service.camera import CAMERA_MAX_M, camera_default, validate_camera
-from app.service.errors import Cancelled, Conflict, QueueFull, ReadOnly, RendererUnavailable, ServiceError
+from app.service.errors import Cancelled, Conflict, NotInstalled, QueueFull, ReadOnly, RendererUnavailable, ServiceError
 from app.service.jobs import FINISHED, Job, JobPool, RolloutSpec
 from app.service.service import Service
 from app.store import Damaged, NotFound, StoreError
 
 __all__ = ["Service", "ServiceError", "RendererUnavailable", "StoreError", "NotFound", "Damaged", "QueueFull", "Conflict", "ReadOnly",
-           "QuotaExceeded",
+           "QuotaExceeded", "NotInstalled",
            "RolloutSpec", "Steering", "Job", "JobPool", "FINISHED", "CAMERA_MAX_M",
            "validate_camera", "camera_default", "Cancelled"]

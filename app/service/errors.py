@@ -11,6 +11,11 @@ class RendererUnavailable(ServiceError):
     """No headless screenshot renderer is running (maps to HTTP 503)."""
 
 
+class NotInstalled(ServiceError):
+    """The request needs an optional package this server lacks, e.g. rerun-sdk for ``.rrd`` recordings (HTTP 501);
+    the message names the package and how to install it."""
+
+
 class Cancelled(Exception):
     """Raised inside a rollout when its job was cancelled."""
 

@@ -1,6 +1,7 @@
 """The service object: :class:`Service`, one thread-safe object that owns the session store, the disk quota, the
 job pool, the backend and the screenshot renderer, and offers its parts' methods (:mod:`app.service.catalog`,
-:mod:`~app.service.sessions`, :mod:`~app.service.rollouts`, :mod:`~app.service.screenshots`) as one surface."""
+:mod:`~app.service.sessions`, :mod:`~app.service.rollouts`, :mod:`~app.service.screenshots`,
+:mod:`~app.service.recordings`) as one surface."""
 
 from __future__ import annotations
 
@@ -11,13 +12,14 @@ from pathlib import Path
 from app.quota import DEFAULT_SESSION_BYTES, DEFAULT_TOTAL_BYTES, DiskQuota
 from app.service.catalog import Catalog
 from app.service.jobs import JobPool
+from app.service.recordings import Recordings
 from app.service.rollouts import Rollouts
 from app.service.screenshots import Screenshots
 from app.service.sessions import Sessions
 from app.store import JobStore, SessionStore
 
 
-class Service(Catalog, Sessions, Rollouts, Screenshots):
+class Service(Catalog, Sessions, Rollouts, Screenshots, Recordings):
     """Sessions, rollout jobs and screenshots behind one object (thread-safe).
 
     Args:
@@ -78,6 +80,8 @@ class Service(Catalog, Sessions, Rollouts, Screenshots):
         self._render_lock = threading.Lock()
         self.started = time.time()
         self._create_lock = threading.Lock()
+        self._recording_lock = threading.Lock()
+        self._recording_cache: dict = {}  # (sid, rid, created, format, frame, futures) -> file bytes (a few)
         self.restored = self.jobs.restore(self._run_job, resume=resume_jobs)
         """What :meth:`JobPool.restore` did at start: counts of resumed / failed / kept / unreadable jobs."""
 

@@ -21,6 +21,8 @@ What a researcher sees (issue 17):
   viser's command palette hotkeys), a multi-signal timeline (distance to goal, gripper width + grasp command,
   joint positions, per-sample collision counts on one step axis, each marking the shown step; a "Jump to" list of
   events), a step slider under it marked at steps whose futures collide.
+- Recordings to share: the rollout with its imagined futures as a ``.viser`` file (viser's own player) or a Rerun
+  ``.rrd`` (:mod:`app.recording`).
 - A second rollout overlaid for comparison (its state at the same step, the start and final states, success
   or fail badges), a job queue with progress, cancel and errors.
 
@@ -29,7 +31,8 @@ The inspector is one package: :mod:`app.ui.shell` (:class:`ClientUI`, the thin c
 tab: goal authoring), :mod:`~app.ui.rollout` (Rollout tab: launch, job queue), :mod:`~app.ui.inspect` (the
 timeline: rollout picker, step slider, playback, drawing), :mod:`~app.ui.signals` (distance, gripper, joints and
 collision counts plotted on one step axis, the jump list), :mod:`~app.ui.steering` (steering inspector,
-live preview), :mod:`~app.ui.compare` (a second rollout overlaid), :mod:`~app.ui.view` (View tab: camera,
+live preview), :mod:`~app.ui.compare` (a second rollout overlaid), :mod:`~app.ui.share` (the rollout as a
+``.viser`` / ``.rrd`` download), :mod:`~app.ui.view` (View tab: camera,
 layers, legend, PNG export); :mod:`~app.ui.text` (labels, badges, legend HTML) and :mod:`~app.ui.widgets` (slider
 marks, without viser's private modules) are pure helpers.
 """

@@ -127,6 +127,7 @@ class TimelinePanel:
         finally:
             self._building = False
         self._update_plot()
+        self._share_enable()
         self.redraw()
 
     def _on_step(self) -> None:
@@ -240,3 +241,4 @@ class TimelinePanel:
         self.sl_step.disabled = True
         self.md_badge.content = ""
         self._update_plot()
+        self._share_enable()

@@ -16,6 +16,7 @@ from app.ui.goal import GoalPanel
 from app.ui.inspect import TimelinePanel
 from app.ui.rollout import RolloutPanel
 from app.ui.session import SessionPanel
+from app.ui.share import SharePanel
 from app.ui.signals import SignalsPanel
 from app.ui.steering import SteeringPanel
 from app.ui.text import _HEX_GOAL
@@ -23,11 +24,12 @@ from app.ui.view import ViewPanel
 from defwam.tasks import get_task, task_names
 
 
-class ClientUI(SessionPanel, GoalPanel, RolloutPanel, TimelinePanel, SignalsPanel, SteeringPanel, ComparePanel, ViewPanel):
+class ClientUI(SessionPanel, GoalPanel, RolloutPanel, TimelinePanel, SignalsPanel, SteeringPanel, ComparePanel,
+               SharePanel, ViewPanel):
     """The inspector for one connected browser client.
 
     A thin shell over one module per panel (:mod:`app.ui.session`, :mod:`~app.ui.goal`, :mod:`~app.ui.rollout`,
-    :mod:`~app.ui.inspect`, :mod:`~app.ui.signals`, :mod:`~app.ui.steering`, :mod:`~app.ui.compare`, :mod:`~app.ui.view`): it holds the
+    :mod:`~app.ui.inspect`, :mod:`~app.ui.signals`, :mod:`~app.ui.steering`, :mod:`~app.ui.compare`, :mod:`~app.ui.share`, :mod:`~app.ui.view`): it holds the
     client's state (session, goal history, shown rollout, preview, camera), builds the tabs the panels fill and
     turns any error of a GUI action into a status line (:meth:`_safe`)."""
 
@@ -122,6 +124,7 @@ class ClientUI(SessionPanel, GoalPanel, RolloutPanel, TimelinePanel, SignalsPane
             self._build_timeline_panel(gui)
             self._build_steering_panel(gui)
             self._build_compare_panel(gui)
+            self._build_share_panel(gui)
         with tab_view:
             self._build_view_panel(gui)
         self._build_legend(gui)
