@@ -46,7 +46,11 @@ import learn  # noqa: E402  (bench/learn.py: the recipe's flags, data, training,
 #: The recipe that generalises at 160 episodes (RESULTS.md, "Learning at data scale", 2026-12-22 second session):
 #: change features + whole-sample augmentation, EMA evaluated beside the last weights. On 8 episodes
 #: (bench/learn.py) augmentation hurts, so that bench keeps its own defaults.
-SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=30, steps=17000, batch=16, heads="wta",  # 272k samples
+#: Batch 64 at lr 3e-3 (2026-12-22 third session): on one core a batch-64 step of real play data costs less per
+#: sample than batch 16 (1.3-2.0 steps/s = 83-126 samples/s against 53-95), so the hour holds ~280-420k samples,
+#: and the cosine is paced by wall time too (--time-schedule), so it ends annealed at the deadline. 6000 steps
+#: (384k samples) is the nominal length a quiet core reaches; a slower one ends at the deadline instead.
+SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=30, steps=6000, batch=64, lr=3e-3, heads="wta",
                       change_features=True, augment=True, ema_decay=0.999)
 
 
@@ -137,6 +141,7 @@ def main() -> int:
     args = build_parser().parse_args()
     if args.quick:
         args.steps, args.train_episodes, args.heldout_episodes, args.probe_samples = 40, 3, 2, 16
+        args.batch = min(args.batch, 16)
         args.rollout_steps, args.patience, args.train_pairs, args.train_minutes = 8, 0, 2, 5.0
     args.seed = 0 if args.seed is None else args.seed
     import torch
@@ -204,10 +209,17 @@ def main() -> int:
               f"{r['heldout_mean_init_l2_cm']:>6.2f} ->{r['heldout_mean_final_l2_cm']:>5.2f}"
               f"{r['heldout_grasp_rate']:>7.2f}{r['train_final_over_init_median']:>11.3f}"
               f"{r['goal_swap_sensitivity']:>11.3f}  no grasp {fc['no_grasp']}, held {fc['held']}, released {fc['released']}")
-    first = next(iter(results.values()))
+    # the headline is the weights a campaign deploys: the EMA when one was kept (the last weights stay in "runs")
+    head_name = next((n for n in results if n.endswith("_ema")), next(iter(results)))
+    first = results[head_name]
+    met = (first["heldout_final_over_init_median"] <= 0.6 and first["heldout_grasp_rate"] >= 0.6
+           and first["goal_swap_sensitivity"] >= 0.5 and first["train_final_over_init_median"] <= 0.5)
+    print(f"headline ({head_name}): issue-30 targets (held-out <= 0.6, grasps >= 0.6, goal-swap >= 0.5, "
+          f"training pairs <= 0.5) {'met' if met else 'not met'}")
     settings = {k: v for k, v in vars(args).items() if k not in ("workdir", "seed", "stop_check")}
     out = {"bench": "scale", "device": "cpu", "threads": args.threads, "datagen_s": round(gen_s, 1),
            "total_s": round(time.perf_counter() - t_all, 1), "settings": settings, "runs": results,
+           "headline": head_name, "targets_met": bool(met),
            **{k: first[k] for k in ("heldout_final_over_init_median", "heldout_grasp_rate", "train_final_over_init_median",
                                     "goal_swap_sensitivity", "samples_seen", "heldout_mean_init_l2_cm",
                                     "heldout_mean_final_l2_cm")},

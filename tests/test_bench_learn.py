@@ -60,7 +60,9 @@ def test_scale_bench_reports_heldout_and_training_pairs(tmp_path):
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
-    run = out["runs"]["wta"]
+    assert out["headline"] == "wta_ema" and set(out["runs"]) == {"wta", "wta_ema"}  # the deployed (EMA) weights
+    assert isinstance(out["targets_met"], bool)
+    run = out["runs"]["wta_ema"]
     assert out["samples_seen"] == run["steps_done"] * out["settings"]["batch"] > 0
     assert len(run["heldout_pairs"]) == 2 and len(run["train_pairs"]) == 2
     ratios = [q["final_over_init"] for q in run["heldout_pairs"]]
@@ -73,7 +75,7 @@ def test_scale_bench_reports_heldout_and_training_pairs(tmp_path):
                         timeout=600)
     assert p2.returncode == 0, p2.stderr[-2000:]
     again = json.loads(p2.stdout.strip().splitlines()[-1])
-    assert again["runs"]["run_wta"]["heldout_pairs"] == run["heldout_pairs"]
+    assert again["runs"]["run_wta"]["heldout_pairs"] == out["runs"]["wta"]["heldout_pairs"]
 
 
 def test_scale_bench_auto_steps_sizes_the_schedule_from_a_speed_probe(tmp_path):
