@@ -45,11 +45,19 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from defwam.config import Config
-from defwam.io import atomic_write_json, read_json
+from defwam.data import PlayDataset, goals_from_dataset, storage
+from defwam.data.dataset import PlayDatasetConfig
+from defwam.data.generate import DatagenConfig, generate
+from defwam.io import atomic_write_json, atomic_write_text, publish_dir, read_json, to_jsonable
+from defwam.model.config import DefWAMConfig
+from defwam.policy.factory import CheckpointInfo
+from defwam.policy.methods import get_method
+from defwam.rollout import RolloutConfig, run_rollouts
+from defwam.tasks import get_task, make_env, task_names
 
 CAMPAIGNS_DIR = Path("campaigns")
 DATA_DIR = Path("data") / "campaigns"
@@ -96,6 +104,9 @@ class CampaignConfig(Config):
             holds that method's model-config fields (DefWAMConfig or DiffusionConfig).
         train: more fields of the method's train config (TrainConfig / BaselineTrainConfig, e.g. the baselines'
             ``pretrain_steps`` or ``ema``).
+        datagen: more DatagenConfig fields for the play data (e.g. rope-hang's ``hang_share``).
+        policy: more fields of the method's policy config in evaluation, recorded in a shipped checkpoint's
+            ``policy`` (e.g. DefWAM's ``subgoal_distance``).
     """
 
     name: str = "campaign"
@@ -122,6 +133,8 @@ class CampaignConfig(Config):
     rollout_steps: int = 60
     ema_decay: float = 0.0
     commit_cap_mb: float = MAX_COMMIT_BYTES / 2**20
+    datagen: dict = field(default_factory=dict)
+    policy: dict = field(default_factory=dict)
     method: str = DEFAULT_METHOD
     train: dict = field(default_factory=dict)
 
@@ -149,8 +162,6 @@ class CampaignConfig(Config):
             raise ValueError(f"slice_minutes must be > 0, got {self.slice_minutes!r}")
         if not isinstance(self.model, dict) or not isinstance(self.samples, dict) or not isinstance(self.train, dict):
             raise ValueError("model, samples and train must be JSON objects")
-        from defwam.tasks import task_names
-
         if self.task not in task_names():
             raise ValueError(f"task must be one of {task_names()}, got {self.task!r}")
         m = self.method_spec()  # UnknownMethod (a ValueError) lists the registered names
@@ -159,6 +170,21 @@ class CampaignConfig(Config):
         if m.partial:
             raise ValueError(f"method {self.method!r}: campaigns of partial-view methods need partial play data "
                              "and partial evaluation views, which campaigns do not make yet")
+        if not isinstance(self.datagen, dict):
+            raise ValueError("datagen must be a JSON object")
+        own = {"task", "episodes", "steps", "out", "seed"}  # the campaign's own fields decide these
+        bad = sorted(set(self.datagen) - ({f.name for f in fields(DatagenConfig)} - own))
+        if bad:
+            raise ValueError(f"datagen: not DatagenConfig fields a campaign may set: {bad}")
+        if self.datagen:
+            DatagenConfig(**{**self.datagen, "task": self.task})  # its own checks (e.g. hang_share in [0, 1])
+        if not isinstance(self.policy, dict):
+            raise ValueError("policy must be a JSON object")
+        pc = m.config_class()
+        bad = sorted(set(self.policy) - ({f.name for f in fields(pc)} - {"execute_steps", "seed", "device"}))
+        if bad:
+            raise ValueError(f"policy: not {pc.__name__} fields a campaign may set: {bad}")
+        pc(**self.policy)  # its own checks
         self.model_config()  # validates the recipe's fields now, not an hour into a run
         self.dataset_kwargs()
         self.train_config()
@@ -166,8 +192,6 @@ class CampaignConfig(Config):
     # ------------------------------------------------------------------ recipe
     def method_spec(self):
         """The registry's :class:`~defwam.policy.methods.Method` of ``method``."""
-        from defwam.policy.methods import get_method
-
         return get_method(self.method)
 
     def plan(self):
@@ -183,8 +207,6 @@ class CampaignConfig(Config):
         return self.plan().horizon(self.model_config())
 
     def dataset_kwargs(self) -> dict:
-        from defwam.data.dataset import PlayDatasetConfig
-
         base = dict(goal_final_prob=1.0, goal_release_prob=0.5, rest_start=True, history_dropout=0.2, pad_end=False)
         kw = {**base, **self.samples}
         bad = sorted(set(kw) - set(PlayDatasetConfig.__dataclass_fields__) | ({"split", "horizon", "seed"} & set(kw)))
@@ -275,21 +297,18 @@ def ensure_data(c: Campaign, cfg: CampaignConfig, progress=print, splits=("train
             continue
         d = c.data / split
         if pack.is_file() and not d.is_dir():
-            from defwam.data import storage
-
             have = len(storage.list_episodes(pack))
             if have != n:
                 raise ValueError(f"{pack}: {have} episodes, the campaign needs {n}")
             out[split] = pack
             continue
-        from defwam.data import storage
-        from defwam.data.generate import DatagenConfig, generate
-
         done = len(storage.list_episodes(d)) if (d / "meta.json").is_file() else 0
         if done < n:
             progress(f"campaign {c.name}: play data {split}: {done}/{n} episodes, generating")
-            generate(DatagenConfig(task=cfg.task, episodes=n, steps=cfg.episode_steps, out=str(d), seed=seed, batch=8,
-                                   env_overrides={"robot_num_points": cfg.robot_points}), progress=False)
+            generate(DatagenConfig(**{"batch": 8, **cfg.datagen, "task": cfg.task, "episodes": n,
+                                      "steps": cfg.episode_steps, "out": str(d), "seed": seed,
+                                      "env_overrides": {**cfg.datagen.get("env_overrides", {}),
+                                                        "robot_num_points": cfg.robot_points}}), progress=False)
         if not pack.is_file() or pack.stat().st_mtime < (d / "meta.json").stat().st_mtime:
             storage.pack_dataset(d, pack)
         out[split] = pack
@@ -327,8 +346,6 @@ def _sync_state(c: Campaign, cap_bytes: int | None = None) -> dict:
     """Copy the live training state (checkpoint_last, checkpoint_ema when kept, log.csv) to
     ``campaigns/NAME/state`` atomically, within ``cap_bytes`` (the whole committed campaign): over it, the copy
     drops the optimizer state, then stores weights as fp16. Returns {"optimizer": bool, "dtype": str}."""
-    from defwam.io import publish_dir
-
     src = c.run_dir / "checkpoint_last"
     kept = {"optimizer": True, "dtype": "float32"}
     if not (src / "config.json").is_file():
@@ -401,8 +418,6 @@ def _rebatch(c: Campaign, samples: int, batch: int) -> int:
     step = samples // batch
     info["step"] = step
     info.setdefault("train_config", {})["batch_size"] = batch
-    from defwam.io import atomic_write_text
-
     atomic_write_text(path, json.dumps(info, indent=2))
     return step
 
@@ -412,8 +427,6 @@ def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, min
     """Train campaign ``c`` until its target, a STOP file, SIGTERM/SIGINT, ``minutes`` or ``max_slices`` training
     slices (a slice ends at ``slice_minutes`` or at an evaluation mark); returns the progress dict."""
     import torch
-
-    from defwam.data import PlayDataset
 
     cfg = c.config()
     plan = cfg.plan()
@@ -530,11 +543,12 @@ def spawn_eval(c: Campaign, samples: int) -> subprocess.Popen:
 # ---------------------------------------------------------------------- evaluation
 def make_policy(model, robot, cfg: CampaignConfig, method: str | None = None):
     """The policy of ``method`` (default: the campaign's) over ``model``, as campaigns evaluate it:
-    ``cfg.execute_steps`` plan steps per prediction, seed ``cfg.seed``, everything else the policy's defaults."""
-    from defwam.policy.methods import get_method
-
+    ``cfg.execute_steps`` plan steps per prediction, seed ``cfg.seed``, ``cfg.policy``'s fields (those of this
+    method's policy config), everything else the policy's defaults."""
     m = get_method(method or cfg.method)
-    return m.policy_class()(model, robot, m.config_class()(execute_steps=cfg.execute_steps, seed=cfg.seed))
+    pc = m.config_class()
+    extra = {k: v for k, v in cfg.policy.items() if k in {f.name for f in fields(pc)}}
+    return m.policy_class()(model, robot, pc(**{**extra, "execute_steps": cfg.execute_steps, "seed": cfg.seed}))
 
 
 def closed_loop_pairs(model, data, cfg: CampaignConfig, limit: int | None = None, method: str | None = None) -> dict:
@@ -543,10 +557,6 @@ def closed_loop_pairs(model, data, cfg: CampaignConfig, limit: int | None = None
     failure class (``no_grasp``, ``held`` to the end, ``released``)."""
     import numpy as np
     import torch
-
-    from defwam.data import goals_from_dataset
-    from defwam.rollout import RolloutConfig, run_rollouts
-    from defwam.tasks import make_env
 
     specs = goals_from_dataset(data, split="all", limit=limit)
     env = make_env(cfg.task, num_envs=len(specs), robot_num_points=cfg.robot_points)
@@ -586,8 +596,6 @@ def rest_direction(model, data, horizon: int, limit: int | None = None) -> dict:
     import numpy as np
     import torch
 
-    from defwam.data import PlayDataset
-
     ds = PlayDataset(data, "all", horizon=horizon, seed=0, goal_final_prob=1.0, rest_start=True, history_dropout=0.0)
     idx = [i for i, (_, t) in enumerate(ds.index) if t == 0][:limit]
     cos, err = [], []
@@ -607,9 +615,6 @@ def preset_rollouts(model, cfg: CampaignConfig, starts: int = 2, method: str | N
     seeds 0..starts-1)."""
     import numpy as np
     import torch
-
-    from defwam.rollout import RolloutConfig, run_rollouts
-    from defwam.tasks import get_task, make_env
 
     task = get_task(cfg.task)
     names = task.preset_names()
@@ -699,10 +704,6 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
     shipped one rolls out its own method's policy). The shipped ``config.json`` carries what it observes
     (``observation``), how it acts (``policy``), its evaluation (``eval``) and where it came from (``campaign``).
     Returns the comparison."""
-    from defwam.io import publish_dir, to_jsonable
-    from defwam.policy.factory import CheckpointInfo
-    from defwam.policy.methods import get_method
-
     cfg = c.config()
     target = Path(target) if target is not None else ship_dir(c, cfg)
     live = weights_dir(c.state, weights) if weights != "deployed" else deployed(c.state)
@@ -730,7 +731,9 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
         oi = CheckpointInfo.load(target)
         om, _ = get_method(oi.method).load(target, device="cpu")
         ocfg = CampaignConfig.from_dict({**cfg.to_dict(), "robot_points": oi.robot_num_points or 256,
-                                         "execute_steps": oi.execute_steps or get_method(oi.method).execute_steps})
+                                         "execute_steps": oi.execute_steps or get_method(oi.method).execute_steps,
+                                         "policy": {} if oi.subgoal_distance is None else
+                                         {"subgoal_distance": oi.subgoal_distance}})
         old = closed_loop_pairs(om.eval(), packs["heldout"], ocfg, method=oi.method)
     new = ev["heldout"]
     better = old is None or _better(new, old)
@@ -744,7 +747,7 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
     info = json.loads((state / "config.json").read_text())
     p = c.progress()
     info["observation"] = {"robot_num_points": cfg.robot_points}
-    info["policy"] = {"execute_steps": cfg.execute_steps}
+    info["policy"] = {"execute_steps": cfg.execute_steps, **cfg.policy}
     info["task"] = cfg.task
     info["eval"] = to_jsonable({
         "protocol": f"closed loop on {len(new['pairs'])} held-out play pairs (seeds {cfg.data_seed + 10_000}+, "
@@ -790,10 +793,7 @@ def adopt(c: Campaign, run_dir: str | os.PathLike, overrides: dict | None = None
     restarts (AdamW's moments) at the first resumed step. Returns the progress dict."""
     import csv
 
-    from defwam.data.dataset import PlayDatasetConfig
-    from defwam.model.checkpoint import read_info
-    from defwam.model.config import DefWAMConfig
-
+    from defwam.model.checkpoint import read_info  # lazy: torch; `defwam campaign --help` / `status` import this module
     run = Path(run_dir)
     last = run / "checkpoint_last"
     if c.exists():
@@ -937,7 +937,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for f, kw in (("task", {}), ("train_episodes", {"type": int}), ("heldout_episodes", {"type": int}),
                   ("target_samples", {"type": int}), ("batch_size", {"type": int}), ("lr", {"type": float}),
                   ("eval_every_samples", {"type": int}), ("slice_minutes", {"type": float}), ("seed", {"type": int}),
-                  ("data_seed", {"type": int}), ("ema_decay", {"type": float})):
+                  ("data_seed", {"type": int}), ("ema_decay", {"type": float}), ("episode_steps", {"type": int}),
+                  ("robot_points", {"type": int}), ("rollout_steps", {"type": int})):
         st.add_argument("--" + f.replace("_", "-"), dest=f, default=None, **kw,
                         help=f"CampaignConfig.{f} (default {getattr(CampaignConfig, f, None) if f != 'model' else ''})")
     st.add_argument("--augment", action="store_true", help="rotation / translation augmentation")
@@ -950,6 +951,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     st.add_argument("--model", default=None, metavar="JSON", help="the method's model-config fields of the recipe "
                     "(DefWAMConfig / DiffusionConfig)")
     st.add_argument("--samples", default=None, metavar="JSON", help="PlayDataset fields (goal relabelling, ...)")
+    st.add_argument("--policy", default=None, metavar="JSON", help="policy-config fields in evaluation and in a "
+                    "shipped checkpoint (e.g. {\"subgoal_distance\": 0.045})")
+    st.add_argument("--datagen", default=None, metavar="JSON", help="DatagenConfig fields of the play data "
+                    "(e.g. {\"hang_share\": 1.0} for rope-hang)")
     for name, helptext in (("status", "samples, rate, compute, ETA, loss trend, evaluations"),
                            ("stop", "checkpoint now and stop the worker"), ("eval", "evaluate the current state now")):
         q = sub.add_parser(name, help=helptext)
@@ -1030,15 +1035,14 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"campaign {c.name!r} exists ({c.spec_path}); use `defwam campaign resume {c.name}`")
         kw = {k: getattr(args, k) for k in ("task", "train_episodes", "heldout_episodes", "target_samples", "batch_size",
                                             "lr", "eval_every_samples", "slice_minutes", "seed", "data_seed", "ema_decay",
-                                            "execute_steps")
+                                            "execute_steps", "episode_steps", "robot_points", "rollout_steps")
               if getattr(args, k) is not None}
         method = args.method or DEFAULT_METHOD
-        from defwam.policy.methods import get_method
-
         kw = {**get_method(method).training_plan().defaults, **kw}  # the method's defaults where none was given
         cfg = CampaignConfig(name=c.name, augment=bool(args.augment), model=_json_arg(args.model, "model"),
                              samples=_json_arg(args.samples, "samples"), method=method,
-                             train=_json_arg(args.train, "train"), **kw)
+                             train=_json_arg(args.train, "train"), datagen=_json_arg(args.datagen, "datagen"),
+                             policy=_json_arg(args.policy, "policy"), **kw)
         c.dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(c.spec_path, cfg.to_dict())
         c.write_progress(c.progress())

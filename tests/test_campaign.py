@@ -106,6 +106,30 @@ def test_bad_campaign_input_is_refused_with_the_field():
         CampaignConfig(name="x", model={"head": "nope"})
 
 
+def test_campaign_play_data_takes_datagen_fields_and_episode_length(tmp_path):
+    """rope-hang needs longer episodes and more peg programs than the defaults (40-step episodes end before the
+    rope hangs): `start --episode-steps 80 --datagen '{"hang_share": 1.0}'` reaches the generated data."""
+    import argparse
+
+    from defwam.campaign import add_arguments, ensure_data
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    a = p.parse_args(["start", "x", "--task", "rope-hang", "--episode-steps", "80", "--rollout-steps", "90",
+                      "--datagen", '{"hang_share": 1.0}'])
+    assert (a.episode_steps, a.rollout_steps, json.loads(a.datagen)) == (80, 90, {"hang_share": 1.0})
+    with pytest.raises(ValueError, match="datagen"):
+        CampaignConfig(name="x", task="rope-hang", datagen={"steps": 3})
+    with pytest.raises(ValueError, match="hang_share"):
+        CampaignConfig(name="x", task="rope-hang", datagen={"hang_share": 2.0})
+    c = make(tmp_path, "hang", task="rope-hang", train_episodes=1, heldout_episodes=1, episode_steps=10,
+             datagen={"hang_share": 1.0})
+    packs = ensure_data(c, CampaignConfig.from_dict(json.loads(c.spec_path.read_text())), progress=lambda *_: None)
+    meta = json.loads((c.data / "train" / "meta.json").read_text())
+    assert meta["steps"] == 10 and meta["datagen"]["hang_share"] == 1.0 and meta["task"] == "rope-hang"
+    assert set(packs) == {"train", "heldout"} and all(Path(v).is_file() for v in packs.values())
+
+
 def test_committed_campaigns_fit_the_size_cap():
     base = ROOT / "campaigns"
     for d in (base.iterdir() if base.is_dir() else []):

@@ -88,6 +88,12 @@ class PolicyConfig(Config):
     min_robot_z: table constraint of the action extraction: each plan step's IK targets are lifted as a
         whole so that no robot point lies below this height (metres; the table is z = 0). A predicted motion
         into the table cannot be executed by a real arm either; None = off.
+    subgoal_distance: goal scheduling for goals beyond one interaction (metres; None or 0 = off): at every
+        replan the goal the model sees is pulled toward the current scene along the point correspondence
+        (goal point i <-> particle i, as the per-particle L2 of the rope tasks) until its mean per-point
+        distance is at most this; the goal itself is unchanged (recorded, measured). Play data teaches one
+        grasp-drag-release (held-out pairs start ~4.5 cm apart), a preset lies ~15 cm away; a near sub-goal
+        keeps the model inside what it learned. Needs every scene particle and one goal point per particle.
     """
 
     execute_steps: int = 2
@@ -103,6 +109,7 @@ class PolicyConfig(Config):
     mode_min_prob: float = 0.3
     mode_switch_margin: float | None = None
     min_robot_z: float | None = 0.0
+    subgoal_distance: float | None = None
 
     def __post_init__(self):
         if isinstance(self.steering, dict):
@@ -121,6 +128,8 @@ class PolicyConfig(Config):
             raise ValueError(f"PolicyConfig.mode_select must be 'consistent' or 'likely', got {self.mode_select!r}")
         if not (0.0 <= float(self.grasp_change_eps) < 0.1):
             raise ValueError(f"PolicyConfig.grasp_change_eps must be in [0, 0.1) m, got {self.grasp_change_eps!r}")
+        if self.subgoal_distance is not None and not (0.0 <= float(self.subgoal_distance) < 1.0):
+            raise ValueError(f"PolicyConfig.subgoal_distance must be None or in [0, 1) m, got {self.subgoal_distance!r}")
         if self.min_robot_z is not None and not (-1.0 < float(self.min_robot_z) < 1.0):
             raise ValueError(f"PolicyConfig.min_robot_z must be None or in (-1, 1) m, got {self.min_robot_z!r}")
         if not (0.0 <= float(self.mode_min_prob) <= 1.0):

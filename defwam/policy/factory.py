@@ -30,7 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from defwam.io import atomic_write_json, read_json
 from defwam.policy.methods import Method, get_method
+from defwam.tasks import get_task, task_names
 
 __all__ = ["CheckpointInfo", "TaskMismatch", "LoadedCheckpoint", "find_checkpoints", "from_checkpoint", "stamp_method"]
 
@@ -64,6 +66,8 @@ class CheckpointInfo:
         this checkpoint use it.
     execute_steps: plan steps executed per prediction it was tuned for (``policy.execute_steps``; None = the
         method's default): a policy built without an explicit value uses it.
+    subgoal_distance: the goal scheduling it is deployed with (``policy.subgoal_distance``, metres; None = none):
+        a DefWAM policy built without an explicit value uses it (0 turns it off).
     raw: the whole config.json.
     """
 
@@ -86,6 +90,7 @@ class CheckpointInfo:
     split_seed: int | None = None
     robot_num_points: int | None = None
     execute_steps: int | None = None
+    subgoal_distance: float | None = None
     raw: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
@@ -145,7 +150,8 @@ class CheckpointInfo:
         env_cfg = _dict(_dict(dc.get("meta")).get("env_config"))
         rnp = next((v for v in (_num(obs, "robot_num_points"), _num(dc, "robot_num_points"),
                                 _num(env_cfg, "robot_num_points")) if v is not None), None)
-        return cls(robot_num_points=rnp, execute_steps=_num(pol, "execute_steps"),path=Path(path), method=method, task=task, format=str(raw.get("format", "defwam-checkpoint")),
+        return cls(robot_num_points=rnp, execute_steps=_num(pol, "execute_steps"),
+                   subgoal_distance=_num(pol, "subgoal_distance", float), path=Path(path), method=method, task=task, format=str(raw.get("format", "defwam-checkpoint")),
                    model_config=mc, train_config=tc, data_config=dc, step=_num(raw, "step"), best_val=_num(raw, "best_val", float),
                    val=_dict(raw.get("val")), eval=_dict(raw.get("eval")), code_version=cv if isinstance(cv, str) else None,
                    visible_only=visible, num_scene_points=_num(dc, "num_scene_points"), num_goal_points=_num(dc, "num_goal_points"),
@@ -178,8 +184,6 @@ class CheckpointInfo:
         """The tasks this checkpoint drives (its own first), or None when it names no task (unchecked)."""
         if self.task is None:
             return None
-        from defwam.tasks import get_task, task_names
-
         return (self.task, *(t for t in task_names() if t != self.task and get_task(t).accepts_checkpoint(self.task)))
 
     def accepts_task(self, task: str) -> bool:
@@ -301,6 +305,8 @@ class LoadedCheckpoint:
         d = {k: v for k, v in d.items() if k in keys}
         if d.get("execute_steps") is None:
             d["execute_steps"] = method.default_execute_steps(info.execute_steps)
+        if "subgoal_distance" in keys and d.get("subgoal_distance") is None:
+            d["subgoal_distance"] = info.subgoal_distance
         d["device"] = str(self.device)
         for key in ("num_scene_points", "num_goal_points"):
             if d.get(key) is None:
@@ -328,8 +334,6 @@ def from_checkpoint(path, *, task: str | None = None, device: str = "cpu") -> Lo
 
 def stamp_method(checkpoint_dir, method: str) -> bool:
     """Write ``method`` into a DefWAM checkpoint's config.json (atomic replace); False when no checkpoint."""
-    from defwam.io import atomic_write_json, read_json
-
     get_method(method)  # UnknownMethod naming the registered ones
     p = Path(checkpoint_dir) / "config.json"
     if not p.is_file():

@@ -38,6 +38,9 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from defwam.robot.ik import DLSIK
+from defwam.sim.types import Action
+
 from .config import PolicyConfig, SteeringConfig
 from .steering import Predictor, steer
 
@@ -139,8 +142,6 @@ class DefWAMPolicy:
             robot = type(robot)(robot.cfg, device=self.device, dtype=torch.float32)
         self.robot = robot
         if ik is None:
-            from defwam.robot.ik import DLSIK
-
             ik = DLSIK(self.robot)
         self.ik = ik
         self.is_gripper = self.robot.kind == "gripper"
@@ -160,6 +161,11 @@ class DefWAMPolicy:
         self._goal_np = np.ascontiguousarray(g[:, gidx])
         self._goal_model = torch.from_numpy(self._goal_np).to(self.device)
         N_s = obs.scene_points.shape[1]
+        if self.cfg.subgoal_distance:
+            if self.cfg.num_goal_points is not None or self.cfg.num_scene_points is not None or g.shape[1] != N_s:
+                raise ValueError(f"PolicyConfig.subgoal_distance needs one goal point per scene particle and every "
+                                 f"particle (goal {g.shape[1]} points, scene {N_s}; num_goal_points "
+                                 f"{self.cfg.num_goal_points}, num_scene_points {self.cfg.num_scene_points})")
         self._full_index = np.stack([select_indices(self._rng, np.arange(N_s), self.cfg.num_scene_points) for _ in range(E)])
         self._prev_robot = np.array(obs.robot_points, dtype=np.float32, copy=True)
         self._prev_scene = np.array(obs.scene_points, dtype=np.float32, copy=True)
@@ -196,6 +202,19 @@ class DefWAMPolicy:
         self._plan_step = int(state["plan_step"])
         self._mode = None if state["mode"] is None else torch.as_tensor(np.asarray(state["mode"])).to(self.device)
         self.num_envs = int(state["num_envs"])
+
+    def model_goal(self, observation) -> torch.Tensor:
+        """(E, G, 3) the goal the model is given at ``observation``: the goal, or with ``cfg.subgoal_distance``
+        the goal pulled toward the current particles (point i toward particle i) so that its mean per-point
+        distance to them is at most that distance."""
+        d_max = self.cfg.subgoal_distance
+        if not d_max:
+            return self._goal_model
+        s = torch.from_numpy(np.asarray(observation.scene_points, dtype=np.float32)).to(self.device)
+        d = self._goal_model - s
+        mean = d.norm(dim=-1).mean(dim=1).clamp(min=1e-9)  # (E,)
+        f = (float(d_max) / mean).clamp(max=1.0)[:, None, None]
+        return s + f * d
 
     def _scene_index(self, obs) -> np.ndarray:
         vis = np.asarray(obs.visible, dtype=bool)
@@ -239,7 +258,7 @@ class DefWAMPolicy:
         E = robot_hist.shape[0]
         obst = [np.asarray(observation.obstacle_points[e], dtype=np.float32).reshape(-1, 3) for e in range(E)]
         with torch.no_grad():
-            res = steer(self.predictor, robot_hist, scene_hist, self._goal_model, obst, cfg,
+            res = steer(self.predictor, robot_hist, scene_hist, self.model_goal(observation), obst, cfg,
                         torch.Generator().manual_seed(int(cfg.seed)))
         return [dict(res.info(e), scene_index=sidx[e]) for e in range(E)]
 
@@ -259,16 +278,17 @@ class DefWAMPolicy:
         t0 = time.perf_counter()
         steer_info = None
         mode_info = None
+        goal = self.model_goal(obs)
         with torch.no_grad():
             if self.cfg.steer:
                 obst = [np.asarray(obs.obstacle_points[e], dtype=np.float32) for e in range(E)]
-                res = steer(self.predictor, robot_hist, scene_hist, self._goal_model, obst, self.cfg.steering, self._gen)
+                res = steer(self.predictor, robot_hist, scene_hist, goal, obst, self.cfg.steering, self._gen)
                 r_flow, s_flow = res.robot_flow, res.scene_flow
                 steer_info = [res.info(e) for e in range(E)]
             elif self._multimodal():
-                r_flow, s_flow, mode_info = self._predict_mode(robot_hist, scene_hist, cur_r)
+                r_flow, s_flow, mode_info = self._predict_mode(robot_hist, scene_hist, cur_r, goal)
             else:
-                r_flow, s_flow = self.predictor.predict(robot_hist, scene_hist, self._goal_model)
+                r_flow, s_flow = self.predictor.predict(robot_hist, scene_hist, goal)
             if dev.type == "cuda":
                 torch.cuda.synchronize(dev)
             t1 = time.perf_counter()
@@ -301,6 +321,8 @@ class DefWAMPolicy:
             "predict_s": t1 - t0,
             "ik_s": t2 - t1,
         }
+        if goal is not self._goal_model:
+            out["model_goal"] = goal.cpu().numpy().astype(np.float32)  # (E, G, 3) the sub-goal of this plan
         if steer_info is not None:
             out["steering"] = steer_info
         if mode_info is not None:
@@ -311,9 +333,10 @@ class DefWAMPolicy:
         cfg = getattr(self.predictor, "cfg", None)
         return hasattr(self.predictor, "predict_modes") and int(getattr(cfg, "modes", 1)) > 1
 
-    def _predict_mode(self, robot_hist, scene_hist, cur_r):
+    def _predict_mode(self, robot_hist, scene_hist, cur_r, goal=None):
         """All modes -> the chosen one per env: (robot_flow (E,H,N_r,3), scene_flow (E,H,S,3), info)."""
-        out = self.predictor.predict_modes(robot_hist, scene_hist, self._goal_model)
+        goal = self._goal_model if goal is None else goal
+        out = self.predictor.predict_modes(robot_hist, scene_hist, goal)
         rf, sf, logits = out["robot_flow"], out["scene_flow"], out["mode_logits"]  # (E, K, H, N, 3)
         E, K = logits.shape
         prob = torch.softmax(logits.float(), dim=1)
@@ -332,7 +355,7 @@ class DefWAMPolicy:
         if self.cfg.mode_switch_margin is not None:
             # predicted scene at the plan's end per mode -> symmetric Chamfer to the goal (E, K)
             end = scene_hist[:, 1][:, None] + sf[:, :, -1]  # (E, K, S, 3)
-            g = self._goal_model[:, None].expand(-1, K, -1, -1)
+            g = goal[:, None].expand(-1, K, -1, -1)
             dd = torch.cdist(end.reshape(E * K, *end.shape[2:]).float(), g.reshape(E * K, *g.shape[2:]).float())
             pd = 0.5 * (dd.min(dim=2).values.mean(dim=1) + dd.min(dim=1).values.mean(dim=1)).view(E, K)
             allowed = (prob >= float(self.cfg.mode_min_prob)) | (torch.arange(K, device=rf.device)[None] == mode[:, None])
@@ -354,8 +377,6 @@ class DefWAMPolicy:
         and ``scene_flow`` (E, H, S, 3) predicted flows, ``scene_index`` (E, S) (which particles the S
         model points are) and, with steering, ``steering``: environment 0's :meth:`SteeringResult.info`.
         """
-        from defwam.sim.types import Action
-
         obs = observation
         info: dict = {"t": int(getattr(obs, "t", 0)), "replanned": False}
         if self._plan is None or self._plan_step >= min(self.cfg.execute_steps, self._plan["q"].shape[1]):

@@ -15,13 +15,15 @@ import argparse
 #: the flags of ``defwam rollout`` and ``defwam eval`` generated from the configs (``defwam.config``), by group
 STEERING_FLAGS = ("samples", "sigma", "depth", "advance", "robot_margin", "scene_margin", "ignore_current_contacts")
 ROLLOUT_FLAGS = ("max_steps", "patience")
-POLICY_FLAGS = ("execute_steps", "num_scene_points", "num_goal_points", "device")
+POLICY_FLAGS = ("execute_steps", "num_scene_points", "num_goal_points", "subgoal_distance", "device")
 #: the command line's own defaults where they differ from ``PolicyConfig``'s (None: the method's, see ``build``)
 POLICY_CLI_DEFAULTS = dict(execute_steps=None)
 _POLICY_HELP = {
     "execute_steps": "k plan steps executed per prediction (none: the checkpoint's, else the method's; DefWAM 2, diffusion baselines 8)",
     "num_scene_points": "model scene points (none: the checkpoint's data config)",
     "num_goal_points": "model goal points (none: the checkpoint's data config)",
+    "subgoal_distance": "DefWAM: the model sees the goal pulled toward the current rope to at most this mean "
+                        "per-point distance, metres (none: the checkpoint's policy setting; 0: off)",
     "device": "cpu | cuda | cuda:N (model, IK and simulator)",
 }
 
@@ -94,7 +96,8 @@ def build(args, task: str):
                    partial=True if getattr(args, "partial", False) else None, steer=steer,
                    steering=config_from_args(args, SteeringConfig, seed=args.seed).to_dict(),
                    execute_steps=args.execute_steps, num_scene_points=args.num_scene_points,
-                   num_goal_points=args.num_goal_points, context="--steer: ")  # another task's checkpoint: TaskMismatch
+                   num_goal_points=args.num_goal_points, context="--steer: ",
+                   subgoal_distance=getattr(args, "subgoal_distance", None))  # another task's checkpoint: TaskMismatch
     if rig.partial and not getattr(args, "partial", False):
         print(f"{rig.info.label} checkpoint: evaluating on partial (camera-visible) views", file=sys.stderr)
     rig.env(1)

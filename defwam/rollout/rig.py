@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from defwam.policy.config import SteeringConfig
 from defwam.policy.factory import CheckpointInfo, LoadedCheckpoint, from_checkpoint
 from defwam.policy.methods import Method
+from defwam.robot.model import RobotConfig, RobotModel
 from defwam.tasks import get_task, make_env
 
 __all__ = ["Rig", "open_rig", "make_robot_for"]
@@ -30,8 +31,6 @@ def make_robot_for(env):
     robot = getattr(env, "robot", None)
     if robot is not None and hasattr(robot, "fk_points"):
         return robot
-    from defwam.robot import RobotConfig, RobotModel
-
     cfg = env.cfg
     kw = {"kind": get_task(cfg.task).robot_kind}
     if getattr(cfg, "robot_num_points", None):
@@ -50,6 +49,7 @@ class Rig:
     steer, steering: inference-time steering and the ``SteeringConfig`` fields overriding its defaults (the
         seed is the policy's).
     execute_steps, num_scene_points, num_goal_points: policy settings (None: the checkpoint's, else the method's).
+    subgoal_distance: DefWAM's goal scheduling (``PolicyConfig.subgoal_distance``; None: the checkpoint's, 0: off).
     envs: env cache (shareable between rigs: keyed by task, device, partial views, size and robot points).
     """
 
@@ -62,6 +62,7 @@ class Rig:
     execute_steps: int | None = None
     num_scene_points: int | None = None
     num_goal_points: int | None = None
+    subgoal_distance: float | None = None
     envs: dict = field(default_factory=dict, repr=False)
     given_robot: object = field(default=None, repr=False)
 
@@ -101,6 +102,8 @@ class Rig:
         """The policy settings for ``seed`` as a dict (the factory fills what is None)."""
         d = {"num_scene_points": self.num_scene_points, "num_goal_points": self.num_goal_points, "seed": int(seed),
              "execute_steps": self.execute_steps}
+        if self.subgoal_distance is not None:
+            d["subgoal_distance"] = float(self.subgoal_distance)
         if self.method.predicts_scene:
             st = SteeringConfig.from_dict({**SteeringConfig().to_dict(), **self.steering, "seed": int(seed)})
             d.update(steer=bool(self.steer), steering=st.to_dict())
@@ -116,7 +119,7 @@ class Rig:
 def open_rig(checkpoint, task: str, *, device: str = "cpu", sim_device: str | None = None, partial: bool | None = None,
              steer: bool = False, steering: dict | None = None, execute_steps: int | None = None,
              num_scene_points: int | None = None, num_goal_points: int | None = None, envs: dict | None = None,
-             robot=None, context: str = "") -> Rig:
+             robot=None, context: str = "", subgoal_distance: float | None = None) -> Rig:
     """A :class:`Rig` for ``checkpoint`` (a path of any method, or a ``LoadedCheckpoint``) driving ``task``.
 
     Refused before any weights are read: another task's checkpoint (``TaskMismatch``), ``steer`` with a method
@@ -135,5 +138,5 @@ def open_rig(checkpoint, task: str, *, device: str = "cpu", sim_device: str | No
         loaded = from_checkpoint(info, device=device)
     return Rig(loaded, task, sim_device=str(sim_device or loaded.device), partial=info.spec.partial if partial is None else bool(partial),
                steer=bool(steer), steering=dict(steering or {}), execute_steps=execute_steps,
-               num_scene_points=num_scene_points, num_goal_points=num_goal_points,
+               num_scene_points=num_scene_points, num_goal_points=num_goal_points, subgoal_distance=subgoal_distance,
                envs={} if envs is None else envs, given_robot=robot)
