@@ -61,7 +61,8 @@ def ui(tmp_path_factory):
         _until(lambda: cu.sid == "demo-rope-hang" and cu.rollout_id is not None, timeout=60, what="session load")
         page.get_by_role("button", name="Apply preset").wait_for(timeout=60000)
         page.add_style_tag(content=".mantine-Notifications-root, .mantine-Notification-root {display: none !important}")
-        page.get_by_role("tab", name="Inspect").click()
+        cu.cb_layers["ghost"].value = False  # (software WebGL: the translucent ghost meshes make the page slow)
+        page.get_by_role("tab", name="Inspect").click(timeout=90000)
         yield cu, svc, page
         ctx.close()
     server.stop()
@@ -175,3 +176,44 @@ def test_no_rollout_no_empty_plot_and_the_sand_demo_shows_its_own_signals(ui):
     assert set(ch) == {"distance", "joints"}
     np.testing.assert_allclose(_col(ch["distance"], "goal distance (m)"), cu.record["goal_distance"], rtol=1e-6)
     assert "not recorded" in page.inner_text("body")
+
+
+def test_one_key_map_arrows_on_a_focused_slider_turn_only_the_camera(ui):
+    """A clicked slider keeps focus and its thumb takes the arrow keys, which viser's camera also takes: the arrow
+    turns the camera and the step stays; J / L step without moving the camera; a click on the track is kept."""
+    cu, svc, page = ui
+    if cu.sid != "demo-rope-hang":
+        page.get_by_role("button", name="Open demo: " + svc.get_session("demo-rope-hang")["name"]).click()
+        _until(lambda: cu.sid == "demo-rope-hang" and cu.record is not None, timeout=60, what="rope-hang demo")
+    page.get_by_role("tab", name="Inspect").click()
+    cu.cb_play.value = False
+    cu.sl_step.value = 5
+    T = int(cu.sl_step.max)
+    thumb = next(page.get_by_role("slider").nth(i) for i in range(page.get_by_role("slider").count())
+                 if page.get_by_role("slider").nth(i).get_attribute("aria-valuemax") == str(T))
+    _until(lambda: thumb.get_attribute("aria-valuenow") == "5", what="the step slider at 5")
+    thumb.click()
+    page.wait_for_timeout(800)
+    s0 = int(cu.sl_step.value)
+    assert page.evaluate("() => !!document.activeElement.closest('.mantine-Slider-root')")  # the slider has focus
+    pos0 = np.asarray(cu.client.camera.position).copy()
+    reverts = cu.arrow_reverts
+    page.keyboard.press("ArrowRight")
+    _until(lambda: cu.arrow_reverts > reverts, timeout=10, what="the slider's arrow step undone")
+    _until(lambda: thumb.get_attribute("aria-valuenow") == str(s0), timeout=15, what="the browser's slider back")
+    assert int(cu.sl_step.value) == s0
+    assert np.linalg.norm(np.asarray(cu.client.camera.position) - pos0) > 1e-3  # the camera took the arrow
+    _charts_at(page, s0)
+    page.wait_for_timeout(800)  # the camera's smooth turn settles
+    pos1 = np.asarray(cu.client.camera.position).copy()
+    page.keyboard.press("l")  # focus still on the thumb
+    _until(lambda: int(cu.sl_step.value) == s0 + 1, what="L steps")
+    page.wait_for_timeout(800)
+    assert int(cu.sl_step.value) == s0 + 1 and np.linalg.norm(np.asarray(cu.client.camera.position) - pos1) < 1e-6
+    box = thumb.locator("xpath=ancestor::div[contains(@class, 'mantine-Slider-root')]").bounding_box()
+    page.mouse.click(box["x"] + 0.8 * box["width"], box["y"] + box["height"] / 2)  # a click on the track: a jump
+    _until(lambda: int(cu.sl_step.value) > s0 + 10, what="track click jumps")
+    t = int(cu.sl_step.value)
+    page.wait_for_timeout(1200)
+    assert int(cu.sl_step.value) == t  # kept
+    assert "arrows (also on a focused slider)" in cu.html_legend.content

@@ -32,29 +32,14 @@ class TimelinePanel:
             self._build_signal_plots(gui)
             self.sl_step = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0, disabled=True,
                                           hint="click the track or a mark (steps whose imagined futures collide) to jump")
-            self.sl_step.on_update(lambda e: (self._note_slider_key(e), self._safe(self._on_step)))
+            self.sl_step.on_update(lambda e: (self._guard_arrows(e), self._safe(self._on_step)))
             self._build_jump(gui)
             self.btn_transport = gui.add_button_group("Playback", TRANSPORT)
             self.btn_transport.on_click(lambda e: self._safe(self._on_transport, e.target.value))
             self.cb_play = gui.add_checkbox("Playing", False)
             self.sl_fps = gui.add_slider("FPS", min=1, max=30, step=1, initial_value=8)
+            self.sl_fps.on_update(self._guard_arrows)
             self.md_metrics = gui.add_markdown("")
-
-    def _build_hotkeys(self, gui) -> None:
-        """Playback keys."""
-        # keyboard playback through viser's command palette hotkeys (ignored while typing in inputs). One key map:
-        # the arrow keys belong to the camera (viser orbits with them), so playback takes the video players' J K L
-        # (and U / I for the imagination frame); nothing does two things at once. The legend lists them.
-        self.commands = {}
-        self._slider_key_t = 0.0
-        for label, key, fn in (("Play / pause", "space", self._toggle_play), ("Play / pause (K)", "K", self._toggle_play),
-                               ("Next step", "L", lambda: self._step_by(1)),
-                               ("Previous step", "J", lambda: self._step_by(-1)),
-                               ("Next imagination frame", "I", lambda: self._imag_by(1)),
-                               ("Previous imagination frame", "U", lambda: self._imag_by(-1))):
-            cmd = gui.add_command(label, hotkey=key)
-            cmd.on_trigger(lambda _e, fn=fn, key=key: self._on_hotkey(key, fn))
-            self.commands[key] = cmd
 
     def _rollout_data(self, rid: str):
         """(summary, arrays) of rollout ``rid`` of this session (cached: comparisons reload often)."""
@@ -146,22 +131,6 @@ class TimelinePanel:
         if self.sl_imag.disabled:
             return
         self.sl_imag.value = int(np.clip(int(self.sl_imag.value) + d, 0, self.sl_imag.max))
-
-    def _note_slider_key(self, event) -> None:
-        """Remember when a slider moved by the user's own input (a focused slider takes arrow keys itself)."""
-        if getattr(event, "client", None) is not None:
-            self._slider_key_t = time.monotonic()
-
-    def _on_hotkey(self, key: str, fn) -> None:
-        """A hotkey from the browser. Arrow keys on a focused slider move that slider *and* reach the page's
-        hotkeys; the slider's own update arrives at about the same time, so an arrow hotkey waits a moment
-        and is dropped when a slider just moved by user input (no double steps)."""
-        if key.startswith("arrow"):
-            t0 = time.monotonic()
-            time.sleep(0.25)
-            if self._slider_key_t >= t0 - 0.5:
-                return
-        self._safe(fn)
 
     def _toggle_play(self) -> None:
         self.cb_play.value = not bool(self.cb_play.value)

@@ -14,6 +14,7 @@ from app.service import Service, ServiceError
 from app.ui.compare import ComparePanel
 from app.ui.goal import GoalPanel
 from app.ui.inspect import TimelinePanel
+from app.ui.keys import KeyMap
 from app.ui.rollout import RolloutPanel
 from app.ui.session import SessionPanel
 from app.ui.share import SharePanel
@@ -25,7 +26,7 @@ from defwam.tasks import get_task, task_names
 
 
 class ClientUI(SessionPanel, GoalPanel, RolloutPanel, TimelinePanel, SignalsPanel, SteeringPanel, ComparePanel,
-               SharePanel, ViewPanel):
+               SharePanel, ViewPanel, KeyMap):
     """The inspector for one connected browser client.
 
     A thin shell over one module per panel (:mod:`app.ui.session`, :mod:`~app.ui.goal`, :mod:`~app.ui.rollout`,
@@ -133,7 +134,7 @@ class ClientUI(SessionPanel, GoalPanel, RolloutPanel, TimelinePanel, SignalsPane
         self.gizmo = None
         self.sculpt_gizmo = None
         self.client.scene.on_click()(lambda ev: self._safe(self._on_scene_click, ev))
-        self.client.camera.on_update(self._on_camera_moved)
+        self.client.camera.on_update(lambda cam: (self._note_orbit(cam), self._on_camera_moved(cam)))
 
     def _safe(self, fn, *args) -> None:
         """Run a GUI action; any error becomes a status message, never an exception in viser's loop."""

@@ -34,7 +34,7 @@ class SteeringPanel:
             self.dd_robot_future = gui.add_dropdown("Imagined robot", ROBOT_FUTURE_MODES, initial_value=ROBOT_FUTURE_MODES[0])
             self.dd_robot_future.on_update(lambda _e: self._safe(self.redraw, False))
             self.sl_imag = gui.add_slider("Imagination depth", min=0, max=1, step=1, initial_value=0, disabled=True)
-            self.sl_imag.on_update(lambda e: (self._note_slider_key(e), self._safe(self.redraw, False)))
+            self.sl_imag.on_update(lambda e: (self._guard_arrows(e), self._safe(self.redraw, False)))
             self.dd_sample = gui.add_dropdown("Isolate sample", (ALL_SAMPLES,))
             self.dd_sample.on_update(lambda _e: self._safe(self._on_pick_sample))
             self.btn_samples = gui.add_button_group("Samples", ("all",))
