@@ -672,6 +672,8 @@ def evaluate_checkpoint(c: Campaign, ckpt, samples: int, weights: str | None = N
     t0 = time.perf_counter()
     row = {"samples": int(samples), "step": int(info.get("step", 0)), "weights": weights or _weights_of(Path(ckpt)),
            "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if cfg.policy:  # the evaluation's policy settings (CampaignConfig.policy) when not the defaults
+        row["policy"] = dict(cfg.policy)
     held = closed_loop_pairs(model, packs["heldout"], cfg)
     row["heldout"] = held
     h = model.cfg.horizon
@@ -720,7 +722,7 @@ def ship(c: Campaign, target: str | os.PathLike | None = None, force: bool = Fal
     segs = c.progress().get("segments") or []
     samples = _samples_at(segs, step) if segs else int(c.progress()["samples_seen"])
     # an evaluation of these weights at this step (rows written before "weights" was recorded were of the deployed ones)
-    ev = next((e for e in reversed(c.evals()) if e.get("step") == step
+    ev = next((e for e in reversed(c.evals()) if e.get("step") == step and e.get("policy", {}) == cfg.policy
                and e.get("weights", _weights_of(deployed(c.state))) == wname), None)
     if ev is None:
         log(f"campaign {c.name}: evaluating the current state ({samples} samples, {wname} weights) first")
