@@ -22,8 +22,12 @@ from typing import Callable
 
 import numpy as np
 
+from app.schemas import Steering
+from defwam.policy.factory import CheckpointInfo, find_checkpoints, from_checkpoint
+from defwam.rollout import RolloutConfig, run_rollout
 from defwam.sim.scene_spec import SceneConfigError
-from defwam.tasks import get_task
+from defwam.sim.types import Observation
+from defwam.tasks import get_task, make_env
 
 MAX_LOADED_CHECKPOINTS = 4
 """Loaded checkpoints kept in memory (least recently used go first; a checkpoint rewritten in place replaces
@@ -63,8 +67,6 @@ class Backend:
     @functools.lru_cache(maxsize=8)
     def task_info(self, task: str) -> dict:
         """num_particles, robot kind, and preset keyword arguments (rope length / sand box) for ``task``."""
-        from defwam.tasks import get_task
-
         t = get_task(task)
         cfg = t.env_config()
         return {"num_particles": t.num_particles(cfg), "robot": t.robot_kind, "preset_kwargs": t.preset_kwargs(cfg),
@@ -75,7 +77,7 @@ class Backend:
         key = (kind, num_points)
         with self._lock:
             if key not in self._robots:
-                from defwam.robot import RobotConfig, RobotModel
+                from defwam.robot.model import RobotConfig, RobotModel  # lazy: torch + pytorch-kinematics load at first use, not at server start
 
                 kw = {} if num_points is None else {"num_points": int(num_points)}
                 self._robots[key] = RobotModel(RobotConfig(kind=kind, **kw))
@@ -90,8 +92,6 @@ class Backend:
         keep their own per-worker environments)."""
         with self._reset_lock:
             if task not in self._reset_envs:
-                from defwam.tasks import make_env
-
                 self._reset_envs[task] = make_env(task, num_envs=1, device=self.device)
             env = self._reset_envs[task]
             try:
@@ -139,8 +139,6 @@ class Backend:
         predicts_scene (steering / previews possible), mtime. Order: exact task, then DefWAM methods before
         baselines (the first is the app's default, and steering / previews need a scene prediction), then
         ``checkpoint_best``, then newest."""
-        from defwam.policy.factory import find_checkpoints
-
         root = Path(root)
         infos = find_checkpoints(root, task)
         infos.sort(key=lambda i: (i.task != task, not i.predicts_scene))  # stable: keeps best-then-newest
@@ -152,8 +150,6 @@ class Backend:
     def checkpoint_info(self, path: Path):
         """The ``defwam.policy.CheckpointInfo`` of a checkpoint directory (FileNotFoundError when it is not one,
         ValueError when its config.json cannot be read)."""
-        from defwam.policy.factory import CheckpointInfo
-
         return CheckpointInfo.load(Path(path))
 
     def loaded(self, path: Path):
@@ -162,8 +158,6 @@ class Backend:
         key = f"{where}@{Path(path).stat().st_mtime}"
         with self._lock:
             if key not in self._models:
-                from defwam.policy.factory import from_checkpoint
-
                 for old in [k for k in self._models if k.rsplit("@", 1)[0] == where]:
                     del self._models[old]  # the same checkpoint, rewritten since
                 self._models[key] = from_checkpoint(Path(path), device=self.device)
@@ -186,8 +180,7 @@ class Backend:
         shared robot model of those points, full views (the app shows every particle, DefWAM-partial
         checkpoints included). A checkpoint of another task raises ``defwam.policy.TaskMismatch``; steering a
         method that predicts no scene raises ValueError (``Method.require_scene``)."""
-        from app.schemas import Steering
-        from defwam.rollout.rig import open_rig
+        from defwam.rollout.rig import open_rig  # lazy: torch + pytorch-kinematics (the robot), as above
 
         st = Steering.parse(steering)
         ck = self.loaded(checkpoint)
@@ -212,8 +205,6 @@ class Backend:
         ``resume``: save the loop state every few steps / continue from a saved one
         (:mod:`defwam.rollout.resume`; ``NotResumable`` when ``resume`` does not fit this rollout).
         """
-        from defwam.rollout import RolloutConfig, run_rollout
-
         self._threads()
         rig = self.rig(task, checkpoint, steering)
         env, policy = rig.env(1), rig.policy(seed)
@@ -235,9 +226,6 @@ class Backend:
         ``scene_collision (K, D, H, S)``, ``robot_collision``, ``chosen``, ``fallback``, ``collision_count``,
         plus ``scene_index (S,)``. ValueError for a checkpoint that predicts no scene (a diffusion baseline).
         """
-        from app.schemas import Steering
-        from defwam.sim.types import Observation
-
         self._threads()
         info = self.loaded(checkpoint).info
         info.spec.require_scene("a preview of imagined futures")

@@ -24,6 +24,8 @@ import signal
 import threading
 import time
 
+from app.lifeline import tie_to_parent
+
 DEFAULT_WORKERS = 2
 """Parser processes (each ~50 MB)."""
 DEFAULT_TIMEOUT_S = 10.0
@@ -51,8 +53,6 @@ class ParserUnavailable(ParserError):
 def _worker_main(conn, parent_pid: int, from_main_thread: bool) -> None:
     """A parser process: tie to the parent, say ready, then answer ``(fn, args, cpu_limit)`` messages with
     ``("ok", fn(*args))`` or ``("exc", text)`` until the pipe closes."""
-    from app.lifeline import tie_to_parent
-
     tie_to_parent(parent_pid, from_main_thread)
     try:
         import resource

@@ -31,6 +31,8 @@ import time
 import uuid
 from dataclasses import dataclass
 
+from app.store import StoreError, tree_bytes
+
 MB = 1 << 20
 DEFAULT_SESSION_BYTES = 500 * MB
 """Default quota of one session's rollouts + screenshots."""
@@ -55,28 +57,6 @@ class Entry:
     name: str  # rollout id / screenshot name
     bytes: int
     mtime: float
-
-
-def _tree_bytes(path: str) -> int:
-    total = 0
-    for root, _dirs, files in os.walk(path):
-        for f in files:
-            try:
-                total += os.lstat(os.path.join(root, f)).st_size
-            except OSError:
-                pass
-    return total
-
-
-def tree_bytes(path) -> int:
-    """Bytes of the files under ``path`` (a folder) or of ``path`` (a file)."""
-    p = os.fspath(path)
-    if os.path.isdir(p):
-        return _tree_bytes(p)
-    try:
-        return os.lstat(p).st_size
-    except OSError:
-        return 0
 
 
 def _mb(n: int) -> str:
@@ -129,7 +109,7 @@ class DiskQuota:
                 except OSError:
                     continue
                 if kind == "rollout" and e.is_dir(follow_symlinks=False):
-                    out.append(Entry(sid, kind, e.name, _tree_bytes(e.path), st.st_mtime))
+                    out.append(Entry(sid, kind, e.name, tree_bytes(e.path), st.st_mtime))
                 elif kind == "screenshot" and e.name.endswith(".png"):
                     out.append(Entry(sid, kind, e.name[:-4], st.st_size, st.st_mtime))
         self._cache[sid] = (key, out)
@@ -152,8 +132,6 @@ class DiskQuota:
 
     # ------------------------------------------------------------------ deciding
     def _evictable(self, sid: str) -> bool:
-        from app.store import StoreError
-
         try:
             return not self.store.meta_view(sid).get("demo")
         except StoreError:  # damaged or gone: never touched
@@ -162,8 +140,6 @@ class DiskQuota:
     def _oldest_first(self, entries: list[Entry]) -> list[Entry]:
         """``entries`` oldest first: by the ``created`` time session.json lists for them, else their mtime (a
         folder left unlisted by a crash goes by its mtime too)."""
-        from app.store import StoreError
-
         created: dict[tuple, float] = {}
         for sid in {e.sid for e in entries}:
             try:
@@ -286,4 +262,4 @@ class DiskQuota:
                 "evict": self.evict, "used_bytes": self.last_total, "evicted": dict(self.evicted)}
 
 
-__all__ = ["DiskQuota", "QuotaExceeded", "Entry", "tree_bytes", "DEFAULT_SESSION_BYTES", "DEFAULT_TOTAL_BYTES", "MB"]
+__all__ = ["DiskQuota", "QuotaExceeded", "Entry", "DEFAULT_SESSION_BYTES", "DEFAULT_TOTAL_BYTES", "MB"]

@@ -24,6 +24,8 @@ import threading
 import numpy as np
 
 from defwam import viz
+from defwam.robot.assets import PADDLE_URDF, panda_urdf_path, parse_collisions
+from defwam.tasks import get_task
 from defwam.viz import (CHOSEN_RGB, COLLIDE_RGB, COMPARE_RGB, FINAL_RGB, FUTURE_RGB, GHOST_OPACITY, GOAL_RGB,
                         OBSTACLE_POINT_SIZE, OBSTACLE_POINTS_RGB, OBSTACLE_RGB, ROBOT_POINT_SIZE, ROBOT_RGB, ROPE_RGB,
                         SAND_RGB, START_RGB)
@@ -245,8 +247,6 @@ def look_at_wxyz(position, look_at, up=(0.0, 0.0, 1.0)) -> np.ndarray:
 def robot_link_meshes(kind: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per link: (vertices (V, 3) float32, faces (F, 3) int32) of its collision geometry, in the link frame."""
     import trimesh
-    from defwam.robot.assets import PADDLE_URDF, panda_urdf_path, parse_collisions
-
     urdf = panda_urdf_path() if kind == "gripper" else PADDLE_URDF
     out = {}
     for link, geoms in parse_collisions(urdf).items():
@@ -267,7 +267,7 @@ class RobotPoser:
     def model(cls, kind: str):
         with cls._lock:
             if kind not in cls._models:
-                from defwam.robot import RobotConfig, RobotModel
+                from defwam.robot.model import RobotConfig, RobotModel  # lazy: torch + pytorch-kinematics; the UI draws without them
 
                 cls._models[kind] = RobotModel(RobotConfig(kind=kind))
             return cls._models[kind]
@@ -406,8 +406,6 @@ class SceneView:
             self._points("robot_points", points, ROBOT_RGB, ROBOT_POINT_SIZE)
 
     def show_particles(self, points: np.ndarray) -> None:
-        from defwam.tasks import get_task
-
         rgb = SAND_RGB if get_task(self.task).material == "sand" else ROPE_RGB
         self._points("particles", points, rgb, self.particle_size)
 

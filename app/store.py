@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from defwam.io import FILE_MODE, atomic_write_bytes, atomic_write_json, fsync_dir
+from defwam.tasks import task_names
 
 #: Valid session / rollout / screenshot ids: lowercase letters, digits, ``-`` and ``_``, 1-64 chars,
 #: starting with a letter or digit.
@@ -49,6 +50,28 @@ def _open_up(d: Path) -> None:
     os.chmod(d, DIR_MODE)
     for p in d.rglob("*"):
         os.chmod(p, DIR_MODE if p.is_dir() else FILE_MODE)
+
+
+def _tree_bytes(path: str) -> int:
+    total = 0
+    for root, _dirs, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.lstat(os.path.join(root, f)).st_size
+            except OSError:
+                pass
+    return total
+
+
+def tree_bytes(path) -> int:
+    """Bytes of the files under ``path`` (a folder) or of ``path`` (a file); :mod:`app.quota` counts with it too."""
+    p = os.fspath(path)
+    if os.path.isdir(p):
+        return _tree_bytes(p)
+    try:
+        return os.lstat(p).st_size
+    except OSError:
+        return 0
 
 
 class StoreError(ValueError):
@@ -107,8 +130,6 @@ def meta_problem(meta: dict) -> str | None:
     """What is wrong with a parsed session.json whose fields the service relies on (None: nothing). A hand-edited
     file that parses but holds another type (a string seed, an unknown task, a camera that is a string, ...)
     must give the session's routes a clear 409, never a 500 deep in a handler."""
-    from defwam.tasks import task_names
-
     if meta["task"] not in task_names():
         return f"names an unknown task {meta['task']!r} (known: {', '.join(task_names())})"
     if "seed" in meta and not (isinstance(meta["seed"], int) and not isinstance(meta["seed"], bool) and 0 <= meta["seed"] < 2**32):
@@ -384,8 +405,6 @@ class SessionStore:
         try:
             write_fn(tmp)
             _open_up(tmp)
-            from app.quota import tree_bytes
-
             with (admit(tree_bytes(tmp)) if admit is not None else contextlib.nullcontext()):
                 os.rename(tmp, final)
                 fsync_dir(final.parent)

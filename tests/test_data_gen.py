@@ -59,7 +59,7 @@ def test_rope_episodes_have_grasp_and_release(rope_ds):
 def _descents_into_closes(root) -> list[np.ndarray]:
     """Per close onset of every episode: the lowest robot point's drop (m) over each of the 3 frame steps
     before the gripper starts closing."""
-    from defwam.data.play_common import PHASES
+    from defwam.tasks.play import PHASES
 
     out = []
     for e in storage.list_episodes(root):
@@ -268,7 +268,8 @@ def test_goals_from_dataset_reproduce_start(rope_ds):
 
 def test_waypoint_follower_reaches_targets_at_bounded_speed():
     from defwam.data.generate import tcp_pos_yaw
-    from defwam.data.play_common import PHASES, PlayPolicyConfig, ScriptedPlayPolicy, Waypoint
+    from defwam.data.play_common import PlayPolicyConfig, ScriptedPlayPolicy
+    from defwam.tasks.play import PHASES, Waypoint
     from defwam.sim import Action
     from defwam.tasks import make_env
 

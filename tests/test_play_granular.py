@@ -1,4 +1,4 @@
-"""Granular shape-building play (defwam/data/play_granular.py, issue 11): real simulator episodes change the
+"""Granular shape-building play (defwam/tasks/play_granular.py, issue 11): real simulator episodes change the
 sand's shape, repositioning stays <= 25 % of the steps, programs are deterministic, configs validate."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from defwam.data.generate import DatagenConfig, make_env_and_robot, run_batch
-from defwam.data.play_common import PHASES, EnvView
-from defwam.data.play_granular import (PLAY_LETTERS, SHAPES, GranularPlayConfig, _Shaper, blade_footprint,
+from defwam.tasks.play import PHASES, EnvView
+from defwam.tasks.play_granular import (PLAY_LETTERS, SHAPES, GranularPlayConfig, _Shaper, blade_footprint,
                                        granular_program, letter_polyline, yaw_sequence)
 from defwam.eval.metrics import chamfer
 

@@ -338,7 +338,7 @@ def test_quota_check_uses_the_smallest_recent_record(tmp_path):
 def _record_size(tmp_path: Path, ck: Path) -> int:
     """Bytes of the record of one 2-step rope rollout (seed 0, the session's goal) with the tiny checkpoint."""
     from app.backend import Backend
-    from app.quota import tree_bytes
+    from app.store import tree_bytes
     from app.service import Service
 
     s = Service(tmp_path / "probe", ck, backend=Backend(), persist_jobs=False)
@@ -458,7 +458,7 @@ def test_disk_quota_evicts_then_answers_507_through_the_server(served):
         return [r["id"] for r in srv.api.get(f"/api/sessions/{sid}").json()["rollouts"]]
 
     def usage(sid):
-        from app.quota import tree_bytes
+        from app.store import tree_bytes
 
         return tree_bytes(sessions / sid / "rollouts")
 

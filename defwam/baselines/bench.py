@@ -19,7 +19,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from .model import DiffusionConfig, GoalDiffusionPolicy
+    from .model import DiffusionConfig, GoalDiffusionPolicy  # lazy: torch, as the imports above: only when the benchmark runs
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cpu")

@@ -23,6 +23,8 @@ from safetensors.torch import load_file
 
 from defwam.model.checkpoint import optimizer_state_from_tensors, resolve_dir, save_checkpoint
 
+from .model import DiffusionConfig, GoalDiffusionPolicy
+
 __all__ = ["FORMAT", "save_baseline_checkpoint", "load_baseline_checkpoint", "load_train_state"]
 
 FORMAT = "defwam-baseline-checkpoint"
@@ -48,8 +50,6 @@ def _resolve(path) -> Path:
 
 def load_baseline_checkpoint(path, device="cpu"):
     """(model in eval mode on ``device``, info dict) from a checkpoint directory (or a file in it)."""
-    from .model import DiffusionConfig, GoalDiffusionPolicy
-
     p = _resolve(path)
     info = json.loads((p / "config.json").read_text())
     if info.get("format") != FORMAT:

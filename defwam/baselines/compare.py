@@ -29,7 +29,14 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field
 
-from defwam.config import Config
+from defwam.config import Config, add_config_args, config_from_args
+from defwam.eval import plots
+from defwam.eval.harness import EvalConfig, run_eval
+from defwam.io import atomic_write_json, atomic_write_text
+from defwam.policy.config import SteeringConfig
+from defwam.policy.factory import CheckpointInfo
+from defwam.rollout import RolloutConfig, trial_specs
+from defwam.tasks import get_task, task_names
 
 __all__ = ["MethodSpec", "CompareConfig", "compare", "parse_methods", "comparison_markdown", "METRICS"]
 
@@ -111,8 +118,6 @@ class CompareConfig(Config):
     filmstrip_trials: int = 2
 
     def __post_init__(self):
-        from defwam.tasks import get_task, task_names
-
         try:
             get_task(self.task)
         except ValueError:
@@ -137,8 +142,6 @@ def parse_methods(text: str) -> list[MethodSpec]:
         if steer:
             path = path[: -len(":steer")]
         if not label:
-            from defwam.policy.factory import CheckpointInfo
-
             label = CheckpointInfo.load(path).label + (" + steering" if steer else "")
         out.append(MethodSpec(label=label, checkpoint=path, steer=steer))
     if not out:
@@ -161,8 +164,6 @@ def _fmt(d: dict | None, scale: float, digits: int) -> str:
 
 def comparison_markdown(task: str, results: dict[str, dict], title: str = "") -> str:
     """Markdown tables of per-method summaries ``{label: run_eval summary}``."""
-    from defwam.tasks import get_task
-
     spec = get_task(task)
     lines = [f"## {title or f'Comparison on {task}'}", ""]
     first = next(iter(results.values()))
@@ -206,13 +207,7 @@ def compare(methods: list[MethodSpec], cfg: CompareConfig, out, progress: bool =
 
     import numpy as np
 
-    from defwam.eval import plots
-    from defwam.eval.harness import EvalConfig, run_eval
-    from defwam.io import atomic_write_json, atomic_write_text
-    from defwam.rollout import RolloutConfig, trial_specs
-    from defwam.rollout.rig import open_rig
-    from defwam.tasks import get_task
-
+    from defwam.rollout.rig import open_rig  # lazy: torch + pytorch-kinematics; `defwam compare --help` imports this module
     if not methods:
         raise ValueError("compare: no methods")
     labels = [m.label for m in methods]
@@ -316,10 +311,6 @@ STEERING_FLAGS = ("samples", "sigma", "depth", "ignore_current_contacts")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from defwam.config import add_config_args
-    from defwam.policy.config import SteeringConfig
-    from defwam.tasks import task_names
-
     p.add_argument("--task", required=True, choices=task_names())
     p.add_argument("--methods", required=True,
                    help="comma-separated LABEL=CHECKPOINT[:steer] (or bare CHECKPOINT[:steer]: the method's name), e.g. "
@@ -336,8 +327,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     import json
-
-    from defwam.config import config_from_args
 
     if args.threads:
         import torch

@@ -21,6 +21,10 @@ import numpy as np
 import torch
 
 from defwam.config import Config
+from defwam.policy.policy import broadcast_goal, rng_from_state, rng_state, select_indices
+from defwam.sim.types import Action
+
+from .checkpoint import load_baseline_checkpoint
 
 __all__ = ["DiffusionPolicyConfig", "DiffusionPolicy"]
 
@@ -65,8 +69,6 @@ class DiffusionPolicy:
     @classmethod
     def from_checkpoint(cls, path, robot, cfg: DiffusionPolicyConfig | None = None, device: str = "cpu") -> "DiffusionPolicy":
         """Load a baseline checkpoint; point counts not set in ``cfg`` come from its data config."""
-        from .checkpoint import load_baseline_checkpoint
-
         model, info = load_baseline_checkpoint(path, device=device)
         pol = cls.from_loaded(model, info, robot, cfg, device)
         return pol
@@ -100,8 +102,6 @@ class DiffusionPolicy:
     # ------------------------------------------------------------------ interface
     def reset(self, observation, goal: np.ndarray) -> None:
         """Start an episode. observation: the env's reset Observation (E envs); goal: (N_g, 3) or (E, N_g, 3)."""
-        from defwam.policy.policy import broadcast_goal, select_indices
-
         obs = observation
         E = obs.robot_points.shape[0]
         g = broadcast_goal(goal, E)
@@ -126,8 +126,6 @@ class DiffusionPolicy:
     def loop_state(self) -> dict:
         """The episode state a resumed rollout needs (``defwam.rollout.resume``): random generators, subsampled
         goal and scene indices, the previous frame, the current plan and its step."""
-        from defwam.policy.policy import rng_state
-
         if self._goal_t is None:
             raise RuntimeError("call reset(observation, goal) first")
         return {"rng": rng_state(self._rng), "gen": self._gen.get_state().numpy().copy(), "goal": self._goal_np,
@@ -136,8 +134,6 @@ class DiffusionPolicy:
 
     def load_loop_state(self, state: dict) -> None:
         """Continue the episode saved by :meth:`loop_state` (after :meth:`reset` with the same goal)."""
-        from defwam.policy.policy import rng_from_state
-
         self._rng = rng_from_state(state["rng"])
         self._gen = torch.Generator()
         self._gen.set_state(torch.from_numpy(np.asarray(state["gen"], np.uint8).copy()))
@@ -157,8 +153,6 @@ class DiffusionPolicy:
                 "grasp": np.array(obs.grasp, bool, copy=True).astype(np.float32)}
 
     def _scene_index(self, obs) -> np.ndarray:
-        from defwam.policy.policy import select_indices
-
         vis = np.asarray(obs.visible, dtype=bool)
         if vis.all():
             return self._full_index
@@ -226,8 +220,6 @@ class DiffusionPolicy:
         """One env step: ``(Action, info)``; resamples every ``execute_steps`` calls. info: ``replanned``,
         ``plan_step``, ``t`` and, on replans, ``plan`` (see :meth:`plan`), ``robot_flow`` (E, H, N_r, 3) (FK
         points of the plan minus the current points), ``scene_flow`` (zeros) and ``scene_index``."""
-        from defwam.sim.types import Action
-
         obs = observation
         info: dict = {"t": int(getattr(obs, "t", 0)), "replanned": False}
         if self._plan is None or self._plan_step >= min(self.cfg.execute_steps, self._plan["q"].shape[1]):

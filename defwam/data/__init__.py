@@ -8,21 +8,14 @@ Public API:
     dataset_stats, plot_init_l2           statistics (``stats.py``)
 """
 
+from defwam._lazy import lazy_exports
 from defwam.data.dataset import GoalSpec, PlayDataset, PlayDatasetConfig, goals_from_dataset, split_episodes
 from defwam.data.storage import (EpisodeData, list_episodes, read_episode, read_meta, write_episode,
                                  count_grasp_events, init_l2)
 
-
-def __getattr__(name):  # heavy parts (simulator, plotting) load on first use
-    import importlib
-
-    if name in ("DatagenConfig", "generate"):
-        # import_module, not ``from defwam.data import generate``: that re-enters this __getattr__ for the
-        # not yet imported submodule named like the function and recursed without end
-        return getattr(importlib.import_module("defwam.data.generate"), name)
-    if name in ("dataset_stats", "plot_init_l2"):
-        return getattr(importlib.import_module("defwam.data.stats"), name)
-    raise AttributeError(f"module 'defwam.data' has no attribute {name!r}")
+# lazy: generation loads the tasks, worlds and play programs, which readers of a dataset (training) do not need
+__getattr__, __dir__ = lazy_exports(__name__, {"DatagenConfig": "generate", "generate": "generate",
+                                               "dataset_stats": "stats", "plot_init_l2": "stats"})
 
 
 __all__ = [

@@ -26,10 +26,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from defwam import code_version
 from defwam.config import Config
 from defwam.data import storage
-from defwam.data.play_common import PHASE_NAMES, PHASES, PlayPolicyConfig, ScriptedPlayPolicy, solve_tcp_q
+from defwam.data.play_common import PlayPolicyConfig, ScriptedPlayPolicy, solve_tcp_q
+from defwam.sim import Action
+from defwam.sim.config import EnvConfig
 from defwam.tasks import get_task
+from defwam.tasks.play import PHASE_NAMES, PHASES
 
 
 @dataclass
@@ -183,8 +187,6 @@ class _Recorder:
 def run_batch(env, robot, cfg: DatagenConfig, episode_ids: list[int]) -> list[storage.EpisodeData | None]:
     """Generate the episodes ``episode_ids`` (len == env's E) together; returns one EpisodeData per id, or
     None where the simulation produced non-finite values."""
-    from defwam.sim import Action
-
     E = len(episode_ids)
     seeds = [env_seed(cfg.seed, i) for i in episode_ids]
     rngs = [policy_rng(cfg.seed, i) for i in episode_ids]
@@ -268,7 +270,7 @@ def make_env_and_robot(cfg: DatagenConfig, num_envs: int):
     env = task.make_env(num_envs=num_envs, device=cfg.device, partial=cfg.partial, **cfg.env_overrides)
     robot = getattr(env, "robot", None)
     if robot is None or not hasattr(robot, "solve_tcp"):
-        from defwam.robot.model import RobotConfig, RobotModel
+        from defwam.robot.model import RobotConfig, RobotModel  # lazy: torch + pytorch-kinematics; `defwam datagen --help` imports this module
 
         robot = RobotModel(RobotConfig(kind=task.robot_kind), device=cfg.device)
     return env, robot
@@ -340,8 +342,6 @@ def _check_resume(meta: dict, cfg: DatagenConfig) -> None:
 
 
 def _env_config(cfg: DatagenConfig):
-    from defwam.sim.config import EnvConfig
-
     return EnvConfig(task=cfg.task, num_envs=1, device=cfg.device, partial=cfg.partial, **cfg.env_overrides)
 
 
@@ -363,8 +363,6 @@ def _play_config_dict(cfg: DatagenConfig) -> dict | None:
 
 def write_run_meta(cfg: DatagenConfig, extra: dict | None = None) -> dict:
     """Create / update ``meta.json`` with the run settings and the current counts."""
-    from defwam import code_version
-
     root = Path(cfg.out)
     meta = storage.read_meta(root)
     now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())

@@ -1,7 +1,8 @@
 """Scripted play policies: per-environment state machines over Cartesian TCP waypoints.
 
-A play *program* is a Python generator (one per environment) that, given the latest privileged view of its
-environment (:class:`EnvView`), yields the next *primitive*: a list of :class:`Waypoint` (TCP position,
+A play *program* (a task's: ``defwam.tasks.play_rope`` / ``play_granular``, over the interface of
+:mod:`defwam.tasks.play`) is a Python generator (one per environment) that, given the latest privileged view of its
+environment (``EnvView``), yields the next *primitive*: a list of :class:`Waypoint` (TCP position,
 yaw, grasp command, primitive id). :class:`ScriptedPlayPolicy` runs E programs side by side: each control
 step it moves every environment's commanded TCP toward its current waypoint at a bounded speed, holds at
 waypoints that ask for it (until the robot's joints have caught up, or a step limit), asks the program for
@@ -17,52 +18,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
-from typing import Callable, Generator
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from defwam.config import Config
-from defwam.sim.types import Waypoint  # noqa: F401 - the play programs' waypoints (one class for sim and data)
-
-#: Primitive ids stored per action in each episode (``phase`` array) and their names (``phase_names``).
-PHASES: dict[str, int] = {
-    "idle": 0, "approach": 1, "descend": 2, "close": 3, "lift": 4, "drag": 5, "carry": 6, "release": 7,
-    "retreat": 8, "displace": 9, "hang_carry": 10, "hang_lower": 11, "around_peg": 12,
-    "push": 13, "sweep": 14, "press": 15, "flatten": 16, "reposition": 17, "drop": 18,
-}
-PHASE_NAMES = {v: k for k, v in PHASES.items()}
-
-
-@dataclass
-class EnvView:
-    """Privileged state of one environment handed to its play program (numpy, no leading E).
-
-    scene_points (N_s, 3), held (N_s,) bool, grasp bool, joints (dof,), robot_points (N_r, 3),
-    obstacle_points (N_o, 3), t (int step), tcp_pos (3,) the commanded TCP, tcp_yaw float, obstacles (list
-    of dicts from ``Env.obstacles`` for this env, may be empty).
-    """
-
-    scene_points: np.ndarray
-    held: np.ndarray
-    grasp: bool
-    joints: np.ndarray
-    robot_points: np.ndarray
-    obstacle_points: np.ndarray
-    t: int
-    tcp_pos: np.ndarray
-    tcp_yaw: float
-    obstacles: list = field(default_factory=list)
-
-
-Program = Generator[list[Waypoint], EnvView, None]
-ProgramFactory = Callable[[np.random.Generator, EnvView], Program]
-
-
-def wrap_angle(a: float) -> float:
-    """Angle wrapped to (-pi, pi]."""
-    return float((a + math.pi) % (2 * math.pi) - math.pi)
-
+from defwam.tasks.play import PHASES, EnvView, Program, ProgramFactory, Waypoint, wrap_angle
 
 def solve_tcp_q(robot, pos: np.ndarray, yaw: np.ndarray, q_init: np.ndarray, opening: np.ndarray | None) -> np.ndarray:
     """Batched ``robot.solve_tcp`` -> joint targets (E, dof) float32 numpy.

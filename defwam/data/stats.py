@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from defwam.data import storage
+from defwam.metrics import chamfer
 from defwam.tasks import get_task
 
 QUANTILES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
@@ -59,8 +60,6 @@ def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
         "phase_steps": phase_counts,
     }
     if meta.get("task") and not get_task(meta["task"]).correspondence and ids:
-        from defwam.metrics import chamfer
-
         cd = []
         for e in ids:
             g = storage.open_episode(root, e)

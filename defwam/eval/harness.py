@@ -30,7 +30,12 @@ import numpy as np
 
 from defwam.config import Config
 from defwam.io import atomic_write_json, atomic_write_text
+from defwam.metrics import chamfer, per_particle_l2
+from defwam.rollout import RolloutConfig
 from defwam.rollout.trial import TrialSpec, prepare_start, prepare_starts, run_trial, run_trials, trial_specs  # noqa: F401 (public here too)
+from defwam.tasks import get_task, task_names
+
+from . import plots
 
 __all__ = ["EvalConfig", "TrialSpec", "trial_specs", "hung_goal_specs", "select_specs", "prepare_start", "prepare_starts", "run_eval", "summarize", "results_markdown",
            "COLUMNS"]
@@ -75,8 +80,6 @@ class EvalConfig(Config):
     voxel_size: float = 0.01
 
     def __post_init__(self):
-        from defwam.tasks import get_task, task_names
-
         try:
             get_task(self.task)
         except ValueError:
@@ -101,8 +104,6 @@ def hung_goal_specs(env, specs: list[TrialSpec]) -> list[TrialSpec]:
     """The pairs whose goal itself passes the task's success check on the episode's own scene (rope-hang: the
     goal rope hangs on the episode's peg; the stand is rebuilt from the episode seed by ``env.reset``);
     goals that merely lie near the stand are dropped."""
-    from defwam.tasks import get_task
-
     task = get_task(env.cfg.task)
     keep = []
     for s in specs:
@@ -115,8 +116,6 @@ def hung_goal_specs(env, specs: list[TrialSpec]) -> list[TrialSpec]:
 
 def select_specs(env, specs: list[TrialSpec], cfg: "EvalConfig") -> list[TrialSpec]:
     """Apply ``cfg.hung_goals_only`` (tasks with a success check: rope-hang) and ``cfg.pairs`` to the pairs."""
-    from defwam.tasks import get_task
-
     task = get_task(cfg.task)
     hung = cfg.hung_goals_only if cfg.hung_goals_only is not None else task.has_success
     if hung and task.has_success:
@@ -132,8 +131,6 @@ def select_specs(env, specs: list[TrialSpec], cfg: "EvalConfig") -> list[TrialSp
 def _row(trial: int, spec: TrialSpec, policy_seed: int, rec, mismatch: float, wall: float) -> dict:
     s = rec.summary
     fm = s["final_metrics"]
-    from defwam.metrics import chamfer, per_particle_l2
-
     start = rec["scene_points"][0]
     goal = rec["goal"]
     l2_ok = start.shape == goal.shape
@@ -179,8 +176,6 @@ def summarize(rows: list[dict], task: str) -> dict:
 
 def results_markdown(summary: dict, title: str = "") -> str:
     """The results table (markdown): metres for rope, x1e2 and % for granular (paper's Table I units)."""
-    from defwam.tasks import get_task
-
     task = summary["task"]
     lines = [f"## {title or 'DefWAM evaluation'}", "", f"task `{task}`, {summary['trials']} trials", ""]
 
@@ -220,17 +215,11 @@ def run_eval(cfg: EvalConfig, specs: list[TrialSpec], make_env: Callable[[int], 
     """
     from tqdm import tqdm
 
-    from defwam.rollout import RolloutConfig
-
-    from . import plots
-
     if not specs:
         raise ValueError("no held-out start/goal pairs to evaluate")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rollout_cfg = rollout_cfg or RolloutConfig()
-    from defwam.tasks import get_task
-
     task = get_task(cfg.task)
     E = int(cfg.batch)
     env = make_env(E)

@@ -6,18 +6,14 @@ sparse conv, attention) for tests and reuse. The configurations (``defwam.model.
 torch; everything else loads torch on first use.
 """
 
-import importlib
+from defwam._lazy import lazy_exports
 
 from .config import PRESETS, DefWAMConfig, PTv3Config, preset_config
 
-_LAZY = {"DefWAM": "defwam", "PTv3": "ptv3", "Point": "point", "save_checkpoint": "checkpoint",
-         "load_checkpoint": "checkpoint", "load_optimizer_state": "checkpoint", "read_info": "checkpoint"}
-
-
-def __getattr__(name):
-    if name in _LAZY:
-        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# lazy: everything but the configurations imports torch
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "DefWAM": "defwam", "PTv3": "ptv3", "Point": "point", "save_checkpoint": "checkpoint",
+    "load_checkpoint": "checkpoint", "load_optimizer_state": "checkpoint", "read_info": "checkpoint"})
 
 
 __all__ = [

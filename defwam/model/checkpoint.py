@@ -19,8 +19,13 @@ from pathlib import Path
 
 import torch
 
-from defwam.io import json_dumps, publish_dir, to_jsonable
 from safetensors.torch import load_file, save_file
+
+from defwam import code_version
+from defwam.io import json_dumps, publish_dir, to_jsonable
+
+from .config import DefWAMConfig
+from .defwam import DefWAM
 
 FORMAT = "defwam-checkpoint"
 FORMAT_VERSION = 1
@@ -79,8 +84,6 @@ def save_checkpoint(path_dir, model, extra: dict | None = None, optimizer=None,
     Returns:
         the directory path.
     """
-    from defwam import code_version
-
     path = Path(path_dir)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -148,8 +151,6 @@ def load_checkpoint(path, device="cpu"):
     Returns:
         (model in eval mode, info dict from config.json).
     """
-    from .defwam import DefWAM, DefWAMConfig
-
     p = _resolve(path)
     info = read_info(p)
     model = DefWAM(DefWAMConfig.from_dict(info["model_config"]))

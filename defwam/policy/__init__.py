@@ -14,6 +14,8 @@ Public API (imports are lazy, so ``defwam --help`` stays fast)::
 
 from __future__ import annotations
 
+from defwam._lazy import lazy_exports
+
 _WHERE = {
     "Policy": "policy", "PolicyConfig": "config", "DefWAMPolicy": "policy", "select_indices": "policy",
     "Predictor": "steering", "SteeringConfig": "config", "SteeringResult": "steering", "steer": "steering",
@@ -25,14 +27,5 @@ _WHERE = {
 }
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name):
-    if name in _WHERE:
-        import importlib
-
-        return getattr(importlib.import_module(f"defwam.policy.{_WHERE[name]}"), name)
-    raise AttributeError(f"module 'defwam.policy' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + __all__)
+# lazy: the policy, steering and collision modules import torch (the configs and the registry do not)
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

@@ -20,6 +20,8 @@ Imports are lazy (torch / pytorch-kinematics load on first use), so ``defwam --h
 
 from __future__ import annotations
 
+from defwam._lazy import lazy_exports
+
 __all__ = ["RobotConfig", "RobotModel", "calibrate_grasp_threshold", "IKConfig", "IKResult", "DLSIK", "FINGER_MAX", "HOME_TCP"]
 
 _WHERE = {
@@ -27,14 +29,5 @@ _WHERE = {
     "HOME_TCP": "model", "IKConfig": "ik", "IKResult": "ik", "DLSIK": "ik",
 }
 
-
-def __getattr__(name):
-    if name in _WHERE:
-        import importlib
-
-        return getattr(importlib.import_module(f"defwam.robot.{_WHERE[name]}"), name)
-    raise AttributeError(f"module 'defwam.robot' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + __all__)
+# lazy: the model and the IK import torch and pytorch-kinematics (~1 s: it imports matplotlib)
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

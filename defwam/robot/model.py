@@ -15,6 +15,7 @@ import torch
 
 from defwam.config import Config
 from defwam.robot.assets import PADDLE_URDF, Geometry, panda_mesh_dir, panda_urdf_path, parse_collisions, parse_mimic
+from defwam.robot.ik import DLSIK, IKConfig
 from defwam.robot.kinematics import KinematicTree, PointKinematics, TreeJoint
 
 KINDS = ("gripper", "paddle")
@@ -592,8 +593,6 @@ class RobotModel:
         about world z. ik: a ``DLSIK`` (default: one with ``IKConfig()`` defaults). Solved by the
         same point-matching IK on ``points_at_tcp`` targets.
         """
-        from defwam.robot.ik import DLSIK, IKConfig
-
         q0 = self.check_q(q_init, "q_init")
         pos = torch.as_tensor(pos, device=self.device, dtype=self.dtype)
         if pos.dim() == 1:

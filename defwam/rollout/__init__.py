@@ -1,6 +1,6 @@
 """defwam.rollout: the closed loop apart from its file format, and the trial that starts it.
 
-Public API (imports are lazy, so ``defwam --help`` stays fast)::
+Public API (numpy-cheap: no torch, no Warp)::
 
     RolloutConfig, EnvBuffer, run_rollout, run_rollouts, final_metrics   # loop.py: policy x env -> records
     RolloutRecord, FORMAT, VERSION                                       # record.py: npz + JSON (atomic, defwam.io)
@@ -14,25 +14,11 @@ nothing in ``defwam.policy`` imports it.
 
 from __future__ import annotations
 
-_WHERE = {
-    "RolloutConfig": "loop", "EnvBuffer": "loop", "run_rollout": "loop", "run_rollouts": "loop",
-    "final_metrics": "loop",
-    "RolloutRecord": "record", "FORMAT": "record", "VERSION": "record",
-    "TrialSpec": "trial", "trial_specs": "trial", "prepare_start": "trial", "prepare_starts": "trial",
-    "run_trial": "trial", "run_trials": "trial",
-    "Checkpointer": "resume", "Suspended": "resume", "NotResumable": "resume", "save_state": "resume",
-    "load_state": "resume",
-}
-__all__ = sorted(_WHERE)
+from defwam.rollout.loop import EnvBuffer, RolloutConfig, final_metrics, run_rollout, run_rollouts
+from defwam.rollout.record import FORMAT, VERSION, RolloutRecord
+from defwam.rollout.resume import Checkpointer, NotResumable, Suspended, load_state, save_state
+from defwam.rollout.trial import TrialSpec, prepare_start, prepare_starts, run_trial, run_trials, trial_specs
 
-
-def __getattr__(name):
-    if name in _WHERE:
-        import importlib
-
-        return getattr(importlib.import_module(f"defwam.rollout.{_WHERE[name]}"), name)
-    raise AttributeError(f"module 'defwam.rollout' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + __all__)
+__all__ = ["Checkpointer", "EnvBuffer", "FORMAT", "NotResumable", "RolloutConfig", "RolloutRecord", "Suspended",
+           "TrialSpec", "VERSION", "final_metrics", "load_state", "prepare_start", "prepare_starts", "run_rollout",
+           "run_rollouts", "run_trial", "run_trials", "save_state", "trial_specs"]

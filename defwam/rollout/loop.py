@@ -26,9 +26,14 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from defwam import code_version
 from defwam.config import Config
+from defwam.metrics import shape_metrics
+from defwam.sim.types import Action
+from defwam.tasks import get_task
 
 from .record import RolloutRecord
+from .resume import NotResumable
 
 __all__ = ["RolloutConfig", "EnvBuffer", "run_rollout", "run_rollouts", "final_metrics", "env_obstacle_points",
            "loop_state_of"]
@@ -174,9 +179,6 @@ class EnvBuffer:
 
 def final_metrics(task, scene_points: np.ndarray, goal: np.ndarray, seed: int = 0) -> dict[str, float]:
     """Every shape metric of the final full state against the goal (see ``defwam.metrics``)."""
-    from defwam.metrics import shape_metrics
-    from defwam.tasks import get_task
-
     t = get_task(task)
     return shape_metrics(scene_points, goal, correspondence=t.correspondence, seed=seed)
 
@@ -233,9 +235,6 @@ def _reset(env, seed, scene_config):
 def _run(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, configs, callback, checkpointer=None,
          resume=None) -> list[RolloutRecord]:
     """The loop proper, from the start observation ``obs`` (E environments) to one record per environment."""
-    from defwam.sim.types import Action
-    from defwam.tasks import get_task
-
     cfg = cfg or RolloutConfig()
     task = get_task(task or _env_task(env))
     t_start = time.perf_counter()
@@ -306,8 +305,6 @@ def _run(env, policy, obs, goals, *, task, cfg, seeds, scene_configs, configs, c
 def loop_state_of(ident: dict, clocks: dict, bufs: list[EnvBuffer], env, policy) -> dict:
     """The loop's state (see :mod:`defwam.rollout.resume`): which rollout it is (``ident``), step and clocks,
     the buffers so far, the env's and the policy's state. NotResumable when env or policy cannot give theirs."""
-    from .resume import NotResumable
-
     for what, obj in (("env", env), ("policy", policy)):
         if not callable(getattr(obj, "loop_state", None)) or not callable(getattr(obj, "load_loop_state", None)):
             raise NotResumable(f"the {what} ({type(obj).__name__}) has no loop_state(): its rollouts cannot be resumed")
@@ -319,8 +316,6 @@ def loop_state_of(ident: dict, clocks: dict, bufs: list[EnvBuffer], env, policy)
 def _restore(state: dict, ident: dict, env, policy):
     """(buffers, observation, clocks) of the saved loop ``state`` after restoring env and policy into it;
     NotResumable when it is the state of another rollout or cannot be restored."""
-    from .resume import NotResumable
-
     if not isinstance(state, dict) or state.get("ident") != ident:
         got = state.get("ident") if isinstance(state, dict) else None
         diff = sorted(k for k in ident if not isinstance(got, dict) or got.get(k) != ident[k])
@@ -393,8 +388,6 @@ def _record(b: EnvBuffer, env, policy, task, cfg: RolloutConfig, settle: int, cl
         "obstacles": [o if isinstance(o, dict) else o.to_dict() for o in obstacles],
     }
     try:
-        from defwam import code_version
-
         rec_cfg["code_version"] = code_version()
     except Exception:  # pragma: no cover - provenance only
         pass

@@ -36,6 +36,9 @@ from typing import Callable
 
 import numpy as np
 
+from defwam.io import atomic_write_bytes
+from defwam.sim.types import Observation
+
 __all__ = ["Checkpointer", "Suspended", "NotResumable", "encode", "decode", "save_state", "load_state",
            "dumps_state", "loads_state", "FORMAT", "VERSION"]
 
@@ -124,8 +127,6 @@ def encode(obj, arrays: dict[str, np.ndarray]):
     anything else."""
     import torch
 
-    from defwam.sim.types import Observation
-
     def put(a: np.ndarray) -> str:
         if a.dtype.hasobject:
             raise NotResumable("an object array cannot be stored in a loop state")
@@ -165,8 +166,6 @@ def encode(obj, arrays: dict[str, np.ndarray]):
 def decode(tree, arrays) -> object:
     """The object :func:`encode` gave ``tree`` for (arrays by key from ``arrays``)."""
     import torch
-
-    from defwam.sim.types import Observation
 
     def arr(k):
         if not isinstance(k, str) or k not in arrays:
@@ -230,8 +229,6 @@ def loads_state(data: bytes) -> dict:
 
 def save_state(path: str | Path, state: dict) -> Path:
     """Write a loop state atomically to ``path`` (``.npz``)."""
-    from defwam.io import atomic_write_bytes
-
     return atomic_write_bytes(path, dumps_state(state))
 
 

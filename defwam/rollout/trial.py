@@ -16,6 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from defwam.data import goals_from_dataset
+from defwam.sim.types import Action
+
 from .loop import run_rollout, run_rollouts
 
 __all__ = ["TrialSpec", "trial_specs", "prepare_start", "prepare_starts", "run_trial", "run_trials"]
@@ -35,8 +38,6 @@ class TrialSpec:
 
 def trial_specs(data: str | Path, val_fraction: float = 0.1, split_seed: int = 0, task: str | None = None) -> list[TrialSpec]:
     """The validation episodes of a play dataset as :class:`TrialSpec` s (raises if none / wrong task)."""
-    from defwam.data import goals_from_dataset
-
     root = Path(data)
     if not root.exists():
         raise FileNotFoundError(f"dataset not found: {root}")
@@ -61,8 +62,6 @@ def prepare_start(env, spec: TrialSpec, max_steps: int = 40):
     them) are reset plainly and the arm is driven to the start joints for up to ``max_steps`` steps. The
     mismatch is the mean per-particle distance between the resulting and the recorded start scene.
     """
-    from defwam.sim.types import Action
-
     sc = dict(spec.scene_config or {})
     exact = dict(sc)
     if spec.start_scene is not None:

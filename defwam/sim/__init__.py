@@ -10,25 +10,19 @@ Public API::
     Action, Observation                                              # defwam.sim.types (numpy)
     Env                                                              # defwam.sim.env (imports warp, torch)
     World, RopeWorld, SandWorld                                      # defwam.sim.worlds (cheap)
-    Obstacle                                                         # defwam.sim.obstacles
-
-Imports are lazy so that ``defwam --help`` does not load Warp or torch.
+    Obstacle                                                         # defwam.sim.obstacles (numpy)
 """
 
 from __future__ import annotations
 
+from defwam._lazy import lazy_exports
 from defwam.sim.config import WORKSPACE, CameraConfig, EnvConfig, GranularConfig, RopeConfig
+from defwam.sim.obstacles import Obstacle
 from defwam.sim.types import Action, Observation
+from defwam.sim.worlds import RopeWorld, SandWorld, World
 
 __all__ = ["WORKSPACE", "EnvConfig", "RopeConfig", "GranularConfig", "CameraConfig", "Action", "Observation", "Env",
            "World", "RopeWorld", "SandWorld", "Obstacle"]
 
-_LAZY = {"Env": "env", "World": "worlds", "RopeWorld": "worlds", "SandWorld": "worlds", "Obstacle": "obstacles"}
-
-
-def __getattr__(name):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(f"defwam.sim.{_LAZY[name]}"), name)
-    raise AttributeError(f"module 'defwam.sim' has no attribute {name!r}")
+# lazy: the Env imports Warp and torch (``defwam --help`` and defwam.tasks stay free of them)
+__getattr__, __dir__ = lazy_exports(__name__, {"Env": "env"})

@@ -20,10 +20,11 @@ touch (box contact with friction).
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 
+from defwam.robot.model import RobotConfig, RobotModel
+from defwam.sim.camera import DepthCamera
 from defwam.sim.config import EnvConfig
 from defwam.sim.obstacles import Obstacle, matrix_to_quat_xyzw, sample_obstacle_points
 from defwam.sim.types import Action, Observation
@@ -42,8 +43,6 @@ class Env:
     """
 
     def __init__(self, cfg: EnvConfig, world: World):
-        from defwam.robot import RobotConfig, RobotModel
-
         if not isinstance(world, World):
             raise TypeError(f"Env: world must be a defwam.sim.worlds.World, got {type(world).__name__}")
         self.cfg = cfg
@@ -70,8 +69,6 @@ class Env:
         self.num_obstacle_points = world.num_obstacle_points(cfg)
         self.camera = None
         if cfg.partial:
-            from defwam.sim.camera import DepthCamera
-
             self.camera = DepthCamera(cfg.camera, E, cfg.device)
         self.obstacles: list[list[Obstacle]] = [[] for _ in range(E)]
         self.scene_info: list[dict] = [{} for _ in range(E)]

@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 from defwam.sim.config import GranularConfig
-from defwam.sim.obstacles import sdf_box
+from defwam.sim.sdf import sdf_box
 
 wp.config.quiet = True  # (Warp < 1.19)
 if getattr(wp.config, "log_level", 0) < 30:  # Warp 1.19: no INFO messages (module loads)

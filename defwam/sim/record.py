@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from defwam import viz
+from defwam.sim.config import WORKSPACE
 
 
 def _material(env) -> str:
@@ -46,8 +47,6 @@ def write_viser(path: str | Path, env, observations: list, env_index: int = 0, f
     import io
 
     import viser
-
-    from defwam.sim import WORKSPACE
 
     path = Path(path)
     e = env_index

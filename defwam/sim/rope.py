@@ -23,7 +23,7 @@ import numpy as np
 import warp as wp
 
 from defwam.sim.config import RopeConfig
-from defwam.sim.obstacles import sdf_box, sdf_world
+from defwam.sim.sdf import sdf_box, sdf_world
 
 wp.config.quiet = True  # (Warp < 1.19)
 if getattr(wp.config, "log_level", 0) < 30:  # Warp 1.19: no INFO messages (module loads)

@@ -88,7 +88,7 @@ class Waypoint:
         pos: (3,) or (E, 3) TCP position, metres (world frame, z up).
         yaw: rotation of the hand about world z, radians: a float or (E,).
         grasp: gripper command while moving to and holding at this waypoint (closed = True): a bool or (E,).
-        phase: primitive id (``defwam.data.play_common.PHASES``; 0 = idle).
+        phase: primitive id (``defwam.tasks.play.PHASES``; 0 = idle).
         speed: play follower: maximum TCP speed toward this waypoint, m/s.
         hold: play follower: extra control steps to stay at the waypoint once reached.
         settle: play follower: after reaching it, also wait (at most ``max_settle`` steps) until the robot's

@@ -3,8 +3,9 @@
 A world is the physics-level half of a task (``defwam.tasks`` builds one per task and hands it to
 :class:`defwam.sim.env.Env`): which simulator runs, which robot tool it is made for, how a seeded start
 state is sampled from ``scene_config``, what obstacles exist, and how the tool's collider boxes drive the
-simulator each frame. The Env itself is the same for every world; it never asks which task it runs. Importing this module is cheap
-(numpy only): the simulators, scene samplers and obstacles (Warp) load when an Env is built.
+simulator each frame. The Env itself is the same for every world; it never asks which task it runs. Importing this
+module is cheap (numpy only: the scene samplers and obstacle descriptions); the simulators (Warp) load when an Env
+is built.
 
 - :class:`RopeWorld` (``stand=False``: rope; ``stand=True``: rope-hang): XPBD bead chain
   (``defwam.sim.rope.RopeSim``), two-finger gripper, beads can be held.
@@ -18,7 +19,9 @@ import numpy as np
 
 from defwam.sim import scene_spec
 from defwam.sim.config import WORKSPACE, EnvConfig
+from defwam.sim.obstacles import Obstacle, pack_obstacles
 from defwam.sim.scene_spec import SCENE_MARGIN, SceneConfigError, SceneLimits
+from defwam.sim.scenes import make_stand, random_rope, random_sand, rope_clear_of
 
 __all__ = ["World", "RopeWorld", "SandWorld"]
 
@@ -119,13 +122,11 @@ class RopeWorld(World):
         return int(cfg.num_obstacle_points) if self.stand else 0
 
     def make_sim(self, cfg: EnvConfig, num_envs: int):
-        from defwam.sim.rope import RopeSim
+        from defwam.sim.rope import RopeSim  # lazy: Warp; a world stays numpy-cheap for defwam.tasks
 
         return RopeSim(cfg.rope, num_envs, cfg.device, max_boxes=2, max_obstacles=3 if self.stand else 0)
 
     def sample(self, cfg, rng, scene_config, particles):
-        from defwam.sim.scenes import make_stand, random_rope, rope_clear_of
-
         obstacles = make_stand(rng, scene_config.get("stand")) if self.stand else []
         if particles is not None:
             return particles, obstacles, {}
@@ -137,8 +138,6 @@ class RopeWorld(World):
 
     def start(self, env) -> None:
         if self.stand:
-            from defwam.sim.obstacles import pack_obstacles
-
             env.sim.set_obstacles(pack_obstacles(env.obstacles, 3))
 
     def advance(self, sim, boxes0, boxes1, pad0, pad1, dt):
@@ -187,13 +186,11 @@ class SandWorld(World):
         return int(cfg.granular.num_particles)
 
     def make_sim(self, cfg: EnvConfig, num_envs: int):
-        from defwam.sim.granular import GranularSim
+        from defwam.sim.granular import GranularSim  # lazy: Warp; a world stays numpy-cheap for defwam.tasks
 
         return GranularSim(cfg.granular, num_envs, cfg.device)
 
     def sample(self, cfg, rng, scene_config, particles):
-        from defwam.sim.scenes import random_sand
-
         g = cfg.granular
         info = {}
         if particles is None:
@@ -220,8 +217,6 @@ class SandWorld(World):
 
 def tray_boxes(g) -> list:
     """The tray as ``Obstacle`` boxes for the UI (floor + 4 walls, 5 mm thick); the MPM treats them as boundaries."""
-    from defwam.sim.obstacles import Obstacle
-
     (x0, x1), (y0, y1), _ = g.tray_bounds
     t, H, z = 0.005, g.tray_wall_height, g.tray_floor
     cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)

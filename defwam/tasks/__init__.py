@@ -8,6 +8,9 @@ Public API (cheap to import: numpy + the config dataclasses)::
     presets                                                 # presets.py: the goal-shape generators
     Peg, find_peg, rope_hang_success                        # hang.py: rope-hang's success check
 
+The play programs that generate a task's data are its own modules (numpy): ``play`` (the program interface),
+``play_rope``, ``play_granular``.
+
 ``get_task(name)`` answers everything a task name means: its world and robot (``make_env``,
 ``robot_kind``), goal presets, goal distance and success, rollout budget and release, play programs.
 """
@@ -17,17 +20,10 @@ from __future__ import annotations
 from defwam.tasks import presets
 from defwam.tasks.base import Task, get_task, make_env, register_task, task_names
 from defwam.tasks.goals import load_goal, validate_goal
+from defwam.tasks.hang import Peg, find_peg, rope_hang_success
 from defwam.tasks.rope import PlayProgram, RopeHangTask, RopeTask
 from defwam.tasks.granular import GranularTask
 
 __all__ = ["Task", "register_task", "get_task", "task_names", "make_env", "RopeTask", "RopeHangTask",
            "GranularTask", "PlayProgram", "load_goal", "validate_goal", "presets", "Peg", "find_peg",
            "rope_hang_success"]
-
-
-def __getattr__(name):
-    if name in ("Peg", "find_peg", "rope_hang_success"):
-        from defwam.tasks import hang
-
-        return getattr(hang, name)
-    raise AttributeError(f"module 'defwam.tasks' has no attribute {name!r}")

@@ -15,8 +15,8 @@ under its name::
         name: str = "my-task"
         ...
 
-Everything heavy (Warp, torch, the play programs) is imported inside the methods, so importing
-``defwam.tasks`` is cheap (``defwam --help`` and the REST schemas use the names).
+Everything heavy (Warp, torch: the Env, the robot model, the scripted demo plans) is imported inside the methods
+that need it, so importing ``defwam.tasks`` is cheap (numpy: ``defwam --help`` and the REST schemas use the names).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
+from defwam import metrics
 from defwam.sim.config import EnvConfig
 from defwam.sim.worlds import World
 
@@ -114,7 +115,7 @@ class Task:
 
     def make_env(self, **overrides) -> "Env":
         """The batched Env of this task; overrides are EnvConfig fields, e.g. ``num_envs=16``."""
-        from defwam.sim.env import Env
+        from defwam.sim.env import Env  # lazy: Warp + torch; defwam.tasks stays cheap for --help and the REST schemas
 
         return Env(self.env_config(**overrides), self.world)
 
@@ -181,8 +182,6 @@ class Task:
 
     def goal_distance(self, scene_points: np.ndarray, goal: np.ndarray) -> float:
         """The task's goal distance (metres) between the full scene state (N_s, 3) and the goal (N_g, 3)."""
-        from defwam import metrics
-
         if self.metric == "l2":
             return metrics.per_particle_l2(scene_points, goal)
         return metrics.chamfer(scene_points, goal, "mean")

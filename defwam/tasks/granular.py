@@ -13,6 +13,7 @@ import numpy as np
 from defwam.sim.worlds import SandWorld
 from defwam.tasks import presets
 from defwam.tasks.base import Task, register_task
+from defwam.tasks.play_granular import GranularPlayConfig, granular_program
 from defwam.tasks.rope import PlayProgram
 
 __all__ = ["GranularTask"]
@@ -54,19 +55,15 @@ class GranularTask(Task):
         return presets.sand_preset(name, n, **kwargs)
 
     def play_config(self, policy=None, env_config=None):
-        from defwam.data.play_granular import GranularPlayConfig
-
         if env_config is None:
             return GranularPlayConfig(**(policy or {}))
         return GranularPlayConfig.from_tray(env_config.granular.tray_bounds, **(policy or {}))
 
     def play_program(self, rng, datagen, env) -> PlayProgram:
-        from defwam.data.play_granular import granular_program
-
         pc = self.play_config(datagen.policy, getattr(env, "cfg", None))
         return PlayProgram(lambda rng, view: granular_program(rng, view, pc), "granular")
 
     def demo_plan(self, env, obs):
-        from defwam.sim.scripted import push_stroke
+        from defwam.sim.scripted import push_stroke  # lazy: torch
 
         return push_stroke(env, obs)

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from defwam.sim.worlds import RopeWorld
 from defwam.tasks import presets
 from defwam.tasks.base import Task, register_task
+from defwam.tasks.hang import find_peg, rope_hang_success
+from defwam.tasks.play_rope import RopePlayConfig, rope_hang_program, rope_program
 
 __all__ = ["RopeTask", "RopeHangTask", "PlayProgram"]
 
@@ -57,18 +59,14 @@ class RopeTask(Task):
         return presets.rope_preset(name, n, **kwargs)
 
     def play_config(self, policy=None, env_config=None):
-        from defwam.data.play_rope import RopePlayConfig
-
         return RopePlayConfig(**(policy or {}))
 
     def play_program(self, rng, datagen, env) -> PlayProgram:
-        from defwam.data.play_rope import rope_program
-
         rc = self.play_config(datagen.policy)
         return PlayProgram(lambda rng, view: rope_program(rng, view, rc), "rope")
 
     def demo_plan(self, env, obs):
-        from defwam.sim.scripted import grasp_lift_drag_release
+        from defwam.sim.scripted import grasp_lift_drag_release  # lazy: torch
 
         return grasp_lift_drag_release(env, obs)
 
@@ -94,19 +92,15 @@ class RopeHangTask(RopeTask):
         return presets.rope_preset(name, n, **kwargs)
 
     def success(self, scene_points, obstacles, env_config, held=None):
-        from defwam.tasks.hang import find_peg, rope_hang_success
-
         return rope_hang_success(scene_points, find_peg(obstacles), float(env_config.rope.radius), held=held)
 
     def play_program(self, rng, datagen, env) -> PlayProgram:
         if rng.random() < datagen.hang_share:
-            from defwam.data.play_rope import rope_hang_program
-
             rc = self.play_config(datagen.policy)
             return PlayProgram(lambda rng, view: rope_hang_program(rng, view, rc), "rope_hang", hang=True)
         return super().play_program(rng, datagen, env)
 
     def demo_plan(self, env, obs):
-        from defwam.sim.scripted import hang_on_peg
+        from defwam.sim.scripted import hang_on_peg  # lazy: torch
 
         return hang_on_peg(env, obs)

@@ -14,7 +14,7 @@ The diffusion baselines' recipe is ``defwam.baselines.train`` (it runs the same 
 import without torch; the other names load their module (and torch) on first use.
 """
 
-import importlib
+from defwam._lazy import lazy_exports
 
 from .cli import (DATA_CLI_DEFAULTS, MODEL_CLI_DEFAULTS, add_arguments, add_method_arguments, dispatch_method,
                   run, stamp_checkpoints)
@@ -27,17 +27,8 @@ _LAZY = {"fit": "loop", "Recipe": "loop", "RunState": "loop", "lr_at": "loop", "
          "WeightEMA": "ema", "ModuleEMA": "ema", "plot_curves": "plots",
          "train": "defwam", "evaluate": "defwam", "finetune_mode_head": "defwam", "LOG_FIELDS": "defwam",
          "DefWAMRecipe": "defwam"}
-_ALIASES = {"_EpochItems": "EpochItems", "_to_device": "to_device"}
-
-
-def __getattr__(name):
-    if name in _LAZY:
-        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), _ALIASES.get(name, name))
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+# lazy: the loop, batches, EMA and DefWAM's recipe import torch (``defwam train --help`` does not)
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, aliases={"_EpochItems": "EpochItems", "_to_device": "to_device"})
 
 
 __all__ = ["TrainConfig", "add_arguments", "run", "MODEL_CLI_DEFAULTS", "DATA_CLI_DEFAULTS", "add_method_arguments",

@@ -63,7 +63,7 @@ class DefWAMTraining:
                            amp=device.startswith("cuda"), ema_decay=ema_decay, **check_extra(TrainConfig, extra))
 
     def fit(self, train_cfg, dataset, out_dir, *, resume, stop_check=None, data_config=None, task=None):
-        from .defwam import train  # the loop and torch, only when training
+        from .defwam import train  # lazy: the loop and torch, only when training (`campaign status` stays torch-free)
 
         return train(train_cfg, dataset, None, out_dir, resume=resume, stop_check=stop_check, data_config=data_config)
 

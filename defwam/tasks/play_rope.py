@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from defwam.config import Config
-from defwam.data.play_common import PHASES, EnvView, Program, Waypoint, wrap_angle
+from defwam.tasks.play import PHASES, EnvView, Program, Waypoint, wrap_angle
 
 
 @dataclass

@@ -36,7 +36,7 @@ current yaw inside the wrist's comfortable range (|yaw| <= 2.6, never beyond 2.8
 every TCP target keeps the blade's footprint (at that yaw) ``wall_clearance`` inside the tray walls.
 
 Working phases: shape strokes are labelled with the shape's own primitive id ("ridge", "mound", "trench",
-"ring", "arc", "letter") where ``play_common.PHASES`` defines one, else with the mechanical primitive ("push"
+"ring", "arc", "letter") where ``defwam.tasks.play.PHASES`` defines one, else with the mechanical primitive ("push"
 for face-on strokes, "sweep" for angled-blade ploughing).
 """
 
@@ -49,7 +49,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from defwam.config import Config
-from defwam.data.play_common import PHASES, EnvView, Program, Waypoint, wrap_angle
+from defwam.tasks.play import PHASES, EnvView, Program, Waypoint, wrap_angle
 from defwam.tasks.presets import LETTERS
 
 #: Shape programs of ``mode="shapes"``, in the order of ``GranularPlayConfig.shape_weights``.
