@@ -11,7 +11,7 @@ import torch
 
 from defwam.data.generate import DatagenConfig, make_env_and_robot, run_batch
 from defwam.tasks.play import PHASES, EnvView
-from defwam.tasks.play_granular import (PLAY_LETTERS, SHAPES, GranularPlayConfig, _Shaper, blade_footprint,
+from defwam.tasks.play_granular import (PLAY_LETTERS, PLAY_SHAPES, GranularPlayConfig, _Shaper, blade_footprint,
                                        granular_program, letter_polyline, yaw_sequence)
 from defwam.eval.metrics import chamfer
 
@@ -56,7 +56,7 @@ def test_shapes_change_the_sand(shape_eps):
 
 def test_reposition_share_and_low_blade(shape_eps):
     names = {v: k for k, v in PHASES.items()}
-    work = {"push", "sweep"} | set(SHAPES)
+    work = {"push", "sweep"} | set(PLAY_SHAPES)
     for ep in shape_eps:
         ph = [names[int(p)] for p in ep.phase]
         share = ph.count("reposition") / len(ph)
@@ -107,12 +107,12 @@ def _view(scene, pos, yaw, t=0):
                    tcp_pos=np.asarray(pos, dtype=np.float64), tcp_yaw=float(yaw))
 
 
-@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("shape", PLAY_SHAPES)
 def test_each_shape_keeps_blade_low_and_inside_the_tray(shape):
     """Every working waypoint has the blade's lower edge within work_depth_range of the floor and its footprint
     inside the tray; yaws stay in the wrist's range; the shape yields strokes."""
-    w = [0.0] * len(SHAPES)
-    w[SHAPES.index(shape)] = 1.0
+    w = [0.0] * len(PLAY_SHAPES)
+    w[PLAY_SHAPES.index(shape)] = 1.0
     cfg = GranularPlayConfig(shape_weights=tuple(w))
     rep = PHASES["reposition"]
     for seed in range(6):

@@ -53,7 +53,7 @@ from defwam.tasks.play import PHASES, EnvView, Program, Waypoint, wrap_angle
 from defwam.tasks.presets import LETTERS
 
 #: Shape programs of ``mode="shapes"``, in the order of ``GranularPlayConfig.shape_weights``.
-SHAPES = ("ridge", "mound", "trench", "ring", "letter")
+PLAY_SHAPES = ("ridge", "mound", "trench", "ring", "letter")
 #: Letters the "letter" shape ploughs: a subset of the one alphabet (``defwam.tasks.presets.LETTERS``, whose strokes
 #: are the goal presets ``letter-X``), in the order the seeded draw uses. Its plough paths (:func:`letter_polyline`)
 #: trace the same letters with arcs for S, C and U, which the blade follows better than corners.
@@ -180,8 +180,8 @@ class GranularPlayConfig(Config):
             setattr(self, name, (lo, hi))
         if len(self.weights) != 4 or min(self.weights) < 0 or sum(self.weights) <= 0:
             raise ValueError(f"weights must be 4 non-negative numbers with a positive sum, got {self.weights}")
-        if len(self.shape_weights) != len(SHAPES) or min(self.shape_weights) < 0 or sum(self.shape_weights) <= 0:
-            raise ValueError(f"shape_weights must be {len(SHAPES)} non-negative numbers {SHAPES} with a positive sum, got {self.shape_weights}")
+        if len(self.shape_weights) != len(PLAY_SHAPES) or min(self.shape_weights) < 0 or sum(self.shape_weights) <= 0:
+            raise ValueError(f"shape_weights must be {len(PLAY_SHAPES)} non-negative numbers {PLAY_SHAPES} with a positive sum, got {self.shape_weights}")
         if not 0 <= self.p_small_turn <= 1:
             raise ValueError(f"p_small_turn must be in [0, 1], got {self.p_small_turn}")
         if not 0 <= self.axis_share <= 1:
@@ -750,7 +750,7 @@ def shape_program(rng: np.random.Generator, view: EnvView, cfg: GranularPlayConf
     w = np.asarray(cfg.shape_weights, dtype=np.float64)
     w = w / w.sum()
     while True:
-        shape = SHAPES[int(rng.choice(len(SHAPES), p=w))]
+        shape = PLAY_SHAPES[int(rng.choice(len(PLAY_SHAPES), p=w))]
         sub = _SHAPE_FUNCS[shape](g, view)
         produced = False
         try:
