@@ -73,6 +73,22 @@ launchb() {
   echo "launched $tag at a fixed budget: $* ($BSTEPS steps of batch 16 unless overridden)"
 }
 
+# header NOTE CFG...: $SW/sweep.txt starts with the env and a throughput line per "preset batch" CFG
+header() {
+  local note="$1"; shift
+  {
+    echo "## env $(date -u +%FT%TZ) git $(git rev-parse --short HEAD 2>/dev/null)$note"
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>&1
+    "$PY" -c "import sys, torch; print('python', sys.version.split()[0], 'torch', torch.__version__, torch.cuda.is_available())"
+    echo "## throughput (bench/train.py, synthetic rope batches, one process)"
+    for cfg in "$@"; do
+      set -- $cfg
+      timeout -k 5 30 "$PY" bench/train.py --device "$DEV" --preset "$1" --batch "$2" --steps 8 --warmup 3 \
+        --forward-runs 0 2>&1 | grep '^{' | tail -n 1
+    done
+  } > "$SW/sweep.txt" 2>&1
+}
+
 collect() {
   {
     echo "## progress $(date -u +%FT%TZ)"
@@ -106,17 +122,7 @@ for f in sys.argv[1:]:
 
 case "$cmd" in
   start)
-    {
-      echo "## env $(date -u +%FT%TZ) git $(git rev-parse --short HEAD 2>/dev/null)"
-      nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>&1
-      "$PY" -c "import sys, torch; print('python', sys.version.split()[0], 'torch', torch.__version__, torch.cuda.is_available())"
-      echo "## throughput (bench/train.py, synthetic rope batches, one process)"
-      for cfg in "tiny 64" "small 64"; do
-        set -- $cfg
-        timeout -k 5 30 "$PY" bench/train.py --device "$DEV" --preset "$1" --batch "$2" --steps 8 --warmup 3 \
-          --forward-runs 0 2>&1 | grep '^{' | tail -n 1
-      done
-    } > "$SW/sweep.txt" 2>&1
+    header "" "tiny 64" "small 64"
     D=data/scale/train160.npz
     if [ "$QUICK" = "1" ]; then
       launch q0 "$D" --change-features
@@ -135,17 +141,7 @@ case "$cmd" in
   budget)
     # issue 30's CPU target on a GPU: which recipe learns most from the ~240k samples one CPU core trains in an
     # hour? Same data, batch 16, fixed steps; evaluate back on the CPU with bench/scale.py --phase eval.
-    {
-      echo "## env $(date -u +%FT%TZ) git $(git rev-parse --short HEAD 2>/dev/null) budget $BSTEPS steps"
-      nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>&1
-      "$PY" -c "import sys, torch; print('python', sys.version.split()[0], 'torch', torch.__version__, torch.cuda.is_available())"
-      echo "## throughput (bench/train.py, synthetic rope batches, one process)"
-      for cfg in "tiny 16" "tiny 64" "small 64"; do
-        set -- $cfg
-        timeout -k 5 30 "$PY" bench/train.py --device "$DEV" --preset "$1" --batch "$2" --steps 8 --warmup 3 \
-          --forward-runs 0 2>&1 | grep '^{' | tail -n 1
-      done
-    } > "$SW/sweep.txt" 2>&1
+    header " budget $BSTEPS steps" "tiny 16" "tiny 64" "small 64"
     D=data/scale/train160.npz
     if [ "$QUICK" = "1" ]; then
       launchb q0 "$D" --batch 4
