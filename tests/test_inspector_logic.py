@@ -94,6 +94,7 @@ def test_camera_presets_frame_the_points():
     top = camera_preset("top", pts)
     p, c = np.array(top["position"]), np.array(top["look_at"])
     assert p[2] - c[2] > 0.3 and np.linalg.norm((p - c)[:2]) < 0.01
+    assert (p - c)[1] < 0 and abs((p - c)[0]) < 1e-12  # off vertical towards -y: the picture's up is +y (letters upright)
     # the near plane clips everything more than ~6 cm above the highest point (the arm), nothing below it
     assert p[2] - top["near"] == pytest.approx(pts[:, 2].max() + 0.06, abs=1e-6)
     side = camera_preset("side", pts)
@@ -217,7 +218,12 @@ def test_checkpoint_card_reads_the_shipped_checkpoint(tmp_path):
 
         cfg = json.loads((ck / card["name"] / "config.json").read_text())
         assert card["task"] == "rope-hang" and card["step"] == cfg["step"]
-        assert card["val"]["robot_l2"] == pytest.approx(cfg["val"]["robot_l2"])
+        if cfg.get("val"):  # a checkpoint trained with validation (defwam train) shows its losses
+            assert card["val"]["robot_l2"] == pytest.approx(cfg["val"]["robot_l2"])
+        else:  # a campaign's shipped checkpoint shows its closed-loop numbers
+            assert card["val"] is None
+            assert card["eval"]["heldout_final_over_init_median"] == pytest.approx(
+                cfg["eval"]["heldout_final_over_init_median"]) and card["eval"]["samples_seen"] == cfg["eval"]["samples_seen"]
         assert svc.checkpoint_card("rope-hang", "no-such-checkpoint") is None
         assert svc.session_jobs("nothing") == []
     finally:

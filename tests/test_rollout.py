@@ -101,7 +101,7 @@ def test_rollout_numbers_are_those_of_the_loop_before_issue_15():
 
     env = make_env("rope-hang")
     goal = env.reset(11).scene_points[0].copy()
-    pol = from_checkpoint("static/checkpoints/rope-hang").policy(env.robot, {"seed": 1, "execute_steps": 2, "steer": True,
+    pol = from_checkpoint("tests/data/pinned/rope-hang-2026-12-13").policy(env.robot, {"seed": 1, "execute_steps": 2, "steer": True,
                                  "steering": {"samples": 2, "depth": 1, "seed": 1}})
     rec = run_rollout(env, pol, goal, task="rope-hang", cfg=RolloutConfig(max_steps=4, settle_steps=2), seed=3)
     s = rec.summary
