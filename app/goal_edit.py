@@ -8,9 +8,11 @@ table and inside the workspace box.
 from __future__ import annotations
 
 import io
+import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
+import plyfile
 
 #: Default cap on goal size accepted from users (uploads, REST).
 MAX_POINTS = 200_000
@@ -236,7 +238,7 @@ def load_points_file(name: str, data: bytes, max_points: int = MAX_POINTS) -> np
     raise GoalError(f"{name}: unsupported file type; upload .npy or .ply")
 
 
-_PLY_TYPES = {
+_PLY_TYPES = {  # PLY scalar type -> numpy type (the minimum size a value takes in a binary body)
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
     "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
@@ -245,100 +247,131 @@ _PLY_TYPES = {
 _SCAN_CHUNK = 1 << 20  # bytes of an ASCII PLY body scanned for newlines at a time (bounded scratch memory)
 
 
-def ply_vertex_lines_end(name: str, data: bytes, start: int, n_vert: int, n_props: int,
-                         max_line: int = MAX_PLY_LINE) -> int:
-    """Where the ``n_vert`` vertex lines of an ASCII PLY body starting at ``start`` end (one past the last
+def ply_lines_end(name: str, data: bytes, start: int, n_lines: int, what: str = "vertices",
+                  max_line: int = MAX_PLY_LINE) -> int:
+    """Where the first ``n_lines`` lines of an ASCII PLY body starting at ``start`` end (one past the last
     newline; the end of the data when the last line has none), found by a chunked newline scan that stops at
-    the first line longer than ``max_line`` bytes. Refuses (:class:`GoalError`) a body too short for the
-    header's count (each line needs at least ``2 * n_props`` bytes), a line too long, and fewer lines than
-    the header says; nothing is parsed."""
-    body = len(data) - start
-    if body < n_vert * 2 * n_props - 1:
-        raise GoalError(f"{name}: the PLY header says {n_vert} vertices of {n_props} values, which need at least "
-                        f"{n_vert * 2 * n_props - 1} bytes; the body holds {body}")
+    the first line longer than ``max_line`` bytes. Refuses (:class:`GoalError`) a line too long and fewer lines
+    than the header says (``what`` names them in the message); nothing is parsed."""
     found, prev, pos = 0, start - 1, start  # prev: offset of the last newline seen
-    while found < n_vert and pos < len(data):
+    while found < n_lines and pos < len(data):
         chunk = np.frombuffer(data, dtype=np.uint8, count=min(_SCAN_CHUNK, len(data) - pos), offset=pos)
         nl = np.flatnonzero(chunk == 10) + pos
-        nl = nl[: n_vert - found]
+        nl = nl[: n_lines - found]
         if len(nl):
             gaps = np.diff(nl, prepend=prev)
             if gaps.max() > max_line:
                 i = int(np.argmax(gaps > max_line))
                 raise GoalError(f"{name}: PLY vertex line {found + i + 1} is longer than {max_line} bytes")
             found, prev = found + len(nl), int(nl[-1])
-        if found < n_vert and pos + len(chunk) - prev - 1 > max_line:
+        if found < n_lines and pos + len(chunk) - prev - 1 > max_line:
             raise GoalError(f"{name}: PLY vertex line {found + 1} is longer than {max_line} bytes")
         pos += len(chunk)
-    if found == n_vert:
+    if found == n_lines:
         return prev + 1
-    if found == n_vert - 1 and len(data) - prev - 1 > 0:  # a last line without a newline
+    if found == n_lines - 1 and len(data) - prev - 1 > 0:  # a last line without a newline
         return len(data)
-    raise GoalError(f"{name}: the PLY header says {n_vert} vertices, the body has only {found} lines")
+    raise GoalError(f"{name}: the PLY header says {n_lines} {what}, the body has only {found} lines")
 
 
-def _read_ply(name: str, data: bytes, max_points: int = MAX_POINTS) -> np.ndarray:
-    """Vertices x, y, z of a PLY file (ascii or binary little/big endian; vertex element first)."""
+def _ply_precheck(name: str, data: bytes, max_points: int) -> tuple[bytes, bool]:
+    """Check a PLY's header and body size against the limits before any value is parsed; return the bytes
+    plyfile is to read (the header cut after the vertex element, whose successors are never read, then the
+    body) and whether the body is binary.
+
+    Refused (:class:`GoalError`): no ``ply`` magic / ``end_header`` / newline after it; a count that is not a
+    whole number; no vertex element with x, y, z; list properties on vertices; more than
+    :data:`PLY_MAX_PROPS` properties per element; no vertices or more than ``max_points`` (rows of the
+    elements before the vertices count too); an unknown format; a body too small for the header's counts;
+    ASCII lines (up to the last vertex) longer than :data:`MAX_PLY_LINE`."""
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise GoalError(f"{name}: not a PLY file (missing 'ply' magic or 'end_header')")
     nl = data.find(b"\n", end)
     if nl < 0:
         raise GoalError(f"{name}: PLY header: no newline after 'end_header'")
-    header = data[:end].decode("ascii", "replace").splitlines()
-    body_start = nl + 1
-    fmt, n_vert, props, in_vertex, first = None, None, [], False, None
-    for line in header:
+    lines = data[:end].decode("ascii", "replace").splitlines()
+    fmt, elements, keep = None, [], len(lines)  # elements: [name, count, [(prop, type or None for a list)]]
+    for no, line in enumerate(lines):
         tok = line.split()
         if not tok:
             continue
         if tok[0] == "format" and len(tok) > 1:
             fmt = tok[1]
         elif tok[0] == "element" and len(tok) > 1:
-            in_vertex = tok[1] == "vertex"
-            if first is None:
-                first = tok[1]
-            if in_vertex:
-                if len(tok) != 3 or not tok[2].isdigit():
-                    raise GoalError(f"{name}: PLY vertex count must be a whole number, got {line.strip()[:60]!r}")
-                n_vert = int(tok[2])
-        elif tok[0] == "property" and in_vertex:
+            if elements and elements[-1][0] == "vertex":
+                keep = no  # the header is cut here: elements after the vertices are not read
+                break
+            if len(tok) != 3 or not tok[2].isdigit():
+                what = "vertex count" if tok[1] == "vertex" else f"{tok[1]!r} count"
+                raise GoalError(f"{name}: PLY {what} must be a whole number, got {line.strip()[:60]!r}")
+            elements.append([tok[1], int(tok[2]), []])
+        elif tok[0] == "property" and elements:
+            props = elements[-1][2]
             if len(tok) > 1 and tok[1] == "list":
-                raise GoalError(f"{name}: list properties on vertices are not supported")
-            if len(tok) != 3 or tok[1] not in _PLY_TYPES:
+                if elements[-1][0] == "vertex":
+                    raise GoalError(f"{name}: list properties on vertices are not supported")
+                if len(tok) != 5 or tok[2] not in _PLY_TYPES or tok[3] not in _PLY_TYPES:
+                    raise GoalError(f"{name}: unknown PLY list type {' '.join(tok[2:4])!r}")
+                props.append((tok[4], _PLY_TYPES[tok[2]], None))
+            elif len(tok) != 3 or tok[1] not in _PLY_TYPES:
                 raise GoalError(f"{name}: unknown PLY type {tok[1] if len(tok) > 1 else ''!r}")
-            props.append((tok[2], _PLY_TYPES[tok[1]]))
+            else:
+                props.append((tok[2], _PLY_TYPES[tok[1]], _PLY_TYPES[tok[1]]))
             if len(props) > PLY_MAX_PROPS:
-                raise GoalError(f"{name}: more than {PLY_MAX_PROPS} properties per PLY vertex")
-    names = [p[0] for p in props]
-    if n_vert is None or not all(a in names for a in "xyz"):
+                raise GoalError(f"{name}: more than {PLY_MAX_PROPS} properties per PLY "
+                                f"{'vertex' if elements[-1][0] == 'vertex' else 'element'}")
+    if not elements or elements[-1][0] != "vertex" or not all(a in [p[0] for p in elements[-1][2]] for a in "xyz"):
         raise GoalError(f"{name}: PLY needs a vertex element with x, y, z properties")
-    if first != "vertex":
-        raise GoalError(f"{name}: the vertex element must come first in the PLY")
+    n_vert, rows = elements[-1][1], sum(e[1] for e in elements)
     if n_vert == 0:
         raise GoalError(f"{name}: the PLY holds no vertices")
-    if n_vert > max_points:
-        raise GoalError(f"{name}: too many vertices ({n_vert} > {max_points})")
-    if fmt == "ascii":
-        stop = ply_vertex_lines_end(name, data, body_start, n_vert, len(props))
-        try:  # numpy's C reader: no Python object per value
-            vals = np.loadtxt(io.BytesIO(data[body_start:stop]), dtype=np.float64, ndmin=2, comments=None,
-                              max_rows=n_vert)
-        except ValueError as exc:
-            raise GoalError(f"{name}: could not read PLY vertices ({exc})"[:400]) from None
-        if vals.shape != (n_vert, len(props)):
-            raise GoalError(f"{name}: could not read PLY vertices (expected {n_vert} rows of {len(props)} values, "
-                            f"got {vals.shape[0]} x {vals.shape[1] if vals.ndim == 2 else 0})")
-        return np.stack([vals[:, names.index(a)] for a in "xyz"], axis=1)
-    if fmt in ("binary_little_endian", "binary_big_endian"):
-        e = "<" if fmt == "binary_little_endian" else ">"
-        dt = np.dtype([(p, e + t) for p, t in props])
-        if len(data) - body_start < n_vert * dt.itemsize:
-            raise GoalError(f"{name}: the PLY header says {n_vert} vertices of {dt.itemsize} bytes "
-                            f"({n_vert * dt.itemsize} bytes), the body holds {len(data) - body_start}")
-        rec = np.frombuffer(data, dtype=dt, count=n_vert, offset=body_start)
-        return np.stack([rec[a].astype(np.float64) for a in "xyz"], axis=1)
-    raise GoalError(f"{name}: unknown PLY format {fmt!r}")
+    if n_vert > max_points or rows > max_points:
+        raise GoalError(f"{name}: too many vertices ({n_vert} > {max_points})" if n_vert > max_points else
+                        f"{name}: too many rows before the vertices ({rows} > {max_points})")
+    body = len(data) - nl - 1
+    first = len(elements) == 1
+    if fmt == "ascii":  # each value takes at least 2 bytes (a digit and a separator), the last newline aside
+        need = sum(e[1] * 2 * len(e[2]) for e in elements) - 1
+        if body < need:
+            raise GoalError(f"{name}: the PLY header says {n_vert} vertices of {len(elements[-1][2])} values"
+                            f"{'' if first else ' after other rows'}, which need at least {need} bytes; "
+                            f"the body holds {body}")
+        ply_lines_end(name, data, nl + 1, rows, "vertices" if first else "rows up to the last vertex")
+    elif fmt in ("binary_little_endian", "binary_big_endian"):
+        sizes = [sum(np.dtype(p[1]).itemsize for p in e[2]) for e in elements]  # lists: their count only
+        need = sum(e[1] * s for e, s in zip(elements, sizes))
+        if body < need:
+            raise GoalError(f"{name}: the PLY header says {n_vert} vertices of {sizes[-1]} bytes "
+                            f"({need} bytes{'' if first else ' with the rows before them'}), the body holds {body}")
+    else:
+        raise GoalError(f"{name}: unknown PLY format {fmt!r}")
+    head = "\n".join(lines[:keep]).encode("ascii", "replace") + b"\nend_header\n"
+    return head + data[nl + 1:], fmt != "ascii"
+
+
+def _read_ply(name: str, data: bytes, max_points: int = MAX_POINTS) -> np.ndarray:
+    """Vertices x, y, z ``(N, 3) float64`` of a PLY (ascii or binary little/big endian; other elements may
+    come before or after the vertices), read by `plyfile <https://github.com/dranjan/python-plyfile>`_ once
+    :func:`_ply_precheck` has bounded the work. A binary body is memory-mapped from a temporary file (plyfile
+    reads a stream without a file number row by row in Python)."""
+    ply, binary = _ply_precheck(name, data, max_points)
+    try:
+        if binary:
+            with tempfile.TemporaryFile() as f:
+                f.write(ply)
+                f.seek(0)
+                vert = plyfile.PlyData.read(f, mmap="c")["vertex"]
+                return np.stack([np.asarray(vert[a], dtype=np.float64) for a in "xyz"], axis=1)
+        vert = plyfile.PlyData.read(io.BytesIO(ply), mmap=False)["vertex"]
+    except plyfile.PlyHeaderParseError as exc:
+        raise GoalError(f"{name}: PLY header: {exc}"[:400]) from None
+    except plyfile.PlyElementParseError as exc:
+        what = "vertices" if exc.element is not None and exc.element.name == "vertex" else "rows"
+        raise GoalError(f"{name}: could not read PLY {what} ({exc})"[:400]) from None
+    except (plyfile.PlyParseError, ValueError, TypeError) as exc:
+        raise GoalError(f"{name}: could not read the PLY ({type(exc).__name__}: {exc})"[:400]) from None
+    return np.stack([np.asarray(vert[a], dtype=np.float64) for a in "xyz"], axis=1)
 
 
 def to_ply(points: np.ndarray) -> bytes:

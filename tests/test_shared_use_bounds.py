@@ -21,6 +21,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import plyfile
 import pytest
 from fastapi.testclient import TestClient
 
@@ -115,7 +116,7 @@ def test_ply_counts_and_line_lengths_are_checked_before_any_vertex_is_parsed(mon
     def parsed(*a, **k):
         raise AssertionError("the vertices were parsed")
 
-    monkeypatch.setattr(np, "loadtxt", parsed)
+    monkeypatch.setattr(plyfile.PlyData, "read", parsed)  # plyfile parses; the limits come first
     cases = [
         (_ply_head(2) + b"0 " * (1 << 20) + b"\n0 0 0\n", "line 1 is longer than 1024 bytes"),
         (_ply_head(2) + b"0 0 0\n" + b"1" * (8 << 20), "line 2 is longer than 1024 bytes"),  # no newline at all
@@ -135,6 +136,33 @@ def test_ply_counts_and_line_lengths_are_checked_before_any_vertex_is_parsed(mon
     assert np.allclose(ge.load_points_file("g.ply", no_last_newline), p, atol=1e-6)
     with_faces = ge.to_ply(p).replace(b"end_header", b"element face 1\nproperty list uchar int vertex_indices\nend_header") + b"3 0 1 2\n"
     assert np.allclose(ge.load_points_file("g.ply", with_faces), p, atol=1e-6)  # lines after the vertices are not read
+
+
+def test_ply_elements_before_the_vertices_and_list_properties_are_read_by_plyfile():
+    p = np.random.default_rng(2).random((4, 3)).astype(np.float32)
+    head = ("ply\nformat {fmt} 1.0\ncomment made by hand\nelement face 2\nproperty list uchar int vertex_indices\n"
+            "element vertex 4\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\n"
+            "element edge 1\nproperty int a\nproperty int b\nend_header\n")
+    rows = "".join(f"{x} {y} {z} 7\n" for x, y, z in p)
+    asc = (head.format(fmt="ascii") + "3 0 1 2\n4 0 1 2 3\n" + rows + "0 1\n").encode()
+    assert np.allclose(ge.load_points_file("g.ply", asc), p, atol=1e-6)
+    for fmt, e in (("binary_little_endian", "<"), ("binary_big_endian", ">")):
+        faces = b"".join(bytes([k]) + np.arange(k, dtype=e + "i4").tobytes() for k in (3, 4))
+        rec = np.zeros(4, dtype=[("x", e + "f4"), ("y", e + "f4"), ("z", e + "f4"), ("red", "u1")])
+        rec["x"], rec["y"], rec["z"] = p.T
+        data = head.format(fmt=fmt).encode() + faces + rec.tobytes() + b"\x00" * 3  # the edge row cut short
+        assert np.allclose(ge.load_points_file("b.ply", data), p), fmt
+    bad = [
+        (asc.replace(b"4 0 1 2 3", b"4 0 1 2"), "could not read PLY rows"),
+        (asc.replace(b" 7\n", b" seven\n", 1), "could not read PLY vertices"),
+        (asc.replace(b"element face 2", b"element face 300000"), "too many rows before the vertices"),
+        (asc.replace(b"element face 2", b"element face x"), "'face' count must be a whole number"),
+        (head.format(fmt="binary_little_endian").encode() + b"\x03" * 12, "with the rows before them"),
+        (asc.replace(b"property list uchar int", b"property list uchar wide"), "unknown PLY list type"),
+    ]
+    for data, words in bad:
+        with pytest.raises(ge.GoalError, match=words):
+            ge.load_points_file("g.ply", data)
 
 
 def test_bad_lists_cost_one_error_and_too_many_values_none(svc):
