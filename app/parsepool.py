@@ -29,7 +29,8 @@ from app.lifeline import tie_to_parent
 DEFAULT_WORKERS = 2
 """Parser processes (each ~50 MB)."""
 DEFAULT_TIMEOUT_S = 10.0
-"""Wall-clock deadline of one request (a 16 MiB body of 200,000 points parses in well under 2 s)."""
+"""Wall-clock deadline of one request (200,000 points parse in ~0.02 s from binary PLY or .npy, ~2.4 s from ASCII
+PLY through plyfile, on a loaded 2-core machine; BENCHMARKS.md)."""
 
 
 class ParserError(Exception):
