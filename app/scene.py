@@ -82,7 +82,9 @@ def camera_preset(name: str, points: np.ndarray, *, fov_deg: float = 50.0, tcp=N
     if name == "top":
         # the near clipping plane just above the highest point of interest: a cutaway that removes the arm
         # over the workspace (it would hide the rope / sand / goal from straight above)
-        pos = c + np.array([-1e-3, 0.0, dist])  # a hair off vertical: orbit controls need a defined azimuth
+        # a hair off vertical (orbit controls need a defined azimuth), towards -y: the picture's up is +y, so goal
+        # letters (x right, y up) read upright; towards -x (before) they lay on their side
+        pos = c + np.array([0.0, -1e-3, dist])
         near = max(dist - (hi[2] - c[2]) - 0.06, NEAR_DEFAULT)
     elif name == "side":
         pos = c + np.array([0.0, -dist, 0.02])

@@ -263,6 +263,8 @@ class Signals:
         action t (the steering criterion, :attr:`Futures.collision_count`); None without steering.
     chosen: (T+1,) executed sample of that plan (-1 without steering).
     fallback: (T+1,) bool, every sample of that plan collided.
+    settling: (T+1,) bool, the action after frame t is a settle step (the policy stopped at its ``max_steps`` or
+        patience; tasks that release at the end, rope-hang, then open the gripper and hold the arm).
     """
 
     steps: np.ndarray
@@ -275,11 +277,17 @@ class Signals:
     collisions: np.ndarray | None
     chosen: np.ndarray
     fallback: np.ndarray
+    settling: np.ndarray | None = None
 
     @property
     def num_steps(self) -> int:
         """T+1 frames."""
         return len(self.steps)
+
+    @property
+    def policy_steps(self) -> int:
+        """Steps the policy acted (the rest are settle steps)."""
+        return self.num_steps - 1 - (int(self.settling.sum()) if self.settling is not None else 0)
 
 
 def signals(arrays: dict, kind: str = "gripper") -> Signals:
@@ -317,13 +325,16 @@ def signals(arrays: dict, kind: str = "gripper") -> Signals:
                 collisions[t] = cc[p]
                 chosen[t] = int(arrays["steer_chosen"][p])
                 fallback[t] = bool(arrays["steer_fallback"][p])
-    return Signals(steps, per_frame("goal_distance"), width, cmd, state, joints, names, collisions, chosen, fallback)
+    settling = per_frame("settling", 0.0) > 0.5
+    return Signals(steps, per_frame("goal_distance"), width, cmd, state, joints, names, collisions, chosen, fallback,
+                   settling)
 
 
 def events(sig: Signals, max_per_kind: int = 6) -> list[tuple[int, str]]:
     """Steps worth jumping to, ``[(step, label)]`` sorted by step: start and end, the closest approach to the
     goal, every change of the grasp command (at most ``max_per_kind`` of each), the first step whose
-    imagined futures collide, the step with the most collisions, the first step where every sample collided."""
+    imagined futures collide, the step with the most collisions, the first step where every sample collided, the
+    first settle step."""
     out: list[tuple[int, str]] = [(0, "start")]
     d = sig.distance
     if np.isfinite(d).any():
@@ -348,6 +359,8 @@ def events(sig: Signals, max_per_kind: int = 6) -> list[tuple[int, str]]:
             out.append((top, f"most imagined collisions ({int(m[top])}, sample {k})"))
         if sig.fallback.any():
             out.append((int(np.flatnonzero(sig.fallback)[0]), "every sample collides (fallback)"))
+    if sig.settling is not None and sig.settling.any():
+        out.append((int(np.flatnonzero(sig.settling)[0]), "policy stops: settle steps (gripper open, arm held)"))
     out.append((sig.num_steps - 1, "end"))
     seen, uniq = set(), []
     for t, lab in sorted(out, key=lambda x: x[0]):

@@ -90,6 +90,11 @@ def test_signals_on_the_step_axis():
     assert s.collisions.shape == (7, 3)
     assert s.collisions[:, 2].tolist() == [0, 0, 2, 2, 0, 0, 0]
     assert s.chosen.tolist() == [0, 0, 1, 1, 0, 0, 0] and s.fallback.tolist() == [False] * 4 + [True] * 3
+    assert s.policy_steps == 6  # no settle steps recorded
+    a["settling"] = np.array([0, 0, 0, 0, 0, 1], bool)  # the last action settles (rope-hang)
+    s = timeline.signals(a, "gripper")
+    assert s.policy_steps == 5 and s.settling.tolist() == [False] * 5 + [True, False]
+    assert (5, "policy stops: settle steps (gripper open, arm held)") in timeline.events(s)
     assert timeline.signals(a, "paddle").width is None  # no fingers
     plain = timeline.signals(_record(steered=False), "gripper")
     assert plain.collisions is None and (plain.chosen == -1).all()

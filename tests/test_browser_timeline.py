@@ -129,6 +129,10 @@ def test_signals_on_one_step_axis_equal_the_record(ui):
     chosen = np.array([a["steer_chosen"][timeline.plan_at(a, t)] for t in range(T1)])
     np.testing.assert_array_equal(_col(ch["collisions"], "executed sample"), cc[np.arange(T1), chosen])
     assert cc.max() > 0  # the demo's futures collide: the plot is not a flat zero
+    # the step axis says what it holds: the policy's max_steps, then rope-hang's settle steps
+    settle = int(a["settling"].sum())
+    assert settle > 0 and f"{T1 - 1 - settle} policy + {settle} settle steps" in page.inner_text("body")
+    assert any("settle steps" in o for o in cu.dd_jump.options)
 
 
 def test_jump_from_the_signals_moves_the_step_scene_and_marks(ui):
@@ -199,7 +203,7 @@ def test_one_key_map_arrows_on_a_focused_slider_turn_only_the_camera(ui):
     pos0 = np.asarray(cu.client.camera.position).copy()
     reverts = cu.arrow_reverts
     page.keyboard.press("ArrowRight")
-    _until(lambda: cu.arrow_reverts > reverts, timeout=10, what="the slider's arrow step undone")
+    _until(lambda: cu.arrow_reverts > reverts, timeout=20, what="the slider's arrow step undone")
     _until(lambda: thumb.get_attribute("aria-valuenow") == str(s0), timeout=15, what="the browser's slider back")
     assert int(cu.sl_step.value) == s0
     assert np.linalg.norm(np.asarray(cu.client.camera.position) - pos0) > 1e-3  # the camera took the arrow
@@ -217,3 +221,45 @@ def test_one_key_map_arrows_on_a_focused_slider_turn_only_the_camera(ui):
     page.wait_for_timeout(1200)
     assert int(cu.sl_step.value) == t  # kept
     assert "arrows (also on a focused slider)" in cu.html_legend.content
+
+
+def test_lines_of_the_session_left_do_not_follow_and_max_steps_then_settle(ui):
+    """Typed text, the job line and progress belong to their session: opening another one clears them, and a job
+    still running in the session left does not write into the new one's line. A rope-hang rollout launched with
+    Max steps 4 runs 4 policy steps, then the task's settle steps, and the inspector says so."""
+    cu, svc, page = ui
+    page.get_by_role("button", name="Open demo: " + svc.get_session("demo-rope-hang")["name"]).click()
+    _until(lambda: cu.sid == "demo-rope-hang", timeout=60, what="rope-hang demo")
+    page.get_by_role("tab", name="Goal").click()
+    box = page.locator("label", has_text="Goal from text").locator("xpath=ancestor::div[2]").locator("input")
+    box.fill("w")
+    box.press("Enter")
+    _until(lambda: cu.txt_shape.value == "w", what="typed text reaches the server")
+    page.get_by_role("tab", name="Rollout").click()
+    cu.cb_steer.value = False
+    cu.sl_steps.value = 4
+    page.get_by_role("button", name="Launch rollout").click()
+    _until(lambda: cu.job_id is not None and cu.sid != "demo-rope-hang", timeout=60, what="launched in a fork")
+    fork, jid = cu.sid, cu.job_id
+    _until(lambda: cu.md_job.content.startswith(f"job `{jid}`"), what="the job line")
+    page.get_by_role("button", name="Open demo: " + svc.get_session("demo-granular")["name"]).click()
+    name = svc.get_session("demo-granular")["name"]
+    _until(lambda: cu.sid == "demo-granular" and f"session **{name}**" in cu.md_status.content, timeout=60, what="sand demo")
+    assert cu.txt_shape.value == "" and cu.md_job.content == "" and cu.progress.value == 0.0
+    page.get_by_role("tab", name="Goal").click()
+    _until(lambda: box.input_value() == "", what="the text field empty in the page")
+    job = _until(lambda: (lambda j: j if j["status"] in ("done", "failed", "cancelled") else None)(svc.job(jid)),
+                 timeout=180, what="the fork's job")
+    assert job["status"] == "done", job
+    page.wait_for_timeout(1000)
+    assert cu.md_job.content == "" and cu.sid == "demo-granular"  # the other session's job left this line alone
+    # Max steps 4: 4 policy steps, then rope-hang's settle steps
+    settle = svc.rollout(fork, job["rollout_id"])[1].summary["settle_steps"]
+    assert settle > 0 and job["step"] == 4 + settle and job["max_steps"] == 4
+    cu._safe(cu.load_session, fork, job["rollout_id"])
+    _until(lambda: cu.sid == fork and cu.rollout_id == job["rollout_id"], timeout=60, what="the fork's rollout")
+    assert int(cu.sl_step.max) == 4 + settle
+    page.get_by_role("tab", name="Inspect").click()
+    _until(lambda: f"4 policy + {settle} settle steps" in page.inner_text("body"), what="the steps explained")
+    page.get_by_role("tab", name="Rollout").click()
+    _until(lambda: f"step 4/4 + {settle} settle" in page.locator("table.defwam-jobs").inner_text(), what="job table")

@@ -379,3 +379,33 @@ def test_exported_png_honours_the_top_cut_and_hidden_layers(ui):
     assert int(_near(no_goal, GOAL_RGB).sum()) < 5  # a hidden layer stays hidden in the PNG
     page.get_by_label("Goal", exact=True).check()
     page.get_by_label("Ghosted robot", exact=True).check()
+
+
+def test_letters_read_upright_in_the_top_view(ui):
+    """A letter goal (x right, y up on the table) seen with the Top preset: its L stands upright in the picture,
+    the bar on the left, the foot at the bottom (before, the Top view's up was +x and letters lay on their side)."""
+    cu, svc, page = ui
+    _open_demo(cu, page, "demo-rope-hang")
+    page.get_by_role("tab", name="Goal").click()
+    page.get_by_label("Preset", exact=True).click()
+    page.get_by_role("option", name="letter-L", exact=True).click()
+    page.get_by_role("button", name="Apply preset").click()
+    _until(lambda: cu.history.label == "letter-L" or "letter-L" in str(cu.history.label), what="letter-L goal")
+    hidden = ("robot", "scene", "obstacles", "futures", "ghost")
+    for n in hidden:
+        cu.cb_layers[n].value = False
+    page.get_by_role("tab", name="View").click()
+    page.get_by_role("button", name="Top", exact=True).click()
+    _until(lambda: float(cu.client.camera.near) > 0.05, what="the Top preset in the browser")
+    img = _canvas(page, settle_ms=1500)
+    ys, xs = np.nonzero(_near(img, GOAL_RGB))
+    for n in hidden:
+        cu.cb_layers[n].value = True
+    assert len(xs) > 200, len(xs)
+    x0, x1, y0, y1 = xs.min(), xs.max(), ys.min(), ys.max()
+    w, h = x1 - x0 + 1, y1 - y0 + 1
+    assert h > 1.15 * w, (w, h)  # taller than wide: the bar stands (lying, the L was wider than tall)
+    top = xs[ys < y0 + 0.3 * h]
+    assert (top - x0).mean() < 0.3 * w, (top - x0).mean() / w  # the bar's upper part is at the left
+    bottom = xs[ys > y1 - 0.1 * h]
+    assert np.ptp(bottom) > 0.7 * w  # the foot runs along the bottom

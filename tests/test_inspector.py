@@ -437,6 +437,7 @@ def test_sand_footprint_sketch_becomes_a_goal(ui):
     for x, y in corners:
         cu._safe(cu._on_scene_click, SimpleNamespace(ray_origin=(x, y, 1.0), ray_direction=(0.0, 0.0, -1.0)))
     assert len(cu.sketch_points) == 4
+    assert "fills the footprint" in cu.md_status.content and "rope" not in cu.md_status.content  # (was "lays the rope")
     cu.sl_sketch_h.value = 0.03
     cu._safe(cu.sketch_to_goal)
     assert cu.history.label == "sketch", cu.md_status.content

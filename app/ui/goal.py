@@ -248,7 +248,9 @@ class GoalPanel:
         p[:2] = np.clip(p[:2], lo[:2], hi[:2])
         self.sketch_points = getattr(self, "sketch_points", []) + [p]
         self.view.show_stroke(np.asarray(self.sketch_points))
-        self.status(f"sketch: {len(self.sketch_points)} point(s); **Make goal** lays the rope along them")
+        sand = get_task(self.meta["task"]).sketch == "footprint"
+        then = "fills the footprint up to the sketch height" if sand else "lays the rope along them"
+        self.status(f"sketch: {len(self.sketch_points)} point(s); **Make goal** {then}")
         return p
 
     def sketch_to_goal(self) -> np.ndarray:

@@ -94,7 +94,9 @@ class TimelinePanel:
                 if m.get("success") is not None:
                     parts.append(f"success: {m['success']}")
                 steer = _steer_text(summary, "steering K={k} D={d}")
-                self.md_metrics.content = (f"**{rid}** · goal **{summary.get('goal_name')}** · {steer} · {summary.get('steps')} steps · "
+                settle = int(np.asarray(arrays.get("settling", ()), bool).sum())
+                steps = f"{n - 1 - settle} policy + {settle} settle steps" if settle else f"{n - 1} steps"
+                self.md_metrics.content = (f"**{rid}** · goal **{summary.get('goal_name')}** · {steer} · {steps} · "
                                            + " · ".join(parts))
                 self.md_badge.content = outcome_badge(m)
                 self.record, self.summary, self.rollout_id = arrays, summary, rid  # last: watchers poll rollout_id

@@ -15,9 +15,10 @@ import time
 
 import numpy as np
 
-ARROW_WINDOW_S = (-0.2, 3.0)
+ARROW_WINDOW_S = (-0.2, 5.0)
 """A camera orbit reported within this window (s) around one-notch slider moves marks them as an arrow key's (a
-browser that renders in software, on a busy machine, reports its camera seconds late)."""
+browser that renders in software, on a busy machine, reports its camera seconds late). The price: a one-notch
+drag of a slider followed within the window by a mouse orbit of the camera is undone too."""
 
 
 class KeyMap:

@@ -15,6 +15,12 @@ from app.ui.text import _esc
 FINISHED = ("done", "failed", "cancelled")
 
 
+def job_steps(j: dict) -> str:
+    """"step s/max", or past the policy's ``max_steps`` "max/max + k settle" (rope-hang's settle steps)."""
+    s, m = int(j.get("step") or 0), int(j.get("max_steps") or 0)
+    return f"step {m}/{m} + {s - m} settle" if m and s > m else f"step {s}/{m}"
+
+
 class RolloutPanel:
     """Rollout tab of :class:`app.ui.ClientUI` (a part of it: every panel shares the client's state)."""
 
@@ -23,7 +29,9 @@ class RolloutPanel:
         self.dd_ckpt = gui.add_dropdown("Checkpoint", ("newest",))
         self.md_ckpt = gui.add_markdown("")
         self.dd_ckpt.on_update(lambda _e: self._safe(self._show_checkpoint_info))
-        self.sl_steps = gui.add_slider("Max steps", min=2, max=200, step=1, initial_value=30)
+        self.sl_steps = gui.add_slider("Max steps", min=2, max=200, step=1, initial_value=30,
+                                       hint="steps the policy acts; a task that releases at the end (rope-hang) then "
+                                            "adds its settle steps, gripper open and arm held")
         self.cb_steer = gui.add_checkbox("Steering", True)
         self.sl_k = gui.add_slider("K samples", min=1, max=16, step=1, initial_value=6)
         self.sl_sigma = gui.add_slider("Sigma (m)", min=0.0, max=0.05, step=0.002, initial_value=0.01)
@@ -116,10 +124,10 @@ class RolloutPanel:
         j = None
         while not self.closed:
             j = self.service.job(job_id)
-            if job_id == self.job_id:
+            if job_id == self.job_id and self.sid == sid:  # (another session's job does not write this one's line)
                 try:
                     self.progress.value = float(np.clip(100 * j["progress"], 0, 100))
-                    self.md_job.content = f"job `{job_id}`: **{j['status']}** step {j['step']}/{j['max_steps']}"
+                    self.md_job.content = f"job `{job_id}`: **{j['status']}** {job_steps(j)}"
                 except Exception:
                     return
             if j["status"] in FINISHED:
@@ -128,12 +136,14 @@ class RolloutPanel:
         if self.closed or j is None:
             return
         self._refresh_jobs(force=True)
-        latest = job_id == self.job_id
-        if latest:
+        latest = job_id == self.job_id and self.sid == sid
+        if job_id == self.job_id:
             self.btn_cancel.disabled = True
             self.progress.animated = False
-        if j["status"] == "failed":
+        if j["status"] == "failed" and self.sid == sid:
             self.md_job.content = f"job `{job_id}` **failed**: {j['error']}"
+        elif j["status"] == "failed":  # launched in a session this client has left: said once, not in this one's line
+            self.error(f"job {job_id} of session {sid} failed: {j['error']}")
         elif j["status"] == "cancelled" and latest:
             self.md_job.content = f"job `{job_id}` **cancelled** at step {j['step']}"
         elif j["status"] == "done" and self.sid == sid:
@@ -153,7 +163,7 @@ class RolloutPanel:
             err = f"<br><span style='color:#d22'>{_esc(j['error'])}</span>" if j.get("error") else ""
             res = f" → {j['rollout_id']}" if j.get("rollout_id") else ""
             rows.append(f"<tr><td><code>{j['id']}</code></td><td style='color:{col};font-weight:600'>{j['status']}</td>"
-                        f"<td>{int(round(100 * j['progress']))}% ({j['step']}/{j['max_steps']})</td>"
+                        f"<td>{int(round(100 * j['progress']))}% ({job_steps(j)})</td>"
                         f"<td>{_esc(str(j['goal_name']))}{res}{err}</td></tr>")
         text = ("<table class='defwam-jobs' style='font-size:12px;width:100%'><tr><th>job</th><th>status</th><th>progress</th>"
                 f"<th>goal / result</th></tr>{''.join(rows)}</table>") if rows else "<i>no jobs for this session yet</i>"

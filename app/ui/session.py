@@ -117,4 +117,17 @@ class SessionPanel:
             rollouts = meta.get("rollouts", [])
             self._refresh_rollouts(rollout_id or default_rollout(rollouts))
             self._goal_changed(label=None)
+            self._reset_lines()
             self.status(f"session **{meta.get('name')}** ({task}, seed {meta.get('seed')}, {len(rollouts)} rollouts)")
+
+    def _reset_lines(self) -> None:
+        """What belongs to the session left, not to the one opened: the "Goal from text" field, the job line and
+        progress bar (a job of the other session keeps running; its line is in that session's queue), the
+        screenshot and share lines."""
+        self.txt_shape.value = ""
+        self.md_job.content = ""
+        self.progress.value = 0.0
+        self.progress.animated = False
+        self.md_shot.content = ""
+        self.img_shot.visible = False
+        self.md_share.content = f"_{self._rerun_missing}_" if self._rerun_missing else ""
