@@ -46,11 +46,11 @@ import learn  # noqa: E402  (bench/learn.py: the recipe's flags, data, training,
 #: The recipe that generalises at 160 episodes (RESULTS.md, "Learning at data scale", 2026-12-22 second session):
 #: change features + whole-sample augmentation, EMA evaluated beside the last weights. On 8 episodes
 #: (bench/learn.py) augmentation hurts, so that bench keeps its own defaults.
-#: Batch 64 at lr 3e-3 (2026-12-22 third session): on one core a batch-64 step of real play data costs less per
-#: sample than batch 16 (1.3-2.0 steps/s = 83-126 samples/s against 53-95), so the hour holds ~280-420k samples,
-#: and the cosine is paced by wall time too (--time-schedule), so it ends annealed at the deadline. 6000 steps
-#: (384k samples) is the nominal length a quiet core reaches; a slower one ends at the deadline instead.
-SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=30, steps=6000, batch=64, lr=3e-3, heads="wta",
+#: Batch 16 / lr 2e-3 (the recipe's, 17,000 nominal steps = 272k samples) with the cosine paced by wall time too
+#: (--time-schedule): tried on 2026-12-22 (third session), batch 64 / lr 3e-3 gave 283k samples in the hour and
+#: held-out 0.595 (EMA, 30 pairs; 0.753 on 100) with its cosine cut at 67 %, but annealed at the same 191k samples
+#: as batch 16 (both on a busy machine, ~53 samples/s) it scored 1.000 against batch 16's 0.773: fewer steps.
+SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=30, steps=17000, batch=16, heads="wta",
                       change_features=True, augment=True, ema_decay=0.999)
 
 
