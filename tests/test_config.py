@@ -236,7 +236,8 @@ _STEERING_FLAGS = {"--steer": (False, "switch", False), "--samples": (8, "int", 
                    "--ignore-current-contacts": (False, "switch", False)}
 _POLICY_FLAGS = {"--seed": (0, "int", False), "--max-steps": (None, "int", False), "--patience": (40, "int", False),
                  "--execute-steps": (None, "int", False), "--num-scene-points": (None, "int", False),
-                 "--num-goal-points": (None, "int", False), "--partial": (False, "switch", False),
+                 "--num-goal-points": (None, "int", False), "--subgoal-distance": (None, "float", False),
+                 "--partial": (False, "switch", False),
                  "--device": ("cpu", "str", False), "--sim-device": (None, "str", False),
                  "--threads": (None, "int", False)}
 ROLLOUT_FLAGS = {"--task": (None, "str", True), "--checkpoint": (None, "str", True), "--goal": (None, "str", False),
@@ -261,11 +262,11 @@ def test_rollout_cli_flags_are_pinned_and_build_the_configs():
     assert args.execute_steps is None and (args.seed, args.device) == (PolicyConfig().seed, PolicyConfig().device)
     args = p.parse_args(["--task", "rope", "--checkpoint", "c", "--steer", "--samples", "4", "--advance", "1",
                          "--ignore-current-contacts", "--seed", "3", "--max-steps", "7", "--patience", "0",
-                         "--execute-steps", "5", "--device", "cuda"])
+                         "--execute-steps", "5", "--device", "cuda", "--subgoal-distance", "0.04"])
     assert config_from_args(args, SteeringConfig, seed=args.seed) == SteeringConfig(
         samples=4, advance=1, ignore_current_contacts=True, seed=3)
     assert config_from_args(args, RolloutConfig) == RolloutConfig(max_steps=7, patience=0)
-    assert (args.steer, args.execute_steps, args.device) == (True, 5, "cuda")
+    assert (args.steer, args.execute_steps, args.device, args.subgoal_distance) == (True, 5, "cuda", 0.04)
 
 
 def test_eval_cli_flags_are_pinned_and_build_the_configs():
