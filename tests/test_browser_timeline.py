@@ -182,9 +182,10 @@ def test_no_rollout_no_empty_plot_and_the_sand_demo_shows_its_own_signals(ui):
     assert "not recorded" in page.inner_text("body")
 
 
-def test_one_key_map_arrows_on_a_focused_slider_turn_only_the_camera(ui):
-    """A clicked slider keeps focus and its thumb takes the arrow keys, which viser's camera also takes: the arrow
-    turns the camera and the step stays; J / L step without moving the camera; a click on the track is kept."""
+def test_one_key_map_a_focused_slider_keeps_the_arrows_and_the_camera_stays(ui):
+    """A clicked slider keeps focus and its thumb takes the arrow keys, which viser's camera also took (one press
+    stepped and orbited): the slider steps, the camera turns back to where it was; with the view focused the arrows
+    turn the camera and step nothing; J / L step without moving the camera; a click on the track is kept."""
     cu, svc, page = ui
     if cu.sid != "demo-rope-hang":
         page.get_by_role("button", name="Open demo: " + svc.get_session("demo-rope-hang")["name"]).click()
@@ -197,30 +198,36 @@ def test_one_key_map_arrows_on_a_focused_slider_turn_only_the_camera(ui):
                  if page.get_by_role("slider").nth(i).get_attribute("aria-valuemax") == str(T))
     _until(lambda: thumb.get_attribute("aria-valuenow") == "5", what="the step slider at 5")
     thumb.click()
-    page.wait_for_timeout(800)
+    page.wait_for_timeout(1500)
     s0 = int(cu.sl_step.value)
     assert page.evaluate("() => !!document.activeElement.closest('.mantine-Slider-root')")  # the slider has focus
     pos0 = np.asarray(cu.client.camera.position).copy()
     reverts = cu.arrow_reverts
     page.keyboard.press("ArrowRight")
-    _until(lambda: cu.arrow_reverts > reverts, timeout=20, what="the slider's arrow step undone")
-    _until(lambda: thumb.get_attribute("aria-valuenow") == str(s0), timeout=15, what="the browser's slider back")
-    assert int(cu.sl_step.value) == s0
-    assert np.linalg.norm(np.asarray(cu.client.camera.position) - pos0) > 1e-3  # the camera took the arrow
-    _charts_at(page, s0)
-    page.wait_for_timeout(800)  # the camera's smooth turn settles
-    pos1 = np.asarray(cu.client.camera.position).copy()
-    page.keyboard.press("l")  # focus still on the thumb
-    _until(lambda: int(cu.sl_step.value) == s0 + 1, what="L steps")
+    _until(lambda: int(cu.sl_step.value) == s0 + 1, what="the focused slider steps")
+    _until(lambda: cu.arrow_reverts > reverts, timeout=20, what="the camera's turn undone")
+    _until(lambda: np.linalg.norm(np.asarray(cu.client.camera.position) - pos0) < 2e-3, timeout=15,
+           what="the browser's camera back")
     page.wait_for_timeout(800)
-    assert int(cu.sl_step.value) == s0 + 1 and np.linalg.norm(np.asarray(cu.client.camera.position) - pos1) < 1e-6
+    assert int(cu.sl_step.value) == s0 + 1 and thumb.get_attribute("aria-valuenow") == str(s0 + 1)
+    _charts_at(page, s0 + 1)
+    page.keyboard.press("l")  # focus still on the thumb: J / L are no camera keys
+    _until(lambda: int(cu.sl_step.value) == s0 + 2, what="L steps")
+    page.wait_for_timeout(800)
+    assert np.linalg.norm(np.asarray(cu.client.camera.position) - pos0) < 2e-3
+    # the view focused: the arrow turns the camera and steps nothing
+    page.mouse.click(300, 400)
+    page.keyboard.press("ArrowRight")
+    _until(lambda: np.linalg.norm(np.asarray(cu.client.camera.position) - pos0) > 1e-2, timeout=15, what="camera turns")
+    page.wait_for_timeout(1500)
+    assert int(cu.sl_step.value) == s0 + 2
     box = thumb.locator("xpath=ancestor::div[contains(@class, 'mantine-Slider-root')]").bounding_box()
     page.mouse.click(box["x"] + 0.8 * box["width"], box["y"] + box["height"] / 2)  # a click on the track: a jump
     _until(lambda: int(cu.sl_step.value) > s0 + 10, what="track click jumps")
     t = int(cu.sl_step.value)
     page.wait_for_timeout(1200)
     assert int(cu.sl_step.value) == t  # kept
-    assert "arrows (also on a focused slider)" in cu.html_legend.content
+    assert "a slider you clicked takes the arrows" in cu.html_legend.content
 
 
 def test_lines_of_the_session_left_do_not_follow_and_max_steps_then_settle(ui):

@@ -83,7 +83,8 @@ def legend_html() -> str:
         f"height:12px;border-radius:6px;background:{_hex(rgb)}'></span><span>{name}</span></div>" for name, rgb in LEGEND)
     return (f"<div class='defwam-legend' style='font-size:12px;line-height:1.3'>{rows}"
             "<div style='margin-top:4px;color:#666'>keys: space or K play · J / L step back / on · U / I imagination "
-            "frame · arrows (also on a focused slider), W A S D Q E, mouse: camera</div></div>")
+            "frame · arrows, W A S D Q E, mouse: camera (a slider you clicked takes the arrows: click the view to turn it)"
+            "</div></div>")
 
 
 def _esc(s: str) -> str:
