@@ -15,7 +15,7 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "robot": ("defwam.robot.cli", "inspect the robot model: points, FK, IK round trip"),
-    "sim": ("defwam.sim.cli", "step a simulator with a scripted motion; record a .viser file"),
+    "sim": ("defwam.tasks.cli", "step a simulator with a scripted motion; record a .viser file"),
     "datagen": ("defwam.data.cli", "generate play data with hindsight relabelling; dataset stats"),
     "train": ("defwam.train", "train DefWAM on a play dataset"),
     "campaign": ("defwam.campaign", "a named training job whose compute adds up across sessions, machines and GPUs"),

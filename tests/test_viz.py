@@ -68,7 +68,8 @@ def server():
 
 def test_a_recording_and_the_inspector_draw_the_same_kinds_in_the_same_colours(tmp_path, server):
     from app.scene import SceneView
-    from defwam.sim import WORKSPACE, cli
+    from defwam.sim import WORKSPACE
+    from defwam.tasks import cli
     from defwam.tasks import make_env
 
     p = argparse.ArgumentParser()
