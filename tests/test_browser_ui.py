@@ -14,19 +14,13 @@ import numpy as np
 import pytest
 
 from app import goal_edit
-from app.testing import free_port, tiny_checkpoint
+from app.testing import free_port, tiny_checkpoint, wait_until
 
 pytestmark = [pytest.mark.browser, pytest.mark.skipif(not Path("/usr/bin/chromium").exists(), reason="needs Debian chromium")]
 
 
 def _until(cond, timeout=60.0, what="condition"):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+    return wait_until(cond, timeout=timeout, what=what)  # this file's pages wait longer (60 s) than the default
 
 
 @pytest.fixture(scope="module")
