@@ -16,33 +16,22 @@ from defwam import viz  # noqa: E402
 
 
 def read_viser(path) -> list[tuple[float, dict]]:
-    """(time, message) pairs of a .viser recording, binary placeholders replaced by flat numpy arrays.
+    """(time, message) pairs of a .viser recording (decoded by ``app.testing.read_viser``), binary placeholders
+    replaced by flat numpy arrays."""
+    from app.testing import read_viser as decode
 
-    The layout of ``viser.infra.StateSerializer.serialize``: [8 bytes inner size] + zstd([8 bytes msgpack
-    length] + msgpack {messages, binaryBufferLengths, ...} + 8-byte aligned raw buffers)."""
-    import msgspec
-    import zstandard
-
-    raw = open(path, "rb").read()
-    inner = zstandard.ZstdDecompressor().decompress(raw[8:], max_output_size=int.from_bytes(raw[:8], "little"))
-    m = int.from_bytes(inner[:8], "little")
-    meta = msgspec.msgpack.decode(inner[8:8 + m])
-    bufs, off = [], 8 + m
-    for n in meta["binaryBufferLengths"]:
-        off += (8 - off % 8) % 8
-        bufs.append(inner[off:off + n])
-        off += n
+    rec = decode(open(path, "rb").read())
 
     def fill(v):
         if isinstance(v, dict) and "__binary_index" in v and "dtype" in v:
-            return np.frombuffer(bufs[v["__binary_index"]], dtype=np.dtype(v["dtype"]))
+            return np.frombuffer(rec["buffers"][v["__binary_index"]], dtype=np.dtype(v["dtype"]))
         if isinstance(v, dict):
             return {k: fill(x) for k, x in v.items()}
         if isinstance(v, list):
             return [fill(x) for x in v]
         return v
 
-    return [(t, fill(msg)) for t, msg in meta["messages"]]
+    return [(t, fill(msg)) for t, msg in rec["messages"]]
 
 
 def _first(messages, name: str, type_: str) -> dict:
