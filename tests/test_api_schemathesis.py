@@ -29,6 +29,7 @@ from hypothesis.errors import Unsatisfiable  # noqa: E402
 from schemathesis.generation.modes import GenerationMode  # noqa: E402
 from schemathesis.specs.openapi.checks import response_schema_conformance  # noqa: E402
 
+from app import recording  # noqa: E402
 from app.api import create_app  # noqa: E402
 from app.backend import Backend  # noqa: E402
 from app.service import Service  # noqa: E402
@@ -134,7 +135,10 @@ def _check(case, response) -> None:
     if response.status_code >= 500:
         no_renderer = (case.operation.label == "POST /api/screenshots" and response.status_code == 503
                        and "renderer" in response.text)
-        if not no_renderer:
+        # the documented 501 of a .rrd recording on a server without the optional rerun-sdk (extra defwam[rerun])
+        no_rerun = (response.status_code == 501 and "recording" in case.operation.label
+                    and recording.rerun_missing() is not None and "rerun-sdk" in response.text)
+        if not (no_renderer or no_rerun):
             SEEN["5xx"] += 1
             raise AssertionError(f"{case.operation.label} -> {response.status_code}: {response.text[:500]}\n"
                                  f"{case.as_curl_command()}")

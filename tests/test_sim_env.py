@@ -217,7 +217,7 @@ def test_explicit_particles_and_joints_reset():
 
 
 def test_cli_records_a_viser_file(tmp_path):
-    from defwam.sim import cli
+    from defwam.tasks import cli
 
     p = argparse.ArgumentParser()
     cli.add_arguments(p)

@@ -25,16 +25,16 @@ class Recordings:
         session or rollout. Demo sessions are read, never written. The last few files are cached."""
         if fmt not in recording.FORMATS:
             raise ServiceError(f"recording format must be one of {list(recording.FORMATS)}, got {fmt!r}")
-        if fmt == "rrd":
-            why = recording.rerun_missing()
-            if why:
-                raise NotInstalled(why)
         meta = self.get_session(sid)
         summary, rec = self.rollout(sid, rid)
         try:
             f = recording.check_frame(rec.arrays, frame) if futures else None
         except ValueError as exc:
             raise ServiceError(str(exc)) from None
+        if fmt == "rrd":  # after the lookups: an unknown session / bad frame is the client's 4xx either way
+            why = recording.rerun_missing()
+            if why:
+                raise NotInstalled(why)
         key = (sid, rid, summary.get("created"), fmt, f, bool(futures))
         with self._recording_lock:
             hit = self._recording_cache.get(key)
