@@ -85,6 +85,8 @@ def train_head(head: str, data: Path, out: Path, args) -> tuple[object, float, d
                         mode_loss_weight=args.mode_loss_weight, robot_relative_weight=args.robot_relative_weight,
                         coord_fourier=args.coord_fourier, contact_features=args.contact_features,
                         change_features=args.change_features,
+                        history_tokens=getattr(args, "history_tokens", 2),
+                        velocity_feature=getattr(args, "velocity_feature", False) or getattr(args, "history_tokens", 2) == 1,
                         **({"backbone_overrides": json.loads(args.backbone)} if args.backbone else {}))
     cfg = TrainConfig(model=mcfg, steps=args.steps, batch_size=args.batch, lr=args.lr,
                       warmup_steps=min(100, args.steps // 10) if getattr(args, "warmup", None) is None else args.warmup,
@@ -281,6 +283,11 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--change-features", action=argparse.BooleanOptionalAction, default=False,
                     help="offsets to where the scene differs from the goal and where the goal lacks scene (DefWAMConfig.change_features)")
     ap.add_argument("--global-context", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--velocity-feature", action=argparse.BooleanOptionalAction, default=False,
+                    help="each robot / scene point's t-1 -> t displacement as 3 input channels (DefWAMConfig)")
+    ap.add_argument("--history-tokens", type=int, default=2, choices=[1, 2],
+                    help="DefWAMConfig.history_tokens: 2 = tokens at t-1 and t (the paper), 1 = at t only, the t-1 "
+                         "frame as velocity features (implies --velocity-feature; ~1.3x samples per CPU-second)")
     ap.add_argument("--backbone", default=None, help="JSON of PTv3Config overrides, e.g. '{\"enc_channels\": [32, 64, 128]}'")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--goal-final-prob", type=float, default=1.0,
@@ -339,6 +346,7 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
 
 def main() -> int:
     args = build_parser().parse_args()
+    args.velocity_feature = args.velocity_feature or args.history_tokens == 1  # the settings say what runs
     explicit_seed = args.seed is not None
     args.seed = 0 if args.seed is None else args.seed
     if args.quick:

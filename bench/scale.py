@@ -139,6 +139,7 @@ def choose_steps(head: str, tr: Path, probe_dir: Path, args, deadline: float) ->
 
 def main() -> int:
     args = build_parser().parse_args()
+    args.velocity_feature = args.velocity_feature or args.history_tokens == 1  # the settings say what runs
     if args.quick:
         args.steps, args.train_episodes, args.heldout_episodes, args.probe_samples = 40, 3, 2, 16
         args.batch = min(args.batch, 16)

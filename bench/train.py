@@ -38,9 +38,11 @@ import torch  # noqa: E402
 SCALES = {"rope": (256, 80, 80), "granular": (256, 1024, 1024)}
 
 
-def synthetic_batch(scale: str, batch: int, horizon: int, seed: int = 0) -> dict:
-    """A training batch (robot_hist, scene_hist, goal, robot_flow, scene_flow) of ``scale`` (CPU tensors)."""
-    return _sibling("model").make_batch(scale, batch, horizon, seed=seed, sizes=SCALES[scale])
+def synthetic_batch(scale: str, batch: int, horizon: int, seed: int = 0, robot_points: int | None = None) -> dict:
+    """A training batch (robot_hist, scene_hist, goal, robot_flow, scene_flow) of ``scale`` (CPU tensors);
+    ``robot_points`` overrides the scale's N_r (the campaigns' play data has 96)."""
+    sizes = SCALES[scale] if robot_points is None else (robot_points, *SCALES[scale][1:])
+    return _sibling("model").make_batch(scale, batch, horizon, seed=seed, sizes=sizes)
 
 
 def _sibling(name: str):
@@ -138,6 +140,13 @@ def main(argv=None) -> int:
     p.add_argument("--forward-runs", type=int, default=20, help="eval forward latency runs (0 = skip)")
     p.add_argument("--horizon", type=int, default=8)
     p.add_argument("--velocity-feature", action="store_true", help="model with the velocity input (as shipped)")
+    p.add_argument("--robot-points", type=int, default=None, help="N_r instead of the scale's 256 (campaign data: 96)")
+    p.add_argument("--history-tokens", type=int, default=2, choices=[1, 2],
+                   help="DefWAMConfig.history_tokens: 1 = tokens at t only (implies --velocity-feature)")
+    p.add_argument("--model", default=None,
+                   help="JSON of further DefWAMConfig fields, e.g. the scale recipe: '{\"head\": \"wta\", "
+                        "\"change_features\": true, \"contact_features\": true, \"coord_fourier\": 6, "
+                        "\"global_context\": true}'")
     args = p.parse_args(argv)
     for name in ("batch", "steps", "threads"):
         if getattr(args, name) < 1:
@@ -150,13 +159,18 @@ def main(argv=None) -> int:
     from defwam.train import make_optimizer, train_step
 
     torch.manual_seed(0)
-    model = DefWAM(DefWAMConfig(preset=args.preset, horizon=args.horizon, velocity_feature=args.velocity_feature))
+    extra = json.loads(args.model) if args.model else {}
+    model = DefWAM(DefWAMConfig(**{"preset": args.preset, "horizon": args.horizon,
+                                   "velocity_feature": args.velocity_feature or args.history_tokens == 1,
+                                   "history_tokens": args.history_tokens, **extra}))
     model.to(device).train()
     opt = make_optimizer(model, lr=1e-4, weight_decay=0.05, betas=(0.9, 0.999))
     step_fn = train_step(model, opt, device, amp=args.amp, compile=args.compile, grad_clip=1.0)
-    pool = [{k: v.to(device) for k, v in synthetic_batch(args.scale, args.batch, args.horizon, seed=s).items()}
+    pool = [{k: v.to(device) for k, v in synthetic_batch(args.scale, args.batch, args.horizon, seed=s,
+                                                                robot_points=args.robot_points).items()}
             for s in range(4)]
-    n_pts = 2 * pool[0]["robot_hist"].shape[2] + 2 * pool[0]["scene_hist"].shape[2] + pool[0]["goal"].shape[1]
+    n_pts = (args.history_tokens * (pool[0]["robot_hist"].shape[2] + pool[0]["scene_hist"].shape[2])
+             + pool[0]["goal"].shape[1])
     t_warm = time.perf_counter()
     for i in range(args.warmup):
         step_fn(pool[i % len(pool)])
@@ -219,6 +233,7 @@ def main(argv=None) -> int:
     out = {"bench": "train", "samples_per_s": round(sps, 2),
            "samples_per_cpu_s": None if sps_cpu is None else round(sps_cpu, 2), "device": str(device), "device_name": dev_name,
            "preset": args.preset, "batch": args.batch, "scale": args.scale, "points_per_sample": int(n_pts),
+           "history_tokens": args.history_tokens, "model_overrides": extra,
            "gpu_util": gpu_util, "amp": bool(args.amp), "compile": bool(args.compile), "threads": args.threads,
            "steps": steps_done, "step_ms_mean": round(1000 * wall / steps_done, 2),
            "step_ms_median": round(statistics.median(step_ms), 2) if step_ms else None,

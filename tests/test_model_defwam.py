@@ -346,3 +346,43 @@ def test_change_features_point_at_what_differs_from_the_goal_and_where_it_must_g
                      torch.ones(1, n, dtype=torch.bool))
     assert torch.isfinite(same).all()  # scene == goal: plain centroids, no division by zero
     assert m.cfg.backbone().in_channels == tiny_model().cfg.backbone().in_channels + 6
+
+
+@pytest.mark.parametrize("kw", [{}, {"head": "wta", "num_modes": 3, "global_context": True, "contact_features": True,
+                                     "change_features": True, "coord_fourier": 2, "use_color": True}])
+def test_history_tokens_one_sees_t_minus_1_only_as_velocity(kw, tmp_path, monkeypatch):
+    """``history_tokens=1``: the backbone gets only frame-t robot / scene tokens + goal (fewer points), the t-1
+    frame still changes the prediction (through the velocity feature), a t-1 frame equal to t is the same as a
+    still history, every head / feature combination trains, and the checkpoint round-trips."""
+    m = tiny_model(velocity_feature=True, history_tokens=1, **kw)
+    b = collate(rope_samples(2, seed=3))
+    b["scene_valid"] = torch.rand(2, 40, generator=torch.Generator().manual_seed(1)) > 0.2
+    seen = []
+    orig = type(m.backbone).forward
+    monkeypatch.setattr(type(m.backbone), "forward", lambda self, point, extra=None: (seen.append(point.coord.shape[0]), orig(self, point, extra))[1])
+    rf, sf = m(b)
+    assert rf.shape == (2, 4, 24, 3) and sf.shape == (2, 4, 40, 3)
+    assert seen[-1] == 2 * 24 + int(b["scene_valid"].sum()) + 2 * 40  # robot at t + valid scene at t + goal
+    moved = dict(b, robot_hist=b["robot_hist"].clone())
+    moved["robot_hist"][:, 0] += 0.01  # only the t-1 frame
+    assert float((m(moved)[0] - rf).abs().max()) > 1e-5
+    still = dict(b, robot_hist=b["robot_hist"][:, 1:].repeat(1, 2, 1, 1), scene_hist=b["scene_hist"][:, 1:].repeat(1, 2, 1, 1))
+    m2 = tiny_model(velocity_feature=True, history_tokens=1, **kw)
+    torch.testing.assert_close(m2(still)[0], m(still)[0])  # same seed, same model
+    m.train()
+    loss, parts = m.loss(dict(b, robot_flow=b["robot_flow"], scene_flow=b["scene_flow"]))
+    loss.backward()
+    assert torch.isfinite(loss) and all(p.grad is not None for p in m.backbone.parameters() if p.requires_grad)
+    m.eval()
+    save_checkpoint(tmp_path / "ck", m)
+    m3, _ = load_checkpoint(tmp_path / "ck")
+    assert m3.cfg.history_tokens == 1
+    torch.testing.assert_close(m3(b)[0], m(b)[0])
+
+
+def test_history_tokens_validation():
+    with pytest.raises(ValueError, match="velocity_feature"):
+        DefWAMConfig(history_tokens=1)
+    with pytest.raises(ValueError, match="history_tokens"):
+        DefWAMConfig(history_tokens=3, velocity_feature=True)
+    assert DefWAMConfig().history_tokens == 2  # the paper's cloud stays the default

@@ -180,6 +180,10 @@ class DefWAMConfig(Config):
             pooled context; at 160 episodes the model did not learn where to go from rest (direction cosine
             0.54 at t = 0 against 0.9 mid-episode, RESULTS.md). Not in the paper. Off by default.
         change_scale: s of ``change_features``, metres.
+        history_tokens: 2 = the paper's cloud, a token per robot / scene point at t-1 and at t; 1 = tokens at t
+            only, the t-1 frame entering as each point's velocity (needs ``velocity_feature``): 41 % fewer
+            tokens at rope-hang scale (96 robot + 80 beads + 80 goal points: 256 instead of 432), so ~1.6x the
+            training samples per CPU-second. Not in the paper.
         step_scaled_flow: measure the flow at step h in units of ``flow_scale * h / H`` instead of
             ``flow_scale`` (output and loss), so the first steps' centimetres count as much as the last
             steps' decimetres (the Huber delta then scales with h too).
@@ -215,12 +219,17 @@ class DefWAMConfig(Config):
     contact_scale: float = 0.05
     change_features: bool = False
     change_scale: float = 0.1
+    history_tokens: int = 2
 
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
         if not isinstance(self.horizon, int) or self.horizon < 1:
             raise ValueError(f"horizon must be an int >= 1, got {self.horizon!r}")
+        if self.history_tokens not in (1, 2) or isinstance(self.history_tokens, bool):
+            raise ValueError(f"history_tokens must be 1 or 2, got {self.history_tokens!r}")
+        if self.history_tokens == 1 and not self.velocity_feature:
+            raise ValueError("history_tokens=1 drops the t-1 tokens: it needs velocity_feature=True to see the motion")
         if not isinstance(self.coord_fourier, int) or not 0 <= self.coord_fourier <= 16:
             raise ValueError(f"coord_fourier must be an int in [0, 16], got {self.coord_fourier!r}")
         for name in ("grid_size", "coord_scale", "flow_scale", "huber_delta", "coord_fourier_max_wavelength",

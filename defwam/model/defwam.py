@@ -1,7 +1,8 @@
 """DefWAM (paper Sec. III-A, Fig. 1b): PTv3 over robot + scene + goal points -> joint robot and scene flow.
 
 One sample's points form ONE cloud, tokens laid out as
-``[robot t-1 (N_r), robot t (N_r), scene t-1 (N_s), scene t (N_s), goal (N_g)]``; scene points marked invalid
+``[robot t-1 (N_r), robot t (N_r), scene t-1 (N_s), scene t (N_s), goal (N_g)]`` (``history_tokens`` = 1:
+``[robot t, scene t, goal]``, the t-1 frame entering only as velocity features); scene points marked invalid
 by ``scene_valid`` (both frames) and goal points marked invalid by ``goal_valid`` are dropped, so clouds have
 variable sizes inside one batch (flat batch with offsets in the backbone; padded tensors + masks here).
 
@@ -111,8 +112,10 @@ class DefWAM(nn.Module):
         k = self.cfg.modes
         cin = c
         if self.cfg.global_context:
-            # mean + max over 4 token kinds -> one context vector per cloud, concatenated to each point's feature
-            self.context = nn.Sequential(nn.LayerNorm(8 * c), nn.Linear(8 * c, hid), nn.GELU(), nn.Linear(hid, c))
+            # mean + max over the token kinds (robot, scene t-1, scene t, goal; without t-1 tokens: 3) -> one
+            # context vector per cloud, concatenated to each point's feature
+            w = 2 * (4 if self.cfg.history_tokens == 2 else 3) * c
+            self.context = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, hid), nn.GELU(), nn.Linear(hid, c))
             cin = 2 * c
         self.head = nn.Sequential(nn.LayerNorm(cin), nn.Linear(cin, hid), nn.GELU(), nn.Linear(hid, 3 * self.cfg.horizon * k))
         nn.init.zeros_(self.head[-1].bias)
@@ -176,12 +179,16 @@ class DefWAM(nn.Module):
             return self.cfg.flow_scale * torch.arange(1, h + 1, device=device, dtype=torch.float32) / h
         return torch.full((h,), float(self.cfg.flow_scale), device=device)
 
+    def _frames(self) -> tuple:
+        """The history frames that get tokens: (0, 1) = t-1 and t (the paper), (1,) = t only."""
+        return (0, 1) if self.cfg.history_tokens == 2 else (1,)
+
     def _contact(self, rh, sh, goal, sv, gv) -> torch.Tensor:
         """(B, T, 6) ``contact_features`` of every token in the cloud layout (see the config)."""
         near = []
-        for f in (0, 1):
+        for f in self._frames():
             near.append((nearest_offsets(rh[:, f], sh[:, f], sv), nearest_offsets(rh[:, f], goal, gv)))
-        for f in (0, 1):
+        for f in self._frames():
             near.append((nearest_offsets(sh[:, f], rh[:, f]), nearest_offsets(sh[:, f], goal, gv)))
         near.append((nearest_offsets(goal, sh[:, 1], sv), torch.zeros_like(goal)))
         s = float(self.cfg.contact_scale)
@@ -209,12 +216,16 @@ class DefWAM(nn.Module):
         b, _, nr, _ = rh.shape
         ns, ng = sh.shape[2], goal.shape[1]
         dev = rh.device
-        pts = torch.cat([rh[:, 0], rh[:, 1], sh[:, 0], sh[:, 1], goal], dim=1)  # (B, T, 3)
+        frames = self._frames()
+        nf = len(frames)
+        pts = torch.cat([rh[:, f] for f in frames] + [sh[:, f] for f in frames] + [goal], dim=1)  # (B, T, 3)
         tcount = pts.shape[1]
-        valid = torch.cat([torch.ones(b, 2 * nr, dtype=torch.bool, device=dev), sv, sv, gv], dim=1)  # (B, T)
-        kinds = torch.tensor([TYPE_ROBOT * 3 + FRAME_PREV, TYPE_ROBOT * 3 + FRAME_CUR, TYPE_SCENE * 3 + FRAME_PREV,
-                              TYPE_SCENE * 3 + FRAME_CUR, TYPE_GOAL * 3 + FRAME_GOAL], device=dev)
-        token = torch.repeat_interleave(kinds, torch.tensor([nr, nr, ns, ns, ng], device=dev), output_size=tcount)
+        valid = torch.cat([torch.ones(b, nf * nr, dtype=torch.bool, device=dev)] + [sv] * nf + [gv], dim=1)  # (B, T)
+        fid = {0: FRAME_PREV, 1: FRAME_CUR}
+        kinds = torch.tensor([TYPE_ROBOT * 3 + fid[f] for f in frames] + [TYPE_SCENE * 3 + fid[f] for f in frames]
+                             + [TYPE_GOAL * 3 + FRAME_GOAL], device=dev)
+        token = torch.repeat_interleave(kinds, torch.tensor([nr] * nf + [ns] * nf + [ng], device=dev), output_size=tcount)
+        r0, s0 = (nf - 1) * nr, nf * nr + (nf - 1) * ns  # where the frame-t robot / scene tokens start
         if batch.get("scene_valid") is None and batch.get("goal_valid") is None:
             flat = torch.arange(b * tcount, device=dev)  # every token valid: no host sync for nonzero
         else:
@@ -229,12 +240,12 @@ class DefWAM(nn.Module):
             rc = batch.get("robot_color", zeros(nr)).to(dev).float()
             sc = batch.get("scene_color", zeros(ns)).to(dev).float()
             gc = batch.get("goal_color", zeros(ng)).to(dev).float()
-            col = torch.cat([rc, rc, sc, sc, gc], dim=1).reshape(-1, 3)[flat]
+            col = torch.cat([rc] * nf + [sc] * nf + [gc], dim=1).reshape(-1, 3)[flat]
             feat = torch.cat([feat, col], dim=1)
         if self.cfg.velocity_feature:
             vr = (rh[:, 1] - rh[:, 0]) / self.cfg.flow_scale
             vs = (sh[:, 1] - sh[:, 0]) / self.cfg.flow_scale
-            vel = torch.cat([vr, vr, vs, vs, torch.zeros_like(goal)], dim=1).reshape(-1, 3)[flat]
+            vel = torch.cat([vr] * nf + [vs] * nf + [torch.zeros_like(goal)], dim=1).reshape(-1, 3)[flat]
             feat = torch.cat([feat, vel], dim=1)
         if self.cfg.contact_features:
             feat = torch.cat([feat, self._contact(rh, sh, goal, sv, gv).reshape(-1, 6)[flat]], dim=1)
@@ -254,13 +265,14 @@ class DefWAM(nn.Module):
         out = point.feat
         padded = out.new_zeros(b * tcount, out.shape[1]).index_copy(0, flat, out).view(b, tcount, -1)
         h, k = self.cfg.horizon, self.cfg.modes
-        robot_feat = padded[:, nr: 2 * nr]
-        scene_feat = padded[:, 2 * nr + ns: 2 * nr + 2 * ns]
+        robot_feat = padded[:, r0: r0 + nr]
+        scene_feat = padded[:, s0: s0 + ns]
         point_feat = torch.cat([robot_feat, scene_feat], dim=1)  # (B, N_r + N_s, C)
         ctx = None
         if self.cfg.global_context:
             pools = []
-            for lo, hi in ((0, 2 * nr), (2 * nr, 2 * nr + ns), (2 * nr + ns, 2 * nr + 2 * ns), (2 * nr + 2 * ns, tcount)):
+            cuts = [0, nf * nr] + [nf * nr + (i + 1) * ns for i in range(nf)] + [tcount]  # robot, scene per frame, goal
+            for lo, hi in zip(cuts[:-1], cuts[1:]):
                 f, m = padded[:, lo:hi], valid[:, lo:hi, None]
                 pools.append((f * m).sum(dim=1) / m.sum(dim=1).clamp(min=1))
                 pools.append(f.masked_fill(~m, -1e4).amax(dim=1))
