@@ -1,6 +1,6 @@
 """Does DefWAM learn at data scale? Held-out closed loop after a fixed training budget (issue 30), CPU, one thread.
 
-    python bench/scale.py                                   # 160 + 30 episodes, <= 60 min of training on one core
+    python bench/scale.py                                   # 160 + 100 episodes, <= 60 min of training on one core
     python bench/scale.py --quick                           # smoke run (~1 min)
     python bench/scale.py --phase eval --checkpoint DIR     # evaluate checkpoints trained elsewhere (GPU, a campaign)
 
@@ -11,7 +11,9 @@ of ``bench/learn.py`` (every recipe flag of that bench is accepted here too) for
 
 - ``heldout_final_over_init_median`` (the headline): closed loop (real XPBD rope simulator, DLS IK, grasp
   extraction) from every held-out episode's exact start toward its final state; median over pairs of final /
-  initial per-particle L2. Target <= 0.6. Beside it ``heldout_mean_init_l2_cm`` / ``heldout_mean_final_l2_cm``
+  initial per-particle L2. Target <= 0.6. Over 100 held-out pairs by default: the issue's 30 (seeds
+  10000-10029, reported beside it as ``heldout_first30_median``) proved too few to judge a recipe (2026-12-22:
+  0.596 on the first 30 and 0.978 on the next 70 for the same weights; RESULTS.md). Beside it ``heldout_mean_init_l2_cm`` / ``heldout_mean_final_l2_cm``
   (held-out play pairs start only ~4.5 cm from their goal) and ``heldout_grasp_rate`` (target >= 0.6).
 - ``train_final_over_init_median``: the same on the first ``--train-pairs`` training episodes. Target <= 0.5.
 - ``goal_swap_sensitivity``: on held-out samples, how much the predicted robot motion changes when the goal is
@@ -50,7 +52,7 @@ import learn  # noqa: E402  (bench/learn.py: the recipe's flags, data, training,
 #: (--time-schedule): tried on 2026-12-22 (third session), batch 64 / lr 3e-3 gave 283k samples in the hour and
 #: held-out 0.595 (EMA, 30 pairs; 0.753 on 100) with its cosine cut at 67 %, but annealed at the same 191k samples
 #: as batch 16 (both on a busy machine, ~53 samples/s) it scored 1.000 against batch 16's 0.773: fewer steps.
-SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=30, steps=17000, batch=16, heads="wta",
+SCALE_DEFAULTS = dict(train_episodes=160, heldout_episodes=100, steps=17000, batch=16, heads="wta",
                       change_features=True, augment=True, ema_decay=0.999)
 
 
@@ -97,6 +99,7 @@ def evaluate(model, tr: Path, ho: Path, args) -> dict:
     return {"heldout_final_over_init_median": held["final_over_init_median"],
             "heldout_grasp_rate": held["grasp_success_rate"],
             "heldout_share_le_0_5": float(np.mean(np.asarray(held["final_over_init"]) <= 0.5)),
+            "heldout_first30_median": float(np.median(np.asarray(held["final_over_init"])[:30])),
             "heldout_mean_init_l2_cm": float(100 * np.mean(held["init_l2"])),
             "heldout_mean_final_l2_cm": float(100 * np.mean(held["final_l2"])),
             "heldout_failure_classes": classes,
@@ -202,11 +205,11 @@ def main() -> int:
         results[name] = {**{k: v for k, v in ev.items() if not k.endswith("_pairs")}, **meta,
                          "heldout_pairs": ev["heldout_pairs"], "train_pairs": ev["train_pairs"]}
     print()
-    print(f"{'run':<22}{'samples':>9}{'held-out med':>14}{'mean L2 cm':>14}{'grasp':>7}{'train med':>11}"
+    print(f"{'run':<22}{'samples':>9}{'held-out med':>14}{'first 30':>10}{'mean L2 cm':>14}{'grasp':>7}{'train med':>11}"
           f"{'goal-swap':>11}  failure classes (held-out)")
     for name, r in results.items():
         fc = r["heldout_failure_classes"]
-        print(f"{name:<22}{r['samples_seen']:>9}{r['heldout_final_over_init_median']:>14.3f}"
+        print(f"{name:<22}{r['samples_seen']:>9}{r['heldout_final_over_init_median']:>14.3f}{r['heldout_first30_median']:>10.3f}"
               f"{r['heldout_mean_init_l2_cm']:>6.2f} ->{r['heldout_mean_final_l2_cm']:>5.2f}"
               f"{r['heldout_grasp_rate']:>7.2f}{r['train_final_over_init_median']:>11.3f}"
               f"{r['goal_swap_sensitivity']:>11.3f}  no grasp {fc['no_grasp']}, held {fc['held']}, released {fc['released']}")
@@ -221,7 +224,7 @@ def main() -> int:
     out = {"bench": "scale", "device": "cpu", "threads": args.threads, "datagen_s": round(gen_s, 1),
            "total_s": round(time.perf_counter() - t_all, 1), "settings": settings, "runs": results,
            "headline": head_name, "targets_met": bool(met),
-           **{k: first[k] for k in ("heldout_final_over_init_median", "heldout_grasp_rate", "train_final_over_init_median",
+           **{k: first[k] for k in ("heldout_final_over_init_median", "heldout_first30_median", "heldout_grasp_rate", "train_final_over_init_median",
                                     "goal_swap_sensitivity", "samples_seen", "heldout_mean_init_l2_cm",
                                     "heldout_mean_final_l2_cm")},
            "train_s": first.get("train_s")}

@@ -67,6 +67,7 @@ def test_scale_bench_reports_heldout_and_training_pairs(tmp_path):
     assert len(run["heldout_pairs"]) == 2 and len(run["train_pairs"]) == 2
     ratios = [q["final_over_init"] for q in run["heldout_pairs"]]
     assert abs(out["heldout_final_over_init_median"] - float(np.median(ratios))) < 2e-3
+    assert abs(out["heldout_first30_median"] - float(np.median(ratios[:30]))) < 2e-3  # the 30-pair set
     assert sum(run["heldout_failure_classes"].values()) == 2
     assert all(q["failure_class"] in ("no_grasp", "held", "released") for q in run["heldout_pairs"])
     # re-evaluating the saved checkpoint gives the same closed loop (deterministic policy and simulator)
