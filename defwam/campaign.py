@@ -501,7 +501,7 @@ def work(c: Campaign, *, device: str = "cpu", batch_size: int | None = None, min
             p["compute_s"][device] = round(float(p["compute_s"].get(device, 0.0)) + dt, 1)
             c.write_progress(p)
             log(f"campaign {c.name}: {samples} samples ({last_rate:.1f}/s on {device})")
-            if evaluate and samples % cfg.eval_every_samples == 0 and samples not in p.get("evaluated_marks", []):
+            if evaluate and eval_due(samples, cfg.eval_every_samples, p.get("evaluated_marks", [])):
                 spawn_eval(c, samples)
     finally:
         for s, h in old.items():
@@ -520,6 +520,15 @@ def deployed(d: Path) -> Path:
     ``checkpoint_last`` (what campaigns evaluate and ship)."""
     ema = d / "checkpoint_ema"
     return ema if (ema / "config.json").is_file() else d / "checkpoint_last"
+
+
+def eval_due(samples: int, every: int, evaluated: list) -> bool:
+    """Whether the state at ``samples`` is the first one past an evaluation mark (a multiple of ``every``) that no
+    evaluation in ``evaluated`` (the sample counts evaluated so far) has covered. A slice stops at the first step
+    at or past a mark, so ``samples`` lands on the mark only where the batch divides it (250,000 at batch 64 does
+    not: 250,048); a mark passed while the worker was stopped is evaluated at the next slice's end."""
+    hit = int(samples) // int(every) * int(every)
+    return hit > 0 and hit > max((int(m) // int(every) * int(every) for m in evaluated), default=0)
 
 
 def spawn_eval(c: Campaign, samples: int) -> subprocess.Popen:

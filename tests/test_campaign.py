@@ -242,3 +242,18 @@ def test_eval_and_ship_can_choose_the_last_weights_over_the_ema(tmp_path):
     assert [e["weights"] for e in c.evals()] == ["last", "ema"]
     with pytest.raises(ValueError, match="weights"):
         weights_dir(c.state, "best")
+
+
+def test_eval_marks_are_hit_where_the_batch_does_not_divide_them():
+    """rope-hang-80 (batch 64, every 250,000) never evaluated: slices stop at 250,048, not 250,000. The rule: the
+    first state past each mark, once; a mark passed while stopped is evaluated at the next slice's end."""
+    from defwam.campaign import eval_due
+
+    every = 250_000
+    assert not eval_due(249_984, every, [])
+    assert eval_due(250_048, every, [])  # batch 64: the first step past the mark
+    assert not eval_due(256_000, every, [250_048])  # the same mark, later: once
+    assert eval_due(329_600, every, [])  # a mark passed without an evaluation: caught up
+    assert not eval_due(400_000, every, [329_600])
+    assert eval_due(500_032, every, [250_048]) and eval_due(500_000, every, [250_000])
+    assert eval_due(100_000, 100_000, []) and not eval_due(100_000, 100_000, [100_000])  # exact marks as before
