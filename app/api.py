@@ -46,6 +46,7 @@ from app.schemas import (  # noqa: F401 - re-exported for callers of the old nam
     Steering,
     Strict,
     TaskName,
+    TextGoalRequest,
     Vec3,
     MAX_JSON_ITEMS,
     check_ply_header,
@@ -385,6 +386,21 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
         if body.save:
             service.set_goal(sid, pts, goal_name="sketch")
         return {"points": pts.tolist(), "num_points": len(pts), "saved": body.save}
+
+    @app.post("/api/sessions/{sid}/goal/text", openapi_extra=_body_doc(TextGoalRequest))
+    def text_goal(sid: str = SID, body: TextGoalRequest = json_body(TextGoalRequest)):
+        """A goal from typed text: a preset name, or a word (A-Z, 0-9, spaces) the rope writes with its whole
+        length at its rest spacing (too long a word for the rope: 422 saying how many characters fit) or sand
+        raises as ridges; with ``save`` it becomes the session's goal (a demo session: 409, fork it first).
+        Returns the goal points (the task's particle count), its name, kind (``preset`` / ``text``) and what was
+        measured (``info``: letter height, bead spacing / ridge width, ...)."""
+        res = service.goal_from_text(sid, body.text, center=body.center, yaw_deg=body.yaw_deg, scale=body.scale,
+                                     seed=body.seed)
+        pts = res["points"]
+        if body.save:
+            service.set_goal(sid, pts, goal_name=res["name"])
+        return {"points": pts.tolist(), "num_points": len(pts), "saved": body.save, "name": res["name"],
+                "kind": res["kind"], "text": res["text"], "info": res["info"]}
 
     @app.post("/api/sessions/{sid}/goal/upload", responses={503: {"model": ERROR_RESPONSES[404]["model"],
               "description": "Parsing the file missed its deadline, or every parser process stayed busy"}})

@@ -302,6 +302,30 @@ class SketchGoal(Strict):
         return v
 
 
+class TextGoalRequest(Strict):
+    """A goal from typed text (the UI's "Goal from text", :meth:`app.service.Service.goal_from_text`): a preset
+    name (``circle``, ``U``, ``letter-W``; a known preset name wins) or a word of letters A-Z, digits 0-9 and
+    spaces (case-insensitive, at most 12 characters) that the rope writes with its whole length (one continuous
+    stroke at its rest spacing; refused when the letters would be too low, saying how many characters fit) or
+    that sand raises as ridges along the strokes."""
+
+    text: str = Field(..., min_length=1, max_length=64, description="a word (A-Z, 0-9, spaces) or a preset name")
+    center: list[Num] | None = Field(None, min_length=2, max_length=2, description="where the goal's centroid goes, "
+                                     "[x, y] m inside the workspace (default: the preset's / word's own place)")
+    yaw_deg: Num = Field(0.0, ge=-360.0, le=360.0, description="rotation about z, degrees")
+    scale: Num = Field(1.0, ge=0.1, le=3.0, description="size factor (presets, sand text; a rope word must keep 1: "
+                                                        "the rope's length fixes its letters)")
+    seed: Seed = 0
+    save: Bool = Field(False, description="also make it the session's goal (goal name `text <word>`)")
+
+    @field_validator("center")
+    @classmethod
+    def _finite_center(cls, v):
+        if v is not None and not all(math.isfinite(x) for x in v):
+            raise ValueError("center contains NaN/inf")
+        return v
+
+
 class ScreenshotRequest(Strict):
     session_id: SessionId
     rollout_id: str | None = Field(None, max_length=64, json_schema_extra=_ID_DOC)
@@ -313,7 +337,8 @@ class ScreenshotRequest(Strict):
     save: Bool = True
 
 
-BODY_MODELS = (SessionCreate, SessionPatch, SessionFork, GoalPut, SketchGoal, RolloutRequest, ScreenshotRequest)
+BODY_MODELS = (SessionCreate, SessionPatch, SessionFork, GoalPut, SketchGoal, TextGoalRequest, RolloutRequest,
+               ScreenshotRequest)
 
 
 MAX_JSON_ITEMS = 1_000_000
@@ -441,6 +466,7 @@ def check_ply_header(name: str, data: bytes, max_points: int = goal_edit.MAX_POI
 
 
 __all__ = ["ErrorOut", "ValidationErrorOut", "FieldError", "ERROR_RESPONSES", "CameraIn", "GoalIn", "SessionCreate",
-           "SessionPatch", "GoalPut", "Steering", "SketchGoal", "RolloutRequest", "ScreenshotRequest", "BODY_MODELS",
+           "SessionPatch", "GoalPut", "Steering", "SketchGoal", "TextGoalRequest", "RolloutRequest", "ScreenshotRequest",
+           "BODY_MODELS",
            "check_ply_header", "parse_json_body", "parse_upload", "json_items",
            "MAX_JSON_ITEMS", "Vec3"]

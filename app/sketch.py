@@ -3,7 +3,8 @@
 Pure numpy. :func:`stroke_point` intersects a click ray with the table plane; :func:`rope_from_stroke`
 places the rope's ``n`` particles along the stroke at the rope's own spacing (its rest length / (n - 1)),
 from the stroke's first point on; a stroke shorter than the rope is continued straight along its last
-segment, a longer one is cut where the rope ends. World frame z up, metres.
+segment, a longer one is cut where the rope ends. :func:`preset_or_text` reads the "Goal from text" field
+(a preset name, else a word for ``defwam.tasks.text_goal``). World frame z up, metres.
 """
 
 from __future__ import annotations
@@ -66,23 +67,27 @@ def rope_from_stroke(stroke: np.ndarray, n: int, length: float, z: float) -> np.
     return np.concatenate([out, np.full((int(n), 1), float(z))], axis=1).astype(np.float32)
 
 
-def shape_from_text(text: str, names: list[str] | tuple[str, ...]) -> str:
-    """The preset name a typed text means: a preset name in any case (``"circle"``, ``"u"``), a single letter
-    or ``"letter X"`` for the letter presets (``"w"`` -> ``"letter-W"``). Raises ValueError naming the
-    choices when nothing matches."""
+def preset_or_text(text: str, names: list[str] | tuple[str, ...]) -> tuple[str, str]:
+    """What a typed goal means: ``("preset", name)`` for a preset name in any case (``"circle"``, ``"U"``: the
+    preset U, not the letter; ``"letter-W"``, ``"letter w"``), else ``("text", text)``: a word to write
+    (``defwam.tasks.text_goal``; ``"letter q"`` without such a preset is the text ``"q"``). A known preset
+    name wins. Raises ValueError for an empty text or one over 64 characters."""
     t = " ".join(str(text).strip().split())
-    if not t or len(t) > 40:
-        raise ValueError("type a shape: a letter (e.g. W) or a preset name")
+    if not t:
+        raise ValueError("type a goal: a word (letters A-Z, digits 0-9, spaces) or a preset name")
+    if len(t) > 64:
+        raise ValueError(f"the text has {len(t)} characters; type a short word or a preset name")
     by_lower = {n.lower(): n for n in names}
     if t.lower() in by_lower:
-        return by_lower[t.lower()]
-    key = t.lower().replace("letter", "").replace("-", " ").strip()
-    if len(key) == 1 and f"letter-{key}" in by_lower:
-        return by_lower[f"letter-{key}"]
-    if key in by_lower:
-        return by_lower[key]
-    letters = "".join(n[-1] for n in names if n.startswith("letter-"))
-    raise ValueError(f"no shape {text!r}: type one of the letters {letters} or a preset ({', '.join(n for n in names if not n.startswith('letter-'))})")
+        return "preset", by_lower[t.lower()]
+    low = t.lower()
+    if low.startswith("letter") and len(low) > 6 and low[6] in " -":
+        key = low[6:].strip(" -")
+        if f"letter-{key}" in by_lower:
+            return "preset", by_lower[f"letter-{key}"]
+        if len(key) == 1:
+            return "text", key.upper()
+    return "text", t
 
 
 def inside_polygon(xy: np.ndarray, poly: np.ndarray) -> np.ndarray:

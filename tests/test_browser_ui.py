@@ -184,3 +184,42 @@ def test_checkpoint_of_another_task_is_a_visible_notification(ui):
     finally:
         shutil.rmtree(ck)
         cu.dd_ckpt.value = "newest"
+
+
+def test_goal_from_typed_word(ui):
+    """Issue 26, goals beyond presets: "DEF" typed into "Goal from text" in the page becomes the goal the view shows,
+    the rope's 80 beads at its rest spacing writing the word (Service.goal_from_text, as POST .../goal/text); a
+    word too long for the rope is refused with the reason and how many characters fit, and the goal stays."""
+    from defwam.tasks import get_task
+
+    cu, svc, page = ui
+    page.get_by_role("tab", name="Goal").click()
+    cu.sl_scale.value, cu.sl_yaw.value = 1.0, 0
+    cu.vec_place.value = (0.5, 0.0)
+    before = np.asarray(cu.view._nodes["goal"].points, np.float32).copy()
+    n = len(cu.state["scene_points"])
+    box = page.locator("label", has_text="Goal from text").locator("xpath=ancestor::div[2]").locator("input")
+    box.fill("DEF")
+    box.press("Enter")
+    _until(lambda: cu.txt_shape.value == "DEF", what="typed text reaches the server")
+    page.get_by_role("button", name="Place text goal").click()
+    _until(lambda: cu.history.label == "text DEF", what="goal from text")
+    g = cu.history.current
+    rope = get_task("rope")
+    want = rope.make_text_goal("DEF", n, center=(0.5, 0.0), **rope.preset_kwargs())
+    assert g.shape == (n, 3) == (80, 3) and np.allclose(g, want.points, atol=1e-5)
+    assert np.allclose(np.linalg.norm(np.diff(g, axis=0), axis=1), 0.5 / 79, rtol=1e-4)
+    shown = _until(lambda: (lambda p: [p] if len(p) == n and np.allclose(p, g, atol=1e-3) else None)(
+        np.asarray(cu.view._nodes["goal"].points, np.float32)), what="the view shows the written goal")[0]
+    assert len(before) != len(shown) or not np.allclose(before, shown, atol=1e-3)  # it changed
+    assert f"{n} points" in cu.md_goal.content and "goal name: **text DEF**" in cu.md_goal.content
+    assert "letters 5.0 cm high, 80 beads 6.3 mm apart" in cu.md_status.content
+    # too long for the rope: refused in words, the goal kept
+    box.fill("defwam")
+    box.press("Enter")
+    _until(lambda: cu.txt_shape.value == "defwam", what="typed text reaches the server")
+    page.get_by_role("button", name="Place text goal").click()
+    _until(lambda: "too long for the rope" in cu.md_status.content, what="the refusal")
+    assert "at most 3 character(s)" in cu.md_status.content and np.allclose(cu.history.current, g)
+    page.locator(".mantine-Notification-root", has_text="too long for the rope").first.wait_for(timeout=30000)
+    cu._safe(cu._on_undo)

@@ -419,10 +419,12 @@ def test_sketch_becomes_a_goal(ui):
     box_in.press("Enter")
     _until(lambda: cu.txt_shape.value == "w", what="typed text reaches the server")
     page.get_by_role("button", name="Place text goal").click()
-    _until(lambda: cu.history.label == "text letter-W", what="goal from text")
+    _until(lambda: cu.history.label == "text W", what="goal from text")
     g = cu.history.current
     assert np.allclose(g[:, :2].mean(0), (0.45, 0.1), atol=2e-3) and len(g) == n
-    want = svc.preset("rope", "letter-W")
+    from defwam.tasks import get_task
+
+    want = get_task("rope").make_text_goal("W", n, **get_task("rope").preset_kwargs()).points  # the letter written
     assert np.allclose(g - g.mean(0), want - want.mean(0), atol=1e-4)  # the shape itself, only moved
 
 

@@ -256,18 +256,18 @@ def test_rope_from_stroke_lays_the_rope_along_the_stroke():
 
 
 def test_shape_from_text():
+    """The "Goal from text" field: a preset name wins, anything else is a word (tests/test_text_goal.py draws it)."""
     from app import sketch
     from defwam.tasks import get_task
 
     names = get_task("rope").preset_names()
-    assert sketch.shape_from_text("w", names) == "letter-W"
-    assert sketch.shape_from_text(" Letter  z ", names) == "letter-Z"
-    assert sketch.shape_from_text("CIRCLE", names) == "circle"
-    assert sketch.shape_from_text("U", names) == "U"  # the preset U, not the letter
-    with pytest.raises(ValueError, match="letters"):
-        sketch.shape_from_text("Q", names)
-    with pytest.raises(ValueError, match="type a shape"):
-        sketch.shape_from_text("  ", names)
+    assert sketch.preset_or_text("w", names) == ("text", "w")  # a bare letter is written (the preset's own W glyph)
+    assert sketch.preset_or_text(" Letter  z ", names) == ("preset", "letter-Z")
+    assert sketch.preset_or_text("CIRCLE", names) == ("preset", "circle")
+    assert sketch.preset_or_text("U", names) == ("preset", "U")  # the preset U, not the letter
+    assert sketch.preset_or_text("Q", names) == ("text", "Q")  # no longer refused: Q is in the font
+    with pytest.raises(ValueError, match="type a goal"):
+        sketch.preset_or_text("  ", names)
 
 
 def test_sand_from_footprint_fills_the_polygon():

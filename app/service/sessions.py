@@ -1,6 +1,7 @@
 """Sessions: create (simulator reset, scene and goal validated before anything is written), list, read, fork,
-edit, delete; their rollout records and sketched goals. A part of :class:`app.service.Service` (uses its
-``store``, ``quota``, ``backend`` and the :class:`~app.service.catalog.Catalog` checks)."""
+edit, delete; their rollout records and goals from sketches and from text. A part of
+:class:`app.service.Service` (uses its ``store``, ``quota``, ``backend`` and the
+:class:`~app.service.catalog.Catalog` checks)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from defwam.tasks import get_task
 
 
 class Sessions:
-    """Session CRUD, rollout records and goals from sketches (mixed into :class:`app.service.Service`)."""
+    """Session CRUD, rollout records and goals from sketches and text (mixed into :class:`app.service.Service`)."""
 
     def create_session(
         self,
@@ -229,3 +230,70 @@ class Sessions:
             raise ServiceError(f"sketch: {exc}") from None
         goal = goal_edit.keep_sensible(goal, self.workspace(), z_floor=0.5 * r)
         return self.validate_goal(task, goal)
+
+    def goal_from_text(self, sid: str, text: str, *, center=None, yaw_deg: float = 0.0, scale: float = 1.0,
+                       seed: int = 0) -> dict:
+        """A goal for session ``sid`` from typed text (the UI's "Goal from text" and ``POST .../goal/text``).
+
+        A preset name (``"circle"``, ``"U"``, ``"letter-W"``; :func:`app.sketch.preset_or_text`) wins: that preset
+        for the session (its obstacles), scaled by ``scale`` and rotated by ``yaw_deg`` about its centroid.
+        Anything else is a word written by the task (``Task.make_text_goal``, ``defwam.tasks.text_goal``): rope
+        tasks lay the whole rope along one continuous stroke of the word at its rest spacing (``scale`` must be
+        1: the rope's length fixes the letters), sand raises ridges along the strokes with the sand's volume,
+        ``seed`` for its jitter. ``center`` (x, y), inside the workspace: where the goal's centroid goes (default:
+        the preset's / the word's own placement). Nothing is stored (the caller saves it, see ``set_goal``).
+
+        Returns ``{"points": (N, 3) float32 validated, "name": the goal's label ("text DEF", "text circle"),
+        "kind": "preset" | "text", "text": the preset name or the normalised word, "info": measured facts
+        (``TextGoal.info()``: letter height, bead spacing or ridge width ...; {} for a preset)}``.
+        :class:`ServiceError` (422) names what is wrong: bad characters, a word too long for the rope / tray
+        (with how many characters fit), one larger than the workspace, a bad center / yaw / scale."""
+        from app import sketch
+
+        meta = self.store.meta(sid)
+        task = meta["task"]
+        t = _task(task)
+        if not isinstance(text, str):
+            raise ServiceError(f"text must be a string, got {type(text).__name__}")
+        try:
+            yaw_deg, scale = float(yaw_deg), float(scale)
+        except (TypeError, ValueError):
+            raise ServiceError("yaw_deg and scale must be numbers") from None
+        if not (np.isfinite(yaw_deg) and abs(yaw_deg) <= 720):
+            raise ServiceError(f"yaw_deg must be a finite angle in [-720, 720] degrees, got {yaw_deg}")
+        if not (np.isfinite(scale) and 0.1 <= scale <= 3):
+            raise ServiceError(f"scale must be in [0.1, 3], got {scale}")
+        lo, hi = np.asarray(self.workspace()[0]), np.asarray(self.workspace()[1])
+        if center is not None:
+            try:
+                center = np.asarray(center, dtype=np.float64).reshape(2)
+            except (TypeError, ValueError):
+                raise ServiceError("center must be [x, y] in metres") from None
+            if not np.isfinite(center).all() or (center < lo[:2] - 1e-9).any() or (center > hi[:2] + 1e-9).any():
+                raise ServiceError(f"center must lie inside the workspace x/y {lo[:2].tolist()}..{hi[:2].tolist()}, "
+                                   f"got {center.tolist()}")
+        try:
+            kind, what = sketch.preset_or_text(text, t.preset_names())
+        except ValueError as exc:
+            raise ServiceError(str(exc)) from None
+        info = self.backend.task_info(task)
+        r = float(info.get("particle_radius", 0.005))
+        if kind == "preset":
+            pts = self.preset(task, what, obstacles=meta.get("obstacles"))
+            pts = goal_edit.transform(pts, scale=scale, yaw=np.radians(yaw_deg))
+            if center is not None:
+                pts = goal_edit.transform(pts, translation=np.r_[center - pts[:, :2].mean(0), 0.0])
+            facts: dict = {}
+        else:
+            kw = dict(info.get("preset_kwargs", {}))
+            own = kw.pop("center", None)  # sand: the tray centre
+            try:
+                tg = t.make_text_goal(what, int(info["num_particles"]),
+                                      center=own if center is None else center.tolist(), yaw=np.radians(yaw_deg),
+                                      scale=scale, seed=int(seed), **kw)
+            except ValueError as exc:
+                raise ServiceError(str(exc)) from None
+            pts, what, facts = tg.points, tg.text, tg.info()
+        goal = goal_edit.keep_sensible(pts, self.workspace(), z_floor=0.5 * r)
+        return {"points": self.validate_goal(task, goal), "name": f"text {what}", "kind": kind, "text": what,
+                "info": facts}

@@ -1,6 +1,6 @@
-"""The Goal tab: goal authoring (presets, a typed shape, scale / rotate, a move gizmo, sculpting, sketching on
-the table, upload / download, undo / redo). Every edit is one step of the goal history and refreshes the live
-preview (:meth:`app.ui.steering.SteeringPanel._request_preview`)."""
+"""The Goal tab: goal authoring (presets, a typed word or preset name, scale / rotate, a move gizmo, sculpting,
+sketching on the table, upload / download, undo / redo). Every edit is one step of the goal history and refreshes
+the live preview (:meth:`app.ui.steering.SteeringPanel._request_preview`)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,9 @@ class GoalPanel:
         self.dd_preset = gui.add_dropdown("Preset", get_task(task_names()[0]).preset_names())
         self.btn_preset = gui.add_button("Apply preset")
         self.btn_preset.on_click(lambda _e: self._safe(self._on_preset))
-        self.txt_shape = gui.add_text("Goal from text", "", hint="a letter (e.g. W) or a preset name (circle, U, ...)")
+        self.txt_shape = gui.add_text("Goal from text", "",
+                                      hint="a word (A-Z, 0-9, spaces, e.g. DEF or W): the rope writes it with its whole "
+                                           "length, sand as ridges; or a preset name (circle, U, letter-W, ...)")
         self.vec_place = gui.add_vector2("Place at (x, y) m", (0.5, 0.0), step=0.01)
         self.btn_shape = gui.add_button("Place text goal")
         self.btn_shape.on_click(lambda _e: self._safe(self.goal_from_text, self.txt_shape.value))
@@ -199,25 +201,30 @@ class GoalPanel:
         self._apply_goal(moved, "move")
 
     def goal_from_text(self, text: str) -> np.ndarray:
-        """A goal from a typed shape (a letter or a preset name), centred at "Place at (x, y)" and scaled /
-        rotated by the Scale and Rotate sliders; one undoable edit."""
-        from app import sketch
-
+        """A goal from typed text (:meth:`Service.goal_from_text`, as ``POST .../goal/text``): a preset name wins,
+        anything else is a word the rope writes with its whole length (sand: ridges along the strokes); its
+        centroid at "Place at (x, y)" (clipped to the workspace), rotated by the Rotate slider and sized by the
+        Scale slider (presets and sand; a rope word keeps the rope's size). One undoable edit."""
         if not self.sid:
             raise ServiceError("open a session first")
-        task = self.meta["task"]
-        name = sketch.shape_from_text(text, get_task(task).preset_names())
-        pts = self.service.preset(task, name, obstacles=self.meta.get("obstacles"))
-        pts = goal_edit.transform(pts, scale=float(self.sl_scale.value), yaw=np.radians(float(self.sl_yaw.value)))
-        target = np.asarray(self.vec_place.value, dtype=np.float64)
         lo, hi = np.asarray(self.service.workspace()[0]), np.asarray(self.service.workspace()[1])
-        target = np.clip(target, lo[:2], hi[:2])
-        shift = np.r_[target - pts[:, :2].mean(0), 0.0]
+        target = np.clip(np.asarray(self.vec_place.value, dtype=np.float64), lo[:2], hi[:2])
+        res = self.service.goal_from_text(self.sid, text, center=target.tolist(), yaw_deg=float(self.sl_yaw.value),
+                                          scale=float(self.sl_scale.value), seed=int(self.meta.get("seed", 0)))
         self.edit_started = time.perf_counter()
         self._hide_sculpt()
         self._leave_rollout()
-        self._apply_goal(goal_edit.transform(pts, translation=shift), f"text {name}")
-        self.status(f"goal from text: **{name}** at ({target[0]:.2f}, {target[1]:.2f})")
+        self._apply_goal(res["points"], res["name"])
+        info = res["info"]
+        if res["kind"] == "text" and info.get("rest_spacing"):
+            facts = (f" · letters {info['letter_height'] * 100:.1f} cm high, {len(res['points'])} beads "
+                     f"{info['rest_spacing'] * 1000:.1f} mm apart (the rope's rest spacing)")
+        elif res["kind"] == "text":
+            facts = (f" · letters {info['letter_height'] * 100:.1f} cm high, ridges "
+                     f"{info['ridge_half_width'] * 200:.1f} cm wide")
+        else:
+            facts = ""
+        self.status(f"goal from text: **{res['text']}** at ({target[0]:.2f}, {target[1]:.2f}){facts}")
         return self.history.current
 
     # ------------------------------------------------------------------ sketching a rope goal

@@ -84,7 +84,8 @@ def legend_html() -> str:
     return (f"<div class='defwam-legend' style='font-size:12px;line-height:1.3'>{rows}"
             "<div style='margin-top:4px;color:#666'>keys: space or K play · J / L step back / on · U / I imagination "
             "frame · arrows, W A S D Q E, mouse: camera (a slider you clicked takes the arrows: click the view to turn it)"
-            "</div></div>")
+            "</div><div style='margin-top:4px;color:#666'>goal from text (Goal tab): a word such as DEF or W, written by "
+            "the whole rope (sand: ridges), or a preset name</div></div>")
 
 
 def _esc(s: str) -> str:

@@ -172,6 +172,15 @@ class Task:
         listing the valid ones. ``obstacles``: the scene's (for presets placed relative to them)."""
         raise NotImplementedError
 
+    def make_text_goal(self, text: str, n: int, *, center=None, yaw: float = 0.0, scale: float = 1.0, seed: int = 0,
+                       **kwargs):
+        """A goal that writes ``text`` (letters A-Z, digits, spaces; ``defwam.tasks.text_goal``) with ``n`` points:
+        a ``TextGoal`` (``.points (n, 3) float32`` and what was measured). ``kwargs``: :meth:`preset_kwargs`
+        (rope length / bead radius, sand tray); ``center``: where its centroid goes (xy), ``yaw`` (rad) about z,
+        ``scale`` the size (sand; a rope's length fixes its letters), ``seed`` the sand jitter. ValueError names
+        what is wrong (bad characters, a word too long to write legibly, one larger than the workspace)."""
+        raise ValueError(f"task {self.name!r} has no text goals")
+
     def default_goal(self, env, name: str | None = None, env_index: int = 0) -> np.ndarray:
         """Preset ``name`` (default: the first) fitted to a reset ``env``: its particle count, its config and
         environment ``env_index``'s obstacles -> ``(N_s, 3) float32``."""

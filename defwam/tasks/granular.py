@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from defwam.sim.worlds import SandWorld
-from defwam.tasks import presets
+from defwam.tasks import presets, text_goal
 from defwam.tasks.base import Task, register_task
 from defwam.tasks.play_granular import GranularPlayConfig, granular_program
 from defwam.tasks.rope import PlayProgram
@@ -53,6 +53,11 @@ class GranularTask(Task):
         if name not in names:
             raise ValueError(f"unknown preset {name!r} for task {self.name!r}; choose one of {names}")
         return presets.sand_preset(name, n, **kwargs)
+
+    def make_text_goal(self, text, n, *, center=None, yaw=0.0, scale=1.0, seed=0, **kwargs):
+        kw = {k: kwargs[k] for k in ("grain_spacing", "box", "volume") if k in kwargs}
+        center = kwargs.get("center") if center is None else center
+        return text_goal.sand_text_goal(text, n, center=center, yaw=yaw, scale=scale, seed=seed, **kw)
 
     def play_config(self, policy=None, env_config=None):
         if env_config is None:

@@ -11,6 +11,9 @@ scene with ``n`` particles.
 - Sand shapes (sand tasks, ``SAND_GOAL_SHAPES`` + letters): a height field whose volume matches the sand's volume, filled with ``n``
   jittered points: ``mound``, ``ring``, ``line`` (a ridge) and letters (ridges along the same strokes).
 - ``hang_preset``: the rope draped over a peg (rope-hang's ``hang``).
+
+Free-text goals (any word in a stroke font whose C J L M N S U V W Z are these letters) are
+``defwam.tasks.text_goal``; they reuse :func:`_fit_in_box`, :func:`_stroke_distance` and :func:`sand_fill`.
 """
 
 from __future__ import annotations
@@ -209,8 +212,37 @@ def sand_preset(
     at that spacing), its footprint spans about ``size`` m, rotated by ``yaw`` about z and centred at
     ``center`` (xy; default workspace centre). Points are sampled with probability proportional to the
     column height (stratified, seeded) with z uniform in ``[z_lo, z_lo + h]``; heights are capped at the
-    workspace's top.
+    workspace's top (:func:`sand_fill`).
     """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    return sand_fill(lambda local: _sand_profile(name, local, size), 0.6 * size, n, volume=volume,
+                     grain_spacing=grain_spacing, center=center, yaw=yaw, seed=seed, box=box,
+                     what=f"preset {name!r}", size=size)[0]
+
+
+def sand_fill(
+    profile,
+    half_extent: float,
+    n: int,
+    *,
+    volume: float | None = None,
+    grain_spacing: float = 0.006,
+    center: tuple[float, float] | None = None,
+    yaw: float = 0.0,
+    seed: int = 0,
+    box: np.ndarray | None = None,
+    what: str = "shape",
+    size: float | None = None,
+    fit: bool = True,
+) -> tuple[np.ndarray, float, float]:
+    """``n`` sand points filling the height field ``profile(local (P, 2)) -> (P,)`` (unnormalised, >= 0; local
+    xy in metres about the shape's origin) sampled on a 96 x 96 grid over ``[-half_extent, half_extent]^2``,
+    scaled to ``volume`` m^3 (default ``n * grain_spacing**3``) and capped at the box's top; rotated by ``yaw``
+    about z, the origin placed at ``center`` (default the box centre) and, with ``fit``, shifted / shrunk into
+    the box (:func:`_fit_in_box`). The sand presets and the sand text goals (``defwam.tasks.text_goal``) share it.
+
+    Returns ``(points (n, 3) float32, peak height m, volume m^3)``."""
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     box = workspace() if box is None else as_box(box)
@@ -219,13 +251,13 @@ def sand_preset(
         raise ValueError(f"volume must be > 0, got {volume}")
     rng = np.random.default_rng(seed)
     res = 96
-    g = np.linspace(-0.6 * size, 0.6 * size, res)
+    g = np.linspace(-half_extent, half_extent, res)
     cell = g[1] - g[0]
     gx, gy = np.meshgrid(g, g, indexing="ij")
     local = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    prof = _sand_profile(name, local, size)
+    prof = profile(local)
     if prof.sum() <= 0:
-        raise ValueError(f"preset {name!r} has an empty footprint at size {size}")
+        raise ValueError(f"{what} has an empty footprint at size {size if size is not None else 2 * half_extent}")
     height = prof * (volume / (prof.sum() * cell * cell))
     z_lo = float(box[0, 2])
     height = np.minimum(height, box[1, 2] - z_lo - 1e-3)
@@ -240,9 +272,11 @@ def sand_preset(
     xy = xy @ np.array([[c, s], [-s, c]])
     ctr = box.mean(axis=0)[:2] if center is None else np.asarray(center, dtype=np.float64)
     xy = xy + ctr
-    xy = _fit_in_box(xy, box, margin=1e-3)
+    if fit:
+        xy = _fit_in_box(xy, box, margin=1e-3)
     z = np.clip(z, z_lo + 1e-4, box[1, 2] - 1e-4)
-    return np.concatenate([xy, z[:, None]], axis=1).astype(np.float32)
+    pts = np.concatenate([xy, z[:, None]], axis=1).astype(np.float32)
+    return pts, float(height.max()), float(height.sum() * cell * cell)
 
 
 def _peg(obstacles) -> dict:

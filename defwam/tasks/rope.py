@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from defwam.sim.worlds import RopeWorld
-from defwam.tasks import presets
+from defwam.tasks import presets, text_goal
 from defwam.tasks.base import Task, register_task
 from defwam.tasks.hang import find_peg, rope_hang_success
 from defwam.tasks.play_rope import RopePlayConfig, rope_hang_program, rope_program
@@ -57,6 +57,10 @@ class RopeTask(Task):
     def make_preset(self, name, n, *, obstacles=None, **kwargs):
         self._check_preset(name)
         return presets.rope_preset(name, n, **kwargs)
+
+    def make_text_goal(self, text, n, *, center=None, yaw=0.0, scale=1.0, seed=0, **kwargs):
+        kw = {k: kwargs[k] for k in ("rope_length", "bead_radius", "box") if k in kwargs}
+        return text_goal.rope_text_goal(text, n, center=center, yaw=yaw, scale=scale, **kw)
 
     def play_config(self, policy=None, env_config=None):
         return RopePlayConfig(**(policy or {}))
