@@ -442,8 +442,12 @@ def guard_viser(guard: Guard):
                 status, msg, set_cookie = guard.check("GET", path, hdrs, query, websocket=ws)
                 if status:
                     body = json.dumps({"detail": msg}).encode()
+                    # websockets closes the connection after a process_request response: say so, or a keep-alive
+                    # client reuses the dead socket for its next request ("Server disconnected without sending a
+                    # response", seen in tests/test_shared_use.py's second refused request)
                     return Response(status, http.HTTPStatus(status).phrase,
-                                    Headers({"Content-Type": "application/json", "Content-Length": str(len(body))}), body)
+                                    Headers({"Content-Type": "application/json", "Content-Length": str(len(body)),
+                                             "Connection": "close"}), body)
                 resp = process_request(connection, request) if process_request is not None else None
                 if set_cookie and resp is not None:
                     resp.headers["Set-Cookie"] = guard.cookie_header()

@@ -364,6 +364,7 @@ def test_serve_in_token_mode_hides_the_token_and_guards_the_render_server(tmp_pa
                 time.sleep(0.2)
             r = c.get(f"http://127.0.0.1:{rport}/")
             assert r.status_code == 401, r.text
+            assert r.headers.get("connection") == "close"  # the server hangs up after a refusal: no socket reuse
             assert c.get(f"http://127.0.0.1:{rport}/", params={"token": tok}).status_code == 401  # not the user's
             r = c.post(f"{base}/api/screenshots", json={"session_id": sid, "width": 160, "height": 120},
                            headers=auth)
