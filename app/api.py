@@ -47,13 +47,14 @@ from app.schemas import (  # noqa: F401 - re-exported for callers of the old nam
     Strict,
     TaskName,
     TextGoalRequest,
+    TrialsOut,
     Vec3,
     MAX_JSON_ITEMS,
     check_ply_header,
     parse_json_body,
     parse_upload,
 )
-from app.schemas import _ID_DOC
+from app.schemas import _ID_DOC, ID_PATTERN
 from app.parsepool import DEFAULT_TIMEOUT_S as PARSE_TIMEOUT_S
 from app.parsepool import DEFAULT_WORKERS as DEFAULT_PARSERS
 from app.parsepool import ParserError, ParserPool, ParserUnavailable
@@ -419,6 +420,21 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
             raise ServiceError(str(exc)) from None
         return await run_in_threadpool(service.set_goal, sid, pts, f"upload:{filename[:40]}")
 
+    @app.get("/api/sessions/{sid}/trials", response_model=TrialsOut)
+    def get_trials(sid: str = SID,
+                   batch: str | None = Query(None, max_length=64, pattern=ID_PATTERN,
+                                             description="a batch id (``batch_id`` of POST /api/rollouts)"),
+                   checkpoint: str | None = Query(None, min_length=1, max_length=128,
+                                                  pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}(/[A-Za-z0-9][A-Za-z0-9._-]{0,127})?$",
+                                                  description="a checkpoint name as GET /api/checkpoints lists it")):
+        """The trial summary of one batch (``batch``) or of the session's rollouts of one checkpoint
+        (``checkpoint``): exactly one of the two (422 otherwise). Per trial: seed, checkpoint, final / initial goal
+        distance, final per-particle L2 (cm), grasped, success, steps; aggregates: N, success rate, median / mean /
+        quartiles of final over initial and its histogram on fixed bins over [0, 1.5] (``above``: beyond 1.5).
+        Jobs still queued or running are counted in ``jobs``, not yet rows. 404: unknown session, batch or
+        checkpoint."""
+        return service.trials(sid, batch=batch, checkpoint=checkpoint)
+
     @app.get("/api/sessions/{sid}/rollouts/{rid}")
     def get_rollout(sid: str = SID, rid: str = RID, arrays: bool = False):
         summary, rec = service.rollout(sid, rid)
@@ -466,7 +482,8 @@ def create_app(service: Service, *, guard: Guard | None | Literal[False] = None,
             goals=[g.model_dump(exclude_none=True) for g in body.goals] if body.goals is not None else None,
             seeds=body.seeds, max_steps=body.max_steps, steering=body.steering,
             checkpoint=body.checkpoint, label=body.label)
-        return {"job_ids": [j.id for j in jobs], "jobs": [f"/api/jobs/{j.id}" for j in jobs]}
+        return {"job_ids": [j.id for j in jobs], "jobs": [f"/api/jobs/{j.id}" for j in jobs],
+                "batch_id": jobs[0].spec.batch, "trials": f"/api/sessions/{body.session_id}/trials?batch={jobs[0].spec.batch}"}
 
     @app.get("/api/jobs")
     def list_jobs(status: Literal["queued", "running", "done", "failed", "cancelled"] | None = None,

@@ -337,6 +337,83 @@ class ScreenshotRequest(Strict):
     save: Bool = True
 
 
+# ---------------------------------------------------------------------------------------------- responses
+class TrialRow(BaseModel):
+    """One trial (a stored rollout) of a trial summary; distances in metres (the task's goal distance: per-particle
+    L2 for rope tasks, Chamfer for granular), ``final_l2_cm`` the final per-particle L2 (rope tasks only)."""
+
+    rollout_id: str
+    seed: int | None
+    checkpoint: str | None
+    goal_name: str | None
+    batch: str | None
+    job_id: str | None
+    initial_distance: float | None
+    final_distance: float | None
+    final_over_initial: float | None = Field(..., description="final / initial goal distance (None when initial is 0)")
+    final_l2_cm: float | None
+    grasped: bool | None = Field(..., description="the gripper held a particle at some step (None: no gripper)")
+    success: bool | None = Field(..., description="the task's success check (None where the task defines none)")
+    steps: int | None
+
+
+class TrialStats(BaseModel):
+    n: int
+    mean: float
+    median: float
+    q1: float
+    q3: float
+    min: float
+    max: float
+
+
+class TrialHistogram(BaseModel):
+    edges: list[float] = Field(..., description="bin edges over [0, 1.5] (the last bin closed)")
+    counts: list[int]
+    above: int = Field(..., description="trials whose final / initial is above the last edge")
+
+
+class TrialAggregate(BaseModel):
+    n: int
+    successes: int | None
+    success_rate: float | None = Field(..., description="over the trials whose task defines success; None if none")
+    success_n: int
+    grasp_rate: float | None
+    final_over_initial: TrialStats | None
+    final_l2_cm: TrialStats | None
+    histogram: TrialHistogram
+
+
+class TrialJobError(BaseModel):
+    job_id: str
+    seed: int
+    error: str
+
+
+class TrialJobs(BaseModel):
+    queued: int
+    running: int
+    done: int
+    failed: int
+    cancelled: int
+    total: int
+    errors: list[TrialJobError]
+
+
+class TrialsOut(BaseModel):
+    """``GET /api/sessions/{sid}/trials``: the trials of one batch or one checkpoint, as a ``defwam eval`` run."""
+
+    session_id: str
+    task: str
+    batch: str | None
+    checkpoint: str | None
+    rows: list[TrialRow]
+    summary: TrialAggregate
+    jobs: TrialJobs = Field(..., description="the jobs still known to the server, by status (queued / running ones "
+                                             "are not rows yet)")
+    complete: bool = Field(..., description="no job of the query is queued or running")
+
+
 BODY_MODELS = (SessionCreate, SessionPatch, SessionFork, GoalPut, SketchGoal, TextGoalRequest, RolloutRequest,
                ScreenshotRequest)
 

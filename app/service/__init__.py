@@ -5,7 +5,8 @@
   and an optional screenshot renderer (set by ``defwam serve``; see :mod:`app.screenshot`). Its methods live in
   one module per part: :mod:`~app.service.catalog` (tasks, presets, goal validation, checkpoints),
   :mod:`~app.service.sessions`, :mod:`~app.service.rollouts` (rollout jobs, imagined futures),
-  :mod:`~app.service.screenshots`, :mod:`~app.service.recordings` (a rollout as a ``.viser`` / ``.rrd`` file).
+  :mod:`~app.service.screenshots`, :mod:`~app.service.recordings` (a rollout as a ``.viser`` / ``.rrd`` file),
+  :mod:`~app.service.trials` (a batch's or a checkpoint's trials as a ``defwam eval``-style summary).
 - :mod:`~app.service.jobs`: :class:`RolloutSpec`, :class:`Job`, :class:`JobPool`; :mod:`~app.service.camera`:
   camera defaults and validation; :mod:`~app.service.errors`: the refusals (one per HTTP answer).
 - The simulator / policy / model are reached only through :mod:`app.backend`, so this package holds no

@@ -43,6 +43,8 @@ class RolloutSpec:
     """Checkpoint directory name under the checkpoint dir (None: newest for the task)."""
     label: str = ""
     """Free text shown in the UI."""
+    batch: str = ""
+    """The id of the batch (one ``submit_rollouts`` call) the rollout belongs to: its trial summary groups by it."""
 
     def __post_init__(self) -> None:
         check_id(self.session_id, "session id")
@@ -106,6 +108,7 @@ class Job:
             "steering": s.steering.model_dump(),
             "checkpoint": s.checkpoint,
             "label": s.label,
+            "batch": s.batch,
             "created": self.created,
             "started": self.started,
             "finished": self.finished,
@@ -128,7 +131,7 @@ class Job:
         out["planned_rollout_id"] = self.planned_rollout_id
         s = self.spec
         out["spec"] = {"session_id": s.session_id, "seed": s.seed, "goal_name": s.goal_name, "max_steps": s.max_steps,
-                       "steering": s.steering.model_dump(), "checkpoint": s.checkpoint, "label": s.label}
+                       "steering": s.steering.model_dump(), "checkpoint": s.checkpoint, "label": s.label, "batch": s.batch}
         return out
 
     @classmethod
@@ -137,7 +140,7 @@ class Job:
         spec = RolloutSpec(str(sp["session_id"]), int(sp["seed"]), np.zeros((0, 3), np.float32) if goal is None else goal,
                            goal_name=str(sp.get("goal_name", "session")), max_steps=int(sp.get("max_steps", 40)),
                            steering=Steering.parse(sp.get("steering")), checkpoint=sp.get("checkpoint"),
-                           label=str(sp.get("label", "")))
+                           label=str(sp.get("label", "")), batch=str(sp.get("batch", "")))
         job = cls(str(rec["id"]), spec)
         for k in ("status", "progress", "step", "created", "started", "finished", "error", "traceback", "rollout_id",
                   "metrics", "resumed", "note", "resumed_from_step", "rerun_after_restart", "planned_rollout_id"):

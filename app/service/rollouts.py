@@ -38,7 +38,8 @@ class Rollouts:
         ``{"points": [[x,y,z],...]}``; default: the session's goal. Seeds default to the session's seed.
         ``steering``: :class:`~app.schemas.Steering` (or its dict); steering needs a checkpoint that predicts
         the scene (DefWAM methods). All inputs are validated before any job is queued (all or nothing).
-        A demo session takes no rollouts (:class:`ReadOnly`): fork it first."""
+        A demo session takes no rollouts (:class:`ReadOnly`): fork it first. The jobs of one call are one batch:
+        they share ``job.spec.batch`` (a fresh id, also in each rollout's summary; :meth:`trials` summarises it)."""
         meta = self._writable(sid)
         task = meta["task"]
         if goals is not None and len(goals) == 0:
@@ -75,8 +76,10 @@ class Rollouts:
                 resolved.append((g["preset"], self.preset(task, g["preset"], obstacles=meta.get("obstacles"))))
             else:
                 resolved.append((meta.get("goal_name", "session"), self.store.goal(sid)))
+        batch = new_id("b")  # every job of this call: one batch (its trial summary: Service.trials(sid, batch=...))
         specs = [
-            RolloutSpec(sid, int(s), gp, goal_name=gn, max_steps=int(max_steps), steering=steer, checkpoint=checkpoint, label=label)
+            RolloutSpec(sid, int(s), gp, goal_name=gn, max_steps=int(max_steps), steering=steer, checkpoint=checkpoint,
+                        label=label, batch=batch)
             for gn, gp in resolved
             for s in seeds
         ]
@@ -153,7 +156,8 @@ class Rollouts:
                    "fallbacks": rec.summary.get("fallbacks"), **fm}
         summary = {"created": time.time(), "seed": spec.seed, "goal_name": spec.goal_name, "steps": rec.num_steps,
                    "frames": int(rec.arrays["scene_points"].shape[0]), "steering": spec.steering.model_dump(),
-                   "checkpoint": ck.name, "label": spec.label, "wall_s": round(time.time() - t0, 3), "metrics": metrics,
+                   "checkpoint": ck.name, "checkpoint_ref": spec.checkpoint, "batch": spec.batch, "label": spec.label,
+                   "wall_s": round(time.time() - t0, 3), "metrics": metrics,
                    "job_id": job.id, **({"restart": restart} if restart else {})}
         orphan = self.store.rollout_dir(spec.session_id, rid)
         if again and orphan.exists():  # put in place by an earlier run that died before listing it: not a record of its own

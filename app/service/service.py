@@ -1,7 +1,7 @@
 """The service object: :class:`Service`, one thread-safe object that owns the session store, the disk quota, the
 job pool, the backend and the screenshot renderer, and offers its parts' methods (:mod:`app.service.catalog`,
 :mod:`~app.service.sessions`, :mod:`~app.service.rollouts`, :mod:`~app.service.screenshots`,
-:mod:`~app.service.recordings`) as one surface."""
+:mod:`~app.service.recordings`, :mod:`~app.service.trials`) as one surface."""
 
 from __future__ import annotations
 
@@ -16,10 +16,11 @@ from app.service.recordings import Recordings
 from app.service.rollouts import Rollouts
 from app.service.screenshots import Screenshots
 from app.service.sessions import Sessions
+from app.service.trials import Trials
 from app.store import JobStore, SessionStore
 
 
-class Service(Catalog, Sessions, Rollouts, Screenshots, Recordings):
+class Service(Catalog, Sessions, Rollouts, Screenshots, Recordings, Trials):
     """Sessions, rollout jobs and screenshots behind one object (thread-safe).
 
     Args:

@@ -28,7 +28,8 @@ What a researcher sees (issue 17):
 
 The inspector is one package: :mod:`app.ui.shell` (:class:`ClientUI`, the thin client shell, and
 :class:`InspectorUI`) over one module per panel: :mod:`~app.ui.session` (Session tab), :mod:`~app.ui.goal` (Goal
-tab: goal authoring), :mod:`~app.ui.rollout` (Rollout tab: launch, job queue), :mod:`~app.ui.inspect` (the
+tab: goal authoring), :mod:`~app.ui.rollout` (Rollout tab: launch, job queue), :mod:`~app.ui.trials` (Trials tab: a checkpoint over N seeds,
+table + histogram), :mod:`~app.ui.inspect` (the
 timeline: rollout picker, step slider, playback, drawing), :mod:`~app.ui.signals` (distance, gripper, joints and
 collision counts plotted on one step axis, the jump list), :mod:`~app.ui.steering` (steering inspector,
 live preview), :mod:`~app.ui.compare` (a second rollout overlaid), :mod:`~app.ui.share` (the rollout as a

@@ -21,16 +21,17 @@ from app.ui.share import SharePanel
 from app.ui.signals import SignalsPanel
 from app.ui.steering import SteeringPanel
 from app.ui.text import _HEX_GOAL
+from app.ui.trials import TrialsPanel
 from app.ui.view import ViewPanel
 from defwam.tasks import get_task, task_names
 
 
-class ClientUI(SessionPanel, GoalPanel, RolloutPanel, TimelinePanel, SignalsPanel, SteeringPanel, ComparePanel,
+class ClientUI(SessionPanel, GoalPanel, RolloutPanel, TrialsPanel, TimelinePanel, SignalsPanel, SteeringPanel, ComparePanel,
                SharePanel, ViewPanel, KeyMap):
     """The inspector for one connected browser client.
 
     A thin shell over one module per panel (:mod:`app.ui.session`, :mod:`~app.ui.goal`, :mod:`~app.ui.rollout`,
-    :mod:`~app.ui.inspect`, :mod:`~app.ui.signals`, :mod:`~app.ui.steering`, :mod:`~app.ui.compare`, :mod:`~app.ui.share`, :mod:`~app.ui.view`): it holds the
+    :mod:`~app.ui.trials`, :mod:`~app.ui.inspect`, :mod:`~app.ui.signals`, :mod:`~app.ui.steering`, :mod:`~app.ui.compare`, :mod:`~app.ui.share`, :mod:`~app.ui.view`): it holds the
     client's state (session, goal history, shown rollout, preview, camera), builds the tabs the panels fill and
     turns any error of a GUI action into a status line (:meth:`_safe`)."""
 
@@ -115,12 +116,15 @@ class ClientUI(SessionPanel, GoalPanel, RolloutPanel, TimelinePanel, SignalsPane
         self.tabs = tabs
         tab_goal, tab_roll, tab_insp, tab_view, tab_sess = (tabs.add_tab("Goal"), tabs.add_tab("Rollout"), tabs.add_tab("Inspect"),
                                                             tabs.add_tab("View"), tabs.add_tab("Session"))
+        tab_trials = tabs.add_tab("Trials")
         with tab_sess:
             self._build_session_panel(gui)
         with tab_goal:
             self._build_goal_panel(gui)
         with tab_roll:
             self._build_rollout_panel(gui)
+        with tab_trials:
+            self._build_trials_panel(gui)
         with tab_insp:
             self._build_timeline_panel(gui)
             self._build_steering_panel(gui)
