@@ -212,8 +212,10 @@ def test_goal_from_typed_word(ui):
     shown = _until(lambda: (lambda p: [p] if len(p) == n and np.allclose(p, g, atol=1e-3) else None)(
         np.asarray(cu.view._nodes["goal"].points, np.float32)), what="the view shows the written goal")[0]
     assert len(before) != len(shown) or not np.allclose(before, shown, atol=1e-3)  # it changed
-    assert f"{n} points" in cu.md_goal.content and "goal name: **text DEF**" in cu.md_goal.content
-    assert "letters 5.0 cm high, 80 beads 6.3 mm apart" in cu.md_status.content
+    _until(lambda: f"{n} points" in cu.md_goal.content and "goal name: **text DEF**" in cu.md_goal.content,
+           what="the goal card")
+    # the status line is written on the callback thread just after the goal (history) changes: wait for it
+    _until(lambda: "letters 5.0 cm high, 80 beads 6.3 mm apart" in cu.md_status.content, what="the status line")
     # too long for the rope: refused in words, the goal kept
     box.fill("defwam")
     box.press("Enter")
